@@ -1,0 +1,101 @@
+"""The messages the stack exchanges, as plain validated dataclasses.
+
+Building, validating and comparing these needs no ROS: the offline trainer, the simulation core
+and the tests use them directly. `msgs_py.ros_codec` maps them onto standard common_interfaces
+types for the ROS path.
+
+Conventions: times are simulated seconds; phase indices count the green phases of an
+intersection's cycle from 0; a decision id is a per-intersection counter that starts at 1.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+INTERVALS = ("green", "yellow", "all_red")
+
+
+class MessageError(ValueError):
+    """A message whose content cannot be right (wrong lengths, non-finite numbers, bad ids)."""
+
+
+@dataclass(frozen=True)
+class DetectorFrame:
+    """One intersection's detector snapshot for one simulated second.
+
+    `counts[k]` is the number of vehicles on incoming lane `lane_ids[k]` within the detector
+    range of the stop line; `out_counts[k]` the number on outgoing lane `out_lane_ids[k]`
+    within the same range of the junction. `phase_index` is the green phase in force or, during
+    its yellow and all-red, the phase being left; `elapsed_s` counts from that phase's green
+    start. `decision_due` is true on the second the green of the current phase ended: the
+    controller then owes a plan for `next_phase_index` naming `decision_id`. `green_s[p]` is the
+    green the signal last ran (or will run) for phase p: the base Delta-t adjusts.
+    """
+
+    intersection: str
+    stamp_s: float
+    phase_index: int
+    interval: str
+    elapsed_s: float
+    decision_due: bool
+    decision_id: int
+    next_phase_index: int
+    green_s: tuple[float, ...]
+    lane_ids: tuple[str, ...]
+    counts: tuple[int, ...]
+    out_lane_ids: tuple[str, ...] = ()
+    out_counts: tuple[int, ...] = ()
+
+    def __post_init__(self) -> None:
+        if not self.intersection:
+            raise MessageError("DetectorFrame.intersection is empty")
+        if self.interval not in INTERVALS:
+            raise MessageError(f"DetectorFrame.interval={self.interval!r}: expected one of {INTERVALS}")
+        n_phases = len(self.green_s)
+        for name in ("phase_index", "next_phase_index"):
+            value = getattr(self, name)
+            if not 0 <= value < max(n_phases, 1):
+                raise MessageError(f"DetectorFrame.{name}={value} outside 0..{n_phases - 1}")
+        if len(self.counts) != len(self.lane_ids):
+            raise MessageError(
+                f"DetectorFrame {self.intersection}: {len(self.counts)} counts for "
+                f"{len(self.lane_ids)} lanes")
+        if len(self.out_counts) != len(self.out_lane_ids):
+            raise MessageError(
+                f"DetectorFrame {self.intersection}: {len(self.out_counts)} outgoing counts for "
+                f"{len(self.out_lane_ids)} outgoing lanes")
+        if any(c < 0 for c in self.counts) or any(c < 0 for c in self.out_counts):
+            raise MessageError(f"DetectorFrame {self.intersection}: negative vehicle count")
+        for name in ("stamp_s", "elapsed_s"):
+            if not math.isfinite(getattr(self, name)):
+                raise MessageError(f"DetectorFrame.{name} is not finite")
+        if self.decision_id < 0:
+            raise MessageError(f"DetectorFrame.decision_id={self.decision_id} is negative")
+
+
+@dataclass(frozen=True)
+class GreenPlan:
+    """A controller's answer to one decision: the green to run for the next phase.
+
+    `green_s` is what the controller asks for; the signal executor clips it into
+    [gmin, gmax] and ignores a plan that names another intersection, phase or decision.
+    `delta_s` is the adjustment the controller chose (informative; 0 for controllers that set
+    greens directly). Validation here is deliberately light: a rogue plan must reach the executor,
+    whose job is to survive it.
+    """
+
+    intersection: str
+    stamp_s: float
+    decision_id: int
+    phase_index: int
+    green_s: float
+    delta_s: float = 0.0
+    controller: str = ""
+
+
+@dataclass(frozen=True)
+class CorridorMetrics:
+    """Running corridor-wide figures the sim node publishes (see sim_node.metrics)."""
+
+    stamp_s: float
+    values: dict[str, float] = field(default_factory=dict)
