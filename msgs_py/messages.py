@@ -23,9 +23,11 @@ class MessageError(ValueError):
 class DetectorFrame:
     """One intersection's detector snapshot for one simulated second.
 
-    `counts[k]` is the number of vehicles on incoming lane `lane_ids[k]` within the detector
-    range of the stop line; `out_counts[k]` the number on outgoing lane `out_lane_ids[k]`
-    within the same range of the junction. `phase_index` is the green phase in force or, during
+    Per incoming lane `lane_ids[k]`, within the detector range of the stop line:
+    `counts[k]` vehicles present, `halting[k]` of them stopped (speed < 0.1 m/s),
+    `speeds_mps[k]` their mean speed (0.0 when the range is empty), and `departures[k]` vehicles
+    that crossed the stop line during the last second. `out_counts[k]` is the number of vehicles
+    on outgoing lane `out_lane_ids[k]` within the same range of the junction. `phase_index` is the green phase in force or, during
     its yellow and all-red, the phase being left; `elapsed_s` counts from that phase's green
     start. `decision_due` is true on the second the green of the current phase ended: the
     controller then owes a plan for `next_phase_index` naming `decision_id`. `green_s[p]` is the
@@ -43,6 +45,9 @@ class DetectorFrame:
     green_s: tuple[float, ...]
     lane_ids: tuple[str, ...]
     counts: tuple[int, ...]
+    halting: tuple[int, ...]
+    speeds_mps: tuple[float, ...]
+    departures: tuple[int, ...]
     out_lane_ids: tuple[str, ...] = ()
     out_counts: tuple[int, ...] = ()
 
@@ -56,16 +61,20 @@ class DetectorFrame:
             value = getattr(self, name)
             if not 0 <= value < max(n_phases, 1):
                 raise MessageError(f"DetectorFrame.{name}={value} outside 0..{n_phases - 1}")
-        if len(self.counts) != len(self.lane_ids):
-            raise MessageError(
-                f"DetectorFrame {self.intersection}: {len(self.counts)} counts for "
-                f"{len(self.lane_ids)} lanes")
+        for name in ("counts", "halting", "speeds_mps", "departures"):
+            if len(getattr(self, name)) != len(self.lane_ids):
+                raise MessageError(
+                    f"DetectorFrame {self.intersection}: {len(getattr(self, name))} {name} for "
+                    f"{len(self.lane_ids)} lanes")
         if len(self.out_counts) != len(self.out_lane_ids):
             raise MessageError(
                 f"DetectorFrame {self.intersection}: {len(self.out_counts)} outgoing counts for "
                 f"{len(self.out_lane_ids)} outgoing lanes")
-        if any(c < 0 for c in self.counts) or any(c < 0 for c in self.out_counts):
-            raise MessageError(f"DetectorFrame {self.intersection}: negative vehicle count")
+        for name in ("counts", "halting", "departures", "out_counts"):
+            if any(c < 0 for c in getattr(self, name)):
+                raise MessageError(f"DetectorFrame {self.intersection}: negative value in {name}")
+        if not all(math.isfinite(v) and v >= 0.0 for v in self.speeds_mps):
+            raise MessageError(f"DetectorFrame {self.intersection}: speeds_mps must be finite and >= 0")
         for name in ("stamp_s", "elapsed_s"):
             if not math.isfinite(getattr(self, name)):
                 raise MessageError(f"DetectorFrame.{name} is not finite")
