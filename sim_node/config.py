@@ -1,0 +1,492 @@
+"""The corridor configuration: YAML in, typed frozen dataclasses out.
+
+Every key is known: an unknown key, a missing required key or a bad value raises one
+`ConfigError` naming the file, the key path and the value, before anything is built or started.
+A bare file name that does not exist in the working directory (e.g. `corridor.yaml`) resolves
+to the copy shipped in the repository's `params/` folder.
+
+Two kinds of network share one schema (`network.kind`):
+- `generated`: an east-west arterial built by netconvert from the `intersections` list;
+- `sumo`: the user's own `.net.xml` plus route files; phases come from the net's TLS programs.
+"""
+from __future__ import annotations
+
+import hashlib
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import yaml
+
+PARAMS_DIR = Path(__file__).resolve().parent.parent / "params"
+APPROACHES = ("N", "E", "S", "W")
+TURNS = ("L", "T", "R")
+
+
+class ConfigError(ValueError):
+    """A configuration that cannot be used, with the file, key and value that are wrong."""
+
+
+# --------------------------------------------------------------------------------------------
+# dataclasses
+# --------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class PhaseSpec:
+    """One green phase of a cyclic plan. `movements` are tokens `<approach>.<turn>` such as
+    `W.T` (from the west approach, through) or `N.*` (every turn of the north approach); they are
+    used for generated networks and ignored for a user's net (its program gives the states)."""
+
+    name: str
+    min_green_s: int
+    max_green_s: int
+    initial_green_s: int
+    movements: tuple[str, ...] = ()
+
+
+@dataclass(frozen=True)
+class IntersectionSpec:
+    """A signalized intersection. `id` is the SUMO junction and traffic-light id."""
+
+    id: str
+    phases: tuple[PhaseSpec, ...]
+    x_m: float = 0.0
+    cross_lanes: int = 1
+    cross_length_m: float = 200.0
+    neighbours: tuple[str, ...] | None = None  # None: taken from the topology
+
+
+@dataclass(frozen=True)
+class GeneratedNetwork:
+    arterial_lanes: int = 3
+    arterial_speed_kmh: float = 50.0
+    cross_speed_kmh: float = 40.0
+    entry_length_m: float = 300.0
+
+
+@dataclass(frozen=True)
+class SumoNetwork:
+    net_file: Path
+    route_files: tuple[Path, ...] = ()
+
+
+@dataclass(frozen=True)
+class SignalTiming:
+    yellow_s: int = 3
+    all_red_s: int = 2
+
+
+@dataclass(frozen=True)
+class DetectorSpec:
+    range_m: float = 50.0
+
+
+@dataclass(frozen=True)
+class ScenarioSpec:
+    """A one-hour evaluation window of the 24-hour profile."""
+
+    name: str
+    hour: int
+
+
+@dataclass(frozen=True)
+class DemandSpec:
+    """Entry demand and turning ratios.
+
+    `profile_vph[h]` is the total entering volume (veh/h) in hour h; `sources` gives each entry
+    point's share of it (keys `W`, `E` for the arterial ends, `<intersection>.N` / `.S` for the
+    cross streets of a generated network, or edge ids of a user's net); `turning[int][approach]`
+    maps turns L/T/R to ratios summing to one.
+    """
+
+    profile_vph: tuple[float, ...]
+    sources: dict[str, float]
+    turning: dict[str, dict[str, dict[str, float]]]
+    scenarios: dict[str, ScenarioSpec]
+    default_turning: dict[str, float] = field(default_factory=lambda: {"L": 0.15, "T": 0.7, "R": 0.15})
+    randomization_delta: float = 0.2
+
+
+@dataclass(frozen=True)
+class FixedTimeSpec:
+    """Parameters of the fixed-time baseline (Webster cycle and a green wave)."""
+
+    progression_speed_kmh: float = 45.0
+    saturation_flow_vphpl: float = 1800.0
+    lost_time_per_phase_s: float = 4.0
+    min_cycle_s: int = 60
+    max_cycle_s: int = 150
+
+
+@dataclass(frozen=True)
+class SimulationSpec:
+    step_length_s: float = 1.0
+    time_to_teleport_s: int = -1
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class CorridorConfig:
+    path: Path
+    name: str
+    network: GeneratedNetwork | SumoNetwork
+    intersections: tuple[IntersectionSpec, ...]
+    signal: SignalTiming
+    detectors: DetectorSpec
+    demand: DemandSpec
+    fixed_time: FixedTimeSpec
+    simulation: SimulationSpec
+    config_hash: str
+
+    @property
+    def ids(self) -> tuple[str, ...]:
+        return tuple(i.id for i in self.intersections)
+
+    def intersection(self, ident: str) -> IntersectionSpec:
+        for spec in self.intersections:
+            if spec.id == ident:
+                return spec
+        raise KeyError(f"{self.path}: no intersection {ident!r} (have {', '.join(self.ids)})")
+
+
+# --------------------------------------------------------------------------------------------
+# strict reading
+# --------------------------------------------------------------------------------------------
+class _Section:
+    """A mapping read key by key; `done()` rejects keys nobody asked for."""
+
+    def __init__(self, path: Path, where: str, raw: Any):
+        self.path, self.where = path, where
+        if raw is None:
+            raw = {}
+        if not isinstance(raw, dict):
+            self.fail(where, raw, "must be a mapping")
+        self.raw: dict = raw
+        self.used: set[str] = set()
+
+    def key(self, name: str) -> str:
+        return f"{self.where}.{name}" if self.where else name
+
+    def fail(self, key: str, value: Any, why: str):
+        raise ConfigError(f"{self.path}: {key} = {value!r}: {why}")
+
+    def has(self, name: str) -> bool:
+        return name in self.raw
+
+    def get(self, name: str, convert: Callable[[str, Any], Any], default: Any = ...):
+        self.used.add(name)
+        if name not in self.raw:
+            if default is ...:
+                raise ConfigError(f"{self.path}: {self.key(name)} is required")
+            return default
+        return convert(self.key(name), self.raw[name])
+
+    def sub(self, name: str, required: bool = False) -> "_Section":
+        self.used.add(name)
+        if required and name not in self.raw:
+            raise ConfigError(f"{self.path}: {self.key(name)} is required")
+        return _Section(self.path, self.key(name), self.raw.get(name))
+
+    def done(self) -> None:
+        unknown = sorted(set(self.raw) - self.used, key=str)
+        if unknown:
+            key = unknown[0]
+            raise ConfigError(
+                f"{self.path}: {self.key(str(key))} = {self.raw[key]!r}: unknown key "
+                f"(known here: {', '.join(sorted(self.used)) or 'none'})")
+
+    # value converters ------------------------------------------------------------------
+    def number(self, lo: float | None = None, hi: float | None = None, integer: bool = False,
+               lo_open: bool = False):
+        def convert(key: str, value: Any):
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                self.fail(key, value, "must be a number")
+            if not math.isfinite(value):
+                self.fail(key, value, "must be finite")
+            if integer and value != int(value):
+                self.fail(key, value, "must be a whole number of seconds/units")
+            if lo is not None and (value <= lo if lo_open else value < lo):
+                self.fail(key, value, f"must be {'>' if lo_open else '>='} {lo}")
+            if hi is not None and value > hi:
+                self.fail(key, value, f"must be <= {hi}")
+            return int(value) if integer else float(value)
+        return convert
+
+    def text(self, key: str, value: Any) -> str:
+        if not isinstance(value, str) or not value.strip():
+            self.fail(key, value, "must be a non-empty string")
+        return value
+
+
+def resolve_config_path(path: str | Path) -> Path:
+    """`corridor.yaml` given bare and absent from the working directory means the shipped one."""
+    candidate = Path(path)
+    if candidate.exists():
+        return candidate.resolve()
+    if candidate.parent == Path(".") and (PARAMS_DIR / candidate.name).exists():
+        return (PARAMS_DIR / candidate.name).resolve()
+    raise ConfigError(f"{path}: no such file (nor in {PARAMS_DIR})")
+
+
+def load_config(path: str | Path) -> CorridorConfig:
+    path = resolve_config_path(path)
+    text = path.read_text()
+    try:
+        raw = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f" line {mark.line + 1} column {mark.column + 1}" if mark else ""
+        raise ConfigError(f"{path}:{where} malformed YAML: {getattr(exc, 'problem', exc)}") from None
+    top = _Section(path, "", raw)
+    name = top.get("name", top.text, default=path.stem)
+    signal = _read_signal(top.sub("signal"))
+    network = _read_network(top.sub("network", required=True), path)
+    intersections = _read_intersections(top, network)
+    ids = {i.id for i in intersections}
+    for spec in intersections:
+        for n in spec.neighbours or ():
+            if n not in ids:
+                raise ConfigError(f"{path}: intersections.{spec.id}.neighbours = {n!r}: not an intersection id")
+    detectors = _read_detectors(top.sub("detectors"))
+    demand = _read_demand(top.sub("demand", required=not isinstance(network, SumoNetwork)),
+                          intersections, network)
+    fixed = _read_fixed(top.sub("fixed_time"))
+    sim = _read_sim(top.sub("simulation"))
+    top.done()
+    digest = hashlib.sha256(text.encode())
+    if isinstance(network, SumoNetwork):
+        for f in (network.net_file, *network.route_files):
+            digest.update(f.read_bytes())
+    return CorridorConfig(path, name, network, intersections, signal, detectors, demand, fixed, sim,
+                          digest.hexdigest()[:16])
+
+
+def _read_signal(s: _Section) -> SignalTiming:
+    out = SignalTiming(yellow_s=s.get("yellow_s", s.number(1, 10, integer=True), 3),
+                       all_red_s=s.get("all_red_s", s.number(0, 10, integer=True), 2))
+    s.done()
+    return out
+
+
+def _read_network(s: _Section, cfg_path: Path) -> GeneratedNetwork | SumoNetwork:
+    kind = s.get("kind", s.text, "generated")
+    if kind == "generated":
+        out = GeneratedNetwork(
+            arterial_lanes=s.get("arterial_lanes", s.number(3, 3, integer=True), 3),
+            arterial_speed_kmh=s.get("arterial_speed_kmh", s.number(10, 130), 50.0),
+            cross_speed_kmh=s.get("cross_speed_kmh", s.number(10, 130), 40.0),
+            entry_length_m=s.get("entry_length_m", s.number(50, 5000), 300.0))
+    elif kind == "sumo":
+        def existing(key, value):
+            p = Path(s.text(key, value))
+            p = p if p.is_absolute() else (cfg_path.parent / p)
+            if not p.exists():
+                s.fail(key, value, f"no such file ({p})")
+            return p.resolve()
+
+        def files(key, value):
+            if isinstance(value, str):
+                value = [value]
+            if not isinstance(value, list):
+                s.fail(key, value, "must be a file or a list of files")
+            return tuple(existing(f"{key}[{i}]", v) for i, v in enumerate(value))
+
+        out = SumoNetwork(net_file=s.get("net_file", existing),
+                          route_files=s.get("route_files", files, ()))
+    else:
+        s.fail(s.key("kind"), kind, "must be 'generated' or 'sumo'")
+    s.done()
+    return out
+
+
+def _read_phase(s: _Section, default_gmin: int, default_gmax: int) -> PhaseSpec:
+    gmin = s.get("min_green_s", s.number(1, 600, integer=True), default_gmin)
+    gmax = s.get("max_green_s", s.number(1, 600, integer=True), default_gmax)
+    if gmin > gmax:
+        s.fail(s.key("min_green_s"), gmin, f"is greater than max_green_s = {gmax}")
+    initial = s.get("initial_green_s", s.number(1, 600, integer=True), gmin)
+    if not gmin <= initial <= gmax:
+        s.fail(s.key("initial_green_s"), initial, f"must lie in [min_green_s, max_green_s] = [{gmin}, {gmax}]")
+
+    def movements(key, value):
+        if not isinstance(value, list) or not value:
+            s.fail(key, value, "must be a non-empty list like [W.T, W.R]")
+        for token in value:
+            parts = str(token).split(".")
+            if len(parts) != 2 or parts[0] not in APPROACHES or parts[1] not in (*TURNS, "*"):
+                s.fail(key, token, "a movement is <N|E|S|W>.<L|T|R|*>")
+        return tuple(str(t) for t in value)
+
+    out = PhaseSpec(name=s.get("name", s.text, ""), min_green_s=gmin, max_green_s=gmax,
+                    initial_green_s=initial, movements=s.get("movements", movements, ()))
+    s.done()
+    return out
+
+
+def _read_intersections(top: _Section, network) -> tuple[IntersectionSpec, ...]:
+    plans_section = top.sub("phase_plans")
+    plans_raw = plans_section.raw
+    plans_section.used.update(plans_raw)
+    defaults = top.sub("signal_defaults")
+    gmin = defaults.get("min_green_s", defaults.number(1, 600, integer=True), 10)
+    gmax = defaults.get("max_green_s", defaults.number(1, 600, integer=True), 60)
+    defaults.done()
+    top.used.add("intersections")
+    raw = top.raw.get("intersections")
+    if not isinstance(raw, list) or not raw:
+        top.fail("intersections", raw, "must be a non-empty list")
+    out, seen = [], set()
+    for index, item in enumerate(raw):
+        s = _Section(top.path, f"intersections[{index}]", item)
+        ident = s.get("id", s.text)
+        if ident in seen:
+            s.fail(s.key("id"), ident, "duplicate intersection id")
+        seen.add(ident)
+        plan_name = s.get("phase_plan", s.text, None)
+        if plan_name is not None:
+            if plan_name not in plans_raw:
+                s.fail(s.key("phase_plan"), plan_name, f"no such plan under phase_plans (have {', '.join(plans_raw)})")
+            phase_items, phase_where = plans_raw[plan_name], f"phase_plans.{plan_name}"
+        else:
+            phase_items, phase_where = s.raw.get("phases"), f"{s.where}.phases"
+        s.used.add("phases")
+        phases: tuple[PhaseSpec, ...] = ()
+        if phase_items is not None:
+            if not isinstance(phase_items, list) or not phase_items:
+                s.fail(phase_where, phase_items, "must be a non-empty list of phases")
+            phases = tuple(_read_phase(_Section(top.path, f"{phase_where}[{k}]", p), gmin, gmax)
+                           for k, p in enumerate(phase_items))
+        elif isinstance(network, GeneratedNetwork):
+            s.fail(s.key("phase_plan"), None, "a generated network needs phase_plan or phases")
+
+        def names(key, value):
+            if not isinstance(value, list) or not all(isinstance(v, str) for v in value):
+                s.fail(key, value, "must be a list of intersection ids")
+            return tuple(value)
+
+        def lanes(key, value):
+            return s.number(1, 2, integer=True)(key, value)
+
+        out.append(IntersectionSpec(
+            id=ident, phases=phases,
+            x_m=s.get("x_m", s.number(), 0.0),
+            cross_lanes=s.get("cross_lanes", lanes, 1),
+            cross_length_m=s.get("cross_length_m", s.number(30, 5000), 200.0),
+            neighbours=s.get("neighbours", names, None)))
+        if isinstance(network, GeneratedNetwork):
+            for k, phase in enumerate(phases):
+                if not phase.movements:
+                    raise ConfigError(f"{top.path}: {phase_where}[{k}].movements is required for a generated network")
+        s.done()
+    if isinstance(network, GeneratedNetwork):
+        xs = [i.x_m for i in out]
+        if any(b - a < 50 for a, b in zip(xs, xs[1:])):
+            top.fail("intersections[*].x_m", xs, "must increase from west to east, at least 50 m apart")
+    return tuple(out)
+
+
+def _read_detectors(s: _Section) -> DetectorSpec:
+    out = DetectorSpec(range_m=s.get("range_m", s.number(5, 1000), 50.0))
+    s.done()
+    return out
+
+
+def _ratios(s: _Section, key: str, value: Any, allowed: tuple[str, ...]) -> dict[str, float]:
+    if not isinstance(value, dict) or not value:
+        s.fail(key, value, f"must map turns ({'/'.join(allowed)}) to ratios")
+    out = {}
+    for turn, ratio in value.items():
+        if turn not in allowed:
+            s.fail(f"{key}.{turn}", ratio, f"unknown turn (use {'/'.join(allowed)})")
+        out[turn] = s.number(0, 1)(f"{key}.{turn}", ratio)
+    total = sum(out.values())
+    if abs(total - 1.0) > 1e-6:
+        s.fail(key, value, f"turning ratios must sum to 1 (they sum to {total:.6g})")
+    return out
+
+
+def _read_demand(s: _Section, intersections, network) -> DemandSpec:
+    def profile(key, value):
+        if not isinstance(value, list) or len(value) != 24:
+            s.fail(key, value, "must list 24 hourly volumes (veh/h)")
+        return tuple(s.number(0, 100000)(f"{key}[{h}]", v) for h, v in enumerate(value))
+
+    def shares(key, value):
+        if not isinstance(value, dict) or not value:
+            s.fail(key, value, "must map entry points to shares of the entering volume")
+        out = {str(k): s.number(0, lo_open=True)(f"{key}.{k}", v) for k, v in value.items()}
+        total = sum(out.values())
+        return {k: v / total for k, v in out.items()}
+
+    ids = {i.id for i in intersections}
+
+    def turning(key, value):
+        if value is None:
+            return {}
+        if not isinstance(value, dict):
+            s.fail(key, value, "must map intersection ids to approaches to turn ratios")
+        out = {}
+        for ident, approaches in value.items():
+            if ident not in ids:
+                s.fail(f"{key}.{ident}", approaches, "not an intersection id")
+            if not isinstance(approaches, dict):
+                s.fail(f"{key}.{ident}", approaches, "must map approaches (N/E/S/W) to turn ratios")
+            out[ident] = {}
+            for approach, ratios in approaches.items():
+                if approach not in APPROACHES:
+                    s.fail(f"{key}.{ident}.{approach}", ratios, "unknown approach (use N/E/S/W)")
+                out[ident][approach] = _ratios(s, f"{key}.{ident}.{approach}", ratios, TURNS)
+        return out
+
+    def scenarios(key, value):
+        if not isinstance(value, dict) or not value:
+            s.fail(key, value, "must map scenario names to {hour: H}")
+        out = {}
+        for name, spec in value.items():
+            sec = _Section(s.path, f"{key}.{name}", spec)
+            out[name] = ScenarioSpec(name=str(name), hour=sec.get("hour", sec.number(0, 23, integer=True)))
+            sec.done()
+        return out
+
+    generated = isinstance(network, GeneratedNetwork)
+    required = ... if generated else None
+    prof = s.get("profile_vph", profile, required)
+    out = DemandSpec(
+        profile_vph=prof or (),
+        sources=s.get("sources", shares, required) or {},
+        turning=s.get("turning", turning, {}),
+        scenarios=s.get("scenarios", scenarios,
+                        {"peak": ScenarioSpec("peak", 9), "offpeak": ScenarioSpec("offpeak", 21)}),
+        default_turning=s.get("default_turning", lambda k, v: _ratios(s, k, v, TURNS),
+                              {"L": 0.15, "T": 0.7, "R": 0.15}),
+        randomization_delta=s.get("randomization_delta", s.number(0, 1), 0.2))
+    s.done()
+    if generated:
+        valid = {"W", "E"} | {f"{i}.{side}" for i in ids for side in ("N", "S")}
+        for src in out.sources:
+            if src not in valid:
+                raise ConfigError(f"{s.path}: demand.sources.{src}: unknown entry point "
+                                  f"(use W, E or <intersection>.N/.S)")
+    return out
+
+
+def _read_fixed(s: _Section) -> FixedTimeSpec:
+    out = FixedTimeSpec(
+        progression_speed_kmh=s.get("progression_speed_kmh", s.number(5, 130), 45.0),
+        saturation_flow_vphpl=s.get("saturation_flow_vphpl", s.number(300, 3000), 1800.0),
+        lost_time_per_phase_s=s.get("lost_time_per_phase_s", s.number(0, 20), 4.0),
+        min_cycle_s=s.get("min_cycle_s", s.number(20, 600, integer=True), 60),
+        max_cycle_s=s.get("max_cycle_s", s.number(20, 600, integer=True), 150))
+    if out.min_cycle_s > out.max_cycle_s:
+        s.fail(s.key("min_cycle_s"), out.min_cycle_s, f"is greater than max_cycle_s = {out.max_cycle_s}")
+    s.done()
+    return out
+
+
+def _read_sim(s: _Section) -> SimulationSpec:
+    out = SimulationSpec(
+        step_length_s=s.get("step_length_s", s.number(1, 1), 1.0),
+        time_to_teleport_s=s.get("time_to_teleport_s", s.number(-1, integer=True), -1),
+        seed=s.get("seed", s.number(0, 2**31 - 1, integer=True), 0))
+    s.done()
+    return out

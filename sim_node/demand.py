@@ -1,0 +1,148 @@
+"""Demand: entry flows and turning ratios become SUMO routes, with Turning Ratio Randomization.
+
+Turning ratios are kept per movement `(intersection, approach, turn)`. A vehicle's route is a
+walk through the network: at a controlled approach it turns with that approach's ratios, at an
+uncontrolled node it takes any onward edge with equal probability, and it leaves where the
+network ends. Every route from an entry point and its exact probability (the product of the
+ratios along it) go into a `routeDistribution`; each entry point gets one Poisson flow.
+
+Turning Ratio Randomization (the paper, Section 3.1): for each movement m,
+eps_m ~ U(-delta, delta), r_hat_m = r_m * (1 + eps_m), then r'_m = r_hat_m / sum of r_hat over the
+movements of the same approach.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .config import ConfigError, CorridorConfig, ScenarioSpec
+from .network import Network
+
+Movement = tuple[str, str, str]          # (intersection, approach, turn)
+TurningRatios = dict[Movement, float]
+
+MIN_ROUTE_PROBABILITY = 1e-6
+MAX_ROUTE_EDGES = 60
+
+
+@dataclass(frozen=True)
+class Demand:
+    """What one episode's traffic is: flows per entry (veh/h) and the turning ratios used."""
+
+    scenario: str
+    entry_vph: dict[str, float]
+    turning: TurningRatios
+    duration_s: int
+
+
+def base_turning_ratios(cfg: CorridorConfig, network: Network) -> TurningRatios:
+    """The configured ratio of every movement that exists, renormalised per approach over the
+    turns the approach really has (a listed turn that does not exist is a config error)."""
+    out: TurningRatios = {}
+    for ident, layout in network.layouts.items():
+        turns_at: dict[str, set[str]] = {}
+        for link in layout.links:
+            turns_at.setdefault(link.approach, set()).add(link.turn)
+        configured = cfg.demand.turning.get(ident, {})
+        for approach, turns in turns_at.items():
+            given = configured.get(approach)
+            ratios = dict(given) if given is not None else dict(cfg.demand.default_turning)
+            if given is not None:
+                for turn, ratio in ratios.items():
+                    if ratio > 0 and turn not in turns:
+                        raise ConfigError(f"{cfg.path}: demand.turning.{ident}.{approach}.{turn} = {ratio}: "
+                                          f"approach {approach} of {ident} has no {turn} movement")
+            kept = {t: ratios.get(t, 0.0) for t in sorted(turns)}
+            total = sum(kept.values())
+            if total <= 0:
+                kept = {t: 1.0 for t in kept}
+                total = float(len(kept))
+            for turn, ratio in kept.items():
+                out[(ident, approach, turn)] = ratio / total
+    return out
+
+
+def randomize_turning_ratios(ratios: TurningRatios, delta: float, rng: np.random.Generator) -> TurningRatios:
+    """The paper's multiplicative perturbation, renormalised over each approach's movements."""
+    if not 0.0 <= delta <= 1.0:
+        raise ValueError(f"turning noise delta = {delta}: must lie in [0, 1]")
+    movements = sorted(ratios)
+    eps = rng.uniform(-delta, delta, size=len(movements)) if delta > 0 else np.zeros(len(movements))
+    scaled = {m: ratios[m] * (1.0 + e) for m, e in zip(movements, eps)}
+    totals: dict[tuple[str, str], float] = {}
+    for (ident, approach, _), value in scaled.items():
+        totals[(ident, approach)] = totals.get((ident, approach), 0.0) + value
+    return {m: (v / totals[m[:2]] if totals[m[:2]] > 0 else ratios[m]) for m, v in scaled.items()}
+
+
+def scenario_demand(cfg: CorridorConfig, network: Network, scenario: str, *, duration_s: int = 3600,
+                    volume_scale: float = 1.0, turning_noise: float = 0.0, seed: int = 0) -> Demand:
+    """The demand of one episode: the scenario hour's entry flows, scaled, with turning ratios
+    drawn with `turning_noise` (delta) from a generator seeded by `seed`."""
+    if scenario not in cfg.demand.scenarios:
+        raise ConfigError(f"{cfg.path}: scenario {scenario!r} is not under demand.scenarios "
+                          f"(have {', '.join(cfg.demand.scenarios)})")
+    if not volume_scale > 0:
+        raise ValueError(f"volume scale = {volume_scale}: must be > 0")
+    spec: ScenarioSpec = cfg.demand.scenarios[scenario]
+    total = cfg.demand.profile_vph[spec.hour] * volume_scale
+    entry = {name: share * total for name, share in cfg.demand.sources.items()}
+    base = base_turning_ratios(cfg, network)
+    rng = np.random.default_rng(np.random.SeedSequence([seed, 0x7A11]))
+    turning = randomize_turning_ratios(base, turning_noise, rng)
+    return Demand(scenario, entry, turning, int(duration_s))
+
+
+def enumerate_routes(network: Network, turning: TurningRatios, start_edge: str) -> list[tuple[tuple[str, ...], float]]:
+    """Every route from `start_edge` to where the network ends, with its probability."""
+    approach_of = network.approach_edges()
+    out_edge: dict[Movement, str] = {}
+    for ident, layout in network.layouts.items():
+        for link in layout.links:
+            out_edge[(ident, link.approach, link.turn)] = link.out_edge
+    routes: list[tuple[tuple[str, ...], float]] = []
+    stack = [((start_edge,), 1.0)]
+    while stack:
+        path, prob = stack.pop()
+        edge = path[-1]
+        if edge in approach_of:
+            ident, approach = approach_of[edge]
+            options = [(out_edge[m], turning[m]) for m in sorted(turning) if m[0] == ident and m[1] == approach]
+        else:
+            nxt = network.successors.get(edge, ())
+            options = [(e, 1.0 / len(nxt)) for e in nxt]
+        if not options:
+            routes.append((path, prob))
+            continue
+        for e, p in options:
+            q = prob * p
+            if q < MIN_ROUTE_PROBABILITY or e in path or len(path) >= MAX_ROUTE_EDGES:
+                continue   # negligible, looping or endless: dropped, the rest renormalised
+            stack.append(((*path, e), q))
+    total = sum(p for _, p in routes)
+    if total <= 0:
+        raise ConfigError(f"{network.config.path}: no route leaves entry edge {start_edge}")
+    return sorted(((r, p / total) for r, p in routes), key=lambda rp: rp[0])
+
+
+def write_routes(network: Network, demand: Demand, path: Path) -> Path:
+    """A SUMO route file: one routeDistribution and one Poisson flow per entry point."""
+    rows = ['<routes>',
+            '  <vType id="car" vClass="passenger" length="5" minGap="2.5" accel="2.6" decel="4.5" sigma="0.5"/>']
+    for name in sorted(demand.entry_vph):
+        vph = demand.entry_vph[name]
+        if vph <= 0:
+            continue
+        routes = enumerate_routes(network, demand.turning, network.sources[name])
+        dist = f"from_{name}"
+        rows.append(f'  <routeDistribution id="{dist}">')
+        for k, (edges, p) in enumerate(routes):
+            rows.append(f'    <route id="{dist}_{k}" edges="{" ".join(edges)}" probability="{p:.9f}"/>')
+        rows.append('  </routeDistribution>')
+        rows.append(f'  <flow id="{name}" type="car" route="{dist}" begin="0" end="{demand.duration_s}" '
+                    f'period="exp({vph / 3600.0:.9f})" departLane="best" departSpeed="max"/>')
+    rows.append('</routes>')
+    path.write_text("\n".join(rows) + "\n")
+    return path

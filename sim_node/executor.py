@@ -1,0 +1,214 @@
+"""The signal executor: the safety layer between any controller and the signal heads.
+
+One executor per intersection runs the interval sequence green -> yellow -> all-red of a fixed
+cyclic phase order, one simulated second at a time. Controllers only advise: when the green of
+the current phase ends a decision falls due, and a `GreenPlan` for it may set the green of the
+next phase. Whatever arrives or fails to arrive:
+
+- the phase order is the configured cycle (cyclic mode) or, in acyclic mode, every change of
+  phase passes through the full yellow and all-red;
+- every green lies in [gmin, gmax] of its phase;
+- yellow and all-red always run their configured lengths.
+
+A missing, late or invalid plan means the previous green of that phase (a *miss*). Plans are
+rejected, not repaired, when they name another intersection, another decision or phase, or a
+non-finite green; a finite green outside [gmin, gmax] is clipped (counted as `clipped`).
+
+Timeline of one second t (see `sim_node.simulation`): `poll()` (a decision may fall due) ->
+detector frame -> controllers answer with `submit()` -> `tick()` returns the signal state for
+[t, t+1) -> SUMO steps.
+"""
+from __future__ import annotations
+
+import math
+from collections import Counter
+from dataclasses import dataclass
+
+from msgs_py.messages import GreenPlan
+
+from .network import IntersectionLayout
+
+
+@dataclass(frozen=True)
+class Decision:
+    """A decision that fell due: the controller owes a plan for `next_phase_index`."""
+
+    intersection: str
+    decision_id: int
+    next_phase_index: int
+    stamp_s: float
+
+
+def round_green(value: float) -> int:
+    return int(math.floor(value + 0.5))
+
+
+class SignalExecutor:
+    def __init__(self, layout: IntersectionLayout, yellow_s: int, all_red_s: int, *,
+                 greens_s: tuple[int, ...] | None = None, offset_s: int = 0, acyclic: bool = False):
+        if yellow_s < 1 or all_red_s < 0:
+            raise ValueError(f"{layout.id}: yellow_s must be >= 1 and all_red_s >= 0")
+        self.layout = layout
+        self.id = layout.id
+        self.yellow_s, self.all_red_s = int(yellow_s), int(all_red_s)
+        self.acyclic = acyclic
+        phases = layout.phases
+        greens = greens_s if greens_s is not None else tuple(p.initial_green_s for p in phases)
+        if len(greens) != len(phases):
+            raise ValueError(f"{self.id}: {len(greens)} greens for {len(phases)} phases")
+        self.greens_s = [self._clip(k, g) for k, g in enumerate(greens)]
+        self._states = ([p.green_state for p in phases], [layout.yellow_state(k) for k in range(len(phases))],
+                        layout.all_red_state())
+        self.phase_index = 0
+        self.interval = "green"
+        self.remaining_s = self.greens_s[0]
+        self.elapsed_s = 0            # since the current phase's green began
+        self.decision_id = 0
+        self._due: Decision | None = None       # decision owed, plan not yet taken
+        self._plan: GreenPlan | None = None     # accepted plan for the owed decision
+        self.misses = 0
+        self.decisions = 0
+        self.rejections: Counter[str] = Counter()
+        self.clipped = 0
+        self.now_s = 0.0
+        self._skip_into_cycle(int(offset_s))
+
+    # -- setup ---------------------------------------------------------------------------
+    def _clip(self, phase_index: int, green_s: int) -> int:
+        p = self.layout.phases[phase_index]
+        return min(max(int(green_s), p.min_green_s), p.max_green_s)
+
+    @property
+    def cycle_s(self) -> int:
+        return sum(self.greens_s) + len(self.greens_s) * (self.yellow_s + self.all_red_s)
+
+    def _skip_into_cycle(self, offset_s: int) -> None:
+        """Start so that phase 0's green begins `offset_s` seconds after t = 0 (mod the cycle)."""
+        position = (-offset_s) % self.cycle_s
+        for k, green in enumerate(self.greens_s):
+            for interval, length in (("green", green), ("yellow", self.yellow_s), ("all_red", self.all_red_s)):
+                if position < length:
+                    self.phase_index, self.interval = k, interval
+                    self.remaining_s = length - position
+                    self.elapsed_s = position + (0 if interval == "green" else green) + \
+                        (self.yellow_s if interval == "all_red" else 0)
+                    return
+                position -= length
+
+    # -- the per-second protocol ---------------------------------------------------------
+    def poll(self, now_s: float) -> Decision | None:
+        """At time `now_s`: returns the decision that falls due now, if any (once)."""
+        self.now_s = now_s
+        if self.interval == "green" and self.remaining_s == 0 and self._due is None:
+            self.decision_id += 1
+            self.decisions += 1
+            nxt = (self.phase_index + 1) % len(self.greens_s)
+            self._due = Decision(self.id, self.decision_id, nxt, now_s)
+            self._plan = None
+            return self._due
+        return None
+
+    @property
+    def due(self) -> Decision | None:
+        return self._due
+
+    def submit(self, plan: GreenPlan) -> str | None:
+        """Offer a plan. Returns None when it is taken, else the kind of rejection."""
+        reason = self._reject_reason(plan)
+        if reason is not None:
+            self.rejections[reason] += 1
+            return reason
+        self._plan = plan
+        return None
+
+    def _reject_reason(self, plan: GreenPlan) -> str | None:
+        if plan.intersection != self.id:
+            return "wrong_intersection"
+        if self._due is None or plan.decision_id != self._due.decision_id:
+            return "wrong_decision"
+        if self._plan is not None:
+            return "duplicate"
+        if not isinstance(plan.phase_index, int) or isinstance(plan.phase_index, bool):
+            return "bad_phase"
+        if self.acyclic:
+            if not 0 <= plan.phase_index < len(self.greens_s):
+                return "bad_phase"
+        elif plan.phase_index != self._due.next_phase_index:
+            return "out_of_order"
+        try:
+            green = float(plan.green_s)
+        except (TypeError, ValueError):
+            return "non_finite"
+        if not math.isfinite(green):
+            return "non_finite"
+        return None
+
+    def tick(self) -> str:
+        """Advance into the next second; returns the SUMO state string for it."""
+        while self.remaining_s <= 0:
+            self._next_interval()
+        self.remaining_s -= 1
+        self.elapsed_s += 1
+        if self.interval == "green":
+            return self._states[0][self.phase_index]
+        if self.interval == "yellow":
+            return self._states[1][self.phase_index]
+        return self._states[2]
+
+    @property
+    def state(self) -> str:
+        """The state string of the interval in force."""
+        if self.interval == "green":
+            return self._states[0][self.phase_index]
+        if self.interval == "yellow":
+            return self._states[1][self.phase_index]
+        return self._states[2]
+
+    @staticmethod
+    def _requested_s(plan: GreenPlan) -> int:
+        """The plan's green as whole seconds, saturated so that huge values stay integers."""
+        return round_green(max(-1e9, min(1e9, float(plan.green_s))))
+
+    def _start_green(self, phase_index: int) -> None:
+        """Begin `phase_index`'s green with the owed decision's plan, else its previous green."""
+        plan, green = self._plan, self.greens_s[phase_index]
+        if self._due is not None:
+            if plan is None:
+                self.misses += 1
+            else:
+                requested = self._requested_s(plan)
+                green = self._clip(phase_index, requested)
+                self.clipped += green != requested
+        self._due, self._plan = None, None
+        self.greens_s[phase_index] = green
+        self.phase_index, self.interval = phase_index, "green"
+        self.remaining_s, self.elapsed_s = green, 0
+
+    def _next_interval(self) -> None:
+        if self.interval == "green":
+            plan = self._plan
+            if self.acyclic and plan is not None and plan.phase_index == self.phase_index:
+                # MaxPressure keeps the phase: extend the running green, never past its gmax
+                requested = max(self._requested_s(plan), 1)
+                extra = min(requested, self.layout.phases[self.phase_index].max_green_s - self.elapsed_s)
+                self.clipped += extra != requested
+                self._due, self._plan = None, None
+                if extra > 0:
+                    self.remaining_s = extra
+                    return
+                # at gmax the phase must change: the decision is answered, the cycle goes on
+            self.interval, self.remaining_s = "yellow", self.yellow_s
+        elif self.interval == "yellow":
+            self.interval, self.remaining_s = "all_red", self.all_red_s
+        else:
+            nxt = (self.phase_index + 1) % len(self.greens_s)
+            if self.acyclic and self._plan is not None:
+                nxt = self._plan.phase_index
+            self._start_green(nxt)
+
+    # -- reporting -----------------------------------------------------------------------
+    @property
+    def next_phase_index(self) -> int:
+        if self._due is not None:
+            return self._due.next_phase_index
+        return (self.phase_index + 1) % len(self.greens_s)

@@ -1,0 +1,355 @@
+"""The road network: built from the config (netconvert, cached by content hash) or taken from the
+user's `.net.xml`, and read into `IntersectionLayout`s without starting SUMO.
+
+A layout is everything a controller or the executor needs to know about one signalized
+intersection: its incoming and outgoing lanes, which traffic-light link serves which movement,
+the SUMO signal state of each green phase, and its directly connected signalized neighbours.
+"""
+from __future__ import annotations
+
+import hashlib
+import math
+import os
+import shutil
+import subprocess
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from xml.sax.saxutils import quoteattr
+
+import sumo
+import sumolib
+
+from .config import (APPROACHES, ConfigError, CorridorConfig, GeneratedNetwork, IntersectionSpec,
+                     PhaseSpec, SumoNetwork)
+
+SUMO_BIN = Path(sumo.SUMO_HOME) / "bin"
+
+
+def cache_root() -> Path:
+    """Where built networks and routes are kept: $TSC_ROS_CACHE, else ~/.cache/tsc-ros."""
+    env = os.environ.get("TSC_ROS_CACHE")
+    return Path(env) if env else Path.home() / ".cache" / "tsc-ros"
+
+
+@dataclass(frozen=True)
+class Link:
+    """One traffic-light link (a lane-to-lane connection) of an intersection."""
+
+    index: int
+    in_lane: str
+    out_lane: str
+    in_edge: str
+    out_edge: str
+    approach: str      # compass side the traffic comes from: N/E/S/W
+    turn: str          # L/T/R (U-turns count as L)
+
+
+@dataclass(frozen=True)
+class PhaseLayout:
+    name: str
+    green_state: str             # SUMO state string while this phase is green
+    min_green_s: int
+    max_green_s: int
+    initial_green_s: int
+    served_links: tuple[int, ...]  # link indices with G or g
+
+
+@dataclass(frozen=True)
+class IntersectionLayout:
+    id: str
+    links: tuple[Link, ...]
+    in_lanes: tuple[str, ...]
+    out_lanes: tuple[str, ...]
+    lane_lengths_m: dict[str, float]
+    phases: tuple[PhaseLayout, ...]
+    neighbours: tuple[str, ...]
+    position_m: tuple[float, float] = (0.0, 0.0)   # junction centre in network coordinates
+
+    @property
+    def n_links(self) -> int:
+        return len(self.links)
+
+    def yellow_state(self, phase_index: int) -> str:
+        return "".join("y" if c in "Gg" else "r" for c in self.phases[phase_index].green_state)
+
+    def all_red_state(self) -> str:
+        return "r" * self.n_links
+
+
+@dataclass(frozen=True)
+class Network:
+    net_file: Path
+    layouts: dict[str, IntersectionLayout]
+    sources: dict[str, str]            # entry point name -> edge id where vehicles enter
+    successors: dict[str, tuple[str, ...]]   # edge -> edges a vehicle may take next (no U-turns)
+    config: CorridorConfig
+
+    def approach_edges(self) -> dict[str, tuple[str, str]]:
+        """Incoming edge -> (intersection id, approach) for every controlled approach."""
+        return {l.in_edge: (ident, l.approach) for ident, lay in self.layouts.items() for l in lay.links}
+
+
+# --------------------------------------------------------------------------------------------
+# building a generated arterial
+# --------------------------------------------------------------------------------------------
+def _generated_xml(cfg: CorridorConfig) -> dict[str, str]:
+    """Plain-XML netconvert inputs of the arterial: nodes, edges and lane connections."""
+    net: GeneratedNetwork = cfg.network
+    inters = cfg.intersections
+    west_x, east_x = inters[0].x_m - net.entry_length_m, inters[-1].x_m + net.entry_length_m
+    nodes = [f'<node id="W_end" x="{west_x}" y="0" type="dead_end"/>',
+             f'<node id="E_end" x="{east_x}" y="0" type="dead_end"/>']
+    edges, conns = [], []
+    art_speed, cross_speed = net.arterial_speed_kmh / 3.6, net.cross_speed_kmh / 3.6
+    chain = ["W_end", *[i.id for i in inters], "E_end"]
+
+    def edge(a, b, lanes, speed):
+        edges.append(f'<edge id="{a}_{b}" from="{a}" to="{b}" numLanes="{lanes}" speed="{speed:.3f}" priority="{3 if lanes == net.arterial_lanes else 1}"/>')
+
+    for a, b in zip(chain, chain[1:]):
+        edge(a, b, net.arterial_lanes, art_speed)
+        edge(b, a, net.arterial_lanes, art_speed)
+    for i, spec in enumerate(inters):
+        n, s = f"{spec.id}_N", f"{spec.id}_S"
+        nodes.append(f'<node id="{spec.id}" x="{spec.x_m}" y="0" type="traffic_light" tl="{spec.id}"/>')
+        nodes.append(f'<node id="{n}" x="{spec.x_m}" y="{spec.cross_length_m}" type="dead_end"/>')
+        nodes.append(f'<node id="{s}" x="{spec.x_m}" y="{-spec.cross_length_m}" type="dead_end"/>')
+        for end in (n, s):
+            edge(end, spec.id, spec.cross_lanes, cross_speed)
+            edge(spec.id, end, spec.cross_lanes, cross_speed)
+        west, east = chain[i], chain[i + 2]
+        # incoming edge per approach, and outgoing edge for (approach, turn)
+        incoming = {"W": f"{west}_{spec.id}", "E": f"{east}_{spec.id}",
+                    "N": f"{n}_{spec.id}", "S": f"{s}_{spec.id}"}
+        out = {"W": f"{spec.id}_{west}", "E": f"{spec.id}_{east}",
+               "N": f"{spec.id}_{n}", "S": f"{spec.id}_{s}"}
+        # heading after the turn, for each approach: left, through, right
+        turn_to = {"W": {"L": "N", "T": "E", "R": "S"}, "E": {"L": "S", "T": "W", "R": "N"},
+                   "N": {"L": "E", "T": "S", "R": "W"}, "S": {"L": "W", "T": "N", "R": "E"}}
+        art = net.arterial_lanes
+        for approach in APPROACHES:
+            frm = incoming[approach]
+            if approach in "WE":     # lane 0: right+through, middle: through, leftmost: left pocket
+                pairs = [(0, "R", 0), (0, "T", 0)] + [(k, "T", k) for k in range(1, art - 1)] + \
+                        [(art - 1, "L", spec.cross_lanes - 1)]
+            elif spec.cross_lanes == 1:
+                pairs = [(0, "R", 0), (0, "T", 0), (0, "L", art - 1)]
+            else:
+                pairs = [(0, "R", 0), (0, "T", 0), (1, "T", 1), (1, "L", art - 1)]
+            for from_lane, turn, to_lane in pairs:
+                to = out[turn_to[approach][turn]]
+                conns.append(f'<connection from="{frm}" to="{to}" fromLane="{from_lane}" toLane="{to_lane}"/>')
+    wrap = lambda tag, rows: f"<{tag}>\n  " + "\n  ".join(rows) + f"\n</{tag}>\n"
+    return {"nodes.nod.xml": wrap("nodes", nodes), "edges.edg.xml": wrap("edges", edges),
+            "connections.con.xml": wrap("connections", conns)}
+
+
+def _sumo_version() -> str:
+    return sumo.__version__ if hasattr(sumo, "__version__") else "unknown"
+
+
+def build_generated_net(cfg: CorridorConfig) -> Path:
+    """netconvert the arterial, once per distinct input: the result is cached by content hash."""
+    files = _generated_xml(cfg)
+    digest = hashlib.sha256(_sumo_version().encode())
+    for name in sorted(files):
+        digest.update(name.encode() + files[name].encode())
+    target = cache_root() / "networks" / digest.hexdigest()[:16]
+    net_file = target / "corridor.net.xml"
+    if net_file.exists():
+        return net_file
+    target.parent.mkdir(parents=True, exist_ok=True)
+    work = Path(tempfile.mkdtemp(prefix="net-", dir=target.parent))
+    try:
+        for name, text in files.items():
+            (work / name).write_text(text)
+        cmd = [str(SUMO_BIN / "netconvert"), "--node-files", "nodes.nod.xml",
+               "--edge-files", "edges.edg.xml", "--connection-files", "connections.con.xml",
+               "--no-turnarounds", "true", "--tls.default-type", "static",
+               "--offset.disable-normalization", "true", "--no-warnings", "true",
+               "--output-file", "corridor.net.xml"]
+        done = subprocess.run(cmd, cwd=work, capture_output=True, text=True)
+        if done.returncode != 0:
+            raise RuntimeError(f"netconvert failed for {cfg.path}:\n{done.stderr.strip()}")
+        try:
+            work.rename(target)
+        except OSError:   # another process built the same network meanwhile
+            shutil.rmtree(work, ignore_errors=True)
+    except BaseException:
+        shutil.rmtree(work, ignore_errors=True)
+        raise
+    return net_file
+
+
+# --------------------------------------------------------------------------------------------
+# reading layouts
+# --------------------------------------------------------------------------------------------
+def _approach_of(edge) -> str:
+    """Compass side a vehicle on `edge` comes from, by the heading of the edge's last segment."""
+    shape = edge.getShape()
+    (x0, y0), (x1, y1) = shape[-2], shape[-1]
+    heading = math.degrees(math.atan2(y1 - y0, x1 - x0)) % 360  # 0 = travelling east
+    # travelling east means coming from the west
+    return ("W", "S", "E", "N")[int(((heading + 45) % 360) // 90)]
+
+
+_TURN = {"s": "T", "l": "L", "L": "L", "t": "L", "r": "R", "R": "R"}
+
+
+def _links(net, tls_id: str) -> tuple[Link, ...]:
+    tls = net.getTLS(tls_id)
+    by_index: dict[int, Link] = {}
+    for in_lane, out_lane, index in tls.getConnections():
+        if index in by_index:
+            continue
+        conn = next(c for c in in_lane.getOutgoing() if c.getToLane() == out_lane)
+        by_index[index] = Link(index, in_lane.getID(), out_lane.getID(), in_lane.getEdge().getID(),
+                               out_lane.getEdge().getID(), _approach_of(in_lane.getEdge()),
+                               _TURN.get(conn.getDirection(), "T"))
+    n = max(by_index) + 1
+    missing = [k for k in range(n) if k not in by_index]
+    if missing:
+        raise ConfigError(f"traffic light {tls_id}: link indices {missing} are not connections")
+    return tuple(by_index[k] for k in range(n))
+
+
+def _state_from_movements(links: tuple[Link, ...], phase: PhaseSpec) -> str:
+    """G for each link whose movement the phase serves; g (yield) for a left turn that faces
+    an opposing through movement in the same phase."""
+    served = set()
+    for token in phase.movements:
+        approach, turn = token.split(".")
+        served |= {l.index for l in links if l.approach == approach and turn in ("*", l.turn)}
+    opposite = {"N": "S", "S": "N", "E": "W", "W": "E"}
+    through = {l.approach for l in links if l.index in served and l.turn == "T"}
+    state = []
+    for link in links:
+        if link.index not in served:
+            state.append("r")
+        elif link.turn == "L" and opposite[link.approach] in through:
+            state.append("g")
+        else:
+            state.append("G")
+    return "".join(state)
+
+
+def _program_phases(net, tls_id: str, spec: IntersectionSpec, cfg: CorridorConfig) -> list[tuple[str, PhaseSpec]]:
+    """The green phases of the net's own program, in order: a phase with some G/g and no y."""
+    tls = net.getTLS(tls_id)
+    programs = tls.getPrograms()
+    if not programs:
+        raise ConfigError(f"{cfg.path}: intersection {tls_id}: the net has no program for it")
+    program = programs[sorted(programs)[0]]
+    greens = [p for p in program.getPhases() if any(c in "Gg" for c in p.state) and "y" not in p.state.lower()]
+    if len(greens) < 2:
+        raise ConfigError(f"{cfg.path}: intersection {tls_id}: its program has {len(greens)} green phases (need 2+)")
+    out = []
+    for k, phase in enumerate(greens):
+        given = spec.phases[k] if k < len(spec.phases) else None
+        if given is None:
+            duration = int(round(phase.duration))
+            gmin = int(round(phase.minDur)) if getattr(phase, "minDur", None) not in (None, -1) else min(10, duration)
+            gmax = int(round(phase.maxDur)) if getattr(phase, "maxDur", None) not in (None, -1) and phase.maxDur < 1e5 else max(60, duration)
+            gmin, gmax = max(1, min(gmin, duration)), max(gmax, duration, 1)
+            given = PhaseSpec(name=f"phase{k}", min_green_s=gmin, max_green_s=gmax,
+                              initial_green_s=max(gmin, min(duration, gmax)))
+        out.append((phase.state.replace("s", "r").replace("o", "r").replace("O", "G").replace("u", "r"), given))
+    if len(spec.phases) > len(greens):
+        raise ConfigError(f"{cfg.path}: intersection {tls_id}: {len(spec.phases)} phases configured "
+                          f"but its program has {len(greens)} green phases")
+    return out
+
+
+def _topology_neighbours(net, ids: set[str], tls_of_node: dict[str, str], me: str) -> tuple[str, ...]:
+    """Signalized junctions reachable from `me` (in either direction) without crossing another
+    signalized junction: walk edges through unsignalized nodes."""
+    found: set[str] = set()
+    start = net.getNode(me)
+    for forward in (True, False):
+        frontier, seen = [start], {me}
+        while frontier:
+            node = frontier.pop()
+            edges = node.getOutgoing() if forward else node.getIncoming()
+            for edge in edges:
+                nxt = edge.getToNode() if forward else edge.getFromNode()
+                nid = nxt.getID()
+                if nid in seen:
+                    continue
+                seen.add(nid)
+                tls = tls_of_node.get(nid)
+                if tls is not None and tls in ids and tls != me:
+                    found.add(tls)
+                elif tls is None:
+                    frontier.append(nxt)
+    return tuple(sorted(found))
+
+
+def load_network(cfg: CorridorConfig) -> Network:
+    """Build (or find in cache) the net and read one layout per configured intersection."""
+    if isinstance(cfg.network, SumoNetwork):
+        net_file = cfg.network.net_file
+    else:
+        net_file = build_generated_net(cfg)
+    net = sumolib.net.readNet(str(net_file), withPrograms=True, withConnections=True)
+    tls_ids = {t.getID() for t in net.getTrafficLights()}
+    ids = set(cfg.ids)
+    for spec in cfg.intersections:
+        if spec.id not in tls_ids:
+            raise ConfigError(f"{cfg.path}: intersections.{spec.id}: no traffic light {spec.id!r} in "
+                              f"{net_file.name} (it has: {', '.join(sorted(tls_ids)) or 'none'})")
+    tls_of_node = {}
+    for tls in net.getTrafficLights():
+        for in_lane, _, _ in tls.getConnections():
+            tls_of_node[in_lane.getEdge().getToNode().getID()] = tls.getID()
+    for spec in cfg.intersections:
+        if spec.id not in tls_of_node.values():
+            raise ConfigError(f"{cfg.path}: intersections.{spec.id}: traffic light controls no connection")
+    layouts = {}
+    for spec in cfg.intersections:
+        links = _links(net, spec.id)
+        if isinstance(cfg.network, GeneratedNetwork):
+            phases = [(_state_from_movements(links, p), p) for p in spec.phases]
+        else:
+            phases = _program_phases(net, spec.id, spec, cfg)
+        phase_layouts = []
+        for k, (state, p) in enumerate(phases):
+            if len(state) != len(links):
+                raise ConfigError(f"{cfg.path}: {spec.id} phase {k}: state {state!r} has {len(state)} links, net has {len(links)}")
+            served = tuple(i for i, c in enumerate(state) if c in "Gg")
+            if not served:
+                raise ConfigError(f"{cfg.path}: {spec.id} phase {k} ({p.name}) serves no movement of this junction")
+            phase_layouts.append(PhaseLayout(p.name or f"phase{k}", state, p.min_green_s, p.max_green_s,
+                                             p.initial_green_s, served))
+        in_lanes = tuple(dict.fromkeys(l.in_lane for l in links))
+        out_lanes = tuple(dict.fromkeys(l.out_lane for l in links))
+        lengths = {lane: net.getLane(lane).getLength() for lane in (*in_lanes, *out_lanes)}
+        junction = next(n for n, t in tls_of_node.items() if t == spec.id)
+        neighbours = spec.neighbours if spec.neighbours is not None else \
+            _topology_neighbours(net, ids, tls_of_node, junction)
+        layouts[spec.id] = IntersectionLayout(spec.id, links, in_lanes, out_lanes, lengths,
+                                              tuple(phase_layouts), tuple(neighbours),
+                                              tuple(net.getNode(junction).getCoord()[:2]))
+    successors = {}
+    for edge in net.getEdges():
+        back = edge.getFromNode().getID()
+        successors[edge.getID()] = tuple(sorted(
+            e.getID() for e in edge.getOutgoing() if e.getToNode().getID() != back))
+    return Network(Path(net_file), layouts, _sources(cfg, net), successors, cfg)
+
+
+def _sources(cfg: CorridorConfig, net) -> dict[str, str]:
+    """Entry point name -> the edge vehicles enter on."""
+    if isinstance(cfg.network, GeneratedNetwork):
+        first, last = cfg.intersections[0].id, cfg.intersections[-1].id
+        out = {"W": f"W_end_{first}", "E": f"E_end_{last}"}
+        for spec in cfg.intersections:
+            out[f"{spec.id}.N"] = f"{spec.id}_N_{spec.id}"
+            out[f"{spec.id}.S"] = f"{spec.id}_S_{spec.id}"
+        return out
+    out = {}
+    for name in cfg.demand.sources:
+        if not net.hasEdge(name):
+            raise ConfigError(f"{cfg.path}: demand.sources.{name}: no such edge in {cfg.network.net_file.name}")
+        out[name] = name
+    return out

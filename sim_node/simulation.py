@@ -1,0 +1,263 @@
+"""The simulation core: one libsumo run of a scenario, stepped one second at a time.
+
+`Simulation` owns libsumo (one per process), a `SignalExecutor` per intersection, the detectors
+and the tripinfo metrics. It knows nothing of ROS or of learning: the offline evaluator, the RL
+environment and the ROS sim node all drive it through the same three calls:
+
+    frames = sim.observe()                 # DetectorFrames at the current second
+    sim.submit(plan)                       # any number of GreenPlans
+    frames = sim.advance()                 # one second on; frames at the new second
+
+Signals are driven with `setRedYellowGreenState` from the executors, so SUMO never advances a
+phase by itself (except in the `actuated` reference mode, where SUMO's own actuated controller
+runs the configured phases with the configured yellow and all-red).
+"""
+from __future__ import annotations
+
+import shutil
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import libsumo
+
+from msgs_py.messages import DetectorFrame, GreenPlan
+
+from .config import CorridorConfig
+from .demand import Demand, write_routes
+from .executor import Decision, SignalExecutor
+from .metrics import TripMetrics, read_tripinfo
+from .network import SUMO_BIN, Network
+
+_LANEAREA_VARS = (libsumo.constants.LAST_STEP_VEHICLE_NUMBER,
+                  libsumo.constants.LAST_STEP_VEHICLE_HALTING_NUMBER,
+                  libsumo.constants.LAST_STEP_MEAN_SPEED)
+_LOOP_IDS = libsumo.constants.LAST_STEP_VEHICLE_ID_LIST
+_ACTIVE: list["Simulation"] = []
+
+
+@dataclass(frozen=True)
+class SignalStart:
+    """How an intersection's signal starts: greens per phase (s) and the offset of phase 0's
+    green start after t = 0 (s)."""
+
+    greens_s: tuple[int, ...]
+    offset_s: int = 0
+
+
+@dataclass
+class SimulationOptions:
+    seed: int = 0
+    start: dict[str, SignalStart] = field(default_factory=dict)  # missing: initial greens, offset 0
+    acyclic: frozenset[str] = frozenset()     # intersections run in acyclic mode (MaxPressure)
+    actuated: bool = False                    # SUMO's own actuated controllers (reference)
+    state_log: Path | None = None             # executed signal states, one line per change
+
+
+class Simulation:
+    def __init__(self, network: Network, demand: Demand, options: SimulationOptions | None = None):
+        self.network, self.demand = network, demand
+        self.options = options or SimulationOptions()
+        cfg: CorridorConfig = network.config
+        self.cfg = cfg
+        self.duration_s = demand.duration_s
+        self.ids = tuple(network.layouts)
+        self.executors: dict[str, SignalExecutor] = {}
+        for ident, layout in network.layouts.items():
+            start = self.options.start.get(ident)
+            self.executors[ident] = SignalExecutor(
+                layout, cfg.signal.yellow_s, cfg.signal.all_red_s,
+                greens_s=start.greens_s if start else None, offset_s=start.offset_s if start else 0,
+                acyclic=ident in self.options.acyclic)
+        self._workdir = Path(tempfile.mkdtemp(prefix="tsc-sim-"))
+        self._tripinfo = self._workdir / "tripinfo.xml"
+        self._teleported = 0
+        self._closed = False
+        self._metrics: TripMetrics | None = None
+        self._start_sumo()
+
+    # -- lifecycle -----------------------------------------------------------------------
+    def _sumo_command(self) -> list[str]:
+        cfg = self.cfg
+        routes = [str(f) for f in getattr(cfg.network, "route_files", ())]
+        if cfg.demand.sources:
+            routes = [str(write_routes(self.network, self.demand, self._workdir / "routes.rou.xml"))]
+        additional = [str(self._write_detectors())]
+        if self.options.actuated:
+            additional.append(str(self._write_actuated_programs()))
+        return [str(SUMO_BIN / "sumo"), "--net-file", str(self.network.net_file),
+                "--route-files", ",".join(routes), "--additional-files", ",".join(additional),
+                "--step-length", "1", "--begin", "0", "--end", str(self.duration_s),
+                "--seed", str(int(self.options.seed)),
+                "--time-to-teleport", str(cfg.simulation.time_to_teleport_s),
+                "--tripinfo-output", str(self._tripinfo),
+                "--tripinfo-output.write-unfinished", "true",
+                "--tripinfo-output.write-undeparted", "true",
+                "--no-step-log", "true", "--no-warnings", "true", "--duration-log.disable", "true",
+                "--collision.action", "warn"]
+
+    def _start_sumo(self) -> None:
+        if _ACTIVE:
+            raise RuntimeError("libsumo runs one simulation per process: close the other one first")
+        libsumo.start(self._sumo_command())
+        _ACTIVE.append(self)
+        self.now_s = 0.0
+        self._lanearea_ids: dict[str, tuple[list[str], list[str]]] = {}
+        for ident, layout in self.network.layouts.items():
+            ins = [f"in:{lane}" for lane in layout.in_lanes]
+            outs = [f"out:{lane}" for lane in layout.out_lanes]
+            self._lanearea_ids[ident] = (ins, outs)
+            for det in (*ins, *outs):
+                libsumo.lanearea.subscribe(det, _LANEAREA_VARS)
+            for lane in layout.in_lanes:
+                libsumo.inductionloop.subscribe(f"stop:{lane}", [_LOOP_IDS])
+        self._loop_seen: dict[str, tuple[str, ...]] = {}
+        self._state_log = open(self.options.state_log, "w") if self.options.state_log else None
+        if self._state_log:
+            self._state_log.write("# t_s intersection phase_index interval green_s state\n")
+        self._last_state: dict[str, str] = {}
+        self._decisions: dict[str, Decision] = {}
+        self._poll()
+
+    def close(self) -> TripMetrics:
+        """End the run and return its metrics (idempotent)."""
+        if not self._closed:
+            self._closed = True
+            try:
+                libsumo.close()
+            finally:
+                _ACTIVE.remove(self)
+                if self._state_log:
+                    self._state_log.close()
+            self._metrics = read_tripinfo(self._tripinfo, int(self.now_s), self._teleported)
+            shutil.rmtree(self._workdir, ignore_errors=True)
+        return self._metrics
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    @property
+    def done(self) -> bool:
+        return self.now_s >= self.duration_s
+
+    # -- the per-second protocol ---------------------------------------------------------
+    def observe(self) -> dict[str, DetectorFrame]:
+        return self._frames()
+
+    @property
+    def decisions_due(self) -> dict[str, Decision]:
+        """Decisions owed and not yet answered, by intersection."""
+        return {i: d for i, d in self._decisions.items() if self.executors[i].due is d}
+
+    def submit(self, plan: GreenPlan) -> str | None:
+        """Hand a plan to its intersection's executor; returns the rejection kind or None."""
+        executor = self.executors.get(plan.intersection)
+        if executor is None:
+            return "wrong_intersection"
+        return executor.submit(plan)
+
+    def advance(self) -> dict[str, DetectorFrame]:
+        if self._closed:
+            raise RuntimeError("the simulation is closed")
+        if self.done:
+            raise RuntimeError(f"the simulation reached its end ({self.duration_s} s)")
+        if not self.options.actuated:
+            self._apply_states()
+        libsumo.simulationStep()
+        self.now_s += 1.0
+        self._teleported += libsumo.simulation.getStartingTeleportNumber()
+        self._poll()
+        return self._frames()
+
+    def _apply_states(self) -> None:
+        for ident, executor in self.executors.items():
+            state = executor.tick()
+            if state != self._last_state.get(ident):
+                libsumo.trafficlight.setRedYellowGreenState(ident, state)
+                self._last_state[ident] = state
+                if self._state_log:
+                    self._state_log.write(f"{self.now_s:.0f} {ident} {executor.phase_index} "
+                                          f"{executor.interval} {executor.greens_s[executor.phase_index]} {state}\n")
+
+    def _poll(self) -> None:
+        for ident, executor in self.executors.items():
+            decision = executor.poll(self.now_s)
+            if decision is not None:
+                self._decisions[ident] = decision
+
+    # -- detectors -----------------------------------------------------------------------
+    def _write_detectors(self) -> Path:
+        range_m = self.cfg.detectors.range_m
+        rows = ["<additional>"]
+        for layout in self.network.layouts.values():
+            for lane in layout.in_lanes:
+                length = layout.lane_lengths_m[lane]
+                start = max(0.0, length - range_m)
+                rows.append(f'  <laneAreaDetector id="in:{lane}" lane="{lane}" pos="{start:.2f}" '
+                            f'endPos="{length:.2f}" period="86400" file="NUL" speedThreshold="0.1"/>')
+                rows.append(f'  <inductionLoop id="stop:{lane}" lane="{lane}" pos="{max(0.0, length - 0.5):.2f}" '
+                            f'period="86400" file="NUL"/>')
+            for lane in layout.out_lanes:
+                length = layout.lane_lengths_m[lane]
+                rows.append(f'  <laneAreaDetector id="out:{lane}" lane="{lane}" pos="0" '
+                            f'endPos="{min(range_m, length):.2f}" period="86400" file="NUL" speedThreshold="0.1"/>')
+        rows.append("</additional>")
+        path = self._workdir / "detectors.add.xml"
+        path.write_text("\n".join(rows) + "\n")
+        return path
+
+    def _frames(self) -> dict[str, DetectorFrame]:
+        area = libsumo.lanearea.getAllSubscriptionResults()
+        loops = libsumo.inductionloop.getAllSubscriptionResults()
+        n_var, h_var, s_var = _LANEAREA_VARS
+        frames = {}
+        for ident, executor in self.executors.items():
+            ins, outs = self._lanearea_ids[ident]
+            layout = executor.layout
+            counts, halting, speeds, departures = [], [], [], []
+            for det, lane in zip(ins, layout.in_lanes):
+                values = area[det]
+                n = int(values[n_var])
+                counts.append(n)
+                halting.append(int(values[h_var]))
+                speeds.append(max(float(values[s_var]), 0.0) if n > 0 else 0.0)
+                loop = f"stop:{lane}"
+                current = loops[loop][_LOOP_IDS]
+                previous = self._loop_seen.get(loop, ())
+                departures.append(sum(1 for v in current if v not in previous))
+                self._loop_seen[loop] = current
+            out_counts = tuple(int(area[det][n_var]) for det in outs)
+            due = executor.due
+            frames[ident] = DetectorFrame(
+                intersection=ident, stamp_s=self.now_s, phase_index=executor.phase_index,
+                interval=executor.interval, elapsed_s=float(executor.elapsed_s),
+                decision_due=due is not None and due.stamp_s == self.now_s,
+                decision_id=executor.decision_id, next_phase_index=executor.next_phase_index,
+                green_s=tuple(float(g) for g in executor.greens_s),
+                lane_ids=layout.in_lanes, counts=tuple(counts), halting=tuple(halting),
+                speeds_mps=tuple(speeds), departures=tuple(departures),
+                out_lane_ids=layout.out_lanes, out_counts=out_counts)
+        return frames
+
+    # -- SUMO's actuated reference -------------------------------------------------------
+    def _write_actuated_programs(self) -> Path:
+        rows = ["<additional>"]
+        y, ar = self.cfg.signal.yellow_s, self.cfg.signal.all_red_s
+        for ident, layout in self.network.layouts.items():
+            rows.append(f'  <tlLogic id="{ident}" type="actuated" programID="tsc_actuated" offset="0">')
+            rows.append('    <param key="detector-gap" value="2.0"/>')
+            rows.append('    <param key="max-gap" value="3.0"/>')
+            for k, phase in enumerate(layout.phases):
+                rows.append(f'    <phase duration="{phase.initial_green_s}" minDur="{phase.min_green_s}" '
+                            f'maxDur="{phase.max_green_s}" state="{phase.green_state}"/>')
+                rows.append(f'    <phase duration="{y}" state="{layout.yellow_state(k)}"/>')
+                if ar > 0:
+                    rows.append(f'    <phase duration="{ar}" state="{layout.all_red_state()}"/>')
+            rows.append("  </tlLogic>")
+        rows.append("</additional>")
+        path = self._workdir / "actuated.add.xml"
+        path.write_text("\n".join(rows) + "\n")
+        return path
