@@ -31,7 +31,7 @@ intersections:               # west to east; x_m is the position along the arter
   - {id: int5, x_m: 710, phase_plan: two_phase,   cross_lanes: 1}
 
 detectors:
-  range_m: 50                # vehicles are counted within this distance of the stop line
+  range_m: 75                # vehicles are counted within this distance of the stop line
 
 demand:
   # Total entering volume per hour of a weekday (veh/h), 00:00 first.
@@ -41,23 +41,23 @@ demand:
     peak: {hour: 9}          # 09:00-10:00, ~4800 veh/h
     offpeak: {hour: 21}      # 21:00-22:00, ~1800 veh/h
   sources:                   # share of the entering volume per entry point (normalised)
-    W: 1600
-    E: 1400
-    int1.N: 200
-    int1.S: 200
-    int2.N: 75
-    int2.S: 75
-    int3.N: 350
-    int3.S: 350
-    int4.N: 200
-    int4.S: 200
-    int5.N: 75
-    int5.S: 75
+    W: 1300
+    E: 1100
+    int1.N: 300
+    int1.S: 300
+    int2.N: 100
+    int2.S: 100
+    int3.N: 450
+    int3.S: 450
+    int4.N: 300
+    int4.S: 300
+    int5.N: 100
+    int5.S: 100
   default_turning: {L: 0.3, T: 0.4, R: 0.3}   # any approach not listed below
   turning:
     int1: {W: {L: 0.10, T: 0.80, R: 0.10}, E: {L: 0.12, T: 0.76, R: 0.12}}
     int2: {W: {L: 0.05, T: 0.90, R: 0.05}, E: {L: 0.05, T: 0.90, R: 0.05}}
-    int3: {W: {L: 0.15, T: 0.70, R: 0.15}, E: {L: 0.15, T: 0.70, R: 0.15},
+    int3: {W: {L: 0.20, T: 0.65, R: 0.15}, E: {L: 0.20, T: 0.65, R: 0.15},
            N: {L: 0.25, T: 0.45, R: 0.30}, S: {L: 0.25, T: 0.45, R: 0.30}}
     int4: {W: {L: 0.12, T: 0.76, R: 0.12}, E: {L: 0.10, T: 0.80, R: 0.10}}
     int5: {W: {L: 0.05, T: 0.90, R: 0.05}, E: {L: 0.05, T: 0.90, R: 0.05}}
