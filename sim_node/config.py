@@ -119,6 +119,16 @@ class FixedTimeSpec:
 
 
 @dataclass(frozen=True)
+class RewardSpec:
+    """Weights of the per-second reward of an intersection (see tsc_ros.observation.reward)."""
+
+    travel_time: float = 1.0     # per vehicle present within detector range
+    waiting_time: float = 1.0    # per halting vehicle within range
+    speed: float = 0.5           # per unit of count-weighted mean speed / arterial speed limit
+    throughput: float = 1.0      # per vehicle crossing a stop line
+
+
+@dataclass(frozen=True)
 class SimulationSpec:
     step_length_s: float = 1.0
     time_to_teleport_s: int = -1
@@ -136,7 +146,9 @@ class CorridorConfig:
     demand: DemandSpec
     fixed_time: FixedTimeSpec
     simulation: SimulationSpec
-    config_hash: str
+    reward: RewardSpec
+    config_hash: str     # of what a trained policy depends on: network, phases, signal, detectors
+    text_hash: str       # of the whole file
 
     @property
     def ids(self) -> tuple[str, ...]:
@@ -252,13 +264,22 @@ def load_config(path: str | Path) -> CorridorConfig:
                           intersections, network)
     fixed = _read_fixed(top.sub("fixed_time"))
     sim = _read_sim(top.sub("simulation"))
+    reward = _read_reward(top.sub("reward"))
     top.done()
-    digest = hashlib.sha256(text.encode())
+    structure = hashlib.sha256(repr((network if isinstance(network, GeneratedNetwork) else None,
+                                     intersections, signal, detectors)).encode())
     if isinstance(network, SumoNetwork):
-        for f in (network.net_file, *network.route_files):
-            digest.update(f.read_bytes())
+        structure.update(network.net_file.read_bytes())
     return CorridorConfig(path, name, network, intersections, signal, detectors, demand, fixed, sim,
-                          digest.hexdigest()[:16])
+                          reward, structure.hexdigest()[:16], hashlib.sha256(text.encode()).hexdigest()[:16])
+
+
+def _read_reward(s: _Section) -> RewardSpec:
+    w = s.number(0, 100)
+    out = RewardSpec(travel_time=s.get("travel_time", w, 1.0), waiting_time=s.get("waiting_time", w, 1.0),
+                     speed=s.get("speed", w, 0.5), throughput=s.get("throughput", w, 1.0))
+    s.done()
+    return out
 
 
 def _read_signal(s: _Section) -> SignalTiming:
