@@ -1,0 +1,454 @@
+"""The ROS wire form of msgs_py.messages: topics, QoS and encode/decode on standard types.
+
+Every topic of the stack carries a stock ``diagnostic_msgs/msg/DiagnosticArray``, so a plain Jazzy
+install can ``ros2 topic echo`` it without our package, and a traffic engineer can read it:
+
+* ``header.stamp``: the simulated time of the message (builtin_interfaces/Time, rounded to the
+  nanosecond); ``header.frame_id``: the intersection id (``corridor`` for corridor metrics).
+* exactly one ``DiagnosticStatus``: ``level`` OK, ``name`` says what the message is
+  (``detectors``, ``green_plan``, ``corridor_metrics``), ``message`` a one-line summary for
+  people, ``hardware_id`` the intersection id again.
+* ``values``: ``KeyValue`` pairs, a readable key next to each number. Floats are written with
+  ``repr()`` so they read back bit for bit; integers in decimal; booleans ``true``/``false``.
+  ``stamp_s`` carries the exact simulated time; decoding reads the values only (the header and
+  the summary are for people and tools).
+
+Keys, in order:
+
+``/<intersection>/detectors`` (DetectorFrame), status ``detectors``::
+
+    stamp_s, phase, interval, elapsed_s, decision_due, decision_id, next_phase,
+    green_s[0] .. green_s[P-1]     green the signal last ran (or will run) per phase, s
+    then per incoming lane, in lane order:
+    in/<lane id>/count             vehicles within detector range of the stop line
+    in/<lane id>/halting           of them stopped (speed < 0.1 m/s)
+    in/<lane id>/speed_mps         their mean speed, m/s
+    in/<lane id>/departures        vehicles that crossed the stop line in the last second
+    then per outgoing lane:
+    out/<lane id>/count            vehicles within detector range of the junction
+
+(``phase`` and ``next_phase`` are the dataclass's ``phase_index`` and ``next_phase_index``.)
+
+``/<intersection>/green_plan`` (GreenPlan), status ``green_plan``::
+
+    stamp_s, decision_id, phase, green_s, delta_s, controller
+
+``/corridor/metrics`` (CorridorMetrics), status ``corridor_metrics``::
+
+    stamp_s, then one key per metric name
+
+Decoding is strict: a missing, repeated or unknown key, a value that is not a number, greens not
+numbered 0..P-1, a lane lacking one of its four figures, or a status count other than one raise
+`MessageError`; so does anything the dataclasses themselves reject (lengths, negative counts).
+Decoding is one pass over the values: the sim node decodes every plan of every intersection, the
+controllers every frame of their neighbourhood.
+"""
+from __future__ import annotations
+
+import math
+import re
+from collections.abc import Sequence
+
+from builtin_interfaces.msg import Time
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+from msgs_py.messages import CorridorMetrics, DetectorFrame, GreenPlan, MessageError
+
+# ---------------------------------------------------------------------------------------------
+# Topics and QoS
+# ---------------------------------------------------------------------------------------------
+
+MESSAGE_TYPE = DiagnosticArray
+"""The ROS type of every topic named here."""
+
+METRICS_TOPIC = "/corridor/metrics"
+CORRIDOR_FRAME_ID = "corridor"
+
+# Reliable, because the sim node and the controllers run in lockstep: a lost detector frame is a
+# decision request nobody answers and a lost plan is a missed decision (the executor falls back to
+# the previous green), so a drop would change the metrics of a ROS run against the offline run.
+# Keep-last 10 bounds the queue if a node stalls; at one frame per simulated second per
+# intersection, 10 is ten seconds of slack. Volatile: a late joiner needs no history.
+DETECTOR_QOS = QoSProfile(
+    depth=10, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.VOLATILE)
+PLAN_QOS = QoSProfile(
+    depth=10, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.VOLATILE)
+METRICS_QOS = QoSProfile(
+    depth=10, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.VOLATILE)
+
+_ROS_NAME_TOKEN = re.compile(r"[A-Za-z_][A-Za-z0-9_]*\Z")
+
+
+def _namespace(intersection: str) -> str:
+    if not _ROS_NAME_TOKEN.match(intersection):
+        raise ValueError(
+            f"intersection id {intersection!r} cannot be a ROS namespace: use letters, digits "
+            "and underscores, not starting with a digit")
+    return f"/{intersection}"
+
+
+def detectors_topic(intersection: str) -> str:
+    """``/<intersection>/detectors``: the sim node's DetectorFrame of that intersection."""
+    return f"{_namespace(intersection)}/detectors"
+
+
+def green_plan_topic(intersection: str) -> str:
+    """``/<intersection>/green_plan``: the controller's GreenPlan for that intersection."""
+    return f"{_namespace(intersection)}/green_plan"
+
+
+# ---------------------------------------------------------------------------------------------
+# Time
+# ---------------------------------------------------------------------------------------------
+
+_MAX_STAMP_S = 2.0 ** 31  # builtin_interfaces/Time.sec is int32
+
+
+def seconds_to_stamp(seconds: float) -> Time:
+    """Simulated seconds as builtin_interfaces/Time, rounded to the nanosecond."""
+    if not (math.isfinite(seconds) and 0.0 <= seconds < _MAX_STAMP_S):
+        raise MessageError(f"time {seconds!r} s cannot be a ROS stamp (0 <= t < 2**31 s)")
+    sec = math.floor(seconds)
+    nanosec = round((seconds - sec) * 1e9)
+    if nanosec >= 1_000_000_000:
+        sec, nanosec = sec + 1, nanosec - 1_000_000_000
+    return Time(sec=int(sec), nanosec=int(nanosec))
+
+
+def stamp_to_seconds(stamp: Time) -> float:
+    """builtin_interfaces/Time as seconds."""
+    return stamp.sec + stamp.nanosec / 1e9
+
+
+def _header_stamp(seconds: float) -> Time:
+    # A rogue plan (NaN or negative stamp) must still reach the executor; its exact stamp travels
+    # in stamp_s, so the header just shows zero.
+    if math.isfinite(seconds) and 0.0 <= seconds < _MAX_STAMP_S:
+        return seconds_to_stamp(seconds)
+    return Time()
+
+
+# ---------------------------------------------------------------------------------------------
+# Value formatting (encode) and parsing (decode)
+# ---------------------------------------------------------------------------------------------
+
+def _float_text(value: float, key: str) -> str:
+    if isinstance(value, (bool, str, bytes)):
+        raise MessageError(f"{key}={value!r} is not a number")
+    try:
+        return repr(float(value))
+    except (TypeError, ValueError):
+        raise MessageError(f"{key}={value!r} is not a number") from None
+
+
+def _int_text(value: int, key: str) -> str:
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise MessageError(f"{key}={value!r} is not an integer")
+    return str(value)
+
+
+def _parse_float(text: str, key: str, what: str) -> float:
+    try:
+        return float(text)
+    except ValueError:
+        raise MessageError(f"{what}: {key}={text!r} is not a number") from None
+
+
+def _parse_int(text: str, key: str, what: str) -> int:
+    try:
+        return int(text)
+    except ValueError:
+        raise MessageError(f"{what}: {key}={text!r} is not an integer") from None
+
+
+def _parse_bool(text: str, key: str, what: str) -> bool:
+    if text == "true":
+        return True
+    if text == "false":
+        return False
+    raise MessageError(f"{what}: {key}={text!r} is not true/false")
+
+
+def _array(frame_id: str, stamp_s: float, status_name: str, summary: str,
+           values: list[KeyValue]) -> DiagnosticArray:
+    msg = DiagnosticArray()
+    msg.header.stamp = _header_stamp(stamp_s)
+    msg.header.frame_id = frame_id
+    msg.status = [DiagnosticStatus(level=DiagnosticStatus.OK, name=status_name, message=summary,
+                                   hardware_id=frame_id, values=values)]
+    return msg
+
+
+def _single_status(msg: DiagnosticArray, status_name: str) -> Sequence[KeyValue]:
+    statuses = msg.status
+    if len(statuses) != 1:
+        raise MessageError(
+            f"{status_name} message for {msg.header.frame_id!r}: expected 1 status, "
+            f"got {len(statuses)}")
+    status = statuses[0]
+    if status.name != status_name:
+        raise MessageError(
+            f"expected a {status_name!r} status, got {status.name!r} "
+            f"(frame {msg.header.frame_id!r})")
+    return status.values
+
+
+def _fixed_values(values: Sequence[KeyValue], keys: tuple[str, ...], what: str) -> dict[str, str]:
+    found: dict[str, str] = {}
+    for pair in values:
+        key = pair.key
+        if key not in keys:
+            raise MessageError(f"{what}: unknown key {key!r}")
+        if key in found:
+            raise MessageError(f"{what}: key {key!r} appears twice")
+        found[key] = pair.value
+    if len(found) != len(keys):
+        missing = [key for key in keys if key not in found]
+        raise MessageError(f"{what}: missing key(s) {', '.join(missing)}")
+    return found
+
+
+# ---------------------------------------------------------------------------------------------
+# DetectorFrame
+# ---------------------------------------------------------------------------------------------
+
+DETECTORS_STATUS = "detectors"
+_DETECTOR_KEYS = ("stamp_s", "phase", "interval", "elapsed_s", "decision_due", "decision_id",
+                  "next_phase")
+_GREEN_PREFIX = "green_s["
+_IN_PREFIX = "in/"
+_OUT_PREFIX = "out/"
+_LANE_QUANTITIES = ("count", "halting", "speed_mps", "departures")
+_LANE_SLOT = {quantity: slot for slot, quantity in enumerate(_LANE_QUANTITIES)}
+
+
+def _detector_summary(frame: DetectorFrame) -> str:
+    summary = (f"phase {frame.phase_index} {frame.interval.replace('_', '-')}, "
+               f"{frame.elapsed_s:g} s since its green began; {sum(frame.counts)} vehicles on "
+               f"{len(frame.lane_ids)} incoming lanes, {sum(frame.halting)} halting")
+    if frame.decision_due:
+        summary += (f"; decision {frame.decision_id} due: green for phase "
+                    f"{frame.next_phase_index}")
+    return summary
+
+
+def _lane_key(prefix: str, lane_id: str, quantity: str, intersection: str) -> str:
+    if not lane_id:
+        raise MessageError(f"DetectorFrame {intersection}: empty lane id")
+    return f"{prefix}{lane_id}/{quantity}"
+
+
+def encode_detector_frame(frame: DetectorFrame) -> DiagnosticArray:
+    """A DetectorFrame as a DiagnosticArray (layout in the module docstring)."""
+    values = [
+        KeyValue(key="stamp_s", value=_float_text(frame.stamp_s, "stamp_s")),
+        KeyValue(key="phase", value=_int_text(frame.phase_index, "phase")),
+        KeyValue(key="interval", value=frame.interval),
+        KeyValue(key="elapsed_s", value=_float_text(frame.elapsed_s, "elapsed_s")),
+        KeyValue(key="decision_due", value="true" if frame.decision_due else "false"),
+        KeyValue(key="decision_id", value=_int_text(frame.decision_id, "decision_id")),
+        KeyValue(key="next_phase", value=_int_text(frame.next_phase_index, "next_phase")),
+    ]
+    for phase, green_s in enumerate(frame.green_s):
+        key = f"{_GREEN_PREFIX}{phase}]"
+        values.append(KeyValue(key=key, value=_float_text(green_s, key)))
+    for lane_id, count, halting, speed_mps, departures in zip(
+            frame.lane_ids, frame.counts, frame.halting, frame.speeds_mps, frame.departures):
+        for quantity, text in (("count", _int_text(count, "count")),
+                               ("halting", _int_text(halting, "halting")),
+                               ("speed_mps", _float_text(speed_mps, "speed_mps")),
+                               ("departures", _int_text(departures, "departures"))):
+            key = _lane_key(_IN_PREFIX, lane_id, quantity, frame.intersection)
+            values.append(KeyValue(key=key, value=text))
+    for lane_id, count in zip(frame.out_lane_ids, frame.out_counts):
+        key = _lane_key(_OUT_PREFIX, lane_id, "count", frame.intersection)
+        values.append(KeyValue(key=key, value=_int_text(count, key)))
+    return _array(frame.intersection, frame.stamp_s, DETECTORS_STATUS,
+                  _detector_summary(frame), values)
+
+
+def decode_detector_frame(msg: DiagnosticArray) -> DetectorFrame:
+    """The DetectorFrame `encode_detector_frame` made `msg` from; MessageError if malformed."""
+    intersection = msg.header.frame_id
+    what = f"detectors of {intersection!r}"
+    fixed: dict[str, str] = {}
+    green_texts: list[str] = []
+    # lane id -> texts of [count, halting, speed_mps, departures], in order of first appearance
+    lanes: dict[str, list] = {}
+    out_texts: dict[str, str] = {}
+    lane_slot = _LANE_SLOT
+    for pair in _single_status(msg, DETECTORS_STATUS):
+        key = pair.key
+        if key.startswith(_IN_PREFIX):
+            lane_id, _, quantity = key[3:].rpartition("/")
+            slot = lane_slot.get(quantity)
+            if slot is None or not lane_id:
+                raise MessageError(
+                    f"{what}: lane key {key!r} is not in/<lane id>/<quantity> with quantity one "
+                    f"of {', '.join(_LANE_QUANTITIES)}")
+            texts = lanes.get(lane_id)
+            if texts is None:
+                texts = lanes[lane_id] = [None, None, None, None]
+            elif texts[slot] is not None:
+                raise MessageError(f"{what}: key {key!r} appears twice")
+            texts[slot] = pair.value
+        elif key.startswith(_OUT_PREFIX):
+            lane_id, _, quantity = key[4:].rpartition("/")
+            if quantity != "count" or not lane_id:
+                raise MessageError(f"{what}: lane key {key!r} is not out/<lane id>/count")
+            if lane_id in out_texts:
+                raise MessageError(f"{what}: key {key!r} appears twice")
+            out_texts[lane_id] = pair.value
+        elif key.startswith(_GREEN_PREFIX):
+            if key != f"{_GREEN_PREFIX}{len(green_texts)}]":
+                raise MessageError(
+                    f"{what}: {key!r} where green_s[{len(green_texts)}] was expected "
+                    "(greens must be numbered 0..P-1 in order)")
+            green_texts.append(pair.value)
+        elif key in _DETECTOR_KEYS:
+            if key in fixed:
+                raise MessageError(f"{what}: key {key!r} appears twice")
+            fixed[key] = pair.value
+        else:
+            raise MessageError(f"{what}: unknown key {key!r}")
+    if len(fixed) != len(_DETECTOR_KEYS):
+        missing = [key for key in _DETECTOR_KEYS if key not in fixed]
+        raise MessageError(f"{what}: missing key(s) {', '.join(missing)}")
+    counts, halting, speeds_mps, departures = (
+        tuple(zip(*lanes.values())) if lanes else ((), (), (), ()))
+    if None in counts or None in halting or None in speeds_mps or None in departures:
+        missing = [f"{_IN_PREFIX}{lane_id}/{quantity}" for lane_id, texts in lanes.items()
+                   for quantity, text in zip(_LANE_QUANTITIES, texts) if text is None]
+        raise MessageError(f"{what}: missing key(s) {', '.join(missing)}")
+    try:
+        return DetectorFrame(
+            intersection=intersection,
+            stamp_s=float(fixed["stamp_s"]),
+            phase_index=int(fixed["phase"]),
+            interval=fixed["interval"],
+            elapsed_s=float(fixed["elapsed_s"]),
+            decision_due=_parse_bool(fixed["decision_due"], "decision_due", what),
+            decision_id=int(fixed["decision_id"]),
+            next_phase_index=int(fixed["next_phase"]),
+            green_s=tuple(map(float, green_texts)),
+            lane_ids=tuple(lanes),
+            counts=tuple(map(int, counts)),
+            halting=tuple(map(int, halting)),
+            speeds_mps=tuple(map(float, speeds_mps)),
+            departures=tuple(map(int, departures)),
+            out_lane_ids=tuple(out_texts),
+            out_counts=tuple(map(int, out_texts.values())),
+        )
+    except ValueError as error:
+        if isinstance(error, MessageError):
+            raise
+        # Bulk conversion failed somewhere: find the key, for a message that names it.
+        raise _first_bad_number(msg, what) from None
+
+
+def _first_bad_number(msg: DiagnosticArray, what: str) -> MessageError:
+    for pair in msg.status[0].values:
+        key, text = pair.key, pair.value
+        if key in ("interval", "decision_due"):
+            continue
+        is_float = (key in ("stamp_s", "elapsed_s") or key.startswith(_GREEN_PREFIX)
+                    or key.endswith("/speed_mps"))
+        try:
+            float(text) if is_float else int(text)
+        except ValueError:
+            kind = "a number" if is_float else "an integer"
+            return MessageError(f"{what}: {key}={text!r} is not {kind}")
+    return MessageError(f"{what}: a value is not a number")
+
+
+# ---------------------------------------------------------------------------------------------
+# GreenPlan
+# ---------------------------------------------------------------------------------------------
+
+GREEN_PLAN_STATUS = "green_plan"
+_PLAN_KEYS = ("stamp_s", "decision_id", "phase", "green_s", "delta_s", "controller")
+
+
+def _plan_summary(plan: GreenPlan) -> str:
+    summary = (f"decision {plan.decision_id}: phase {plan.phase_index} green {plan.green_s:g} s "
+               f"(delta {plan.delta_s:+g} s)")
+    if plan.controller:
+        summary += f" by {plan.controller}"
+    return summary
+
+
+def encode_green_plan(plan: GreenPlan) -> DiagnosticArray:
+    """A GreenPlan as a DiagnosticArray (layout in the module docstring).
+
+    Values the executor will reject (NaN, negative, wrong phase) are encoded as they are: a rogue
+    plan must reach the executor, whose job is to survive it.
+    """
+    values = [
+        KeyValue(key="stamp_s", value=_float_text(plan.stamp_s, "stamp_s")),
+        KeyValue(key="decision_id", value=_int_text(plan.decision_id, "decision_id")),
+        KeyValue(key="phase", value=_int_text(plan.phase_index, "phase")),
+        KeyValue(key="green_s", value=_float_text(plan.green_s, "green_s")),
+        KeyValue(key="delta_s", value=_float_text(plan.delta_s, "delta_s")),
+        KeyValue(key="controller", value=plan.controller),
+    ]
+    return _array(plan.intersection, float(plan.stamp_s), GREEN_PLAN_STATUS,
+                  _plan_summary(plan), values)
+
+
+def decode_green_plan(msg: DiagnosticArray) -> GreenPlan:
+    """The GreenPlan `encode_green_plan` made `msg` from; MessageError if malformed."""
+    what = f"green_plan of {msg.header.frame_id!r}"
+    fixed = _fixed_values(_single_status(msg, GREEN_PLAN_STATUS), _PLAN_KEYS, what)
+    return GreenPlan(
+        intersection=msg.header.frame_id,
+        stamp_s=_parse_float(fixed["stamp_s"], "stamp_s", what),
+        decision_id=_parse_int(fixed["decision_id"], "decision_id", what),
+        phase_index=_parse_int(fixed["phase"], "phase", what),
+        green_s=_parse_float(fixed["green_s"], "green_s", what),
+        delta_s=_parse_float(fixed["delta_s"], "delta_s", what),
+        controller=fixed["controller"],
+    )
+
+
+# ---------------------------------------------------------------------------------------------
+# CorridorMetrics
+# ---------------------------------------------------------------------------------------------
+
+METRICS_STATUS = "corridor_metrics"
+
+
+def encode_corridor_metrics(metrics: CorridorMetrics) -> DiagnosticArray:
+    """CorridorMetrics as a DiagnosticArray: stamp_s, then one key per metric name."""
+    values = [KeyValue(key="stamp_s", value=_float_text(metrics.stamp_s, "stamp_s"))]
+    for name, value in metrics.values.items():
+        if not name or name == "stamp_s":
+            raise MessageError(f"CorridorMetrics: metric name {name!r} is empty or reserved")
+        values.append(KeyValue(key=name, value=_float_text(value, name)))
+    summary = f"{len(metrics.values)} corridor figures at {metrics.stamp_s:g} s"
+    return _array(CORRIDOR_FRAME_ID, float(metrics.stamp_s), METRICS_STATUS, summary, values)
+
+
+def decode_corridor_metrics(msg: DiagnosticArray) -> CorridorMetrics:
+    """The CorridorMetrics `encode_corridor_metrics` made `msg` from; MessageError if malformed."""
+    what = "corridor_metrics"
+    stamp_text: str | None = None
+    figures: dict[str, float] = {}
+    for pair in _single_status(msg, METRICS_STATUS):
+        key = pair.key
+        if key == "stamp_s":
+            if stamp_text is not None:
+                raise MessageError(f"{what}: key 'stamp_s' appears twice")
+            stamp_text = pair.value
+        elif not key:
+            raise MessageError(f"{what}: empty metric name")
+        elif key in figures:
+            raise MessageError(f"{what}: metric {key!r} appears twice")
+        else:
+            figures[key] = _parse_float(pair.value, key, what)
+    if stamp_text is None:
+        raise MessageError(f"{what}: missing key(s) stamp_s")
+    return CorridorMetrics(stamp_s=_parse_float(stamp_text, "stamp_s", what), values=figures)
