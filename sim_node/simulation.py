@@ -128,6 +128,7 @@ class Simulation:
             finally:
                 _ACTIVE.remove(self)
                 if self._state_log:
+                    self._state_log.write(f"END {self.now_s:.0f}\n")
                     self._state_log.close()
             self._metrics = read_tripinfo(self._tripinfo, int(self.now_s), self._teleported)
             shutil.rmtree(self._workdir, ignore_errors=True)

@@ -1,0 +1,152 @@
+"""The signal's safety invariants, checked on what was executed.
+
+Input is the executed signal sequence of each intersection as interval segments (phase index,
+interval, state string, start and end second), either from the state log the simulation writes
+(`SimulationOptions.state_log`, one line per change) or built in memory by tests. Checked:
+
+- every segment's state string is the configured one for its phase and interval;
+- the order: green(p) -> yellow(p) -> all-red(p) -> green(next), where next = p + 1 (mod the
+  number of phases) in cyclic mode and any phase in acyclic mode;
+- every complete green lasts within [gmin, gmax] of its phase;
+- every complete yellow and all-red lasts exactly its configured length (never shortened).
+
+Segments cut by the start or the end of the run are checked for order and state only.
+
+    python -m sim_node.invariants STATE_LOG --config corridor.yaml [--acyclic int1,int2]
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterable, Mapping
+
+from .network import IntersectionLayout
+
+
+@dataclass(frozen=True)
+class Segment:
+    phase_index: int
+    interval: str
+    state: str
+    start_s: int
+    end_s: int
+
+
+def segments_from_seconds(seconds: Iterable[tuple[int, str, str]]) -> list[Segment]:
+    """(phase_index, interval, state) per consecutive second from t = 0 -> segments."""
+    out: list[Segment] = []
+    t = -1
+    for t, (phase, interval, state) in enumerate(seconds):
+        if out and out[-1].phase_index == phase and out[-1].interval == interval and out[-1].state == state:
+            last = out[-1]
+            out[-1] = Segment(phase, interval, state, last.start_s, t + 1)
+        else:
+            out.append(Segment(phase, interval, state, t, t + 1))
+    return out
+
+
+def read_state_log(path: Path) -> tuple[dict[str, list[Segment]], int]:
+    """Segments per intersection from a simulation state log, and the run's end second."""
+    changes: dict[str, list[tuple[int, int, str, str]]] = {}
+    end_s = None
+    for line in Path(path).read_text().splitlines():
+        if not line or line.startswith("#"):
+            continue
+        parts = line.split()
+        if parts[0] == "END":
+            end_s = int(float(parts[1]))
+            continue
+        t, ident, phase, interval, _green, state = parts
+        changes.setdefault(ident, []).append((int(float(t)), int(phase), interval, state))
+    if end_s is None:
+        raise ValueError(f"{path}: no END line: the run did not finish writing its log")
+    out = {}
+    for ident, rows in changes.items():
+        segs = []
+        for k, (t, phase, interval, state) in enumerate(rows):
+            stop = rows[k + 1][0] if k + 1 < len(rows) else end_s
+            segs.append(Segment(phase, interval, state, t, stop))
+        out[ident] = segs
+    return out, end_s
+
+
+def check_segments(layout: IntersectionLayout, segments: list[Segment], yellow_s: int, all_red_s: int,
+                   *, acyclic: bool = False, end_s: int | None = None) -> list[str]:
+    """Violations of the invariants, as readable sentences (empty: all hold)."""
+    bad: list[str] = []
+    n = len(layout.phases)
+    end_s = end_s if end_s is not None else (segments[-1].end_s if segments else 0)
+    expected_next = {"green": "yellow", "yellow": "all_red" if all_red_s > 0 else "green", "all_red": "green"}
+    for k, seg in enumerate(segments):
+        where = f"{layout.id} t={seg.start_s}-{seg.end_s}s phase {seg.phase_index} {seg.interval}"
+        if not 0 <= seg.phase_index < n:
+            bad.append(f"{where}: no such phase")
+            continue
+        want = {"green": layout.phases[seg.phase_index].green_state,
+                "yellow": layout.yellow_state(seg.phase_index),
+                "all_red": layout.all_red_state()}.get(seg.interval)
+        if seg.state != want:
+            bad.append(f"{where}: state {seg.state} is not the configured {want}")
+        complete = k > 0 and seg.end_s < end_s
+        length = seg.end_s - seg.start_s
+        if complete:
+            if seg.interval == "green":
+                p = layout.phases[seg.phase_index]
+                if not p.min_green_s <= length <= p.max_green_s:
+                    bad.append(f"{where}: green of {length} s outside [{p.min_green_s}, {p.max_green_s}]")
+            elif seg.interval == "yellow" and length != yellow_s:
+                bad.append(f"{where}: yellow of {length} s, configured {yellow_s} s")
+            elif seg.interval == "all_red" and length != all_red_s:
+                bad.append(f"{where}: all-red of {length} s, configured {all_red_s} s")
+        if k + 1 < len(segments):
+            nxt = segments[k + 1]
+            if nxt.interval != expected_next[seg.interval]:
+                bad.append(f"{where}: followed by {nxt.interval} (expected {expected_next[seg.interval]})")
+            elif nxt.interval == "green":
+                if not acyclic and nxt.phase_index != (seg.phase_index + 1) % n:
+                    bad.append(f"{where}: next green is phase {nxt.phase_index}, the cycle says "
+                               f"{(seg.phase_index + 1) % n}")
+            elif nxt.phase_index != seg.phase_index:
+                bad.append(f"{where}: {nxt.interval} of phase {nxt.phase_index} after phase {seg.phase_index}")
+    return bad
+
+
+def check_state_log(path: Path, layouts: Mapping[str, IntersectionLayout], yellow_s: int, all_red_s: int,
+                    acyclic: Iterable[str] = ()) -> list[str]:
+    per, end_s = read_state_log(path)
+    acyclic = set(acyclic)
+    bad = []
+    for ident, layout in layouts.items():
+        if ident not in per:
+            bad.append(f"{ident}: no executed states in {path}")
+            continue
+        bad += check_segments(layout, per[ident], yellow_s, all_red_s, acyclic=ident in acyclic, end_s=end_s)
+    return bad
+
+
+def main(argv=None) -> int:
+    from .config import ConfigError, load_config
+    from .network import load_network
+    ap = argparse.ArgumentParser(prog="python -m sim_node.invariants", description="Check a state log.")
+    ap.add_argument("state_log")
+    ap.add_argument("--config", default="corridor.yaml")
+    ap.add_argument("--acyclic", default="", help="comma-separated intersections run acyclic (MaxPressure)")
+    args = ap.parse_args(argv)
+    try:
+        cfg = load_config(args.config)
+        network = load_network(cfg)
+        bad = check_state_log(Path(args.state_log), network.layouts, cfg.signal.yellow_s, cfg.signal.all_red_s,
+                              [a for a in args.acyclic.split(",") if a])
+    except (ConfigError, ValueError, OSError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    for line in bad:
+        print(line)
+    print(f"{len(bad)} violations")
+    return 1 if bad else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
