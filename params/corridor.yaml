@@ -31,7 +31,7 @@ intersections:               # west to east; x_m is the position along the arter
   - {id: int5, x_m: 710, phase_plan: two_phase,   cross_lanes: 1}
 
 detectors:
-  range_m: 75                # vehicles are counted within this distance of the stop line
+  range_m: 100               # vehicles are counted within this distance of the stop line
 
 demand:
   # Total entering volume per hour of a weekday (veh/h), 00:00 first.

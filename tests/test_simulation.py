@@ -1,0 +1,73 @@
+"""The simulation core drives SUMO's signals itself, counts every vehicle, and is reproducible."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import libsumo
+import pytest
+
+from sim_node.config import load_config
+from sim_node.demand import scenario_demand
+from sim_node.invariants import check_state_log
+from sim_node.network import load_network
+from sim_node.simulation import Simulation, SimulationOptions
+from tsc_ros.control import answer_due, make_controller, start_plan
+from trainer.evaluate import EpisodeSpec, run_episode
+
+
+@pytest.fixture(scope="module")
+def corridor():
+    cfg = load_config("corridor.yaml")
+    return cfg, load_network(cfg)
+
+
+def test_sumo_never_advances_a_phase_by_itself(corridor, tmp_path):
+    cfg, network = corridor
+    plan = start_plan(network, "peak")
+    controllers = {i: make_controller("fixed", network.layouts[i], plan) for i in network.layouts}
+    log = tmp_path / "states.log"
+    demand = scenario_demand(cfg, network, "peak", duration_s=400, seed=3)
+    with Simulation(network, demand, SimulationOptions(seed=3, start=plan.starts, state_log=log)) as sim:
+        frames = sim.observe()
+        decisions = 0
+        while not sim.done:
+            for p in answer_due(controllers, network.layouts, frames):
+                assert sim.submit(p) is None
+                decisions += 1
+            frames = sim.advance()
+            for ident, executor in sim.executors.items():
+                assert libsumo.trafficlight.getRedYellowGreenState(ident) == executor.state
+    assert decisions > 20
+    assert check_state_log(log, network.layouts, cfg.signal.yellow_s, cfg.signal.all_red_s) == []
+
+
+def test_every_vehicle_is_counted_including_backlog(corridor):
+    cfg, network = corridor
+    m = run_episode(EpisodeSpec("corridor.yaml", "fixed", "peak", seed=0, duration_s=600, volume_scale=2.5))
+    assert m["backlog"] > 0 and m["unfinished"] > 0 and m["completed"] > 0
+    # the insertion delay of the backlog is in the headline means, not only in completed trips
+    assert m["att_s"] != m["att_completed_s"]
+    assert m["throughput_vph"] == pytest.approx(m["completed"] * 3600 / 600)
+
+
+def test_same_seed_same_metrics_and_other_seed_differs():
+    spec = EpisodeSpec("corridor.yaml", "maxpressure", "peak", seed=5, duration_s=300)
+    a, b = run_episode(spec), run_episode(spec)
+    c = run_episode(EpisodeSpec("corridor.yaml", "maxpressure", "peak", seed=6, duration_s=300))
+    assert a == b and a["att_s"] != c["att_s"]
+
+
+def test_evaluate_cli_writes_the_documented_json():
+    done = subprocess.run([sys.executable, "-m", "trainer.evaluate", "corridor.yaml", "--controller", "actuated",
+                           "--scenario", "offpeak", "--seeds", "2", "--duration", "300", "--json", "-"],
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    result = json.loads(done.stdout[done.stdout.index("{"):])
+    for key in ("scenario", "controller", "seeds", "att_s", "awt_s", "ad_s", "throughput_vph", "completed",
+                "unfinished", "teleported", "backlog", "per_seed"):
+        assert key in result
+    assert result["seeds"] == [0, 1] and len(result["per_seed"]) == 2
+    assert result["att_s"] == pytest.approx(sum(r["att_s"] for r in result["per_seed"]) / 2)
+    assert "actuated" in done.stdout.splitlines()[2]
