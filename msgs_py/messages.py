@@ -61,19 +61,22 @@ class DetectorFrame:
             value = getattr(self, name)
             if not 0 <= value < max(n_phases, 1):
                 raise MessageError(f"DetectorFrame.{name}={value} outside 0..{n_phases - 1}")
+        # validation runs for every frame of every second: builtins over whole tuples keep it cheap
+        n_lanes = len(self.lane_ids)
         for name in ("counts", "halting", "speeds_mps", "departures"):
-            if len(getattr(self, name)) != len(self.lane_ids):
+            if len(getattr(self, name)) != n_lanes:
                 raise MessageError(
                     f"DetectorFrame {self.intersection}: {len(getattr(self, name))} {name} for "
-                    f"{len(self.lane_ids)} lanes")
+                    f"{n_lanes} lanes")
         if len(self.out_counts) != len(self.out_lane_ids):
             raise MessageError(
                 f"DetectorFrame {self.intersection}: {len(self.out_counts)} outgoing counts for "
                 f"{len(self.out_lane_ids)} outgoing lanes")
         for name in ("counts", "halting", "departures", "out_counts"):
-            if any(c < 0 for c in getattr(self, name)):
+            if min(getattr(self, name), default=0) < 0:
                 raise MessageError(f"DetectorFrame {self.intersection}: negative value in {name}")
-        if not all(math.isfinite(v) and v >= 0.0 for v in self.speeds_mps):
+        speeds = self.speeds_mps
+        if speeds and (min(speeds) < 0.0 or not math.isfinite(sum(speeds))):
             raise MessageError(f"DetectorFrame {self.intersection}: speeds_mps must be finite and >= 0")
         for name in ("stamp_s", "elapsed_s"):
             if not math.isfinite(getattr(self, name)):

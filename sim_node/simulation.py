@@ -32,7 +32,7 @@ from .network import SUMO_BIN, Network
 _LANEAREA_VARS = (libsumo.constants.LAST_STEP_VEHICLE_NUMBER,
                   libsumo.constants.LAST_STEP_VEHICLE_HALTING_NUMBER,
                   libsumo.constants.LAST_STEP_MEAN_SPEED)
-_LOOP_IDS = libsumo.constants.LAST_STEP_VEHICLE_ID_LIST
+_LOOP_PASSED = libsumo.constants.VAR_LAST_INTERVAL_NUMBER   # vehicles that passed in the last 1-s period
 _ACTIVE: list["Simulation"] = []
 
 
@@ -107,11 +107,13 @@ class Simulation:
             ins = [f"in:{lane}" for lane in layout.in_lanes]
             outs = [f"out:{lane}" for lane in layout.out_lanes]
             self._lanearea_ids[ident] = (ins, outs)
-            for det in (*ins, *outs):
+            for det in ins:
                 libsumo.lanearea.subscribe(det, _LANEAREA_VARS)
+            for det in outs:     # outgoing lanes only need their count
+                libsumo.lanearea.subscribe(det, _LANEAREA_VARS[:1])
             for lane in layout.in_lanes:
-                libsumo.inductionloop.subscribe(f"stop:{lane}", [_LOOP_IDS])
-        self._loop_seen: dict[str, tuple[str, ...]] = {}
+                libsumo.inductionloop.subscribe(f"stop:{lane}", [_LOOP_PASSED])
+        self._loop_ids = {i: [f"stop:{lane}" for lane in lay.in_lanes] for i, lay in self.network.layouts.items()}
         self._state_log = open(self.options.state_log, "w") if self.options.state_log else None
         if self._state_log:
             self._state_log.write("# t_s intersection phase_index interval green_s state\n")
@@ -200,7 +202,7 @@ class Simulation:
                 rows.append(f'  <laneAreaDetector id="in:{lane}" lane="{lane}" pos="{start:.2f}" '
                             f'endPos="{length:.2f}" period="86400" file="NUL" speedThreshold="0.1"/>')
                 rows.append(f'  <inductionLoop id="stop:{lane}" lane="{lane}" pos="{max(0.0, length - 0.5):.2f}" '
-                            f'period="86400" file="NUL"/>')
+                            f'period="1" file="NUL"/>')
             for lane in layout.out_lanes:
                 length = layout.lane_lengths_m[lane]
                 rows.append(f'  <laneAreaDetector id="out:{lane}" lane="{lane}" pos="0" '
@@ -218,29 +220,20 @@ class Simulation:
         for ident, executor in self.executors.items():
             ins, outs = self._lanearea_ids[ident]
             layout = executor.layout
-            counts, halting, speeds, departures = [], [], [], []
-            for det, lane in zip(ins, layout.in_lanes):
-                values = area[det]
-                n = int(values[n_var])
-                counts.append(n)
-                halting.append(int(values[h_var]))
-                speeds.append(max(float(values[s_var]), 0.0) if n > 0 else 0.0)
-                loop = f"stop:{lane}"
-                current = loops[loop][_LOOP_IDS]
-                previous = self._loop_seen.get(loop, ())
-                departures.append(sum(1 for v in current if v not in previous))
-                self._loop_seen[loop] = current
-            out_counts = tuple(int(area[det][n_var]) for det in outs)
+            values = [area[det] for det in ins]
+            counts = tuple([int(v[n_var]) for v in values])
+            speeds = tuple([max(v[s_var], 0.0) if n else 0.0 for v, n in zip(values, counts)])
+            departures = tuple([int(loops[loop][_LOOP_PASSED]) for loop in self._loop_ids[ident]])
             due = executor.due
             frames[ident] = DetectorFrame(
                 intersection=ident, stamp_s=self.now_s, phase_index=executor.phase_index,
                 interval=executor.interval, elapsed_s=float(executor.elapsed_s),
                 decision_due=due is not None and due.stamp_s == self.now_s,
                 decision_id=executor.decision_id, next_phase_index=executor.next_phase_index,
-                green_s=tuple(float(g) for g in executor.greens_s),
-                lane_ids=layout.in_lanes, counts=tuple(counts), halting=tuple(halting),
-                speeds_mps=tuple(speeds), departures=tuple(departures),
-                out_lane_ids=layout.out_lanes, out_counts=out_counts)
+                green_s=tuple([float(g) for g in executor.greens_s]),
+                lane_ids=layout.in_lanes, counts=counts, halting=tuple([int(v[h_var]) for v in values]),
+                speeds_mps=speeds, departures=departures,
+                out_lane_ids=layout.out_lanes, out_counts=tuple([int(area[det][n_var]) for det in outs]))
         return frames
 
     # -- SUMO's actuated reference -------------------------------------------------------

@@ -1,0 +1,120 @@
+"""Simulation core speed against a bare libsumo stepping loop, measured side by side.
+
+    python bench/sim_speed.py [--duration S] [--repeats N] [--scenario peak]
+
+Both runs use the same network, the same route file and the same SUMO options. The core runs
+the fixed-time controller through the executors with every detector subscribed and a
+DetectorFrame built per intersection per second; the bare loop only calls simulationStep while
+SUMO runs the same fixed-time plan (greens, yellow, all-red, offsets) as its own static
+programs, so both move the same traffic. Runs alternate (core, bare, core, bare, ...) so machine load hits
+both alike; the ratio is core speed / bare speed (target >= 0.9).
+"""
+from __future__ import annotations
+
+import argparse
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+import libsumo
+
+from sim_node.config import load_config
+from sim_node.demand import scenario_demand, write_routes
+from sim_node.network import SUMO_BIN, load_network
+from sim_node.simulation import Simulation, SimulationOptions
+from tsc_ros.control import answer_due, make_controller, start_plan
+
+
+def _clock() -> tuple[float, float]:
+    return time.perf_counter(), time.process_time()
+
+
+def _speed(duration_s: int, start: tuple[float, float]) -> tuple[float, float]:
+    """(sim-s per wall-s, sim-s per CPU-s of this process)."""
+    wall, cpu = _clock()
+    return duration_s / (wall - start[0]), duration_s / (cpu - start[1])
+
+
+def core_run(network, demand, plan, seed: int) -> float:
+    controllers = {i: make_controller("fixed", network.layouts[i], plan) for i in network.layouts}
+    start = _clock()
+    sim = Simulation(network, demand, SimulationOptions(seed=seed, start=plan.starts))
+    frames = sim.observe()
+    while not sim.done:
+        for p in answer_due(controllers, network.layouts, frames):
+            sim.submit(p)
+        frames = sim.advance()
+    vehicles = libsumo.vehicle.getIDCount()
+    sim.close()
+    return _speed(demand.duration_s, start), vehicles
+
+
+def static_programs(network, plan, path: Path) -> Path:
+    """The fixed-time plan as SUMO static programs."""
+    cfg = network.config
+    rows = ["<additional>"]
+    for ident, layout in network.layouts.items():
+        start = plan.starts[ident]
+        rows.append(f'  <tlLogic id="{ident}" type="static" programID="bench" offset="{start.offset_s}">')
+        for k, phase in enumerate(layout.phases):
+            rows.append(f'    <phase duration="{start.greens_s[k]}" state="{phase.green_state}"/>')
+            rows.append(f'    <phase duration="{cfg.signal.yellow_s}" state="{layout.yellow_state(k)}"/>')
+            rows.append(f'    <phase duration="{cfg.signal.all_red_s}" state="{layout.all_red_state()}"/>')
+        rows.append("  </tlLogic>")
+    path.write_text("\n".join(rows + ["</additional>"]) + "\n")
+    return path
+
+
+def bare_run(network, demand, plan, seed: int) -> float:
+    work = Path(tempfile.mkdtemp(prefix="bench-bare-"))
+    routes = write_routes(network, demand, work / "routes.rou.xml")
+    programs = static_programs(network, plan, work / "programs.add.xml")
+    start = _clock()
+    libsumo.start([str(SUMO_BIN / "sumo"), "--net-file", str(network.net_file), "--route-files", str(routes),
+                   "--additional-files", str(programs),
+                   "--step-length", "1", "--begin", "0", "--end", str(demand.duration_s), "--seed", str(seed),
+                   "--time-to-teleport", "-1", "--tripinfo-output", str(work / "tripinfo.xml"),
+                   "--tripinfo-output.write-unfinished", "true", "--tripinfo-output.write-undeparted", "true",
+                   "--no-step-log", "true", "--no-warnings", "true", "--duration-log.disable", "true",
+                   "--collision.action", "warn"])
+    for _ in range(demand.duration_s):
+        libsumo.simulationStep()
+    vehicles = libsumo.vehicle.getIDCount()
+    libsumo.close()
+    return _speed(demand.duration_s, start), vehicles
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--config", default="corridor.yaml")
+    ap.add_argument("--scenario", default="peak")
+    ap.add_argument("--duration", type=int, default=1800)
+    ap.add_argument("--repeats", type=int, default=3)
+    args = ap.parse_args()
+    cfg = load_config(args.config)
+    network = load_network(cfg)
+    demand = scenario_demand(cfg, network, args.scenario, duration_s=args.duration, seed=0)
+    plan = start_plan(network, args.scenario)
+    core, bare, vehicles = [], [], []
+    for k in range(args.repeats):
+        speed, n_core = core_run(network, demand, plan, seed=k)
+        core.append(speed)
+        speed, n_bare = bare_run(network, demand, plan, seed=k)
+        bare.append(speed)
+        vehicles.append((n_core, n_bare))
+    print(f"scenario {args.scenario}, {args.duration} simulated s, {args.repeats} alternating repeats")
+    for k, unit in ((0, "wall"), (1, "CPU")):
+        c = [x[k] for x in core]
+        b = [x[k] for x in bare]
+        pairs = [x / y for x, y in zip(c, b)]
+        print(f"sim-s per {unit}-s  core (fixed-time, detectors, frames): median {statistics.median(c):6.0f}  "
+              f"runs {[round(x) for x in c]}")
+        print(f"sim-s per {unit}-s  bare libsumo stepping loop:           median {statistics.median(b):6.0f}  "
+              f"runs {[round(x) for x in b]}")
+        print(f"ratio core/bare ({unit}), median of the paired runs: {statistics.median(pairs):.3f}  (target >= 0.9)")
+    print(f"vehicles in the network at the end (core, bare) per repeat: {vehicles}")
+
+
+if __name__ == "__main__":
+    main()
