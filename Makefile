@@ -15,7 +15,7 @@ $(STAMP): pyproject.toml constraints.txt
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(PY) -m tsc_ros.demo
+	for c in fixed maxpressure actuated; do $(PY) -m trainer.evaluate corridor.yaml --controller $$c --scenario peak --seeds 5 || exit 1; done
 
 test: $(STAMP)
 	$(PY) -m pytest -q tests
