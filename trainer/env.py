@@ -1,0 +1,169 @@
+"""The multi-agent corridor environment (PettingZoo ParallelEnv) over the simulation core.
+
+Decisions are events. One agent per intersection; an agent acts only when the green of its
+current phase ends (its `infos[agent]["decision_due"]` is True), choosing an index into the
+action set: the Delta-t added to the next phase's previous green. `step(actions)` applies the
+actions of the agents whose decision is due (the others' entries are ignored), then advances the
+simulation second by second until some decision is due again or the episode ends.
+
+Rewards accumulate between an agent's decisions, discounted inside the interval: an agent whose
+last decision was at t_k receives, for the second t, gamma**(t - t_k) * r_t * reward_scale,
+where r_t is `tsc_ros.observation.reward` of its own detector frame. Summing an agent's rewards
+from one decision to the next therefore gives the interval's discounted return, and
+`infos[agent]["tau_s"]` (on a due step) the interval's length in seconds: the semi-MDP
+transition that `trainer.mappo.semi_mdp_gae` discounts with gamma**tau.
+
+The episode is truncated (not terminated) at its duration. Observations come from
+`tsc_ros.observation.build_observation` with the scope asked for, `state()` is the critic's
+global state; both are the same functions the ROS controller node calls.
+"""
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass
+
+import numpy as np
+from gymnasium import spaces
+from pettingzoo import ParallelEnv
+
+from sim_node.config import CorridorConfig, load_config
+from sim_node.demand import scenario_demand
+from sim_node.network import Network, load_network
+from sim_node.simulation import Simulation, SimulationOptions
+from tsc_ros.actions import DEFAULT_ACTION_SET, action_values, plan_from_action
+from tsc_ros.control import start_plan
+from tsc_ros.observation import build_observation, global_state, observation_spec, reward
+
+TURNING_STRATEGIES = ("static", "randomized")
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    """What an episode is. `turning`: `static` uses the scenario's ratios, `randomized` draws
+    them per episode with the config's `demand.randomization_delta` (Turning Ratio
+    Randomization), unless `turning_noise` is given explicitly."""
+
+    config: str = "corridor.yaml"
+    scenario: str = "peak"
+    scope: str = "neighbor"
+    action_set: str = DEFAULT_ACTION_SET
+    turning: str = "static"
+    turning_noise: float | None = None
+    volume_scale: float = 1.0
+    duration_s: int = 3600
+    gamma: float = 0.99
+    reward_scale: float = 0.01
+
+
+class CorridorEnv(ParallelEnv):
+    metadata = {"name": "tsc_corridor_v0", "render_modes": []}
+
+    def __init__(self, env_config: EnvConfig | None = None, *, cfg: CorridorConfig | None = None,
+                 network: Network | None = None):
+        self.env_config = ec = env_config or EnvConfig()
+        if ec.turning not in TURNING_STRATEGIES:
+            raise ValueError(f"turning strategy {ec.turning!r}: expected static or randomized")
+        self.cfg = cfg or load_config(ec.config)
+        self.network = network or load_network(self.cfg)
+        self.layouts = self.network.layouts
+        self.possible_agents = list(self.layouts)
+        self.agents: list[str] = []
+        self.spec = observation_spec(self.layouts, ec.scope, self.cfg.detectors.range_m)
+        self.deltas_s = action_values(ec.action_set)
+        self.plan = start_plan(self.network, ec.scenario)
+        self.speed_limit_mps = self.cfg.network.arterial_speed_kmh / 3.6 if hasattr(self.cfg.network, "arterial_speed_kmh") else 13.9
+        self.sim: Simulation | None = None
+        self.frames = {}
+
+    # -- spaces --------------------------------------------------------------------------
+    @functools.lru_cache(maxsize=None)
+    def observation_space(self, agent):
+        return spaces.Box(low=-np.inf, high=np.inf, shape=(self.spec.obs_dim,), dtype=np.float32)
+
+    @functools.lru_cache(maxsize=None)
+    def action_space(self, agent):
+        return spaces.Discrete(len(self.deltas_s))
+
+    # -- episode -------------------------------------------------------------------------
+    def turning_noise(self) -> float:
+        ec = self.env_config
+        if ec.turning_noise is not None:
+            return ec.turning_noise
+        return self.cfg.demand.randomization_delta if ec.turning == "randomized" else 0.0
+
+    def reset(self, seed: int | None = None, options: dict | None = None):
+        self.close()
+        ec = self.env_config
+        self.episode_seed = int(seed) if seed is not None else 0
+        demand = scenario_demand(self.cfg, self.network, ec.scenario, duration_s=ec.duration_s,
+                                 volume_scale=ec.volume_scale, turning_noise=self.turning_noise(),
+                                 seed=self.episode_seed)
+        self.sim = Simulation(self.network, demand, SimulationOptions(seed=self.episode_seed, start=self.plan.starts))
+        self.agents = list(self.possible_agents)
+        self.frames = self.sim.observe()
+        self._last_decision_s = {a: 0.0 for a in self.agents}
+        rewards = self._run_until_decision()
+        self._pending_rewards = rewards     # rewards before the first decision count for no one
+        return self._observations(), self._infos()
+
+    def step(self, actions: dict):
+        if self.sim is None or not self.agents:
+            raise RuntimeError("step() called before reset() or after the episode ended")
+        for agent in self.agents:
+            frame = self.frames[agent]
+            if frame.decision_due:
+                if agent not in actions:
+                    raise KeyError(f"agent {agent} has a decision due and no action")
+                delta = self.deltas_s[int(actions[agent])]
+                self.sim.submit(plan_from_action(frame, delta, "rl"))
+                self._last_decision_s[agent] = frame.stamp_s
+        rewards = self._run_until_decision(advance_first=True)
+        done = self.sim.done
+        observations, infos = self._observations(), self._infos()
+        terminations = {a: False for a in self.agents}
+        truncations = {a: done for a in self.agents}
+        if done:
+            self.agents = []
+        return observations, rewards, terminations, truncations, infos
+
+    def _run_until_decision(self, advance_first: bool = False) -> dict[str, float]:
+        ec = self.env_config
+        rewards = {a: 0.0 for a in self.possible_agents}
+        first = True
+        while not self.sim.done and (first and advance_first or not self._any_due()):
+            first = False
+            self.frames = self.sim.advance()
+            now = self.sim.now_s
+            for agent, frame in self.frames.items():
+                r = reward(frame, self.cfg.reward, self.speed_limit_mps)
+                rewards[agent] += ec.gamma ** (now - 1.0 - self._last_decision_s[agent]) * r * ec.reward_scale
+        return rewards
+
+    def _any_due(self) -> bool:
+        return any(f.decision_due for f in self.frames.values())
+
+    def _observations(self) -> dict:
+        return {a: build_observation(self.spec, a, self.frames) for a in self.possible_agents}
+
+    def _infos(self) -> dict:
+        now = self.sim.now_s
+        return {a: {"decision_due": bool(self.frames[a].decision_due), "sim_time_s": now,
+                    "tau_s": now - self._last_decision_s[a], "agent_index": k}
+                for k, a in enumerate(self.possible_agents)}
+
+    def state(self) -> np.ndarray:
+        return global_state(self.spec, self.frames)
+
+    def metrics(self) -> dict:
+        """Close the episode's simulation and return its tripinfo metrics."""
+        if self.sim is None:
+            raise RuntimeError("no episode to report")
+        m = self.sim.close().as_dict()
+        m["decisions"] = sum(e.decisions for e in self.sim.executors.values())
+        m["missed_decisions"] = sum(e.misses for e in self.sim.executors.values())
+        return m
+
+    def close(self):
+        if self.sim is not None:
+            self.sim.close()
+            self.sim = None
