@@ -67,6 +67,8 @@ fixed_time:                  # the fixed-time baseline: Webster cycle and splits
   progression_speed_kmh: 45
   saturation_flow_vphpl: 1800
   lost_time_per_phase_s: 4
+  permissive_left_pcu: 2.0   # a left turn yielding to opposing traffic counts as 2 through cars
+  right_turn_pcu: 1.2
   min_cycle_s: 60
   max_cycle_s: 150
 

@@ -114,6 +114,8 @@ class FixedTimeSpec:
     progression_speed_kmh: float = 45.0
     saturation_flow_vphpl: float = 1800.0
     lost_time_per_phase_s: float = 4.0
+    permissive_left_pcu: float = 2.0   # a left turn yielding to opposing traffic, in through cars
+    right_turn_pcu: float = 1.2
     min_cycle_s: int = 60
     max_cycle_s: int = 150
 
@@ -496,6 +498,8 @@ def _read_fixed(s: _Section) -> FixedTimeSpec:
         progression_speed_kmh=s.get("progression_speed_kmh", s.number(5, 130), 45.0),
         saturation_flow_vphpl=s.get("saturation_flow_vphpl", s.number(300, 3000), 1800.0),
         lost_time_per_phase_s=s.get("lost_time_per_phase_s", s.number(0, 20), 4.0),
+        permissive_left_pcu=s.get("permissive_left_pcu", s.number(1, 10), 2.0),
+        right_turn_pcu=s.get("right_turn_pcu", s.number(1, 5), 1.2),
         min_cycle_s=s.get("min_cycle_s", s.number(20, 600, integer=True), 60),
         max_cycle_s=s.get("max_cycle_s", s.number(20, 600, integer=True), 150))
     if out.min_cycle_s > out.max_cycle_s:

@@ -6,11 +6,14 @@ Both answer decisions from `DetectorFrame`s alone, so the same objects run offli
 Fixed time (`fixed_time_plan`): expected lane flows of the scenario's peak demand (entry flows
 times exact route probabilities), Webster's optimum cycle C = (1.5 L + 5) / (1 - Y) over the
 critical lane flow ratios, one common cycle (the longest) so that offsets hold, effective green
-split in proportion to each phase's critical ratio and clipped to [gmin, gmax], and a one-way
+split in proportion to each phase's critical ratio and clipped to [gmin, gmax] (lane flows in
+through-car equivalents: permissive left turns and right turns weigh more), and a one-way
 green wave: phase 0 of each intersection starts (x - x_west) / v_progression after the first.
 
-MaxPressure (Varaiya 2013): at each decision, the phase whose served links have the largest
-sum of (vehicles on the incoming lane - vehicles on the outgoing lane) within detector range.
+MaxPressure (Varaiya 2013): at each decision, the phase whose served incoming lanes have the
+largest sum of (queue on the lane - mean vehicles on the outgoing lanes it feeds), queues being
+the halting vehicles within detector range (Varaiya's x(l, m); counting moving vehicles too was
+measurably worse on the corridor: peak ATT 141.1 vs 128.4 s over seeds 0-4).
 Keeping the phase extends its green by `extension_s`; changing it runs yellow and all-red and
 gives the new phase its minimum green, after which it decides again (acyclic mode).
 """
@@ -62,13 +65,17 @@ def fixed_time_plan(network: Network, scenario: str = "peak") -> FixedTimePlan:
     ratios: dict[str, list[float]] = {}
     cycles = {}
     for ident, layout in network.layouts.items():
-        lane_flow: dict[str, float] = {}
-        for link in layout.links:
-            lane_flow[link.in_lane] = lane_flow.get(link.in_lane, 0.0) + flows.get((ident, link.index), 0.0)
         y = []
         for phase in layout.phases:
-            lanes = {layout.links[k].in_lane for k in phase.served_links}
-            y.append(max((lane_flow[l] for l in lanes), default=0.0) / ft.saturation_flow_vphpl)
+            # lane flows in through-car equivalents while this phase runs: a left turn that
+            # yields (g) to opposing traffic costs permissive_left_pcu, a right turn right_turn_pcu
+            lane_flow: dict[str, float] = {}
+            for k in phase.served_links:
+                link = layout.links[k]
+                pcu = ft.permissive_left_pcu if phase.green_state[k] == "g" else \
+                    ft.right_turn_pcu if link.turn == "R" else 1.0
+                lane_flow[link.in_lane] = lane_flow.get(link.in_lane, 0.0) + pcu * flows.get((ident, k), 0.0)
+            y.append(max(lane_flow.values(), default=0.0) / ft.saturation_flow_vphpl)
         ratios[ident] = y
         big_y = sum(y)
         lost = lost_s * len(layout.phases)
@@ -136,9 +143,9 @@ class MaxPressureController:
             self._lanes.append(sorted(feeds.items()))
 
     def pressures(self, frame: DetectorFrame) -> list[float]:
-        """Per phase: sum over served incoming lanes of (vehicles on the lane - mean vehicles on
-        the outgoing lanes it feeds)."""
-        c, o = frame.counts, frame.out_counts
+        """Per phase: sum over served incoming lanes of (halting vehicles on the lane - mean
+        vehicles on the outgoing lanes it feeds)."""
+        c, o = frame.halting, frame.out_counts
         return [float(sum(c[i] - sum(o[j] for j in outs) / len(outs) for i, outs in lanes))
                 for lanes in self._lanes]
 
