@@ -71,6 +71,20 @@ class SumoNetwork:
 
 
 @dataclass(frozen=True)
+class GridNetwork:
+    """A rows x cols grid built by `netgenerate --grid` with traffic lights at every inner
+    junction (ids A0, A1, ... column letter, row number) and their guessed programs; fringe
+    links of `attach_length_m` feed it."""
+
+    rows: int = 5
+    cols: int = 5
+    spacing_m: float = 200.0
+    lanes: int = 2
+    attach_length_m: float = 150.0
+    speed_kmh: float = 50.0
+
+
+@dataclass(frozen=True)
 class SignalTiming:
     yellow_s: int = 3
     all_red_s: int = 2
@@ -141,7 +155,7 @@ class SimulationSpec:
 class CorridorConfig:
     path: Path
     name: str
-    network: GeneratedNetwork | SumoNetwork
+    network: GeneratedNetwork | SumoNetwork | GridNetwork
     intersections: tuple[IntersectionSpec, ...]
     signal: SignalTiming
     detectors: DetectorSpec
@@ -316,8 +330,15 @@ def _read_network(s: _Section, cfg_path: Path) -> GeneratedNetwork | SumoNetwork
 
         out = SumoNetwork(net_file=s.get("net_file", existing),
                           route_files=s.get("route_files", files, ()))
+    elif kind == "grid":
+        out = GridNetwork(rows=s.get("rows", s.number(1, 26, integer=True), 5),
+                          cols=s.get("cols", s.number(1, 26, integer=True), 5),
+                          spacing_m=s.get("spacing_m", s.number(50, 2000), 200.0),
+                          lanes=s.get("lanes", s.number(1, 4, integer=True), 2),
+                          attach_length_m=s.get("attach_length_m", s.number(20, 2000), 150.0),
+                          speed_kmh=s.get("speed_kmh", s.number(10, 130), 50.0))
     else:
-        s.fail(s.key("kind"), kind, "must be 'generated' or 'sumo'")
+        s.fail(s.key("kind"), kind, "must be 'generated', 'sumo' or 'grid'")
     s.done()
     return out
 
@@ -356,6 +377,8 @@ def _read_intersections(top: _Section, network) -> tuple[IntersectionSpec, ...]:
     defaults.done()
     top.used.add("intersections")
     raw = top.raw.get("intersections")
+    if raw is None and isinstance(network, GridNetwork):     # every junction of the grid
+        raw = [{"id": f"{chr(ord('A') + c)}{r}"} for c in range(network.cols) for r in range(network.rows)]
     if not isinstance(raw, list) or not raw:
         top.fail("intersections", raw, "must be a non-empty list")
     out, seen = [], set()
@@ -435,6 +458,8 @@ def _read_demand(s: _Section, intersections, network) -> DemandSpec:
         return tuple(s.number(0, 100000)(f"{key}[{h}]", v) for h, v in enumerate(value))
 
     def shares(key, value):
+        if value == "fringe" and not generated:    # every edge entering from a dead end
+            return {"fringe": 1.0}
         if not isinstance(value, dict) or not value:
             s.fail(key, value, "must map entry points to shares of the entering volume")
         out = {str(k): s.number(0, lo_open=True)(f"{key}.{k}", v) for k, v in value.items()}
@@ -474,6 +499,8 @@ def _read_demand(s: _Section, intersections, network) -> DemandSpec:
     generated = isinstance(network, GeneratedNetwork)
     required = ... if generated else None
     prof = s.get("profile_vph", profile, required)
+    if not generated and s.has("sources") and not s.has("profile_vph"):
+        raise ConfigError(f"{s.path}: demand.profile_vph is required with demand.sources")
     out = DemandSpec(
         profile_vph=prof or (),
         sources=s.get("sources", shares, required) or {},

@@ -23,7 +23,7 @@ from .network import Network
 Movement = tuple[str, str, str]          # (intersection, approach, turn)
 TurningRatios = dict[Movement, float]
 
-MIN_ROUTE_PROBABILITY = 1e-6
+MIN_ROUTE_PROBABILITY = 1e-3   # routes below 0.1 % of an entry's flow are dropped, the rest renormalised
 MAX_ROUTE_EDGES = 60
 
 
@@ -88,7 +88,7 @@ def scenario_demand(cfg: CorridorConfig, network: Network, scenario: str, *, dur
         raise ValueError(f"volume scale = {volume_scale}: must be > 0")
     spec: ScenarioSpec = cfg.demand.scenarios[scenario]
     total = cfg.demand.profile_vph[spec.hour] * volume_scale
-    entry = {name: share * total for name, share in cfg.demand.sources.items()}
+    entry = {name: share * total for name, share in network.source_shares().items()}
     base = base_turning_ratios(cfg, network)
     rng = np.random.default_rng(np.random.SeedSequence([seed, 0x7A11]))
     turning = randomize_turning_ratios(base, turning_noise, rng)

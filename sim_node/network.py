@@ -20,8 +20,8 @@ from xml.sax.saxutils import quoteattr
 import sumo
 import sumolib
 
-from .config import (APPROACHES, ConfigError, CorridorConfig, GeneratedNetwork, IntersectionSpec,
-                     PhaseSpec, SumoNetwork)
+from .config import (APPROACHES, ConfigError, CorridorConfig, GeneratedNetwork, GridNetwork,
+                     IntersectionSpec, PhaseSpec, SumoNetwork)
 
 SUMO_BIN = Path(sumo.SUMO_HOME) / "bin"
 
@@ -85,6 +85,13 @@ class Network:
     successors: dict[str, tuple[str, ...]]   # edge -> edges a vehicle may take next (no U-turns)
     config: CorridorConfig
 
+    def source_shares(self) -> dict[str, float]:
+        """Entry point -> share of the entering volume (`fringe`: equal shares)."""
+        shares = self.config.demand.sources
+        if set(shares) == {"fringe"}:
+            return {name: 1.0 / len(self.sources) for name in self.sources}
+        return dict(shares)
+
     def approach_edges(self) -> dict[str, tuple[str, str]]:
         """Incoming edge -> (intersection id, approach) for every controlled approach."""
         return {l.in_edge: (ident, l.approach) for ident, lay in self.layouts.items() for l in lay.links}
@@ -145,33 +152,24 @@ def _generated_xml(cfg: CorridorConfig) -> dict[str, str]:
             "connections.con.xml": wrap("connections", conns)}
 
 
-def _sumo_version() -> str:
-    return sumo.__version__ if hasattr(sumo, "__version__") else "unknown"
-
-
-def build_generated_net(cfg: CorridorConfig) -> Path:
-    """netconvert the arterial, once per distinct input: the result is cached by content hash."""
-    files = _generated_xml(cfg)
-    digest = hashlib.sha256(_sumo_version().encode())
-    for name in sorted(files):
-        digest.update(name.encode() + files[name].encode())
-    target = cache_root() / "networks" / digest.hexdigest()[:16]
-    net_file = target / "corridor.net.xml"
+def _run_cached(kind: str, inputs: dict[str, str], command: list[str], cfg: CorridorConfig) -> Path:
+    """Run a SUMO network tool once per distinct input, in a cache folder named by its hash."""
+    digest = hashlib.sha256(_sumo_version().encode() + " ".join(command).encode())
+    for name in sorted(inputs):
+        digest.update(name.encode() + inputs[name].encode())
+    target = cache_root() / "networks" / f"{kind}-{digest.hexdigest()[:16]}"
+    net_file = target / "network.net.xml"
     if net_file.exists():
         return net_file
     target.parent.mkdir(parents=True, exist_ok=True)
     work = Path(tempfile.mkdtemp(prefix="net-", dir=target.parent))
     try:
-        for name, text in files.items():
+        for name, text in inputs.items():
             (work / name).write_text(text)
-        cmd = [str(SUMO_BIN / "netconvert"), "--node-files", "nodes.nod.xml",
-               "--edge-files", "edges.edg.xml", "--connection-files", "connections.con.xml",
-               "--no-turnarounds", "true", "--tls.default-type", "static",
-               "--offset.disable-normalization", "true", "--no-warnings", "true",
-               "--output-file", "corridor.net.xml"]
-        done = subprocess.run(cmd, cwd=work, capture_output=True, text=True)
+        done = subprocess.run(command + ["--output-file", "network.net.xml"], cwd=work,
+                              capture_output=True, text=True)
         if done.returncode != 0:
-            raise RuntimeError(f"netconvert failed for {cfg.path}:\n{done.stderr.strip()}")
+            raise RuntimeError(f"{Path(command[0]).name} failed for {cfg.path}:\n{done.stderr.strip()}")
         try:
             work.rename(target)
         except OSError:   # another process built the same network meanwhile
@@ -180,6 +178,30 @@ def build_generated_net(cfg: CorridorConfig) -> Path:
         shutil.rmtree(work, ignore_errors=True)
         raise
     return net_file
+
+
+def build_grid_net(cfg: CorridorConfig) -> Path:
+    g: GridNetwork = cfg.network
+    command = [str(SUMO_BIN / "netgenerate"), "--grid", "--grid.x-number", str(g.cols),
+               "--grid.y-number", str(g.rows), "--grid.length", str(g.spacing_m),
+               "--grid.attach-length", str(g.attach_length_m), "--default.lanenumber", str(g.lanes),
+               "--default.speed", f"{g.speed_kmh / 3.6:.3f}", "--default-junction-type", "traffic_light",
+               "--tls.default-type", "static", "--no-turnarounds", "true", "--seed", "1",
+               "--no-warnings", "true"]
+    return _run_cached("grid", {}, command, cfg)
+
+
+def _sumo_version() -> str:
+    return sumo.__version__ if hasattr(sumo, "__version__") else "unknown"
+
+
+def build_generated_net(cfg: CorridorConfig) -> Path:
+    """netconvert the arterial, once per distinct input: the result is cached by content hash."""
+    command = [str(SUMO_BIN / "netconvert"), "--node-files", "nodes.nod.xml",
+               "--edge-files", "edges.edg.xml", "--connection-files", "connections.con.xml",
+               "--no-turnarounds", "true", "--tls.default-type", "static",
+               "--offset.disable-normalization", "true", "--no-warnings", "true"]
+    return _run_cached("arterial", _generated_xml(cfg), command, cfg)
 
 
 # --------------------------------------------------------------------------------------------
@@ -289,6 +311,8 @@ def load_network(cfg: CorridorConfig) -> Network:
     """Build (or find in cache) the net and read one layout per configured intersection."""
     if isinstance(cfg.network, SumoNetwork):
         net_file = cfg.network.net_file
+    elif isinstance(cfg.network, GridNetwork):
+        net_file = build_grid_net(cfg)
     else:
         net_file = build_generated_net(cfg)
     net = sumolib.net.readNet(str(net_file), withPrograms=True, withConnections=True)
@@ -347,6 +371,10 @@ def _sources(cfg: CorridorConfig, net) -> dict[str, str]:
             out[f"{spec.id}.N"] = f"{spec.id}_N_{spec.id}"
             out[f"{spec.id}.S"] = f"{spec.id}_S_{spec.id}"
         return out
+    if set(cfg.demand.sources) == {"fringe"}:   # edges leaving a dead end, equal shares
+        return {e.getID(): e.getID() for e in net.getEdges()
+                if e.getFunction() != "internal" and
+                all(i.getFromNode() == e.getToNode() for i in e.getFromNode().getIncoming())}
     out = {}
     for name in cfg.demand.sources:
         if not net.hasEdge(name):

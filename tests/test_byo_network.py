@@ -52,3 +52,10 @@ def test_baselines_run_safely_on_the_grid(grid_config, controller, tmp_path):
     network = load_network(cfg)
     acyclic = network.layouts if controller == "maxpressure" else ()
     assert check_state_log(log, network.layouts, cfg.signal.yellow_s, cfg.signal.all_red_s, acyclic) == []
+
+
+def test_grid_kind_builds_25_signals_with_fringe_sources():
+    network = load_network(load_config("grid5x5.yaml"))
+    assert len(network.layouts) == 25
+    assert {len(l.neighbours) for l in network.layouts.values()} == {2, 3, 4}
+    assert len(network.sources) == 20 and sum(network.source_shares().values()) == pytest.approx(1.0)

@@ -46,7 +46,7 @@ def expected_link_flows(network: Network, scenario: str) -> dict[tuple[str, int]
         for link in layout.links:
             link_of.setdefault((link.in_edge, link.out_edge), []).append((ident, link.index))
     flows: dict[tuple[str, int], float] = {}
-    for name, share in cfg.demand.sources.items():
+    for name, share in network.source_shares().items():
         for edges, p in enumerate_routes(network, turning, network.sources[name]):
             vph = total * share * p
             for pair in zip(edges, edges[1:]):
