@@ -149,11 +149,7 @@ class SignalExecutor:
             self._next_interval()
         self.remaining_s -= 1
         self.elapsed_s += 1
-        if self.interval == "green":
-            return self._states[0][self.phase_index]
-        if self.interval == "yellow":
-            return self._states[1][self.phase_index]
-        return self._states[2]
+        return self.state
 
     @property
     def state(self) -> str:
