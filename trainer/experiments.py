@@ -1,0 +1,311 @@
+"""The paper's experiments on the corridor, with one command: tables, figures, seeds.
+
+    python -m trainer.experiments corridor.yaml --out docs/results [--seeds N] [--episodes N]
+        [--duration S] [--workers 2] [--only baselines,table2,table3,table4,generalisation,figures]
+
+Cells (each training run has its own seed; evaluation seeds are 0..N-1, never trained on):
+- baselines: fixed, maxpressure, actuated at peak and off-peak;
+- table2 (overall comparison): MAPPO with local / neighbor / global observation x static /
+  randomized training;
+- table3 (CTDE vs non-CTDE): IPPO vs MAPPO, neighbour observation, randomized training;
+- table4 (action sets): exp2, exp3, linear-small, linear-large (MAPPO, neighbor, randomized);
+- generalisation: volume scale 0.5..1.1 and unseen turning-noise levels, for the randomized and
+  static neighbour policies against the baselines;
+- figures: learning curves, and the busiest intersection's primary-phase green against the
+  vehicle count on its critical lane over the peak hour (the paper's Figure 8).
+
+Resumable: a training cell whose `manifest.json` exists and an evaluation cell whose JSON exists
+are skipped, so an interrupted run continues where it stopped. Everything lands in `--out`,
+including `README.md` with the tables, the figures and the exact commands.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import shlex
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from sim_node.config import ConfigError, load_config
+from sim_node.demand import scenario_demand
+from sim_node.network import load_network
+from sim_node.simulation import Simulation, SimulationOptions
+from trainer.evaluate import EpisodeSpec, evaluate, summarize
+from tsc_ros.baselines import expected_link_flows
+from tsc_ros.control import answer_due, make_controller, start_plan
+
+PARTS = ("baselines", "table2", "table3", "table4", "generalisation", "figures")
+BASELINES = ("fixed", "maxpressure", "actuated")
+SCENARIOS = ("peak", "offpeak")
+VOLUME_SCALES = (0.5, 0.7, 0.9, 1.0, 1.1)
+TURNING_NOISES = (0.1, 0.3, 0.5)
+METRICS = (("att_s", "ATT s"), ("awt_s", "AWT s"), ("ad_s", "AD s"), ("throughput_vph", "VC veh/h"))
+
+
+def training_cells() -> list[dict]:
+    """Every policy the tables need, each with its own training seed."""
+    cells = []
+    for scope in ("local", "neighbor", "global"):
+        for turning in ("static", "randomized"):
+            cells.append({"algo": "mappo", "scope": scope, "turning": turning, "action_set": "exp2"})
+    cells.append({"algo": "ippo", "scope": "neighbor", "turning": "randomized", "action_set": "exp2"})
+    for action_set in ("exp3", "linear-small", "linear-large"):
+        cells.append({"algo": "mappo", "scope": "neighbor", "turning": "randomized", "action_set": action_set})
+    for k, cell in enumerate(cells):
+        cell["seed"] = 100 + k
+        cell["name"] = f"{cell['algo']}_{cell['scope']}_{cell['turning']}_{cell['action_set']}"
+    return cells
+
+
+def cell(cells: list[dict], **match) -> dict:
+    return next(c for c in cells if all(c[k] == v for k, v in match.items()))
+
+
+class Runner:
+    def __init__(self, args):
+        self.args = args
+        self.out = Path(args.out)
+        self.config = str(load_config(args.config).path)
+        self.commands: list[str] = []
+
+    # -- training ------------------------------------------------------------------------
+    def policy(self, c: dict) -> Path:
+        from trainer.train import main as train_main
+
+        run = self.out / "runs" / c["name"]
+        argv = [self.args.config, "--algo", c["algo"], "--scope", c["scope"], "--turning", c["turning"],
+                "--action-set", c["action_set"], "--episodes", str(self.args.episodes), "--out", str(run),
+                "--seed", str(c["seed"]), "--duration", str(self.args.duration), "--workers",
+                str(self.args.workers), "--eval-seeds", "0", *self.args.train_args]
+        self.commands.append("python -m trainer.train " + " ".join(shlex.quote(a) for a in argv))
+        if (run / "manifest.json").exists():
+            return run
+        resume = ["--resume"] if (run / "checkpoint.pt").exists() else []
+        if train_main(argv + resume) != 0:
+            raise RuntimeError(f"training {c['name']} failed")
+        return run
+
+    # -- evaluation ----------------------------------------------------------------------
+    def evaluated(self, label: str, controller: str, scenario: str, policy: Path | None = None,
+                  volume_scale: float = 1.0, turning_noise: float = 0.0) -> dict:
+        key = f"{label}_{scenario}_v{volume_scale:g}_n{turning_noise:g}"
+        path = self.out / "eval" / f"{key}.json"
+        extra = "" if policy is None else f" --policy {policy}"
+        self.commands.append(f"python -m trainer.evaluate {self.args.config} --controller {controller}{extra} "
+                             f"--scenario {scenario} --seeds {self.args.seeds} --volume-scale {volume_scale:g} "
+                             f"--turning-noise {turning_noise:g} --duration {self.args.duration}")
+        if path.exists():
+            return json.loads(path.read_text())
+        specs = [EpisodeSpec(self.config, controller, scenario, k, self.args.duration, volume_scale, turning_noise,
+                             str(policy) if policy else None) for k in range(self.args.seeds)]
+        result = summarize(controller, scenario, evaluate(specs, self.args.workers))
+        result["label"] = label
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(result, indent=2) + "\n")
+        return result
+
+
+def table(rows: list[tuple[str, dict, dict]]) -> list[str]:
+    """Markdown: one row per method, peak and off-peak metrics as mean ± std."""
+    head = "| method | " + " | ".join(f"peak {n}" for _, n in METRICS) + " | " + \
+        " | ".join(f"off-peak {n}" for _, n in METRICS) + " |"
+    lines = [head, "|" + " --- |" * (1 + 2 * len(METRICS))]
+    for name, peak, off in rows:
+        cells = [f"{r[k]:.1f} ± {r[k + '_std']:.1f}" if k != "throughput_vph" else f"{r[k]:.0f} ± {r[k + '_std']:.0f}"
+                 for r in (peak, off) for k, _ in METRICS]
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return lines
+
+
+def green_vs_demand(config: str, policy: Path, duration_s: int, seed: int) -> dict:
+    """One greedy RL peak episode: the busiest intersection's primary phase (phase 0) green at each
+    of its decisions, and the vehicles on its critical lane at that moment."""
+    cfg = load_config(config)
+    network = load_network(cfg)
+    flows = expected_link_flows(network, "peak")
+    busiest = max(network.layouts, key=lambda i: sum(v for (j, _), v in flows.items() if j == i))
+    layout = network.layouts[busiest]
+    lane_flow: dict[str, float] = {}
+    for k in layout.phases[0].served_links:
+        lane = layout.links[k].in_lane
+        lane_flow[lane] = lane_flow.get(lane, 0.0) + flows.get((busiest, k), 0.0)
+    critical = max(lane_flow, key=lane_flow.get)
+    lane_index = layout.in_lanes.index(critical)
+    plan = start_plan(network, "peak")
+    from tsc_ros.rl_controller import load_policy_for
+    loaded = load_policy_for(network, str(policy))
+    controllers = {i: make_controller("rl", network.layouts[i], plan, loaded) for i in network.layouts}
+    demand = scenario_demand(cfg, network, "peak", duration_s=duration_s, seed=seed)
+    times, greens, counts = [], [], []
+    with Simulation(network, demand, SimulationOptions(seed=seed, start=plan.starts)) as sim:
+        frames = sim.observe()
+        while not sim.done:
+            for p in answer_due(controllers, network.layouts, frames):
+                sim.submit(p)
+                if p.intersection == busiest and p.phase_index == 0:
+                    times.append(frames[busiest].stamp_s)
+                    counts.append(frames[busiest].counts[lane_index])
+            frames = sim.advance()
+            executor = sim.executors[busiest]
+            if executor.phase_index == 0 and executor.interval == "green" and executor.elapsed_s == 1 and times \
+                    and len(greens) < len(times):
+                greens.append(executor.greens_s[0])
+    n = min(len(times), len(greens))
+    p0 = layout.phases[0]
+    return {"intersection": busiest, "critical_lane": critical, "time_s": times[:n], "green_s": greens[:n],
+            "count": counts[:n], "fixed_green_s": plan.starts[busiest].greens_s[0],
+            "min_green_s": p0.min_green_s, "max_green_s": p0.max_green_s, "seed": seed}
+
+
+def plot_figure8(data: dict, path: Path) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(9, 4))
+    t = np.asarray(data["time_s"]) / 60.0
+    ax2 = ax.twinx()
+    ax2.bar(t, data["count"], width=0.6, color="tab:green", alpha=0.4, label="vehicles on critical lane")
+    ax.axhspan(data["min_green_s"], data["max_green_s"], color="tab:blue", alpha=0.08, label="[gmin, gmax]")
+    ax.axhline(data["fixed_green_s"], color="k", ls="--", lw=1, label="fixed-time green")
+    ax.plot(t, data["green_s"], color="tab:blue", marker=".", label="RL green")
+    ax.set_xlabel("simulated minute of the peak hour")
+    ax.set_ylabel("primary-phase green (s)")
+    ax2.set_ylabel("vehicles within detector range")
+    ax.set_zorder(ax2.get_zorder() + 1)
+    ax.patch.set_visible(False)
+    ax.set_title(f"{data['intersection']} phase 0, critical lane {data['critical_lane']} (seed {data['seed']})")
+    handles = ax.get_legend_handles_labels()
+    handles2 = ax2.get_legend_handles_labels()
+    ax.legend(handles[0] + handles2[0], handles[1] + handles2[1], loc="upper right", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def plot_learning_curves(runs: dict[str, Path], path: Path) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(9, 5))
+    for name, run in runs.items():
+        csv_path = run / "training.csv"
+        if not csv_path.exists():
+            continue
+        with open(csv_path) as f:
+            rows = list(csv.DictReader(f))
+        att = np.array([float(r["att_s"]) for r in rows])
+        k = max(1, len(att) // 10)
+        smooth = np.convolve(att, np.ones(k) / k, mode="valid")
+        ax.plot(np.arange(len(smooth)) + k, smooth, label=name, lw=1)
+    ax.set_xlabel("training episode")
+    ax.set_ylabel(f"peak ATT of the training episode (s), moving mean")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def run(args) -> int:
+    r = Runner(args)
+    out = r.out
+    out.mkdir(parents=True, exist_ok=True)
+    parts = set(args.only.split(",")) if args.only else set(PARTS)
+    unknown = parts - set(PARTS)
+    if unknown:
+        print(f"error: --only {','.join(sorted(unknown))}: expected some of {','.join(PARTS)}", file=sys.stderr)
+        return 2
+    cells = training_cells()
+    doc = ["# Experiments on the corridor", "",
+           f"Produced by `python -m trainer.experiments {' '.join(shlex.quote(a) for a in args.argv)}`. "
+           f"Evaluation seeds 0..{args.seeds - 1}, {args.duration} simulated s per episode, mean ± std over "
+           f"seeds; every training run has its own seed (listed with its command below) and trains on the "
+           f"peak scenario only, for {args.episodes} episodes.", ""]
+    base = {}
+    if parts & {"baselines", "table2", "table3", "table4", "generalisation"}:
+        for c in BASELINES:
+            base[c] = {s: r.evaluated(c, c, s) for s in SCENARIOS}
+        doc += ["## Baselines", ""] + table([(c, base[c]["peak"], base[c]["offpeak"]) for c in BASELINES]) + [""]
+    policies: dict[str, Path] = {}
+
+    def rl_row(c: dict) -> tuple[str, dict, dict]:
+        policies[c["name"]] = p = r.policy(c)
+        return (c["name"], *[r.evaluated(c["name"], "rl", s, p) for s in SCENARIOS])
+
+    if "table2" in parts:
+        rows = [rl_row(cell(cells, algo="mappo", scope=sc, turning=t, action_set="exp2"))
+                for t in ("static", "randomized") for sc in ("local", "neighbor", "global")]
+        doc += ["## Overall comparison (the paper's Table 2)", ""] + \
+            table([(c, base[c]["peak"], base[c]["offpeak"]) for c in BASELINES] + rows) + [""]
+    if "table3" in parts:
+        rows = [rl_row(cell(cells, algo=a, scope="neighbor", turning="randomized", action_set="exp2"))
+                for a in ("ippo", "mappo")]
+        doc += ["## CTDE (MAPPO) vs non-CTDE (IPPO), neighbour observation, randomized (Table 3)", ""] + table(rows) + [""]
+    if "table4" in parts:
+        rows = [rl_row(cell(cells, algo="mappo", scope="neighbor", turning="randomized", action_set=a))
+                for a in ("exp2", "exp3", "linear-small", "linear-large")]
+        doc += ["## Action sets, MAPPO neighbour randomized (Table 4)", ""] + table(rows) + [""]
+    if "generalisation" in parts:
+        methods = [(c, c, None) for c in ("fixed", "maxpressure")]
+        for t in ("randomized", "static"):
+            c = cell(cells, algo="mappo", scope="neighbor", turning=t, action_set="exp2")
+            policies[c["name"]] = p = r.policy(c)
+            methods.append((c["name"], "rl", p))
+        doc += ["## Generalisation: peak ATT s under unseen volume and turning noise", "",
+                "| method | " + " | ".join(f"volume ×{v:g}" for v in VOLUME_SCALES) + " | " +
+                " | ".join(f"noise δ={n:g}" for n in TURNING_NOISES) + " |",
+                "|" + " --- |" * (1 + len(VOLUME_SCALES) + len(TURNING_NOISES))]
+        for label, controller, p in methods:
+            vals = [r.evaluated(label, controller, "peak", p, volume_scale=v) for v in VOLUME_SCALES] + \
+                   [r.evaluated(label, controller, "peak", p, turning_noise=n) for n in TURNING_NOISES]
+            doc.append(f"| {label} | " + " | ".join(f"{x['att_s']:.1f} ± {x['att_s_std']:.1f}" for x in vals) + " |")
+        doc.append("")
+    if "figures" in parts:
+        c = cell(cells, algo="mappo", scope="neighbor", turning="randomized", action_set="exp2")
+        policies.setdefault(c["name"], r.policy(c))
+        plot_learning_curves(policies, out / "learning_curves.png")
+        data = green_vs_demand(r.config, policies[c["name"]], args.duration, seed=0)
+        (out / "figure8.json").write_text(json.dumps(data, indent=2) + "\n")
+        plot_figure8(data, out / "figure8.png")
+        doc += ["## Figures", "", "Learning curves (peak ATT of each training episode, moving mean):", "",
+                "![learning curves](learning_curves.png)", "",
+                f"Green of {data['intersection']}'s primary phase at each of its decisions against the vehicles "
+                f"on its critical lane {data['critical_lane']} (peak, seed 0, {c['name']}); dashed: the "
+                f"fixed-time green; shaded: [gmin, gmax] (the paper's Figure 8):", "", "![figure 8](figure8.png)", ""]
+    doc += ["## Commands", "", "```"] + list(dict.fromkeys(r.commands)) + ["```", ""]
+    (out / "README.md").write_text("\n".join(doc))
+    print(f"wrote {out / 'README.md'}")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    ap = argparse.ArgumentParser(prog="python -m trainer.experiments", description=__doc__.split("\n\n")[0])
+    ap.add_argument("config")
+    ap.add_argument("--out", default="docs/results")
+    ap.add_argument("--seeds", type=int, default=5, help="evaluation seeds per cell (default 5)")
+    ap.add_argument("--episodes", type=int, default=200, help="training episodes per policy (default 200)")
+    ap.add_argument("--duration", type=int, default=3600, help="simulated s per episode (default 3600)")
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--only", default="", help=f"comma-separated parts: {','.join(PARTS)}")
+    ap.add_argument("--train-arg", action="append", default=[], dest="train_args", metavar="ARG",
+                    help="extra argument passed to every trainer.train run (repeatable)")
+    args = ap.parse_args(argv)
+    args.argv = argv
+    if args.seeds < 1 or args.episodes < 1 or args.duration < 1:
+        print("error: --seeds, --episodes and --duration must be >= 1", file=sys.stderr)
+        return 2
+    try:
+        load_network(load_config(args.config))
+    except (ConfigError, ValueError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    return run(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
