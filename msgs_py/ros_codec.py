@@ -42,9 +42,15 @@ numbered 0..P-1, a lane lacking one of its four figures, or a status count other
 `MessageError`; so does anything the dataclasses themselves reject (lengths, negative counts).
 Decoding is one pass over the values: the sim node decodes every plan of every intersection, the
 controllers every frame of their neighbourhood.
+
+Fast path for detector frames: `serialize_detector_frame` and `deserialize_detector_frame` give
+the serialized bytes of `encode_detector_frame` and the frame of such bytes directly, through
+msgs_py.ros_cdr, without building rclpy message objects (the sim node publishes a frame per
+intersection per simulated second; the controllers read them from raw subscriptions).
 """
 from __future__ import annotations
 
+import functools
 import math
 import re
 from collections.abc import Sequence
@@ -54,6 +60,7 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from msgs_py.messages import CorridorMetrics, DetectorFrame, GreenPlan, MessageError
+from msgs_py.ros_cdr import CdrError, cdr_key, read_diagnostic_array, write_diagnostic_array
 
 # ---------------------------------------------------------------------------------------------
 # Topics and QoS
@@ -242,20 +249,20 @@ def _lane_key(prefix: str, lane_id: str, quantity: str, intersection: str) -> st
     return f"{prefix}{lane_id}/{quantity}"
 
 
-def encode_detector_frame(frame: DetectorFrame) -> DiagnosticArray:
-    """A DetectorFrame as a DiagnosticArray (layout in the module docstring)."""
+def _detector_values(frame: DetectorFrame) -> list[tuple[str, str]]:
+    """The (key, value) texts of a DetectorFrame, in order (layout in the module docstring)."""
     values = [
-        KeyValue(key="stamp_s", value=_float_text(frame.stamp_s, "stamp_s")),
-        KeyValue(key="phase", value=_int_text(frame.phase_index, "phase")),
-        KeyValue(key="interval", value=frame.interval),
-        KeyValue(key="elapsed_s", value=_float_text(frame.elapsed_s, "elapsed_s")),
-        KeyValue(key="decision_due", value="true" if frame.decision_due else "false"),
-        KeyValue(key="decision_id", value=_int_text(frame.decision_id, "decision_id")),
-        KeyValue(key="next_phase", value=_int_text(frame.next_phase_index, "next_phase")),
+        ("stamp_s", _float_text(frame.stamp_s, "stamp_s")),
+        ("phase", _int_text(frame.phase_index, "phase")),
+        ("interval", frame.interval),
+        ("elapsed_s", _float_text(frame.elapsed_s, "elapsed_s")),
+        ("decision_due", "true" if frame.decision_due else "false"),
+        ("decision_id", _int_text(frame.decision_id, "decision_id")),
+        ("next_phase", _int_text(frame.next_phase_index, "next_phase")),
     ]
     for phase, green_s in enumerate(frame.green_s):
         key = f"{_GREEN_PREFIX}{phase}]"
-        values.append(KeyValue(key=key, value=_float_text(green_s, key)))
+        values.append((key, _float_text(green_s, key)))
     for lane_id, count, halting, speed_mps, departures in zip(
             frame.lane_ids, frame.counts, frame.halting, frame.speeds_mps, frame.departures):
         for quantity, text in (("count", _int_text(count, "count")),
@@ -263,12 +270,43 @@ def encode_detector_frame(frame: DetectorFrame) -> DiagnosticArray:
                                ("speed_mps", _float_text(speed_mps, "speed_mps")),
                                ("departures", _int_text(departures, "departures"))):
             key = _lane_key(_IN_PREFIX, lane_id, quantity, frame.intersection)
-            values.append(KeyValue(key=key, value=text))
+            values.append((key, text))
     for lane_id, count in zip(frame.out_lane_ids, frame.out_counts):
         key = _lane_key(_OUT_PREFIX, lane_id, "count", frame.intersection)
-        values.append(KeyValue(key=key, value=_int_text(count, key)))
+        values.append((key, _int_text(count, key)))
+    return values
+
+
+def encode_detector_frame(frame: DetectorFrame) -> DiagnosticArray:
+    """A DetectorFrame as a DiagnosticArray (layout in the module docstring)."""
+    values = [KeyValue(key=key, value=text) for key, text in _detector_values(frame)]
     return _array(frame.intersection, frame.stamp_s, DETECTORS_STATUS,
                   _detector_summary(frame), values)
+
+
+_cdr_key = functools.lru_cache(maxsize=8192)(cdr_key)
+
+
+def serialize_detector_frame(frame: DetectorFrame) -> bytes:
+    """``serialize_message(encode_detector_frame(frame))`` without building the message.
+
+    The same content, written straight to CDR by msgs_py.ros_cdr (several times faster); the sim
+    node publishes these bytes. Padding bytes may differ from rclpy's (see ros_cdr).
+    """
+    stamp = _header_stamp(frame.stamp_s)
+    pairs = [(_cdr_key(key), text) for key, text in _detector_values(frame)]
+    return write_diagnostic_array(stamp.sec, stamp.nanosec, frame.intersection, [
+        (DiagnosticStatus.OK[0], DETECTORS_STATUS, _detector_summary(frame), frame.intersection, pairs)])
+
+
+def deserialize_detector_frame(data: bytes) -> DetectorFrame:
+    """``decode_detector_frame(deserialize_message(data, DiagnosticArray))`` without building
+    the message: for the serialized bytes a raw subscription delivers. MessageError if malformed."""
+    try:
+        view = read_diagnostic_array(data)
+    except CdrError as error:
+        raise MessageError(f"detectors: {error}") from None
+    return decode_detector_frame(view)
 
 
 def decode_detector_frame(msg: DiagnosticArray) -> DetectorFrame:

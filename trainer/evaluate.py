@@ -19,11 +19,12 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from sim_node.config import ConfigError, load_config
-from sim_node.demand import scenario_demand
+from sim_node.demand import Demand, scenario_demand
 from sim_node.metrics import METRIC_KEYS
-from sim_node.network import load_network
+from sim_node.network import Network, load_network
 from sim_node.simulation import Simulation, SimulationOptions
-from tsc_ros.control import CONTROLLERS, answer_due, make_controller, start_plan
+from tsc_ros.baselines import FixedTimePlan
+from tsc_ros.control import CONTROLLERS, Controller, answer_due, make_controller, start_plan
 
 
 @dataclass(frozen=True)
@@ -39,8 +40,26 @@ class EpisodeSpec:
     state_log: str | None = None
 
 
-def run_episode(spec: EpisodeSpec) -> dict:
-    """One simulated episode; returns the metrics and control counters as a dict."""
+@dataclass
+class Episode:
+    """Everything an episode needs before SUMO starts; the offline loop and the ROS sim node
+    (sim_node.node) both build their run from this, so the two paths cannot drift apart."""
+
+    spec: EpisodeSpec
+    network: Network
+    demand: Demand
+    plan: FixedTimePlan
+    controllers: dict[str, Controller]     # empty for SUMO's actuated reference
+    options: SimulationOptions
+
+    @property
+    def actuated(self) -> bool:
+        return self.spec.controller == "actuated"
+
+
+def prepare_episode(spec: EpisodeSpec) -> Episode:
+    """Config, network, demand, the start plan, one controller per intersection and the
+    simulation options (acyclic where the controller says so) of `spec`."""
     cfg = load_config(spec.config)
     network = load_network(cfg)
     demand = scenario_demand(cfg, network, spec.scenario, duration_s=spec.duration_s,
@@ -56,19 +75,32 @@ def run_episode(spec: EpisodeSpec) -> dict:
     acyclic = frozenset(i for i, c in controllers.items() if getattr(c, "acyclic", False))
     options = SimulationOptions(seed=spec.seed, start=plan.starts, acyclic=acyclic, actuated=actuated,
                                 state_log=Path(spec.state_log) if spec.state_log else None)
-    with Simulation(network, demand, options) as sim:
+    return Episode(spec, network, demand, plan, controllers, options)
+
+
+def episode_metrics(sim: Simulation, episode: Episode) -> dict:
+    """Close `sim` and return its trip metrics, control counters and seed as one dict (the
+    per-seed record of the JSON output)."""
+    metrics = sim.close().as_dict()
+    executors = sim.executors.values()
+    metrics["decisions"] = sum(e.decisions for e in executors)
+    metrics["missed_decisions"] = 0 if episode.actuated else sum(e.misses for e in executors)
+    metrics["clipped_plans"] = sum(e.clipped for e in executors)
+    metrics["seed"] = episode.spec.seed
+    return metrics
+
+
+def run_episode(spec: EpisodeSpec) -> dict:
+    """One simulated episode; returns the metrics and control counters as a dict."""
+    episode = prepare_episode(spec)
+    network, controllers = episode.network, episode.controllers
+    with Simulation(network, episode.demand, episode.options) as sim:
         frames = sim.observe()
         while not sim.done:
             for p in answer_due(controllers, network.layouts, frames):
                 sim.submit(p)
             frames = sim.advance()
-        metrics = sim.close().as_dict()
-        executors = sim.executors.values()
-        metrics["decisions"] = sum(e.decisions for e in executors)
-        metrics["missed_decisions"] = 0 if actuated else sum(e.misses for e in executors)
-        metrics["clipped_plans"] = sum(e.clipped for e in executors)
-    metrics["seed"] = spec.seed
-    return metrics
+        return episode_metrics(sim, episode)
 
 
 def summarize(controller: str, scenario: str, per_seed: list[dict]) -> dict:

@@ -1,0 +1,113 @@
+"""Lockstep ROS speed against the offline core, and decision latency, in one run.
+
+    python bench/ros_speed.py [--controller fixed|maxpressure|rl] [--scenario peak]
+        [--duration S] [--seed S] [--repeats N]
+
+Offline: `trainer.evaluate.run_episode` in this process. ROS: `python -m tsc_ros.bringup ...
+--mode lockstep` as a subprocess (sim node + one controller process per intersection, loopback
+DDS from tsc_ros.rosenv on an isolated domain), whose report gives the sim node's simulated
+seconds per wall second (wall time from building the episode to closing SUMO, the span
+run_episode covers; the wait for the controllers to come up is excluded) and the decision
+latency (a frame with a decision due published -> the plan's arrival at the sim node).
+Runs alternate (offline, ROS, offline, ROS, ..., offline) so that machine load hits both alike;
+each ROS run is compared with the mean of the offline runs either side of it.
+
+Targets: ratio ROS / offline >= 0.6, p99 latency <= 5 ms. Exit status 1 if a ROS run's metrics
+differ from the offline ones (the lockstep promise), else 0; the targets are reported, not
+enforced, since they depend on the machine.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from sim_node.config import load_config
+from sim_node.metrics import METRIC_KEYS
+from sim_node.network import load_network
+from trainer.evaluate import EpisodeSpec, run_episode
+
+REPOSITORY = Path(__file__).resolve().parent.parent
+RATIO_TARGET = 0.6
+P99_TARGET_MS = 5.0
+
+
+def offline_speed(spec: EpisodeSpec) -> tuple[float, dict]:
+    start = time.perf_counter()
+    metrics = run_episode(spec)
+    return spec.duration_s / (time.perf_counter() - start), metrics
+
+
+def ros_run(spec: EpisodeSpec, policy: str | None, out_dir: Path, k: int) -> dict:
+    report = out_dir / f"ros_{k}.json"
+    argv = [sys.executable, "-m", "tsc_ros.bringup", spec.config, "--controller", spec.controller,
+            "--scenario", spec.scenario, "--seed", str(spec.seed), "--duration", str(spec.duration_s),
+            "--mode", "lockstep", "--report", str(report), "--metrics-period", "0"]
+    if policy:
+        argv += ["--policy", policy]
+    log = out_dir / f"ros_{k}.log"
+    with open(log, "w") as out:
+        code = subprocess.run(argv, cwd=REPOSITORY, stdout=out, stderr=subprocess.STDOUT,
+                              timeout=60 + spec.duration_s, env=os.environ.copy()).returncode
+    if code != 0:
+        sys.exit(f"bringup failed with status {code}; its output:\n{log.read_text()}")
+    return json.loads(report.read_text())
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python bench/ros_speed.py", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--config", default="corridor.yaml")
+    ap.add_argument("--controller", default="fixed", choices=("fixed", "maxpressure", "rl"))
+    ap.add_argument("--policy", default=None, metavar="DIR")
+    ap.add_argument("--scenario", default="peak")
+    ap.add_argument("--duration", type=int, default=900, metavar="S")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--repeats", type=int, default=2, help="ROS runs (default 2)")
+    args = ap.parse_args(argv)
+    cfg = load_config(args.config)
+    load_network(cfg)              # build once, so neither side pays netconvert
+    spec = EpisodeSpec(str(cfg.path), args.controller, args.scenario, args.seed, args.duration, policy=args.policy)
+    offline, ros, identical = [], [], True
+    with tempfile.TemporaryDirectory(prefix="tsc-ros-speed-") as tmp:
+        speed, reference = offline_speed(spec)
+        offline.append(speed)
+        for k in range(args.repeats):
+            report = ros_run(spec, args.policy, Path(tmp), k)
+            ros.append(report)
+            speed, metrics = offline_speed(spec)
+            offline.append(speed)
+            differs = {key: (reference[key], report["per_seed"][0][key]) for key in (*METRIC_KEYS, "decisions")
+                       if reference[key] != report["per_seed"][0][key]}
+            if differs or metrics != reference:
+                identical = False
+                print(f"ROS run {k}: metrics differ from offline: {differs}")
+    print(f"{args.controller} on {args.scenario}, seed {args.seed}, {args.duration} simulated s; "
+          f"offline and lockstep ROS alternating")
+    print(f"{'run':<5} {'offline sim s/wall s':>21} {'ROS sim s/wall s':>17} {'ratio':>6} "
+          f"{'latency median ms':>18} {'p99 ms':>7} {'max ms':>7} {'decisions':>9} {'missed':>6}")
+    ratios, p99s = [], []
+    for k, report in enumerate(ros):
+        base = (offline[k] + offline[k + 1]) / 2
+        ratio = report["sim_s_per_wall_s"] / base
+        ratios.append(ratio)
+        p99s.append(report["decision_latency_p99_ms"])
+        print(f"{k:<5} {base:>21.0f} {report['sim_s_per_wall_s']:>17.0f} {ratio:>6.2f} "
+              f"{report['decision_latency_median_ms']:>18.2f} {report['decision_latency_p99_ms']:>7.2f} "
+              f"{report['decision_latency_max_ms']:>7.2f} {report['decision_latency_count']:>9} "
+              f"{report['missed_decisions']:>6}")
+    ratio, p99 = statistics.median(ratios), statistics.median(p99s)
+    print(f"median ratio {ratio:.2f} (target >= {RATIO_TARGET}: {'met' if ratio >= RATIO_TARGET else 'NOT met'}); "
+          f"median p99 latency {p99:.2f} ms (target <= {P99_TARGET_MS:g} ms: "
+          f"{'met' if p99 <= P99_TARGET_MS else 'NOT met'}); metrics "
+          f"{'identical to offline' if identical else 'DIFFER from offline'}")
+    return 0 if identical else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,175 @@
+"""The CDR wire bytes of diagnostic_msgs/msg/DiagnosticArray, without rclpy message objects.
+
+Why: rclpy turns every KeyValue into a Python object and back (encode, serialize, deserialize
+and decode of one 10-lane detector frame cost about 1.5 ms), and the sim node publishes one frame
+per intersection per simulated second while a lockstep run steps hundreds of seconds per wall
+second. This module writes the bytes rmw_fastrtps_cpp puts on the wire for a DiagnosticArray and
+reads them back into light views, at a fraction of that cost. It knows the ROS type only, not
+what the keys mean: msgs_py.ros_codec owns the content (`serialize_detector_frame`,
+`deserialize_detector_frame` there use this module).
+
+Format (XCDR1, little endian, what `rclpy.serialization.serialize_message` produces): a 4-byte
+encapsulation header 00 01 00 00; then header.stamp (int32 sec, uint32 nanosec), header.frame_id,
+a uint32 count of statuses and, per status, level (one octet), name, message, hardware_id and a
+uint32 count of KeyValues (key, value). A string is a uint32 length including its NUL terminator,
+the UTF-8 bytes and the NUL. Lengths and counts are aligned to 4 bytes from the end of the
+encapsulation header. Padding is written as zeros (Fast CDR leaves whatever was in its buffer,
+so compare messages by their deserialized content, never byte for byte).
+
+`read_diagnostic_array` returns views whose attributes are those of the ROS message
+(`header.stamp.sec`, `header.frame_id`, `status[i].values[j].key` ...), which is all the
+codec's decoders read. tests/test_ros_cdr.py checks both directions against rclpy.
+"""
+from __future__ import annotations
+
+import struct
+from collections.abc import Sequence
+from typing import NamedTuple
+
+_ENCAPSULATION_LE = b"\x00\x01\x00\x00"
+_U32 = struct.Struct("<I")
+_STAMP = struct.Struct("<iI")
+_PAD = (b"", b"\x00\x00\x00", b"\x00\x00", b"\x00")   # by current length mod 4
+_NUL_PAD = tuple(b"\x00" * (1 + n) for n in range(4))     # a string's NUL and n bytes of padding
+
+
+class CdrError(ValueError):
+    """Bytes that are not a little-endian CDR DiagnosticArray."""
+
+
+class Stamp(NamedTuple):
+    sec: int
+    nanosec: int
+
+
+class Header(NamedTuple):
+    stamp: Stamp
+    frame_id: str
+
+
+class KeyValue(NamedTuple):
+    key: str
+    value: str
+
+
+class Status(NamedTuple):
+    level: bytes
+    name: str
+    message: str
+    hardware_id: str
+    values: list[KeyValue]
+
+
+class DiagnosticArrayView(NamedTuple):
+    header: Header
+    status: list[Status]
+
+
+def cdr_string(text: str) -> bytes:
+    """`text` as a CDR string (length with NUL, bytes, NUL), unaligned."""
+    data = text.encode()
+    return _U32.pack(len(data) + 1) + data + b"\x00"
+
+
+def cdr_key(text: str) -> bytes:
+    """`text` as a CDR string followed by the padding that aligns what comes next, for a string
+    that itself starts aligned (every KeyValue key does): the form `write_diagnostic_array`
+    takes keys in."""
+    data = cdr_string(text)
+    return data + _PAD[len(data) & 3]
+
+
+def write_diagnostic_array(sec: int, nanosec: int, frame_id: str,
+                           statuses: Sequence[tuple[int, str, str, str, Sequence[tuple[bytes, str]]]]) -> bytes:
+    """The serialized DiagnosticArray of header (sec, nanosec, frame_id) and `statuses`.
+
+    Each status is (level, name, message, hardware_id, pairs); each pair is (`cdr_key(key)`,
+    value as str). Keys come pre-encoded because they repeat from message to message and
+    callers cache them.
+    """
+    out = bytearray(_ENCAPSULATION_LE)
+    out += _STAMP.pack(sec, nanosec)
+    out += cdr_string(frame_id)
+    out += _PAD[len(out) & 3]
+    out += _U32.pack(len(statuses))
+    pack = _U32.pack
+    for level, name, message, hardware_id, pairs in statuses:
+        out.append(level)
+        for text in (name, message, hardware_id):
+            out += _PAD[len(out) & 3]
+            out += cdr_string(text)
+        out += _PAD[len(out) & 3]
+        out += pack(len(pairs))
+        # every key starts aligned and carries its own trailing padding; each value is followed
+        # by the padding that aligns the next key (the last one's is cut off below)
+        tail = 0
+        for key, value in pairs:
+            data = value.encode()
+            tail = (-(len(data) + 1)) & 3
+            out += key
+            out += pack(len(data) + 1)
+            out += data
+            out += _NUL_PAD[tail]
+        if tail:
+            del out[-tail:]
+    return bytes(out)
+
+
+def read_header(data: bytes) -> Header:
+    """Only the header (stamp, frame_id) of the serialized DiagnosticArray `data`: a few
+    microseconds, for deciding whether a message is worth reading in full."""
+    if data[:2] != _ENCAPSULATION_LE[:2]:
+        raise CdrError(f"not little-endian CDR (encapsulation {bytes(data[:4])!r})")
+    try:
+        sec, nanosec = _STAMP.unpack_from(data, 4)
+        (length,) = _U32.unpack_from(data, 12)
+        stop = 16 + length
+        if length < 1 or stop > len(data) or data[stop - 1] != 0:
+            raise CdrError("bad frame_id")
+        return Header(Stamp(sec, nanosec), data[16:stop - 1].decode())
+    except (struct.error, UnicodeDecodeError) as error:
+        raise CdrError(f"truncated or corrupt DiagnosticArray header: {error}") from None
+
+
+def read_diagnostic_array(data: bytes) -> DiagnosticArrayView:
+    """The DiagnosticArray in `data` (as `write_diagnostic_array` or rclpy serialized it)."""
+    if data[:2] != _ENCAPSULATION_LE[:2]:
+        raise CdrError(f"not little-endian CDR (encapsulation {bytes(data[:4])!r})")
+    unpack = _U32.unpack_from
+    end = len(data)
+
+    def string(pos: int) -> tuple[str, int]:
+        pos += (-(pos - 4)) & 3
+        (length,) = unpack(data, pos)
+        start, stop = pos + 4, pos + 4 + length
+        if length < 1 or stop > end or data[stop - 1] != 0:
+            raise CdrError(f"bad string at byte {pos}")
+        return data[start:stop - 1].decode(), stop
+
+    def count(pos: int) -> tuple[int, int]:
+        pos += (-(pos - 4)) & 3
+        (n,) = unpack(data, pos)
+        if n > end:
+            raise CdrError(f"bad sequence length {n} at byte {pos}")
+        return n, pos + 4
+
+    try:
+        sec, nanosec = _STAMP.unpack_from(data, 4)
+        frame_id, pos = string(12)
+        n_status, pos = count(pos)
+        statuses = []
+        for _ in range(n_status):
+            level = data[pos:pos + 1]
+            name, pos = string(pos + 1)
+            message, pos = string(pos)
+            hardware_id, pos = string(pos)
+            n_values, pos = count(pos)
+            values = []
+            for _ in range(n_values):
+                key, pos = string(pos)
+                value, pos = string(pos)
+                values.append(KeyValue(key, value))
+            statuses.append(Status(bytes(level), name, message, hardware_id, values))
+    except (struct.error, UnicodeDecodeError) as error:
+        raise CdrError(f"truncated or corrupt DiagnosticArray: {error}") from None
+    return DiagnosticArrayView(Header(Stamp(sec, nanosec), frame_id), statuses)

@@ -1,0 +1,396 @@
+"""The ROS 2 sim node: one `Simulation` on the ROS graph. The only module of sim_node/ that imports ROS.
+
+    python -m sim_node --ros-args -p config:=corridor.yaml -p controller:=fixed \
+        -p scenario:=peak -p seed:=0 -p duration:=3600 -p mode:=lockstep -p report:=run.json
+
+The episode is built by `trainer.evaluate.prepare_episode`, the same function the offline
+evaluator runs, so the start plan, the demand and the acyclic set (intersections whose controller
+says `acyclic`, i.e. MaxPressure) are those of an offline run with the same controller, scenario
+and seed. Every simulated second the node publishes `rosgraph_msgs/Clock` on /clock and one
+DetectorFrame per intersection on /<id>/detectors (msgs_py.ros_codec); plans arriving on
+/<id>/green_plan are decoded and handed to `Simulation.submit`, whose executors decide what runs.
+
+Modes (parameter `mode`):
+
+- ``lockstep``: after publishing the frames of second t, the node waits, for every intersection
+  whose frame has `decision_due`, until a plan naming that decision arrives (at most
+  `plan_timeout_s` of wall-clock time; then the executor falls back to the previous green and the
+  decision counts as missed). Once the wait for a decision is over, later plans for it are refused
+  (kind ``late``) and never reach the executor, so what runs does not depend on timing: a lockstep
+  run reproduces the offline metrics exactly.
+- ``realtime``: second t is published at wall time t0 + t / rate; the node processes plans while
+  it waits for the next tick and never waits for a plan. A plan counts if it arrives before the
+  next green of its intersection begins (after the ending phase's yellow and all-red); the
+  executor rejects a later one as ``wrong_decision``.
+
+Handshake: before the first second, the node waits (both modes, at most `handshake_timeout_s`)
+until every /<id>/green_plan has a matched publisher and every /<id>/detectors publisher has
+matched as many subscriptions as the config says controllers read it (its own controller plus
+every intersection that lists it as a neighbour). In lockstep a handshake timeout is an error
+(exit 1, no report): a lockstep run without its controllers would be meaningless. In realtime
+the node warns and starts anyway.
+
+Rejected plans are counted by kind (the executor's kinds, plus ``malformed`` for a message the
+codec refuses, ``wrong_topic`` for a plan naming another intersection than its topic, and
+``late``) and each kind is logged once per intersection. /corridor/metrics carries running counts
+every `metrics_period_s` simulated seconds: arrived (cumulative), running, backlog (vehicles due
+to depart but not yet inserted), decisions and missed_decisions so far.
+
+At the end the node writes the JSON report (`report` parameter): the keys of
+`trainer.evaluate.summarize` (scenario, controller, seeds, att_s, ..., per_seed) plus mode,
+missed_decisions, decision latency (wall time from publishing a frame with a decision due to the
+arrival of the first plan naming that decision: median, p99, max in ms, and the count),
+rejected_plans by kind, plan_timeouts, and sim_s_per_wall_s (simulated seconds over the wall time
+from building the episode to closing SUMO, the same span `run_episode` covers; the handshake wait
+is excluded).
+"""
+from __future__ import annotations
+
+import functools
+import json
+import math
+import sys
+import time
+from collections import Counter
+from dataclasses import dataclass
+from pathlib import Path
+
+import libsumo
+import numpy as np
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rcl_interfaces.msg import ParameterDescriptor
+from rosgraph_msgs.msg import Clock
+
+from msgs_py.messages import CorridorMetrics, DetectorFrame, MessageError
+from msgs_py.ros_codec import (DETECTOR_QOS, METRICS_QOS, METRICS_TOPIC, PLAN_QOS, decode_green_plan,
+                               detectors_topic, encode_corridor_metrics, serialize_detector_frame,
+                               green_plan_topic, seconds_to_stamp)
+from sim_node.config import ConfigError
+from sim_node.simulation import Simulation
+from trainer.evaluate import Episode, EpisodeSpec, episode_metrics, prepare_episode, summarize
+
+MODES = ("lockstep", "realtime")
+NODE_CONTROLLERS = ("fixed", "maxpressure", "rl")
+
+# /clock as rclpy's TimeSource reads it: the latest time only, best effort.
+CLOCK_QOS = QoSProfile(depth=1, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.BEST_EFFORT)
+
+_HANDSHAKE_POLL_S = 0.02
+
+
+class SimNodeError(RuntimeError):
+    """A parameter or a start-up condition that stops the sim node (the message names it)."""
+
+
+@dataclass(frozen=True)
+class SimNodeSettings:
+    spec: EpisodeSpec
+    mode: str
+    rate: float
+    plan_timeout_s: float
+    handshake_timeout_s: float
+    metrics_period_s: int
+    report: Path | None
+
+
+class SimNode(Node):
+    """Owns the Simulation; publishes clock, detectors and metrics; takes plans."""
+
+    def __init__(self):
+        super().__init__("sim_node")
+        any_type = ParameterDescriptor(dynamic_typing=True)
+        self.declare_parameter("config", "corridor.yaml")
+        self.declare_parameter("controller", "fixed")
+        self.declare_parameter("policy", "")
+        self.declare_parameter("scenario", "peak")
+        self.declare_parameter("seed", 0, any_type)
+        self.declare_parameter("duration", 3600, any_type)
+        self.declare_parameter("volume_scale", 1.0, any_type)
+        self.declare_parameter("turning_noise", 0.0, any_type)
+        self.declare_parameter("mode", "lockstep")
+        self.declare_parameter("rate", 1.0, any_type)
+        self.declare_parameter("plan_timeout_s", 2.0, any_type)
+        self.declare_parameter("handshake_timeout_s", 30.0, any_type)
+        self.declare_parameter("metrics_period_s", 10, any_type)
+        self.declare_parameter("report", "")
+        self.declare_parameter("state_log", "")
+        self.settings = self._read_settings()
+        prepare_start = time.perf_counter()
+        self.episode: Episode = prepare_episode(self.settings.spec)
+        self._prepare_wall_s = time.perf_counter() - prepare_start
+        self.layouts = self.episode.network.layouts
+        self.ids = tuple(self.layouts)
+
+        self._clock_pub = self.create_publisher(Clock, "/clock", CLOCK_QOS)
+        self._metrics_pub = self.create_publisher(DiagnosticArray, METRICS_TOPIC, METRICS_QOS)
+        self._detector_pubs = {i: self.create_publisher(DiagnosticArray, detectors_topic(i), DETECTOR_QOS)
+                               for i in self.ids}
+        self._plan_subs = {i: self.create_subscription(DiagnosticArray, green_plan_topic(i),
+                                                       functools.partial(self._on_plan, i), PLAN_QOS)
+                           for i in self.ids}
+
+        self.sim: Simulation | None = None
+        self._finished = False
+        self._awaiting: dict[str, int] = {}       # lockstep: intersection -> decision id waited for
+        self._closed: dict[str, int] = {}         # lockstep: last decision whose wait is over
+        self._due_sent: dict[tuple[str, int], float] = {}   # (id, decision) -> perf_counter at publish
+        self._latencies_s: list[float] = []
+        self.rejections: Counter[str] = Counter()
+        self._logged_rejections: set[tuple[str, str]] = set()
+        self.plan_timeouts = 0
+        self._arrived = 0
+
+    # -- parameters ----------------------------------------------------------------------
+    def _param(self, name: str):
+        return self.get_parameter(name).value
+
+    def _number(self, name: str, kind: type, ok, why: str):
+        value = self._param(name)
+        try:
+            if isinstance(value, bool) or (kind is int and isinstance(value, float) and not value.is_integer()):
+                raise ValueError
+            number = kind(value)
+        except (TypeError, ValueError):
+            raise SimNodeError(f"parameter {name}={value!r}: expected {'an integer' if kind is int else 'a number'}") from None
+        if not (math.isfinite(number) and ok(number)):
+            raise SimNodeError(f"parameter {name}={value!r}: {why}")
+        return number
+
+    def _read_settings(self) -> SimNodeSettings:
+        controller = self._param("controller")
+        if controller not in NODE_CONTROLLERS:
+            raise SimNodeError(f"parameter controller={controller!r}: expected one of {', '.join(NODE_CONTROLLERS)}")
+        mode = self._param("mode")
+        if mode not in MODES:
+            raise SimNodeError(f"parameter mode={mode!r}: expected one of {', '.join(MODES)}")
+        policy = self._param("policy") or None
+        if controller == "rl" and policy is None:
+            raise SimNodeError("parameter policy is empty: controller rl needs the policy artifact directory")
+        spec = EpisodeSpec(
+            config=str(self._param("config")), controller=controller, scenario=str(self._param("scenario")),
+            seed=self._number("seed", int, lambda v: v >= 0, "must be >= 0"),
+            duration_s=self._number("duration", int, lambda v: v >= 1, "must be >= 1 s"),
+            volume_scale=self._number("volume_scale", float, lambda v: v > 0, "must be > 0"),
+            turning_noise=self._number("turning_noise", float, lambda v: 0 <= v <= 1, "must lie in [0, 1]"),
+            policy=policy, state_log=self._param("state_log") or None)
+        report = self._param("report")
+        return SimNodeSettings(
+            spec=spec, mode=mode,
+            rate=self._number("rate", float, lambda v: v > 0, "must be > 0 (simulated s per wall s)"),
+            plan_timeout_s=self._number("plan_timeout_s", float, lambda v: v > 0, "must be > 0 s"),
+            handshake_timeout_s=self._number("handshake_timeout_s", float, lambda v: v > 0, "must be > 0 s"),
+            metrics_period_s=self._number("metrics_period_s", int, lambda v: v >= 0, "must be >= 0 (0: off)"),
+            report=Path(report) if report else None)
+
+    # -- plans in --------------------------------------------------------------------------
+    def _on_plan(self, ident: str, msg: DiagnosticArray) -> None:
+        arrival = time.perf_counter()
+        if self._finished or self.sim is None:
+            return
+        try:
+            plan = decode_green_plan(msg)
+        except MessageError as error:
+            self._reject(ident, "malformed", str(error))
+            return
+        if plan.intersection != ident:
+            self._reject(ident, "wrong_topic", f"plan names {plan.intersection!r} on {green_plan_topic(ident)}")
+            return
+        sent = self._due_sent.pop((ident, plan.decision_id), None)
+        if sent is not None:
+            self._latencies_s.append(arrival - sent)
+        if self.settings.mode == "lockstep":
+            if self._awaiting.get(ident) == plan.decision_id:
+                del self._awaiting[ident]
+                self._closed[ident] = plan.decision_id
+            elif self._closed.get(ident, -1) >= plan.decision_id:
+                self._reject(ident, "late", f"decision {plan.decision_id} is no longer awaited")
+                return
+        kind = self.sim.submit(plan)
+        if kind is not None:
+            self._reject(ident, kind, f"decision {plan.decision_id}, phase {plan.phase_index}, green {plan.green_s!r} s")
+
+    def _reject(self, ident: str, kind: str, detail: str) -> None:
+        self.rejections[kind] += 1
+        if (ident, kind) not in self._logged_rejections:
+            self._logged_rejections.add((ident, kind))
+            self.get_logger().warning(f"{ident}: plan rejected ({kind}): {detail} "
+                                      "(further rejections of this kind here are counted, not logged)")
+
+    # -- frames out ------------------------------------------------------------------------
+    def _publish(self, frames: dict[str, DetectorFrame]) -> None:
+        now_s = self.sim.now_s
+        self._clock_pub.publish(Clock(clock=seconds_to_stamp(now_s)))
+        # frames nobody answers first: a controller that gets its due frame then finds its
+        # neighbours' frames of the same second already there
+        for ident in sorted(frames, key=lambda i: frames[i].decision_due):
+            frame = frames[ident]
+            data = serialize_detector_frame(frame)     # the bytes of encode_detector_frame, faster
+            if frame.decision_due:
+                self._due_sent[(ident, frame.decision_id)] = time.perf_counter()
+            self._detector_pubs[ident].publish(data)
+
+    def _publish_metrics(self) -> None:
+        sim = self.sim
+        executors = sim.executors.values()
+        values = {"arrived": float(self._arrived), "running": float(libsumo.vehicle.getIDCount()),
+                  "backlog": float(len(libsumo.simulation.getPendingVehicles())),
+                  "decisions": float(sum(e.decisions for e in executors)),
+                  "missed_decisions": float(sum(e.misses for e in executors))}
+        self._metrics_pub.publish(encode_corridor_metrics(CorridorMetrics(sim.now_s, values)))
+
+    # -- the run ---------------------------------------------------------------------------
+    def wait_for_controllers(self) -> list[str]:
+        """Block until every controller's plan publisher and detector subscriptions have matched
+        (bounded by handshake_timeout_s); returns what is still missing (empty: all there)."""
+        readers = {i: 1 + sum(i in layout.neighbours for layout in self.layouts.values()) for i in self.ids}
+        deadline = time.monotonic() + self.settings.handshake_timeout_s
+        while True:
+            missing = [f"{green_plan_topic(i)} has no publisher" for i in self.ids
+                       if self._plan_subs[i].get_publisher_count() < 1]
+            missing += [f"{detectors_topic(i)} has {self._detector_pubs[i].get_subscription_count()} of "
+                        f"{readers[i]} subscriptions" for i in self.ids
+                        if self._detector_pubs[i].get_subscription_count() < readers[i]]
+            if not missing or time.monotonic() >= deadline:
+                return missing
+            time.sleep(_HANDSHAKE_POLL_S)
+
+    def run(self, executor) -> dict:
+        """Handshake, simulate the episode, write the report; returns the report."""
+        settings = self.settings
+        log = self.get_logger()
+        log.info(f"{settings.spec.controller} on {settings.spec.scenario}, seed {settings.spec.seed}, "
+                 f"{settings.spec.duration_s} s, {settings.mode}"
+                 + (f" at {settings.rate:g}x" if settings.mode == "realtime" else "")
+                 + f"; waiting up to {settings.handshake_timeout_s:g} s for the controllers of {', '.join(self.ids)}")
+        handshake_start = time.monotonic()
+        missing = self.wait_for_controllers()
+        handshake_s = time.monotonic() - handshake_start
+        if missing:
+            text = "; ".join(missing)
+            if settings.mode == "lockstep":
+                raise SimNodeError(f"controllers not up after {settings.handshake_timeout_s:g} s: {text}")
+            log.warning(f"starting without every controller: {text}")
+        else:
+            log.info(f"every controller is up ({handshake_s:.2f} s); stepping")
+        # prepare_episode ran in __init__; its wall time counts like run_episode's does
+        wall_s = self._prepare_wall_s
+        start = time.perf_counter()
+        episode = self.episode
+        lockstep = settings.mode == "lockstep"
+        period = settings.metrics_period_s
+        with Simulation(episode.network, episode.demand, episode.options) as sim:
+            self.sim = sim
+            frames = sim.observe()
+            self._publish(frames)
+            tick = 1.0 / settings.rate
+            next_tick = time.monotonic() + tick
+            while not sim.done:
+                if lockstep:
+                    self._await_plans(executor, frames)
+                else:
+                    next_tick = self._pace(executor, next_tick, tick)
+                frames = sim.advance()
+                self._arrived += libsumo.simulation.getArrivedNumber()
+                self._publish(frames)
+                if period and int(sim.now_s) % period == 0:
+                    self._publish_metrics()
+            self._finished = True
+            per_seed = episode_metrics(sim, episode)
+        wall_s += time.perf_counter() - start
+        return self._write_report(per_seed, wall_s, handshake_s)
+
+    def _await_plans(self, executor, frames: dict[str, DetectorFrame]) -> None:
+        for ident, frame in frames.items():
+            if frame.decision_due:
+                self._awaiting[ident] = frame.decision_id
+        if not self._awaiting:
+            return
+        deadline = time.monotonic() + self.settings.plan_timeout_s
+        while self._awaiting:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                break
+            executor.spin_once(timeout_sec=remaining)
+        for ident, decision_id in self._awaiting.items():
+            self.plan_timeouts += 1
+            self._closed[ident] = decision_id
+            self.get_logger().warning(
+                f"{ident}: no plan for decision {decision_id} within {self.settings.plan_timeout_s:g} s "
+                "(the previous green runs: a missed decision)")
+        self._awaiting.clear()
+
+    def _pace(self, executor, next_tick: float, tick: float) -> float:
+        """Realtime: process plans until the wall time of the next second; returns the one after."""
+        while (remaining := next_tick - time.monotonic()) > 0:
+            executor.spin_once(timeout_sec=remaining)
+        if -remaining > 10 * tick and not getattr(self, "_behind_logged", False):
+            self._behind_logged = True
+            self.get_logger().warning(f"cannot keep {self.settings.rate:g}x: "
+                                      f"{-remaining:.2f} s behind the wall clock")
+        return next_tick + tick
+
+    def _write_report(self, per_seed: dict, wall_s: float, handshake_s: float) -> dict:
+        spec = self.settings.spec
+        report = summarize(spec.controller, spec.scenario, [per_seed])
+        latencies_ms = np.asarray(self._latencies_s) * 1e3
+        report.update({
+            "mode": self.settings.mode,
+            "duration_s": spec.duration_s,
+            "decisions": per_seed["decisions"],
+            "missed_decisions": per_seed["missed_decisions"],
+            "plan_timeouts": self.plan_timeouts,
+            "rejected_plans": dict(sorted(self.rejections.items())),
+            "decision_latency_count": int(latencies_ms.size),
+            "decision_latency_median_ms": float(np.median(latencies_ms)) if latencies_ms.size else None,
+            "decision_latency_p99_ms": float(np.percentile(latencies_ms, 99)) if latencies_ms.size else None,
+            "decision_latency_max_ms": float(latencies_ms.max()) if latencies_ms.size else None,
+            "wall_s": wall_s,
+            "handshake_s": handshake_s,
+            "sim_s_per_wall_s": spec.duration_s / wall_s,
+        })
+        if self.settings.report is not None:
+            self.settings.report.parent.mkdir(parents=True, exist_ok=True)
+            self.settings.report.write_text(json.dumps(report, indent=2) + "\n")
+        self.get_logger().info(
+            f"done: {per_seed['completed']} trips completed, ATT {report['att_s']:.1f} s, "
+            f"{report['missed_decisions']} missed of {report['decisions']} decisions, "
+            f"{report['sim_s_per_wall_s']:.0f} sim s per wall s"
+            + (f"; report {self.settings.report}" if self.settings.report else ""))
+        return report
+
+
+def main(argv: list[str] | None = None) -> int:
+    from rclpy.experimental import EventsExecutor
+
+    rclpy.init(args=argv)
+    node = None
+    code = 0
+    try:
+        try:
+            node = SimNode()
+        except (SimNodeError, ConfigError, ValueError) as error:
+            # bad parameters or config: one clear message, nothing simulated
+            rclpy.logging.get_logger("sim_node").error(str(error))
+            return 2
+        executor = EventsExecutor()
+        executor.add_node(node)
+        try:
+            node.run(executor)
+        except SimNodeError as error:
+            node.get_logger().error(str(error))
+            code = 1
+    except (KeyboardInterrupt, ExternalShutdownException):
+        code = 130
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return code
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,46 @@
+"""What was evaluated is what runs: a lockstep ROS run (bringup: sim node + one controller process
+per intersection) gives exactly the offline metrics (trainer.evaluate.run_episode) of the same
+controller, scenario, seed and duration, and executes exactly the same signal states.
+"""
+import pytest
+
+from bringup_helpers import finish, read_report, start_bringup
+from trainer.evaluate import EpisodeSpec, run_episode
+
+DURATION_S = 300
+SEED = 3
+
+# The controllers compared. ENABLE RL HERE: once the shipped policy
+# params/policies/corridor_mappo_neighbor_randomized/ exists, add ("rl", "<policy dir>") and the
+# same checks run for the trained policy (bringup passes --policy to every controller node).
+LOCKSTEP_CONTROLLERS = [
+    ("fixed", None),
+    ("maxpressure", None),
+]
+
+EXACT_KEYS = ("att_s", "awt_s", "ad_s", "throughput_vph", "completed", "unfinished", "teleported",
+              "backlog", "att_completed_s", "awt_completed_s", "ad_completed_s", "duration_s",
+              "decisions", "missed_decisions", "clipped_plans", "seed")
+
+
+@pytest.mark.parametrize("controller,policy", LOCKSTEP_CONTROLLERS, ids=[c for c, _ in LOCKSTEP_CONTROLLERS])
+def test_lockstep_ros_run_reproduces_the_offline_metrics_exactly(controller, policy, tmp_path, ros_domain_id):
+    offline_log, ros_log = tmp_path / "offline_states.log", tmp_path / "ros_states.log"
+    offline = run_episode(EpisodeSpec("corridor.yaml", controller, "offpeak", SEED, DURATION_S,
+                                      policy=policy, state_log=str(offline_log)))
+    report_path = tmp_path / "report.json"
+    options = ["--controller", controller, "--scenario", "offpeak", "--seed", str(SEED),
+               "--duration", str(DURATION_S), "--mode", "lockstep", "--report", str(report_path),
+               "--state-log", str(ros_log)]
+    if policy:
+        options += ["--policy", policy]
+    bringup = start_bringup(tmp_path, ros_domain_id, *options)
+    assert finish(bringup) == 0, bringup.describe()
+    report = read_report(report_path)
+    [ros] = report["per_seed"]
+
+    assert {k: ros[k] for k in EXACT_KEYS} == {k: offline[k] for k in EXACT_KEYS}
+    assert ros == offline                     # nothing else differs either
+    assert offline["decisions"] > 20 and offline["completed"] > 0
+    assert report["missed_decisions"] == 0 and report["rejected_plans"] == {}
+    assert ros_log.read_text() == offline_log.read_text()   # the same signal states, second by second

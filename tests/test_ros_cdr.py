@@ -1,0 +1,101 @@
+"""The fast CDR path (msgs_py.ros_cdr and the codec's serialize/deserialize_detector_frame) gives
+exactly what rclpy's serialization of the codec's messages gives, in both directions."""
+import pytest
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from rclpy.serialization import deserialize_message, serialize_message
+
+from msgs_py.messages import DetectorFrame, MessageError
+from msgs_py.ros_cdr import CdrError, cdr_key, read_diagnostic_array, read_header, write_diagnostic_array
+from msgs_py.ros_codec import (decode_detector_frame, deserialize_detector_frame, encode_detector_frame,
+                               encode_green_plan, serialize_detector_frame)
+from msgs_py.messages import GreenPlan
+from sim_node.config import load_config
+from sim_node.demand import scenario_demand
+from sim_node.network import load_network
+from sim_node.simulation import Simulation, SimulationOptions
+
+
+@pytest.fixture(scope="module")
+def simulated_frames() -> list[DetectorFrame]:
+    """Every intersection's frame for 120 simulated seconds of peak traffic (varied lengths of
+    every figure, so every alignment case of the strings occurs)."""
+    cfg = load_config("corridor.yaml")
+    network = load_network(cfg)
+    demand = scenario_demand(cfg, network, "peak", duration_s=120, seed=1)
+    frames = []
+    with Simulation(network, demand, SimulationOptions(seed=1)) as sim:
+        frames += sim.observe().values()
+        while not sim.done:
+            frames += sim.advance().values()
+    return frames
+
+
+def as_view_equal(view, msg: DiagnosticArray) -> bool:
+    if (view.header.stamp.sec, view.header.stamp.nanosec, view.header.frame_id) != \
+            (msg.header.stamp.sec, msg.header.stamp.nanosec, msg.header.frame_id):
+        return False
+    if len(view.status) != len(msg.status):
+        return False
+    for mine, theirs in zip(view.status, msg.status):
+        if (mine.level, mine.name, mine.message, mine.hardware_id) != \
+                (theirs.level, theirs.name, theirs.message, theirs.hardware_id):
+            return False
+        if [(kv.key, kv.value) for kv in mine.values] != [(kv.key, kv.value) for kv in theirs.values]:
+            return False
+    return True
+
+
+def test_serialized_frames_deserialize_in_rclpy_to_the_codecs_message(simulated_frames):
+    for frame in simulated_frames:
+        data = serialize_detector_frame(frame)
+        assert deserialize_message(data, DiagnosticArray) == encode_detector_frame(frame)
+
+
+def test_serialized_frames_have_rclpys_length(simulated_frames):
+    for frame in simulated_frames[:50]:
+        assert len(serialize_detector_frame(frame)) == len(serialize_message(encode_detector_frame(frame)))
+
+
+def test_rclpy_bytes_read_back_to_the_same_frame(simulated_frames):
+    for frame in simulated_frames:
+        data = serialize_message(encode_detector_frame(frame))
+        assert deserialize_detector_frame(data) == frame
+        assert deserialize_detector_frame(data) == decode_detector_frame(deserialize_message(data, DiagnosticArray))
+
+
+def test_reader_sees_what_rclpy_wrote_for_any_strings_and_statuses():
+    msg = DiagnosticArray()
+    msg.header.stamp.sec, msg.header.stamp.nanosec, msg.header.frame_id = 7, 123456789, "ç-int"
+    msg.status = [DiagnosticStatus(level=DiagnosticStatus.WARN, name="a", message="", hardware_id="hé",
+                                   values=[KeyValue(key="k" * n, value="v" * (n % 5)) for n in range(1, 9)]),
+                  DiagnosticStatus(level=DiagnosticStatus.OK, name="", message="xyz", hardware_id="",
+                                   values=[])]
+    view = read_diagnostic_array(serialize_message(msg))
+    assert as_view_equal(view, msg)
+    header = read_header(serialize_message(msg))
+    assert (header.stamp.sec, header.stamp.nanosec, header.frame_id) == (7, 123456789, "ç-int")
+    written = write_diagnostic_array(7, 123456789, "ç-int", [
+        (status.level[0], status.name, status.message, status.hardware_id,
+         [(cdr_key(kv.key), kv.value) for kv in status.values]) for status in msg.status])
+    assert deserialize_message(written, DiagnosticArray) == msg
+
+
+def test_reader_reads_green_plans_as_rclpy_does():
+    msg = encode_green_plan(GreenPlan("int3", 42.0, 7, 1, 23.5, -2.0, "fixed"))
+    assert as_view_equal(read_diagnostic_array(serialize_message(msg)), msg)
+
+
+@pytest.mark.parametrize("cut", [3, 10, 20, 200, -1])
+def test_truncated_bytes_are_refused_not_misread(simulated_frames, cut):
+    data = serialize_detector_frame(simulated_frames[-1])
+    with pytest.raises(MessageError):
+        deserialize_detector_frame(data[:cut])
+
+
+def test_big_endian_or_garbage_is_refused():
+    with pytest.raises(CdrError):
+        read_diagnostic_array(b"\x00\x00\x00\x00" + b"\x00" * 40)
+    with pytest.raises(CdrError):
+        read_header(b"")
+    with pytest.raises(MessageError):
+        deserialize_detector_frame(b"\x00\x01\x00\x00" + b"\xff" * 64)

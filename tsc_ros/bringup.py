@@ -1,0 +1,310 @@
+"""Bringup: the whole corridor on ROS 2, one sim node plus one controller process per intersection.
+
+    python -m tsc_ros.bringup corridor.yaml [--controller rl|fixed|maxpressure] [--policy DIR]
+        [--mode lockstep|realtime] [--rate X] [--scenario peak|offpeak] [--seed S]
+        [--duration S] [--report PATH] [--restart/--no-restart] [--domain N]
+
+This module owns starting, watching and stopping the processes of a run. In order:
+
+1. Validates everything first: the config (sim_node.config; a ConfigError prints one message
+   naming file, key and value), the scenario, the numbers, and for rl the policy artifact. Any
+   problem: one ``error:`` line on stderr, exit status 2, nothing started.
+2. Builds the network once (netconvert result cached), so the nodes find it ready.
+3. Writes one ``ros__parameters`` YAML for every node (``/sim_node`` and ``/<id>/controller``)
+   into a run directory (kept; its path is printed) and starts the sim node and one
+   ``python -m tsc_ros.controller`` per intersection, all with `tsc_ros.rosenv.ros_environment`
+   (loopback-only DDS; an isolated domain unless ``--domain`` or ``TSC_ROS_DOMAIN_ID`` says which).
+   Each child's output lines are printed prefixed with its node name.
+4. Runs until the sim node finishes (it writes the report), then stops the controllers with
+   SIGINT, prints the metrics table (trainer.evaluate.format_table) and the ROS figures. Ctrl-C or
+   SIGTERM stops every child the same way (SIGKILL after a timeout).
+5. A controller that exits while the sim node runs is restarted (``--restart``, the default; at
+   most MAX_RESTARTS times per controller). In lockstep the decisions it misses meanwhile fall
+   back to the previous green and count as missed.
+
+Exit status: 0 when every node ran and stopped cleanly, 1 when any node failed (even if restarted),
+2 for bad input, 128 + signal number when interrupted.
+
+Default controller: rl with the shipped policy params/policies/corridor_mappo_neighbor_randomized/
+when that directory exists, else fixed (the log says which).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import yaml
+
+from sim_node.config import PARAMS_DIR, ConfigError, load_config
+from sim_node.network import load_network
+from trainer.evaluate import format_table
+from tsc_ros.rosenv import RosEnvironmentError, ros_environment
+
+CONTROLLER_KINDS = ("rl", "fixed", "maxpressure")
+DEFAULT_POLICY = PARAMS_DIR / "policies" / "corridor_mappo_neighbor_randomized"
+MAX_RESTARTS = 3
+STOP_TIMEOUT_S = 10.0
+_POLL_S = 0.05
+
+
+class BringupError(ValueError):
+    """Bad command-line input (the message names the option and value)."""
+
+
+def _parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="python -m tsc_ros.bringup", description=__doc__.split("\n\n")[0])
+    ap.add_argument("config", help="corridor YAML (a bare name resolves to the shipped params/)")
+    ap.add_argument("--controller", choices=CONTROLLER_KINDS, default=None,
+                    help="default: rl with the shipped policy if present, else fixed")
+    ap.add_argument("--policy", default=None, metavar="DIR", help="policy artifact for rl")
+    ap.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
+    ap.add_argument("--rate", type=float, default=1.0, metavar="X",
+                    help="realtime: simulated seconds per wall second (default 1)")
+    ap.add_argument("--scenario", default="peak")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--duration", type=int, default=3600, metavar="S", help="simulated seconds (default 3600)")
+    ap.add_argument("--report", default=None, metavar="PATH",
+                    help="JSON report (default: report.json in the run directory)")
+    ap.add_argument("--restart", action=argparse.BooleanOptionalAction, default=True,
+                    help="restart a controller that exits during the run (default: on)")
+    ap.add_argument("--plan-timeout", type=float, default=2.0, metavar="S",
+                    help="lockstep: wall seconds to wait for a due plan before it counts as missed")
+    ap.add_argument("--handshake-timeout", type=float, default=60.0, metavar="S",
+                    help="wall seconds the sim node waits for every controller before stepping")
+    ap.add_argument("--metrics-period", type=int, default=10, metavar="S",
+                    help="simulated seconds between /corridor/metrics messages (0: off)")
+    ap.add_argument("--state-log", default=None, metavar="PATH", help="executed signal states, one line per change")
+    ap.add_argument("--domain", type=int, default=None, metavar="N",
+                    help="ROS domain id (default: TSC_ROS_DOMAIN_ID, else a free one derived from the pid)")
+    return ap
+
+
+@dataclass(frozen=True)
+class RunPlan:
+    """What bringup will start, all validated."""
+
+    config: Path
+    ids: tuple[str, ...]
+    controller: str
+    policy: Path | None
+    args: argparse.Namespace
+
+
+def validate(args: argparse.Namespace, say) -> RunPlan:
+    """Everything checked before anything starts; raises ConfigError/BringupError."""
+    cfg = load_config(args.config)
+    if args.scenario not in cfg.demand.scenarios:
+        raise ConfigError(f"{cfg.path}: --scenario {args.scenario!r}: not under demand.scenarios "
+                          f"(have {', '.join(cfg.demand.scenarios)})")
+    for name, value, ok in (("--duration", args.duration, args.duration >= 1),
+                            ("--seed", args.seed, args.seed >= 0),
+                            ("--rate", args.rate, args.rate > 0),
+                            ("--plan-timeout", args.plan_timeout, args.plan_timeout > 0),
+                            ("--handshake-timeout", args.handshake_timeout, args.handshake_timeout > 0),
+                            ("--metrics-period", args.metrics_period, args.metrics_period >= 0)):
+        if not ok:
+            raise BringupError(f"{name} = {value}: out of range")
+    network = load_network(cfg)
+    controller, policy = args.controller, Path(args.policy) if args.policy else None
+    if controller is None:
+        if DEFAULT_POLICY.is_dir():
+            controller, policy = "rl", policy or DEFAULT_POLICY
+            say(f"controller rl with the shipped policy {DEFAULT_POLICY}")
+        else:
+            controller = "fixed"
+            say(f"no shipped policy at {DEFAULT_POLICY}: controller fixed")
+    if controller == "rl":
+        if policy is None:
+            if not DEFAULT_POLICY.is_dir():
+                raise BringupError(f"--controller rl needs --policy DIR (no shipped policy at {DEFAULT_POLICY})")
+            policy = DEFAULT_POLICY
+        if not policy.is_dir():
+            raise BringupError(f"--policy {policy}: not a directory")
+        try:
+            from tsc_ros.rl_controller import load_policy_for
+        except ImportError as error:
+            raise BringupError(f"--controller rl: the RL controller is not available ({error})") from None
+        load_policy_for(network, str(policy))     # refuses a policy of another corridor
+        policy = policy.resolve()
+    return RunPlan(cfg.path, tuple(network.layouts), controller, policy, args)
+
+
+def node_parameters(plan: RunPlan, report: Path) -> dict:
+    """The ros__parameters YAML content for every node of the run."""
+    args = plan.args
+    sim = {"config": str(plan.config), "controller": plan.controller, "policy": str(plan.policy or ""),
+           "scenario": args.scenario, "seed": args.seed, "duration": args.duration, "mode": args.mode,
+           "rate": float(args.rate), "plan_timeout_s": float(args.plan_timeout),
+           "handshake_timeout_s": float(args.handshake_timeout), "metrics_period_s": args.metrics_period,
+           "report": str(report), "state_log": str(Path(args.state_log).resolve()) if args.state_log else ""}
+    params = {"/sim_node": {"ros__parameters": sim}}
+    for ident in plan.ids:
+        params[f"/{ident}/controller"] = {"ros__parameters": {
+            "intersection": ident, "config": str(plan.config), "controller": plan.controller,
+            "policy": str(plan.policy or ""), "scenario": args.scenario, "use_sim_time": True}}
+    return params
+
+
+@dataclass
+class Child:
+    name: str
+    argv: list[str]
+    popen: subprocess.Popen | None = None
+    reader: threading.Thread | None = None
+    restarts: int = 0
+    given_up: bool = False          # exited, restarts used up or off: left down
+    failures: list[str] = field(default_factory=list)
+
+
+class Bringup:
+    """Starts, watches and stops the children of one run."""
+
+    def __init__(self, env: dict[str, str], run_dir: Path, restart: bool):
+        self.env, self.run_dir, self.restart = env, run_dir, restart
+        self.children: list[Child] = []
+        self._print_lock = threading.Lock()
+        self.stop_signal: int | None = None
+
+    def say(self, text: str) -> None:
+        with self._print_lock:
+            print(f"[bringup] {text}", flush=True)
+
+    def _pump(self, child: Child, stream) -> None:
+        for line in stream:
+            with self._print_lock:
+                sys.stdout.write(f"[{child.name}] {line}" if line.endswith("\n") else f"[{child.name}] {line}\n")
+                sys.stdout.flush()
+        stream.close()
+
+    def start(self, child: Child) -> None:
+        child.popen = subprocess.Popen(child.argv, env=self.env, cwd=self.run_dir, stdin=subprocess.DEVNULL,
+                                       stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                                       bufsize=1, start_new_session=True)
+        child.reader = threading.Thread(target=self._pump, args=(child, child.popen.stdout), daemon=True)
+        child.reader.start()
+        if child not in self.children:
+            self.children.append(child)
+
+    def stop_all(self) -> None:
+        """SIGINT to every running child (rclpy shuts down cleanly), SIGKILL after the timeout."""
+        running = [c for c in self.children if c.popen.poll() is None]
+        for child in running:
+            child.popen.send_signal(signal.SIGINT)
+        deadline = time.monotonic() + STOP_TIMEOUT_S
+        for child in running:
+            try:
+                child.popen.wait(timeout=max(deadline - time.monotonic(), 0.1))
+            except subprocess.TimeoutExpired:
+                self.say(f"{child.name} did not stop within {STOP_TIMEOUT_S:g} s: killing it")
+                child.popen.kill()
+                child.popen.wait(timeout=STOP_TIMEOUT_S)
+                child.failures.append("killed at shutdown")
+        for child in self.children:
+            if child.reader is not None:
+                child.reader.join(timeout=STOP_TIMEOUT_S)
+
+    def watch(self, sim: Child, controllers: list[Child]) -> None:
+        """Until the sim node exits or a stop signal arrives; restarts controllers that exit."""
+        while self.stop_signal is None and sim.popen.poll() is None:
+            for child in controllers:
+                code = child.popen.poll()
+                if code is None or child.given_up or sim.popen.poll() is not None:
+                    continue
+                child.failures.append(f"exited with status {code} during the run")
+                if self.restart and child.restarts < MAX_RESTARTS:
+                    child.restarts += 1
+                    self.say(f"{child.name} exited with status {code}; restarting it "
+                             f"({child.restarts} of {MAX_RESTARTS})")
+                    child.reader.join(timeout=1.0)
+                    self.start(child)
+                else:
+                    child.given_up = True
+                    self.say(f"{child.name} exited with status {code}; not restarting it")
+            time.sleep(_POLL_S)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    messages: list[str] = []
+    try:
+        plan = validate(args, messages.append)
+    except (ConfigError, BringupError, ValueError) as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    try:
+        env = ros_environment(args.domain)
+    except RosEnvironmentError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    env["PYTHONUNBUFFERED"] = "1"
+    env["RCUTILS_COLORIZED_OUTPUT"] = "0"
+    run_dir = Path(tempfile.mkdtemp(prefix="tsc-bringup-"))
+    report = Path(args.report).resolve() if args.report else run_dir / "report.json"
+    if report.exists():
+        report.unlink()      # a stale report must not pass for this run's
+    params_file = run_dir / "params.yaml"
+    params_file.write_text(yaml.safe_dump(node_parameters(plan, report), sort_keys=False))
+
+    bringup = Bringup(env, run_dir, args.restart)
+    for text in messages:
+        bringup.say(text)
+    domain = env["ROS_DOMAIN_ID"]
+    bringup.say(f"run directory {run_dir} (params.yaml); ROS domain {domain}, loopback only; "
+                f"watch with: TSC_ROS_DOMAIN_ID={domain} python -m tsc_ros.echo /{plan.ids[0]}/green_plan")
+    previous = {s: signal.signal(s, lambda signum, _: setattr(bringup, "stop_signal", signum))
+                for s in (signal.SIGINT, signal.SIGTERM)}
+    python = sys.executable
+    controllers = [Child(f"{i}/controller", [python, "-m", "tsc_ros.controller", "--ros-args",
+                                             "-r", f"__ns:=/{i}", "--params-file", str(params_file)])
+                   for i in plan.ids]
+    sim = Child("sim_node", [python, "-m", "sim_node", "--ros-args", "--params-file", str(params_file)])
+    try:
+        for child in (*controllers, sim):
+            bringup.start(child)
+        bringup.say(f"started sim_node and {len(controllers)} {plan.controller} controllers "
+                    f"({args.mode}{f' at {args.rate:g}x' if args.mode == 'realtime' else ''})")
+        bringup.watch(sim, controllers)
+    finally:
+        bringup.stop_all()
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+
+    if bringup.stop_signal is not None:
+        bringup.say(f"stopped by signal {signal.Signals(bringup.stop_signal).name}")
+        return 128 + bringup.stop_signal
+    failed = []
+    if sim.popen.returncode != 0:
+        failed.append(f"sim_node exited with status {sim.popen.returncode}")
+    for child in controllers:
+        if child.popen.returncode != 0 and not child.given_up:
+            child.failures.append(f"exited with status {child.popen.returncode} at shutdown")
+        if child.failures:
+            failed.append(f"{child.name} {'; '.join(dict.fromkeys(child.failures))}"
+                          + (f" ({child.restarts} restarts)" if child.restarts else ""))
+    if report.is_file() and sim.popen.returncode == 0:
+        result = json.loads(report.read_text())
+        print(format_table([result]))
+        latency = ("n/a" if result["decision_latency_count"] == 0 else
+                   f"median {result['decision_latency_median_ms']:.2f} ms, p99 {result['decision_latency_p99_ms']:.2f} ms")
+        print(f"{result['mode']}: {result['missed_decisions']} missed of {result['decisions']} decisions, "
+              f"rejected plans {result['rejected_plans'] or 'none'}, decision latency {latency}, "
+              f"{result['sim_s_per_wall_s']:.0f} simulated s per wall s")
+        print(f"report: {report}")
+    elif sim.popen.returncode == 0:
+        failed.append(f"sim_node wrote no report at {report}")
+    for text in failed:
+        print(f"error: {text}", file=sys.stderr)
+    return 1 if failed else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

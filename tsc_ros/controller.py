@@ -1,0 +1,292 @@
+"""The ROS 2 controller node: one process per intersection, answering its decisions.
+
+    python -m tsc_ros.controller --ros-args -r __ns:=/int3 -p intersection:=int3 \
+        -p config:=corridor.yaml -p controller:=fixed|maxpressure|rl -p policy:=DIR \
+        -p scenario:=peak -p use_sim_time:=true
+
+The node builds its controller with `tsc_ros.control.make_controller` from the same start plan
+(`start_plan(network, scenario)`) as the offline evaluator, and answers with the same call,
+`controller.plan(frame, neighbours)`, where `neighbours` holds what
+`tsc_ros.control.neighbour_frames(layout, frames)` would (the neighbours at hand, in layout
+order) minus stale ones, so a plan depends on nothing but detector frames: what was evaluated
+offline is what runs here. It never imports torch (the RL actor is numpy;
+tests/test_controller_imports.py checks it).
+
+Topics: subscribes /<id>/detectors of its own intersection and of each neighbour (the config's
+topology, or the `neighbours` parameter), publishes GreenPlan on /<id>/green_plan
+(msgs_py.ros_codec). Frames are taken as serialized bytes (raw subscriptions) and decoded only
+when needed: the own frame when it can carry a due decision (the codec writes the boolean as the
+text ``true``, so a frame whose bytes lack it cannot be due), a neighbour's frame when the
+controller reads it while answering (its header stamp alone decides freshness). Between decisions
+the node therefore costs almost nothing.
+
+When its own frame has `decision_due`, the node answers that decision once. Neighbour frames of
+the same second may arrive just after the own frame (separate topics are not ordered), so it
+waits, at most `neighbour_wait_s` of wall time, until every neighbour whose topic has a publisher
+has a frame at least as recent as the own one; in lockstep they always arrive, which makes the
+answer identical to the offline one. Then:
+
+Stale rule: a neighbour frame whose `stamp_s` differs from the own frame's by more than
+`stale_after_s` (default 2 s) counts as absent, like a neighbour that never sent one; the
+controller then sees no frame for it (the observation builder zero-fills that neighbour slot with
+presence 0). Malformed messages are logged (once per topic) and ignored; missing data never
+stops the node.
+"""
+from __future__ import annotations
+
+import dataclasses
+import sys
+import time
+from collections.abc import Mapping
+
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray
+from rclpy.clock import Clock, ClockType
+from rclpy.exceptions import ParameterUninitializedException
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+
+from msgs_py.messages import DetectorFrame, GreenPlan, MessageError
+from msgs_py.ros_cdr import CdrError, read_header
+from msgs_py.ros_codec import (DETECTOR_QOS, PLAN_QOS, deserialize_detector_frame, detectors_topic,
+                               encode_green_plan, green_plan_topic, stamp_to_seconds)
+from sim_node.config import ConfigError, load_config
+from sim_node.network import IntersectionLayout, load_network
+from tsc_ros.control import Controller, make_controller, start_plan
+
+NODE_CONTROLLERS = ("fixed", "maxpressure", "rl")
+_DUE_MARK = b"true"
+_MATCH_POLL_S = 0.005
+_SPIN_SLICE_S = 1.0
+
+
+class ControllerNodeError(RuntimeError):
+    """A parameter or config the controller node cannot start with (the message names it)."""
+
+
+def build_controller(config: str, intersection: str, kind: str, scenario: str,
+                     policy_dir: str | None = None,
+                     neighbours: tuple[str, ...] | None = None) -> tuple[IntersectionLayout, Controller]:
+    """The layout (neighbours overridden when given) and the controller of one intersection,
+    built exactly as trainer.evaluate builds them."""
+    cfg = load_config(config)
+    if intersection not in cfg.ids:
+        raise ControllerNodeError(f"parameter intersection={intersection!r}: not in {cfg.path} "
+                                  f"(intersections: {', '.join(cfg.ids)})")
+    if kind not in NODE_CONTROLLERS:
+        raise ControllerNodeError(f"parameter controller={kind!r}: expected one of {', '.join(NODE_CONTROLLERS)}")
+    if scenario not in cfg.demand.scenarios:
+        raise ControllerNodeError(f"parameter scenario={scenario!r}: not under demand.scenarios of {cfg.path} "
+                                  f"(have {', '.join(cfg.demand.scenarios)})")
+    network = load_network(cfg)
+    layout = network.layouts[intersection]
+    if neighbours is not None:
+        unknown = [n for n in neighbours if n not in cfg.ids or n == intersection]
+        if unknown:
+            raise ControllerNodeError(f"parameter neighbours={list(neighbours)!r}: {', '.join(unknown)} "
+                                      f"is not another intersection of {cfg.path}")
+        layout = dataclasses.replace(layout, neighbours=tuple(neighbours))
+    policy = None
+    if kind == "rl":
+        if not policy_dir:
+            raise ControllerNodeError("parameter policy is empty: controller rl needs the policy artifact directory")
+        from tsc_ros.rl_controller import load_policy_for   # numpy only; no torch
+        policy = load_policy_for(network, policy_dir)
+    return layout, make_controller(kind, layout, start_plan(network, scenario), policy)
+
+
+class NeighbourFrames(Mapping):
+    """The neighbour frames a controller sees: what `neighbour_frames(layout, frames)` gives for
+    the fresh neighbours (layout order), each decoded only when the controller reads it, so a
+    controller that ignores its neighbours (fixed time, MaxPressure) costs no decoding."""
+
+    def __init__(self, node: "ControllerNode", idents: list[str]):
+        self._node, self._idents = node, idents
+
+    def __getitem__(self, ident: str) -> DetectorFrame:
+        frame = self._node.frame(ident) if ident in self._idents else None
+        if frame is None:
+            raise KeyError(ident)
+        return frame
+
+    def __iter__(self):
+        return (i for i in self._idents if self._node.frame(i) is not None)
+
+    def __len__(self) -> int:
+        return sum(1 for _ in self)
+
+    def __contains__(self, ident) -> bool:
+        return ident in self._idents and self._node.frame(ident) is not None
+
+
+class ControllerNode(Node):
+    """Answers the decisions of one intersection from its own and its neighbours' frames."""
+
+    def __init__(self):
+        super().__init__("controller")
+        self.declare_parameter("intersection", "")
+        self.declare_parameter("config", "corridor.yaml")
+        self.declare_parameter("controller", "fixed")
+        self.declare_parameter("policy", "")
+        self.declare_parameter("scenario", "peak")
+        self.declare_parameter("neighbours", Parameter.Type.STRING_ARRAY)
+        self.declare_parameter("stale_after_s", 2.0)
+        self.declare_parameter("neighbour_wait_s", 0.5)
+        self.declare_parameter("plan_match_wait_s", 2.0)
+        ident = self.get_parameter("intersection").value or self.get_namespace().strip("/")
+        try:
+            neighbours = self.get_parameter("neighbours").value
+        except ParameterUninitializedException:
+            neighbours = None       # not given: the config's topology
+        self.stale_after_s = float(self.get_parameter("stale_after_s").value)
+        self.neighbour_wait_s = float(self.get_parameter("neighbour_wait_s").value)
+        self.plan_match_wait_s = float(self.get_parameter("plan_match_wait_s").value)
+        for name in ("stale_after_s", "neighbour_wait_s", "plan_match_wait_s"):
+            if not getattr(self, name) >= 0:
+                raise ControllerNodeError(f"parameter {name}={getattr(self, name)!r}: must be >= 0 s")
+        self.kind = self.get_parameter("controller").value
+        self.layout, self.controller = build_controller(
+            self.get_parameter("config").value, ident, self.kind,
+            self.get_parameter("scenario").value, self.get_parameter("policy").value or None,
+            tuple(neighbours) if neighbours is not None else None)
+        self.ident = ident
+
+        # built last: the sim node's handshake takes matched topics as "controller ready"
+        self._plan_pub = self.create_publisher(DiagnosticArray, green_plan_topic(ident), PLAN_QOS)
+        self._latest: dict[str, bytes] = {}
+        self._decoded: dict[str, tuple[bytes, DetectorFrame | None]] = {}
+        self._warned: set[str] = set()
+        self._pending: DetectorFrame | None = None
+        self._pending_deadline = 0.0
+        self._answered_id = -1
+        self.create_subscription(DiagnosticArray, detectors_topic(ident), self._on_own_frame,
+                                 DETECTOR_QOS, raw=True)
+        for n in self.layout.neighbours:
+            self.create_subscription(DiagnosticArray, detectors_topic(n),
+                                     lambda raw, n=n: self._on_neighbour_frame(n, raw), DETECTOR_QOS, raw=True)
+        # wall clock: under use_sim_time the simulated clock stands still while lockstep waits
+        self._wait_timer = self.create_timer(max(self.neighbour_wait_s, 1e-3), self._on_wait_timeout,
+                                             clock=Clock(clock_type=ClockType.STEADY_TIME), autostart=False)
+        self.get_logger().info(
+            f"{self.kind} controller for {ident}; neighbours {', '.join(self.layout.neighbours) or 'none'}")
+
+    # -- frames in -----------------------------------------------------------------------
+    def _stamp_s(self, ident: str) -> float | None:
+        """Simulated time of the latest frame of `ident` from its header alone; None if none."""
+        raw = self._latest.get(ident)
+        if raw is None:
+            return None
+        try:
+            return stamp_to_seconds(read_header(raw).stamp)
+        except CdrError:
+            return None
+
+    def frame(self, ident: str) -> DetectorFrame | None:
+        """The latest frame of `ident`, decoded once; None if none or malformed."""
+        raw = self._latest.get(ident)
+        if raw is None:
+            return None
+        cached = self._decoded.get(ident)
+        if cached is not None and cached[0] is raw:
+            return cached[1]
+        try:
+            frame = deserialize_detector_frame(raw)
+            if frame.intersection != ident:
+                raise MessageError(f"frame of {frame.intersection!r} on {detectors_topic(ident)}")
+        except (MessageError, ValueError) as error:
+            frame = None
+            self._warn_once(ident, f"ignoring a malformed frame on {detectors_topic(ident)}: {error}")
+        self._decoded[ident] = (raw, frame)
+        return frame
+
+    def _warn_once(self, key: str, text: str) -> None:
+        if key not in self._warned:
+            self._warned.add(key)
+            self.get_logger().warning(f"{text} (further ones are not logged)")
+
+    def _on_own_frame(self, raw: bytes) -> None:
+        self._latest[self.ident] = raw
+        if _DUE_MARK not in raw:
+            return
+        frame = self.frame(self.ident)
+        if frame is None or not frame.decision_due or frame.decision_id <= self._answered_id:
+            return
+        self._pending = frame
+        self._pending_deadline = time.monotonic() + self.neighbour_wait_s
+        self._try_answer()
+
+    def _on_neighbour_frame(self, ident: str, raw: bytes) -> None:
+        self._latest[ident] = raw
+        if self._pending is not None:
+            self._try_answer()
+
+    def _on_wait_timeout(self) -> None:
+        self._wait_timer.cancel()
+        if self._pending is not None:
+            self._try_answer(force=True)
+
+    # -- plans out -----------------------------------------------------------------------
+    def _try_answer(self, force: bool = False) -> None:
+        frame = self._pending
+        behind, fresh = [], []
+        for n in self.layout.neighbours:
+            stamp_s = self._stamp_s(n)
+            if stamp_s is None or stamp_s < frame.stamp_s:
+                behind.append(n)
+            if stamp_s is not None and abs(stamp_s - frame.stamp_s) <= self.stale_after_s:
+                fresh.append(n)       # the stale rule: older or newer by more is absent
+        if behind and not force and time.monotonic() < self._pending_deadline:
+            if any(self.count_publishers(detectors_topic(n)) > 0 for n in behind):
+                if self._wait_timer.is_canceled():
+                    self._wait_timer.reset()     # fires neighbour_wait_s from now: the bound
+                return
+        self._wait_timer.cancel()
+        self._pending = None
+        self._answered_id = frame.decision_id
+        try:
+            plan = self.controller.plan(frame, NeighbourFrames(self, fresh))
+        except Exception as error:   # a controller bug must cost one decision, not the node
+            self._warn_once("plan", f"{self.kind} controller failed on decision {frame.decision_id}: "
+                                    f"{type(error).__name__}: {error}; no plan sent")
+            return
+        if plan is not None:
+            self._publish(plan)
+
+    def _publish(self, plan: GreenPlan) -> None:
+        if self._plan_pub.get_subscription_count() == 0:
+            # a plan sent before the sim node's subscription matched would be lost
+            deadline = time.monotonic() + self.plan_match_wait_s
+            while self._plan_pub.get_subscription_count() == 0 and time.monotonic() < deadline:
+                time.sleep(_MATCH_POLL_S)
+        self._plan_pub.publish(encode_green_plan(plan))
+
+
+def main(argv: list[str] | None = None) -> int:
+    from rclpy.experimental import EventsExecutor
+
+    rclpy.init(args=argv)
+    node = None
+    try:
+        try:
+            node = ControllerNode()
+        except (ControllerNodeError, ConfigError, ValueError) as error:
+            rclpy.logging.get_logger("controller").error(str(error))
+            return 2
+        executor = EventsExecutor()
+        executor.add_node(node)
+        # spin_once in a loop, not executor.spin(): EventsExecutor.spin() of rclpy 7.1 (Jazzy)
+        # busy-waits and never sees SIGINT/SIGTERM
+        while rclpy.ok():
+            executor.spin_once(timeout_sec=_SPIN_SLICE_S)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
