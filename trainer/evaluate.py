@@ -158,7 +158,11 @@ def main(argv: list[str] | None = None) -> int:
                                 ("--duration", args.duration, args.duration >= 1)):
             if not ok:
                 raise ConfigError(f"{name} = {value}: out of range")
-        load_network(cfg)   # build once here, so workers find it cached and errors surface now
+        network = load_network(cfg)   # build once here, so workers find it cached and errors surface now
+        if args.controller == "rl":
+            # refuse a policy of another corridor (or a broken artifact) before any worker starts
+            from tsc_ros.rl_controller import load_policy_for
+            load_policy_for(network, args.policy)
     except (ConfigError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
