@@ -51,6 +51,7 @@ intersection per simulated second; the controllers read them from raw subscripti
 from __future__ import annotations
 
 import functools
+import itertools
 import math
 import re
 from collections.abc import Sequence
@@ -249,32 +250,53 @@ def _lane_key(prefix: str, lane_id: str, quantity: str, intersection: str) -> st
     return f"{prefix}{lane_id}/{quantity}"
 
 
+@functools.lru_cache(maxsize=1024)
+def _detector_keys(intersection: str, n_greens: int, lane_ids: tuple[str, ...],
+                   out_lane_ids: tuple[str, ...]) -> tuple[tuple[str, ...], tuple[bytes, ...]]:
+    """The keys of a frame with this layout, in order (module docstring), as text and as the
+    CDR strings msgs_py.ros_cdr writes; a layout is the same every second, so this is cached."""
+    keys = [*_DETECTOR_KEYS, *(f"{_GREEN_PREFIX}{phase}]" for phase in range(n_greens))]
+    for lane_id in lane_ids:
+        keys += [_lane_key(_IN_PREFIX, lane_id, quantity, intersection) for quantity in _LANE_QUANTITIES]
+    keys += [_lane_key(_OUT_PREFIX, lane_id, "count", intersection) for lane_id in out_lane_ids]
+    return tuple(keys), tuple(cdr_key(key) for key in keys)
+
+
+def _int_texts(values: Sequence[int], name) -> list[str]:
+    # the common case in one pass; anything else goes value by value for the precise error
+    # (`name` is the key, or a function of the position giving it)
+    if all(type(value) is int for value in values):
+        return list(map(str, values))
+    return [_int_text(value, name(k) if callable(name) else name) for k, value in enumerate(values)]
+
+
+def _float_texts(values: Sequence[float], name) -> list[str]:
+    if all(type(value) is float for value in values):
+        return list(map(repr, values))
+    return [_float_text(value, name(k) if callable(name) else name) for k, value in enumerate(values)]
+
+
+def _detector_texts(frame: DetectorFrame) -> list[str]:
+    """The value texts of a DetectorFrame, in the order of `_detector_keys`."""
+    texts = [_float_text(frame.stamp_s, "stamp_s"), _int_text(frame.phase_index, "phase"), frame.interval,
+             _float_text(frame.elapsed_s, "elapsed_s"), "true" if frame.decision_due else "false",
+             _int_text(frame.decision_id, "decision_id"), _int_text(frame.next_phase_index, "next_phase")]
+    texts += _float_texts(frame.green_s, lambda phase: f"{_GREEN_PREFIX}{phase}]")
+    texts += itertools.chain.from_iterable(zip(
+        _int_texts(frame.counts, "count"), _int_texts(frame.halting, "halting"),
+        _float_texts(frame.speeds_mps, "speed_mps"), _int_texts(frame.departures, "departures")))
+    texts += _int_texts(frame.out_counts, lambda k: _lane_key(_OUT_PREFIX, frame.out_lane_ids[k], "count",
+                                                             frame.intersection))
+    return texts
+
+
+def _frame_keys(frame: DetectorFrame) -> tuple[tuple[str, ...], tuple[bytes, ...]]:
+    return _detector_keys(frame.intersection, len(frame.green_s), frame.lane_ids, frame.out_lane_ids)
+
+
 def _detector_values(frame: DetectorFrame) -> list[tuple[str, str]]:
     """The (key, value) texts of a DetectorFrame, in order (layout in the module docstring)."""
-    values = [
-        ("stamp_s", _float_text(frame.stamp_s, "stamp_s")),
-        ("phase", _int_text(frame.phase_index, "phase")),
-        ("interval", frame.interval),
-        ("elapsed_s", _float_text(frame.elapsed_s, "elapsed_s")),
-        ("decision_due", "true" if frame.decision_due else "false"),
-        ("decision_id", _int_text(frame.decision_id, "decision_id")),
-        ("next_phase", _int_text(frame.next_phase_index, "next_phase")),
-    ]
-    for phase, green_s in enumerate(frame.green_s):
-        key = f"{_GREEN_PREFIX}{phase}]"
-        values.append((key, _float_text(green_s, key)))
-    for lane_id, count, halting, speed_mps, departures in zip(
-            frame.lane_ids, frame.counts, frame.halting, frame.speeds_mps, frame.departures):
-        for quantity, text in (("count", _int_text(count, "count")),
-                               ("halting", _int_text(halting, "halting")),
-                               ("speed_mps", _float_text(speed_mps, "speed_mps")),
-                               ("departures", _int_text(departures, "departures"))):
-            key = _lane_key(_IN_PREFIX, lane_id, quantity, frame.intersection)
-            values.append((key, text))
-    for lane_id, count in zip(frame.out_lane_ids, frame.out_counts):
-        key = _lane_key(_OUT_PREFIX, lane_id, "count", frame.intersection)
-        values.append((key, _int_text(count, key)))
-    return values
+    return list(zip(_frame_keys(frame)[0], _detector_texts(frame)))
 
 
 def encode_detector_frame(frame: DetectorFrame) -> DiagnosticArray:
@@ -284,9 +306,6 @@ def encode_detector_frame(frame: DetectorFrame) -> DiagnosticArray:
                   _detector_summary(frame), values)
 
 
-_cdr_key = functools.lru_cache(maxsize=8192)(cdr_key)
-
-
 def serialize_detector_frame(frame: DetectorFrame) -> bytes:
     """``serialize_message(encode_detector_frame(frame))`` without building the message.
 
@@ -294,7 +313,7 @@ def serialize_detector_frame(frame: DetectorFrame) -> bytes:
     node publishes these bytes. Padding bytes may differ from rclpy's (see ros_cdr).
     """
     stamp = _header_stamp(frame.stamp_s)
-    pairs = [(_cdr_key(key), text) for key, text in _detector_values(frame)]
+    pairs = list(zip(_frame_keys(frame)[1], _detector_texts(frame)))
     return write_diagnostic_array(stamp.sec, stamp.nanosec, frame.intersection, [
         (DiagnosticStatus.OK[0], DETECTORS_STATUS, _detector_summary(frame), frame.intersection, pairs)])
 

@@ -62,6 +62,7 @@ from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.task import Future
 from rcl_interfaces.msg import ParameterDescriptor
 from rosgraph_msgs.msg import Clock
 
@@ -143,6 +144,10 @@ class SimNode(Node):
         self._logged_rejections: set[tuple[str, str]] = set()
         self.plan_timeouts = 0
         self._arrived = 0
+        # spin_until_future_complete stays inside the executor between callbacks (spin_once
+        # returns to Python after each); these futures say when to come back
+        self._answered = Future()
+        self._never = Future()
 
     # -- parameters ----------------------------------------------------------------------
     def _param(self, name: str):
@@ -206,6 +211,8 @@ class SimNode(Node):
             if self._awaiting.get(ident) == plan.decision_id:
                 del self._awaiting[ident]
                 self._closed[ident] = plan.decision_id
+                if not self._awaiting:
+                    self._answered.set_result(True)
             elif self._closed.get(ident, -1) >= plan.decision_id:
                 self._reject(ident, "late", f"decision {plan.decision_id} is no longer awaited")
                 return
@@ -309,12 +316,13 @@ class SimNode(Node):
                 self._awaiting[ident] = frame.decision_id
         if not self._awaiting:
             return
+        self._answered = Future()       # completed by _on_plan when the last awaited plan is in
         deadline = time.monotonic() + self.settings.plan_timeout_s
         while self._awaiting:
             remaining = deadline - time.monotonic()
             if remaining <= 0:
                 break
-            executor.spin_once(timeout_sec=remaining)
+            executor.spin_until_future_complete(self._answered, timeout_sec=remaining)
         for ident, decision_id in self._awaiting.items():
             self.plan_timeouts += 1
             self._closed[ident] = decision_id
@@ -326,7 +334,7 @@ class SimNode(Node):
     def _pace(self, executor, next_tick: float, tick: float) -> float:
         """Realtime: process plans until the wall time of the next second; returns the one after."""
         while (remaining := next_tick - time.monotonic()) > 0:
-            executor.spin_once(timeout_sec=remaining)
+            executor.spin_until_future_complete(self._never, timeout_sec=remaining)
         if -remaining > 10 * tick and not getattr(self, "_behind_logged", False):
             self._behind_logged = True
             self.get_logger().warning(f"cannot keep {self.settings.rate:g}x: "

@@ -2,7 +2,8 @@
 
     python -m tsc_ros.bringup corridor.yaml [--controller rl|fixed|maxpressure] [--policy DIR]
         [--mode lockstep|realtime] [--rate X] [--scenario peak|offpeak] [--seed S]
-        [--duration S] [--report PATH] [--restart/--no-restart] [--domain N]
+        [--duration S] [--report PATH] [--restart/--no-restart] [--pin/--no-pin] [--domain N]
+        [--plan-timeout S] [--handshake-timeout S] [--metrics-period S] [--state-log PATH]
 
 This module owns starting, watching and stopping the processes of a run. In order:
 
@@ -11,10 +12,14 @@ This module owns starting, watching and stopping the processes of a run. In orde
    problem: one ``error:`` line on stderr, exit status 2, nothing started.
 2. Builds the network once (netconvert result cached), so the nodes find it ready.
 3. Writes one ``ros__parameters`` YAML for every node (``/sim_node`` and ``/<id>/controller``)
-   into a run directory (kept; its path is printed) and starts the sim node and one
+   into a run directory (its path is printed; kept with the report in it when no ``--report``
+   is given, removed at the end otherwise) and starts the sim node and one
    ``python -m tsc_ros.controller`` per intersection, all with `tsc_ros.rosenv.ros_environment`
    (loopback-only DDS; an isolated domain unless ``--domain`` or ``TSC_ROS_DOMAIN_ID`` says which).
-   Each child's output lines are printed prefixed with its node name.
+   Each child's output lines are printed prefixed with its node name. With two or more CPUs
+   (``--pin``, the default) the sim node gets the first one to itself and the controllers share
+   the others: every frame it publishes wakes the controllers, and on a shared CPU those
+   wake-ups preempt it (measured: lockstep about 1.5x faster pinned on a 2-CPU machine).
 4. Runs until the sim node finishes (it writes the report), then stops the controllers with
    SIGINT, prints the metrics table (trainer.evaluate.format_table) and the ROS figures. Ctrl-C or
    SIGTERM stops every child the same way (SIGKILL after a timeout).
@@ -33,6 +38,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -83,6 +89,9 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--metrics-period", type=int, default=10, metavar="S",
                     help="simulated seconds between /corridor/metrics messages (0: off)")
     ap.add_argument("--state-log", default=None, metavar="PATH", help="executed signal states, one line per change")
+    ap.add_argument("--pin", action=argparse.BooleanOptionalAction, default=True,
+                    help="give the sim node a CPU of its own, the controllers the others (default: on "
+                         "when this process may use two or more CPUs)")
     ap.add_argument("--domain", type=int, default=None, metavar="N",
                     help="ROS domain id (default: TSC_ROS_DOMAIN_ID, else a free one derived from the pid)")
     return ap
@@ -162,6 +171,7 @@ class Child:
     reader: threading.Thread | None = None
     restarts: int = 0
     given_up: bool = False          # exited, restarts used up or off: left down
+    cpus: set[int] | None = None    # CPU affinity (None: inherit)
     failures: list[str] = field(default_factory=list)
 
 
@@ -188,7 +198,17 @@ class Bringup:
     def start(self, child: Child) -> None:
         child.popen = subprocess.Popen(child.argv, env=self.env, cwd=self.run_dir, stdin=subprocess.DEVNULL,
                                        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                                       bufsize=1, start_new_session=True)
+                                       # own process group: a terminal's Ctrl-C reaches bringup only,
+                                       # which stops the children in order. Same session on purpose:
+                                       # with the kernel's autogroup scheduling a session per child
+                                       # slowed lockstep runs by a third.
+                                       bufsize=1, process_group=0)
+        if child.cpus:
+            # set before the interpreter has started any thread, so every thread inherits it
+            try:
+                os.sched_setaffinity(child.popen.pid, child.cpus)
+            except OSError as error:
+                self.say(f"cannot pin {child.name} to CPUs {sorted(child.cpus)}: {error}")
         child.reader = threading.Thread(target=self._pump, args=(child, child.popen.stdout), daemon=True)
         child.reader.start()
         if child not in self.children:
@@ -267,6 +287,15 @@ def main(argv: list[str] | None = None) -> int:
                                              "-r", f"__ns:=/{i}", "--params-file", str(params_file)])
                    for i in plan.ids]
     sim = Child("sim_node", [python, "-m", "sim_node", "--ros-args", "--params-file", str(params_file)])
+    cpus = sorted(os.sched_getaffinity(0))
+    if args.pin and len(cpus) >= 2:
+        # Every frame the sim node publishes wakes the controllers that read it; sharing its CPU
+        # with them, the sim node loses about as much time to their wake-ups as it spends
+        # simulating. On a CPU of its own it only ever waits for a plan it asked for.
+        sim.cpus = {cpus[0]}
+        for child in controllers:
+            child.cpus = set(cpus[1:])
+        bringup.say(f"sim_node on CPU {cpus[0]}, controllers on CPU {', '.join(map(str, cpus[1:]))}")
     try:
         for child in (*controllers, sim):
             bringup.start(child)
@@ -280,6 +309,8 @@ def main(argv: list[str] | None = None) -> int:
 
     if bringup.stop_signal is not None:
         bringup.say(f"stopped by signal {signal.Signals(bringup.stop_signal).name}")
+        if args.report:
+            shutil.rmtree(run_dir, ignore_errors=True)
         return 128 + bringup.stop_signal
     failed = []
     if sim.popen.returncode != 0:
@@ -303,6 +334,8 @@ def main(argv: list[str] | None = None) -> int:
         failed.append(f"sim_node wrote no report at {report}")
     for text in failed:
         print(f"error: {text}", file=sys.stderr)
+    if args.report:
+        shutil.rmtree(run_dir, ignore_errors=True)    # the report lives elsewhere; nothing to keep
     return 1 if failed else 0
 
 

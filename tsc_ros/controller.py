@@ -46,6 +46,7 @@ from rclpy.exceptions import ParameterUninitializedException
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
+from rclpy.task import Future
 
 from msgs_py.messages import DetectorFrame, GreenPlan, MessageError
 from msgs_py.ros_cdr import CdrError, read_header
@@ -275,10 +276,13 @@ def main(argv: list[str] | None = None) -> int:
             return 2
         executor = EventsExecutor()
         executor.add_node(node)
-        # spin_once in a loop, not executor.spin(): EventsExecutor.spin() of rclpy 7.1 (Jazzy)
-        # busy-waits and never sees SIGINT/SIGTERM
+        # Not executor.spin(): EventsExecutor.spin() of rclpy 7.1 (Jazzy) busy-waits and never
+        # sees SIGINT/SIGTERM. Spinning on a future that never completes stays inside the
+        # executor between messages (spin_once returns to Python after every one, about 1.6x
+        # the CPU per message) and returns at each slice, so a shutdown is noticed.
+        forever = Future()
         while rclpy.ok():
-            executor.spin_once(timeout_sec=_SPIN_SLICE_S)
+            executor.spin_until_future_complete(forever, timeout_sec=_SPIN_SLICE_S)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
