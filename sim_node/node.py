@@ -15,9 +15,10 @@ Modes (parameter `mode`):
 - ``lockstep``: after publishing the frames of second t, the node waits, for every intersection
   whose frame has `decision_due`, until a plan naming that decision arrives (at most
   `plan_timeout_s` of wall-clock time; then the executor falls back to the previous green and the
-  decision counts as missed). Once the wait for a decision is over, later plans for it are refused
-  (kind ``late``) and never reach the executor, so what runs does not depend on timing: a lockstep
-  run reproduces the offline metrics exactly.
+  decision counts as missed). The first plan naming the decision is its answer: once the wait is
+  over, later plans for it are refused (kind ``duplicate`` after an answer, ``late`` after a
+  timeout) and never reach the executor, so what runs does not depend on timing: a lockstep run
+  reproduces the offline metrics exactly.
 - ``realtime``: second t is published at wall time t0 + t / rate; the node processes plans while
   it waits for the next tick and never waits for a plan. A plan counts if it arrives before the
   next green of its intersection begins (after the ending phase's yellow and all-red); the
@@ -32,15 +33,24 @@ the node warns and starts anyway.
 
 Rejected plans are counted by kind (the executor's kinds, plus ``malformed`` for a message the
 codec refuses, ``wrong_topic`` for a plan naming another intersection than its topic, and
-``late``) and each kind is logged once per intersection. /corridor/metrics carries running counts
-every `metrics_period_s` simulated seconds: arrived (cumulative), running, backlog (vehicles due
-to depart but not yet inserted), decisions and missed_decisions so far.
+``late`` and ``duplicate`` in lockstep) and each kind is logged once per intersection.
+
+/corridor/metrics carries running counts every `metrics_period_s` simulated seconds (0: never):
+arrived (cumulative), running, backlog (vehicles due to depart but not yet inserted), decisions
+and missed_decisions so far. The counts are read from libsumo, which the Simulation in this
+process owns; the node only reads them.
+
+Frames go out as the codec's serialized bytes (`serialize_detector_frame`, the content of
+`encode_detector_frame` without building rclpy messages), the frames nobody has to answer first.
+The node spins only while it waits (lockstep: for due plans; realtime: for the next tick), with
+rclpy's EventsExecutor.
 
 At the end the node writes the JSON report (`report` parameter): the keys of
 `trainer.evaluate.summarize` (scenario, controller, seeds, att_s, ..., per_seed) plus mode,
 missed_decisions, decision latency (wall time from publishing a frame with a decision due to the
 arrival of the first plan naming that decision: median, p99, max in ms, and the count),
-rejected_plans by kind, plan_timeouts, and sim_s_per_wall_s (simulated seconds over the wall time
+rejected_plans by kind, plan_timeouts, realtime_lag_s (realtime: wall seconds the schedule
+slipped because the machine could not keep the rate), and sim_s_per_wall_s (simulated seconds over the wall time
 from building the episode to closing SUMO, the same span `run_episode` covers; the handshake wait
 is excluded).
 """
@@ -101,8 +111,8 @@ class SimNodeSettings:
 class SimNode(Node):
     """Owns the Simulation; publishes clock, detectors and metrics; takes plans."""
 
-    def __init__(self):
-        super().__init__("sim_node")
+    def __init__(self, **node_options):
+        super().__init__("sim_node", **node_options)
         any_type = ParameterDescriptor(dynamic_typing=True)
         self.declare_parameter("config", "corridor.yaml")
         self.declare_parameter("controller", "fixed")
@@ -137,12 +147,15 @@ class SimNode(Node):
         self.sim: Simulation | None = None
         self._finished = False
         self._awaiting: dict[str, int] = {}       # lockstep: intersection -> decision id waited for
-        self._closed: dict[str, int] = {}         # lockstep: last decision whose wait is over
+        self._closed: dict[str, tuple[int, bool]] = {}   # lockstep: last decision whose wait is
+                                                         # over, and whether a plan answered it
         self._due_sent: dict[tuple[str, int], float] = {}   # (id, decision) -> perf_counter at publish
         self._latencies_s: list[float] = []
         self.rejections: Counter[str] = Counter()
         self._logged_rejections: set[tuple[str, str]] = set()
         self.plan_timeouts = 0
+        self.realtime_lag_s = 0.0
+        self._behind_logged = False
         self._arrived = 0
         # spin_until_future_complete stays inside the executor between callbacks (spin_once
         # returns to Python after each); these futures say when to come back
@@ -208,14 +221,21 @@ class SimNode(Node):
         if sent is not None:
             self._latencies_s.append(arrival - sent)
         if self.settings.mode == "lockstep":
+            # the first plan naming an awaited decision is the answer; nothing later may change
+            # what runs, or the run would depend on timing
             if self._awaiting.get(ident) == plan.decision_id:
                 del self._awaiting[ident]
-                self._closed[ident] = plan.decision_id
+                self._closed[ident] = (plan.decision_id, True)
                 if not self._awaiting:
                     self._answered.set_result(True)
-            elif self._closed.get(ident, -1) >= plan.decision_id:
-                self._reject(ident, "late", f"decision {plan.decision_id} is no longer awaited")
-                return
+            else:
+                closed_id, answered = self._closed.get(ident, (-1, False))
+                if plan.decision_id == closed_id and answered:
+                    self._reject(ident, "duplicate", f"decision {plan.decision_id} was answered already")
+                    return
+                if plan.decision_id <= closed_id:
+                    self._reject(ident, "late", f"decision {plan.decision_id} is no longer awaited")
+                    return
         kind = self.sim.submit(plan)
         if kind is not None:
             self._reject(ident, kind, f"decision {plan.decision_id}, phase {plan.phase_index}, green {plan.green_s!r} s")
@@ -325,20 +345,30 @@ class SimNode(Node):
             executor.spin_until_future_complete(self._answered, timeout_sec=remaining)
         for ident, decision_id in self._awaiting.items():
             self.plan_timeouts += 1
-            self._closed[ident] = decision_id
+            self._closed[ident] = (decision_id, False)
             self.get_logger().warning(
                 f"{ident}: no plan for decision {decision_id} within {self.settings.plan_timeout_s:g} s "
                 "(the previous green runs: a missed decision)")
         self._awaiting.clear()
 
     def _pace(self, executor, next_tick: float, tick: float) -> float:
-        """Realtime: process plans until the wall time of the next second; returns the one after."""
+        """Realtime: process plans until the wall time of the next second; returns the one after.
+
+        Behind schedule (the machine cannot keep the rate), the plans already in are still taken,
+        and the schedule restarts from now instead of rushing to catch up, which would squeeze
+        the controllers' time to answer.
+        """
+        executor.spin_until_future_complete(self._never, timeout_sec=0.0)
         while (remaining := next_tick - time.monotonic()) > 0:
             executor.spin_until_future_complete(self._never, timeout_sec=remaining)
-        if -remaining > 10 * tick and not getattr(self, "_behind_logged", False):
-            self._behind_logged = True
-            self.get_logger().warning(f"cannot keep {self.settings.rate:g}x: "
-                                      f"{-remaining:.2f} s behind the wall clock")
+        if remaining < -tick:
+            self.realtime_lag_s += -remaining
+            if not self._behind_logged:
+                self._behind_logged = True
+                self.get_logger().warning(
+                    f"cannot keep {self.settings.rate:g}x: {-remaining:.2f} s behind the wall clock; "
+                    "going on from now (realtime_lag_s in the report sums such delays)")
+            return time.monotonic() + tick
         return next_tick + tick
 
     def _write_report(self, per_seed: dict, wall_s: float, handshake_s: float) -> dict:
@@ -351,6 +381,7 @@ class SimNode(Node):
             "decisions": per_seed["decisions"],
             "missed_decisions": per_seed["missed_decisions"],
             "plan_timeouts": self.plan_timeouts,
+            "realtime_lag_s": self.realtime_lag_s,
             "rejected_plans": dict(sorted(self.rejections.items())),
             "decision_latency_count": int(latencies_ms.size),
             "decision_latency_median_ms": float(np.median(latencies_ms)) if latencies_ms.size else None,

@@ -17,7 +17,7 @@ SUMMARY_KEYS = {"scenario", "controller", "seeds", "per_seed", *METRIC_KEYS,
                 *(f"{k}_std" for k in METRIC_KEYS)}
 ROS_KEYS = {"mode", "missed_decisions", "decisions", "plan_timeouts", "rejected_plans",
             "decision_latency_count", "decision_latency_median_ms", "decision_latency_p99_ms",
-            "decision_latency_max_ms", "sim_s_per_wall_s", "wall_s", "handshake_s", "duration_s"}
+            "decision_latency_max_ms", "sim_s_per_wall_s", "wall_s", "handshake_s", "duration_s", "realtime_lag_s"}
 
 
 def echoed(text: str) -> list[dict]:

@@ -124,8 +124,8 @@ class NeighbourFrames(Mapping):
 class ControllerNode(Node):
     """Answers the decisions of one intersection from its own and its neighbours' frames."""
 
-    def __init__(self):
-        super().__init__("controller")
+    def __init__(self, **node_options):
+        super().__init__("controller", **node_options)
         self.declare_parameter("intersection", "")
         self.declare_parameter("config", "corridor.yaml")
         self.declare_parameter("controller", "fixed")
