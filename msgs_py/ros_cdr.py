@@ -165,10 +165,21 @@ def read_diagnostic_array(data: bytes) -> DiagnosticArrayView:
             hardware_id, pos = string(pos)
             n_values, pos = count(pos)
             values = []
+            append = values.append
+            # the hot loop of a detector frame (60-odd pairs): inlined string reads
             for _ in range(n_values):
-                key, pos = string(pos)
-                value, pos = string(pos)
-                values.append(KeyValue(key, value))
+                pos += (-pos) & 3            # aligned from the buffer start: 4 is a multiple of 4
+                (length,) = unpack(data, pos)
+                start, pos = pos + 4, pos + 4 + length
+                if length < 1 or pos > end or data[pos - 1] != 0:
+                    raise CdrError(f"bad string at byte {start - 4}")
+                key = data[start:pos - 1].decode()
+                pos += (-pos) & 3
+                (length,) = unpack(data, pos)
+                start, pos = pos + 4, pos + 4 + length
+                if length < 1 or pos > end or data[pos - 1] != 0:
+                    raise CdrError(f"bad string at byte {start - 4}")
+                append(KeyValue(key, data[start:pos - 1].decode()))
             statuses.append(Status(bytes(level), name, message, hardware_id, values))
     except (struct.error, UnicodeDecodeError) as error:
         raise CdrError(f"truncated or corrupt DiagnosticArray: {error}") from None

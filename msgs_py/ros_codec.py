@@ -318,14 +318,57 @@ def serialize_detector_frame(frame: DetectorFrame) -> bytes:
         (DiagnosticStatus.OK[0], DETECTORS_STATUS, _detector_summary(frame), frame.intersection, pairs)])
 
 
+# key sequence -> (number of greens, lane ids, outgoing lane ids), for keys exactly as
+# `_detector_keys` lays them out; filled by `deserialize_detector_frame` as layouts are met
+_KNOWN_LAYOUTS: dict[tuple[str, ...], tuple[int, tuple[str, ...], tuple[str, ...]]] = {}
+
+
 def deserialize_detector_frame(data: bytes) -> DetectorFrame:
     """``decode_detector_frame(deserialize_message(data, DiagnosticArray))`` without building
-    the message: for the serialized bytes a raw subscription delivers. MessageError if malformed."""
+    the message: for the serialized bytes a raw subscription delivers. MessageError if malformed.
+
+    A frame whose keys are exactly those the encoder writes for its layout (every frame after
+    the first of an intersection) is read by position; anything else, and any value that does
+    not convert, goes through `decode_detector_frame`, which gives the same frame or names the
+    problem.
+    """
     try:
         view = read_diagnostic_array(data)
     except CdrError as error:
         raise MessageError(f"detectors: {error}") from None
+    statuses = view.status
+    if len(statuses) == 1 and statuses[0].name == DETECTORS_STATUS:
+        pairs = statuses[0].values
+        keys = tuple(pair.key for pair in pairs)
+        layout = _KNOWN_LAYOUTS.get(keys)
+        if layout is not None:
+            try:
+                return _frame_by_position(view.header.frame_id, [pair.value for pair in pairs], layout)
+            except ValueError:
+                pass     # the full decoder says what is wrong
+        frame = decode_detector_frame(view)
+        if len(_KNOWN_LAYOUTS) < 4096 and _frame_keys(frame)[0] == keys:
+            _KNOWN_LAYOUTS[keys] = (len(frame.green_s), frame.lane_ids, frame.out_lane_ids)
+        return frame
     return decode_detector_frame(view)
+
+
+def _frame_by_position(intersection: str, texts: list[str],
+                       layout: tuple[int, tuple[str, ...], tuple[str, ...]]) -> DetectorFrame:
+    n_greens, lane_ids, out_lane_ids = layout
+    lanes_end = 7 + n_greens + 4 * len(lane_ids)
+    lanes = texts[7 + n_greens:lanes_end]
+    due = texts[4]
+    if due not in ("true", "false"):
+        raise ValueError(due)
+    return DetectorFrame(
+        intersection=intersection, stamp_s=float(texts[0]), phase_index=int(texts[1]),
+        interval=texts[2], elapsed_s=float(texts[3]), decision_due=due == "true",
+        decision_id=int(texts[5]), next_phase_index=int(texts[6]),
+        green_s=tuple(map(float, texts[7:7 + n_greens])), lane_ids=lane_ids,
+        counts=tuple(map(int, lanes[0::4])), halting=tuple(map(int, lanes[1::4])),
+        speeds_mps=tuple(map(float, lanes[2::4])), departures=tuple(map(int, lanes[3::4])),
+        out_lane_ids=out_lane_ids, out_counts=tuple(map(int, texts[lanes_end:])))
 
 
 def decode_detector_frame(msg: DiagnosticArray) -> DetectorFrame:

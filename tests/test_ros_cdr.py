@@ -99,3 +99,29 @@ def test_big_endian_or_garbage_is_refused():
         read_header(b"")
     with pytest.raises(MessageError):
         deserialize_detector_frame(b"\x00\x01\x00\x00" + b"\xff" * 64)
+
+
+@pytest.mark.parametrize("key,bad", [("in/{lane}/count", "x"), ("decision_due", "yes"), ("stamp_s", "soon"),
+                                     ("in/{lane}/speed_mps", "fast")])
+def test_a_bad_value_in_a_known_layout_is_named_like_the_full_decoder_names_it(simulated_frames, key, bad):
+    good = simulated_frames[-1]
+    deserialize_detector_frame(serialize_detector_frame(good))      # the layout is known now
+    key = key.format(lane=good.lane_ids[0])
+    msg = encode_detector_frame(good)
+    [pair] = [kv for kv in msg.status[0].values if kv.key == key]
+    pair.value = bad
+    data = serialize_message(msg)
+    with pytest.raises(MessageError) as fast:
+        deserialize_detector_frame(data)
+    with pytest.raises(MessageError) as full:
+        decode_detector_frame(deserialize_message(data, DiagnosticArray))
+    assert str(fast.value) == str(full.value) and key in str(fast.value)
+
+
+def test_a_frame_with_a_lane_less_reads_right_after_known_layouts(simulated_frames):
+    good = simulated_frames[-1]
+    deserialize_detector_frame(serialize_detector_frame(good))
+    fewer = DetectorFrame(**{**good.__dict__, "lane_ids": good.lane_ids[1:], "counts": good.counts[1:],
+                             "halting": good.halting[1:], "speeds_mps": good.speeds_mps[1:],
+                             "departures": good.departures[1:]})
+    assert deserialize_detector_frame(serialize_detector_frame(fewer)) == fewer
