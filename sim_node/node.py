@@ -15,7 +15,9 @@ Modes (parameter `mode`):
 - ``lockstep``: after publishing the frames of second t, the node waits, for every intersection
   whose frame has `decision_due`, until a plan naming that decision arrives (at most
   `plan_timeout_s` of wall-clock time; then the executor falls back to the previous green and the
-  decision counts as missed). The first plan naming the decision is its answer: once the wait is
+  decision counts as missed). The first plan naming the decision that the executor takes is its
+  answer; one it rejects (NaN green, wrong phase, ...) is counted and the wait goes on, so a
+  rogue or broken publisher cannot cost a decision the real controller answers. Once the wait is
   over, later plans for it are refused (kind ``duplicate`` after an answer, ``late`` after a
   timeout) and never reach the executor, so what runs does not depend on timing: a lockstep run
   reproduces the offline metrics exactly.
@@ -33,7 +35,10 @@ the node warns and starts anyway.
 
 Rejected plans are counted by kind (the executor's kinds, plus ``malformed`` for a message the
 codec refuses, ``wrong_topic`` for a plan naming another intersection than its topic, and
-``late`` and ``duplicate`` in lockstep) and each kind is logged once per intersection.
+``late`` and ``duplicate`` in lockstep) and each kind is logged once per intersection. A taken
+plan whose green lies outside [gmin, gmax] (cyclic intersections) is clipped by the executor
+(counted in the report's per-seed ``clipped_plans``) and logged once per intersection as
+``plan clipped``.
 
 /corridor/metrics carries running counts every `metrics_period_s` simulated seconds (0: never):
 arrived (cumulative), running, backlog (vehicles due to depart but not yet inserted), decisions
@@ -220,15 +225,14 @@ class SimNode(Node):
         sent = self._due_sent.pop((ident, plan.decision_id), None)
         if sent is not None:
             self._latencies_s.append(arrival - sent)
+        awaited = False
         if self.settings.mode == "lockstep":
-            # the first plan naming an awaited decision is the answer; nothing later may change
-            # what runs, or the run would depend on timing
-            if self._awaiting.get(ident) == plan.decision_id:
-                del self._awaiting[ident]
-                self._closed[ident] = (plan.decision_id, True)
-                if not self._awaiting:
-                    self._answered.set_result(True)
-            else:
+            # the first plan the executor takes for an awaited decision is the answer; nothing
+            # later may change what runs, or the run would depend on timing. A plan it rejects
+            # (NaN, wrong phase, ...) does not end the wait: a rogue or broken publisher must not
+            # cost a decision the real controller answers
+            awaited = self._awaiting.get(ident) == plan.decision_id
+            if not awaited:
                 closed_id, answered = self._closed.get(ident, (-1, False))
                 if plan.decision_id == closed_id and answered:
                     self._reject(ident, "duplicate", f"decision {plan.decision_id} was answered already")
@@ -239,6 +243,25 @@ class SimNode(Node):
         kind = self.sim.submit(plan)
         if kind is not None:
             self._reject(ident, kind, f"decision {plan.decision_id}, phase {plan.phase_index}, green {plan.green_s!r} s")
+            return
+        if awaited:
+            del self._awaiting[ident]
+            self._closed[ident] = (plan.decision_id, True)
+            if not self._awaiting:
+                self._answered.set_result(True)
+        if ident not in self.episode.options.acyclic:
+            phase = self.layouts[ident].phases[plan.phase_index]
+            if not phase.min_green_s <= plan.green_s <= phase.max_green_s:
+                self._note(ident, "clipped", f"decision {plan.decision_id}, phase {plan.phase_index}: green "
+                                             f"{plan.green_s!r} s outside [{phase.min_green_s}, {phase.max_green_s}] "
+                                             "is clipped into it")
+
+    def _note(self, ident: str, kind: str, detail: str) -> None:
+        """A taken plan that the executor changes (kind "clipped"): logged once per intersection."""
+        if (ident, kind) not in self._logged_rejections:
+            self._logged_rejections.add((ident, kind))
+            self.get_logger().warning(f"{ident}: plan {kind}: {detail} (further ones here are counted in "
+                                      "the report's clipped_plans, not logged)")
 
     def _reject(self, ident: str, kind: str, detail: str) -> None:
         self.rejections[kind] += 1

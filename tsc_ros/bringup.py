@@ -156,10 +156,14 @@ def node_parameters(plan: RunPlan, report: Path) -> dict:
            "handshake_timeout_s": float(args.handshake_timeout), "metrics_period_s": args.metrics_period,
            "report": str(report), "state_log": str(Path(args.state_log).resolve()) if args.state_log else ""}
     params = {"/sim_node": {"ros__parameters": sim}}
+    # a controller exits when its frames stop for this long (the sim node is gone): above the
+    # longest gap between frames of a live sim node, a lockstep wait or a realtime second
+    sim_timeout_s = max(10.0, 3.0 * float(args.plan_timeout), 5.0 / float(args.rate))
     for ident in plan.ids:
         params[f"/{ident}/controller"] = {"ros__parameters": {
             "intersection": ident, "config": str(plan.config), "controller": plan.controller,
-            "policy": str(plan.policy or ""), "scenario": args.scenario, "use_sim_time": True}}
+            "policy": str(plan.policy or ""), "scenario": args.scenario, "use_sim_time": True,
+            "sim_timeout_s": sim_timeout_s}}
     return params
 
 
@@ -313,7 +317,10 @@ def main(argv: list[str] | None = None) -> int:
             shutil.rmtree(run_dir, ignore_errors=True)
         return 128 + bringup.stop_signal
     failed = []
-    if sim.popen.returncode != 0:
+    if sim.popen.returncode < 0:
+        failed.append(f"sim_node was killed by {signal.Signals(-sim.popen.returncode).name} "
+                      f"(status {sim.popen.returncode}): the run did not finish")
+    elif sim.popen.returncode != 0:
         failed.append(f"sim_node exited with status {sim.popen.returncode}")
     for child in controllers:
         if child.popen.returncode != 0 and not child.given_up:

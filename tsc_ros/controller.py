@@ -29,8 +29,17 @@ answer identical to the offline one. Then:
 Stale rule: a neighbour frame whose `stamp_s` differs from the own frame's by more than
 `stale_after_s` (default 2 s) counts as absent, like a neighbour that never sent one; the
 controller then sees no frame for it (the observation builder zero-fills that neighbour slot with
-presence 0). Malformed messages are logged (once per topic) and ignored; missing data never
-stops the node.
+presence 0). Malformed messages, and frames whose lanes or phases are not those of their
+intersection's layout (a frame of the wrong length), are logged (once per topic and kind) and
+ignored: a neighbour's counts as absent, an own frame is not answered. Missing data never stops
+the node.
+
+The sim node gone: once frames have arrived, if no message arrives on the own /<id>/detectors
+for `sim_timeout_s` of wall time (default 10 s; 0: never), the node logs that the sim node is
+gone and exits with status 0. DDS alone would take the participant lease (20 s) to notice a
+killed sim node; in lockstep frames come at least every plan_timeout_s, in realtime every 1/rate
+s, so bringup sets the timeout above both. Before the first frame (the handshake) it waits
+indefinitely.
 """
 from __future__ import annotations
 
@@ -53,13 +62,14 @@ from msgs_py.ros_cdr import CdrError, read_header
 from msgs_py.ros_codec import (DETECTOR_QOS, PLAN_QOS, deserialize_detector_frame, detectors_topic,
                                encode_green_plan, green_plan_topic, stamp_to_seconds)
 from sim_node.config import ConfigError, load_config
-from sim_node.network import IntersectionLayout, load_network
+from sim_node.network import IntersectionLayout, Network, load_network
 from tsc_ros.control import Controller, make_controller, start_plan
 
 NODE_CONTROLLERS = ("fixed", "maxpressure", "rl")
 _DUE_MARK = b"true"
 _MATCH_POLL_S = 0.005
 _SPIN_SLICE_S = 1.0
+_WATCHDOG_PERIOD_S = 0.5
 
 
 class ControllerNodeError(RuntimeError):
@@ -71,6 +81,12 @@ def build_controller(config: str, intersection: str, kind: str, scenario: str,
                      neighbours: tuple[str, ...] | None = None) -> tuple[IntersectionLayout, Controller]:
     """The layout (neighbours overridden when given) and the controller of one intersection,
     built exactly as trainer.evaluate builds them."""
+    _, layout, controller = _build(config, intersection, kind, scenario, policy_dir, neighbours)
+    return layout, controller
+
+
+def _build(config: str, intersection: str, kind: str, scenario: str, policy_dir: str | None,
+           neighbours: tuple[str, ...] | None) -> tuple[Network, IntersectionLayout, Controller]:
     cfg = load_config(config)
     if intersection not in cfg.ids:
         raise ControllerNodeError(f"parameter intersection={intersection!r}: not in {cfg.path} "
@@ -94,7 +110,7 @@ def build_controller(config: str, intersection: str, kind: str, scenario: str,
             raise ControllerNodeError("parameter policy is empty: controller rl needs the policy artifact directory")
         from tsc_ros.rl_controller import load_policy_for   # numpy only; no torch
         policy = load_policy_for(network, policy_dir)
-    return layout, make_controller(kind, layout, start_plan(network, scenario), policy)
+    return network, layout, make_controller(kind, layout, start_plan(network, scenario), policy)
 
 
 class NeighbourFrames(Mapping):
@@ -135,6 +151,7 @@ class ControllerNode(Node):
         self.declare_parameter("stale_after_s", 2.0)
         self.declare_parameter("neighbour_wait_s", 0.5)
         self.declare_parameter("plan_match_wait_s", 2.0)
+        self.declare_parameter("sim_timeout_s", 10.0)
         ident = self.get_parameter("intersection").value or self.get_namespace().strip("/")
         try:
             neighbours = self.get_parameter("neighbours").value
@@ -143,15 +160,21 @@ class ControllerNode(Node):
         self.stale_after_s = float(self.get_parameter("stale_after_s").value)
         self.neighbour_wait_s = float(self.get_parameter("neighbour_wait_s").value)
         self.plan_match_wait_s = float(self.get_parameter("plan_match_wait_s").value)
-        for name in ("stale_after_s", "neighbour_wait_s", "plan_match_wait_s"):
+        self.sim_timeout_s = float(self.get_parameter("sim_timeout_s").value)
+        for name in ("stale_after_s", "neighbour_wait_s", "plan_match_wait_s", "sim_timeout_s"):
             if not getattr(self, name) >= 0:
                 raise ControllerNodeError(f"parameter {name}={getattr(self, name)!r}: must be >= 0 s")
         self.kind = self.get_parameter("controller").value
-        self.layout, self.controller = build_controller(
+        network, self.layout, self.controller = _build(
             self.get_parameter("config").value, ident, self.kind,
             self.get_parameter("scenario").value, self.get_parameter("policy").value or None,
             tuple(neighbours) if neighbours is not None else None)
         self.ident = ident
+        # what a frame of each intersection read here must look like
+        self._shapes = {i: (network.layouts[i].in_lanes, network.layouts[i].out_lanes, len(network.layouts[i].phases))
+                        for i in (ident, *self.layout.neighbours)}
+        self.finished = Future()         # done when the sim node is gone
+        self._last_own_at: float | None = None
 
         # built last: the sim node's handshake takes matched topics as "controller ready"
         self._plan_pub = self.create_publisher(DiagnosticArray, green_plan_topic(ident), PLAN_QOS)
@@ -169,6 +192,9 @@ class ControllerNode(Node):
         # wall clock: under use_sim_time the simulated clock stands still while lockstep waits
         self._wait_timer = self.create_timer(max(self.neighbour_wait_s, 1e-3), self._on_wait_timeout,
                                              clock=Clock(clock_type=ClockType.STEADY_TIME), autostart=False)
+        if self.sim_timeout_s > 0:
+            self.create_timer(min(_WATCHDOG_PERIOD_S, self.sim_timeout_s / 2), self._check_sim,
+                              clock=Clock(clock_type=ClockType.STEADY_TIME))
         self.get_logger().info(
             f"{self.kind} controller for {ident}; neighbours {', '.join(self.layout.neighbours) or 'none'}")
 
@@ -198,6 +224,14 @@ class ControllerNode(Node):
         except (MessageError, ValueError) as error:
             frame = None
             self._warn_once(ident, f"ignoring a malformed frame on {detectors_topic(ident)}: {error}")
+        else:
+            lanes, out_lanes, n_phases = self._shapes[ident]
+            if frame.lane_ids != lanes or frame.out_lane_ids != out_lanes or len(frame.green_s) != n_phases:
+                self._warn_once(f"{ident}:shape", (
+                    f"ignoring a malformed frame on {detectors_topic(ident)}: {len(frame.lane_ids)} lanes, "
+                    f"{len(frame.out_lane_ids)} outgoing lanes, {len(frame.green_s)} phases; the layout of "
+                    f"{ident} has {len(lanes)}, {len(out_lanes)}, {n_phases} (or other lane ids)"))
+                frame = None
         self._decoded[ident] = (raw, frame)
         return frame
 
@@ -208,6 +242,7 @@ class ControllerNode(Node):
 
     def _on_own_frame(self, raw: bytes) -> None:
         self._latest[self.ident] = raw
+        self._last_own_at = time.monotonic()
         if _DUE_MARK not in raw:
             return
         frame = self.frame(self.ident)
@@ -221,6 +256,17 @@ class ControllerNode(Node):
         self._latest[ident] = raw
         if self._pending is not None:
             self._try_answer()
+
+    def _check_sim(self) -> None:
+        """The watchdog: frames came, then none for sim_timeout_s: the sim node is gone."""
+        if self._last_own_at is None or self.finished.done():
+            return
+        silent_s = time.monotonic() - self._last_own_at
+        if silent_s > self.sim_timeout_s:
+            self.get_logger().warning(
+                f"no message on {detectors_topic(self.ident)} for {silent_s:.1f} s (sim_timeout_s "
+                f"{self.sim_timeout_s:g}): the sim node is gone; exiting")
+            self.finished.set_result(True)
 
     def _on_wait_timeout(self) -> None:
         self._wait_timer.cancel()
@@ -280,9 +326,8 @@ def main(argv: list[str] | None = None) -> int:
         # sees SIGINT/SIGTERM. Spinning on a future that never completes stays inside the
         # executor between messages (spin_once returns to Python after every one, about 1.6x
         # the CPU per message) and returns at each slice, so a shutdown is noticed.
-        forever = Future()
-        while rclpy.ok():
-            executor.spin_until_future_complete(forever, timeout_sec=_SPIN_SLICE_S)
+        while rclpy.ok() and not node.finished.done():
+            executor.spin_until_future_complete(node.finished, timeout_sec=_SPIN_SLICE_S)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
