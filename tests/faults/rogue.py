@@ -1,0 +1,163 @@
+"""A rogue ROS node for the fault tests: bad GreenPlans and bad detector frames, on the real topics.
+
+    python tests/faults/rogue.py [--plans int3,int2] [--answer int3] [--frames int2,int3] [--period S]
+
+--plans: for every decision a listed intersection's sim node frame says is due, publish on its
+/<id>/green_plan bad plans of --burst kinds (default 4), taking turns through every kind (NaN,
++inf, -inf, negative and huge greens, the wrong phase, another or an unknown intersection, a
+future, a past and a negative decision id, a NaN stamp, a value that is not a number), and
+bytes that are not a message, next to the real controller's answer (which of them the sim node
+sees first is a race). The burst stays within the plan topic's queue (KEEP_LAST 10): a longer
+one can push the real answer out of the sim node's queue before it is read (a flood, not bad
+content).
+
+--answer: be the only controller of the listed intersections: for each decision publish every
+bad kind above except the finite ones first, then the only plan that can be taken, a finite
+green far out of range (-40 s for odd decision ids, 1e12 s for even ones), then both of those
+again. One publisher keeps its order, so what the sim node sees is deterministic.
+
+--frames: every --period seconds, publish on each listed /<id>/detectors a frame of the wrong
+length (two made-up lanes instead of the layout's) that claims a new decision is due, and bytes
+that are not a message.
+
+Prints "rogue ready" once its publishers exist, and at SIGINT one JSON line with what it sent.
+Runs on the environment its parent gives it (tests start it with rosproc, loopback DDS).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+
+from msgs_py.messages import DetectorFrame, GreenPlan, MessageError
+from msgs_py.ros_codec import (DETECTOR_QOS, PLAN_QOS, deserialize_detector_frame, detectors_topic,
+                               encode_green_plan, green_plan_topic, serialize_detector_frame)
+from sim_node.config import load_config
+from sim_node.network import load_network
+
+GARBAGE = b"\x00\x01\x00\x00" + b"\xff\xfe" * 20
+
+
+def bad_plans(frame: DetectorFrame, others: list[str], answering: bool = False) -> list[tuple[str, DiagnosticArray]]:
+    """(kind, message) for one due frame: every kind of bad plan (answering: the finite
+    out-of-range greens last, the first of them the answer)."""
+    ident, d, q, t = frame.intersection, frame.decision_id, frame.next_phase_index, frame.stamp_s
+    n = len(frame.green_s)
+    plan = lambda green, **kw: GreenPlan(**{"intersection": ident, "stamp_s": t, "decision_id": d,
+                                            "phase_index": q, "green_s": green, "delta_s": 0.0,
+                                            "controller": "rogue", **kw})
+    finite = [("negative", encode_green_plan(plan(-40.0))), ("huge", encode_green_plan(plan(1e12)))]
+    out = [("nan", encode_green_plan(plan(math.nan))),
+           ("+inf", encode_green_plan(plan(math.inf))),
+           ("-inf", encode_green_plan(plan(-math.inf))),
+           ("out_of_order", encode_green_plan(plan(20.0, phase_index=(q + 1) % n))),
+           ("wrong_intersection", encode_green_plan(plan(20.0, intersection=others[0]))),
+           ("unknown_intersection", encode_green_plan(plan(20.0, intersection="int99"))),
+           ("future_decision", encode_green_plan(plan(20.0, decision_id=d + 1000))),
+           ("negative_decision", encode_green_plan(plan(20.0, decision_id=-5))),
+           ("nan_stamp", encode_green_plan(plan(math.nan, stamp_s=math.nan)))]
+    if d > 1:
+        out.append(("past_decision", encode_green_plan(plan(20.0, decision_id=d - 1))))
+    malformed = encode_green_plan(plan(20.0))
+    for pair in malformed.status[0].values:
+        if pair.key == "green_s":
+            pair.value = "twenty"
+    out.append(("malformed", malformed))
+    if not answering:
+        return finite + out
+    if d % 2 == 0:
+        finite.reverse()
+    return out + finite + finite
+
+
+def wrong_length_frame(ident: str, n_phases: int, k: int, stamp_s: float) -> DetectorFrame:
+    return DetectorFrame(intersection=ident, stamp_s=stamp_s, phase_index=0, interval="green", elapsed_s=10.0,
+                         decision_due=True, decision_id=1_000_000 + k, next_phase_index=1 % n_phases,
+                         green_s=(20.0,) * n_phases, lane_ids=("bogus_0", "bogus_1"), counts=(5, 7),
+                         halting=(2, 3), speeds_mps=(1.0, 0.5), departures=(0, 0))
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--config", default="corridor.yaml")
+    ap.add_argument("--plans", default="", help="comma-separated intersections to send bad plans to")
+    ap.add_argument("--answer", default="", help="comma-separated intersections to be the only controller of")
+    ap.add_argument("--frames", default="", help="comma-separated intersections to send bad frames as")
+    ap.add_argument("--period", type=float, default=0.2, help="seconds between bad frames")
+    ap.add_argument("--burst", type=int, default=4, help="--plans: bad plans per decision")
+    args = ap.parse_args(argv)
+    network = load_network(load_config(args.config))
+    ids = list(network.layouts)
+    answer_ids = [i for i in args.answer.split(",") if i]
+    plan_ids = [i for i in args.plans.split(",") if i] + answer_ids
+    frame_ids = [i for i in args.frames.split(",") if i]
+    sent: dict[str, int] = {}
+    rclpy.init()
+    node = rclpy.create_node("rogue")
+    plan_pubs = {i: node.create_publisher(DiagnosticArray, green_plan_topic(i), PLAN_QOS) for i in plan_ids}
+    frame_pubs = {i: node.create_publisher(DiagnosticArray, detectors_topic(i), DETECTOR_QOS) for i in frame_ids}
+    handled: dict[str, int] = {}
+    turn: dict[str, int] = {}
+    latest_stamp = {"t": 0.0}
+
+    def on_frame(ident: str, raw: bytes) -> None:
+        try:
+            frame = deserialize_detector_frame(raw)
+        except MessageError:
+            return                       # our own garbage
+        if frame.lane_ids != network.layouts[ident].in_lanes:
+            return                       # our own wrong-length frames
+        latest_stamp["t"] = max(latest_stamp["t"], frame.stamp_s)
+        if ident not in plan_pubs or not frame.decision_due or frame.decision_id <= handled.get(ident, 0):
+            return
+        handled[ident] = frame.decision_id
+        plan_pubs[ident].publish(GARBAGE)
+        sent["garbage"] = sent.get("garbage", 0) + 1
+        battery = bad_plans(frame, [i for i in ids if i != ident], answering=ident in answer_ids)
+        if ident not in answer_ids:
+            start = turn.get(ident, 0)
+            turn[ident] = start + args.burst
+            battery = [battery[(start + k) % len(battery)] for k in range(args.burst)]
+        for kind, msg in battery:
+            plan_pubs[ident].publish(msg)
+            sent[kind] = sent.get(kind, 0) + 1
+
+    # a controller also reads its neighbours' frames (the sim node's handshake counts on it)
+    neighbours = {n for i in answer_ids for n in network.layouts[i].neighbours}
+    for ident in sorted(set(plan_ids) | set(frame_ids) | neighbours):
+        node.create_subscription(DiagnosticArray, detectors_topic(ident),
+                                 lambda raw, i=ident: on_frame(i, raw), DETECTOR_QOS, raw=True)
+    counter = {"k": 0}
+
+    def send_frames() -> None:
+        counter["k"] += 1
+        for ident, pub in frame_pubs.items():
+            frame = wrong_length_frame(ident, len(network.layouts[ident].phases), counter["k"], latest_stamp["t"])
+            pub.publish(serialize_detector_frame(frame))
+            pub.publish(GARBAGE)
+            sent["wrong_length_frame"] = sent.get("wrong_length_frame", 0) + 1
+
+    if frame_pubs:
+        node.create_timer(args.period, send_frames)
+    print("rogue ready", flush=True)
+    executor = SingleThreadedExecutor()
+    executor.add_node(node)
+    try:
+        while rclpy.ok():
+            executor.spin_once(timeout_sec=0.2)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        print(json.dumps({"sent": sent}), flush=True)
+        node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,128 @@
+"""Process faults in real runs: SIGKILL a controller or the sim node and the corridor stays safe.
+
+Each test starts real processes on the loopback DDS environment (`python -m tsc_ros.bringup` as a
+subprocess, or the sim node and controller nodes directly), injects the fault with SIGKILL, and
+then checks the executed signal states with the invariant checker (zero violations).
+
+- A controller killed mid-run (lockstep): its intersection runs on fallback plans (each missed
+  decision logged by the sim node and counted in the report), the other intersections miss
+  nothing, bringup restarts the controller (on by default) and the decisions after the outage
+  are answered again; the run finishes and writes its report. Bringup's exit status is 1, as
+  its docstring says for a node that failed even if restarted, with an error line naming the
+  controller.
+- The sim node killed mid-run under bringup: bringup stops the controllers and exits 1 with an
+  error line naming the sim node; no report, no process left.
+- The sim node killed with the controllers started directly (no bringup to stop them): every
+  controller notices that frames stopped (sim_timeout_s) and exits on its own with status 0;
+  before the first frame (a slow handshake) none of them gives up.
+"""
+from __future__ import annotations
+
+import sys
+import time
+
+from bringup_helpers import finish, read_report, start_bringup
+from fault_helpers import (alive, greens_started, invariant_violations, kill, missed_decisions_logged,
+                           run_nodes, start_controller, tsc_processes, wait_for_nodes, wait_for_output)
+from rosproc import start_ros_process
+
+IDS = ("int1", "int2", "int3", "int4", "int5")
+NODES = {"sim_node", *(f"{i}/controller" for i in IDS)}
+
+
+def test_killed_controller_falls_back_is_restarted_and_answers_again(tmp_path, ros_domain_id):
+    report_path, state_log = tmp_path / "report.json", tmp_path / "state.log"
+    bringup = start_bringup(tmp_path, ros_domain_id, "--controller", "fixed", "--duration", "1200",
+                            "--report", str(report_path), "--state-log", str(state_log), "--metrics-period", "0")
+    seen: set[int] = set()
+    try:
+        assert wait_for_output(bringup, "every controller is up", 50.0), bringup.describe()
+        assert wait_for_output(bringup, "fixed controller for int3", 10.0), bringup.describe()
+        nodes = wait_for_nodes(bringup.pid, NODES, 10.0)
+        seen |= set(nodes.values())
+        time.sleep(0.3)                                                # mid-run: decisions answered so far
+        kill(nodes["int3/controller"])
+        code = finish(bringup, 50.0)
+        seen |= set(run_nodes(bringup.pid).values())
+    finally:
+        bringup.stop()
+    out, err = bringup.stdout(), bringup.stderr()
+
+    # bringup: restarted it, finished the run, says it failed
+    assert code == 1, bringup.describe()
+    assert "int3/controller exited with status -9; restarting it" in out, out
+    assert out.count("fixed controller for int3") == 2, out          # started, restarted
+    errors = [line for line in err.splitlines() if line.startswith("error: ")]
+    assert errors == ["error: int3/controller exited with status -9 during the run (1 restarts)"], err
+    assert "ATT s" in out                                              # the metrics table: the run finished
+
+    # the outage: int3's decisions fell back, one after another, then were answered again
+    report = read_report(report_path)
+    missed = missed_decisions_logged(out)
+    assert set(missed) == {"int3"}, missed                             # nobody else missed anything
+    ids = missed["int3"]
+    assert ids == list(range(ids[0], ids[0] + len(ids))), ids          # one contiguous outage
+    assert report["missed_decisions"] == len(ids) == report["plan_timeouts"] >= 1, report
+    assert report["duration_s"] == 1200 and report["completed"] > 0
+    taken = greens_started(state_log, "int3")                          # one green per decision taken
+    assert taken >= ids[-1] + 3, (taken, ids)                          # answered after the restart
+    assert report["decision_latency_count"] >= report["decisions"] - len(ids) - 5
+
+    assert invariant_violations(state_log) == []
+    assert tsc_processes(seen) == []
+
+
+def test_killed_sim_node_stops_bringup_with_an_error_naming_it(tmp_path, ros_domain_id):
+    report_path, state_log = tmp_path / "report.json", tmp_path / "state.log"
+    bringup = start_bringup(tmp_path, ros_domain_id, "--controller", "fixed", "--duration", "3600",
+                            "--report", str(report_path), "--state-log", str(state_log))
+    try:
+        assert wait_for_output(bringup, "every controller is up", 50.0), bringup.describe()
+        nodes = wait_for_nodes(bringup.pid, NODES, 10.0)
+        time.sleep(0.5)
+        kill(nodes["sim_node"])
+        killed_at = time.monotonic()
+        code = finish(bringup, 40.0)
+        stopped_s = time.monotonic() - killed_at
+    finally:
+        bringup.stop()
+    err = bringup.stderr()
+    assert code == 1, bringup.describe()
+    errors = [line for line in err.splitlines() if line.startswith("error: ")]
+    assert any("sim_node" in line and ("-9" in line or "SIGKILL" in line) for line in errors), err
+    assert stopped_s < 15.0, stopped_s                     # the controllers were stopped, not waited out
+    assert tsc_processes(nodes.values()) == []
+    assert not report_path.exists()                        # no report passes for this run's
+    assert "ATT s" not in bringup.stdout()
+
+
+def test_controllers_exit_on_their_own_when_the_sim_node_dies(tmp_path, ros_domain_id):
+    sim_timeout_s = 3.0
+    controllers = [start_controller(tmp_path, ros_domain_id, i, "config:=corridor.yaml", "controller:=fixed",
+                                    "scenario:=peak", "use_sim_time:=true", f"sim_timeout_s:={sim_timeout_s}")
+                   for i in IDS]
+    sim = None
+    try:
+        # a handshake slower than sim_timeout_s: nobody gives up before the first frame
+        time.sleep(sim_timeout_s + 1.5)
+        assert all(c.running() for c in controllers), "\n".join(c.describe() for c in controllers)
+        sim = start_ros_process([sys.executable, "-m", "sim_node", "--ros-args", "-p", "config:=corridor.yaml",
+                                 "-p", "controller:=fixed", "-p", "duration:=3600", "-p", "handshake_timeout_s:=40.0"],
+                                name="sim_node", log_dir=tmp_path, domain_id=ros_domain_id)
+        assert wait_for_output(sim, "every controller is up", 45.0), sim.describe()
+        time.sleep(1.0)                                     # frames and plans flow
+        assert sim.running(), sim.describe()
+        kill(sim.pid)
+        killed_at = time.monotonic()
+        codes = [c.wait(sim_timeout_s + 10.0) for c in controllers]
+        exited_s = time.monotonic() - killed_at
+    finally:
+        for process in (*controllers, sim):
+            if process is not None:
+                process.stop()
+    assert codes == [0] * len(IDS), "\n".join(c.describe() for c in controllers)
+    assert sim_timeout_s - 0.5 <= exited_s <= sim_timeout_s + 10.0, exited_s
+    for c in controllers:
+        assert "the sim node is gone" in c.stderr(), c.describe()
+        assert "Traceback" not in c.stderr(), c.describe()
+    assert not any(alive(c.pid) for c in controllers)
