@@ -14,8 +14,10 @@ $(STAMP): pyproject.toml constraints.txt
 	$(PY) -m pip install --quiet -c constraints.txt -e '.[train,test]'
 	touch $(STAMP)
 
+# The corridor on ROS 2: sim node + one controller process per intersection, lockstep, one
+# simulated peak hour, the default controller (the shipped policy when present, else fixed).
 demo: $(STAMP)
-	for c in fixed maxpressure actuated; do $(PY) -m trainer.evaluate corridor.yaml --controller $$c --scenario peak --seeds 5 || exit 1; done
+	$(PY) -m tsc_ros.bringup corridor.yaml --mode lockstep --scenario peak --duration 3600
 
 test: $(STAMP)
 	$(PY) -m pytest -q tests
