@@ -39,6 +39,16 @@ class Decision:
     stamp_s: float
 
 
+@dataclass(frozen=True)
+class SignalStart:
+    """How an intersection's signal starts: greens per phase (s) and the offset of phase 0's
+    green start after t = 0 (s). Here, not in sim_node.simulation, so that the controller nodes
+    (tsc_ros.baselines) can use it without loading libsumo."""
+
+    greens_s: tuple[int, ...]
+    offset_s: int = 0
+
+
 def round_green(value: float) -> int:
     return int(math.floor(value + 0.5))
 

@@ -25,7 +25,7 @@ from msgs_py.messages import DetectorFrame, GreenPlan
 
 from .config import CorridorConfig
 from .demand import Demand, write_routes
-from .executor import Decision, SignalExecutor
+from .executor import Decision, SignalExecutor, SignalStart  # noqa: F401  (SignalStart: re-exported)
 from .metrics import TripMetrics, read_tripinfo
 from .network import SUMO_BIN, Network
 
@@ -34,15 +34,6 @@ _LANEAREA_VARS = (libsumo.constants.LAST_STEP_VEHICLE_NUMBER,
                   libsumo.constants.LAST_STEP_MEAN_SPEED)
 _LOOP_PASSED = libsumo.constants.VAR_LAST_INTERVAL_NUMBER   # vehicles that passed in the last 1-s period
 _ACTIVE: list["Simulation"] = []
-
-
-@dataclass(frozen=True)
-class SignalStart:
-    """How an intersection's signal starts: greens per phase (s) and the offset of phase 0's
-    green start after t = 0 (s)."""
-
-    greens_s: tuple[int, ...]
-    offset_s: int = 0
 
 
 @dataclass

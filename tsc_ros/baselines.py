@@ -25,7 +25,7 @@ from msgs_py.messages import DetectorFrame, GreenPlan
 from sim_node.config import CorridorConfig
 from sim_node.demand import base_turning_ratios, enumerate_routes
 from sim_node.network import IntersectionLayout, Network
-from sim_node.simulation import SignalStart
+from sim_node.executor import SignalStart
 
 
 @dataclass(frozen=True)
