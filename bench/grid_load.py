@@ -1,0 +1,125 @@
+"""Load test: the 5 x 5 grid (params/grid5x5.yaml, 25 signals) in lockstep through ROS.
+
+    python bench/grid_load.py [--duration 3600] [--controller fixed|maxpressure] [--no-pin]
+        [--plan-timeout S] [--json PATH|-]
+
+Runs `python -m tsc_ros.bringup grid5x5.yaml --mode lockstep` as a subprocess: the sim node plus
+25 controller processes, 26 DDS participants on one loopback domain (tsc_ros.rosenv; bringup
+picks an isolated domain). Then checks the sim node's state log with the invariant checker and
+prints: simulated seconds per wall second (the sim node's figure: simulated time over the wall
+time from building the episode to closing SUMO, handshake excluded; and end to end: over the
+whole bringup run, start-up included), decisions and missed decisions, plan timeouts, decision
+latency, invariant violations, and the participant count against the Fast DDS profile's
+maxInitialPeersRange (a participant only announces itself to that many participant ids).
+
+Exit status 0 when bringup exits 0 with no missed decision and no invariant violation, else 1.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+import xml.etree.ElementTree as ElementTree
+from pathlib import Path
+
+REPOSITORY = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(REPOSITORY))
+
+from sim_node.config import load_config            # noqa: E402
+from sim_node.invariants import check_state_log    # noqa: E402
+from sim_node.network import load_network          # noqa: E402
+from tsc_ros.rosenv import FASTDDS_PROFILE         # noqa: E402
+
+
+def peers_range() -> int:
+    ns = {"dds": "http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles"}
+    node = ElementTree.parse(FASTDDS_PROFILE).getroot().find(".//dds:maxInitialPeersRange", ns)
+    return int(node.text) if node is not None else 4      # Fast DDS default
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python bench/grid_load.py", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--config", default="grid5x5.yaml")
+    ap.add_argument("--controller", default="fixed", choices=("fixed", "maxpressure"))
+    ap.add_argument("--scenario", default="peak")
+    ap.add_argument("--duration", type=int, default=3600, metavar="S", help="simulated seconds (default 3600)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--plan-timeout", type=float, default=2.0, metavar="S")
+    ap.add_argument("--pin", action=argparse.BooleanOptionalAction, default=True,
+                    help="passed to bringup (sim node on a CPU of its own)")
+    ap.add_argument("--keep", default=None, metavar="DIR", help="keep the log, report and state log here")
+    ap.add_argument("--json", default=None, metavar="PATH|-", help="also write the figures as JSON")
+    args = ap.parse_args(argv)
+
+    cfg = load_config(args.config)
+    network = load_network(cfg)                 # build once, so no node pays netgenerate
+    n_signals = len(network.layouts)
+    participants = n_signals + 1
+    work = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="tsc-grid-load-"))
+    work.mkdir(parents=True, exist_ok=True)
+    report_path, state_log, log_path = work / "report.json", work / "state.log", work / "bringup.log"
+    argv_bringup = [sys.executable, "-m", "tsc_ros.bringup", str(cfg.path), "--controller", args.controller,
+                    "--scenario", args.scenario, "--seed", str(args.seed), "--duration", str(args.duration),
+                    "--mode", "lockstep", "--plan-timeout", str(args.plan_timeout), "--metrics-period", "0",
+                    "--handshake-timeout", "120", "--report", str(report_path), "--state-log", str(state_log),
+                    "--pin" if args.pin else "--no-pin"]
+    start = time.perf_counter()
+    with open(log_path, "w") as log:
+        try:
+            code = subprocess.run(argv_bringup, cwd=REPOSITORY, stdout=log, stderr=subprocess.STDOUT,
+                                  stdin=subprocess.DEVNULL, timeout=180 + 2 * args.duration,
+                                  env=os.environ.copy()).returncode
+        except subprocess.TimeoutExpired:
+            code = None
+    wall_s = time.perf_counter() - start
+    if code != 0 or not report_path.is_file():
+        print(f"bringup {'timed out' if code is None else f'exited with status {code}'}; its output "
+              f"({log_path}):\n{log_path.read_text()[-4000:]}", file=sys.stderr)
+        return 1
+    report = json.loads(report_path.read_text())
+    violations = check_state_log(state_log, network.layouts, cfg.signal.yellow_s, cfg.signal.all_red_s)
+    started = "started sim_node and 25" in log_path.read_text() if n_signals == 25 else None
+    figures = {
+        "config": str(cfg.path), "signals": n_signals, "processes": participants,
+        "dds_participants": participants, "max_initial_peers_range": peers_range(),
+        "controller": args.controller, "duration_s": args.duration, "pin": args.pin,
+        "sim_s_per_wall_s": report["sim_s_per_wall_s"], "sim_node_wall_s": report["wall_s"],
+        "handshake_s": report["handshake_s"],
+        "end_to_end_sim_s_per_wall_s": args.duration / wall_s, "bringup_wall_s": wall_s,
+        "decisions": report["decisions"], "missed_decisions": report["missed_decisions"],
+        "plan_timeouts": report["plan_timeouts"], "rejected_plans": report["rejected_plans"],
+        "decision_latency_median_ms": report["decision_latency_median_ms"],
+        "decision_latency_p99_ms": report["decision_latency_p99_ms"],
+        "decision_latency_max_ms": report["decision_latency_max_ms"],
+        "invariant_violations": len(violations), "completed": report["completed"],
+        "att_s": report["att_s"], "work_dir": str(work),
+    }
+    print(f"{cfg.name}: {n_signals} signals, {participants} ROS processes (DDS participants; the profile "
+          f"announces to {figures['max_initial_peers_range']} participant ids), {args.controller}, lockstep, "
+          f"{args.duration} simulated s, pin {'on' if args.pin else 'off'}")
+    print(f"simulated s per wall s: {report['sim_s_per_wall_s']:.1f} (sim node, handshake excluded; "
+          f"{report['wall_s']:.1f} wall s), {args.duration / wall_s:.1f} end to end ({wall_s:.1f} wall s incl. "
+          f"start-up and a {report['handshake_s']:.1f} s handshake)")
+    print(f"decisions {report['decisions']}, missed {report['missed_decisions']}, plan timeouts "
+          f"{report['plan_timeouts']}, decision latency median {report['decision_latency_median_ms']:.2f} ms, "
+          f"p99 {report['decision_latency_p99_ms']:.2f} ms, max {report['decision_latency_max_ms']:.2f} ms")
+    print(f"invariant violations: {len(violations)}")
+    for line in violations[:20]:
+        print(f"  {line}")
+    if args.json:
+        text = json.dumps(figures, indent=2)
+        if args.json == "-":
+            print(text)
+        else:
+            Path(args.json).write_text(text + "\n")
+    ok = (report["missed_decisions"] == 0 and not violations and started is not False
+          and participants <= figures["max_initial_peers_range"])
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
