@@ -1,6 +1,6 @@
 """The sim node against rogue controllers (in-process, real DDS on loopback): whatever arrives on
 /<id>/green_plan, the run goes on, each rejection is counted by kind, and in lockstep only the
-first plan naming an awaited decision counts."""
+first plan the executor takes for an awaited decision counts."""
 import math
 
 import rclpy
@@ -49,7 +49,7 @@ class RogueControllers(Node):
 
 def test_lockstep_sim_node_counts_every_kind_of_bad_plan_and_keeps_going():
     context = rclpy.Context()
-    rclpy.init(context=context, args=["--ros-args", "-p", "duration:=150", "-p", "plan_timeout_s:=0.05",
+    rclpy.init(context=context, args=["--ros-args", "-p", "duration:=100", "-p", "plan_timeout_s:=0.3",
                                       "-p", "handshake_timeout_s:=20", "-p", "metrics_period_s:=0"])
     behaviour = {"int1": "good", "int2": "twice", "int3": "wrong_topic", "int4": "malformed", "int5": "nan"}
     sim = rogue = executor = None
@@ -74,9 +74,9 @@ def test_lockstep_sim_node_counts_every_kind_of_bad_plan_and_keeps_going():
     assert executors["int1"].misses == 0 and executors["int2"].misses == 0
     for ident in ("int3", "int4", "int5"):             # never a usable plan: every green fell back
         assert executors[ident].misses >= executors[ident].decisions - 1 > 0
-    # a timeout wherever nothing decodable for the intersection arrived (a plan the executor then
-    # refused still answered); a timed-out decision at the very end may not have become a miss yet
-    silent = ("int3", "int4")
+    # a timeout wherever no plan the executor takes arrived (a refused plan does not end the wait);
+    # a timed-out decision at the very end may not have become a miss yet
+    silent = ("int3", "int4", "int5")
     assert sum(executors[i].misses for i in silent) <= report["plan_timeouts"] \
         <= sum(executors[i].decisions for i in silent)
     assert report["missed_decisions"] == sum(e.misses for e in executors.values())
