@@ -42,7 +42,8 @@ class SimulationOptions:
     start: dict[str, SignalStart] = field(default_factory=dict)  # missing: initial greens, offset 0
     acyclic: frozenset[str] = frozenset()     # intersections run in acyclic mode (MaxPressure)
     actuated: bool = False                    # SUMO's own actuated controllers (reference)
-    state_log: Path | None = None             # executed signal states, one line per change
+    state_log: Path | None = None             # executed signal states, one line per change (flushed
+                                              # every simulated second: a killed run leaves what ran)
 
 
 class Simulation:
@@ -167,14 +168,18 @@ class Simulation:
         return self._frames()
 
     def _apply_states(self) -> None:
+        changed = False
         for ident, executor in self.executors.items():
             state = executor.tick()
             if state != self._last_state.get(ident):
                 libsumo.trafficlight.setRedYellowGreenState(ident, state)
                 self._last_state[ident] = state
+                changed = True
                 if self._state_log:
                     self._state_log.write(f"{self.now_s:.0f} {ident} {executor.phase_index} "
                                           f"{executor.interval} {executor.greens_s[executor.phase_index]} {state}\n")
+        if changed and self._state_log:
+            self._state_log.flush()      # whole lines, once a second: a killed run leaves what ran
 
     def _poll(self) -> None:
         for ident, executor in self.executors.items():

@@ -142,6 +142,21 @@ def invariant_violations(state_log: Path, config: str = "corridor.yaml", acyclic
     return check_state_log(Path(state_log), network.layouts, cfg.signal.yellow_s, cfg.signal.all_red_s, acyclic)
 
 
+def cut_log_violations(state_log: Path, config: str = "corridor.yaml", acyclic=()) -> tuple[list[str], int]:
+    """The invariant check of a state log whose writer was killed: the lines it got to disk, up to
+    the last complete one, closed with an END at the last change (that last segment counts as
+    cut by the end of the run). Returns the violations and the number of change lines checked."""
+    text = Path(state_log).read_text()
+    lines = text.splitlines(keepends=True)
+    if lines and not lines[-1].endswith("\n"):
+        lines.pop()                              # half written when the process died
+    rows = [line for line in lines if line.strip() and not line.startswith("#")]
+    assert rows and not rows[-1].startswith("END"), f"{state_log}: expected a log cut before its END line"
+    closed = Path(state_log).with_suffix(".closed.log")
+    closed.write_text("".join(lines) + f"END {rows[-1].split()[0]}\n")
+    return invariant_violations(closed, config, acyclic), len(rows)
+
+
 def greens_started(state_log: Path, ident: str) -> int:
     """How many greens of `ident` began after t = 0 in a state log (one per decision taken)."""
     count = 0

@@ -2,6 +2,8 @@
 each kind of tampering with it (a shortened yellow, a green below gmin, a green beyond gmax, a
 skipped all-red, phases out of cycle order, a wrong signal state, a log cut before its END line)
 is reported, by `check_state_log` and by `python -m sim_node.invariants` (exit 1, "N violations").
+The check of a log cut by a killed sim node (tests/faults/fault_helpers.cut_log_violations: up to
+its last complete line) passes on a real cut log and still fails on a tampered one.
 """
 from __future__ import annotations
 
@@ -10,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from fault_helpers import invariant_violations, run_quiet
+from fault_helpers import cut_log_violations, invariant_violations, run_quiet
 from sim_node.config import load_config
 from sim_node.network import load_network
 from trainer.evaluate import EpisodeSpec, run_episode
@@ -125,3 +127,18 @@ def test_a_log_cut_before_its_end_is_refused(clean_log, tmp_path):
         invariant_violations(bad)
     done = run_quiet([sys.executable, "-m", "sim_node.invariants", str(bad), "--config", "corridor.yaml"], 60)
     assert done.returncode == 2 and "no END line" in done.stderr, done
+
+
+def test_the_check_of_a_cut_log_passes_when_clean_and_fails_when_tampered(clean_log, tmp_path):
+    text = clean_log.read_text()
+    cut = tmp_path / "cut.log"
+    cut.write_text(text[: int(len(text) * 0.6)])              # killed mid-line
+    violations, checked = cut_log_violations(cut)
+    assert violations == [] and checked > 20, violations
+    table = rows(clean_log)
+    tamper_short_yellow(table)
+    tampered = "\n".join(" ".join(r) for r in table) + "\n"
+    bad = tmp_path / "cut_bad.log"
+    bad.write_text(tampered[: int(len(tampered) * 0.6)])
+    violations, _ = cut_log_violations(bad)
+    assert any("yellow of 2 s" in v for v in violations), violations

@@ -11,10 +11,12 @@ then checks the executed signal states with the invariant checker (zero violatio
   its docstring says for a node that failed even if restarted, with an error line naming the
   controller.
 - The sim node killed mid-run under bringup: bringup stops the controllers and exits 1 with an
-  error line naming the sim node; no report, no process left.
+  error line naming the sim node; no report, no process left. The state log the sim node got
+  to write before it died (no END line) holds no violation either.
 - The sim node killed with the controllers started directly (no bringup to stop them): every
   controller notices that frames stopped (sim_timeout_s) and exits on its own with status 0;
-  before the first frame (a slow handshake) none of them gives up.
+  before the first frame (a slow handshake) none of them gives up. The cut state log holds no
+  violation.
 """
 from __future__ import annotations
 
@@ -22,8 +24,9 @@ import sys
 import time
 
 from bringup_helpers import finish, read_report, start_bringup
-from fault_helpers import (alive, greens_started, invariant_violations, kill, missed_decisions_logged,
-                           run_nodes, start_controller, tsc_processes, wait_for_nodes, wait_for_output)
+from fault_helpers import (alive, cut_log_violations, greens_started, invariant_violations, kill,
+                           missed_decisions_logged, run_nodes, start_controller, tsc_processes, wait_for_nodes,
+                           wait_for_output)
 from rosproc import start_ros_process
 
 IDS = ("int1", "int2", "int3", "int4", "int5")
@@ -79,7 +82,7 @@ def test_killed_sim_node_stops_bringup_with_an_error_naming_it(tmp_path, ros_dom
     try:
         assert wait_for_output(bringup, "every controller is up", 50.0), bringup.describe()
         nodes = wait_for_nodes(bringup.pid, NODES, 10.0)
-        time.sleep(0.5)
+        time.sleep(1.0)
         kill(nodes["sim_node"])
         killed_at = time.monotonic()
         code = finish(bringup, 40.0)
@@ -94,6 +97,8 @@ def test_killed_sim_node_stops_bringup_with_an_error_naming_it(tmp_path, ros_dom
     assert tsc_processes(nodes.values()) == []
     assert not report_path.exists()                        # no report passes for this run's
     assert "ATT s" not in bringup.stdout()
+    violations, checked = cut_log_violations(state_log)
+    assert violations == [] and checked >= 20, (violations, checked)
 
 
 def test_controllers_exit_on_their_own_when_the_sim_node_dies(tmp_path, ros_domain_id):
@@ -107,7 +112,8 @@ def test_controllers_exit_on_their_own_when_the_sim_node_dies(tmp_path, ros_doma
         time.sleep(sim_timeout_s + 1.5)
         assert all(c.running() for c in controllers), "\n".join(c.describe() for c in controllers)
         sim = start_ros_process([sys.executable, "-m", "sim_node", "--ros-args", "-p", "config:=corridor.yaml",
-                                 "-p", "controller:=fixed", "-p", "duration:=3600", "-p", "handshake_timeout_s:=40.0"],
+                                 "-p", "controller:=fixed", "-p", "duration:=3600", "-p", "handshake_timeout_s:=40.0",
+                                 "-p", f"state_log:={tmp_path / 'state.log'}"],
                                 name="sim_node", log_dir=tmp_path, domain_id=ros_domain_id)
         assert wait_for_output(sim, "every controller is up", 45.0), sim.describe()
         time.sleep(1.0)                                     # frames and plans flow
@@ -126,3 +132,5 @@ def test_controllers_exit_on_their_own_when_the_sim_node_dies(tmp_path, ros_doma
         assert "the sim node is gone" in c.stderr(), c.describe()
         assert "Traceback" not in c.stderr(), c.describe()
     assert not any(alive(c.pid) for c in controllers)
+    violations, checked = cut_log_violations(tmp_path / "state.log")
+    assert violations == [] and checked >= 20, (violations, checked)
