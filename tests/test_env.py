@@ -1,0 +1,188 @@
+"""The corridor env: PettingZoo API, decisions as events, and the reward/tau bookkeeping of its
+semi-MDP transitions (env and trainer) recomputed by hand from every second's detector frames."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from pettingzoo.test import parallel_api_test
+
+from sim_node.simulation import Simulation
+from trainer.env import CorridorEnv, EnvConfig
+from trainer.mappo import PPOConfig, build_models
+from trainer.train import run_rollout
+from tsc_ros.observation import reward
+
+SHORT_S = 300
+GAMMA = 0.9          # strong per-second discount, so a wrong exponent shows in the sums
+
+
+def make_env(**overrides) -> CorridorEnv:
+    settings = dict(duration_s=SHORT_S, turning="randomized")
+    return CorridorEnv(EnvConfig(**{**settings, **overrides}))
+
+
+@pytest.fixture
+def recorded(monkeypatch):
+    """Every frame the simulation produces, by second: {t: {intersection: DetectorFrame}}."""
+    frames: dict[float, dict] = {}
+    advance, observe = Simulation.advance, Simulation.observe
+
+    def recording_advance(self):
+        out = advance(self)
+        frames[self.now_s] = out
+        return out
+
+    def recording_observe(self):
+        out = observe(self)
+        frames[self.now_s] = out
+        return out
+
+    monkeypatch.setattr(Simulation, "advance", recording_advance)
+    monkeypatch.setattr(Simulation, "observe", recording_observe)
+    return frames
+
+
+def hand_interval_reward(env: CorridorEnv, frames: dict, agent: str, start_s: float, end_s: float) -> float:
+    """sum over t in (start, end] of gamma**(t - 1 - start) * r_t * reward_scale."""
+    ec = env.env_config
+    return sum(ec.gamma ** (t - 1 - start_s) * ec.reward_scale *
+               reward(frames[t][agent], env.cfg.reward, env.speed_limit_mps)
+               for t in np.arange(start_s + 1, end_s + 1))
+
+
+def test_env_passes_the_pettingzoo_parallel_api_test():
+    env = make_env()
+    try:
+        parallel_api_test(env, num_cycles=1000)
+    finally:
+        env.close()
+
+
+def test_reward_of_a_frame_is_the_weighted_sum_of_its_detector_counts(recorded):
+    env = make_env(duration_s=120)
+    try:
+        env.reset(seed=1000)
+        while env.agents:
+            env.step({a: 0 for a in env.agents})
+        busy = max((f for t in recorded.values() for f in t.values()), key=lambda f: sum(f.counts))
+        assert sum(busy.counts) > 0
+        w, limit = env.cfg.reward, env.speed_limit_mps
+        vehicles, halting, moved = sum(busy.counts), sum(busy.halting), sum(busy.departures)
+        mean_speed = sum(c * v for c, v in zip(busy.counts, busy.speeds_mps)) / vehicles
+        by_hand = (-w.travel_time * vehicles - w.waiting_time * halting
+                   + w.speed * mean_speed / limit + w.throughput * moved)
+        assert reward(busy, w, limit) == pytest.approx(by_hand, abs=1e-9)
+    finally:
+        env.close()
+
+
+def _drive(env: CorridorEnv, seed: int, act_when_not_due: bool):
+    """Run an episode; due agents cycle through the action set, others get +8 s (index 7) or
+    nothing. Returns per-step records and the executors' rejection counts."""
+    obs, infos = env.reset(seed=seed)
+    records, applied = [], []
+    count = 0
+    while env.agents:
+        actions = {}
+        for a in env.agents:
+            if infos[a]["decision_due"]:
+                actions[a] = count % len(env.deltas_s)
+                frame = env.frames[a]
+                q = frame.next_phase_index
+                applied.append((a, q, frame.green_s[q], env.deltas_s[actions[a]], env.sim.now_s))
+                count += 1
+            elif act_when_not_due:
+                actions[a] = 7
+        obs, rewards, _, _, infos = env.step(actions)
+        records.append((env.sim.now_s, {a: env.frames[a].green_s for a in env.possible_agents},
+                        rewards, {a: infos[a]["decision_due"] for a in env.possible_agents}))
+    rejections = sum(sum(e.rejections.values()) for e in env.sim.executors.values())
+    metrics = env.metrics()
+    return records, applied, rejections, metrics
+
+
+def test_actions_of_agents_without_a_due_decision_are_ignored():
+    env = make_env()
+    try:
+        with_extra = _drive(env, 1000, act_when_not_due=True)
+        without = _drive(env, 1000, act_when_not_due=False)
+    finally:
+        env.close()
+    assert with_extra[0] == without[0]          # identical greens, rewards and decision times
+    assert with_extra[2] == 0 and without[2] == 0   # nothing was even submitted for them
+    assert with_extra[3]["missed_decisions"] == 0
+    assert with_extra[3]["att_s"] == without[3]["att_s"]
+
+
+def test_a_due_action_sets_the_next_green_to_previous_plus_delta_clipped():
+    env = make_env()
+    try:
+        records, applied, _, _ = _drive(env, 1001, act_when_not_due=False)
+    finally:
+        env.close()
+    checked = 0
+    for agent, q, previous_s, delta_s, decided_s in applied:
+        phase = env.layouts[agent].phases[q]
+        expected = min(max(previous_s + delta_s, phase.min_green_s), phase.max_green_s)
+        # the agent's next decision comes after phase q's green: its frame reports that green
+        later = [(t, greens, due) for t, greens, _, due in records if t > decided_s and due[agent]]
+        if later:
+            assert later[0][1][agent][q] == expected, (agent, q, previous_s, delta_s)
+            checked += 1
+    assert checked >= 10
+    assert len({d for *_, d, _ in applied}) == len(env.deltas_s)   # every action was exercised
+
+
+def test_env_rewards_and_tau_match_a_hand_computation_from_every_seconds_frames(recorded):
+    env = make_env(gamma=GAMMA, reward_scale=1.0)
+    try:
+        obs, infos = env.reset(seed=1002)
+        last_decision = {a: None for a in env.possible_agents}
+        interval_sum = {a: 0.0 for a in env.possible_agents}
+        checked = 0
+        while env.agents:
+            now = env.sim.now_s
+            actions = {}
+            for a in env.agents:
+                if infos[a]["decision_due"]:
+                    actions[a] = 3
+                    last_decision[a], interval_sum[a] = now, 0.0
+            obs, rewards, _, truncations, infos = env.step(actions)
+            for a in env.possible_agents:
+                if last_decision[a] is None:
+                    continue
+                interval_sum[a] += rewards[a]
+                if infos[a]["decision_due"] or truncations[a]:
+                    start, end = last_decision[a], env.sim.now_s
+                    assert infos[a]["tau_s"] == end - start
+                    assert interval_sum[a] == pytest.approx(
+                        hand_interval_reward(env, recorded, a, start, end), rel=1e-9, abs=1e-9)
+                    checked += 1
+    finally:
+        env.close()
+    assert checked >= 20
+
+
+def test_trainer_transitions_are_the_semi_mdp_intervals_between_an_agents_decisions(recorded):
+    env = make_env(gamma=GAMMA, reward_scale=1.0)
+    ppo = PPOConfig(gamma=GAMMA)
+    actor, critic, _ = build_models(ppo, env.spec.obs_dim, env.spec.state_dim,
+                                    len(env.possible_agents), len(env.deltas_s))
+    try:
+        result = run_rollout(env, actor, critic, "mappo", 0, 1003, torch.Generator().manual_seed(0))
+    finally:
+        env.close()
+    end_s = max(recorded)
+    assert end_s == SHORT_S
+    for traj in result.trajectories:
+        agent = env.possible_agents[traj.agent_index]
+        decided = sorted(t for t, frames in recorded.items() if frames[agent].decision_due and t < end_s)
+        assert len(traj) == len(decided)
+        bounds = [*decided, end_s]
+        np.testing.assert_array_equal(traj.duration, np.diff(bounds))
+        expected = [hand_interval_reward(env, recorded, agent, a, b) for a, b in zip(bounds, bounds[1:])]
+        np.testing.assert_allclose(traj.reward, expected, rtol=1e-9, atol=1e-9)
+        assert traj.state.shape == (len(traj), env.spec.state_dim)
+        assert not traj.done.any()      # the time limit truncates; it never terminates
+    assert result.decisions == sum(len(t) for t in result.trajectories)

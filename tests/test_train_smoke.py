@@ -1,0 +1,125 @@
+"""trainer.train end to end through its command line, on short episodes: it trains, exports an
+artifact that loads and evaluates, a manifest for another corridor is refused, and --resume
+continues a run exactly where an uninterrupted run would be."""
+from __future__ import annotations
+
+import csv
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from sim_node.config import load_config
+from sim_node.network import load_network
+from tsc_ros.observation import observation_spec
+from tsc_ros.policy import load_artifact
+from tsc_ros.rl_controller import policy_expectations
+
+REPO = Path(__file__).resolve().parents[1]
+SMOKE_S = 300
+
+
+def run(module: str, *args: str, check: bool = True) -> subprocess.CompletedProcess:
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    done = subprocess.run([sys.executable, "-m", module, *args], cwd=REPO, env=env,
+                          capture_output=True, text=True, timeout=300)
+    if check and done.returncode != 0:
+        raise AssertionError(f"{module} {' '.join(args)} exited {done.returncode}:\n{done.stderr[-3000:]}")
+    return done
+
+
+def train(out: Path, *extra: str, check: bool = True) -> subprocess.CompletedProcess:
+    return run("trainer.train", "corridor.yaml", "--algo", "mappo", "--scope", "neighbor",
+               "--turning", "randomized", "--action-set", "exp2", "--out", str(out), *extra, check=check)
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("smoke") / "policy"
+    train(out, "--episodes", "2", "--duration", str(SMOKE_S), "--workers", "2", "--eval-seeds", "1",
+          "--eval-duration", str(SMOKE_S))
+    return out
+
+
+def test_training_writes_logs_curve_checkpoint_and_the_policy_artifact(trained):
+    for name in ("actor.npz", "manifest.json", "training.csv", "learning_curve.png", "checkpoint.pt"):
+        assert (trained / name).is_file(), name
+    assert any((trained / "tb").iterdir()), "no TensorBoard events"
+    rows = list(csv.DictReader(open(trained / "training.csv")))
+    assert [int(r["episode"]) for r in rows] == [0, 1]
+    assert [int(r["seed"]) for r in rows] == [1000, 1001]     # never the evaluation seeds 0..4
+    assert all(float(r["att_s"]) > 0 and int(r["decisions"]) > 0 for r in rows)
+
+
+def test_exported_artifact_loads_for_the_corridor_with_its_evaluation(trained):
+    cfg = load_config("corridor.yaml")
+    network = load_network(cfg)
+    spec = observation_spec(network.layouts, "neighbor", cfg.detectors.range_m)
+    actor, manifest = load_artifact(trained, expect=policy_expectations(network, spec))
+    assert actor.n_agents == 5 and actor.n_actions == 9
+    assert manifest["training_command"].startswith("python -m trainer.train corridor.yaml")
+    assert manifest["seed"] == 0 and manifest["git_revision"]
+    evaluation = manifest["evaluation"]
+    assert evaluation["train_episodes"] == 2 and evaluation["seeds"] == [0]
+    for scenario in ("peak", "offpeak"):
+        assert evaluation[scenario]["att_s"] > 0
+
+
+def test_trainer_evaluate_runs_the_exported_policy(trained):
+    done = run("trainer.evaluate", "corridor.yaml", "--controller", "rl", "--policy", str(trained),
+               "--duration", str(SMOKE_S), "--seeds", "1", "--json", "-")
+    result = json.loads(done.stdout[done.stdout.index("{"):])
+    assert result["controller"] == "rl" and result["att_s"] > 0
+    # the final evaluation written into the manifest is the same run (same seed, same duration)
+    manifest = json.loads((trained / "manifest.json").read_text())
+    assert manifest["evaluation"]["peak"]["att_s"] == pytest.approx(result["att_s"], rel=1e-9)
+
+
+def test_a_manifest_for_another_corridor_is_refused_with_exit_code_2(trained, tmp_path):
+    other = tmp_path / "other"
+    shutil.copytree(trained, other)
+    manifest = json.loads((other / "manifest.json").read_text())
+    manifest["config_hash"] = "0123456789abcdef"
+    (other / "manifest.json").write_text(json.dumps(manifest))
+    done = run("trainer.evaluate", "corridor.yaml", "--controller", "rl", "--policy", str(other),
+               "--duration", "60", "--seeds", "1", check=False)
+    assert done.returncode == 2
+    assert "config_hash" in done.stderr and "does not match" in done.stderr
+    assert "0123456789abcdef" in done.stderr
+    assert "Traceback" not in done.stderr
+
+
+def _rows(out: Path) -> list[dict]:
+    timing = {"rollout_wall_s", "elapsed_s"}
+    return [{k: v for k, v in r.items() if k not in timing} for r in csv.DictReader(open(out / "training.csv"))]
+
+
+def test_resume_continues_exactly_like_an_uninterrupted_run(tmp_path, capsys):
+    # in-process (`--workers 1` rolls out in this process): the CLI path is the same main()
+    from trainer.train import main
+
+    def train_here(out: Path, *extra: str) -> int:
+        return main(["corridor.yaml", "--out", str(out), "--duration", "120", "--workers", "1",
+                     "--episodes-per-update", "1", "--eval-seeds", "0", *extra])
+
+    straight, resumed = tmp_path / "straight", tmp_path / "resumed"
+    assert train_here(straight, "--episodes", "2") == 0
+    assert train_here(resumed, "--episodes", "1") == 0
+    capsys.readouterr()
+    # settings other than --episodes/--workers/--eval-seeds must match the checkpoint
+    assert train_here(resumed, "--episodes", "2", "--resume", "--lr", "1e-3") == 2
+    assert "lr" in capsys.readouterr().err
+    # a fresh run into a run directory is refused rather than overwriting it
+    assert train_here(resumed, "--episodes", "2") == 2
+    assert "--resume" in capsys.readouterr().err
+    assert train_here(resumed, "--episodes", "2", "--resume") == 0
+    assert _rows(resumed) == _rows(straight)
+    with np.load(straight / "actor.npz") as a, np.load(resumed / "actor.npz") as b:
+        assert sorted(a.files) == sorted(b.files)
+        for name in a.files:
+            np.testing.assert_array_equal(a[name], b[name])

@@ -1,0 +1,133 @@
+"""What a controller does with its greens, and what the training reward says about it.
+
+    python -m trainer.diagnose corridor.yaml --controller rl|fixed|rule:zero|rule:min|rule:max|rule:queue \
+        [--policy DIR] [--scenario peak] [--seed 0] [--duration 3600]
+
+One episode (offline, like trainer.evaluate) that prints the trip metrics, the mean green each
+phase ran per intersection, the histogram of the Delta-t the controller chose, and the sums over
+the episode and all intersections of the per-second reward terms of `tsc_ros.observation.reward`
+(vehicles in range, halting, speed ratio, stop-line departures) and of the configured reward,
+also per 600-s window (when in the hour a policy gains or loses).
+
+This module owns these diagnostics and the reference Delta-t rules used to check that the
+training reward ranks policies as ATT does: `rule:zero` (keep every green), `rule:min` /
+`rule:max` (always the largest cut / extension, -8 s / +8 s in exp2, i.e. drift to the minimum / maximum greens) and `rule:queue`
+(green = 4 s + 2 s per vehicle on the longest lane the next phase serves, reached with the
+action-set step nearest to it). The rules are diagnostics and, for `trainer.train --bc-episodes`,
+a teacher to warm-start the actor; they are not controllers the project ships.
+"""
+from __future__ import annotations
+
+import argparse
+import collections
+import sys
+
+import numpy as np
+
+from msgs_py.messages import DetectorFrame, GreenPlan
+from sim_node.network import IntersectionLayout
+from sim_node.simulation import Simulation
+from tsc_ros.actions import ACTION_SETS, plan_from_action
+from tsc_ros.control import answer_due
+from tsc_ros.observation import reward
+from trainer.evaluate import EpisodeSpec, prepare_episode
+
+RULES = ("zero", "min", "max", "queue")
+WINDOW_S = 600      # reward sums are also printed per window of this many simulated seconds
+
+
+class DeltaRule:
+    """A reference Delta-t rule over the exp2 action set (see the module docstring)."""
+
+    acyclic = False
+
+    def __init__(self, layout: IntersectionLayout, rule: str, base_s: float = 4.0, per_vehicle_s: float = 2.0,
+                 action_set: str = "exp2"):
+        self.layout, self.rule, self.name = layout, rule, f"rule:{rule}"
+        self.base_s, self.per_vehicle_s = base_s, per_vehicle_s
+        self.values = np.array(ACTION_SETS[action_set], dtype=float)
+        self.lanes = [sorted({layout.links[k].in_lane for k in p.served_links}) for p in layout.phases]
+
+    def plan(self, frame: DetectorFrame, neighbours=None) -> GreenPlan:
+        q = frame.next_phase_index
+        if self.rule in ("zero", "min", "max"):
+            delta = {"zero": 0.0, "min": float(self.values.min()), "max": float(self.values.max())}[self.rule]
+        else:
+            index = {lane: k for k, lane in enumerate(frame.lane_ids)}
+            queue = max(frame.counts[index[lane]] for lane in self.lanes[q])
+            phase = self.layout.phases[q]
+            target = min(max(self.base_s + self.per_vehicle_s * queue, phase.min_green_s), phase.max_green_s)
+            delta = float(self.values[np.argmin(np.abs(self.values - (target - frame.green_s[q])))])
+        return plan_from_action(frame, delta, self.name)
+
+
+def diagnose(config: str, controller: str, policy: str | None, scenario: str, seed: int, duration_s: int) -> dict:
+    rule = controller.split(":", 1)[1] if controller.startswith("rule:") else None
+    if rule is not None and rule not in RULES:
+        raise ValueError(f"--controller rule:{rule}: expected one of {', '.join('rule:' + r for r in RULES)}")
+    episode = prepare_episode(EpisodeSpec(config, "fixed" if rule else controller, scenario, seed, duration_s,
+                                          policy=policy))
+    network = episode.network
+    controllers = episode.controllers
+    if rule:
+        controllers = {i: DeltaRule(network.layouts[i], rule) for i in network.layouts}
+    cfg = network.config
+    speed_limit = cfg.network.arterial_speed_kmh / 3.6 if hasattr(cfg.network, "arterial_speed_kmh") else 13.9
+    greens = collections.defaultdict(list)
+    deltas: collections.Counter = collections.Counter()
+    terms = np.zeros(4)
+    total_reward = 0.0
+    per_window = np.zeros(-(-duration_s // WINDOW_S))
+    with Simulation(network, episode.demand, episode.options) as sim:
+        frames = sim.observe()
+        while not sim.done:
+            for plan in answer_due(controllers, network.layouts, frames):
+                sim.submit(plan)
+                deltas[plan.delta_s] += 1
+            frames = sim.advance()
+            for ident, frame in frames.items():
+                if frame.decision_due:
+                    greens[(ident, frame.phase_index)].append(frame.green_s[frame.phase_index])
+                vehicles = sum(frame.counts)
+                speed = (sum(c * v for c, v in zip(frame.counts, frame.speeds_mps)) / vehicles) if vehicles else speed_limit
+                terms += (vehicles, sum(frame.halting), speed / speed_limit, sum(frame.departures))
+                r = reward(frame, cfg.reward, speed_limit)
+                total_reward += r
+                per_window[int(sim.now_s - 1) // WINDOW_S] += r
+        metrics = sim.close().as_dict()
+    return {"metrics": metrics, "greens": {i: [float(np.mean(greens[(i, k)])) if greens[(i, k)] else float("nan")
+                                               for k in range(len(lay.phases))] for i, lay in network.layouts.items()},
+            "deltas": dict(sorted(deltas.items())), "terms": dict(zip(("vehicles", "halting", "speed_ratio", "departures"),
+                                                                     terms.tolist())),
+            "reward": total_reward, "reward_per_window": per_window.tolist()}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m trainer.diagnose", description=__doc__.split("\n\n")[0])
+    ap.add_argument("config")
+    ap.add_argument("--controller", default="rl")
+    ap.add_argument("--policy", default=None)
+    ap.add_argument("--scenario", default="peak")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--duration", type=int, default=3600)
+    args = ap.parse_args(argv)
+    try:
+        out = diagnose(args.config, args.controller, args.policy, args.scenario, args.seed, args.duration)
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    m = out["metrics"]
+    print(f"{args.controller} {args.scenario} seed {args.seed} {args.duration} s: ATT {m['att_s']:.1f} s, "
+          f"AWT {m['awt_s']:.1f} s, backlog {m['backlog']}, unfinished {m['unfinished']}")
+    print("mean green per phase (s): " + "; ".join(f"{i} " + "/".join(f"{g:.1f}" for g in gs)
+                                                     for i, gs in out["greens"].items()))
+    print("Delta-t chosen (s: count): " + ", ".join(f"{d:+g}: {n}" for d, n in out["deltas"].items()))
+    t = out["terms"]
+    print(f"episode sums over intersections: vehicles {t['vehicles']:.0f}, halting {t['halting']:.0f}, "
+          f"speed ratio {t['speed_ratio']:.0f}, departures {t['departures']:.0f}; reward {out['reward']:.0f}")
+    print(f"reward per {WINDOW_S} s: " + ", ".join(f"{r:.0f}" for r in out["reward_per_window"]))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
