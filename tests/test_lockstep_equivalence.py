@@ -2,20 +2,27 @@
 per intersection) gives exactly the offline metrics (trainer.evaluate.run_episode) of the same
 controller, scenario, seed and duration, and executes exactly the same signal states.
 """
+import sys
+from pathlib import Path
+
 import pytest
 
 from bringup_helpers import finish, read_report, start_bringup
 from trainer.evaluate import EpisodeSpec, run_episode
 
+sys.path.insert(0, str(Path(__file__).parent / "faults"))
+from fault_helpers import make_policy  # noqa: E402  (a valid artifact with random weights)
+
 DURATION_S = 300
 SEED = 3
 
-# The controllers compared. ENABLE RL HERE: once the shipped policy
-# params/policies/corridor_mappo_neighbor_randomized/ exists, add ("rl", "<policy dir>") and the
-# same checks run for the trained policy (bringup passes --policy to every controller node).
+# The controllers compared. "rl" runs an artifact with random weights made for the corridor:
+# equivalence depends on the observation, inference and plan path being the same, not on how well
+# the weights were learnt (bringup passes --policy to every controller node).
 LOCKSTEP_CONTROLLERS = [
     ("fixed", None),
     ("maxpressure", None),
+    ("rl", "random"),
 ]
 
 EXACT_KEYS = ("att_s", "awt_s", "ad_s", "throughput_vph", "completed", "unfinished", "teleported",
@@ -26,6 +33,8 @@ EXACT_KEYS = ("att_s", "awt_s", "ad_s", "throughput_vph", "completed", "unfinish
 @pytest.mark.parametrize("controller,policy", LOCKSTEP_CONTROLLERS, ids=[c for c, _ in LOCKSTEP_CONTROLLERS])
 def test_lockstep_ros_run_reproduces_the_offline_metrics_exactly(controller, policy, tmp_path, ros_domain_id):
     offline_log, ros_log = tmp_path / "offline_states.log", tmp_path / "ros_states.log"
+    if policy == "random":
+        policy = str(make_policy(tmp_path / "policy", seed=7))
     offline = run_episode(EpisodeSpec("corridor.yaml", controller, "offpeak", SEED, DURATION_S,
                                       policy=policy, state_log=str(offline_log)))
     report_path = tmp_path / "report.json"
