@@ -25,7 +25,12 @@ This module owns starting, watching and stopping the processes of a run. In orde
    SIGTERM stops every child the same way (SIGKILL after a timeout).
 5. A controller that exits while the sim node runs is restarted (``--restart``, the default; at
    most MAX_RESTARTS times per controller). In lockstep the decisions it misses meanwhile fall
-   back to the previous green and count as missed.
+   back to the previous green and count as missed. The run goes on and writes its report, and
+   the exit status is still 1, with an error line naming the controller and its restarts
+   (tests/faults/test_fault_processes.py). A sim node that dies ends the run: bringup stops the
+   controllers and exits 1 with an error line naming the sim node (and the signal that killed
+   it); no report. Controllers whose sim node is gone without bringup (e.g. bringup itself was
+   killed) exit on their own after sim_timeout_s without frames (tsc_ros.controller).
 
 Exit status: 0 when every node ran and stopped cleanly, 1 when any node failed (even if restarted),
 2 for bad input, 128 + signal number when interrupted.
