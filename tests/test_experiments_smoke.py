@@ -1,0 +1,30 @@
+"""trainer.experiments runs end to end on a tiny budget and resumes without redoing cells."""
+from __future__ import annotations
+
+import subprocess
+import sys
+
+
+def test_experiments_write_tables_figures_and_resume(tmp_path):
+    out = tmp_path / "results"
+    cmd = [sys.executable, "-m", "trainer.experiments", "corridor.yaml", "--out", str(out),
+           "--only", "table3,figures", "--episodes", "2", "--duration", "120", "--seeds", "1",
+           "--workers", "1", "--train-arg=--episodes-per-update", "--train-arg=1"]
+    first = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert first.returncode == 0, first.stderr[-2000:]
+    assert first.stdout.count("trained 2 episodes") == 2          # ippo and mappo
+    readme = (out / "README.md").read_text()
+    for heading in ("## Baselines", "Table 3", "## Figures", "## Commands"):
+        assert heading in readme
+    assert "| ippo_neighbor_randomized_exp2 |" in readme and "| maxpressure |" in readme
+    assert "python -m trainer.train corridor.yaml --algo mappo" in readme
+    assert (out / "figure8.png").stat().st_size > 0 and (out / "learning_curves.png").stat().st_size > 0
+    again = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert again.returncode == 0 and "trained" not in again.stdout      # every cell was resumed
+    assert (out / "README.md").read_text() == readme
+
+
+def test_experiments_refuse_an_unknown_part(tmp_path):
+    done = subprocess.run([sys.executable, "-m", "trainer.experiments", "corridor.yaml", "--out", str(tmp_path),
+                           "--only", "table9"], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 2 and "table9" in done.stderr
