@@ -41,8 +41,10 @@ def train(out: Path, *extra: str, check: bool = True) -> subprocess.CompletedPro
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("smoke") / "policy"
+    # the options of the shipped policy's run, scaled down (docs/training.md, run I)
     train(out, "--episodes", "2", "--duration", str(SMOKE_S), "--workers", "2", "--eval-seeds", "1",
-          "--eval-duration", str(SMOKE_S))
+          "--eval-duration", str(SMOKE_S), "--obs-norm", "warmup", "--bc-episodes", "1",
+          "--critic-warmup-updates", "1", "--critic-time", "--init-keep-prob", "0")
     return out
 
 

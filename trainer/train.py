@@ -24,6 +24,13 @@ Seeds. Training episode e of run seed S uses SUMO and turning-ratio seed 1000 + 
 (never the evaluation seeds 0..999), and its action sampling a generator seeded from (S, e), so
 an episode's rollout depends only on the weights it is given, not on which worker runs it.
 Training uses the peak scenario only (the paper trains on the peak hour).
+
+Beyond the paper's plain MAPPO (docs/training.md says why each exists and what it changed):
+reward centering (`--reward-centering`, on by default), a keep-the-green prior for the untrained
+actor (`--init-keep-prob`), input normalisation from warm-up episodes (`--obs-norm warmup`), a
+behaviour-cloning warm start from a reference Delta-t rule (`--bc-episodes`, with
+`--critic-warmup-updates` to fit the critic before the actor moves), and a time-aware critic
+(`--critic-time`).
 """
 from __future__ import annotations
 
@@ -96,13 +103,19 @@ class EpisodeResult:
     wall_s: float            # wall time of the rollout in the worker
 
 
-def decision_inputs(env: CorridorEnv, algo: str, obs: dict, agents: list[str]
+def decision_inputs(env: CorridorEnv, algo: str, obs: dict, agents: list[str], critic_time: bool = False
                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-    """(observations (B, obs_dim), agent indices (B,), global state (obs_dim of the critic) or
-    None for IPPO) of `agents` at the current step."""
+    """(observations (B, obs_dim), agent indices (B,), the MAPPO critic's state or None for
+    IPPO) of `agents` at the current step. With `critic_time` the state ends with the elapsed
+    fraction of the episode (the critic may see more than the actors: the return left depends
+    on the time left)."""
     index = np.array([env.possible_agents.index(a) for a in agents], dtype=np.int64)
     observations = np.stack([obs[a] for a in agents]).astype(np.float32)
-    state = env.state().astype(np.float32) if algo == "mappo" else None
+    state = None
+    if algo == "mappo":
+        state = env.state().astype(np.float32)
+        if critic_time:
+            state = np.append(state, np.float32(env.sim.now_s / env.env_config.duration_s))
     return observations, index, state
 
 
@@ -117,7 +130,8 @@ def greedy_actions(env: CorridorEnv, actor: Actor, obs: dict, infos: dict) -> di
 
 
 def run_rollout(env: CorridorEnv, actor: Actor, critic, algo: str, episode: int, seed: int,
-                generator: torch.Generator | None, greedy: bool = False) -> EpisodeResult:
+                generator: torch.Generator | None, greedy: bool = False, critic_time: bool = False
+                ) -> EpisodeResult:
     """One episode with the given networks; each agent's decisions become one trajectory."""
     started = time.perf_counter()
     obs, infos = env.reset(seed=seed)
@@ -130,7 +144,7 @@ def run_rollout(env: CorridorEnv, actor: Actor, critic, algo: str, episode: int,
         due = [a for a in env.agents if infos[a]["decision_due"]]
         actions = {}
         if due:
-            observations, index, state = decision_inputs(env, algo, obs, due)
+            observations, index, state = decision_inputs(env, algo, obs, due, critic_time)
             chosen, log_prob = act(actor, observations, index, greedy, generator)
             inputs = critic_input(algo, observations, None if state is None else
                                   np.tile(state, (len(due), 1)))
@@ -157,7 +171,7 @@ def run_rollout(env: CorridorEnv, actor: Actor, critic, algo: str, episode: int,
                     open_reward[a] = None
     sim_s = float(env.sim.now_s)
     # bootstrap: V of the observation after each agent's last transition (the episode's end)
-    end_obs, end_index, end_state = decision_inputs(env, algo, obs, agents)
+    end_obs, end_index, end_state = decision_inputs(env, algo, obs, agents, critic_time)
     end_inputs = critic_input(algo, end_obs, None if end_state is None else
                               np.tile(end_state, (len(agents), 1)))
     last_values = evaluate_values(critic, end_inputs, end_index)
@@ -205,20 +219,20 @@ def center_rewards(trajectories: list[AgentTransitions], gamma: float) -> dict[i
 _WORKER: dict = {}
 
 
-def _init_worker(env_config: EnvConfig, ppo: PPOConfig) -> None:
+def _init_worker(env_config: EnvConfig, ppo: PPOConfig, critic_time: bool = False) -> None:
     torch.set_num_threads(1)
     env = CorridorEnv(env_config)
-    actor, critic, _ = build_models(ppo, env.spec.obs_dim, env.spec.state_dim,
+    actor, critic, _ = build_models(ppo, env.spec.obs_dim, env.spec.state_dim + int(critic_time),
                                     len(env.possible_agents), len(env.deltas_s))
-    _WORKER.update(env=env, actor=actor, critic=critic, ppo=ppo)
+    _WORKER.update(env=env, actor=actor, critic=critic, ppo=ppo, critic_time=critic_time)
 
 
 class InProcessRollouts:
     """`--workers 1`: the rollouts run in this process (no pool to start); same interface as the
     pool's `map`, same worker state, so results are identical to a one-worker pool."""
 
-    def __init__(self, env_config: EnvConfig, ppo: PPOConfig) -> None:
-        _init_worker(env_config, ppo)
+    def __init__(self, env_config: EnvConfig, ppo: PPOConfig, critic_time: bool = False) -> None:
+        _init_worker(env_config, ppo, critic_time)
 
     def map(self, fn, tasks, chunksize: int = 1) -> list:
         return [fn(task) for task in tasks]
@@ -288,7 +302,7 @@ def _worker_rollout(task: tuple) -> EpisodeResult:
     w["critic"].load_state_dict(critic_state)
     generator = torch.Generator().manual_seed(sampling_seed(run_seed, episode))
     return run_rollout(w["env"], w["actor"], w["critic"], w["ppo"].algo, episode,
-                       episode_seed(run_seed, episode), generator)
+                       episode_seed(run_seed, episode), generator, critic_time=w["critic_time"])
 
 
 # =============================================================================================
@@ -327,6 +341,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     ap.add_argument("--bc-epochs", type=int, default=30)
     ap.add_argument("--critic-warmup-updates", type=int, default=0, metavar="K",
                     help="first K updates train only the critic (actor learning rate 0)")
+    ap.add_argument("--critic-time", action="store_true",
+                    help="MAPPO: the critic also sees the elapsed fraction of the episode")
     ap.add_argument("--reward-centering", choices=("on", "off"), default="on",
                     help="subtract each agent's mean reward per second of the batch (default on)")
     ap.add_argument("--obs-norm", choices=OBS_NORMS, default="none",
@@ -346,6 +362,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         if not ok:
             ap.error(f"{name} = {getattr(args, name[2:].replace('-', '_'))}: out of range")
     args.reward_centering = args.reward_centering == "on"
+    if args.critic_time and args.algo != "mappo":
+        ap.error("--critic-time needs --algo mappo (the IPPO critic sees the actor's observation)")
     if args.episodes_per_update is None:
         args.episodes_per_update = args.workers
     return args
@@ -515,7 +533,8 @@ def train(argv: list[str] | None = None) -> int:
     env_config, ppo = configs_of(args)
     env = CorridorEnv(env_config)        # the learner's copy: spaces, spec, manifest (no SUMO)
     n_agents, obs_dim, state_dim = len(env.possible_agents), env.spec.obs_dim, env.spec.state_dim
-    actor, critic, optimisers = build_models(ppo, obs_dim, state_dim, n_agents, len(env.deltas_s))
+    actor, critic, optimisers = build_models(ppo, obs_dim, state_dim + int(args.critic_time), n_agents,
+                                             len(env.deltas_s))
 
     if args.init_keep_prob > 0:
         set_keep_prior(actor, list(env.deltas_s).index(0), args.init_keep_prob)
@@ -555,8 +574,8 @@ def train(argv: list[str] | None = None) -> int:
     ctx = multiprocessing.get_context("spawn")
     bar = tqdm(total=n_updates * epu, initial=len(rows), unit="ep", dynamic_ncols=True,
                desc=f"{args.algo}/{args.scope}/{args.turning}")
-    pool = InProcessRollouts(env_config, ppo) if args.workers == 1 else \
-        ctx.Pool(args.workers, initializer=_init_worker, initargs=(env_config, ppo))
+    pool = InProcessRollouts(env_config, ppo, args.critic_time) if args.workers == 1 else \
+        ctx.Pool(args.workers, initializer=_init_worker, initargs=(env_config, ppo, args.critic_time))
     with pool:
         if update == 0 and args.bc_episodes and not args.resume:
             # warm start: clone the teacher rule on its own episodes, normalising with their states
