@@ -51,7 +51,9 @@ def answer_due(controllers: Mapping[str, Controller], layouts: Mapping[str, Inte
     for ident, controller in controllers.items():
         frame = frames[ident]
         if frame.decision_due:
-            plan = controller.plan(frame, neighbour_frames(layouts[ident], frames))
+            # every other frame: each controller reads only what its observation names (the
+            # neighbours for `neighbor` scope, the whole corridor for a `global` policy)
+            plan = controller.plan(frame, {k: f for k, f in frames.items() if k != ident})
             if plan is not None:
                 plans.append(plan)
     return plans
