@@ -186,3 +186,20 @@ def test_trainer_transitions_are_the_semi_mdp_intervals_between_an_agents_decisi
         assert traj.state.shape == (len(traj), env.spec.state_dim)
         assert not traj.done.any()      # the time limit truncates; it never terminates
     assert result.decisions == sum(len(t) for t in result.trajectories)
+
+
+def test_volume_range_draws_each_episodes_volume_from_its_seed_and_scales_the_demand():
+    env = make_env(duration_s=60, volume_range=(0.3, 1.0))
+    scales = [env.volume_scale(seed) for seed in range(20)]
+    assert all(0.3 <= s <= 1.0 for s in scales) and len(set(scales)) == 20
+    assert scales == [env.volume_scale(seed) for seed in range(20)]          # reproducible per seed
+    assert make_env(duration_s=60).volume_scale(5) == 1.0                      # off: the scenario volume
+    env.reset(seed=3)
+    used = sum(env.sim.demand.entry_vph.values())
+    env.close()
+    from sim_node.demand import scenario_demand
+    full = sum(scenario_demand(env.cfg, env.network, "peak", seed=3).entry_vph.values())
+    assert used == pytest.approx(scales[3] * full)
+    assert env.episode_volume_scale == scales[3]
+    with pytest.raises(ValueError, match="volume range"):
+        make_env(volume_range=(0.0, 1.0))

@@ -18,6 +18,11 @@ def test_experiments_write_tables_figures_and_resume(tmp_path):
         assert heading in readme
     assert "| ippo_neighbor_randomized_exp2 |" in readme and "| maxpressure |" in readme
     assert "python -m trainer.train corridor.yaml --algo mappo" in readme
+    commands = [line for line in readme.splitlines() if line.startswith("python -m trainer.train")]
+    mappo = next(c for c in commands if "--algo mappo" in c)
+    ippo = next(c for c in commands if "--algo ippo" in c)
+    assert "--bc-episodes 8" in mappo and "--bc-episodes 8" in ippo           # the default bc recipe
+    assert "--critic-time" in mappo and "--critic-time" not in ippo           # IPPO's critic has no time input
     assert (out / "figure8.png").stat().st_size > 0 and (out / "learning_curves.png").stat().st_size > 0
     again = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert again.returncode == 0 and "trained" not in again.stdout      # every cell was resumed

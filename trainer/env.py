@@ -41,7 +41,10 @@ TURNING_STRATEGIES = ("static", "randomized")
 class EnvConfig:
     """What an episode is. `turning`: `static` uses the scenario's ratios, `randomized` draws
     them per episode with the config's `demand.randomization_delta` (Turning Ratio
-    Randomization), unless `turning_noise` is given explicitly."""
+    Randomization), unless `turning_noise` is given explicitly. `volume_range` (lo, hi), if set,
+    draws each episode's volume scale uniformly from [lo, hi] with the episode's seed (demand
+    randomization, an extension of the paper, which trains on the peak volume only); otherwise
+    every episode runs at `volume_scale`."""
 
     config: str = "corridor.yaml"
     scenario: str = "peak"
@@ -50,6 +53,7 @@ class EnvConfig:
     turning: str = "static"
     turning_noise: float | None = None
     volume_scale: float = 1.0
+    volume_range: tuple[float, float] | None = None
     duration_s: int = 3600
     gamma: float = 0.99
     reward_scale: float = 0.01
@@ -63,6 +67,8 @@ class CorridorEnv(ParallelEnv):
         self.env_config = ec = env_config or EnvConfig()
         if ec.turning not in TURNING_STRATEGIES:
             raise ValueError(f"turning strategy {ec.turning!r}: expected static or randomized")
+        if ec.volume_range is not None and not 0 < ec.volume_range[0] <= ec.volume_range[1]:
+            raise ValueError(f"volume range {ec.volume_range}: expected 0 < lo <= hi")
         self.cfg = cfg or load_config(ec.config)
         self.network = network or load_network(self.cfg)
         self.layouts = self.network.layouts
@@ -91,12 +97,21 @@ class CorridorEnv(ParallelEnv):
             return ec.turning_noise
         return self.cfg.demand.randomization_delta if ec.turning == "randomized" else 0.0
 
+    def volume_scale(self, seed: int) -> float:
+        """The episode's volume scale: fixed, or drawn from `volume_range` with the episode seed."""
+        ec = self.env_config
+        if ec.volume_range is None:
+            return ec.volume_scale
+        rng = np.random.default_rng(np.random.SeedSequence([seed, 0x701E]))
+        return float(rng.uniform(*ec.volume_range))
+
     def reset(self, seed: int | None = None, options: dict | None = None):
         self.close()
         ec = self.env_config
         self.episode_seed = int(seed) if seed is not None else 0
+        self.episode_volume_scale = self.volume_scale(self.episode_seed)
         demand = scenario_demand(self.cfg, self.network, ec.scenario, duration_s=ec.duration_s,
-                                 volume_scale=ec.volume_scale, turning_noise=self.turning_noise(),
+                                 volume_scale=self.episode_volume_scale, turning_noise=self.turning_noise(),
                                  seed=self.episode_seed)
         self.sim = Simulation(self.network, demand, SimulationOptions(seed=self.episode_seed, start=self.plan.starts))
         self.agents = list(self.possible_agents)
@@ -161,6 +176,7 @@ class CorridorEnv(ParallelEnv):
         m = self.sim.close().as_dict()
         m["decisions"] = sum(e.decisions for e in self.sim.executors.values())
         m["missed_decisions"] = sum(e.misses for e in self.sim.executors.values())
+        m["volume_scale"] = self.episode_volume_scale
         return m
 
     def close(self):

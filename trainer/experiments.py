@@ -1,7 +1,17 @@
 """The paper's experiments on the corridor, with one command: tables, figures, seeds.
 
     python -m trainer.experiments corridor.yaml --out docs/results [--seeds N] [--episodes N]
-        [--duration S] [--workers 2] [--only baselines,table2,table3,table4,generalisation,figures]
+        [--duration S] [--workers 2] [--recipe bc|plain] [--train-arg ARG ...]
+        [--only baselines,table2,table3,table4,generalisation,figures]
+
+Every cell trains with the same recipe. `bc` (default) is the shipped policy's: PPO settings
+and a behaviour-cloning warm start from the queue rule (`--bc-episodes 8`), plus, for MAPPO, the
+critic's view of the elapsed time (`--critic-time`; IPPO's critic sees only the actor's
+observation, so it has none). It trains on the peak volume only, as the paper does (the shipped
+policy adds demand randomization, `--volume-range`, which is not part of the paper's method).
+`plain` is trainer.train's defaults: MAPPO from scratch, which did not learn within a budget
+like this one (docs/training.md, run A). `--train-arg` appends to the recipe (the last value of
+a repeated flag wins).
 
 Cells (each training run has its own seed; evaluation seeds are 0..N-1, never trained on):
 - baselines: fixed, maxpressure, actuated at peak and off-peak;
@@ -42,6 +52,12 @@ BASELINES = ("fixed", "maxpressure", "actuated")
 SCENARIOS = ("peak", "offpeak")
 VOLUME_SCALES = (0.5, 0.7, 0.9, 1.0, 1.1)
 TURNING_NOISES = (0.1, 0.3, 0.5)
+RECIPES = {
+    "bc": ("--gamma", "0.995", "--gae-lambda", "0.95", "--ent-coef", "0.001", "--lr", "2e-4",
+           "--episodes-per-update", "2", "--obs-norm", "warmup", "--init-keep-prob", "0",
+           "--bc-episodes", "8", "--critic-warmup-updates", "5"),
+    "plain": (),
+}
 METRICS = (("att_s", "ATT s"), ("awt_s", "AWT s"), ("ad_s", "AD s"), ("throughput_vph", "VC veh/h"))
 
 
@@ -58,6 +74,12 @@ def training_cells() -> list[dict]:
         cell["seed"] = 100 + k
         cell["name"] = f"{cell['algo']}_{cell['scope']}_{cell['turning']}_{cell['action_set']}"
     return cells
+
+
+def recipe_args(recipe: str, algo: str) -> list[str]:
+    """trainer.train flags of a recipe for one algorithm (see the module docstring)."""
+    extra = ["--critic-time"] if recipe == "bc" and algo == "mappo" else []
+    return [*RECIPES[recipe], *extra]
 
 
 def cell(cells: list[dict], **match) -> dict:
@@ -79,7 +101,8 @@ class Runner:
         argv = [self.args.config, "--algo", c["algo"], "--scope", c["scope"], "--turning", c["turning"],
                 "--action-set", c["action_set"], "--episodes", str(self.args.episodes), "--out", str(run),
                 "--seed", str(c["seed"]), "--duration", str(self.args.duration), "--workers",
-                str(self.args.workers), "--eval-seeds", "0", *self.args.train_args]
+                str(self.args.workers), "--eval-seeds", "0", *recipe_args(self.args.recipe, c["algo"]),
+                *self.args.train_args]
         self.commands.append("python -m trainer.train " + " ".join(shlex.quote(a) for a in argv))
         if (run / "manifest.json").exists():
             return run
@@ -224,7 +247,8 @@ def run(args) -> int:
            f"Produced by `python -m trainer.experiments {' '.join(shlex.quote(a) for a in args.argv)}`. "
            f"Evaluation seeds 0..{args.seeds - 1}, {args.duration} simulated s per episode, mean ± std over "
            f"seeds; every training run has its own seed (listed with its command below) and trains on the "
-           f"peak scenario only, for {args.episodes} episodes.", ""]
+           f"peak scenario only, for {args.episodes} episodes, with the `{args.recipe}` recipe "
+           f"(trainer.experiments' docstring; the commands below are complete).", ""]
     base = {}
     if parts & {"baselines", "table2", "table3", "table4", "generalisation"}:
         for c in BASELINES:
@@ -288,10 +312,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("config")
     ap.add_argument("--out", default="docs/results")
     ap.add_argument("--seeds", type=int, default=5, help="evaluation seeds per cell (default 5)")
-    ap.add_argument("--episodes", type=int, default=200, help="training episodes per policy (default 200)")
+    ap.add_argument("--episodes", type=int, default=120, help="training episodes per policy (default 120, as the shipped policy)")
     ap.add_argument("--duration", type=int, default=3600, help="simulated s per episode (default 3600)")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--only", default="", help=f"comma-separated parts: {','.join(PARTS)}")
+    ap.add_argument("--recipe", choices=sorted(RECIPES), default="bc",
+                    help="training recipe of every cell (default bc: the shipped policy's, peak volume only)")
     ap.add_argument("--train-arg", action="append", default=[], dest="train_args", metavar="ARG",
                     help="extra argument passed to every trainer.train run (repeatable)")
     args = ap.parse_args(argv)

@@ -320,6 +320,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     ap.add_argument("--out", required=True, metavar="DIR", help="run directory (logs, checkpoint, policy)")
     ap.add_argument("--seed", type=int, default=0, help="run seed (default 0)")
     ap.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
+    ap.add_argument("--volume-range", type=float, nargs=2, default=None, metavar=("LO", "HI"),
+                    help="draw each training episode's volume scale from U(LO, HI) (demand randomization, "
+                         "an extension of the paper; default: the peak volume in every episode)")
     ap.add_argument("--duration", type=int, default=3600, metavar="S", help="episode length, simulated s")
     ap.add_argument("--workers", type=int, default=2,
                     help="rollout worker processes (default 2; 1 runs the rollouts in this process)")
@@ -358,7 +361,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                      ("--eval-seeds", 0 <= args.eval_seeds <= 100),
                      ("--eval-duration", args.eval_duration >= 1),
                      ("--init-keep-prob", args.init_keep_prob == 0 or 1 / 9 < args.init_keep_prob < 1),
-                     ("--reward-scale", args.reward_scale > 0)):
+                     ("--reward-scale", args.reward_scale > 0),
+                     ("--volume-range", args.volume_range is None or 0 < args.volume_range[0] <= args.volume_range[1])):
         if not ok:
             ap.error(f"{name} = {getattr(args, name[2:].replace('-', '_'))}: out of range")
     args.reward_centering = args.reward_centering == "on"
@@ -385,6 +389,7 @@ def git_revision() -> str:
 def configs_of(args) -> tuple[EnvConfig, PPOConfig]:
     env_config = EnvConfig(config=str(args.config_path), scenario=TRAIN_SCENARIO, scope=args.scope,
                            action_set=args.action_set, turning=args.turning,
+                           volume_range=tuple(args.volume_range) if args.volume_range else None,
                            duration_s=args.duration, gamma=args.gamma, reward_scale=args.reward_scale)
     ppo = PPOConfig(algo=args.algo, gamma=args.gamma, gae_lambda=args.gae_lambda,
                     ent_coef=args.ent_coef, lr_actor=args.lr, lr_critic=args.lr,
@@ -398,7 +403,7 @@ def configs_of(args) -> tuple[EnvConfig, PPOConfig]:
 # =============================================================================================
 
 CSV_COLUMNS = ("episode", "update", "seed", "return", "att_s", "awt_s", "ad_s", "throughput_vph",
-               "unfinished", "backlog", "decisions", "sim_s", "rollout_wall_s", "elapsed_s",
+               "unfinished", "backlog", "decisions", "sim_s", "rollout_wall_s", "elapsed_s", "volume_scale",
                "losses/policy_loss", "losses/value_loss", "losses/entropy", "losses/approx_kl",
                "losses/clipfrac", "losses/explained_variance")
 
@@ -618,6 +623,7 @@ def train(argv: list[str] | None = None) -> int:
                 row = {"episode": r.episode, "update": update, "seed": r.seed, "return": r.episode_return,
                        **{k: float(m[k]) for k in ("att_s", "awt_s", "ad_s", "throughput_vph")},
                        "unfinished": m["unfinished"], "backlog": m["backlog"], "decisions": r.decisions,
+                       "volume_scale": float(m["volume_scale"]),
                        "sim_s": r.sim_s, "rollout_wall_s": r.wall_s, "elapsed_s": elapsed, **stats}
                 rows.append(row)
                 for key in ("return", "att_s", "awt_s", "throughput_vph"):
