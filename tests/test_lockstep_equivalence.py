@@ -23,6 +23,7 @@ LOCKSTEP_CONTROLLERS = [
     ("fixed", None),
     ("maxpressure", None),
     ("rl", "random"),
+    ("rl", "random-global"),     # a global-scope policy: each node listens to the whole corridor
 ]
 
 EXACT_KEYS = ("att_s", "awt_s", "ad_s", "throughput_vph", "completed", "unfinished", "teleported",
@@ -30,11 +31,11 @@ EXACT_KEYS = ("att_s", "awt_s", "ad_s", "throughput_vph", "completed", "unfinish
               "decisions", "missed_decisions", "clipped_plans", "seed")
 
 
-@pytest.mark.parametrize("controller,policy", LOCKSTEP_CONTROLLERS, ids=[c for c, _ in LOCKSTEP_CONTROLLERS])
+@pytest.mark.parametrize("controller,policy", LOCKSTEP_CONTROLLERS, ids=[p or c for c, p in LOCKSTEP_CONTROLLERS])
 def test_lockstep_ros_run_reproduces_the_offline_metrics_exactly(controller, policy, tmp_path, ros_domain_id):
     offline_log, ros_log = tmp_path / "offline_states.log", tmp_path / "ros_states.log"
-    if policy == "random":
-        policy = str(make_policy(tmp_path / "policy", seed=7))
+    if policy and policy.startswith("random"):
+        policy = str(make_policy(tmp_path / "policy", seed=7, scope="global" if policy.endswith("global") else "neighbor"))
     offline = run_episode(EpisodeSpec("corridor.yaml", controller, "offpeak", SEED, DURATION_S,
                                       policy=policy, state_log=str(offline_log)))
     report_path = tmp_path / "report.json"

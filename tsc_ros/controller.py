@@ -12,8 +12,9 @@ order) minus stale ones, so a plan depends on nothing but detector frames: what 
 offline is what runs here. It never imports torch (the RL actor is numpy;
 tests/test_controller_imports.py checks it).
 
-Topics: subscribes /<id>/detectors of its own intersection and of each neighbour (the config's
-topology, or the `neighbours` parameter), publishes GreenPlan on /<id>/green_plan
+Topics: subscribes /<id>/detectors of its own intersection, of each neighbour (the config's
+topology, or the `neighbours` parameter) and of every other intersection the controller reads
+(an RL policy of `global` scope reads the whole corridor), publishes GreenPlan on /<id>/green_plan
 (msgs_py.ros_codec). Frames are taken as serialized bytes (raw subscriptions) and decoded only
 when needed: the own frame when it can carry a due decision (the codec writes the boolean as the
 text ``true``, so a frame whose bytes lack it cannot be due), a neighbour's frame when the
@@ -170,9 +171,13 @@ class ControllerNode(Node):
             self.get_parameter("scenario").value, self.get_parameter("policy").value or None,
             tuple(neighbours) if neighbours is not None else None)
         self.ident = ident
+        # the other intersections this node listens to: its neighbours, and every intersection
+        # the controller's observation reads (the whole corridor for a `global` policy)
+        self.watched: tuple[str, ...] = tuple(dict.fromkeys(
+            (*self.layout.neighbours, *getattr(self.controller, "reads", ()))))
         # what a frame of each intersection read here must look like
         self._shapes = {i: (network.layouts[i].in_lanes, network.layouts[i].out_lanes, len(network.layouts[i].phases))
-                        for i in (ident, *self.layout.neighbours)}
+                        for i in (ident, *self.watched)}
         self.finished = Future()         # done when the sim node is gone
         self._last_own_at: float | None = None
 
@@ -186,7 +191,7 @@ class ControllerNode(Node):
         self._answered_id = -1
         self.create_subscription(DiagnosticArray, detectors_topic(ident), self._on_own_frame,
                                  DETECTOR_QOS, raw=True)
-        for n in self.layout.neighbours:
+        for n in self.watched:
             self.create_subscription(DiagnosticArray, detectors_topic(n),
                                      lambda raw, n=n: self._on_neighbour_frame(n, raw), DETECTOR_QOS, raw=True)
         # wall clock: under use_sim_time the simulated clock stands still while lockstep waits
@@ -196,7 +201,7 @@ class ControllerNode(Node):
             self.create_timer(min(_WATCHDOG_PERIOD_S, self.sim_timeout_s / 2), self._check_sim,
                               clock=Clock(clock_type=ClockType.STEADY_TIME))
         self.get_logger().info(
-            f"{self.kind} controller for {ident}; neighbours {', '.join(self.layout.neighbours) or 'none'}")
+            f"{self.kind} controller for {ident}; listens to {', '.join(self.watched) or 'no other intersection'}")
 
     # -- frames in -----------------------------------------------------------------------
     def _stamp_s(self, ident: str) -> float | None:
@@ -277,7 +282,7 @@ class ControllerNode(Node):
     def _try_answer(self, force: bool = False) -> None:
         frame = self._pending
         behind, fresh = [], []
-        for n in self.layout.neighbours:
+        for n in self.watched:
             stamp_s = self._stamp_s(n)
             if stamp_s is None or stamp_s < frame.stamp_s:
                 behind.append(n)

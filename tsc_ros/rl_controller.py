@@ -113,6 +113,9 @@ class RLController:
                                       policy.manifest["intersections"])
         self.layout, self.policy = layout, policy
         self.agent_index = policy.agent_index(layout.id)
+        # the other intersections the observation has slots for: the neighbours (`neighbor`
+        # scope), every other intersection (`global`), none (`local`); a ROS node subscribes to these
+        self.reads: tuple[str, ...] = policy.spec.slots(layout.id)
 
     def observation(self, frame: DetectorFrame, neighbours: Mapping[str, DetectorFrame]):
         frames = {**neighbours, frame.intersection: frame}
