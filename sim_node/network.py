@@ -84,6 +84,9 @@ class Network:
     sources: dict[str, str]            # entry point name -> edge id where vehicles enter
     successors: dict[str, tuple[str, ...]]   # edge -> edges a vehicle may take next (no U-turns)
     config: CorridorConfig
+    # the reward's reference speed (tsc_ros.observation.reward): the configured arterial speed of a
+    # generated corridor, otherwise the highest speed limit of a controlled incoming lane
+    speed_limit_mps: float
 
     def source_shares(self) -> dict[str, float]:
         """Entry point -> share of the entering volume (`fringe`: equal shares)."""
@@ -359,7 +362,11 @@ def load_network(cfg: CorridorConfig) -> Network:
         back = edge.getFromNode().getID()
         successors[edge.getID()] = tuple(sorted(
             e.getID() for e in edge.getOutgoing() if e.getToNode().getID() != back))
-    return Network(Path(net_file), layouts, _sources(cfg, net), successors, cfg)
+    if isinstance(cfg.network, GeneratedNetwork):
+        speed_limit = cfg.network.arterial_speed_kmh / 3.6
+    else:
+        speed_limit = max(net.getLane(lane).getSpeed() for lay in layouts.values() for lane in lay.in_lanes)
+    return Network(Path(net_file), layouts, _sources(cfg, net), successors, cfg, float(speed_limit))
 
 
 def _sources(cfg: CorridorConfig, net) -> dict[str, str]:

@@ -59,3 +59,11 @@ def test_grid_kind_builds_25_signals_with_fringe_sources():
     assert len(network.layouts) == 25
     assert {len(l.neighbours) for l in network.layouts.values()} == {2, 3, 4}
     assert len(network.sources) == 20 and sum(network.source_shares().values()) == pytest.approx(1.0)
+
+
+def test_the_reward_reference_speed_comes_from_the_network(grid_config):
+    """The speed term of the reward divides by the network's speed limit: the configured arterial
+    speed of a generated corridor, the fastest controlled incoming lane of any other net."""
+    assert load_network(load_config("corridor.yaml")).speed_limit_mps == pytest.approx(50 / 3.6)
+    assert load_network(load_config("grid5x5.yaml")).speed_limit_mps == pytest.approx(50 / 3.6, abs=0.01)   # the net stores 13.89
+    assert load_network(load_config(grid_config)).speed_limit_mps == pytest.approx(13.89)   # netgenerate's default

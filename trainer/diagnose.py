@@ -72,7 +72,7 @@ def diagnose(config: str, controller: str, policy: str | None, scenario: str, se
     if rule:
         controllers = {i: DeltaRule(network.layouts[i], rule) for i in network.layouts}
     cfg = network.config
-    speed_limit = cfg.network.arterial_speed_kmh / 3.6 if hasattr(cfg.network, "arterial_speed_kmh") else 13.9
+    speed_limit = network.speed_limit_mps
     greens = collections.defaultdict(list)
     deltas: collections.Counter = collections.Counter()
     terms = np.zeros(4)

@@ -77,7 +77,7 @@ class CorridorEnv(ParallelEnv):
         self.spec = observation_spec(self.layouts, ec.scope, self.cfg.detectors.range_m)
         self.deltas_s = action_values(ec.action_set)
         self.plan = start_plan(self.network, ec.scenario)
-        self.speed_limit_mps = self.cfg.network.arterial_speed_kmh / 3.6 if hasattr(self.cfg.network, "arterial_speed_kmh") else 13.9
+        self.speed_limit_mps = self.network.speed_limit_mps
         self.sim: Simulation | None = None
         self.frames = {}
 
