@@ -111,7 +111,12 @@ class Simulation:
             self._state_log.write("# t_s intersection phase_index interval green_s state\n")
         self._last_state: dict[str, str] = {}
         self._decisions: dict[str, Decision] = {}
-        self._poll()
+        # actuated reference: what SUMO's own controller runs, by intersection (phase, interval,
+        # second its green began, the last green it ran per phase); read back every second
+        self._actuated: dict[str, list] = {i: [0, "green", 0.0, [float(g) for g in e.greens_s]]
+                                           for i, e in self.executors.items()} if self.options.actuated else {}
+        if not self.options.actuated:
+            self._poll()
 
     def close(self) -> TripMetrics:
         """End the run and return its metrics (idempotent)."""
@@ -159,12 +164,15 @@ class Simulation:
             raise RuntimeError("the simulation is closed")
         if self.done:
             raise RuntimeError(f"the simulation reached its end ({self.duration_s} s)")
-        if not self.options.actuated:
+        if self.options.actuated:
+            self._read_actuated()
+        else:
             self._apply_states()
         libsumo.simulationStep()
         self.now_s += 1.0
         self._teleported += libsumo.simulation.getStartingTeleportNumber()
-        self._poll()
+        if not self.options.actuated:
+            self._poll()
         return self._frames()
 
     def _apply_states(self) -> None:
@@ -221,18 +229,39 @@ class Simulation:
             speeds = tuple([max(v[s_var], 0.0) if n else 0.0 for v, n in zip(values, counts)])
             departures = tuple([int(loops[loop][_LOOP_PASSED]) for loop in self._loop_ids[ident]])
             due = executor.due
+            if self.options.actuated:
+                k, interval, began, greens = self._actuated[ident]
+                phase, elapsed, green_s = k, self.now_s - began, tuple(greens)
+                next_phase, due = (k + 1) % len(layout.phases), None
+            else:
+                phase, interval, elapsed = executor.phase_index, executor.interval, float(executor.elapsed_s)
+                next_phase, green_s = executor.next_phase_index, tuple([float(g) for g in executor.greens_s])
             frames[ident] = DetectorFrame(
-                intersection=ident, stamp_s=self.now_s, phase_index=executor.phase_index,
-                interval=executor.interval, elapsed_s=float(executor.elapsed_s),
+                intersection=ident, stamp_s=self.now_s, phase_index=phase,
+                interval=interval, elapsed_s=elapsed,
                 decision_due=due is not None and due.stamp_s == self.now_s,
-                decision_id=executor.decision_id, next_phase_index=executor.next_phase_index,
-                green_s=tuple([float(g) for g in executor.greens_s]),
+                decision_id=executor.decision_id, next_phase_index=next_phase,
+                green_s=green_s,
                 lane_ids=layout.in_lanes, counts=counts, halting=tuple([int(v[h_var]) for v in values]),
                 speeds_mps=speeds, departures=departures,
                 out_lane_ids=layout.out_lanes, out_counts=tuple([int(area[det][n_var]) for det in outs]))
         return frames
 
     # -- SUMO's actuated reference -------------------------------------------------------
+    def _read_actuated(self) -> None:
+        """Before a step: the phase SUMO's actuated program runs during it (green, yellow[,
+        all-red] per phase, as `_write_actuated_programs` wrote them), so the frame after the step
+        reports it as the executor's frames report theirs; no decision is ever due."""
+        per = 3 if self.cfg.signal.all_red_s > 0 else 2
+        for ident, view in self._actuated.items():
+            k, step = divmod(libsumo.trafficlight.getPhase(ident), per)
+            interval = ("green", "yellow", "all_red")[step]
+            if interval == "green" and (view[0] != k or view[1] != "green"):
+                view[2] = self.now_s                       # this step is the green's first second
+            elif interval == "yellow" and view[1] == "green":
+                view[3][k] = self.now_s - view[2]          # the green SUMO just ended ran this long
+            view[0], view[1] = k, interval
+
     def _write_actuated_programs(self) -> Path:
         rows = ["<additional>"]
         y, ar = self.cfg.signal.yellow_s, self.cfg.signal.all_red_s

@@ -71,3 +71,36 @@ def test_evaluate_cli_writes_the_documented_json():
     assert result["seeds"] == [0, 1] and len(result["per_seed"]) == 2
     assert result["att_s"] == pytest.approx(sum(r["att_s"] for r in result["per_seed"]) / 2)
     assert "actuated" in done.stdout.splitlines()[2]
+
+
+def test_frames_under_sumo_actuated_report_the_phase_sumo_runs(corridor):
+    """The actuated reference: SUMO switches phases itself, and the frames follow it (cyclic
+    order, green/yellow/all-red, elapsed since the green began, the greens it ran within
+    [gmin, gmax]); no decision is ever due."""
+    cfg, network = corridor
+    demand = scenario_demand(cfg, network, "offpeak", duration_s=600, seed=2)
+    per_phase = 3 if cfg.signal.all_red_s > 0 else 2
+    seen = {i: set() for i in network.layouts}
+    with Simulation(network, demand, SimulationOptions(seed=2, actuated=True)) as sim:
+        frames = sim.observe()
+        previous = frames
+        while not sim.done:
+            sumo_phase = {i: libsumo.trafficlight.getPhase(i) for i in network.layouts}
+            frames = sim.advance()
+            for ident, f in frames.items():
+                layout = network.layouts[ident]
+                assert not f.decision_due
+                k, step = divmod(sumo_phase[ident], per_phase)
+                assert (f.phase_index, f.interval) == (k, ("green", "yellow", "all_red")[step])
+                p = previous[ident]
+                if f.phase_index == p.phase_index:
+                    assert f.elapsed_s == p.elapsed_s + 1
+                else:
+                    assert f.phase_index == (p.phase_index + 1) % len(layout.phases) and f.elapsed_s == 1
+                if p.interval == "green" and f.interval == "yellow":
+                    ran = f.green_s[f.phase_index]
+                    ph = layout.phases[f.phase_index]
+                    assert ran == p.elapsed_s and ph.min_green_s <= ran <= ph.max_green_s
+                    seen[ident].add(f.phase_index)
+            previous = frames
+    assert all(seen[i] == set(range(len(network.layouts[i].phases))) for i in network.layouts)
