@@ -84,6 +84,13 @@ DETECTOR_QOS = QoSProfile(
 PLAN_QOS = QoSProfile(
     depth=10, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.RELIABLE,
     durability=DurabilityPolicy.VOLATILE)
+# The sim node's own plan subscriptions keep the last 100: nothing authenticates a publisher on
+# /<id>/green_plan, so a burst of bad plans racing the real one must not push it out of the
+# queue before it is read (it would cost a decision, safely: the executor's fallback). Depth is
+# not part of QoS matching, so any reliable publisher (a controller, `ros2 topic pub`) matches.
+PLAN_INBOX_QOS = QoSProfile(
+    depth=100, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.VOLATILE)
 METRICS_QOS = QoSProfile(
     depth=10, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.RELIABLE,
     durability=DurabilityPolicy.VOLATILE)

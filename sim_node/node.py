@@ -82,7 +82,7 @@ from rcl_interfaces.msg import ParameterDescriptor
 from rosgraph_msgs.msg import Clock
 
 from msgs_py.messages import CorridorMetrics, DetectorFrame, MessageError
-from msgs_py.ros_codec import (DETECTOR_QOS, METRICS_QOS, METRICS_TOPIC, PLAN_QOS, decode_green_plan,
+from msgs_py.ros_codec import (DETECTOR_QOS, METRICS_QOS, METRICS_TOPIC, PLAN_INBOX_QOS, decode_green_plan,
                                detectors_topic, encode_corridor_metrics, serialize_detector_frame,
                                green_plan_topic, seconds_to_stamp)
 from sim_node.config import ConfigError
@@ -146,7 +146,7 @@ class SimNode(Node):
         self._detector_pubs = {i: self.create_publisher(DiagnosticArray, detectors_topic(i), DETECTOR_QOS)
                                for i in self.ids}
         self._plan_subs = {i: self.create_subscription(DiagnosticArray, green_plan_topic(i),
-                                                       functools.partial(self._on_plan, i), PLAN_QOS)
+                                                       functools.partial(self._on_plan, i), PLAN_INBOX_QOS)
                            for i in self.ids}
 
         self.sim: Simulation | None = None

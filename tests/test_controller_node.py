@@ -145,3 +145,15 @@ def test_the_wait_for_a_neighbour_is_bounded_by_neighbour_wait_s(node):
     finally:
         executor.shutdown()
         helper.destroy_node()
+
+
+def test_a_forged_frame_with_a_far_ahead_decision_id_does_not_silence_later_decisions(node):
+    """Anyone can publish on /int3/detectors: a well-formed frame claiming decision 10**9 is
+    answered (the sim node rejects that plan: it owes another decision), and the real decisions
+    after it are still answered, each once."""
+    node._on_own_frame(serialize_detector_frame(frame("int3", 30.0, due=True, decision_id=10**9)))
+    real = serialize_detector_frame(frame("int3", 31.0, due=True, decision_id=12))
+    node._on_own_frame(real)
+    node._on_own_frame(real)
+    node._on_own_frame(serialize_detector_frame(frame("int3", 60.0, due=True, decision_id=13)))
+    assert [p.decision_id for p in node.test_published] == [10**9, 12, 13]

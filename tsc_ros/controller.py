@@ -251,7 +251,10 @@ class ControllerNode(Node):
         if _DUE_MARK not in raw:
             return
         frame = self.frame(self.ident)
-        if frame is None or not frame.decision_due or frame.decision_id <= self._answered_id:
+        # one answer per decision: a repeat of the last answered one is dropped; any other id is
+        # answered (the sim node takes only the plan of the decision it owes), so a forged frame
+        # with a far-ahead id costs one rejected plan, not the decisions that follow
+        if frame is None or not frame.decision_due or frame.decision_id == self._answered_id:
             return
         self._pending = frame
         self._pending_deadline = time.monotonic() + self.neighbour_wait_s

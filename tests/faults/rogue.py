@@ -7,8 +7,8 @@
 +inf, -inf, negative and huge greens, the wrong phase, another or an unknown intersection, a
 future, a past and a negative decision id, a NaN stamp, a value that is not a number), and
 bytes that are not a message, next to the real controller's answer (which of them the sim node
-sees first is a race). The burst stays within the plan topic's queue (KEEP_LAST 10): a longer
-one can push the real answer out of the sim node's queue before it is read (a flood, not bad
+sees first is a race). A burst should stay within the sim node's plan inbox (KEEP_LAST 100): a
+longer one can push the real answer out of the queue before it is read (a flood, not bad
 content).
 
 --answer: be the only controller of the listed intersections: for each decision publish every

@@ -15,11 +15,12 @@ with the invariant checker (zero violations):
 
 2. A bringup run (rl controllers with a test policy, so controllers read their neighbours'
 frames) with tests/faults/rogue.py publishing, next to the real nodes:
-- for every decision of int2 and int3, four bad GreenPlans, taking turns through every kind:
+- for every decision of int2 and int3, a burst of 30 bad GreenPlans, taking turns through every kind:
   NaN, +inf, -inf, negative and huge greens, the wrong phase, another intersection's and an
   unknown intersection's id, a future, a past and a negative decision id, a NaN stamp, a green
-  that is not a number; and bytes that are not a message (a burst within the plan topic's
-  queue depth of 10: a longer one is a flood that can push the real plan out of the queue);
+  that is not a number; and bytes that are not a message (30 is three times the depth of a
+  controller's plan queue, within the sim node's inbox of 100: a longer burst is a flood that
+  can push the real plan out before it is read, and costs that decision, safely);
 - on /int2/detectors and /int3/detectors, frames of the wrong length claiming a decision is due,
   and bytes that are not a message.
 
@@ -96,7 +97,7 @@ def test_rogue_plans_and_frames_are_ignored_or_clipped_and_the_invariants_hold(t
         # after the handshake, so the rogue's topics cannot pass for a controller's
         assert wait_for_output(bringup, "every controller is up", 50.0), bringup.describe()
         rogue = start_rogue(tmp_path, ros_domain_id, "--plans", ",".join(TARGETS), "--frames", ",".join(TARGETS),
-                            "--period", "0.2")
+                            "--period", "0.2", "--burst", "30")
         assert wait_for_output(rogue, "rogue ready", 20.0), rogue.describe()
         code = finish(bringup, 55.0)
     finally:
