@@ -14,7 +14,7 @@ def test_experiments_write_tables_figures_and_resume(tmp_path):
     assert first.returncode == 0, first.stderr[-2000:]
     assert first.stdout.count("trained 2 episodes") == 2          # ippo and mappo
     readme = (out / "README.md").read_text()
-    for heading in ("## Baselines", "Table 3", "## Figures", "## Commands"):
+    for heading in ("## Baselines", "Table 3", "## Figures", "## The paper's claims", "## Commands"):
         assert heading in readme
     assert "| ippo_neighbor_randomized_exp2 |" in readme and "| maxpressure |" in readme
     assert "python -m trainer.train corridor.yaml --algo mappo" in readme
@@ -33,3 +33,20 @@ def test_experiments_refuse_an_unknown_part(tmp_path):
     done = subprocess.run([sys.executable, "-m", "trainer.experiments", "corridor.yaml", "--out", str(tmp_path),
                            "--only", "table9"], capture_output=True, text=True, timeout=120)
     assert done.returncode == 2 and "table9" in done.stderr
+
+
+def test_claim_verdicts_come_from_paired_per_seed_differences():
+    from trainer.experiments import claims_table, paired
+
+    def result(values):
+        return {"att_s": sum(values) / len(values), "per_seed": [{"seed": k, "att_s": v} for k, v in enumerate(values)]}
+
+    mappo, ippo = "mappo_neighbor_randomized_exp2", "ippo_neighbor_randomized_exp2"
+    assert paired(result([10, 12, 14]), result([11, 13, 15]), "att_s") == (-1.0, 0.0, 3)
+    cases = {"holds": ([100, 101, 102, 103, 104], [110, 111, 112, 113, 114]),
+             "holds, within noise": ([100, 101, 102, 103, 104], [90, 112, 101, 115, 93]),
+             "does not hold": ([110, 111, 112, 113, 114], [100, 101, 102, 103, 104])}
+    for verdict, (a, b) in cases.items():
+        results = {(mappo, "peak", 1.0, 0.0): result(a), (ippo, "peak", 1.0, 0.0): result(b)}
+        [row] = [line for line in claims_table(results)[2:]]
+        assert row.endswith(f"| {verdict} |") and "230.6 vs 298.4" in row, row

@@ -92,6 +92,7 @@ class Runner:
         self.out = Path(args.out)
         self.config = str(load_config(args.config).path)
         self.commands: list[str] = []
+        self.results: dict[tuple[str, str, float, float], dict] = {}   # (label, scenario, volume, noise)
 
     # -- training ------------------------------------------------------------------------
     def policy(self, c: dict) -> Path:
@@ -121,13 +122,16 @@ class Runner:
                              f"--scenario {scenario} --seeds {self.args.seeds} --volume-scale {volume_scale:g} "
                              f"--turning-noise {turning_noise:g} --duration {self.args.duration}")
         if path.exists():
-            return json.loads(path.read_text())
+            result = json.loads(path.read_text())
+            self.results[(label, scenario, volume_scale, turning_noise)] = result
+            return result
         specs = [EpisodeSpec(self.config, controller, scenario, k, self.args.duration, volume_scale, turning_noise,
                              str(policy) if policy else None) for k in range(self.args.seeds)]
         result = summarize(controller, scenario, evaluate(specs, self.args.workers))
         result["label"] = label
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text(json.dumps(result, indent=2) + "\n")
+        self.results[(label, scenario, volume_scale, turning_noise)] = result
         return result
 
 
@@ -140,6 +144,79 @@ def table(rows: list[tuple[str, dict, dict]]) -> list[str]:
         cells = [f"{r[k]:.1f} ± {r[k + '_std']:.1f}" if k != "throughput_vph" else f"{r[k]:.0f} ± {r[k + '_std']:.0f}"
                  for r in (peak, off) for k, _ in METRICS]
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return lines
+
+
+# The paper's claims, each as "method A has a lower metric than method B" in one condition:
+# (claim, scenario, metric, A, B, paper's A, paper's B, volume scale, turning noise). Cell labels
+# are training_cells() names; the paper's figures are its Tables 2-4 (Vissim, its own corridor).
+M = "mappo_{}_{}_exp2"
+CLAIMS = (
+    ("MAPPO (neighbour, randomized) beats MaxPressure at peak", "peak", "att_s",
+     M.format("neighbor", "randomized"), "maxpressure", 230.58, 265.79, 1.0, 0.0),
+    ("... and off-peak, a volume never trained on", "offpeak", "att_s",
+     M.format("neighbor", "randomized"), "maxpressure", 124.37, 126.57, 1.0, 0.0),
+    *[(f"randomized beats static training, {sc} observation, {scen}", scen, "att_s",
+       M.format(sc, "randomized"), M.format(sc, "static"), *paper, 1.0, 0.0)
+      for scen, pairs in (("peak", {"local": (242.96, 266.07), "neighbor": (230.58, 249.54),
+                                    "global": (256.39, 262.24)}),
+                          ("offpeak", {"local": (129.37, 132.20), "neighbor": (124.37, 130.27),
+                                       "global": (119.32, 135.71)}))
+      for sc, paper in pairs.items()],
+    ("randomization cuts off-peak waiting time (AWT) of the neighbour policy by over 10 %", "offpeak", "awt_s",
+     M.format("neighbor", "randomized"), M.format("neighbor", "static"), 44.09, 50.02, 1.0, 0.0),
+    ("static training falls behind MaxPressure off-peak (neighbour)", "offpeak", "att_s",
+     "maxpressure", M.format("neighbor", "static"), 126.57, 130.27, 1.0, 0.0),
+    *[(f"neighbour observation beats {other} at peak ({t})", "peak", "att_s",
+       M.format("neighbor", t), M.format(other, t), *paper, 1.0, 0.0)
+      for t, others in (("static", {"local": (249.54, 266.07), "global": (249.54, 262.24)}),
+                        ("randomized", {"local": (230.58, 242.96), "global": (230.58, 256.39)}))
+      for other, paper in others.items()],
+    ("global observation is best off-peak (randomized), ahead of neighbour", "offpeak", "att_s",
+     M.format("global", "randomized"), M.format("neighbor", "randomized"), 119.32, 124.37, 1.0, 0.0),
+    *[(f"MAPPO (centralised critic) beats IPPO, {scen}", scen, "att_s", M.format("neighbor", "randomized"),
+       "ippo_neighbor_randomized_exp2", *paper, 1.0, 0.0)
+      for scen, paper in (("peak", (230.58, 298.43)), ("offpeak", (124.37, 134.20)))],
+    *[(f"exponential {a} beats {b}, {scen}", scen, "att_s", f"mappo_neighbor_randomized_{a}",
+       f"mappo_neighbor_randomized_{b}", *paper, 1.0, 0.0)
+      for scen, table in (("peak", {"exp2": 230.58, "exp3": 234.36, "linear-small": 263.11, "linear-large": 283.56}),
+                          ("offpeak", {"exp2": 124.37, "exp3": 125.98, "linear-small": 158.10, "linear-large": 144.96}))
+      for a in ("exp2", "exp3") for b in ("linear-small", "linear-large")
+      for paper in ((table[a], table[b]),)],
+    *[(f"MAPPO (neighbour, randomized) beats MaxPressure at peak volume x{v:g}", "peak", "att_s",
+       M.format("neighbor", "randomized"), "maxpressure", None, None, v, 0.0) for v in (0.7, 0.9)],
+    ("randomized beats static training under unseen turning noise delta=0.5 (neighbour)", "peak", "att_s",
+     M.format("neighbor", "randomized"), M.format("neighbor", "static"), None, None, 1.0, 0.5),
+)
+
+
+def paired(a: dict, b: dict, metric: str) -> tuple[float, float, int]:
+    """Mean and standard error of a - b over the seeds both were evaluated on."""
+    by_seed = {r["seed"]: float(r[metric]) for r in b["per_seed"]}
+    d = np.array([float(r[metric]) - by_seed[r["seed"]] for r in a["per_seed"] if r["seed"] in by_seed])
+    se = float(d.std(ddof=1) / np.sqrt(len(d))) if len(d) > 1 else float("inf")
+    return float(d.mean()), se, len(d)
+
+
+def claims_table(results: dict) -> list[str]:
+    """Which of the paper's claims hold here: each compares A and B on the same evaluation
+    seeds; a claim holds when A's metric is lower, clearly when the paired difference is more
+    than two standard errors from zero."""
+    lines = ["| claim | paper A vs B | ours A vs B (s) | paired A − B over seeds (s) | verdict |",
+             "| --- | --- | --- | --- | --- |"]
+    for text, scen, metric, a, b, pa, pb, v, n in CLAIMS:
+        ra, rb = results.get((a, scen, v, n)), results.get((b, scen, v, n))
+        if ra is None or rb is None:
+            continue
+        d, se, k = paired(ra, rb, metric)
+        if d < 0:
+            verdict = "holds" if -d > 2 * se else "holds, within noise"
+        else:
+            verdict = "does not hold" if d > 2 * se else "does not hold, within noise"
+        paper = f"{pa:.1f} vs {pb:.1f}" if pa is not None else "–"
+        name = metric.split("_")[0].upper()
+        lines.append(f"| {text} (A = {a}, B = {b}; {name}) | {paper} | {ra[metric]:.1f} vs {rb[metric]:.1f} | "
+                     f"{d:+.1f} ± {se:.1f} ({k} seeds) | {verdict} |")
     return lines
 
 
@@ -300,6 +377,13 @@ def run(args) -> int:
                 f"Green of {data['intersection']}'s primary phase at each of its decisions against the vehicles "
                 f"on its critical lane {data['critical_lane']} (peak, seed 0, {c['name']}); dashed: the "
                 f"fixed-time green; shaded: [gmin, gmax] (the paper's Figure 8):", "", "![figure 8](figure8.png)", ""]
+    claims = claims_table(r.results)
+    if len(claims) > 2:
+        doc += ["## The paper's claims on this corridor", "",
+                "Each row compares method A with method B on the same evaluation seeds (the paper: its "
+                "Tables 2–4, Vissim, its own corridor, a single run each). The verdict is computed from "
+                "the per-seed results above: a claim holds when A's mean is lower, clearly so when the "
+                "paired difference is more than two standard errors from zero.", ""] + claims + [""]
     doc += ["## Commands", "", "```"] + list(dict.fromkeys(r.commands)) + ["```", ""]
     (out / "README.md").write_text("\n".join(doc))
     print(f"wrote {out / 'README.md'}")
