@@ -13,7 +13,10 @@ This module owns these diagnostics and the reference Delta-t rules used to check
 training reward ranks policies as ATT does: `rule:zero` (keep every green), `rule:min` /
 `rule:max` (always the largest cut / extension, -8 s / +8 s in exp2, i.e. drift to the minimum / maximum greens) and `rule:queue`
 (green = 4 s + 2 s per vehicle on the longest lane the next phase serves, reached with the
-action-set step nearest to it). The rules are diagnostics and, for `trainer.train --bc-episodes`,
+action-set step nearest to it) and `rule:queue-floor` (the first phase, the arterial's main one
+in the shipped corridor, gets at least `floor_s` = 25 s, else 4 s + 2 s per vehicle; every other
+phase gets 2 s per vehicle, so a phase without a queue runs its minimum: at low volume the
+arterial keeps long greens and minor phases are kept short). The rules are diagnostics and, for `trainer.train --bc-episodes`,
 a teacher to warm-start the actor; they are not controllers the project ships.
 """
 from __future__ import annotations
@@ -32,7 +35,7 @@ from tsc_ros.control import answer_due
 from tsc_ros.observation import reward
 from trainer.evaluate import EpisodeSpec, prepare_episode
 
-RULES = ("zero", "min", "max", "queue")
+RULES = ("zero", "min", "max", "queue", "queue-floor")
 WINDOW_S = 600      # reward sums are also printed per window of this many simulated seconds
 
 
@@ -42,9 +45,9 @@ class DeltaRule:
     acyclic = False
 
     def __init__(self, layout: IntersectionLayout, rule: str, base_s: float = 4.0, per_vehicle_s: float = 2.0,
-                 action_set: str = "exp2"):
+                 action_set: str = "exp2", floor_s: float = 25.0):
         self.layout, self.rule, self.name = layout, rule, f"rule:{rule}"
-        self.base_s, self.per_vehicle_s = base_s, per_vehicle_s
+        self.base_s, self.per_vehicle_s, self.floor_s = base_s, per_vehicle_s, floor_s
         self.values = np.array(ACTION_SETS[action_set], dtype=float)
         self.lanes = [sorted({layout.links[k].in_lane for k in p.served_links}) for p in layout.phases]
 
@@ -56,7 +59,10 @@ class DeltaRule:
             index = {lane: k for k, lane in enumerate(frame.lane_ids)}
             queue = max(frame.counts[index[lane]] for lane in self.lanes[q])
             phase = self.layout.phases[q]
-            target = min(max(self.base_s + self.per_vehicle_s * queue, phase.min_green_s), phase.max_green_s)
+            target = self.base_s + self.per_vehicle_s * queue
+            if self.rule == "queue-floor":
+                target = max(target, self.floor_s) if q == 0 else self.per_vehicle_s * queue
+            target = min(max(target, phase.min_green_s), phase.max_green_s)
             delta = float(self.values[np.argmin(np.abs(self.values - (target - frame.green_s[q])))])
         return plan_from_action(frame, delta, self.name)
 

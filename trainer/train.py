@@ -340,7 +340,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                     help="initial probability of Delta-t = 0 (default 0.5; 0: the plain uniform init)")
     ap.add_argument("--bc-episodes", type=int, default=0, metavar="N",
                     help="warm-start the actor by cloning --bc-rule on N teacher episodes (default 0: off)")
-    ap.add_argument("--bc-rule", default="queue", choices=("queue",))
+    ap.add_argument("--bc-rule", default="queue", choices=("queue", "queue-floor"),
+                    help="the teacher (trainer.diagnose.DeltaRule; default queue)")
     ap.add_argument("--bc-epochs", type=int, default=30)
     ap.add_argument("--critic-warmup-updates", type=int, default=0, metavar="K",
                     help="first K updates train only the critic (actor learning rate 0)")
