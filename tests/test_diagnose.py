@@ -29,7 +29,7 @@ def due_frame(next_phase: int, count: int, greens=(35.0, 10.0, 20.0)) -> Detecto
     ("queue", 0, 3, 27.0),          # target 4 + 2*3 = 10 s, clipped to gmin 15; nearest step from 35 is -8
     ("queue", 2, 10, 24.0),         # target 24 s: +4 from 20 s
     ("queue-floor", 0, 0, 27.0),    # the arterial's floor, 25 s: nearest step from 35 is -8
-    ("queue-floor", 0, 14, 33.0),   # 4 + 2*14 = 32 s > floor: from 35 s, -2 (33 s) is nearest
+    ("queue-floor", 0, 14, 33.0),   # minor queues of 14 > 3: no floor, 4 + 2*14 = 32 s; -2 (33 s) is nearest
     ("queue-floor", 1, 0, 6.0),     # minor phase without a queue: its minimum (6 s), -4 from 10 s
     ("queue-floor", 2, 6, 12.0),    # minor: 2 s per vehicle, 12 s: -8 from 20 s
 ])
@@ -50,3 +50,10 @@ def test_diagnose_cli_prints_metrics_greens_and_rewards():
     bad = subprocess.run([sys.executable, "-m", "trainer.diagnose", "corridor.yaml", "--controller", "rule:nope"],
                          capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2 and "rule:nope" in bad.stderr
+
+
+def test_the_arterial_floor_holds_only_while_the_minor_phases_have_no_queue():
+    rule = DeltaRule(LAYOUT, "queue-floor")
+    greens = (25.0, 10.0, 20.0)
+    assert rule.plan(due_frame(0, 3, greens)).green_s == 25.0     # minor queues of 3: floor 25 s kept
+    assert rule.plan(due_frame(0, 5, greens)).green_s == 17.0     # 5 > 3: 4 + 2*5 = 14 -> gmin 15; -8 nearest

@@ -13,10 +13,11 @@ This module owns these diagnostics and the reference Delta-t rules used to check
 training reward ranks policies as ATT does: `rule:zero` (keep every green), `rule:min` /
 `rule:max` (always the largest cut / extension, -8 s / +8 s in exp2, i.e. drift to the minimum / maximum greens) and `rule:queue`
 (green = 4 s + 2 s per vehicle on the longest lane the next phase serves, reached with the
-action-set step nearest to it) and `rule:queue-floor` (the first phase, the arterial's main one
-in the shipped corridor, gets at least `floor_s` = 25 s, else 4 s + 2 s per vehicle; every other
-phase gets 2 s per vehicle, so a phase without a queue runs its minimum: at low volume the
-arterial keeps long greens and minor phases are kept short). The rules are diagnostics and, for `trainer.train --bc-episodes`,
+action-set step nearest to it) and `rule:queue-floor`: the first phase (the arterial's main one
+in the shipped corridor) gets 4 s + 2 s per vehicle, and at least `floor_s` = 25 s while no other
+phase has more than `floor_queue` = 3 vehicles on its longest lane; every other phase gets 2 s
+per vehicle (its minimum without a queue). At low volume the arterial keeps long greens and the
+minor phases stay short; under load it behaves like `rule:queue`. The rules are diagnostics and, for `trainer.train --bc-episodes`,
 a teacher to warm-start the actor; they are not controllers the project ships.
 """
 from __future__ import annotations
@@ -45,9 +46,10 @@ class DeltaRule:
     acyclic = False
 
     def __init__(self, layout: IntersectionLayout, rule: str, base_s: float = 4.0, per_vehicle_s: float = 2.0,
-                 action_set: str = "exp2", floor_s: float = 25.0):
+                 action_set: str = "exp2", floor_s: float = 25.0, floor_queue: int = 3):
         self.layout, self.rule, self.name = layout, rule, f"rule:{rule}"
-        self.base_s, self.per_vehicle_s, self.floor_s = base_s, per_vehicle_s, floor_s
+        self.base_s, self.per_vehicle_s = base_s, per_vehicle_s
+        self.floor_s, self.floor_queue = floor_s, floor_queue
         self.values = np.array(ACTION_SETS[action_set], dtype=float)
         self.lanes = [sorted({layout.links[k].in_lane for k in p.served_links}) for p in layout.phases]
 
@@ -57,11 +59,13 @@ class DeltaRule:
             delta = {"zero": 0.0, "min": float(self.values.min()), "max": float(self.values.max())}[self.rule]
         else:
             index = {lane: k for k, lane in enumerate(frame.lane_ids)}
-            queue = max(frame.counts[index[lane]] for lane in self.lanes[q])
+            queues = [max(frame.counts[index[lane]] for lane in lanes) for lanes in self.lanes]
             phase = self.layout.phases[q]
-            target = self.base_s + self.per_vehicle_s * queue
-            if self.rule == "queue-floor":
-                target = max(target, self.floor_s) if q == 0 else self.per_vehicle_s * queue
+            target = self.base_s + self.per_vehicle_s * queues[q]
+            if self.rule == "queue-floor" and q != 0:
+                target = self.per_vehicle_s * queues[q]
+            elif self.rule == "queue-floor" and max(queues[1:], default=0) <= self.floor_queue:
+                target = max(target, self.floor_s)
             target = min(max(target, phase.min_green_s), phase.max_green_s)
             delta = float(self.values[np.argmin(np.abs(self.values - (target - frame.green_s[q])))])
         return plan_from_action(frame, delta, self.name)

@@ -97,19 +97,22 @@ class CorridorEnv(ParallelEnv):
             return ec.turning_noise
         return self.cfg.demand.randomization_delta if ec.turning == "randomized" else 0.0
 
-    def volume_scale(self, seed: int) -> float:
-        """The episode's volume scale: fixed, or drawn from `volume_range` with the episode seed."""
+    def volume_scale(self, seed: int, volume_range: tuple[float, float] | None = None) -> float:
+        """The episode's volume scale: fixed, or drawn with the episode seed from `volume_range`
+        (the argument, else the env config's)."""
         ec = self.env_config
-        if ec.volume_range is None:
+        volume_range = volume_range or ec.volume_range
+        if volume_range is None:
             return ec.volume_scale
         rng = np.random.default_rng(np.random.SeedSequence([seed, 0x701E]))
-        return float(rng.uniform(*ec.volume_range))
+        return float(rng.uniform(*volume_range))
 
     def reset(self, seed: int | None = None, options: dict | None = None):
         self.close()
         ec = self.env_config
         self.episode_seed = int(seed) if seed is not None else 0
-        self.episode_volume_scale = self.volume_scale(self.episode_seed)
+        # options={"volume_range": (lo, hi)}: this episode draws its volume from that range
+        self.episode_volume_scale = self.volume_scale(self.episode_seed, (options or {}).get("volume_range"))
         demand = scenario_demand(self.cfg, self.network, ec.scenario, duration_s=ec.duration_s,
                                  volume_scale=self.episode_volume_scale, turning_noise=self.turning_noise(),
                                  seed=self.episode_seed)

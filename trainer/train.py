@@ -245,13 +245,15 @@ class InProcessRollouts:
         _WORKER.clear()
 
 
-def teacher_rollout(env: CorridorEnv, rule: str, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
+def teacher_rollout(env: CorridorEnv, rule: str, seed: int, volume_range: tuple[float, float] | None = None
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
     """One episode acted by a reference Delta-t rule (trainer.diagnose.DeltaRule): every due
-    agent's (observation, agent index, the rule's action index), and the episode's metrics."""
+    agent's (observation, agent index, the rule's action index), and the episode's metrics.
+    `volume_range`: the episode's volume is drawn from it (default: as the training episodes)."""
     from trainer.diagnose import DeltaRule
 
     rules = {a: DeltaRule(env.layouts[a], rule, action_set=env.env_config.action_set) for a in env.possible_agents}
-    obs, infos = env.reset(seed=seed)
+    obs, infos = env.reset(seed=seed, options={"volume_range": volume_range} if volume_range else None)
     seen_obs, seen_agent, seen_action = [], [], []
     while env.agents:
         actions = {}
@@ -267,8 +269,8 @@ def teacher_rollout(env: CorridorEnv, rule: str, seed: int) -> tuple[np.ndarray,
 
 
 def _worker_teacher(task: tuple):
-    episode, run_seed, rule = task
-    return teacher_rollout(_WORKER["env"], rule, episode_seed(run_seed, episode))
+    episode, run_seed, rule, volume_range = task
+    return teacher_rollout(_WORKER["env"], rule, episode_seed(run_seed, episode), volume_range)
 
 
 def behaviour_clone(actor: Actor, data: list, epochs: int, smoothing: float, seed: int) -> dict:
@@ -342,6 +344,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                     help="warm-start the actor by cloning --bc-rule on N teacher episodes (default 0: off)")
     ap.add_argument("--bc-rule", default="queue", choices=("queue", "queue-floor"),
                     help="the teacher (trainer.diagnose.DeltaRule; default queue)")
+    ap.add_argument("--bc-volume-range", type=float, nargs=2, default=None, metavar=("LO", "HI"),
+                    help="draw each teacher episode's volume scale from U(LO, HI) (default: as the training "
+                         "episodes); PPO still trains on the training episodes only")
     ap.add_argument("--bc-epochs", type=int, default=30)
     ap.add_argument("--critic-warmup-updates", type=int, default=0, metavar="K",
                     help="first K updates train only the critic (actor learning rate 0)")
@@ -363,7 +368,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                      ("--eval-duration", args.eval_duration >= 1),
                      ("--init-keep-prob", args.init_keep_prob == 0 or 1 / 9 < args.init_keep_prob < 1),
                      ("--reward-scale", args.reward_scale > 0),
-                     ("--volume-range", args.volume_range is None or 0 < args.volume_range[0] <= args.volume_range[1])):
+                     ("--volume-range", args.volume_range is None or 0 < args.volume_range[0] <= args.volume_range[1]),
+                     ("--bc-volume-range", args.bc_volume_range is None
+                      or 0 < args.bc_volume_range[0] <= args.bc_volume_range[1])):
         if not ok:
             ap.error(f"{name} = {getattr(args, name[2:].replace('-', '_'))}: out of range")
     args.reward_centering = args.reward_centering == "on"
@@ -585,7 +592,8 @@ def train(argv: list[str] | None = None) -> int:
     with pool:
         if update == 0 and args.bc_episodes and not args.resume:
             # warm start: clone the teacher rule on its own episodes, normalising with their states
-            teacher = pool.map(_worker_teacher, [(TEACHER_EPISODE + j, args.seed, args.bc_rule)
+            bc_range = tuple(args.bc_volume_range) if args.bc_volume_range else None
+            teacher = pool.map(_worker_teacher, [(TEACHER_EPISODE + j, args.seed, args.bc_rule, bc_range)
                                                  for j in range(args.bc_episodes)])
             if args.obs_norm == "warmup":
                 actor.set_input_normalisation(*observation_statistics(
