@@ -201,5 +201,9 @@ def test_volume_range_draws_each_episodes_volume_from_its_seed_and_scales_the_de
     full = sum(scenario_demand(env.cfg, env.network, "peak", seed=3).entry_vph.values())
     assert used == pytest.approx(scales[3] * full)
     assert env.episode_volume_scale == scales[3]
+    env.reset(seed=3, options={"volume_range": (0.4, 0.4)})      # one episode's own range (BC teachers)
+    assert env.episode_volume_scale == 0.4
+    assert sum(env.sim.demand.entry_vph.values()) == pytest.approx(0.4 * full)
+    env.close()
     with pytest.raises(ValueError, match="volume range"):
         make_env(volume_range=(0.0, 1.0))
