@@ -63,7 +63,9 @@ from tsc_ros.rosenv import RosEnvironmentError, ros_environment
 CONTROLLER_KINDS = ("rl", "fixed", "maxpressure")
 DEFAULT_POLICY = PARAMS_DIR / "policies" / "corridor_mappo_neighbor_randomized"
 MAX_RESTARTS = 3
-STOP_TIMEOUT_S = 10.0
+# SIGINT to SIGKILL: 26 nodes tearing down DDS at once on a loaded 2-core machine once took
+# over 10 s for one of them, which a clean shutdown must not turn into a failure
+STOP_TIMEOUT_S = 20.0
 _POLL_S = 0.05
 
 

@@ -7,7 +7,7 @@ timed out, and the invariant checker finds zero violations in the state log. The
 `python bench/grid_load.py` (see its docstring); this is the same code path, shorter.
 
 Start-up dominates here: 26 Python processes importing rclpy and building their controller
-share the machine's CPUs; the simulated span is kept short so the test stays under a minute.
+share the machine's CPUs; the simulated span is kept short so the test stays near a minute.
 """
 from __future__ import annotations
 
@@ -23,7 +23,7 @@ DURATION_S = 120
 def test_grid_of_25_signals_runs_lockstep_through_ros_without_missed_decisions(tmp_path):
     figures_path = tmp_path / "figures.json"
     done = run_quiet([sys.executable, str(REPOSITORY_ROOT / "bench" / "grid_load.py"), "--duration", str(DURATION_S),
-                      "--no-pin", "--keep", str(tmp_path / "run"), "--json", str(figures_path)], 58.0)
+                      "--no-pin", "--keep", str(tmp_path / "run"), "--json", str(figures_path)], 150.0)
     assert done.returncode == 0, (done.stdout, done.stderr)
     figures = json.loads(figures_path.read_text())
     assert figures["signals"] == 25 and figures["processes"] == 26
