@@ -44,15 +44,17 @@ def wait_for_subscriber(topic: str, timeout_s: float) -> bool:
 
 
 def test_bringup_lockstep_run_publishes_plans_and_reports_every_key(tmp_path, ros_domain_id):
-    # the watcher subscribes first, so the plans of the short run cannot pass before it listens
+    # the watcher subscribes first; plans are volatile, so the run must also outlast the discovery
+    # of each new controller's publisher by the watcher: on a loaded 2-core machine a 240-s
+    # lockstep run (about a second of wall time) once ended before it, so the run is 1800 s
     echo = start_ros_process([sys.executable, "-m", "tsc_ros.echo", "/int3/green_plan", "--once",
-                              "--timeout", "40"], name="echo", log_dir=tmp_path, domain_id=ros_domain_id)
+                              "--timeout", "90"], name="echo", log_dir=tmp_path, domain_id=ros_domain_id)
     bringup = None
     try:
         assert wait_for_subscriber("/int3/green_plan", 20.0), echo.describe()
         report_path = tmp_path / "report.json"
         bringup = start_bringup(tmp_path, ros_domain_id, "--controller", "fixed", "--mode", "lockstep",
-                                "--duration", "240", "--report", str(report_path))
+                                "--duration", "1800", "--report", str(report_path))
         assert finish(bringup) == 0, bringup.describe()
         assert echo.wait(20.0) == 0, echo.describe()
     finally:
