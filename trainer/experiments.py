@@ -383,7 +383,12 @@ def run(args) -> int:
                 "Each row compares method A with method B on the same evaluation seeds (the paper: its "
                 "Tables 2–4, Vissim, its own corridor, a single run each). The verdict is computed from "
                 "the per-seed results above: a claim holds when A's mean is lower, clearly so when the "
-                "paired difference is more than two standard errors from zero.", ""] + claims + [""]
+                "paired difference is more than two standard errors from zero. Read it with two caveats: "
+                "each policy is one training run (one training seed), so the spread is over evaluation "
+                "seeds only and a difference between two policies also contains training-seed luck; and "
+                "every cell starts from the same behaviour-cloning warm start (the recipe above), which "
+                "on this corridor accounts for most of a policy's performance (docs/training.md, runs I "
+                "and J), so the cells differ less than policies trained from scratch would.", ""] + claims + [""]
     doc += ["## Commands", "", "```"] + list(dict.fromkeys(r.commands)) + ["```", ""]
     (out / "README.md").write_text("\n".join(doc))
     print(f"wrote {out / 'README.md'}")
