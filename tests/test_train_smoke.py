@@ -125,3 +125,12 @@ def test_resume_continues_exactly_like_an_uninterrupted_run(tmp_path, capsys):
         assert sorted(a.files) == sorted(b.files)
         for name in a.files:
             np.testing.assert_array_equal(a[name], b[name])
+
+
+@pytest.mark.parametrize("option", [["--bc-smoothing", "1.5"], ["--volume-range", "0", "1"],
+                                    ["--bc-volume-range", "0.9", "0.5"]])
+def test_out_of_range_training_options_exit_2_naming_the_option(option, tmp_path):
+    done = subprocess.run([sys.executable, "-m", "trainer.train", "corridor.yaml", "--episodes", "1",
+                           "--out", str(tmp_path / "run"), *option], capture_output=True, text=True, timeout=60)
+    assert done.returncode == 2 and f"{option[0]} = " in done.stderr and "out of range" in done.stderr
+    assert not (tmp_path / "run").exists()                   # nothing half-done

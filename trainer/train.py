@@ -344,6 +344,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                     help="warm-start the actor by cloning --bc-rule on N teacher episodes (default 0: off)")
     ap.add_argument("--bc-rule", default="queue", choices=("queue", "queue-floor"),
                     help="the teacher (trainer.diagnose.DeltaRule; default queue)")
+    ap.add_argument("--bc-smoothing", type=float, default=0.2, metavar="EPS",
+                    help="label smoothing of the behaviour-cloning fit (default 0.2: the clone still explores)")
     ap.add_argument("--bc-volume-range", type=float, nargs=2, default=None, metavar=("LO", "HI"),
                     help="draw each teacher episode's volume scale from U(LO, HI) (default: as the training "
                          "episodes); PPO still trains on the training episodes only")
@@ -368,6 +370,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                      ("--eval-duration", args.eval_duration >= 1),
                      ("--init-keep-prob", args.init_keep_prob == 0 or 1 / 9 < args.init_keep_prob < 1),
                      ("--reward-scale", args.reward_scale > 0),
+                     ("--bc-smoothing", 0 <= args.bc_smoothing < 1),
                      ("--volume-range", args.volume_range is None or 0 < args.volume_range[0] <= args.volume_range[1]),
                      ("--bc-volume-range", args.bc_volume_range is None
                       or 0 < args.bc_volume_range[0] <= args.bc_volume_range[1])):
@@ -599,7 +602,7 @@ def train(argv: list[str] | None = None) -> int:
                 actor.set_input_normalisation(*observation_statistics(
                     np.concatenate([d[0] for d in teacher]), np.concatenate([d[1] for d in teacher]),
                     n_agents, obs_dim))
-            bc_stats = behaviour_clone(actor, teacher, args.bc_epochs, 0.2, args.seed)
+            bc_stats = behaviour_clone(actor, teacher, args.bc_epochs, args.bc_smoothing, args.seed)
             bc_stats["bc/teacher_att_s"] = float(np.mean([d[3]["att_s"] for d in teacher]))
             print("behaviour cloning: " + ", ".join(f"{k} {v:.4g}" for k, v in bc_stats.items()), file=sys.stderr)
             for key, value in bc_stats.items():
