@@ -33,6 +33,7 @@ from sim_node.config import load_config            # noqa: E402
 from sim_node.invariants import check_state_log    # noqa: E402
 from sim_node.network import load_network          # noqa: E402
 from tsc_ros.rosenv import FASTDDS_PROFILE         # noqa: E402
+from trainer.evaluate import write_json          # noqa: E402
 
 
 def peers_range() -> int:
@@ -111,11 +112,7 @@ def main(argv: list[str] | None = None) -> int:
     for line in violations[:20]:
         print(f"  {line}")
     if args.json:
-        text = json.dumps(figures, indent=2)
-        if args.json == "-":
-            print(text)
-        else:
-            Path(args.json).write_text(text + "\n")
+        write_json(args.json, figures)
     ok = (report["missed_decisions"] == 0 and not violations and started is not False
           and participants <= figures["max_initial_peers_range"])
     return 0 if ok else 1

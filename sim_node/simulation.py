@@ -37,6 +37,16 @@ _ACTIVE: list["Simulation"] = []
 
 
 @dataclass
+class _ActuatedView:
+    """What SUMO's own actuated program runs at one intersection, read back every second."""
+
+    greens_s: list[float]                     # the last green it ran, per phase
+    phase_index: int = 0
+    interval: str = "green"
+    green_began_s: float = 0.0
+
+
+@dataclass
 class SimulationOptions:
     seed: int = 0
     start: dict[str, SignalStart] = field(default_factory=dict)  # missing: initial greens, offset 0
@@ -111,10 +121,8 @@ class Simulation:
             self._state_log.write("# t_s intersection phase_index interval green_s state\n")
         self._last_state: dict[str, str] = {}
         self._decisions: dict[str, Decision] = {}
-        # actuated reference: what SUMO's own controller runs, by intersection (phase, interval,
-        # second its green began, the last green it ran per phase); read back every second
-        self._actuated: dict[str, list] = {i: [0, "green", 0.0, [float(g) for g in e.greens_s]]
-                                           for i, e in self.executors.items()} if self.options.actuated else {}
+        self._actuated = {i: _ActuatedView([float(g) for g in e.greens_s])
+                          for i, e in self.executors.items()} if self.options.actuated else {}
         if not self.options.actuated:
             self._poll()
 
@@ -230,9 +238,9 @@ class Simulation:
             departures = tuple([int(loops[loop][_LOOP_PASSED]) for loop in self._loop_ids[ident]])
             due = executor.due
             if self.options.actuated:
-                k, interval, began, greens = self._actuated[ident]
-                phase, elapsed, green_s = k, self.now_s - began, tuple(greens)
-                next_phase, due = (k + 1) % len(layout.phases), None
+                view = self._actuated[ident]
+                phase, interval, elapsed = view.phase_index, view.interval, self.now_s - view.green_began_s
+                next_phase, green_s, due = (phase + 1) % len(layout.phases), tuple(view.greens_s), None
             else:
                 phase, interval, elapsed = executor.phase_index, executor.interval, float(executor.elapsed_s)
                 next_phase, green_s = executor.next_phase_index, tuple([float(g) for g in executor.greens_s])
@@ -256,11 +264,11 @@ class Simulation:
         for ident, view in self._actuated.items():
             k, step = divmod(libsumo.trafficlight.getPhase(ident), per)
             interval = ("green", "yellow", "all_red")[step]
-            if interval == "green" and (view[0] != k or view[1] != "green"):
-                view[2] = self.now_s                       # this step is the green's first second
-            elif interval == "yellow" and view[1] == "green":
-                view[3][k] = self.now_s - view[2]          # the green SUMO just ended ran this long
-            view[0], view[1] = k, interval
+            if interval == "green" and (view.phase_index != k or view.interval != "green"):
+                view.green_began_s = self.now_s            # this step is the green's first second
+            elif interval == "yellow" and view.interval == "green":
+                view.greens_s[k] = self.now_s - view.green_began_s    # the green SUMO just ended
+            view.phase_index, view.interval = k, interval
 
     def _write_actuated_programs(self) -> Path:
         rows = ["<additional>"]

@@ -14,7 +14,7 @@ import torch
 
 from sim_node.config import load_config
 from sim_node.network import load_network
-from tsc_ros.control import make_controller, neighbour_frames, start_plan
+from tsc_ros.control import given_frames, make_controller, start_plan
 from tsc_ros.policy import PolicyMismatchError
 from tsc_ros.rl_controller import DEFAULT_POLICY_DIR, RLController, load_policy_for, policy_expectations
 from trainer.env import CorridorEnv, EnvConfig
@@ -70,8 +70,8 @@ def test_rl_controller_plans_equal_the_envs_greedy_torch_actions_on_the_same_fra
             for agent, action in actions.items():
                 frame = env.frames[agent]
                 layout = env.layouts[agent]
-                answer = controllers[agent].plan(frame, neighbour_frames(layout, env.frames))
-                np.testing.assert_allclose(controllers[agent].observation(frame, neighbour_frames(layout, env.frames)),
+                answer = controllers[agent].plan(frame, given_frames(layout, controllers[agent], env.frames))
+                np.testing.assert_allclose(controllers[agent].observation(frame, given_frames(layout, controllers[agent], env.frames)),
                                            obs[agent], rtol=0, atol=1e-6)
                 assert answer.delta_s == env.deltas_s[action]
                 q = frame.next_phase_index

@@ -11,14 +11,15 @@ also per 600-s window (when in the hour a policy gains or loses).
 
 This module owns these diagnostics and the reference Delta-t rules used to check that the
 training reward ranks policies as ATT does: `rule:zero` (keep every green), `rule:min` /
-`rule:max` (always the largest cut / extension, -8 s / +8 s in exp2, i.e. drift to the minimum / maximum greens) and `rule:queue`
-(green = 4 s + 2 s per vehicle on the longest lane the next phase serves, reached with the
-action-set step nearest to it) and `rule:queue-floor`: the first phase (the arterial's main one
-in the shipped corridor) gets 4 s + 2 s per vehicle, and at least `floor_s` = 25 s while no other
-phase has more than `floor_queue` = 3 vehicles on its longest lane; every other phase gets 2 s
-per vehicle (its minimum without a queue). At low volume the arterial keeps long greens and the
-minor phases stay short; under load it behaves like `rule:queue`. The rules are diagnostics and, for `trainer.train --bc-episodes`,
-a teacher to warm-start the actor; they are not controllers the project ships.
+`rule:max` (always the largest cut / extension, -8 s / +8 s in exp2, i.e. drift to the minimum /
+maximum greens), `rule:queue` (green = 4 s + 2 s per vehicle on the longest lane the next phase
+serves, reached with the action-set step nearest to it) and `rule:queue-floor`: the first phase
+(the arterial's main one in the shipped corridor) gets 4 s + 2 s per vehicle, and at least
+`floor_s` = 25 s while no other phase has more than `floor_queue` = 3 vehicles on its longest
+lane; every other phase gets 2 s per vehicle (its minimum without a queue). At low volume the
+arterial keeps long greens and the minor phases stay short; under load it behaves like
+`rule:queue`. The rules are diagnostics and, for `trainer.train --bc-episodes`, teachers to
+warm-start the actor; they are not controllers the project ships.
 """
 from __future__ import annotations
 

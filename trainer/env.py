@@ -37,6 +37,11 @@ from tsc_ros.observation import build_observation, global_state, observation_spe
 TURNING_STRATEGIES = ("static", "randomized")
 
 
+def valid_volume_range(volume_range: tuple[float, float] | None) -> bool:
+    """None (no demand randomization) or (lo, hi) with 0 < lo <= hi."""
+    return volume_range is None or 0 < volume_range[0] <= volume_range[1]
+
+
 @dataclass(frozen=True)
 class EnvConfig:
     """What an episode is. `turning`: `static` uses the scenario's ratios, `randomized` draws
@@ -67,7 +72,7 @@ class CorridorEnv(ParallelEnv):
         self.env_config = ec = env_config or EnvConfig()
         if ec.turning not in TURNING_STRATEGIES:
             raise ValueError(f"turning strategy {ec.turning!r}: expected static or randomized")
-        if ec.volume_range is not None and not 0 < ec.volume_range[0] <= ec.volume_range[1]:
+        if not valid_volume_range(ec.volume_range):
             raise ValueError(f"volume range {ec.volume_range}: expected 0 < lo <= hi")
         self.cfg = cfg or load_config(ec.config)
         self.network = network or load_network(self.cfg)

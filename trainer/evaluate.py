@@ -122,6 +122,15 @@ def evaluate(specs: list[EpisodeSpec], workers: int = 2) -> list[dict]:
         return list(pool.map(run_episode, specs))
 
 
+def write_json(target: str, data) -> None:
+    """`--json PATH|-` of the evaluation CLIs: the data, indented, to a file or to stdout."""
+    text = json.dumps(data, indent=2)
+    if target == "-":
+        print(text)
+    else:
+        Path(target).write_text(text + "\n")
+
+
 def format_table(rows: list[dict]) -> str:
     head = f"{'controller':<12} {'scenario':<9} {'ATT s':>14} {'AWT s':>14} {'AD s':>14} {'VC veh/h':>15} {'unfinished':>10} {'backlog':>8}"
     lines = [head, "-" * len(head)]
@@ -175,11 +184,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     print(format_table([result]))
     if args.json:
-        text = json.dumps(result, indent=2)
-        if args.json == "-":
-            print(text)
-        else:
-            Path(args.json).write_text(text + "\n")
+        write_json(args.json, result)
     return 0
 
 

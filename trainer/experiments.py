@@ -178,11 +178,10 @@ CLAIMS = (
        "ippo_neighbor_randomized_exp2", *paper, 1.0, 0.0)
       for scen, paper in (("peak", (230.58, 298.43)), ("offpeak", (124.37, 134.20)))],
     *[(f"exponential {a} beats {b}, {scen}", scen, "att_s", f"mappo_neighbor_randomized_{a}",
-       f"mappo_neighbor_randomized_{b}", *paper, 1.0, 0.0)
+       f"mappo_neighbor_randomized_{b}", table[a], table[b], 1.0, 0.0)
       for scen, table in (("peak", {"exp2": 230.58, "exp3": 234.36, "linear-small": 263.11, "linear-large": 283.56}),
                           ("offpeak", {"exp2": 124.37, "exp3": 125.98, "linear-small": 158.10, "linear-large": 144.96}))
-      for a in ("exp2", "exp3") for b in ("linear-small", "linear-large")
-      for paper in ((table[a], table[b]),)],
+      for a in ("exp2", "exp3") for b in ("linear-small", "linear-large")],
     *[(f"MAPPO (neighbour, randomized) beats MaxPressure at peak volume x{v:g}", "peak", "att_s",
        M.format("neighbor", "randomized"), "maxpressure", None, None, v, 0.0) for v in (0.7, 0.9)],
     ("randomized beats static training under unseen turning noise delta=0.5 (neighbour)", "peak", "att_s",

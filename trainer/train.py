@@ -54,7 +54,7 @@ import torch
 
 from sim_node.config import ConfigError, load_config
 from sim_node.network import load_network
-from trainer.env import TURNING_STRATEGIES, CorridorEnv, EnvConfig
+from trainer.env import TURNING_STRATEGIES, CorridorEnv, EnvConfig, valid_volume_range
 from trainer.mappo import (ALGOS, Actor, AgentTransitions, PPOConfig, act, build_models,
                            critic_input, evaluate_values, export_actor, merge_trajectories,
                            ppo_update)
@@ -371,9 +371,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                      ("--init-keep-prob", args.init_keep_prob == 0 or 1 / 9 < args.init_keep_prob < 1),
                      ("--reward-scale", args.reward_scale > 0),
                      ("--bc-smoothing", 0 <= args.bc_smoothing < 1),
-                     ("--volume-range", args.volume_range is None or 0 < args.volume_range[0] <= args.volume_range[1]),
-                     ("--bc-volume-range", args.bc_volume_range is None
-                      or 0 < args.bc_volume_range[0] <= args.bc_volume_range[1])):
+                     ("--volume-range", valid_volume_range(args.volume_range)),
+                     ("--bc-volume-range", valid_volume_range(args.bc_volume_range))):
         if not ok:
             ap.error(f"{name} = {getattr(args, name[2:].replace('-', '_'))}: out of range")
     args.reward_centering = args.reward_centering == "on"

@@ -17,6 +17,10 @@ CONTROLLERS = ("fixed", "maxpressure", "actuated", "rl")
 
 
 class Controller(Protocol):
+    """`plan` answers a due decision from the intersection's frame and the frames of `watched`
+    intersections. A controller that reads intersections beyond the layout's neighbours names
+    them in a `reads` attribute (an RL policy of `global` scope: every other intersection)."""
+
     name: str
 
     def plan(self, frame: DetectorFrame, neighbours: Mapping[str, DetectorFrame]) -> GreenPlan | None:
@@ -40,8 +44,16 @@ def make_controller(kind: str, layout: IntersectionLayout, plan: FixedTimePlan, 
     raise ValueError(f"controller {kind!r}: expected one of fixed, maxpressure, rl")
 
 
-def neighbour_frames(layout: IntersectionLayout, frames: Mapping[str, DetectorFrame]) -> dict[str, DetectorFrame]:
-    return {n: frames[n] for n in layout.neighbours if n in frames}
+def watched(layout: IntersectionLayout, controller: Controller) -> tuple[str, ...]:
+    """The other intersections whose frames `controller` is given: the layout's neighbours, then
+    any more it reads. The ROS controller node subscribes to exactly these."""
+    return tuple(dict.fromkeys((*layout.neighbours, *getattr(controller, "reads", ()))))
+
+
+def given_frames(layout: IntersectionLayout, controller: Controller,
+                 frames: Mapping[str, DetectorFrame]) -> dict[str, DetectorFrame]:
+    """The frames of `watched` intersections at hand, in that order: what `controller.plan` gets."""
+    return {n: frames[n] for n in watched(layout, controller) if n in frames}
 
 
 def answer_due(controllers: Mapping[str, Controller], layouts: Mapping[str, IntersectionLayout],
@@ -51,9 +63,7 @@ def answer_due(controllers: Mapping[str, Controller], layouts: Mapping[str, Inte
     for ident, controller in controllers.items():
         frame = frames[ident]
         if frame.decision_due:
-            # every other frame: each controller reads only what its observation names (the
-            # neighbours for `neighbor` scope, the whole corridor for a `global` policy)
-            plan = controller.plan(frame, {k: f for k, f in frames.items() if k != ident})
+            plan = controller.plan(frame, given_frames(layouts[ident], controller, frames))
             if plan is not None:
                 plans.append(plan)
     return plans

@@ -7,8 +7,8 @@
 The node builds its controller with `tsc_ros.control.make_controller` from the same start plan
 (`start_plan(network, scenario)`) as the offline evaluator, and answers with the same call,
 `controller.plan(frame, neighbours)`, where `neighbours` holds what
-`tsc_ros.control.neighbour_frames(layout, frames)` would (the neighbours at hand, in layout
-order) minus stale ones, so a plan depends on nothing but detector frames: what was evaluated
+`tsc_ros.control.given_frames(layout, controller, frames)` would (the watched intersections'
+frames at hand, in that order) minus stale ones, so a plan depends on nothing but detector frames: what was evaluated
 offline is what runs here. It never imports torch (the RL actor is numpy;
 tests/test_controller_imports.py checks it).
 
@@ -64,7 +64,7 @@ from msgs_py.ros_codec import (DETECTOR_QOS, PLAN_QOS, deserialize_detector_fram
                                encode_green_plan, green_plan_topic, stamp_to_seconds)
 from sim_node.config import ConfigError, load_config
 from sim_node.network import IntersectionLayout, Network, load_network
-from tsc_ros.control import Controller, make_controller, start_plan
+from tsc_ros.control import Controller, make_controller, start_plan, watched
 
 NODE_CONTROLLERS = ("fixed", "maxpressure", "rl")
 _DUE_MARK = b"true"
@@ -115,9 +115,10 @@ def _build(config: str, intersection: str, kind: str, scenario: str, policy_dir:
 
 
 class NeighbourFrames(Mapping):
-    """The neighbour frames a controller sees: what `neighbour_frames(layout, frames)` gives for
-    the fresh neighbours (layout order), each decoded only when the controller reads it, so a
-    controller that ignores its neighbours (fixed time, MaxPressure) costs no decoding."""
+    """The neighbour frames a controller sees: what `given_frames(layout, controller, frames)`
+    gives for the fresh watched intersections (in `watched` order), each decoded only when the
+    controller reads it, so a controller that ignores its neighbours (fixed time, MaxPressure)
+    costs no decoding."""
 
     def __init__(self, node: "ControllerNode", idents: list[str]):
         self._node, self._idents = node, idents
@@ -171,10 +172,7 @@ class ControllerNode(Node):
             self.get_parameter("scenario").value, self.get_parameter("policy").value or None,
             tuple(neighbours) if neighbours is not None else None)
         self.ident = ident
-        # the other intersections this node listens to: its neighbours, and every intersection
-        # the controller's observation reads (the whole corridor for a `global` policy)
-        self.watched: tuple[str, ...] = tuple(dict.fromkeys(
-            (*self.layout.neighbours, *getattr(self.controller, "reads", ()))))
+        self.watched = watched(self.layout, self.controller)     # the intersections listened to
         # what a frame of each intersection read here must look like
         self._shapes = {i: (network.layouts[i].in_lanes, network.layouts[i].out_lanes, len(network.layouts[i].phases))
                         for i in (ident, *self.watched)}
