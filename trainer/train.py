@@ -29,7 +29,8 @@ Beyond the paper's plain MAPPO (docs/training.md says why each exists and what i
 reward centering (`--reward-centering`, on by default), a keep-the-green prior for the untrained
 actor (`--init-keep-prob`), input normalisation from warm-up episodes (`--obs-norm warmup`), a
 behaviour-cloning warm start from a reference Delta-t rule (`--bc-episodes`, with
-`--critic-warmup-updates` to fit the critic before the actor moves), and a time-aware critic
+`--critic-warmup-updates` to fit the critic before the actor moves, and `--bc-dagger` rounds in
+which the clone drives and the teacher labels), and a time-aware critic
 (`--critic-time`).
 """
 from __future__ import annotations
@@ -72,6 +73,7 @@ REPO = Path(__file__).resolve().parent.parent
 OBS_NORMS = ("none", "warmup")
 WARMUP_EPISODE = 9_000      # episode index of the --obs-norm warm-up episodes (seeds 10000+...)
 TEACHER_EPISODE = 8_000     # episode index of the --bc-episodes teacher episodes (seeds 9000+...)
+DAGGER_EPISODE = 7_000      # episode index of the --bc-dagger episodes (seeds 8000+...)
 # arguments that may differ between a run and its --resume (everything else must match)
 RESUMABLE = {"episodes", "resume", "workers", "eval_seeds", "eval_duration", "out"}
 
@@ -245,32 +247,39 @@ class InProcessRollouts:
         _WORKER.clear()
 
 
-def teacher_rollout(env: CorridorEnv, rule: str, seed: int, volume_range: tuple[float, float] | None = None
-                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
-    """One episode acted by a reference Delta-t rule (trainer.diagnose.DeltaRule): every due
+def teacher_rollout(env: CorridorEnv, rule: str, seed: int, volume_range: tuple[float, float] | None = None,
+                    student: Actor | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
+    """One episode labelled by a reference Delta-t rule (trainer.diagnose.DeltaRule): every due
     agent's (observation, agent index, the rule's action index), and the episode's metrics.
+    Without `student` the rule also acts; with one, the student's greedy action is taken and the
+    rule only labels the states the student leads to (DAgger: the clone learns to recover from
+    its own mistakes, which cloning the teacher's states alone never shows it).
     `volume_range`: the episode's volume is drawn from it (default: as the training episodes)."""
     from trainer.diagnose import DeltaRule
 
     rules = {a: DeltaRule(env.layouts[a], rule, action_set=env.env_config.action_set) for a in env.possible_agents}
     obs, infos = env.reset(seed=seed, options={"volume_range": volume_range} if volume_range else None)
+    deltas = list(env.deltas_s)
     seen_obs, seen_agent, seen_action = [], [], []
     while env.agents:
-        actions = {}
-        for a in env.agents:
-            if infos[a]["decision_due"]:
-                delta = rules[a].plan(env.frames[a]).delta_s
-                actions[a] = list(env.deltas_s).index(delta)
-                seen_obs.append(obs[a])
-                seen_agent.append(env.possible_agents.index(a))
-                seen_action.append(actions[a])
+        due = [a for a in env.agents if infos[a]["decision_due"]]
+        labels = {a: deltas.index(rules[a].plan(env.frames[a]).delta_s) for a in due}
+        for a in due:
+            seen_obs.append(obs[a])
+            seen_agent.append(env.possible_agents.index(a))
+            seen_action.append(labels[a])
+        actions = labels if student is None else greedy_actions(env, student, obs, infos)
         obs, _, _, _, infos = env.step(actions)
     return (np.stack(seen_obs).astype(np.float32), np.array(seen_agent), np.array(seen_action), env.metrics())
 
 
 def _worker_teacher(task: tuple):
-    episode, run_seed, rule, volume_range = task
-    return teacher_rollout(_WORKER["env"], rule, episode_seed(run_seed, episode), volume_range)
+    episode, run_seed, rule, volume_range, actor_state = task
+    student = None
+    if actor_state is not None:
+        student = _WORKER["actor"]
+        student.load_state_dict(actor_state)
+    return teacher_rollout(_WORKER["env"], rule, episode_seed(run_seed, episode), volume_range, student)
 
 
 def behaviour_clone(actor: Actor, data: list, epochs: int, smoothing: float, seed: int) -> dict:
@@ -350,6 +359,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                     help="draw each teacher episode's volume scale from U(LO, HI) (default: as the training "
                          "episodes); PPO still trains on the training episodes only")
     ap.add_argument("--bc-epochs", type=int, default=30)
+    ap.add_argument("--bc-dagger", type=int, default=0, metavar="R",
+                    help="after the clone, R DAgger rounds: --workers episodes driven by the clone's greedy "
+                         "actions and labelled by --bc-rule, then a refit on all labels (default 0)")
     ap.add_argument("--critic-warmup-updates", type=int, default=0, metavar="K",
                     help="first K updates train only the critic (actor learning rate 0)")
     ap.add_argument("--critic-time", action="store_true",
@@ -371,10 +383,13 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                      ("--init-keep-prob", args.init_keep_prob == 0 or 1 / 9 < args.init_keep_prob < 1),
                      ("--reward-scale", args.reward_scale > 0),
                      ("--bc-smoothing", 0 <= args.bc_smoothing < 1),
+                     ("--bc-dagger", 0 <= args.bc_dagger <= 100),
                      ("--volume-range", valid_volume_range(args.volume_range)),
                      ("--bc-volume-range", valid_volume_range(args.bc_volume_range))):
         if not ok:
             ap.error(f"{name} = {getattr(args, name[2:].replace('-', '_'))}: out of range")
+    if args.bc_dagger and not args.bc_episodes:
+        ap.error(f"--bc-dagger {args.bc_dagger} needs --bc-episodes (the clone the DAgger rounds refine)")
     args.reward_centering = args.reward_centering == "on"
     if args.critic_time and args.algo != "mappo":
         ap.error("--critic-time needs --algo mappo (the IPPO critic sees the actor's observation)")
@@ -595,7 +610,7 @@ def train(argv: list[str] | None = None) -> int:
         if update == 0 and args.bc_episodes and not args.resume:
             # warm start: clone the teacher rule on its own episodes, normalising with their states
             bc_range = tuple(args.bc_volume_range) if args.bc_volume_range else None
-            teacher = pool.map(_worker_teacher, [(TEACHER_EPISODE + j, args.seed, args.bc_rule, bc_range)
+            teacher = pool.map(_worker_teacher, [(TEACHER_EPISODE + j, args.seed, args.bc_rule, bc_range, None)
                                                  for j in range(args.bc_episodes)])
             if args.obs_norm == "warmup":
                 actor.set_input_normalisation(*observation_statistics(
@@ -603,6 +618,15 @@ def train(argv: list[str] | None = None) -> int:
                     n_agents, obs_dim))
             bc_stats = behaviour_clone(actor, teacher, args.bc_epochs, args.bc_smoothing, args.seed)
             bc_stats["bc/teacher_att_s"] = float(np.mean([d[3]["att_s"] for d in teacher]))
+            for round_ in range(args.bc_dagger):
+                # DAgger: the clone drives, the teacher labels, the clone is refitted on everything
+                student = pool.map(_worker_teacher, [
+                    (DAGGER_EPISODE + round_ * args.workers + j, args.seed, args.bc_rule, bc_range,
+                     actor.state_dict()) for j in range(args.workers)])
+                bc_stats[f"bc/dagger{round_ + 1}_student_att_s"] = float(np.mean([d[3]["att_s"] for d in student]))
+                teacher += student
+                bc_stats.update(behaviour_clone(actor, teacher, args.bc_epochs, args.bc_smoothing,
+                                                args.seed + round_ + 1))
             print("behaviour cloning: " + ", ".join(f"{k} {v:.4g}" for k, v in bc_stats.items()), file=sys.stderr)
             for key, value in bc_stats.items():
                 writer.add_scalar(key, value, 0)
