@@ -67,3 +67,23 @@ def test_a_teacher_label_is_what_the_rule_plans_for_that_frame():
     finally:
         env.close()
     assert [(env.possible_agents[a], int(x)) for a, x in zip(agents, labels)] == seen
+
+
+def test_training_rollouts_record_the_teachers_action_of_every_decision():
+    from trainer.train import run_rollout, teacher_rules
+
+    env = CorridorEnv(EnvConfig(duration_s=SHORT_S, turning="randomized"))
+    actor, critic, _ = build_models(PPOConfig(), env.spec.obs_dim, env.spec.state_dim, len(env.possible_agents),
+                                    len(env.deltas_s))
+    try:
+        result = run_rollout(env, actor, critic, "mappo", 0, 7, torch.Generator().manual_seed(0),
+                             teacher=teacher_rules(env, "queue"))
+        plain = run_rollout(env, actor, critic, "mappo", 0, 7, torch.Generator().manual_seed(0))
+    finally:
+        env.close()
+    for with_labels, without in zip(result.trajectories, plain.trajectories):
+        np.testing.assert_array_equal(with_labels.action, without.action)      # labels do not act
+        assert without.teacher_action is None
+        assert with_labels.teacher_action.shape == with_labels.action.shape
+        # the queue rule's labels from the recorded observations: cut from long greens, extend short ones
+        assert len(set(with_labels.teacher_action.tolist())) > 1

@@ -152,3 +152,33 @@ def test_config_refuses_typos_and_bad_values():
     with pytest.raises(ValueError, match="algo"):
         PPOConfig(algo="qmix")
     assert PPOConfig(**{"hidden_sizes": [128, 128]}).hidden_sizes == (128, 128)
+
+
+def test_the_behaviour_cloning_anchor_pulls_the_policy_to_the_teacher_and_needs_its_actions():
+    rng = np.random.default_rng(4)
+    n = 64
+    obs = rng.normal(size=(n, OBS_DIM)).astype(np.float32)
+    teacher = (obs[:, 0] > 0).astype(np.int64) * 3              # action 3 where feature 0 > 0, else 0
+    trajectory = dict(agent_index=0, obs=obs, action=rng.integers(0, N_ACTIONS, n),
+                      log_prob=np.full(n, np.log(1 / N_ACTIONS)), value=np.zeros(n), reward=np.zeros(n),
+                      duration=np.full(n, 5.0), done=np.zeros(n), last_value=0.0)
+
+    def agreement(bc_coef: float) -> float:
+        cfg = PPOConfig(algo="ippo", bc_coef=bc_coef, update_epochs=4, num_minibatches=2, seed=1)
+        actor, critic, optimisers = build_models(cfg, OBS_DIM, OBS_DIM, N_AGENTS, N_ACTIONS)
+        batch = merge_trajectories([AgentTransitions(**trajectory, teacher_action=teacher)], cfg)
+        for _ in range(30):
+            stats = ppo_update(actor, critic, optimisers, batch, cfg)
+        assert ("losses/bc_loss" in stats) == (bc_coef > 0)
+        chosen, _ = act(actor, obs, 0, greedy=True, generator=None)
+        return float((chosen == teacher).mean())
+
+    assert agreement(1.0) > 0.9
+    assert agreement(0.0) < 0.7            # the rewards alone carry no such preference
+    cfg = PPOConfig(algo="ippo", bc_coef=1.0)
+    actor, critic, optimisers = build_models(cfg, OBS_DIM, OBS_DIM, N_AGENTS, N_ACTIONS)
+    with pytest.raises(ValueError, match="teacher actions"):
+        ppo_update(actor, critic, optimisers, merge_trajectories([AgentTransitions(**trajectory)], cfg), cfg)
+    with pytest.raises(ValueError, match="teacher actions and some do not"):
+        merge_trajectories([AgentTransitions(**trajectory), AgentTransitions(**trajectory, teacher_action=teacher)],
+                           cfg)

@@ -80,6 +80,9 @@ class PPOConfig:
     """Normalise value targets with running statistics (ValueNorm); the critic learns them."""
     seed: int = 0
     """Seeds network initialisation and minibatch shuffling."""
+    bc_coef: float = 0.0
+    """Weight of a cross-entropy term towards a teacher's actions on the batch's states (a
+    behaviour-cloning anchor during PPO; needs the batch's `teacher_action`). 0: plain PPO."""
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "hidden_sizes", tuple(self.hidden_sizes))
@@ -93,8 +96,9 @@ class PPOConfig:
                      "vf_coef"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"PPOConfig.{name}={getattr(self, name)} must be > 0")
-        if self.ent_coef < 0:
-            raise ValueError(f"PPOConfig.ent_coef={self.ent_coef} must be >= 0")
+        for name in ("ent_coef", "bc_coef"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"PPOConfig.{name}={getattr(self, name)} must be >= 0")
         for name in ("update_epochs", "num_minibatches"):
             if not (isinstance(getattr(self, name), int) and getattr(self, name) >= 1):
                 raise ValueError(f"PPOConfig.{name}={getattr(self, name)} must be an int >= 1")
@@ -360,6 +364,7 @@ class AgentTransitions:
     last_value   float        value of the observation after the last transition, used to
                               bootstrap a truncated trajectory; ignored if done[-1] = 1
     state        (T, state_dim) or None: global state at each decision (MAPPO's critic input)
+    teacher_action (T,) int or None: a teacher's action at each decision (PPOConfig.bc_coef)
     """
 
     agent_index: int
@@ -372,6 +377,7 @@ class AgentTransitions:
     done: np.ndarray
     last_value: float
     state: np.ndarray | None = None
+    teacher_action: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         self.obs = np.asarray(self.obs, dtype=np.float32)
@@ -390,6 +396,11 @@ class AgentTransitions:
             if self.state.ndim != 2 or self.state.shape[0] != n:
                 raise ValueError(f"AgentTransitions.state must be ({n}, state_dim), "
                                  f"got {self.state.shape}")
+        if self.teacher_action is not None:
+            self.teacher_action = np.asarray(self.teacher_action, dtype=np.int64)
+            if self.teacher_action.shape != (n,):
+                raise ValueError(f"AgentTransitions.teacher_action has shape "
+                                 f"{self.teacher_action.shape}, expected ({n},)")
         self.last_value = float(self.last_value)
 
     def __len__(self) -> int:
@@ -401,7 +412,8 @@ class RolloutBatch:
     """All agents' transitions from all workers, flat (N rows), with advantages and returns.
 
     obs (N, obs_dim) float32; agent_index (N,) int64; state (N, state_dim) float32 or None;
-    action (N,) int64; log_prob, value, reward, duration, done, advantage, returns (N,) float64.
+    action (N,) int64; log_prob, value, reward, duration, done, advantage, returns (N,) float64;
+    teacher_action (N,) int64 or None.
     """
 
     obs: np.ndarray
@@ -415,6 +427,7 @@ class RolloutBatch:
     done: np.ndarray
     advantage: np.ndarray
     returns: np.ndarray
+    teacher_action: np.ndarray | None = None
 
     def __len__(self) -> int:
         return self.obs.shape[0]
@@ -424,7 +437,8 @@ def merge_trajectories(trajectories: Iterable[AgentTransitions], cfg: PPOConfig)
     """Compute semi-MDP GAE per trajectory, then concatenate them into one RolloutBatch.
 
     Trajectories may come from any number of workers and agents, in any order; GAE never
-    crosses from one trajectory into another. Either all or none must carry a state.
+    crosses from one trajectory into another. Either all or none must carry a state, and
+    either all or none teacher actions.
     """
     trajectories = [t for t in trajectories if len(t) > 0]
     if not trajectories:
@@ -432,6 +446,9 @@ def merge_trajectories(trajectories: Iterable[AgentTransitions], cfg: PPOConfig)
     with_state = {t.state is not None for t in trajectories}
     if len(with_state) != 1:
         raise ValueError("merge_trajectories: some trajectories carry a state and some do not")
+    with_teacher = {t.teacher_action is not None for t in trajectories}
+    if len(with_teacher) != 1:
+        raise ValueError("merge_trajectories: some trajectories carry teacher actions and some do not")
     advantages, returns = zip(*(
         semi_mdp_gae(t.reward, t.value, t.duration, t.done, t.last_value, cfg.gamma,
                      cfg.gae_lambda) for t in trajectories))
@@ -447,6 +464,7 @@ def merge_trajectories(trajectories: Iterable[AgentTransitions], cfg: PPOConfig)
         action=cat("action"), log_prob=cat("log_prob"), value=cat("value"),
         reward=cat("reward"), duration=cat("duration"), done=cat("done"),
         advantage=np.concatenate(advantages), returns=np.concatenate(returns),
+        teacher_action=cat("teacher_action") if with_teacher == {True} else None,
     )
 
 
@@ -501,6 +519,8 @@ def ppo_update(actor: Actor, critic: Critic, optimisers: Optimisers, batch: Roll
     Advantages are normalised over the whole batch. Actor and critic step with their own
     optimisers and gradient clipping. With value normalisation the running statistics first
     absorb this batch's returns, then the critic regresses the normalised returns.
+    With cfg.bc_coef > 0 the actor loss adds bc_coef times the cross-entropy of the policy
+    towards the batch's teacher actions (`losses/bc_loss`).
     Returns the logged scalars averaged over all minibatch steps, keyed like cleanrl's
     `losses/...` charts.
     """
@@ -509,6 +529,8 @@ def ppo_update(actor: Actor, critic: Critic, optimisers: Optimisers, batch: Roll
         raise ValueError("ppo_update: empty batch")
     if (critic.value_normaliser is not None) != cfg.value_norm:
         raise ValueError("ppo_update: the critic's value normalisation disagrees with cfg")
+    if cfg.bc_coef > 0 and batch.teacher_action is None:
+        raise ValueError("ppo_update: bc_coef > 0 needs the batch's teacher actions")
 
     # plumbing: numpy -> tensors
     obs = torch.as_tensor(batch.obs, dtype=torch.float32)
@@ -518,6 +540,7 @@ def ppo_update(actor: Actor, critic: Critic, optimisers: Optimisers, batch: Roll
     old_log_prob = torch.as_tensor(batch.log_prob, dtype=torch.float32)
     returns = torch.as_tensor(batch.returns, dtype=torch.float32)
     advantages = torch.as_tensor(batch.advantage, dtype=torch.float32)
+    teacher = None if cfg.bc_coef == 0 else torch.as_tensor(batch.teacher_action, dtype=torch.int64)
 
     advantages = (advantages - advantages.mean()) / (advantages.std(unbiased=False) + 1e-8)
     if critic.value_normaliser is not None:
@@ -544,8 +567,12 @@ def ppo_update(actor: Actor, critic: Critic, optimisers: Optimisers, batch: Roll
                 -advantages[mb] * ratio,
                 -advantages[mb] * ratio.clamp(1 - cfg.clip_coef, 1 + cfg.clip_coef))
             policy_loss = surrogate.mean()
+            actor_loss = policy_loss - cfg.ent_coef * entropy
+            if teacher is not None:
+                bc_loss = F.nll_loss(log_probs, teacher[mb])
+                actor_loss = actor_loss + cfg.bc_coef * bc_loss
             optimisers.actor.zero_grad()
-            (policy_loss - cfg.ent_coef * entropy).backward()
+            actor_loss.backward()
             actor_grad_norm = nn.utils.clip_grad_norm_(actor.parameters(), cfg.max_grad_norm)
             optimisers.actor.step()
 
@@ -567,6 +594,8 @@ def ppo_update(actor: Actor, critic: Critic, optimisers: Optimisers, batch: Roll
                     "losses/actor_grad_norm": actor_grad_norm.item(),
                     "losses/critic_grad_norm": critic_grad_norm.item(),
                 }
+                if teacher is not None:
+                    step_stats["losses/bc_loss"] = bc_loss.item()
             for key, value in step_stats.items():
                 sums[key] = sums.get(key, 0.0) + value
             steps += 1

@@ -30,8 +30,8 @@ reward centering (`--reward-centering`, on by default), a keep-the-green prior f
 actor (`--init-keep-prob`), input normalisation from warm-up episodes (`--obs-norm warmup`), a
 behaviour-cloning warm start from a reference Delta-t rule (`--bc-episodes`, with
 `--critic-warmup-updates` to fit the critic before the actor moves, and `--bc-dagger` rounds in
-which the clone drives and the teacher labels), and a time-aware critic
-(`--critic-time`).
+which the clone drives and the teacher labels), a behaviour-cloning anchor during PPO
+(`--bc-coef`), and a time-aware critic (`--critic-time`).
 """
 from __future__ import annotations
 
@@ -132,14 +132,17 @@ def greedy_actions(env: CorridorEnv, actor: Actor, obs: dict, infos: dict) -> di
 
 
 def run_rollout(env: CorridorEnv, actor: Actor, critic, algo: str, episode: int, seed: int,
-                generator: torch.Generator | None, greedy: bool = False, critic_time: bool = False
-                ) -> EpisodeResult:
-    """One episode with the given networks; each agent's decisions become one trajectory."""
+                generator: torch.Generator | None, greedy: bool = False, critic_time: bool = False,
+                teacher: dict | None = None) -> EpisodeResult:
+    """One episode with the given networks; each agent's decisions become one trajectory.
+    `teacher` (agent -> trainer.diagnose.DeltaRule): each decision also records the rule's
+    action for its state (the behaviour-cloning anchor of `--bc-coef`)."""
     started = time.perf_counter()
     obs, infos = env.reset(seed=seed)
     agents = list(env.possible_agents)
-    rows = {a: {k: [] for k in ("obs", "state", "action", "log_prob", "value", "reward", "duration")}
-            for a in agents}
+    rows = {a: {k: [] for k in ("obs", "state", "action", "log_prob", "value", "reward", "duration",
+                                "teacher_action")} for a in agents}
+    deltas = list(env.deltas_s)
     open_reward: dict[str, float | None] = {a: None for a in agents}   # None: no open transition
     total_return, decisions = 0.0, 0
     while env.agents:
@@ -157,6 +160,8 @@ def run_rollout(env: CorridorEnv, actor: Actor, critic, algo: str, episode: int,
                 if state is not None:
                     r["state"].append(state)
                 r["action"].append(int(chosen[k]))
+                if teacher is not None:
+                    r["teacher_action"].append(deltas.index(teacher[a].plan(env.frames[a]).delta_s))
                 r["log_prob"].append(float(log_prob[k]))
                 r["value"].append(float(values[k]))
                 open_reward[a] = 0.0
@@ -189,7 +194,8 @@ def run_rollout(env: CorridorEnv, actor: Actor, critic, algo: str, episode: int,
             log_prob=np.array(r["log_prob"]), value=np.array(r["value"]),
             reward=np.array(r["reward"]), duration=np.array(r["duration"]),
             done=np.zeros(n), last_value=float(last_values[k]),
-            state=np.stack(r["state"]) if r["state"] else None))
+            state=np.stack(r["state"]) if r["state"] else None,
+            teacher_action=np.array(r["teacher_action"]) if teacher is not None else None))
     return EpisodeResult(episode, seed, trajectories, metrics, total_return, decisions, sim_s,
                          time.perf_counter() - started)
 
@@ -221,20 +227,29 @@ def center_rewards(trajectories: list[AgentTransitions], gamma: float) -> dict[i
 _WORKER: dict = {}
 
 
-def _init_worker(env_config: EnvConfig, ppo: PPOConfig, critic_time: bool = False) -> None:
+def teacher_rules(env: CorridorEnv, rule: str) -> dict:
+    """agent -> the reference Delta-t rule `rule` (trainer.diagnose.DeltaRule) of its layout."""
+    from trainer.diagnose import DeltaRule
+
+    return {a: DeltaRule(env.layouts[a], rule, action_set=env.env_config.action_set) for a in env.possible_agents}
+
+
+def _init_worker(env_config: EnvConfig, ppo: PPOConfig, critic_time: bool = False, rule: str = "queue") -> None:
     torch.set_num_threads(1)
     env = CorridorEnv(env_config)
     actor, critic, _ = build_models(ppo, env.spec.obs_dim, env.spec.state_dim + int(critic_time),
                                     len(env.possible_agents), len(env.deltas_s))
-    _WORKER.update(env=env, actor=actor, critic=critic, ppo=ppo, critic_time=critic_time)
+    _WORKER.update(env=env, actor=actor, critic=critic, ppo=ppo, critic_time=critic_time,
+                   teacher=teacher_rules(env, rule) if ppo.bc_coef > 0 else None)
 
 
 class InProcessRollouts:
     """`--workers 1`: the rollouts run in this process (no pool to start); same interface as the
     pool's `map`, same worker state, so results are identical to a one-worker pool."""
 
-    def __init__(self, env_config: EnvConfig, ppo: PPOConfig, critic_time: bool = False) -> None:
-        _init_worker(env_config, ppo, critic_time)
+    def __init__(self, env_config: EnvConfig, ppo: PPOConfig, critic_time: bool = False,
+                 rule: str = "queue") -> None:
+        _init_worker(env_config, ppo, critic_time, rule)
 
     def map(self, fn, tasks, chunksize: int = 1) -> list:
         return [fn(task) for task in tasks]
@@ -255,9 +270,7 @@ def teacher_rollout(env: CorridorEnv, rule: str, seed: int, volume_range: tuple[
     rule only labels the states the student leads to (DAgger: the clone learns to recover from
     its own mistakes, which cloning the teacher's states alone never shows it).
     `volume_range`: the episode's volume is drawn from it (default: as the training episodes)."""
-    from trainer.diagnose import DeltaRule
-
-    rules = {a: DeltaRule(env.layouts[a], rule, action_set=env.env_config.action_set) for a in env.possible_agents}
+    rules = teacher_rules(env, rule)
     obs, infos = env.reset(seed=seed, options={"volume_range": volume_range} if volume_range else None)
     deltas = list(env.deltas_s)
     seen_obs, seen_agent, seen_action = [], [], []
@@ -313,7 +326,8 @@ def _worker_rollout(task: tuple) -> EpisodeResult:
     w["critic"].load_state_dict(critic_state)
     generator = torch.Generator().manual_seed(sampling_seed(run_seed, episode))
     return run_rollout(w["env"], w["actor"], w["critic"], w["ppo"].algo, episode,
-                       episode_seed(run_seed, episode), generator, critic_time=w["critic_time"])
+                       episode_seed(run_seed, episode), generator, critic_time=w["critic_time"],
+                       teacher=w["teacher"])
 
 
 # =============================================================================================
@@ -359,6 +373,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                     help="draw each teacher episode's volume scale from U(LO, HI) (default: as the training "
                          "episodes); PPO still trains on the training episodes only")
     ap.add_argument("--bc-epochs", type=int, default=30)
+    ap.add_argument("--bc-coef", type=float, default=0.0, metavar="C",
+                    help="PPO's actor loss adds C x the cross-entropy towards --bc-rule's actions on the "
+                         "rollout's states (a behaviour-cloning anchor; default 0: plain PPO)")
     ap.add_argument("--bc-dagger", type=int, default=0, metavar="R",
                     help="after the clone, R DAgger rounds: --workers episodes driven by the clone's greedy "
                          "actions and labelled by --bc-rule, then a refit on all labels (default 0)")
@@ -384,6 +401,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                      ("--reward-scale", args.reward_scale > 0),
                      ("--bc-smoothing", 0 <= args.bc_smoothing < 1),
                      ("--bc-dagger", 0 <= args.bc_dagger <= 100),
+                     ("--bc-coef", 0 <= args.bc_coef <= 100),
                      ("--volume-range", valid_volume_range(args.volume_range)),
                      ("--bc-volume-range", valid_volume_range(args.bc_volume_range))):
         if not ok:
@@ -419,7 +437,7 @@ def configs_of(args) -> tuple[EnvConfig, PPOConfig]:
     ppo = PPOConfig(algo=args.algo, gamma=args.gamma, gae_lambda=args.gae_lambda,
                     ent_coef=args.ent_coef, lr_actor=args.lr, lr_critic=args.lr,
                     update_epochs=args.update_epochs, num_minibatches=args.minibatches,
-                    hidden_sizes=tuple(args.hidden), seed=args.seed)
+                    hidden_sizes=tuple(args.hidden), seed=args.seed, bc_coef=args.bc_coef)
     return env_config, ppo
 
 
@@ -604,8 +622,8 @@ def train(argv: list[str] | None = None) -> int:
     ctx = multiprocessing.get_context("spawn")
     bar = tqdm(total=n_updates * epu, initial=len(rows), unit="ep", dynamic_ncols=True,
                desc=f"{args.algo}/{args.scope}/{args.turning}")
-    pool = InProcessRollouts(env_config, ppo, args.critic_time) if args.workers == 1 else \
-        ctx.Pool(args.workers, initializer=_init_worker, initargs=(env_config, ppo, args.critic_time))
+    pool = InProcessRollouts(env_config, ppo, args.critic_time, args.bc_rule) if args.workers == 1 else \
+        ctx.Pool(args.workers, initializer=_init_worker, initargs=(env_config, ppo, args.critic_time, args.bc_rule))
     with pool:
         if update == 0 and args.bc_episodes and not args.resume:
             # warm start: clone the teacher rule on its own episodes, normalising with their states
