@@ -44,7 +44,8 @@ def trained(tmp_path_factory) -> Path:
     # the options of the shipped policy's run, scaled down (docs/training.md, run I)
     train(out, "--episodes", "2", "--duration", str(SMOKE_S), "--workers", "2", "--eval-seeds", "1",
           "--eval-duration", str(SMOKE_S), "--obs-norm", "warmup", "--bc-episodes", "1",
-          "--critic-warmup-updates", "1", "--critic-time", "--init-keep-prob", "0")
+          "--critic-warmup-updates", "1", "--critic-time", "--init-keep-prob", "0", "--bc-dagger", "1",
+          "--bc-coef", "0.5")
     return out
 
 
@@ -127,10 +128,18 @@ def test_resume_continues_exactly_like_an_uninterrupted_run(tmp_path, capsys):
             np.testing.assert_array_equal(a[name], b[name])
 
 
-@pytest.mark.parametrize("option", [["--bc-smoothing", "1.5"], ["--volume-range", "0", "1"],
+@pytest.mark.parametrize("option", [["--bc-smoothing", "1.5"], ["--volume-range", "0", "1"], ["--bc-coef", "-1"],
                                     ["--bc-volume-range", "0.9", "0.5"]])
 def test_out_of_range_training_options_exit_2_naming_the_option(option, tmp_path):
     done = subprocess.run([sys.executable, "-m", "trainer.train", "corridor.yaml", "--episodes", "1",
                            "--out", str(tmp_path / "run"), *option], capture_output=True, text=True, timeout=60)
     assert done.returncode == 2 and f"{option[0]} = " in done.stderr and "out of range" in done.stderr
     assert not (tmp_path / "run").exists()                   # nothing half-done
+
+
+def test_dagger_rounds_without_a_clone_to_refine_exit_2(tmp_path):
+    done = subprocess.run([sys.executable, "-m", "trainer.train", "corridor.yaml", "--episodes", "1",
+                           "--out", str(tmp_path / "run"), "--bc-dagger", "2"], capture_output=True, text=True,
+                          timeout=60)
+    assert done.returncode == 2 and "--bc-dagger 2 needs --bc-episodes" in done.stderr
+    assert not (tmp_path / "run").exists()
