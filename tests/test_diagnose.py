@@ -57,3 +57,27 @@ def test_the_arterial_floor_holds_only_while_the_minor_phases_have_no_queue():
     greens = (25.0, 10.0, 20.0)
     assert rule.plan(due_frame(0, 3, greens)).green_s == 25.0     # minor queues of 3: floor 25 s kept
     assert rule.plan(due_frame(0, 5, greens)).green_s == 17.0     # 5 > 3: 4 + 2*5 = 14 -> gmin 15; -8 nearest
+
+
+def test_floor_options_set_the_arterial_floor_per_intersection():
+    from trainer.diagnose import diagnose
+
+    def arterial_greens(floors):
+        out = diagnose("corridor.yaml", "rule:queue-floor", None, "offpeak", 0, 400, floors)
+        return {i: g[0] for i, g in out["greens"].items()}
+
+    default, moved = arterial_greens(None), arterial_greens({"int3": 40.0})
+    assert moved["int3"] > default["int3"] + 5            # int3's arterial is held longer ...
+    assert moved["int1"] == default["int1"]               # ... and int1 keeps its own floor (seeded run)
+
+
+@pytest.mark.parametrize("option,message", [
+    (["--controller", "rule:queue-floor", "--floor-at", "int9=24"], "--floor-at int9: not an intersection"),
+    (["--controller", "rule:queue-floor", "--floor-at", "int3"], "expected ID=S with S > 0"),
+    (["--controller", "rule:queue-floor", "--floor", "-3"], "--floor -3.0: expected S > 0"),
+    (["--controller", "rule:queue", "--floor", "20"], "only for rule:queue-floor"),
+])
+def test_bad_floor_options_exit_2_naming_them(option, message):
+    done = subprocess.run([sys.executable, "-m", "trainer.diagnose", "corridor.yaml", *option, "--duration", "60"],
+                          capture_output=True, text=True, timeout=60)
+    assert done.returncode == 2 and message in done.stderr and "Traceback" not in done.stderr

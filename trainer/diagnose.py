@@ -1,7 +1,7 @@
 """What a controller does with its greens, and what the training reward says about it.
 
     python -m trainer.diagnose corridor.yaml --controller rl|fixed|rule:zero|rule:min|rule:max|rule:queue \
-        [--policy DIR] [--scenario peak] [--seed 0] [--duration 3600]
+        [--policy DIR] [--scenario peak] [--seed 0] [--duration 3600] [--floor S] [--floor-at ID=S ...]
 
 One episode (offline, like trainer.evaluate) that prints the trip metrics, the mean green each
 phase ran per intersection, the histogram of the Delta-t the controller chose, and the sums over
@@ -18,7 +18,8 @@ serves, reached with the action-set step nearest to it) and `rule:queue-floor`: 
 `floor_s` = 25 s while no other phase has more than `floor_queue` = 3 vehicles on its longest
 lane; every other phase gets 2 s per vehicle (its minimum without a queue). At low volume the
 arterial keeps long greens and the minor phases stay short; under load it behaves like
-`rule:queue`. The rules are diagnostics and, for `trainer.train --bc-episodes`, teachers to
+`rule:queue`. `--floor S` sets `floor_s` of every intersection and `--floor-at ID=S` of one
+(rule:queue-floor only). The rules are diagnostics and, for `trainer.train --bc-episodes`, teachers to
 warm-start the actor; they are not controllers the project ships.
 """
 from __future__ import annotations
@@ -30,7 +31,8 @@ import sys
 import numpy as np
 
 from msgs_py.messages import DetectorFrame, GreenPlan
-from sim_node.network import IntersectionLayout
+from sim_node.config import load_config
+from sim_node.network import IntersectionLayout, load_network
 from sim_node.simulation import Simulation
 from tsc_ros.actions import ACTION_SETS, plan_from_action
 from tsc_ros.control import answer_due
@@ -72,16 +74,26 @@ class DeltaRule:
         return plan_from_action(frame, delta, self.name)
 
 
-def diagnose(config: str, controller: str, policy: str | None, scenario: str, seed: int, duration_s: int) -> dict:
+def diagnose(config: str, controller: str, policy: str | None, scenario: str, seed: int, duration_s: int,
+             floors: dict[str, float] | None = None) -> dict:
+    """One episode's diagnostics; `floors`: intersection id -> floor_s of rule:queue-floor."""
     rule = controller.split(":", 1)[1] if controller.startswith("rule:") else None
     if rule is not None and rule not in RULES:
         raise ValueError(f"--controller rule:{rule}: expected one of {', '.join('rule:' + r for r in RULES)}")
+    floors = floors or {}
+    if floors and rule != "queue-floor":
+        raise ValueError(f"--floor / --floor-at: only for rule:queue-floor, not {controller}")
     episode = prepare_episode(EpisodeSpec(config, "fixed" if rule else controller, scenario, seed, duration_s,
                                           policy=policy))
     network = episode.network
     controllers = episode.controllers
+    unknown = sorted(set(floors) - set(network.layouts))
+    if unknown:
+        raise ValueError(f"--floor-at {unknown[0]}: not an intersection of {network.config.path} "
+                         f"(have {', '.join(network.layouts)})")
     if rule:
-        controllers = {i: DeltaRule(network.layouts[i], rule) for i in network.layouts}
+        controllers = {i: DeltaRule(network.layouts[i], rule, **({"floor_s": floors[i]} if i in floors else {}))
+                       for i in network.layouts}
     cfg = network.config
     speed_limit = network.speed_limit_mps
     greens = collections.defaultdict(list)
@@ -121,9 +133,26 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--scenario", default="peak")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--duration", type=int, default=3600)
+    ap.add_argument("--floor", type=float, default=None, metavar="S",
+                    help="rule:queue-floor: the arterial floor of every intersection (default 25 s)")
+    ap.add_argument("--floor-at", action="append", default=[], metavar="ID=S",
+                    help="rule:queue-floor: the arterial floor of one intersection (repeatable)")
     args = ap.parse_args(argv)
     try:
-        out = diagnose(args.config, args.controller, args.policy, args.scenario, args.seed, args.duration)
+        floors = {}
+        for item in args.floor_at:
+            ident, sep, value = item.partition("=")
+            try:
+                floors[ident] = float(value) if sep else float("nan")
+            except ValueError:
+                floors[ident] = float("nan")
+            if not (floors[ident] > 0):
+                raise ValueError(f"--floor-at {item!r}: expected ID=S with S > 0 seconds")
+        if args.floor is not None:
+            if not args.floor > 0:
+                raise ValueError(f"--floor {args.floor}: expected S > 0 seconds")
+            floors = {**{i: args.floor for i in load_network(load_config(args.config)).layouts}, **floors}
+        out = diagnose(args.config, args.controller, args.policy, args.scenario, args.seed, args.duration, floors)
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
