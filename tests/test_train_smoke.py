@@ -41,11 +41,12 @@ def train(out: Path, *extra: str, check: bool = True) -> subprocess.CompletedPro
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("smoke") / "policy"
-    # the options of the shipped policy's run, scaled down (docs/training.md, run I)
+    # the options of the shipped policy's run, scaled down (docs/training.md, run T)
     train(out, "--episodes", "2", "--duration", str(SMOKE_S), "--workers", "2", "--eval-seeds", "1",
           "--eval-duration", str(SMOKE_S), "--obs-norm", "warmup", "--bc-episodes", "1",
-          "--critic-warmup-updates", "1", "--critic-time", "--init-keep-prob", "0", "--bc-dagger", "1",
-          "--bc-coef", "0.5")
+          "--critic-warmup-updates", "1", "--critic-time", "--init-keep-prob", "0", "--bc-rule", "queue-floor",
+          "--bc-volume-range", "0.3", "1.0", "--bc-smoothing", "0.02", "--bc-dagger", "1", "--bc-coef", "0.5",
+          "--volume-range", "0.3", "1.0", "--hidden", "32", "32")
     return out
 
 
@@ -57,6 +58,8 @@ def test_training_writes_logs_curve_checkpoint_and_the_policy_artifact(trained):
     assert [int(r["episode"]) for r in rows] == [0, 1]
     assert [int(r["seed"]) for r in rows] == [1000, 1001]     # never the evaluation seeds 0..4
     assert all(float(r["att_s"]) > 0 and int(r["decisions"]) > 0 for r in rows)
+    assert all(0.3 <= float(r["volume_scale"]) <= 1.0 for r in rows)       # --volume-range 0.3 1.0
+    assert len({r["volume_scale"] for r in rows}) == 2
 
 
 def test_exported_artifact_loads_for_the_corridor_with_its_evaluation(trained):

@@ -4,11 +4,12 @@
         [--duration S] [--workers 2] [--recipe bc|plain] [--train-arg ARG ...]
         [--only baselines,table2,table3,table4,generalisation,figures]
 
-Every cell trains with the same recipe. `bc` (default) is the shipped policy's: PPO settings
-and a behaviour-cloning warm start from the queue rule (`--bc-episodes 8`), plus, for MAPPO, the
-critic's view of the elapsed time (`--critic-time`; IPPO's critic sees only the actor's
-observation, so it has none). It trains on the peak volume only, as the paper does (the shipped
-policy adds demand randomization, `--volume-range`, which is not part of the paper's method).
+Every cell trains with the same recipe. `bc` (default) is run I's in docs/training.md: PPO
+settings and a behaviour-cloning warm start from the queue rule (`--bc-episodes 8`), plus, for
+MAPPO, the critic's view of the elapsed time (`--critic-time`; IPPO's critic sees only the
+actor's observation, so it has none). It trains on the peak volume only, as the paper does (the
+shipped policy, run T, adds a DAgger clone of `rule:queue-floor`, a behaviour-cloning anchor
+and demand scaling, `--volume-range`, none of which is part of the paper's method).
 `plain` is trainer.train's defaults: MAPPO from scratch, which did not learn within a budget
 like this one (docs/training.md, run A). `--train-arg` appends to the recipe (the last value of
 a repeated flag wins).
@@ -405,7 +406,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--only", default="", help=f"comma-separated parts: {','.join(PARTS)}")
     ap.add_argument("--recipe", choices=sorted(RECIPES), default="bc",
-                    help="training recipe of every cell (default bc: the shipped policy's, peak volume only)")
+                    help="training recipe of every cell (default bc: run I's, peak volume only)")
     ap.add_argument("--train-arg", action="append", default=[], dest="train_args", metavar="ARG",
                     help="extra argument passed to every trainer.train run (repeatable)")
     args = ap.parse_args(argv)
