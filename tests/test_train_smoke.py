@@ -41,7 +41,7 @@ def train(out: Path, *extra: str, check: bool = True) -> subprocess.CompletedPro
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("smoke") / "policy"
-    # the options of the shipped policy's run, scaled down (docs/training.md, run T)
+    # the options of the shipped policy's run (docs/training.md, run U), scaled down, plus run T's volume range
     train(out, "--episodes", "2", "--duration", str(SMOKE_S), "--workers", "2", "--eval-seeds", "1",
           "--eval-duration", str(SMOKE_S), "--obs-norm", "warmup", "--bc-episodes", "1",
           "--critic-warmup-updates", "1", "--critic-time", "--init-keep-prob", "0", "--bc-rule", "queue-floor",

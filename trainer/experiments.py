@@ -8,8 +8,8 @@ Every cell trains with the same recipe. `bc` (default) is run I's in docs/traini
 settings and a behaviour-cloning warm start from the queue rule (`--bc-episodes 8`), plus, for
 MAPPO, the critic's view of the elapsed time (`--critic-time`; IPPO's critic sees only the
 actor's observation, so it has none). It trains on the peak volume only, as the paper does (the
-shipped policy, run T, adds a DAgger clone of `rule:queue-floor`, a behaviour-cloning anchor
-and demand scaling, `--volume-range`, none of which is part of the paper's method).
+shipped policy, run U, starts from a DAgger clone of `rule:queue-floor` instead and keeps a
+behaviour-cloning anchor during PPO, neither of which is part of the paper's method).
 `plain` is trainer.train's defaults: MAPPO from scratch, which did not learn within a budget
 like this one (docs/training.md, run A). `--train-arg` appends to the recipe (the last value of
 a repeated flag wins).
