@@ -45,7 +45,9 @@ indefinitely.
 from __future__ import annotations
 
 import dataclasses
+import signal
 import sys
+import threading
 import time
 from collections.abc import Mapping
 
@@ -317,8 +319,16 @@ class ControllerNode(Node):
 
 def main(argv: list[str] | None = None) -> int:
     from rclpy.experimental import EventsExecutor
+    from rclpy.signals import SignalHandlerOptions
 
-    rclpy.init(args=argv)
+    # SIGINT / SIGTERM only set a flag that the spin loop checks between slices. With rclpy's own
+    # handlers a KeyboardInterrupt is raised inside whichever callback runs at that moment; the
+    # EventsExecutor logs it as a callback failure and, once in a while, the node then neither
+    # spins nor exits (seen as a controller killed at shutdown after the bringup's grace).
+    stop = threading.Event()
+    rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(signum, lambda *_: stop.set())
     node = None
     try:
         try:
@@ -332,7 +342,7 @@ def main(argv: list[str] | None = None) -> int:
         # sees SIGINT/SIGTERM. Spinning on a future that never completes stays inside the
         # executor between messages (spin_once returns to Python after every one, about 1.6x
         # the CPU per message) and returns at each slice, so a shutdown is noticed.
-        while rclpy.ok() and not node.finished.done():
+        while rclpy.ok() and not stop.is_set() and not node.finished.done():
             executor.spin_until_future_complete(node.finished, timeout_sec=_SPIN_SLICE_S)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
