@@ -63,9 +63,11 @@ from tsc_ros.rosenv import RosEnvironmentError, ros_environment
 CONTROLLER_KINDS = ("rl", "fixed", "maxpressure")
 DEFAULT_POLICY = PARAMS_DIR / "policies" / "corridor_mappo_neighbor_randomized"
 MAX_RESTARTS = 3
-# SIGINT to SIGKILL: 26 nodes tearing down DDS at once on a loaded 2-core machine once took
-# over 10 s for one of them, which a clean shutdown must not turn into a failure
-STOP_TIMEOUT_S = 20.0
+# SIGINT to SIGKILL: 26 nodes tearing down DDS at once on a loaded 2-core machine have taken
+# over 10 s, and more than 20 s, for one of them, which a clean shutdown must not turn into a
+# failure. A controller that hangs in teardown prints its threads' tracebacks after
+# tsc_ros.controller.TEARDOWN_REPORT_S, before this kill.
+STOP_TIMEOUT_S = 45.0
 _POLL_S = 0.05
 
 

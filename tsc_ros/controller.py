@@ -45,6 +45,7 @@ indefinitely.
 from __future__ import annotations
 
 import dataclasses
+import faulthandler
 import signal
 import sys
 import threading
@@ -73,6 +74,7 @@ _DUE_MARK = b"true"
 _MATCH_POLL_S = 0.005
 _SPIN_SLICE_S = 1.0
 _WATCHDOG_PERIOD_S = 0.5
+TEARDOWN_REPORT_S = 15.0    # stop requested and still running: dump every thread's traceback
 
 
 class ControllerNodeError(RuntimeError):
@@ -327,8 +329,13 @@ def main(argv: list[str] | None = None) -> int:
     # spins nor exits (seen as a controller killed at shutdown after the bringup's grace).
     stop = threading.Event()
     rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
+    def request_stop(*_) -> None:
+        stop.set()
+        # a teardown that hangs (in DDS, at 26 nodes stopping at once) says where, once
+        faulthandler.dump_traceback_later(TEARDOWN_REPORT_S, exit=False)
+
     for signum in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(signum, lambda *_: stop.set())
+        signal.signal(signum, request_stop)
     node = None
     try:
         try:
@@ -350,6 +357,7 @@ def main(argv: list[str] | None = None) -> int:
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()
+        faulthandler.cancel_dump_traceback_later()
     return 0
 
 
