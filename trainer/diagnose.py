@@ -31,8 +31,7 @@ import sys
 import numpy as np
 
 from msgs_py.messages import DetectorFrame, GreenPlan
-from sim_node.config import load_config
-from sim_node.network import IntersectionLayout, load_network
+from sim_node.network import IntersectionLayout
 from sim_node.simulation import Simulation
 from tsc_ros.actions import ACTION_SETS, plan_from_action
 from tsc_ros.control import answer_due
@@ -75,13 +74,14 @@ class DeltaRule:
 
 
 def diagnose(config: str, controller: str, policy: str | None, scenario: str, seed: int, duration_s: int,
-             floors: dict[str, float] | None = None) -> dict:
-    """One episode's diagnostics; `floors`: intersection id -> floor_s of rule:queue-floor."""
+             floors: dict[str, float] | None = None, floor_s: float | None = None) -> dict:
+    """One episode's diagnostics. rule:queue-floor only: `floor_s` is every intersection's
+    arterial floor (default DeltaRule's), `floors` (intersection id -> s) overrides it per id."""
     rule = controller.split(":", 1)[1] if controller.startswith("rule:") else None
     if rule is not None and rule not in RULES:
         raise ValueError(f"--controller rule:{rule}: expected one of {', '.join('rule:' + r for r in RULES)}")
     floors = floors or {}
-    if floors and rule != "queue-floor":
+    if (floors or floor_s is not None) and rule != "queue-floor":
         raise ValueError(f"--floor / --floor-at: only for rule:queue-floor, not {controller}")
     episode = prepare_episode(EpisodeSpec(config, "fixed" if rule else controller, scenario, seed, duration_s,
                                           policy=policy))
@@ -92,7 +92,8 @@ def diagnose(config: str, controller: str, policy: str | None, scenario: str, se
         raise ValueError(f"--floor-at {unknown[0]}: not an intersection of {network.config.path} "
                          f"(have {', '.join(network.layouts)})")
     if rule:
-        controllers = {i: DeltaRule(network.layouts[i], rule, **({"floor_s": floors[i]} if i in floors else {}))
+        default = {} if floor_s is None else {"floor_s": floor_s}
+        controllers = {i: DeltaRule(network.layouts[i], rule, **({"floor_s": floors[i]} if i in floors else default))
                        for i in network.layouts}
     cfg = network.config
     speed_limit = network.speed_limit_mps
@@ -125,6 +126,18 @@ def diagnose(config: str, controller: str, policy: str | None, scenario: str, se
             "reward": total_reward, "reward_per_window": per_window.tolist()}
 
 
+def _floor_at(item: str) -> tuple[str, float]:
+    """`--floor-at ID=S` -> (ID, S), S > 0."""
+    ident, _, value = item.partition("=")
+    try:
+        seconds = float(value)
+    except ValueError:
+        seconds = float("nan")
+    if not seconds > 0:
+        raise ValueError(f"--floor-at {item!r}: expected ID=S with S > 0 seconds")
+    return ident, seconds
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m trainer.diagnose", description=__doc__.split("\n\n")[0])
     ap.add_argument("config")
@@ -139,20 +152,11 @@ def main(argv: list[str] | None = None) -> int:
                     help="rule:queue-floor: the arterial floor of one intersection (repeatable)")
     args = ap.parse_args(argv)
     try:
-        floors = {}
-        for item in args.floor_at:
-            ident, sep, value = item.partition("=")
-            try:
-                floors[ident] = float(value) if sep else float("nan")
-            except ValueError:
-                floors[ident] = float("nan")
-            if not (floors[ident] > 0):
-                raise ValueError(f"--floor-at {item!r}: expected ID=S with S > 0 seconds")
-        if args.floor is not None:
-            if not args.floor > 0:
-                raise ValueError(f"--floor {args.floor}: expected S > 0 seconds")
-            floors = {**{i: args.floor for i in load_network(load_config(args.config)).layouts}, **floors}
-        out = diagnose(args.config, args.controller, args.policy, args.scenario, args.seed, args.duration, floors)
+        floors = dict(_floor_at(item) for item in args.floor_at)
+        if args.floor is not None and not args.floor > 0:
+            raise ValueError(f"--floor {args.floor}: expected S > 0 seconds")
+        out = diagnose(args.config, args.controller, args.policy, args.scenario, args.seed, args.duration,
+                       floors, args.floor)
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

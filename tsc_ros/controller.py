@@ -329,6 +329,7 @@ def main(argv: list[str] | None = None) -> int:
     # spins nor exits (seen as a controller killed at shutdown after the bringup's grace).
     stop = threading.Event()
     rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
+
     def request_stop(*_) -> None:
         stop.set()
         # a teardown that hangs (in DDS, at 26 nodes stopping at once) says where, once
@@ -351,7 +352,7 @@ def main(argv: list[str] | None = None) -> int:
         # the CPU per message) and returns at each slice, so a shutdown is noticed.
         while rclpy.ok() and not stop.is_set() and not node.finished.done():
             executor.spin_until_future_complete(node.finished, timeout_sec=_SPIN_SLICE_S)
-    except (KeyboardInterrupt, ExternalShutdownException):
+    except ExternalShutdownException:     # the context was shut down from elsewhere
         pass
     finally:
         if node is not None:
