@@ -76,6 +76,16 @@ class IntersectionLayout:
     def all_red_state(self) -> str:
         return "r" * self.n_links
 
+    @property
+    def in_edges(self) -> tuple[str, ...]:
+        """The incoming edges (approaches) in link order, each once."""
+        return tuple(dict.fromkeys(l.in_edge for l in self.links))
+
+    def edge_length_m(self, edge: str) -> float:
+        """Summed length of the controlled incoming lanes of `edge` (lane-metres of queue room)."""
+        return sum(self.lane_lengths_m[lane] for lane in dict.fromkeys(
+            l.in_lane for l in self.links if l.in_edge == edge))
+
 
 @dataclass(frozen=True)
 class Network:

@@ -33,6 +33,9 @@ _LANEAREA_VARS = (libsumo.constants.LAST_STEP_VEHICLE_NUMBER,
                   libsumo.constants.LAST_STEP_VEHICLE_HALTING_NUMBER,
                   libsumo.constants.LAST_STEP_MEAN_SPEED)
 _LOOP_PASSED = libsumo.constants.VAR_LAST_INTERVAL_NUMBER   # vehicles that passed in the last 1-s period
+_EDGE_VARS = (libsumo.constants.LAST_STEP_VEHICLE_NUMBER,
+              libsumo.constants.LAST_STEP_VEHICLE_HALTING_NUMBER,
+              libsumo.constants.VAR_PENDING_VEHICLES)
 _ACTIVE: list["Simulation"] = []
 
 
@@ -54,6 +57,8 @@ class SimulationOptions:
     actuated: bool = False                    # SUMO's own actuated controllers (reference)
     state_log: Path | None = None             # executed signal states, one line per change (flushed
                                               # every simulated second: a killed run leaves what ran)
+    approach_truth: bool = False              # subscribe every approach edge (`approach_truth()`):
+                                              # training's privileged reward and critic input
 
 
 class Simulation:
@@ -116,6 +121,10 @@ class Simulation:
             for lane in layout.in_lanes:
                 libsumo.inductionloop.subscribe(f"stop:{lane}", [_LOOP_PASSED])
         self._loop_ids = {i: [f"stop:{lane}" for lane in lay.in_lanes] for i, lay in self.network.layouts.items()}
+        if self.options.approach_truth:
+            for layout in self.network.layouts.values():
+                for edge in layout.in_edges:
+                    libsumo.edge.subscribe(edge, _EDGE_VARS)
         self._state_log = open(self.options.state_log, "w") if self.options.state_log else None
         if self._state_log:
             self._state_log.write("# t_s intersection phase_index interval green_s state\n")
@@ -202,6 +211,23 @@ class Simulation:
             decision = executor.poll(self.now_s)
             if decision is not None:
                 self._decisions[ident] = decision
+
+    def approach_truth(self) -> dict[str, tuple[tuple[int, ...], tuple[int, ...], tuple[int, ...]]]:
+        """Ground truth no detector gives (needs `SimulationOptions.approach_truth`): per
+        intersection and incoming edge (`IntersectionLayout.in_edges` order), the vehicles on the
+        whole edge, those of them halting, and the vehicles waiting to be inserted on it (the
+        entry backlog), as (vehicles, halting, pending) tuples. Training only: the reward and
+        the critic may see it, a deployed actor never does."""
+        if not self.options.approach_truth:
+            raise RuntimeError("approach_truth() needs SimulationOptions(approach_truth=True)")
+        edges = libsumo.edge.getAllSubscriptionResults()
+        n_var, h_var, p_var = _EDGE_VARS
+        out = {}
+        for ident, layout in self.network.layouts.items():
+            values = [edges[e] for e in layout.in_edges]
+            out[ident] = (tuple([int(v[n_var]) for v in values]), tuple([int(v[h_var]) for v in values]),
+                          tuple([len(v[p_var]) for v in values]))
+        return out
 
     # -- detectors -----------------------------------------------------------------------
     def _write_detectors(self) -> Path:

@@ -143,7 +143,7 @@ def test_ppo_update_reports_the_logged_scalars():
     assert set(history[0]) == {
         "losses/policy_loss", "losses/value_loss", "losses/entropy", "losses/approx_kl",
         "losses/clipfrac", "losses/actor_grad_norm", "losses/critic_grad_norm",
-        "losses/explained_variance"}
+        "losses/explained_variance", "losses/explained_variance_fitted"}
 
 
 def test_config_refuses_typos_and_bad_values():

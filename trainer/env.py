@@ -16,6 +16,16 @@ transition that `trainer.mappo.semi_mdp_gae` discounts with gamma**tau.
 The episode is truncated (not terminated) at its duration. Observations come from
 `tsc_ros.observation.build_observation` with the scope asked for, `state()` is the critic's
 global state; both are the same functions the ROS controller node calls.
+
+Privileged training signals (centralised training, decentralised execution: the actor's
+observation never changes). `reward="approach"` replaces the detector reward by one computed
+from the whole approach: per second, minus (travel_time weight x vehicles + waiting_time weight x
+halting vehicles) on every incoming edge of the intersection, end to end, with the vehicles
+waiting to be inserted on an entry edge counted as present and halting. Summed over the
+intersections this is the network's travel time and waiting accrued per second, backlog
+included, so the return measures what ATT measures instead of what 100 m of detector can see.
+`critic_state="approach"` appends the same quantities per edge (divided by the edge's jam
+capacity) to the critic's state.
 """
 from __future__ import annotations
 
@@ -30,11 +40,14 @@ from sim_node.config import CorridorConfig, load_config
 from sim_node.demand import scenario_demand
 from sim_node.network import Network, load_network
 from sim_node.simulation import Simulation, SimulationOptions
-from tsc_ros.actions import DEFAULT_ACTION_SET, action_values, plan_from_action
+from tsc_ros.actions import DEFAULT_ACTION_SET, action_values, frame_action_aliases, plan_from_action
 from tsc_ros.control import start_plan
-from tsc_ros.observation import build_observation, global_state, observation_spec, reward
+from tsc_ros.observation import JAM_SPACING_M, build_observation, global_state, observation_spec, reward
 
 TURNING_STRATEGIES = ("static", "randomized")
+REWARDS = ("detector", "approach")
+CRITIC_STATES = ("frames", "approach")
+ACTION_MASKS = ("none", "aliases")
 
 
 def valid_volume_range(volume_range: tuple[float, float] | None) -> bool:
@@ -62,6 +75,9 @@ class EnvConfig:
     duration_s: int = 3600
     gamma: float = 0.99
     reward_scale: float = 0.01
+    reward: str = "detector"          # REWARDS: the detector frame's, or the whole approach's
+    critic_state: str = "frames"      # CRITIC_STATES: every frame, or frames + whole approaches
+    action_mask: str = "none"         # ACTION_MASKS: "aliases" masks actions the clip makes equal
 
 
 class CorridorEnv(ParallelEnv):
@@ -74,6 +90,13 @@ class CorridorEnv(ParallelEnv):
             raise ValueError(f"turning strategy {ec.turning!r}: expected static or randomized")
         if not valid_volume_range(ec.volume_range):
             raise ValueError(f"volume range {ec.volume_range}: expected 0 < lo <= hi")
+        if ec.reward not in REWARDS:
+            raise ValueError(f"reward {ec.reward!r}: expected one of {', '.join(REWARDS)}")
+        if ec.critic_state not in CRITIC_STATES:
+            raise ValueError(f"critic state {ec.critic_state!r}: expected one of {', '.join(CRITIC_STATES)}")
+        if ec.action_mask not in ACTION_MASKS:
+            raise ValueError(f"action mask {ec.action_mask!r}: expected one of {', '.join(ACTION_MASKS)}")
+        self._truth = ec.reward == "approach" or ec.critic_state == "approach"
         self.cfg = cfg or load_config(ec.config)
         self.network = network or load_network(self.cfg)
         self.layouts = self.network.layouts
@@ -85,6 +108,8 @@ class CorridorEnv(ParallelEnv):
         self.speed_limit_mps = self.network.speed_limit_mps
         self.sim: Simulation | None = None
         self.frames = {}
+        self._capacity = {i: np.array([lay.edge_length_m(e) / JAM_SPACING_M for e in lay.in_edges])
+                          for i, lay in self.layouts.items()}
 
     # -- spaces --------------------------------------------------------------------------
     @functools.lru_cache(maxsize=None)
@@ -121,7 +146,8 @@ class CorridorEnv(ParallelEnv):
         demand = scenario_demand(self.cfg, self.network, ec.scenario, duration_s=ec.duration_s,
                                  volume_scale=self.episode_volume_scale, turning_noise=self.turning_noise(),
                                  seed=self.episode_seed)
-        self.sim = Simulation(self.network, demand, SimulationOptions(seed=self.episode_seed, start=self.plan.starts))
+        self.sim = Simulation(self.network, demand, SimulationOptions(
+            seed=self.episode_seed, start=self.plan.starts, approach_truth=self._truth))
         self.agents = list(self.possible_agents)
         self.frames = self.sim.observe()
         self._last_decision_s = {a: 0.0 for a in self.agents}
@@ -157,8 +183,10 @@ class CorridorEnv(ParallelEnv):
             first = False
             self.frames = self.sim.advance()
             now = self.sim.now_s
+            truth = self.sim.approach_truth() if ec.reward == "approach" else None
             for agent, frame in self.frames.items():
-                r = reward(frame, self.cfg.reward, self.speed_limit_mps)
+                r = approach_reward(truth[agent], self.cfg.reward) if truth else \
+                    reward(frame, self.cfg.reward, self.speed_limit_mps)
                 rewards[agent] += ec.gamma ** (now - 1.0 - self._last_decision_s[agent]) * r * ec.reward_scale
         return rewards
 
@@ -174,8 +202,29 @@ class CorridorEnv(ParallelEnv):
                     "tau_s": now - self._last_decision_s[a], "agent_index": k}
                 for k, a in enumerate(self.possible_agents)}
 
+    def action_mask(self, agent: str) -> np.ndarray | None:
+        """The actions `agent` may choose at its due decision (`tsc_ros.actions.action_aliases`:
+        an action the clip to [gmin, gmax] makes identical to a smaller one is masked), or None
+        when the env config masks nothing."""
+        if self.env_config.action_mask == "none":
+            return None
+        aliases = frame_action_aliases(self.frames[agent], self.layouts[agent].phases, self.deltas_s)
+        return np.array([a == k for k, a in enumerate(aliases)])
+
+    @property
+    def state_dim(self) -> int:
+        extra = sum(3 * len(lay.in_edges) for lay in self.layouts.values())
+        return self.spec.state_dim + (extra if self.env_config.critic_state == "approach" else 0)
+
     def state(self) -> np.ndarray:
-        return global_state(self.spec, self.frames)
+        frames = global_state(self.spec, self.frames)
+        if self.env_config.critic_state == "frames":
+            return frames
+        truth = self.sim.approach_truth()
+        parts = [frames]
+        for ident, capacity in self._capacity.items():
+            parts.append((np.asarray(truth[ident], dtype=np.float64) / capacity).ravel().astype(np.float32))
+        return np.concatenate(parts)
 
     def metrics(self) -> dict:
         """Close the episode's simulation and return its tripinfo metrics."""
@@ -191,3 +240,11 @@ class CorridorEnv(ParallelEnv):
         if self.sim is not None:
             self.sim.close()
             self.sim = None
+
+
+def approach_reward(truth: tuple[tuple[int, ...], tuple[int, ...], tuple[int, ...]], weights) -> float:
+    """One second's privileged reward of an intersection from `Simulation.approach_truth()`:
+    minus travel time and waiting accrued on its whole approaches, entry backlog included."""
+    vehicles, halting, pending = truth
+    backlog = sum(pending)
+    return -(weights.travel_time * (sum(vehicles) + backlog) + weights.waiting_time * (sum(halting) + backlog))

@@ -36,7 +36,7 @@ from tsc_ros.policy import FORMAT_VERSION, layer_shapes, pad_observation, save_a
 __all__ = [
     "PPOConfig", "Actor", "Critic", "ValueNorm", "Optimisers", "build_models", "critic_input",
     "semi_mdp_gae", "AgentTransitions", "RolloutBatch", "merge_trajectories", "act",
-    "evaluate_values", "ppo_update", "actor_weights", "export_actor", "pad_observation",
+    "evaluate_values", "ppo_update", "masked_log_softmax", "actor_weights", "export_actor", "pad_observation",
 ]
 
 ALGOS = ("mappo", "ippo")
@@ -69,7 +69,10 @@ class PPOConfig:
     adam_eps: float = 1e-5
     """Adam epsilon for both optimisers."""
     update_epochs: int = 5
-    """Passes over the rollout batch per update."""
+    """Passes of the actor over the rollout batch per update."""
+    critic_epochs: int | None = None
+    """Passes of the critic over the batch per update (None: update_epochs). A critic fitted
+    to returns needs far more steps than PPO's trust region allows the actor."""
     num_minibatches: int = 4
     """Minibatches per epoch; the batch is reshuffled every epoch."""
     max_grad_norm: float = 0.5
@@ -99,7 +102,9 @@ class PPOConfig:
         for name in ("ent_coef", "bc_coef"):
             if getattr(self, name) < 0:
                 raise ValueError(f"PPOConfig.{name}={getattr(self, name)} must be >= 0")
-        for name in ("update_epochs", "num_minibatches"):
+        if self.critic_epochs is None:
+            object.__setattr__(self, "critic_epochs", self.update_epochs)
+        for name in ("update_epochs", "critic_epochs", "num_minibatches"):
             if not (isinstance(getattr(self, name), int) and getattr(self, name) >= 1):
                 raise ValueError(f"PPOConfig.{name}={getattr(self, name)} must be an int >= 1")
         if not self.hidden_sizes or not all(isinstance(h, int) and h > 0
@@ -365,6 +370,9 @@ class AgentTransitions:
                               bootstrap a truncated trajectory; ignored if done[-1] = 1
     state        (T, state_dim) or None: global state at each decision (MAPPO's critic input)
     teacher_action (T,) int or None: a teacher's action at each decision (PPOConfig.bc_coef)
+    mask         (T, n_actions) bool or None: the actions the policy could choose at each
+                 decision (`tsc_ros.actions.action_aliases`: aliases of another action are
+                 masked); the update recomputes log-probabilities under the same mask
     """
 
     agent_index: int
@@ -378,6 +386,7 @@ class AgentTransitions:
     last_value: float
     state: np.ndarray | None = None
     teacher_action: np.ndarray | None = None
+    mask: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         self.obs = np.asarray(self.obs, dtype=np.float32)
@@ -401,6 +410,13 @@ class AgentTransitions:
             if self.teacher_action.shape != (n,):
                 raise ValueError(f"AgentTransitions.teacher_action has shape "
                                  f"{self.teacher_action.shape}, expected ({n},)")
+        if self.mask is not None:
+            self.mask = np.asarray(self.mask, dtype=bool)
+            if self.mask.ndim != 2 or self.mask.shape[0] != n or not self.mask.any(axis=1).all():
+                raise ValueError(f"AgentTransitions.mask must be ({n}, n_actions) with an allowed "
+                                 f"action in every row, got {self.mask.shape}")
+            if not self.mask[np.arange(n), self.action].all():
+                raise ValueError("AgentTransitions: an action was taken that its mask forbids")
         self.last_value = float(self.last_value)
 
     def __len__(self) -> int:
@@ -413,7 +429,7 @@ class RolloutBatch:
 
     obs (N, obs_dim) float32; agent_index (N,) int64; state (N, state_dim) float32 or None;
     action (N,) int64; log_prob, value, reward, duration, done, advantage, returns (N,) float64;
-    teacher_action (N,) int64 or None.
+    teacher_action (N,) int64 or None; mask (N, n_actions) bool or None.
     """
 
     obs: np.ndarray
@@ -428,6 +444,7 @@ class RolloutBatch:
     advantage: np.ndarray
     returns: np.ndarray
     teacher_action: np.ndarray | None = None
+    mask: np.ndarray | None = None
 
     def __len__(self) -> int:
         return self.obs.shape[0]
@@ -449,6 +466,9 @@ def merge_trajectories(trajectories: Iterable[AgentTransitions], cfg: PPOConfig)
     with_teacher = {t.teacher_action is not None for t in trajectories}
     if len(with_teacher) != 1:
         raise ValueError("merge_trajectories: some trajectories carry teacher actions and some do not")
+    with_mask = {t.mask is not None for t in trajectories}
+    if len(with_mask) != 1:
+        raise ValueError("merge_trajectories: some trajectories carry action masks and some do not")
     advantages, returns = zip(*(
         semi_mdp_gae(t.reward, t.value, t.duration, t.done, t.last_value, cfg.gamma,
                      cfg.gae_lambda) for t in trajectories))
@@ -465,6 +485,7 @@ def merge_trajectories(trajectories: Iterable[AgentTransitions], cfg: PPOConfig)
         reward=cat("reward"), duration=cat("duration"), done=cat("done"),
         advantage=np.concatenate(advantages), returns=np.concatenate(returns),
         teacher_action=cat("teacher_action") if with_teacher == {True} else None,
+        mask=cat("mask") if with_mask == {True} else None,
     )
 
 
@@ -476,19 +497,32 @@ def _agent_index_tensor(agent_index: np.ndarray | int, batch: int) -> torch.Tens
     return torch.as_tensor(np.broadcast_to(np.asarray(agent_index, np.int64), (batch,)).copy())
 
 
+MASKED_LOGIT = -1e9   # finite, so a masked action's probability is 0 and 0 * log p stays 0
+
+
+def masked_log_softmax(logits: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
+    """log-probabilities over the allowed actions (mask True); None: all allowed."""
+    if mask is not None:
+        logits = logits.masked_fill(~mask, MASKED_LOGIT)
+    return torch.log_softmax(logits, dim=-1)
+
+
 @torch.no_grad()
 def act(actor: Actor, obs_batch: np.ndarray, agent_index: np.ndarray | int, greedy: bool,
-        generator: torch.Generator | None) -> tuple[np.ndarray, np.ndarray]:
+        generator: torch.Generator | None, mask: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Choose actions for a batch of padded observations.
 
     obs_batch (B, obs_dim), agent_index int or (B,) -> (action (B,) int64, log_prob (B,)
     float64). Sampling draws from `generator` (required unless greedy), so a seeded generator
     makes rollouts reproducible; greedy takes the argmax and reports its log-probability.
+    `mask` (B, n_actions) bool: only allowed actions are chosen (ties: the lowest index, as
+    the numpy actor).
     """
     obs = torch.as_tensor(np.asarray(obs_batch, dtype=np.float32))
     if obs.ndim != 2:
         raise ValueError(f"act: obs_batch must be (B, obs_dim), got {tuple(obs.shape)}")
-    log_probs = torch.log_softmax(actor(obs, _agent_index_tensor(agent_index, obs.shape[0])), -1)
+    log_probs = masked_log_softmax(actor(obs, _agent_index_tensor(agent_index, obs.shape[0])),
+                                   None if mask is None else torch.as_tensor(np.asarray(mask, dtype=bool)))
     if greedy:
         action = log_probs.argmax(dim=-1)
     else:
@@ -541,6 +575,7 @@ def ppo_update(actor: Actor, critic: Critic, optimisers: Optimisers, batch: Roll
     returns = torch.as_tensor(batch.returns, dtype=torch.float32)
     advantages = torch.as_tensor(batch.advantage, dtype=torch.float32)
     teacher = None if cfg.bc_coef == 0 else torch.as_tensor(batch.teacher_action, dtype=torch.int64)
+    mask = None if batch.mask is None else torch.as_tensor(batch.mask, dtype=torch.bool)
 
     advantages = (advantages - advantages.mean()) / (advantages.std(unbiased=False) + 1e-8)
     if critic.value_normaliser is not None:
@@ -551,60 +586,63 @@ def ppo_update(actor: Actor, critic: Critic, optimisers: Optimisers, batch: Roll
 
     minibatch_size = math.ceil(n / cfg.num_minibatches)
     sums: dict[str, float] = {}
-    steps = 0
-    for _epoch in range(cfg.update_epochs):
+    counts: dict[str, int] = {}
+    for epoch in range(max(cfg.update_epochs, cfg.critic_epochs)):
         order = torch.randperm(n, generator=optimisers.shuffle)
         for start in range(0, n, minibatch_size):
             mb = order[start:start + minibatch_size]
-
-            # policy: clipped surrogate + entropy bonus
-            log_probs = torch.log_softmax(actor(obs[mb], agent_index[mb]), dim=-1)
-            new_log_prob = log_probs.gather(-1, actions[mb].unsqueeze(-1)).squeeze(-1)
-            entropy = -(log_probs.exp() * log_probs).sum(-1).mean()
-            log_ratio = new_log_prob - old_log_prob[mb]
-            ratio = log_ratio.exp()
-            surrogate = torch.max(
-                -advantages[mb] * ratio,
-                -advantages[mb] * ratio.clamp(1 - cfg.clip_coef, 1 + cfg.clip_coef))
-            policy_loss = surrogate.mean()
-            actor_loss = policy_loss - cfg.ent_coef * entropy
-            if teacher is not None:
-                bc_loss = F.nll_loss(log_probs, teacher[mb])
-                actor_loss = actor_loss + cfg.bc_coef * bc_loss
-            optimisers.actor.zero_grad()
-            actor_loss.backward()
-            actor_grad_norm = nn.utils.clip_grad_norm_(actor.parameters(), cfg.max_grad_norm)
-            optimisers.actor.step()
-
-            # value: regression on (normalised) returns
-            value_loss = 0.5 * (critic(inputs[mb], agent_index[mb]) - targets[mb]).pow(2).mean()
-            optimisers.critic.zero_grad()
-            (cfg.vf_coef * value_loss).backward()
-            critic_grad_norm = nn.utils.clip_grad_norm_(critic.parameters(), cfg.max_grad_norm)
-            optimisers.critic.step()
-
-            # diagnostics (http://joschu.net/blog/kl-approx.html)
-            with torch.no_grad():
-                step_stats = {
-                    "losses/policy_loss": policy_loss.item(),
-                    "losses/value_loss": value_loss.item(),
-                    "losses/entropy": entropy.item(),
-                    "losses/approx_kl": ((ratio - 1) - log_ratio).mean().item(),
-                    "losses/clipfrac": ((ratio - 1).abs() > cfg.clip_coef).float().mean().item(),
-                    "losses/actor_grad_norm": actor_grad_norm.item(),
-                    "losses/critic_grad_norm": critic_grad_norm.item(),
-                }
+            step_stats = {}
+            if epoch < cfg.update_epochs:
+                # policy: clipped surrogate + entropy bonus
+                log_probs = masked_log_softmax(actor(obs[mb], agent_index[mb]), None if mask is None else mask[mb])
+                new_log_prob = log_probs.gather(-1, actions[mb].unsqueeze(-1)).squeeze(-1)
+                entropy = -(log_probs.exp() * log_probs).sum(-1).mean()
+                log_ratio = new_log_prob - old_log_prob[mb]
+                ratio = log_ratio.exp()
+                surrogate = torch.max(
+                    -advantages[mb] * ratio,
+                    -advantages[mb] * ratio.clamp(1 - cfg.clip_coef, 1 + cfg.clip_coef))
+                policy_loss = surrogate.mean()
+                actor_loss = policy_loss - cfg.ent_coef * entropy
                 if teacher is not None:
-                    step_stats["losses/bc_loss"] = bc_loss.item()
+                    bc_loss = F.nll_loss(log_probs, teacher[mb])
+                    actor_loss = actor_loss + cfg.bc_coef * bc_loss
+                optimisers.actor.zero_grad()
+                actor_loss.backward()
+                actor_grad_norm = nn.utils.clip_grad_norm_(actor.parameters(), cfg.max_grad_norm)
+                optimisers.actor.step()
+                # diagnostics (http://joschu.net/blog/kl-approx.html)
+                with torch.no_grad():
+                    step_stats.update({
+                        "losses/policy_loss": policy_loss.item(),
+                        "losses/entropy": entropy.item(),
+                        "losses/approx_kl": ((ratio - 1) - log_ratio).mean().item(),
+                        "losses/clipfrac": ((ratio - 1).abs() > cfg.clip_coef).float().mean().item(),
+                        "losses/actor_grad_norm": actor_grad_norm.item(),
+                    })
+                    if teacher is not None:
+                        step_stats["losses/bc_loss"] = bc_loss.item()
+            if epoch < cfg.critic_epochs:
+                # value: regression on (normalised) returns
+                value_loss = 0.5 * (critic(inputs[mb], agent_index[mb]) - targets[mb]).pow(2).mean()
+                optimisers.critic.zero_grad()
+                (cfg.vf_coef * value_loss).backward()
+                critic_grad_norm = nn.utils.clip_grad_norm_(critic.parameters(), cfg.max_grad_norm)
+                optimisers.critic.step()
+                step_stats["losses/value_loss"] = value_loss.item()
+                step_stats["losses/critic_grad_norm"] = critic_grad_norm.item()
             for key, value in step_stats.items():
                 sums[key] = sums.get(key, 0.0) + value
-            steps += 1
+                counts[key] = counts.get(key, 0) + 1
 
-    stats = {key: total / steps for key, total in sums.items()}
+    stats = {key: total / counts[key] for key, total in sums.items()}
+    # explained variance of the values the rollout used: the critic had not been fitted to this
+    # batch yet, so this is its held-out fit; `_fitted` is the same after this update's steps
     returns_var = float(np.var(batch.returns))
-    stats["losses/explained_variance"] = (
-        float("nan") if returns_var == 0
-        else 1.0 - float(np.var(batch.returns - batch.value)) / returns_var)
+    with torch.no_grad():
+        fitted = critic.values(inputs, agent_index).numpy().astype(np.float64)
+    for key, values in (("losses/explained_variance", batch.value), ("losses/explained_variance_fitted", fitted)):
+        stats[key] = float("nan") if returns_var == 0 else 1.0 - float(np.var(batch.returns - values)) / returns_var
     return stats
 
 

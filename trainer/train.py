@@ -55,11 +55,12 @@ import torch
 
 from sim_node.config import ConfigError, load_config
 from sim_node.network import load_network
-from trainer.env import TURNING_STRATEGIES, CorridorEnv, EnvConfig, valid_volume_range
+from trainer.env import (ACTION_MASKS, CRITIC_STATES, REWARDS, TURNING_STRATEGIES, CorridorEnv, EnvConfig,
+                         valid_volume_range)
 from trainer.mappo import (ALGOS, Actor, AgentTransitions, PPOConfig, act, build_models,
                            critic_input, evaluate_values, export_actor, merge_trajectories,
                            ppo_update)
-from tsc_ros.actions import ACTION_SETS
+from tsc_ros.actions import ACTION_SETS, frame_action_aliases
 from tsc_ros.observation import SCOPES
 from tsc_ros.policy import PolicyArtifactError, PolicyMismatchError, write_evaluation
 from tsc_ros.rl_controller import policy_expectations
@@ -121,13 +122,30 @@ def decision_inputs(env: CorridorEnv, algo: str, obs: dict, agents: list[str], c
     return observations, index, state
 
 
+def decision_masks(env: CorridorEnv, agents: list[str]) -> np.ndarray | None:
+    """(B, n_actions) allowed actions of `agents` at their due decisions, or None (no masking)."""
+    masks = [env.action_mask(a) for a in agents]
+    return None if masks and masks[0] is None else np.stack(masks)
+
+
+def teacher_label(env: CorridorEnv, rule, agent: str) -> int:
+    """The action index of `rule`'s plan for `agent`'s due decision; with action masking, the
+    allowed action the executor runs identically (a masked label could never be learnt)."""
+    index = list(env.deltas_s).index(rule.plan(env.frames[agent]).delta_s)
+    mask = env.action_mask(agent)
+    if mask is not None and not mask[index]:
+        aliases = frame_action_aliases(env.frames[agent], env.layouts[agent].phases, env.deltas_s)
+        index = aliases[index]
+    return index
+
+
 def greedy_actions(env: CorridorEnv, actor: Actor, obs: dict, infos: dict) -> dict[str, int]:
     """The torch actor's greedy action of every agent whose decision is due."""
     due = [a for a in env.agents if infos[a]["decision_due"]]
     if not due:
         return {}
     observations, index, _ = decision_inputs(env, "ippo", obs, due)
-    actions, _ = act(actor, observations, index, greedy=True, generator=None)
+    actions, _ = act(actor, observations, index, greedy=True, generator=None, mask=decision_masks(env, due))
     return dict(zip(due, (int(x) for x in actions)))
 
 
@@ -141,8 +159,7 @@ def run_rollout(env: CorridorEnv, actor: Actor, critic, algo: str, episode: int,
     obs, infos = env.reset(seed=seed)
     agents = list(env.possible_agents)
     rows = {a: {k: [] for k in ("obs", "state", "action", "log_prob", "value", "reward", "duration",
-                                "teacher_action")} for a in agents}
-    deltas = list(env.deltas_s)
+                                "teacher_action", "mask")} for a in agents}
     open_reward: dict[str, float | None] = {a: None for a in agents}   # None: no open transition
     total_return, decisions = 0.0, 0
     while env.agents:
@@ -150,7 +167,8 @@ def run_rollout(env: CorridorEnv, actor: Actor, critic, algo: str, episode: int,
         actions = {}
         if due:
             observations, index, state = decision_inputs(env, algo, obs, due, critic_time)
-            chosen, log_prob = act(actor, observations, index, greedy, generator)
+            masks = decision_masks(env, due)
+            chosen, log_prob = act(actor, observations, index, greedy, generator, mask=masks)
             inputs = critic_input(algo, observations, None if state is None else
                                   np.tile(state, (len(due), 1)))
             values = evaluate_values(critic, inputs, index)
@@ -161,7 +179,9 @@ def run_rollout(env: CorridorEnv, actor: Actor, critic, algo: str, episode: int,
                     r["state"].append(state)
                 r["action"].append(int(chosen[k]))
                 if teacher is not None:
-                    r["teacher_action"].append(deltas.index(teacher[a].plan(env.frames[a]).delta_s))
+                    r["teacher_action"].append(teacher_label(env, teacher[a], a))
+                if masks is not None:
+                    r["mask"].append(masks[k])
                 r["log_prob"].append(float(log_prob[k]))
                 r["value"].append(float(values[k]))
                 open_reward[a] = 0.0
@@ -189,13 +209,20 @@ def run_rollout(env: CorridorEnv, actor: Actor, critic, algo: str, episode: int,
         if not r["action"]:
             continue
         n = len(r["action"])
+        done = np.zeros(n)
+        if critic_time:
+            # the critic knows the time left: at the hour's end the return left is 0, so the last
+            # (partial) interval is terminal rather than bootstrapped from a state at time 1.0
+            # that no transition ever trained V on
+            done[-1] = 1.0
         trajectories.append(AgentTransitions(
             agent_index=k, obs=np.stack(r["obs"]), action=np.array(r["action"]),
             log_prob=np.array(r["log_prob"]), value=np.array(r["value"]),
             reward=np.array(r["reward"]), duration=np.array(r["duration"]),
-            done=np.zeros(n), last_value=float(last_values[k]),
+            done=done, last_value=float(last_values[k]),
             state=np.stack(r["state"]) if r["state"] else None,
-            teacher_action=np.array(r["teacher_action"]) if teacher is not None else None))
+            teacher_action=np.array(r["teacher_action"]) if teacher is not None else None,
+            mask=np.stack(r["mask"]) if r["mask"] else None))
     return EpisodeResult(episode, seed, trajectories, metrics, total_return, decisions, sim_s,
                          time.perf_counter() - started)
 
@@ -237,7 +264,7 @@ def teacher_rules(env: CorridorEnv, rule: str) -> dict:
 def _init_worker(env_config: EnvConfig, ppo: PPOConfig, critic_time: bool = False, rule: str = "queue") -> None:
     torch.set_num_threads(1)
     env = CorridorEnv(env_config)
-    actor, critic, _ = build_models(ppo, env.spec.obs_dim, env.spec.state_dim + int(critic_time),
+    actor, critic, _ = build_models(ppo, env.spec.obs_dim, env.state_dim + int(critic_time),
                                     len(env.possible_agents), len(env.deltas_s))
     _WORKER.update(env=env, actor=actor, critic=critic, ppo=ppo, critic_time=critic_time,
                    teacher=teacher_rules(env, rule) if ppo.bc_coef > 0 else None)
@@ -272,11 +299,10 @@ def teacher_rollout(env: CorridorEnv, rule: str, seed: int, volume_range: tuple[
     `volume_range`: the episode's volume is drawn from it (default: as the training episodes)."""
     rules = teacher_rules(env, rule)
     obs, infos = env.reset(seed=seed, options={"volume_range": volume_range} if volume_range else None)
-    deltas = list(env.deltas_s)
     seen_obs, seen_agent, seen_action = [], [], []
     while env.agents:
         due = [a for a in env.agents if infos[a]["decision_due"]]
-        labels = {a: deltas.index(rules[a].plan(env.frames[a]).delta_s) for a in due}
+        labels = {a: teacher_label(env, rules[a], a) for a in due}
         for a in due:
             seen_obs.append(obs[a])
             seen_agent.append(env.possible_agents.index(a))
@@ -353,7 +379,20 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                     help="rollout worker processes (default 2; 1 runs the rollouts in this process)")
     ap.add_argument("--episodes-per-update", type=int, default=None, metavar="K",
                     help="episodes per PPO update (default: --workers)")
-    ap.add_argument("--lr", type=float, default=5e-4, help="Adam learning rate of actor and critic")
+    ap.add_argument("--lr", type=float, default=5e-4, help="Adam learning rate of the actor (and of the "
+                    "critic unless --critic-lr)")
+    ap.add_argument("--critic-lr", type=float, default=None, help="Adam learning rate of the critic (default: --lr)")
+    ap.add_argument("--critic-epochs", type=int, default=None, metavar="K",
+                    help="critic passes over each batch (default: --update-epochs)")
+    ap.add_argument("--reward", choices=REWARDS, default="detector",
+                    help="detector: the actor's own detector frames (the paper's); approach: travel time and "
+                         "waiting on the whole approaches, entry backlog included (privileged, training only)")
+    ap.add_argument("--action-mask", choices=ACTION_MASKS, default="none",
+                    help="aliases: mask every action that the clip to [gmin, gmax] makes identical to one of "
+                         "smaller |Delta-t| (at rollout, update and in the deployed actor; default none)")
+    ap.add_argument("--critic-state", choices=CRITIC_STATES, default="frames",
+                    help="MAPPO critic input: every intersection's frame features, or those plus every "
+                         "approach's vehicles, halting and backlog end to end (privileged, training only)")
     ap.add_argument("--ent-coef", type=float, default=0.01)
     ap.add_argument("--update-epochs", type=int, default=5)
     ap.add_argument("--minibatches", type=int, default=4)
@@ -399,6 +438,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                      ("--eval-duration", args.eval_duration >= 1),
                      ("--init-keep-prob", args.init_keep_prob == 0 or 1 / 9 < args.init_keep_prob < 1),
                      ("--reward-scale", args.reward_scale > 0),
+                     ("--critic-lr", args.critic_lr is None or args.critic_lr > 0),
+                     ("--critic-epochs", args.critic_epochs is None or 1 <= args.critic_epochs <= 1000),
                      ("--bc-smoothing", 0 <= args.bc_smoothing < 1),
                      ("--bc-dagger", 0 <= args.bc_dagger <= 100),
                      ("--bc-coef", 0 <= args.bc_coef <= 100),
@@ -411,6 +452,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     args.reward_centering = args.reward_centering == "on"
     if args.critic_time and args.algo != "mappo":
         ap.error("--critic-time needs --algo mappo (the IPPO critic sees the actor's observation)")
+    if args.critic_state != "frames" and args.algo != "mappo":
+        ap.error(f"--critic-state {args.critic_state} needs --algo mappo (the IPPO critic sees the actor's observation)")
     if args.episodes_per_update is None:
         args.episodes_per_update = args.workers
     return args
@@ -433,10 +476,13 @@ def configs_of(args) -> tuple[EnvConfig, PPOConfig]:
     env_config = EnvConfig(config=str(args.config_path), scenario=TRAIN_SCENARIO, scope=args.scope,
                            action_set=args.action_set, turning=args.turning,
                            volume_range=tuple(args.volume_range) if args.volume_range else None,
-                           duration_s=args.duration, gamma=args.gamma, reward_scale=args.reward_scale)
+                           duration_s=args.duration, gamma=args.gamma, reward_scale=args.reward_scale,
+                           reward=args.reward, critic_state=args.critic_state, action_mask=args.action_mask)
     ppo = PPOConfig(algo=args.algo, gamma=args.gamma, gae_lambda=args.gae_lambda,
-                    ent_coef=args.ent_coef, lr_actor=args.lr, lr_critic=args.lr,
-                    update_epochs=args.update_epochs, num_minibatches=args.minibatches,
+                    ent_coef=args.ent_coef, lr_actor=args.lr,
+                    lr_critic=args.lr if args.critic_lr is None else args.critic_lr,
+                    update_epochs=args.update_epochs, critic_epochs=args.critic_epochs,
+                    num_minibatches=args.minibatches,
                     hidden_sizes=tuple(args.hidden), seed=args.seed, bc_coef=args.bc_coef)
     return env_config, ppo
 
@@ -448,7 +494,7 @@ def configs_of(args) -> tuple[EnvConfig, PPOConfig]:
 CSV_COLUMNS = ("episode", "update", "seed", "return", "att_s", "awt_s", "ad_s", "throughput_vph",
                "unfinished", "backlog", "decisions", "sim_s", "rollout_wall_s", "elapsed_s", "volume_scale",
                "losses/policy_loss", "losses/value_loss", "losses/entropy", "losses/approx_kl",
-               "losses/clipfrac", "losses/explained_variance")
+               "losses/clipfrac", "losses/explained_variance", "losses/explained_variance_fitted")
 
 
 def write_csv(path: Path, rows: list[dict]) -> None:
@@ -545,7 +591,8 @@ def manifest_for(args, env: CorridorEnv, command: str) -> dict:
         "config_hash": expect["config_hash"], "algo": args.algo,
         "intersections": expect["intersections"], "neighbours": expect["neighbours"],
         "scope": args.scope, "observation_layout": expect["observation_layout"],
-        "action_set": {"name": args.action_set, "values_s": [float(v) for v in env.deltas_s]},
+        "action_set": {"name": args.action_set, "values_s": [float(v) for v in env.deltas_s],
+                       "masking": args.action_mask},
         "training_command": command,
         "seed": int(args.seed), "git_revision": git_revision(), "evaluation": {},
     }
@@ -580,7 +627,7 @@ def train(argv: list[str] | None = None) -> int:
     torch.set_num_threads(1)
     env_config, ppo = configs_of(args)
     env = CorridorEnv(env_config)        # the learner's copy: spaces, spec, manifest (no SUMO)
-    n_agents, obs_dim, state_dim = len(env.possible_agents), env.spec.obs_dim, env.spec.state_dim
+    n_agents, obs_dim, state_dim = len(env.possible_agents), env.spec.obs_dim, env.state_dim
     actor, critic, optimisers = build_models(ppo, obs_dim, state_dim + int(args.critic_time), n_agents,
                                              len(env.deltas_s))
 

@@ -7,6 +7,7 @@ to the signal executor, which applies it to whatever a controller sends.
 from __future__ import annotations
 
 from msgs_py.messages import DetectorFrame, GreenPlan
+from sim_node.executor import round_green
 
 ACTION_SETS: dict[str, tuple[int, ...]] = {
     "exp2": (0, 1, -1, 2, -2, 4, -4, 8, -8),            # {0, ±λ^0..±λ^3}, λ = 2 (default)
@@ -29,3 +30,23 @@ def plan_from_action(frame: DetectorFrame, delta_s: float, controller: str) -> G
     q = frame.next_phase_index
     return GreenPlan(frame.intersection, frame.stamp_s, frame.decision_id, q,
                      frame.green_s[q] + delta_s, float(delta_s), controller)
+
+
+def action_aliases(previous_s: float, min_s: int, max_s: int, deltas_s) -> tuple[int, ...]:
+    """For each action index k, the index of the action the executor runs identically:
+    the one of smallest |Delta-t| (first in the set on a tie) that yields the same clipped
+    green round(previous + Delta-t) in [min_s, max_s]. At the minimum green, every shortening
+    aliases "keep"; at the maximum, every lengthening does. An index that is its own alias is
+    a distinct choice; a learner masks the others, so no action earns another's credit."""
+    executed = [min(max(round_green(previous_s + d), min_s), max_s) for d in deltas_s]
+    order = sorted(range(len(deltas_s)), key=lambda k: abs(deltas_s[k]))
+    first: dict[int, int] = {}
+    for k in order:
+        first.setdefault(executed[k], k)
+    return tuple(first[g] for g in executed)
+
+
+def frame_action_aliases(frame: DetectorFrame, phases, deltas_s) -> tuple[int, ...]:
+    """`action_aliases` of the decision `frame` announces; `phases`: the layout's PhaseLayouts."""
+    q = frame.next_phase_index
+    return action_aliases(frame.green_s[q], phases[q].min_green_s, phases[q].max_green_s, deltas_s)

@@ -26,8 +26,12 @@ Artifact = a directory holding two files:
     obs_dim            int                  common padded observation length (>= every layout sum)
     normalisation      {"mean": list[list[float]], "std": list[list[float]]}
                                             shape [n_agents][obs_dim] each; see NumpyActor
-    action_set         {"name": str, "values_s": list[float]}
-                                            action index k adjusts the next green by values_s[k] s
+    action_set         {"name": str, "values_s": list[float][, "masking": str]}
+                                            action index k adjusts the next green by values_s[k] s;
+                                            masking "aliases": the actor chooses only among
+                                            actions the clip keeps distinct
+                                            (tsc_ros.actions.action_aliases); absent or "none":
+                                            among all
     hidden_sizes       list[int]            widths of the hidden layers
     activation         str                  "tanh" (hidden layers; the output layer is linear)
     training_command   str                  the command line that trained the policy
@@ -60,6 +64,7 @@ ACTOR_FILE = "actor.npz"
 MANIFEST_FILE = "manifest.json"
 SCOPES = ("local", "neighbor", "global")
 ALGOS = ("mappo", "ippo")
+MASKINGS = ("none", "aliases")
 ACTIVATIONS = ("tanh",)
 MANIFEST_KEYS = (
     "format_version", "config_hash", "algo", "intersections", "neighbours", "scope",
@@ -196,11 +201,18 @@ class NumpyActor:
         out = hidden @ weight.T + bias
         return out[0] if single else out
 
-    def greedy_action(self, obs: Any, agent_index: int) -> int:
-        """Index of the highest logit for one padded observation (ties: the lowest index)."""
+    def greedy_action(self, obs: Any, agent_index: int, mask: Any = None) -> int:
+        """Index of the highest logit for one padded observation (ties: the lowest index),
+        among the actions `mask` allows (a bool per action; None: all)."""
         if np.ndim(obs) != 1:
             raise ValueError(f"greedy_action takes one observation, got shape {np.shape(obs)}")
-        return int(np.argmax(self.logits(obs, int(agent_index))))
+        logits = self.logits(obs, int(agent_index))
+        if mask is not None:
+            mask = np.asarray(mask, dtype=bool)
+            if mask.shape != logits.shape or not mask.any():
+                raise ValueError(f"mask of shape {mask.shape} for {logits.shape[0]} actions, or nothing allowed")
+            logits = np.where(mask, logits, -np.inf)
+        return int(np.argmax(logits))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -306,9 +318,11 @@ def validate_manifest(manifest: Any, source: Path | str) -> None:
                                        f"positions {n_used}..{obs_dim - 1}")
 
     action_set = manifest["action_set"]
-    if (not isinstance(action_set, dict) or set(action_set) != {"name", "values_s"}
+    if (not isinstance(action_set, dict) or set(action_set) - {"masking"} != {"name", "values_s"}
             or not isinstance(action_set["name"], str) or not action_set["name"]):
-        raise bad("action_set", "must be an object {'name': str, 'values_s': [seconds]}")
+        raise bad("action_set", "must be an object {'name': str, 'values_s': [seconds][, 'masking': str]}")
+    if action_set.get("masking", "none") not in MASKINGS:
+        raise bad("action_set", f"'masking' must be one of {MASKINGS}, found {action_set['masking']!r}")
     values_s = action_set["values_s"]
     if (not isinstance(values_s, list) or not values_s
             or not all(_is_number(v) for v in values_s) or len(set(values_s)) != len(values_s)):

@@ -21,7 +21,7 @@ from msgs_py.messages import DetectorFrame, GreenPlan
 from sim_node.config import PARAMS_DIR
 from sim_node.network import IntersectionLayout, Network
 
-from .actions import ACTION_SETS, plan_from_action
+from .actions import ACTION_SETS, frame_action_aliases, plan_from_action
 from .observation import ObservationSpec, build_observation, observation_spec
 from .policy import NumpyActor, PolicyMismatchError, load_artifact, pad_observation, read_manifest
 
@@ -69,6 +69,7 @@ class LoadedPolicy:
     manifest: dict
     spec: ObservationSpec
     deltas_s: tuple[float, ...]
+    masking: str = "none"       # the manifest's action_set.masking
 
     def agent_index(self, ident: str) -> int:
         return self.manifest["intersections"].index(ident)
@@ -91,7 +92,8 @@ def load_policy_for(network: Network, policy_dir: str | Path | None = None) -> L
         raise PolicyMismatchError(directory, "action_set", f"one of {sorted(ACTION_SETS)}", name)
     if [float(v) for v in ACTION_SETS[name]] != [float(v) for v in values]:
         raise PolicyMismatchError(directory, "action_set", list(ACTION_SETS[name]), values)
-    return LoadedPolicy(directory, actor, manifest, spec, tuple(float(v) for v in values))
+    return LoadedPolicy(directory, actor, manifest, spec, tuple(float(v) for v in values),
+                        manifest["action_set"].get("masking", "none"))
 
 
 class RLController:
@@ -123,7 +125,11 @@ class RLController:
                                self.policy.actor.obs_dim)
 
     def action(self, frame: DetectorFrame, neighbours: Mapping[str, DetectorFrame]) -> int:
-        return self.policy.actor.greedy_action(self.observation(frame, neighbours), self.agent_index)
+        mask = None
+        if self.policy.masking == "aliases":
+            aliases = frame_action_aliases(frame, self.layout.phases, self.policy.deltas_s)
+            mask = [a == k for k, a in enumerate(aliases)]
+        return self.policy.actor.greedy_action(self.observation(frame, neighbours), self.agent_index, mask)
 
     def plan(self, frame: DetectorFrame, neighbours: Mapping[str, DetectorFrame] | None = None) -> GreenPlan:
         delta_s = self.policy.deltas_s[self.action(frame, neighbours or {})]
