@@ -23,7 +23,8 @@ from sim_node.config import load_config
 from sim_node.demand import scenario_demand, write_routes
 from sim_node.network import SUMO_BIN, load_network
 from sim_node.simulation import Simulation, SimulationOptions
-from tsc_ros.control import answer_due, make_controller, start_plan
+from sim_node.timing import start_plan
+from tsc_ros.control import answer_due, make_controller
 
 
 def _clock() -> tuple[float, float]:

@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from .config import ConfigError, CorridorConfig, ScenarioSpec
-from .network import Network
+from .layout import Network
 
 Movement = tuple[str, str, str]          # (intersection, approach, turn)
 TurningRatios = dict[Movement, float]

@@ -26,7 +26,7 @@ from dataclasses import dataclass
 
 from msgs_py.messages import GreenPlan
 
-from .network import IntersectionLayout
+from .layout import IntersectionLayout
 
 
 @dataclass(frozen=True)

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterable, Mapping
 
-from .network import IntersectionLayout
+from .layout import IntersectionLayout
 
 
 @dataclass(frozen=True)

@@ -16,6 +16,9 @@ delay to its times:
 - `completed`, `unfinished` (inserted, still driving), `backlog` (never inserted), `teleported`
 
 `att_completed_s` etc. give SUMO's plain means over completed trips for comparison.
+
+`summarize` turns per-seed records into the mean ± std report every evaluation writes, and
+`format_table` prints such reports as the metrics table.
 """
 from __future__ import annotations
 
@@ -84,3 +87,26 @@ def read_tripinfo(path: Path, duration_s: int, teleported: int) -> TripMetrics:
         completed=completed, unfinished=unfinished, teleported=teleported, backlog=backlog,
         att_completed_s=_mean(att_c), awt_completed_s=_mean(awt_c), ad_completed_s=_mean(ad_c),
         duration_s=int(duration_s))
+
+
+def summarize(controller: str, scenario: str, per_seed: list[dict]) -> dict:
+    """Mean and (population) std over seeds of every metric, with the per-seed records."""
+    out = {"scenario": scenario, "controller": controller, "seeds": [r["seed"] for r in per_seed]}
+    for key in METRIC_KEYS:
+        values = [float(r[key]) for r in per_seed]
+        mean = sum(values) / len(values)
+        out[key] = mean
+        out[f"{key}_std"] = math.sqrt(sum((v - mean) ** 2 for v in values) / len(values))
+    out["per_seed"] = per_seed
+    return out
+
+
+def format_table(rows: list[dict]) -> str:
+    """The metrics table of `summarize` reports, one row each."""
+    head = f"{'controller':<12} {'scenario':<9} {'ATT s':>14} {'AWT s':>14} {'AD s':>14} {'VC veh/h':>15} {'unfinished':>10} {'backlog':>8}"
+    lines = [head, "-" * len(head)]
+    for r in rows:
+        cell = lambda k, w, f=".1f": f"{r[k]:{f}} ± {r[k + '_std']:{f}}".rjust(w)
+        lines.append(f"{r['controller']:<12} {r['scenario']:<9} {cell('att_s', 14)} {cell('awt_s', 14)} "
+                     f"{cell('ad_s', 14)} {cell('throughput_vph', 15, '.0f')} {r['unfinished']:>10.1f} {r['backlog']:>8.1f}")
+    return "\n".join(lines)

@@ -1,19 +1,21 @@
-"""The road network: built from the config (netconvert, cached by content hash) or taken from the
-user's `.net.xml`, and read into `IntersectionLayout`s without starting SUMO.
+"""The SUMO half of the road network: built from the config (netconvert, cached by content hash)
+or taken from the user's `.net.xml`, and read with sumolib (without starting SUMO) into the
+SUMO-free `sim_node.layout` types.
 
-A layout is everything a controller or the executor needs to know about one signalized
-intersection: its incoming and outgoing lanes, which traffic-light link serves which movement,
-the SUMO signal state of each green phase, and its directly connected signalized neighbours.
+Every `load_network` also files the network's JSON description under the cache index of its
+config (`sim_node.layout.description_path`), where a controller process finds it without SUMO.
+For a machine without SUMO, write the description to a file and give it to the controller as
+its `network` parameter:
+
+    python -m sim_node.network corridor.yaml --describe network.json
 """
 from __future__ import annotations
 
 import hashlib
 import math
-import os
 import shutil
 import subprocess
 import tempfile
-from dataclasses import dataclass
 from pathlib import Path
 from xml.sax.saxutils import quoteattr
 
@@ -22,92 +24,9 @@ import sumolib
 
 from .config import (APPROACHES, ConfigError, CorridorConfig, GeneratedNetwork, GridNetwork,
                      IntersectionSpec, PhaseSpec, SumoNetwork)
+from .layout import IntersectionLayout, Link, Network, PhaseLayout, cache_root, description_path, write_network
 
 SUMO_BIN = Path(sumo.SUMO_HOME) / "bin"
-
-
-def cache_root() -> Path:
-    """Where built networks and routes are kept: $TSC_ROS_CACHE, else ~/.cache/tsc-ros."""
-    env = os.environ.get("TSC_ROS_CACHE")
-    return Path(env) if env else Path.home() / ".cache" / "tsc-ros"
-
-
-@dataclass(frozen=True)
-class Link:
-    """One traffic-light link (a lane-to-lane connection) of an intersection."""
-
-    index: int
-    in_lane: str
-    out_lane: str
-    in_edge: str
-    out_edge: str
-    approach: str      # compass side the traffic comes from: N/E/S/W
-    turn: str          # L/T/R (U-turns count as L)
-
-
-@dataclass(frozen=True)
-class PhaseLayout:
-    name: str
-    green_state: str             # SUMO state string while this phase is green
-    min_green_s: int
-    max_green_s: int
-    initial_green_s: int
-    served_links: tuple[int, ...]  # link indices with G or g
-
-
-@dataclass(frozen=True)
-class IntersectionLayout:
-    id: str
-    links: tuple[Link, ...]
-    in_lanes: tuple[str, ...]
-    out_lanes: tuple[str, ...]
-    lane_lengths_m: dict[str, float]
-    phases: tuple[PhaseLayout, ...]
-    neighbours: tuple[str, ...]
-    position_m: tuple[float, float] = (0.0, 0.0)   # junction centre in network coordinates
-
-    @property
-    def n_links(self) -> int:
-        return len(self.links)
-
-    def yellow_state(self, phase_index: int) -> str:
-        return "".join("y" if c in "Gg" else "r" for c in self.phases[phase_index].green_state)
-
-    def all_red_state(self) -> str:
-        return "r" * self.n_links
-
-    @property
-    def in_edges(self) -> tuple[str, ...]:
-        """The incoming edges (approaches) in link order, each once."""
-        return tuple(dict.fromkeys(l.in_edge for l in self.links))
-
-    def edge_length_m(self, edge: str) -> float:
-        """Summed length of the controlled incoming lanes of `edge` (lane-metres of queue room)."""
-        return sum(self.lane_lengths_m[lane] for lane in dict.fromkeys(
-            l.in_lane for l in self.links if l.in_edge == edge))
-
-
-@dataclass(frozen=True)
-class Network:
-    net_file: Path
-    layouts: dict[str, IntersectionLayout]
-    sources: dict[str, str]            # entry point name -> edge id where vehicles enter
-    successors: dict[str, tuple[str, ...]]   # edge -> edges a vehicle may take next (no U-turns)
-    config: CorridorConfig
-    # the reward's reference speed (tsc_ros.observation.reward): the configured arterial speed of a
-    # generated corridor, otherwise the highest speed limit of a controlled incoming lane
-    speed_limit_mps: float
-
-    def source_shares(self) -> dict[str, float]:
-        """Entry point -> share of the entering volume (`fringe`: equal shares)."""
-        shares = self.config.demand.sources
-        if set(shares) == {"fringe"}:
-            return {name: 1.0 / len(self.sources) for name in self.sources}
-        return dict(shares)
-
-    def approach_edges(self) -> dict[str, tuple[str, str]]:
-        """Incoming edge -> (intersection id, approach) for every controlled approach."""
-        return {l.in_edge: (ident, l.approach) for ident, lay in self.layouts.items() for l in lay.links}
 
 
 # --------------------------------------------------------------------------------------------
@@ -376,7 +295,9 @@ def load_network(cfg: CorridorConfig) -> Network:
         speed_limit = cfg.network.arterial_speed_kmh / 3.6
     else:
         speed_limit = max(net.getLane(lane).getSpeed() for lay in layouts.values() for lane in lay.in_lanes)
-    return Network(Path(net_file), layouts, _sources(cfg, net), successors, cfg, float(speed_limit))
+    network = Network(Path(net_file), layouts, _sources(cfg, net), successors, cfg, float(speed_limit))
+    write_network(network, description_path(cfg))
+    return network
 
 
 def _sources(cfg: CorridorConfig, net) -> dict[str, str]:
@@ -398,3 +319,28 @@ def _sources(cfg: CorridorConfig, net) -> dict[str, str]:
             raise ConfigError(f"{cfg.path}: demand.sources.{name}: no such edge in {cfg.network.net_file.name}")
         out[name] = name
     return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    import argparse
+    import sys
+
+    from .config import load_config
+
+    ap = argparse.ArgumentParser(prog="python -m sim_node.network",
+                                 description="Build the network of a config and write its description.")
+    ap.add_argument("config", help="corridor YAML (a bare name resolves to the shipped params/)")
+    ap.add_argument("--describe", metavar="FILE", required=True,
+                    help="write the JSON network description a controller reads (parameter network)")
+    args = ap.parse_args(argv)
+    try:
+        network = load_network(load_config(args.config))
+    except ConfigError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    print(write_network(network, args.describe))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

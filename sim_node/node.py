@@ -3,10 +3,10 @@
     python -m sim_node --ros-args -p config:=corridor.yaml -p controller:=fixed \
         -p scenario:=peak -p seed:=0 -p duration:=3600 -p mode:=lockstep -p report:=run.json
 
-The episode is built by `trainer.evaluate.prepare_episode`, the same function the offline
-evaluator runs, so the start plan, the demand and the acyclic set (intersections whose controller
-says `acyclic`, i.e. MaxPressure) are those of an offline run with the same controller, scenario
-and seed. Every simulated second the node publishes `rosgraph_msgs/Clock` on /clock and one
+The episode is built by `sim_node.episode.prepare_episode`, the same function the offline
+evaluator runs, so the start plan, the demand and the acyclic set (every intersection for a
+controller kind the executor runs acyclic, i.e. MaxPressure) are those of an offline run with the
+same controller, scenario and seed. Every simulated second the node publishes `rosgraph_msgs/Clock` on /clock and one
 DetectorFrame per intersection on /<id>/detectors (msgs_py.ros_codec); plans arriving on
 /<id>/green_plan are decoded and handed to `Simulation.submit`, whose executors decide what runs.
 
@@ -51,7 +51,7 @@ The node spins only while it waits (lockstep: for due plans; realtime: for the n
 rclpy's EventsExecutor.
 
 At the end the node writes the JSON report (`report` parameter): the keys of
-`trainer.evaluate.summarize` (scenario, controller, seeds, att_s, ..., per_seed) plus mode,
+`sim_node.metrics.summarize` (scenario, controller, seeds, att_s, ..., per_seed) plus mode,
 missed_decisions, decision latency (wall time from publishing a frame with a decision due to the
 arrival of the first plan naming that decision: median, p99, max in ms, and the count),
 rejected_plans by kind, plan_timeouts, realtime_lag_s (realtime: wall seconds the schedule
@@ -87,10 +87,11 @@ from msgs_py.ros_codec import (DETECTOR_QOS, METRICS_QOS, METRICS_TOPIC, PLAN_IN
                                green_plan_topic, seconds_to_stamp)
 from sim_node.config import ConfigError
 from sim_node.simulation import Simulation
-from trainer.evaluate import Episode, EpisodeSpec, episode_metrics, prepare_episode, summarize
+from sim_node.episode import Episode, EpisodeSpec, episode_metrics, prepare_episode
+from sim_node.metrics import summarize
+from sim_node.timing import NODE_CONTROLLERS
 
 MODES = ("lockstep", "realtime")
-NODE_CONTROLLERS = ("fixed", "maxpressure", "rl")
 
 # /clock as rclpy's TimeSource reads it: the latest time only, best effort.
 CLOCK_QOS = QoSProfile(depth=1, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.BEST_EFFORT)

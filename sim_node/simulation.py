@@ -27,7 +27,8 @@ from .config import CorridorConfig
 from .demand import Demand, write_routes
 from .executor import Decision, SignalExecutor, SignalStart  # noqa: F401  (SignalStart: re-exported)
 from .metrics import TripMetrics, read_tripinfo
-from .network import SUMO_BIN, Network
+from .layout import Network
+from .network import SUMO_BIN
 
 _LANEAREA_VARS = (libsumo.constants.LAST_STEP_VEHICLE_NUMBER,
                   libsumo.constants.LAST_STEP_VEHICLE_HALTING_NUMBER,

@@ -9,7 +9,7 @@ import pytest
 from msgs_py.messages import GreenPlan
 from sim_node.executor import SignalExecutor
 from sim_node.invariants import check_segments, segments_from_seconds
-from sim_node.network import IntersectionLayout, Link, PhaseLayout
+from sim_node.layout import IntersectionLayout, Link, PhaseLayout
 
 YELLOW, ALL_RED = 3, 2
 

@@ -13,7 +13,8 @@ from sim_node.demand import scenario_demand
 from sim_node.invariants import check_state_log
 from sim_node.network import load_network
 from sim_node.simulation import Simulation, SimulationOptions
-from tsc_ros.control import answer_due, make_controller, start_plan
+from sim_node.timing import start_plan
+from tsc_ros.control import answer_due, make_controller
 from trainer.evaluate import EpisodeSpec, run_episode
 
 

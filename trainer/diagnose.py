@@ -31,12 +31,12 @@ import sys
 import numpy as np
 
 from msgs_py.messages import DetectorFrame, GreenPlan
-from sim_node.network import IntersectionLayout
+from sim_node.layout import IntersectionLayout
 from sim_node.simulation import Simulation
 from tsc_ros.actions import ACTION_SETS, plan_from_action
-from tsc_ros.control import answer_due
+from tsc_ros.control import answer_due, episode_controllers
 from tsc_ros.observation import reward
-from trainer.evaluate import EpisodeSpec, prepare_episode
+from sim_node.episode import EpisodeSpec, prepare_episode
 
 RULES = ("zero", "min", "max", "queue", "queue-floor")
 WINDOW_S = 600      # reward sums are also printed per window of this many simulated seconds
@@ -86,7 +86,7 @@ def diagnose(config: str, controller: str, policy: str | None, scenario: str, se
     episode = prepare_episode(EpisodeSpec(config, "fixed" if rule else controller, scenario, seed, duration_s,
                                           policy=policy))
     network = episode.network
-    controllers = episode.controllers
+    controllers = episode_controllers(episode)
     unknown = sorted(set(floors) - set(network.layouts))
     if unknown:
         raise ValueError(f"--floor-at {unknown[0]}: not an intersection of {network.config.path} "

@@ -38,10 +38,11 @@ from pettingzoo import ParallelEnv
 
 from sim_node.config import CorridorConfig, load_config
 from sim_node.demand import scenario_demand
-from sim_node.network import Network, load_network
+from sim_node.layout import Network
+from sim_node.network import load_network
 from sim_node.simulation import Simulation, SimulationOptions
 from tsc_ros.actions import DEFAULT_ACTION_SET, action_values, frame_action_aliases, plan_from_action
-from tsc_ros.control import start_plan
+from sim_node.timing import start_plan
 from tsc_ros.observation import JAM_SPACING_M, build_observation, global_state, observation_spec, reward
 
 TURNING_STRATEGIES = ("static", "randomized")

@@ -11,89 +11,24 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import multiprocessing
 import sys
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import dataclass
 from pathlib import Path
 
 from sim_node.config import ConfigError, load_config
-from sim_node.demand import Demand, scenario_demand
-from sim_node.metrics import METRIC_KEYS
-from sim_node.network import Network, load_network
-from sim_node.simulation import Simulation, SimulationOptions
-from tsc_ros.baselines import FixedTimePlan
-from tsc_ros.control import CONTROLLERS, Controller, answer_due, make_controller, start_plan
-
-
-@dataclass(frozen=True)
-class EpisodeSpec:
-    config: str
-    controller: str
-    scenario: str
-    seed: int
-    duration_s: int = 3600
-    volume_scale: float = 1.0
-    turning_noise: float = 0.0
-    policy: str | None = None
-    state_log: str | None = None
-
-
-@dataclass
-class Episode:
-    """Everything an episode needs before SUMO starts; the offline loop and the ROS sim node
-    (sim_node.node) both build their run from this, so the two paths cannot drift apart."""
-
-    spec: EpisodeSpec
-    network: Network
-    demand: Demand
-    plan: FixedTimePlan
-    controllers: dict[str, Controller]     # empty for SUMO's actuated reference
-    options: SimulationOptions
-
-    @property
-    def actuated(self) -> bool:
-        return self.spec.controller == "actuated"
-
-
-def prepare_episode(spec: EpisodeSpec) -> Episode:
-    """Config, network, demand, the start plan, one controller per intersection and the
-    simulation options (acyclic where the controller says so) of `spec`."""
-    cfg = load_config(spec.config)
-    network = load_network(cfg)
-    demand = scenario_demand(cfg, network, spec.scenario, duration_s=spec.duration_s,
-                             volume_scale=spec.volume_scale, turning_noise=spec.turning_noise, seed=spec.seed)
-    plan = start_plan(network, spec.scenario)
-    actuated = spec.controller == "actuated"
-    policy = None
-    if spec.controller == "rl":
-        from tsc_ros.rl_controller import load_policy_for
-        policy = load_policy_for(network, spec.policy)
-    controllers = {} if actuated else {
-        i: make_controller(spec.controller, network.layouts[i], plan, policy) for i in network.layouts}
-    acyclic = frozenset(i for i, c in controllers.items() if getattr(c, "acyclic", False))
-    options = SimulationOptions(seed=spec.seed, start=plan.starts, acyclic=acyclic, actuated=actuated,
-                                state_log=Path(spec.state_log) if spec.state_log else None)
-    return Episode(spec, network, demand, plan, controllers, options)
-
-
-def episode_metrics(sim: Simulation, episode: Episode) -> dict:
-    """Close `sim` and return its trip metrics, control counters and seed as one dict (the
-    per-seed record of the JSON output)."""
-    metrics = sim.close().as_dict()
-    executors = sim.executors.values()
-    metrics["decisions"] = sum(e.decisions for e in executors)
-    metrics["missed_decisions"] = 0 if episode.actuated else sum(e.misses for e in executors)
-    metrics["clipped_plans"] = sum(e.clipped for e in executors)
-    metrics["seed"] = episode.spec.seed
-    return metrics
+from sim_node.episode import EpisodeSpec, episode_metrics, prepare_episode
+from sim_node.metrics import format_table, summarize
+from sim_node.network import load_network
+from sim_node.simulation import Simulation
+from sim_node.timing import CONTROLLERS
+from tsc_ros.control import answer_due, episode_controllers
 
 
 def run_episode(spec: EpisodeSpec) -> dict:
     """One simulated episode; returns the metrics and control counters as a dict."""
     episode = prepare_episode(spec)
-    network, controllers = episode.network, episode.controllers
+    network, controllers = episode.network, episode_controllers(episode)
     with Simulation(network, episode.demand, episode.options) as sim:
         frames = sim.observe()
         while not sim.done:
@@ -101,17 +36,6 @@ def run_episode(spec: EpisodeSpec) -> dict:
                 sim.submit(p)
             frames = sim.advance()
         return episode_metrics(sim, episode)
-
-
-def summarize(controller: str, scenario: str, per_seed: list[dict]) -> dict:
-    out = {"scenario": scenario, "controller": controller, "seeds": [r["seed"] for r in per_seed]}
-    for key in METRIC_KEYS:
-        values = [float(r[key]) for r in per_seed]
-        mean = sum(values) / len(values)
-        out[key] = mean
-        out[f"{key}_std"] = math.sqrt(sum((v - mean) ** 2 for v in values) / len(values))
-    out["per_seed"] = per_seed
-    return out
 
 
 def evaluate(specs: list[EpisodeSpec], workers: int = 2) -> list[dict]:
@@ -129,16 +53,6 @@ def write_json(target: str, data) -> None:
         print(text)
     else:
         Path(target).write_text(text + "\n")
-
-
-def format_table(rows: list[dict]) -> str:
-    head = f"{'controller':<12} {'scenario':<9} {'ATT s':>14} {'AWT s':>14} {'AD s':>14} {'VC veh/h':>15} {'unfinished':>10} {'backlog':>8}"
-    lines = [head, "-" * len(head)]
-    for r in rows:
-        cell = lambda k, w, f=".1f": f"{r[k]:{f}} ± {r[k + '_std']:{f}}".rjust(w)
-        lines.append(f"{r['controller']:<12} {r['scenario']:<9} {cell('att_s', 14)} {cell('awt_s', 14)} "
-                     f"{cell('ad_s', 14)} {cell('throughput_vph', 15, '.0f')} {r['unfinished']:>10.1f} {r['backlog']:>8.1f}")
-    return "\n".join(lines)
 
 
 def main(argv: list[str] | None = None) -> int:

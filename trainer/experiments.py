@@ -44,9 +44,11 @@ from sim_node.config import ConfigError, load_config
 from sim_node.demand import scenario_demand
 from sim_node.network import load_network
 from sim_node.simulation import Simulation, SimulationOptions
-from trainer.evaluate import EpisodeSpec, evaluate, summarize
-from tsc_ros.baselines import expected_link_flows
-from tsc_ros.control import answer_due, make_controller, start_plan
+from sim_node.episode import EpisodeSpec
+from sim_node.metrics import summarize
+from sim_node.timing import expected_link_flows, start_plan
+from trainer.evaluate import evaluate
+from tsc_ros.control import answer_due, make_controller
 
 PARTS = ("baselines", "table2", "table3", "table4", "generalisation", "figures")
 BASELINES = ("fixed", "maxpressure", "actuated")

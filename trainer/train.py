@@ -600,7 +600,9 @@ def manifest_for(args, env: CorridorEnv, command: str) -> dict:
 
 def final_evaluation(args, out: Path) -> dict:
     """Greedy evaluation of the exported artifact with trainer.evaluate (seeds 0..K-1)."""
-    from trainer.evaluate import EpisodeSpec, evaluate, summarize
+    from sim_node.episode import EpisodeSpec
+    from sim_node.metrics import summarize
+    from trainer.evaluate import evaluate
 
     result = {"seeds": list(range(args.eval_seeds)), "duration_s": args.eval_duration,
               "command": f"python -m trainer.evaluate {args.config} --controller rl --policy {out} "

@@ -10,7 +10,9 @@ This module owns starting, watching and stopping the processes of a run. In orde
 1. Validates everything first: the config (sim_node.config; a ConfigError prints one message
    naming file, key and value), the scenario, the numbers, and for rl the policy artifact. Any
    problem: one ``error:`` line on stderr, exit status 2, nothing started.
-2. Builds the network once (netconvert result cached), so the nodes find it ready.
+2. Builds the network once (netconvert result cached), so the nodes find it ready, and writes
+   its description (sim_node.layout) into the run directory for the controllers, which read no
+   SUMO net.
 3. Writes one ``ros__parameters`` YAML for every node (``/sim_node`` and ``/<id>/controller``)
    into a run directory (its path is printed; kept with the report in it when no ``--report``
    is given, removed at the end otherwise) and starts the sim node and one
@@ -21,7 +23,7 @@ This module owns starting, watching and stopping the processes of a run. In orde
    the others: every frame it publishes wakes the controllers, and on a shared CPU those
    wake-ups preempt it (measured: lockstep about 1.5x faster pinned on a 2-CPU machine).
 4. Runs until the sim node finishes (it writes the report), then stops the controllers with
-   SIGINT, prints the metrics table (trainer.evaluate.format_table) and the ROS figures. Ctrl-C or
+   SIGINT, prints the metrics table (sim_node.metrics.format_table) and the ROS figures. Ctrl-C or
    SIGTERM stops every child the same way (SIGKILL after a timeout).
 5. A controller that exits while the sim node runs is restarted (``--restart``, the default; at
    most MAX_RESTARTS times per controller). In lockstep the decisions it misses meanwhile fall
@@ -55,13 +57,13 @@ from pathlib import Path
 
 import yaml
 
-from sim_node.config import PARAMS_DIR, ConfigError, load_config
+from sim_node.config import ConfigError, load_config
+from sim_node.layout import Network, write_network
+from sim_node.metrics import format_table
 from sim_node.network import load_network
-from trainer.evaluate import format_table
+from sim_node.timing import NODE_CONTROLLERS
+from tsc_ros.rl_controller import DEFAULT_POLICY_DIR as DEFAULT_POLICY
 from tsc_ros.rosenv import RosEnvironmentError, ros_environment
-
-CONTROLLER_KINDS = ("rl", "fixed", "maxpressure")
-DEFAULT_POLICY = PARAMS_DIR / "policies" / "corridor_mappo_neighbor_randomized"
 MAX_RESTARTS = 3
 # SIGINT to SIGKILL: 26 nodes tearing down DDS at once on a loaded 2-core machine have taken
 # over 10 s, and more than 20 s, for one of them, which a clean shutdown must not turn into a
@@ -78,7 +80,7 @@ class BringupError(ValueError):
 def _parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="python -m tsc_ros.bringup", description=__doc__.split("\n\n")[0])
     ap.add_argument("config", help="corridor YAML (a bare name resolves to the shipped params/)")
-    ap.add_argument("--controller", choices=CONTROLLER_KINDS, default=None,
+    ap.add_argument("--controller", choices=NODE_CONTROLLERS, default=None,
                     help="default: rl with the shipped policy if present, else fixed")
     ap.add_argument("--policy", default=None, metavar="DIR", help="policy artifact for rl")
     ap.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
@@ -115,6 +117,7 @@ class RunPlan:
     controller: str
     policy: Path | None
     args: argparse.Namespace
+    network: Network
 
 
 def validate(args: argparse.Namespace, say) -> RunPlan:
@@ -147,17 +150,15 @@ def validate(args: argparse.Namespace, say) -> RunPlan:
             policy = DEFAULT_POLICY
         if not policy.is_dir():
             raise BringupError(f"--policy {policy}: not a directory")
-        try:
-            from tsc_ros.rl_controller import load_policy_for
-        except ImportError as error:
-            raise BringupError(f"--controller rl: the RL controller is not available ({error})") from None
+        from tsc_ros.rl_controller import load_policy_for
         load_policy_for(network, str(policy))     # refuses a policy of another corridor
         policy = policy.resolve()
-    return RunPlan(cfg.path, tuple(network.layouts), controller, policy, args)
+    return RunPlan(cfg.path, tuple(network.layouts), controller, policy, args, network)
 
 
-def node_parameters(plan: RunPlan, report: Path) -> dict:
-    """The ros__parameters YAML content for every node of the run."""
+def node_parameters(plan: RunPlan, report: Path, network_file: Path) -> dict:
+    """The ros__parameters YAML content for every node of the run; the controllers read the
+    network from `network_file` (sim_node.layout), not from SUMO."""
     args = plan.args
     sim = {"config": str(plan.config), "controller": plan.controller, "policy": str(plan.policy or ""),
            "scenario": args.scenario, "seed": args.seed, "duration": args.duration, "mode": args.mode,
@@ -170,7 +171,8 @@ def node_parameters(plan: RunPlan, report: Path) -> dict:
     sim_timeout_s = max(10.0, 3.0 * float(args.plan_timeout), 5.0 / float(args.rate))
     for ident in plan.ids:
         params[f"/{ident}/controller"] = {"ros__parameters": {
-            "intersection": ident, "config": str(plan.config), "controller": plan.controller,
+            "intersection": ident, "config": str(plan.config), "network": str(network_file),
+            "controller": plan.controller,
             "policy": str(plan.policy or ""), "scenario": args.scenario, "use_sim_time": True,
             "sim_timeout_s": sim_timeout_s}}
     return params
@@ -284,8 +286,9 @@ def main(argv: list[str] | None = None) -> int:
     report = Path(args.report).resolve() if args.report else run_dir / "report.json"
     if report.exists():
         report.unlink()      # a stale report must not pass for this run's
+    network_file = write_network(plan.network, run_dir / "network.json")
     params_file = run_dir / "params.yaml"
-    params_file.write_text(yaml.safe_dump(node_parameters(plan, report), sort_keys=False))
+    params_file.write_text(yaml.safe_dump(node_parameters(plan, report, network_file), sort_keys=False))
 
     bringup = Bringup(env, run_dir, args.restart)
     for text in messages:

@@ -9,11 +9,10 @@ from __future__ import annotations
 from typing import Mapping, Protocol
 
 from msgs_py.messages import DetectorFrame, GreenPlan
-from sim_node.network import IntersectionLayout, Network
+from sim_node.layout import IntersectionLayout
+from sim_node.timing import NODE_CONTROLLERS, FixedTimePlan, check_controller
 
-from .baselines import FixedTimeController, FixedTimePlan, MaxPressureController, fixed_time_plan
-
-CONTROLLERS = ("fixed", "maxpressure", "actuated", "rl")
+from .baselines import FixedTimeController, MaxPressureController
 
 
 class Controller(Protocol):
@@ -27,21 +26,29 @@ class Controller(Protocol):
         """Answer the decision `frame` says is due."""
 
 
-def start_plan(network: Network, scenario: str) -> FixedTimePlan:
-    """Every controller starts from the coordinated fixed-time plan of the scenario (greens and
-    green-wave offsets), as a field controller would take over from the running plan."""
-    return fixed_time_plan(network, scenario)
-
-
 def make_controller(kind: str, layout: IntersectionLayout, plan: FixedTimePlan, policy=None) -> Controller:
+    """The controller of kind `kind` (one of NODE_CONTROLLERS) for `layout`; `policy` is the
+    loaded policy for rl (tsc_ros.rl_controller.load_policy_for)."""
+    check_controller(kind, "controller", NODE_CONTROLLERS)
     if kind == "fixed":
         return FixedTimeController(layout, plan.starts[layout.id])
     if kind == "maxpressure":
         return MaxPressureController(layout)
-    if kind == "rl":
-        from .rl_controller import RLController   # numpy only; no torch
-        return RLController(layout, policy)
-    raise ValueError(f"controller {kind!r}: expected one of fixed, maxpressure, rl")
+    from .rl_controller import RLController   # numpy only; no torch
+    return RLController(layout, policy)
+
+
+def episode_controllers(episode) -> dict[str, Controller]:
+    """One controller per intersection for a `sim_node.episode.Episode` run offline (none for
+    SUMO's actuated reference, which runs inside SUMO)."""
+    spec, network = episode.spec, episode.network
+    if episode.actuated:
+        return {}
+    policy = None
+    if spec.controller == "rl":
+        from .rl_controller import load_policy_for   # numpy only; no torch
+        policy = load_policy_for(network, spec.policy)
+    return {i: make_controller(spec.controller, network.layouts[i], episode.plan, policy) for i in network.layouts}
 
 
 def watched(layout: IntersectionLayout, controller: Controller) -> tuple[str, ...]:

@@ -66,10 +66,9 @@ from msgs_py.ros_cdr import CdrError, read_header
 from msgs_py.ros_codec import (DETECTOR_QOS, PLAN_QOS, deserialize_detector_frame, detectors_topic,
                                encode_green_plan, green_plan_topic, stamp_to_seconds)
 from sim_node.config import ConfigError, load_config
-from sim_node.network import IntersectionLayout, Network, load_network
-from tsc_ros.control import Controller, make_controller, start_plan, watched
-
-NODE_CONTROLLERS = ("fixed", "maxpressure", "rl")
+from sim_node.layout import IntersectionLayout, Network, cached_network, read_network
+from sim_node.timing import NODE_CONTROLLERS, check_controller, start_plan
+from tsc_ros.control import Controller, make_controller, watched
 _DUE_MARK = b"true"
 _MATCH_POLL_S = 0.005
 _SPIN_SLICE_S = 1.0
@@ -77,31 +76,38 @@ _WATCHDOG_PERIOD_S = 0.5
 TEARDOWN_REPORT_S = 15.0    # stop requested and still running: dump every thread's traceback
 
 
+USAGE = """usage: python -m tsc_ros.controller --ros-args -r __ns:=/<id> [-p NAME:=VALUE ...] [--params-file FILE]
+
+The ROS 2 controller node of one intersection (namespace /<id>). Its parameters, diagnostics,
+lifecycle and exit statuses: docs/ros.md."""
+
+
 class ControllerNodeError(RuntimeError):
     """A parameter or config the controller node cannot start with (the message names it)."""
 
 
 def build_controller(config: str, intersection: str, kind: str, scenario: str,
-                     policy_dir: str | None = None,
-                     neighbours: tuple[str, ...] | None = None) -> tuple[IntersectionLayout, Controller]:
+                     policy_dir: str | None = None, neighbours: tuple[str, ...] | None = None,
+                     network_file: str | None = None) -> tuple[IntersectionLayout, Controller]:
     """The layout (neighbours overridden when given) and the controller of one intersection,
     built exactly as trainer.evaluate builds them."""
-    _, layout, controller = _build(config, intersection, kind, scenario, policy_dir, neighbours)
+    _, layout, controller = _build(config, intersection, kind, scenario, policy_dir, neighbours, network_file)
     return layout, controller
 
 
 def _build(config: str, intersection: str, kind: str, scenario: str, policy_dir: str | None,
-           neighbours: tuple[str, ...] | None) -> tuple[Network, IntersectionLayout, Controller]:
+           neighbours: tuple[str, ...] | None,
+           network_file: str | None) -> tuple[Network, IntersectionLayout, Controller]:
     cfg = load_config(config)
     if intersection not in cfg.ids:
         raise ControllerNodeError(f"parameter intersection={intersection!r}: not in {cfg.path} "
                                   f"(intersections: {', '.join(cfg.ids)})")
-    if kind not in NODE_CONTROLLERS:
-        raise ControllerNodeError(f"parameter controller={kind!r}: expected one of {', '.join(NODE_CONTROLLERS)}")
+    check_controller(kind, "parameter controller", NODE_CONTROLLERS)
     if scenario not in cfg.demand.scenarios:
         raise ControllerNodeError(f"parameter scenario={scenario!r}: not under demand.scenarios of {cfg.path} "
                                   f"(have {', '.join(cfg.demand.scenarios)})")
-    network = load_network(cfg)
+    # the network description sim_node.network wrote: no SUMO, no net file here
+    network = read_network(network_file, cfg) if network_file else cached_network(cfg)
     layout = network.layouts[intersection]
     if neighbours is not None:
         unknown = [n for n in neighbours if n not in cfg.ids or n == intersection]
@@ -150,6 +156,7 @@ class ControllerNode(Node):
         super().__init__("controller", **node_options)
         self.declare_parameter("intersection", "")
         self.declare_parameter("config", "corridor.yaml")
+        self.declare_parameter("network", "")
         self.declare_parameter("controller", "fixed")
         self.declare_parameter("policy", "")
         self.declare_parameter("scenario", "peak")
@@ -174,7 +181,7 @@ class ControllerNode(Node):
         network, self.layout, self.controller = _build(
             self.get_parameter("config").value, ident, self.kind,
             self.get_parameter("scenario").value, self.get_parameter("policy").value or None,
-            tuple(neighbours) if neighbours is not None else None)
+            tuple(neighbours) if neighbours is not None else None, self.get_parameter("network").value or None)
         self.ident = ident
         self.watched = watched(self.layout, self.controller)     # the intersections listened to
         # what a frame of each intersection read here must look like
@@ -320,6 +327,10 @@ class ControllerNode(Node):
 
 
 def main(argv: list[str] | None = None) -> int:
+    args = sys.argv[1:] if argv is None else argv[1:]
+    if {"-h", "--help"} & set(args[:args.index("--ros-args")] if "--ros-args" in args else args):
+        print(USAGE)
+        return 0
     from rclpy.experimental import EventsExecutor
     from rclpy.signals import SignalHandlerOptions
 

@@ -19,7 +19,8 @@ from typing import Mapping
 
 from msgs_py.messages import DetectorFrame, GreenPlan
 from sim_node.config import PARAMS_DIR
-from sim_node.network import IntersectionLayout, Network
+from sim_node.layout import IntersectionLayout, Network
+from sim_node.timing import ACYCLIC_CONTROLLERS
 
 from .actions import ACTION_SETS, frame_action_aliases, plan_from_action
 from .observation import ObservationSpec, build_observation, observation_spec
@@ -105,7 +106,7 @@ class RLController:
     """
 
     name = "rl"
-    acyclic = False
+    acyclic = name in ACYCLIC_CONTROLLERS
 
     def __init__(self, layout: IntersectionLayout, policy: LoadedPolicy):
         if not isinstance(policy, LoadedPolicy):

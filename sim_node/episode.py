@@ -1,0 +1,75 @@
+"""An episode before SUMO starts, and its metrics once it ends.
+
+The offline evaluator (`trainer.evaluate`) and the ROS sim node (`sim_node.node`) both build their
+run with `prepare_episode`, so the network, the demand, the start plan and the acyclic set of a
+lockstep ROS run are exactly those of the offline run with the same spec. The controllers are not
+part of it: they are built above this layer (`tsc_ros.control.episode_controllers`) or run in
+their own processes.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+from .config import load_config
+from .demand import Demand, scenario_demand
+from .layout import Network
+from .network import load_network
+from .simulation import Simulation, SimulationOptions
+from .timing import ACYCLIC_CONTROLLERS, CONTROLLERS, FixedTimePlan, check_controller, start_plan
+
+
+@dataclass(frozen=True)
+class EpisodeSpec:
+    config: str
+    controller: str
+    scenario: str
+    seed: int
+    duration_s: int = 3600
+    volume_scale: float = 1.0
+    turning_noise: float = 0.0
+    policy: str | None = None
+    state_log: str | None = None
+
+
+@dataclass
+class Episode:
+    """Everything an episode needs before SUMO starts."""
+
+    spec: EpisodeSpec
+    network: Network
+    demand: Demand
+    plan: FixedTimePlan
+    options: SimulationOptions
+
+    @property
+    def actuated(self) -> bool:
+        return self.spec.controller == "actuated"
+
+
+def prepare_episode(spec: EpisodeSpec) -> Episode:
+    """Config, network, demand, the start plan and the simulation options (acyclic for a
+    controller kind the executor runs acyclic, SUMO's own for actuated) of `spec`."""
+    check_controller(spec.controller, "controller", CONTROLLERS)
+    cfg = load_config(spec.config)
+    network = load_network(cfg)
+    demand = scenario_demand(cfg, network, spec.scenario, duration_s=spec.duration_s,
+                             volume_scale=spec.volume_scale, turning_noise=spec.turning_noise, seed=spec.seed)
+    plan = start_plan(network, spec.scenario)
+    acyclic = frozenset(network.layouts) if spec.controller in ACYCLIC_CONTROLLERS else frozenset()
+    options = SimulationOptions(seed=spec.seed, start=plan.starts, acyclic=acyclic,
+                                actuated=spec.controller == "actuated",
+                                state_log=Path(spec.state_log) if spec.state_log else None)
+    return Episode(spec, network, demand, plan, options)
+
+
+def episode_metrics(sim: Simulation, episode: Episode) -> dict:
+    """Close `sim` and return its trip metrics, control counters and seed as one dict (the
+    per-seed record of the JSON output)."""
+    metrics = sim.close().as_dict()
+    executors = sim.executors.values()
+    metrics["decisions"] = sum(e.decisions for e in executors)
+    metrics["missed_decisions"] = 0 if episode.actuated else sum(e.misses for e in executors)
+    metrics["clipped_plans"] = sum(e.clipped for e in executors)
+    metrics["seed"] = episode.spec.seed
+    return metrics

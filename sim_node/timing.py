@@ -1,0 +1,123 @@
+"""The coordinated fixed-time signal plan every run starts from, and the controller kinds.
+
+`fixed_time_plan`: expected lane flows of the scenario's peak demand (entry flows times exact
+route probabilities), Webster's optimum cycle C = (1.5 L + 5) / (1 - Y) over the critical lane
+flow ratios, one common cycle (the longest) so that offsets hold, effective green split in
+proportion to each phase's critical ratio and clipped to [gmin, gmax] (lane flows in
+through-car equivalents: permissive left turns and right turns weigh more), and a one-way green
+wave: phase 0 of each intersection starts (x - x_west) / v_progression after the first.
+
+Every controller starts from this plan (`start_plan`), as a field controller takes over from the
+running plan; the fixed-time controller (tsc_ros.baselines) then keeps its greens. It lives here,
+below the controllers, because the simulation starts its signals from it too.
+
+Controller kinds (`CONTROLLERS`): the one list of what can run an intersection, which of them a
+ROS controller node answers (`NODE_CONTROLLERS`; SUMO's actuated reference runs inside SUMO) and
+which the executor runs acyclic (`ACYCLIC_CONTROLLERS`).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from .config import ConfigError, CorridorConfig
+from .demand import base_turning_ratios, enumerate_routes
+from .executor import SignalStart
+from .layout import IntersectionLayout, Network
+
+CONTROLLERS = ("fixed", "maxpressure", "actuated", "rl")
+NODE_CONTROLLERS = ("fixed", "maxpressure", "rl")
+ACYCLIC_CONTROLLERS = frozenset({"maxpressure"})
+
+
+def check_controller(kind: str, where: str, allowed: tuple[str, ...] = CONTROLLERS) -> str:
+    """`kind` if it is one of `allowed`, else a ConfigError naming `where` (a parameter, an option)."""
+    if kind not in allowed:
+        raise ConfigError(f"{where}={kind!r}: expected one of {', '.join(allowed)}")
+    return kind
+
+
+@dataclass(frozen=True)
+class FixedTimePlan:
+    cycle_s: int
+    starts: dict[str, SignalStart]
+    critical_ratio: dict[str, float]      # Y per intersection
+
+
+def expected_link_flows(network: Network, scenario: str) -> dict[tuple[str, int], float]:
+    """Expected veh/h on every (intersection, link index) for the scenario's configured ratios."""
+    cfg: CorridorConfig = network.config
+    spec = cfg.demand.scenarios[scenario]
+    total = cfg.demand.profile_vph[spec.hour] if cfg.demand.profile_vph else 0.0
+    turning = base_turning_ratios(cfg, network)
+    link_of: dict[tuple[str, str], list[tuple[str, int]]] = {}
+    for ident, layout in network.layouts.items():
+        for link in layout.links:
+            link_of.setdefault((link.in_edge, link.out_edge), []).append((ident, link.index))
+    flows: dict[tuple[str, int], float] = {}
+    for name, share in network.source_shares().items():
+        for edges, p in enumerate_routes(network, turning, network.sources[name]):
+            vph = total * share * p
+            for pair in zip(edges, edges[1:]):
+                links = link_of.get(pair, ())
+                for key in links:          # parallel lane links of one movement share its flow
+                    flows[key] = flows.get(key, 0.0) + vph / len(links)
+    return flows
+
+
+def fixed_time_plan(network: Network, scenario: str = "peak") -> FixedTimePlan:
+    cfg = network.config
+    ft = cfg.fixed_time
+    lost_s = ft.lost_time_per_phase_s
+    inter_s = cfg.signal.yellow_s + cfg.signal.all_red_s
+    flows = expected_link_flows(network, scenario) if cfg.demand.sources else {}
+    ratios: dict[str, list[float]] = {}
+    cycles = {}
+    for ident, layout in network.layouts.items():
+        y = []
+        for phase in layout.phases:
+            # lane flows in through-car equivalents while this phase runs: a left turn that
+            # yields (g) to opposing traffic costs permissive_left_pcu, a right turn right_turn_pcu
+            lane_flow: dict[str, float] = {}
+            for k in phase.served_links:
+                link = layout.links[k]
+                pcu = ft.permissive_left_pcu if phase.green_state[k] == "g" else \
+                    ft.right_turn_pcu if link.turn == "R" else 1.0
+                lane_flow[link.in_lane] = lane_flow.get(link.in_lane, 0.0) + pcu * flows.get((ident, k), 0.0)
+            y.append(max(lane_flow.values(), default=0.0) / ft.saturation_flow_vphpl)
+        ratios[ident] = y
+        big_y = sum(y)
+        lost = lost_s * len(layout.phases)
+        c0 = (1.5 * lost + 5.0) / (1.0 - big_y) if big_y < 0.95 else float(ft.max_cycle_s)
+        cycles[ident] = min(max(c0, ft.min_cycle_s), ft.max_cycle_s)
+    cycle = int(round(max(cycles.values())))
+    starts = {}
+    xs = {i: l.position_m[0] for i, l in network.layouts.items()}
+    west = min(xs.values())
+    v = ft.progression_speed_kmh / 3.6
+    for ident, layout in network.layouts.items():
+        greens = _split(layout, ratios[ident], cycle - inter_s * len(layout.phases))
+        offset = int(round((xs[ident] - west) / v)) % cycle
+        starts[ident] = SignalStart(tuple(greens), offset)
+    return FixedTimePlan(cycle, starts, {i: sum(r) for i, r in ratios.items()})
+
+
+def _split(layout: IntersectionLayout, y: list[float], green_total_s: int) -> list[int]:
+    """Integer greens in proportion to y, within [gmin, gmax], summing to green_total_s when
+    the bounds allow (the remainder goes to phase 0, the main street)."""
+    phases = layout.phases
+    weights = [max(v, 1e-3) for v in y]
+    raw = [green_total_s * w / sum(weights) for w in weights]
+    greens = [min(max(int(round(g)), p.min_green_s), p.max_green_s) for g, p in zip(raw, phases)]
+    for k in [0, *range(1, len(phases))]:
+        gap = green_total_s - sum(greens)
+        if gap == 0:
+            break
+        p = phases[k]
+        greens[k] = min(max(greens[k] + gap, p.min_green_s), p.max_green_s)
+    return greens
+
+
+def start_plan(network: Network, scenario: str) -> FixedTimePlan:
+    """Every controller starts from the coordinated fixed-time plan of the scenario (greens and
+    green-wave offsets), as a field controller would take over from the running plan."""
+    return fixed_time_plan(network, scenario)
