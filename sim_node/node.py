@@ -61,9 +61,9 @@ is excluded).
 """
 from __future__ import annotations
 
+import dataclasses
 import functools
 import json
-import math
 import sys
 import time
 from collections import Counter
@@ -78,7 +78,6 @@ from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.task import Future
-from rcl_interfaces.msg import ParameterDescriptor
 from rosgraph_msgs.msg import Clock
 
 from msgs_py.messages import CorridorMetrics, DetectorFrame, MessageError
@@ -89,9 +88,31 @@ from sim_node.config import ConfigError
 from sim_node.simulation import Simulation
 from sim_node.episode import Episode, EpisodeSpec, episode_metrics, prepare_episode
 from sim_node.metrics import summarize
+from sim_node.ros_params import Param, add_live_callback, declare
 from sim_node.timing import NODE_CONTROLLERS
 
 MODES = ("lockstep", "realtime")
+
+PARAMETERS = (
+    Param("config", "corridor.yaml", "corridor YAML (a bare name resolves to the shipped params/)"),
+    Param("controller", "fixed", "the controllers' kind: for the report, the start plan and the acyclic set",
+          choices=NODE_CONTROLLERS),
+    Param("policy", "", "policy artifact directory of controller rl (for the report)"),
+    Param("scenario", "peak", "demand scenario of the config"),
+    Param("seed", 0, "seeds SUMO and the turning-ratio draw", lo=0),
+    Param("duration", 3600, "simulated seconds to run", lo=1),
+    Param("volume_scale", 1.0, "factor on every entry flow", lo=0.0, lo_open=True),
+    Param("turning_noise", 0.0, "turning-ratio randomization delta", lo=0.0, hi=1.0),
+    Param("mode", "lockstep", "lockstep: wait for every due plan; realtime: keep the rate", choices=MODES),
+    Param("rate", 1.0, "realtime: simulated s per wall s", lo=0.0, lo_open=True, live=True),
+    Param("plan_timeout_s", 2.0, "lockstep: wall s to wait for a due plan before it counts as missed",
+          lo=0.0, lo_open=True, live=True),
+    Param("handshake_timeout_s", 30.0, "wall s to wait for every controller before the first second",
+          lo=0.0, lo_open=True),
+    Param("metrics_period_s", 10, "simulated s between /corridor/metrics messages (0: off)", lo=0, live=True),
+    Param("report", "", "JSON report written at the end ('': none)"),
+    Param("state_log", "", "executed signal states, one line per change ('': none)"),
+)
 
 # /clock as rclpy's TimeSource reads it: the latest time only, best effort.
 CLOCK_QOS = QoSProfile(depth=1, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.BEST_EFFORT)
@@ -119,23 +140,9 @@ class SimNode(Node):
 
     def __init__(self, **node_options):
         super().__init__("sim_node", **node_options)
-        any_type = ParameterDescriptor(dynamic_typing=True)
-        self.declare_parameter("config", "corridor.yaml")
-        self.declare_parameter("controller", "fixed")
-        self.declare_parameter("policy", "")
-        self.declare_parameter("scenario", "peak")
-        self.declare_parameter("seed", 0, any_type)
-        self.declare_parameter("duration", 3600, any_type)
-        self.declare_parameter("volume_scale", 1.0, any_type)
-        self.declare_parameter("turning_noise", 0.0, any_type)
-        self.declare_parameter("mode", "lockstep")
-        self.declare_parameter("rate", 1.0, any_type)
-        self.declare_parameter("plan_timeout_s", 2.0, any_type)
-        self.declare_parameter("handshake_timeout_s", 30.0, any_type)
-        self.declare_parameter("metrics_period_s", 10, any_type)
-        self.declare_parameter("report", "")
-        self.declare_parameter("state_log", "")
+        self.params = declare(self, PARAMETERS)
         self.settings = self._read_settings()
+        add_live_callback(self, PARAMETERS, self._apply_parameters)
         prepare_start = time.perf_counter()
         self.episode: Episode = prepare_episode(self.settings.spec)
         self._prepare_wall_s = time.perf_counter() - prepare_start
@@ -169,46 +176,24 @@ class SimNode(Node):
         self._never = Future()
 
     # -- parameters ----------------------------------------------------------------------
-    def _param(self, name: str):
-        return self.get_parameter(name).value
-
-    def _number(self, name: str, kind: type, ok, why: str):
-        value = self._param(name)
-        try:
-            if isinstance(value, bool) or (kind is int and isinstance(value, float) and not value.is_integer()):
-                raise ValueError
-            number = kind(value)
-        except (TypeError, ValueError):
-            raise SimNodeError(f"parameter {name}={value!r}: expected {'an integer' if kind is int else 'a number'}") from None
-        if not (math.isfinite(number) and ok(number)):
-            raise SimNodeError(f"parameter {name}={value!r}: {why}")
-        return number
-
     def _read_settings(self) -> SimNodeSettings:
-        controller = self._param("controller")
-        if controller not in NODE_CONTROLLERS:
-            raise SimNodeError(f"parameter controller={controller!r}: expected one of {', '.join(NODE_CONTROLLERS)}")
-        mode = self._param("mode")
-        if mode not in MODES:
-            raise SimNodeError(f"parameter mode={mode!r}: expected one of {', '.join(MODES)}")
-        policy = self._param("policy") or None
-        if controller == "rl" and policy is None:
+        p = self.params
+        policy = p["policy"] or None
+        if p["controller"] == "rl" and policy is None:
             raise SimNodeError("parameter policy is empty: controller rl needs the policy artifact directory")
-        spec = EpisodeSpec(
-            config=str(self._param("config")), controller=controller, scenario=str(self._param("scenario")),
-            seed=self._number("seed", int, lambda v: v >= 0, "must be >= 0"),
-            duration_s=self._number("duration", int, lambda v: v >= 1, "must be >= 1 s"),
-            volume_scale=self._number("volume_scale", float, lambda v: v > 0, "must be > 0"),
-            turning_noise=self._number("turning_noise", float, lambda v: 0 <= v <= 1, "must lie in [0, 1]"),
-            policy=policy, state_log=self._param("state_log") or None)
-        report = self._param("report")
-        return SimNodeSettings(
-            spec=spec, mode=mode,
-            rate=self._number("rate", float, lambda v: v > 0, "must be > 0 (simulated s per wall s)"),
-            plan_timeout_s=self._number("plan_timeout_s", float, lambda v: v > 0, "must be > 0 s"),
-            handshake_timeout_s=self._number("handshake_timeout_s", float, lambda v: v > 0, "must be > 0 s"),
-            metrics_period_s=self._number("metrics_period_s", int, lambda v: v >= 0, "must be >= 0 (0: off)"),
-            report=Path(report) if report else None)
+        spec = EpisodeSpec(config=p["config"], controller=p["controller"], scenario=p["scenario"], seed=p["seed"],
+                           duration_s=p["duration"], volume_scale=p["volume_scale"],
+                           turning_noise=p["turning_noise"], policy=policy, state_log=p["state_log"] or None)
+        return SimNodeSettings(spec=spec, mode=p["mode"], rate=p["rate"], plan_timeout_s=p["plan_timeout_s"],
+                               handshake_timeout_s=p["handshake_timeout_s"],
+                               metrics_period_s=p["metrics_period_s"],
+                               report=Path(p["report"]) if p["report"] else None)
+
+    def _apply_parameters(self, changes) -> None:
+        """Live parameters: the next tick, wait or metrics message uses them."""
+        self.params.update(changes)
+        self.settings = dataclasses.replace(self.settings, **changes)
+        self.get_logger().info(", ".join(f"{k} = {v!r}" for k, v in changes.items()))
 
     # -- plans in --------------------------------------------------------------------------
     def _on_plan(self, ident: str, msg: DiagnosticArray) -> None:
@@ -332,21 +317,20 @@ class SimNode(Node):
         start = time.perf_counter()
         episode = self.episode
         lockstep = settings.mode == "lockstep"
-        period = settings.metrics_period_s
         with Simulation(episode.network, episode.demand, episode.options) as sim:
             self.sim = sim
             frames = sim.observe()
             self._publish(frames)
-            tick = 1.0 / settings.rate
-            next_tick = time.monotonic() + tick
+            next_tick = time.monotonic() + 1.0 / settings.rate
             while not sim.done:
                 if lockstep:
                     self._await_plans(executor, frames)
-                else:
-                    next_tick = self._pace(executor, next_tick, tick)
+                else:      # rate and metrics_period_s are live: read at every second
+                    next_tick = self._pace(executor, next_tick, 1.0 / self.settings.rate)
                 frames = sim.advance()
                 self._arrived += libsumo.simulation.getArrivedNumber()
                 self._publish(frames)
+                period = self.settings.metrics_period_s
                 if period and int(sim.now_s) % period == 0:
                     self._publish_metrics()
             self._finished = True

@@ -55,10 +55,8 @@ from collections.abc import Mapping
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.clock import Clock, ClockType
-from rclpy.exceptions import ParameterUninitializedException
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
-from rclpy.parameter import Parameter
 from rclpy.task import Future
 
 from msgs_py.messages import DetectorFrame, GreenPlan, MessageError
@@ -67,6 +65,7 @@ from msgs_py.ros_codec import (DETECTOR_QOS, PLAN_QOS, deserialize_detector_fram
                                encode_green_plan, green_plan_topic, stamp_to_seconds)
 from sim_node.config import ConfigError, load_config
 from sim_node.layout import IntersectionLayout, Network, cached_network, read_network
+from sim_node.ros_params import Param, ParameterError, add_live_callback, declare
 from sim_node.timing import NODE_CONTROLLERS, check_controller, start_plan
 from tsc_ros.control import Controller, make_controller, watched
 _DUE_MARK = b"true"
@@ -149,68 +148,109 @@ class NeighbourFrames(Mapping):
         return ident in self._idents and self._node.frame(ident) is not None
 
 
+PARAMETERS = (
+    Param("intersection", "", "the intersection this node controls ('': the namespace)"),
+    Param("config", "corridor.yaml", "corridor YAML (a bare name resolves to the shipped params/)"),
+    Param("network", "", "network description JSON (python -m sim_node.network CONFIG --describe FILE; "
+                         "'': the one the last network build of this config on this machine filed)"),
+    Param("controller", "fixed", "decision logic; a set loads the new controller and swaps it in between "
+                                 "two decisions", choices=NODE_CONTROLLERS, live=True),
+    Param("policy", "", "policy artifact directory for controller rl; a set loads and checks it, then "
+                        "swaps it in between two decisions", live=True),
+    Param("scenario", "peak", "the scenario whose fixed-time plan every controller starts from"),
+    Param("neighbours", [], "intersections whose frames the controller reads ([]: the config's topology)"),
+    Param("stale_after_s", 2.0, "a neighbour frame further than this from the own frame's stamp counts as "
+                                "absent (simulated s)", lo=0.0, live=True),
+    Param("neighbour_wait_s", 0.5, "wall s to wait for neighbours' frames of the own frame's second",
+          lo=0.0, live=True),
+    Param("plan_match_wait_s", 2.0, "wall s to wait for the sim node's plan subscription before sending a plan",
+          lo=0.0, live=True),
+    Param("sim_timeout_s", 10.0, "wall s without own frames after which the sim node counts as gone and "
+                                 "the node exits 0 (0: never)", lo=0.0),
+)
+
+
 class ControllerNode(Node):
     """Answers the decisions of one intersection from its own and its neighbours' frames."""
 
     def __init__(self, **node_options):
         super().__init__("controller", **node_options)
-        self.declare_parameter("intersection", "")
-        self.declare_parameter("config", "corridor.yaml")
-        self.declare_parameter("network", "")
-        self.declare_parameter("controller", "fixed")
-        self.declare_parameter("policy", "")
-        self.declare_parameter("scenario", "peak")
-        self.declare_parameter("neighbours", Parameter.Type.STRING_ARRAY)
-        self.declare_parameter("stale_after_s", 2.0)
-        self.declare_parameter("neighbour_wait_s", 0.5)
-        self.declare_parameter("plan_match_wait_s", 2.0)
-        self.declare_parameter("sim_timeout_s", 10.0)
-        ident = self.get_parameter("intersection").value or self.get_namespace().strip("/")
-        try:
-            neighbours = self.get_parameter("neighbours").value
-        except ParameterUninitializedException:
-            neighbours = None       # not given: the config's topology
-        self.stale_after_s = float(self.get_parameter("stale_after_s").value)
-        self.neighbour_wait_s = float(self.get_parameter("neighbour_wait_s").value)
-        self.plan_match_wait_s = float(self.get_parameter("plan_match_wait_s").value)
-        self.sim_timeout_s = float(self.get_parameter("sim_timeout_s").value)
-        for name in ("stale_after_s", "neighbour_wait_s", "plan_match_wait_s", "sim_timeout_s"):
-            if not getattr(self, name) >= 0:
-                raise ControllerNodeError(f"parameter {name}={getattr(self, name)!r}: must be >= 0 s")
-        self.kind = self.get_parameter("controller").value
-        network, self.layout, self.controller = _build(
-            self.get_parameter("config").value, ident, self.kind,
-            self.get_parameter("scenario").value, self.get_parameter("policy").value or None,
-            tuple(neighbours) if neighbours is not None else None, self.get_parameter("network").value or None)
-        self.ident = ident
-        self.watched = watched(self.layout, self.controller)     # the intersections listened to
-        # what a frame of each intersection read here must look like
-        self._shapes = {i: (network.layouts[i].in_lanes, network.layouts[i].out_lanes, len(network.layouts[i].phases))
-                        for i in (ident, *self.watched)}
+        self.params = declare(self, PARAMETERS)
+        self.ident = self.params["intersection"] or self.get_namespace().strip("/")
+        self.stale_after_s = self.params["stale_after_s"]
+        self.neighbour_wait_s = self.params["neighbour_wait_s"]
+        self.plan_match_wait_s = self.params["plan_match_wait_s"]
+        self.sim_timeout_s = self.params["sim_timeout_s"]
+        built = self._build(self.params["controller"], self.params["policy"])
         self.finished = Future()         # done when the sim node is gone
         self._last_own_at: float | None = None
 
         # built last: the sim node's handshake takes matched topics as "controller ready"
-        self._plan_pub = self.create_publisher(DiagnosticArray, green_plan_topic(ident), PLAN_QOS)
+        self._plan_pub = self.create_publisher(DiagnosticArray, green_plan_topic(self.ident), PLAN_QOS)
         self._latest: dict[str, bytes] = {}
         self._decoded: dict[str, tuple[bytes, DetectorFrame | None]] = {}
         self._warned: set[str] = set()
         self._pending: DetectorFrame | None = None
         self._pending_deadline = 0.0
         self._answered_id = -1
-        self.create_subscription(DiagnosticArray, detectors_topic(ident), self._on_own_frame,
-                                 DETECTOR_QOS, raw=True)
-        for n in self.watched:
-            self.create_subscription(DiagnosticArray, detectors_topic(n),
-                                     lambda raw, n=n: self._on_neighbour_frame(n, raw), DETECTOR_QOS, raw=True)
+        self._subscribed: set[str] = set()
+        self._install(*built)
         # wall clock: under use_sim_time the simulated clock stands still while lockstep waits
-        self._wait_timer = self.create_timer(max(self.neighbour_wait_s, 1e-3), self._on_wait_timeout,
-                                             clock=Clock(clock_type=ClockType.STEADY_TIME), autostart=False)
+        self._wait_timer = self._make_wait_timer()
         if self.sim_timeout_s > 0:
             self.create_timer(min(_WATCHDOG_PERIOD_S, self.sim_timeout_s / 2), self._check_sim,
                               clock=Clock(clock_type=ClockType.STEADY_TIME))
-        self.get_logger().info(
-            f"{self.kind} controller for {ident}; listens to {', '.join(self.watched) or 'no other intersection'}")
+        add_live_callback(self, PARAMETERS, self._apply_parameters)
+
+    # -- building and swapping the controller ----------------------------------------------
+    def _build(self, kind: str, policy: str) -> tuple[str, Network, IntersectionLayout, Controller]:
+        neighbours = tuple(self.params["neighbours"]) or None       # []: the config's topology
+        network, layout, controller = _build(self.params["config"], self.ident, kind, self.params["scenario"],
+                                             policy or None, neighbours, self.params["network"] or None)
+        return kind, network, layout, controller
+
+    def _install(self, kind: str, network: Network, layout: IntersectionLayout, controller: Controller) -> None:
+        """Use `controller` from the next decision on, subscribed to whatever it reads."""
+        self.kind, self.layout, self.controller = kind, layout, controller
+        self.watched = watched(layout, controller)     # the intersections listened to
+        # what a frame of each intersection read here must look like
+        self._shapes = {i: (network.layouts[i].in_lanes, network.layouts[i].out_lanes, len(network.layouts[i].phases))
+                        for i in (self.ident, *self.watched)}
+        if self.ident not in self._subscribed:
+            self.create_subscription(DiagnosticArray, detectors_topic(self.ident), self._on_own_frame,
+                                     DETECTOR_QOS, raw=True)
+            self._subscribed.add(self.ident)
+        for n in self.watched:
+            if n not in self._subscribed:
+                self.create_subscription(DiagnosticArray, detectors_topic(n),
+                                         lambda raw, n=n: self._on_neighbour_frame(n, raw), DETECTOR_QOS, raw=True)
+                self._subscribed.add(n)
+        self.get_logger().info(f"{kind} controller for {self.ident}; listens to "
+                               f"{', '.join(self.watched) or 'no other intersection'}")
+
+    def _make_wait_timer(self):
+        return self.create_timer(max(self.neighbour_wait_s, 1e-3), self._on_wait_timeout,
+                                 clock=Clock(clock_type=ClockType.STEADY_TIME), autostart=False)
+
+    def _apply_parameters(self, changes: Mapping) -> None:
+        """The on-set callback's work (it runs between two callbacks, so never inside a decision)."""
+        if "controller" in changes or "policy" in changes:
+            kind = changes.get("controller", self.kind)
+            policy = changes.get("policy", self.params["policy"])
+            try:
+                built = self._build(kind, policy)
+            except (ControllerNodeError, ConfigError, ValueError) as error:
+                raise ParameterError(f"controller {kind!r} with policy {policy!r} not taken: {error}") from None
+            self.params.update(controller=kind, policy=policy)
+            self._install(*built)
+        for name in ("stale_after_s", "neighbour_wait_s", "plan_match_wait_s"):
+            if name in changes:
+                setattr(self, name, changes[name])
+                self.params[name] = changes[name]
+        if "neighbour_wait_s" in changes:
+            self._wait_timer.cancel()
+            self.destroy_timer(self._wait_timer)
+            self._wait_timer = self._make_wait_timer()
 
     # -- frames in -----------------------------------------------------------------------
     def _stamp_s(self, ident: str) -> float | None:

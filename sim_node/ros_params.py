@@ -1,0 +1,151 @@
+"""ROS parameters of the nodes, declared from one table each: typed descriptors with a
+description and a range, read-only where a change needs a restart, checked the same way at
+start-up and on `ros2 param set`.
+
+A number parameter takes an integer where it expects a float (`-p sim_timeout_s:=3`), so it is
+declared with dynamic typing and its value converted here; any other wrong type or value is a
+`ParameterError` naming the parameter (a node exits 2 on one at start-up). Live parameters are
+applied by the node's callback (`add_live_callback`); a read-only one is refused by rclpy with
+its reason in the description, a restart-only string array (declared writable so that its empty
+default can be set) by the callback.
+
+Imports rclpy only: the controller node uses it where SUMO is not installed.
+"""
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor, ParameterType,
+                                SetParametersResult)
+from rclpy.exceptions import ParameterException
+from rclpy.parameter import Parameter
+
+RESTART = "read at start-up; change it by restarting the node"
+_INT_LIMIT = 2 ** 62
+
+
+class ParameterError(ValueError):
+    """A parameter value a node cannot take (the message names the parameter)."""
+
+
+@dataclass(frozen=True)
+class Param:
+    """One parameter: its default fixes the type (bool, int, float, str or a list of str)."""
+
+    name: str
+    default: Any
+    description: str
+    lo: float | None = None          # inclusive lower bound, exclusive with lo_open
+    hi: float | None = None          # inclusive upper bound
+    lo_open: bool = False
+    choices: tuple[str, ...] = ()
+    live: bool = False               # applied while running; else read-only
+
+    @property
+    def kind(self) -> type:
+        return list if isinstance(self.default, list) else type(self.default)
+
+    def range_text(self) -> str:
+        if self.choices:
+            return " | ".join(self.choices)
+        if self.lo is None and self.hi is None:
+            return ""
+        low = "" if self.lo is None else f"{'>' if self.lo_open else '>='} {self.lo:g}"
+        high = "" if self.hi is None else f"<= {self.hi:g}"
+        return ", ".join(t for t in (low, high) if t)
+
+    def descriptor(self) -> ParameterDescriptor:
+        text = self.description + ("" if self.live else f" ({RESTART})")
+        d = ParameterDescriptor(description=text, read_only=not self.live and self.kind is not list,
+                                additional_constraints=self.range_text())
+        if self.kind is float:
+            d.type = ParameterType.PARAMETER_DOUBLE
+            d.dynamic_typing = True          # an integer is a float too
+            d.floating_point_range = [FloatingPointRange(
+                from_value=-math.inf if self.lo is None else float(self.lo),
+                to_value=math.inf if self.hi is None else float(self.hi))]
+        elif self.kind is int:
+            d.type = ParameterType.PARAMETER_INTEGER
+            d.integer_range = [IntegerRange(from_value=-_INT_LIMIT if self.lo is None else int(self.lo),
+                                            to_value=_INT_LIMIT if self.hi is None else int(self.hi), step=1)]
+        elif self.kind is list:
+            d.type = ParameterType.PARAMETER_STRING_ARRAY
+        return d
+
+    def check(self, value: Any) -> Any:
+        """The value converted to this parameter's type; ParameterError when it is wrong."""
+        def fail(why: str):
+            raise ParameterError(f"parameter {self.name}={value!r}: {why}")
+
+        kind = self.kind
+        if kind is float:
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                fail("expected a number")
+            value = float(value)
+            if not math.isfinite(value):
+                fail("must be finite")
+        elif kind is int:
+            if isinstance(value, bool) or not isinstance(value, int):
+                fail("expected an integer")
+        elif kind is list:
+            if not isinstance(value, (list, tuple)) or not all(isinstance(v, str) for v in value):
+                fail("expected a list of strings")
+            value = list(value)
+        elif not isinstance(value, kind):
+            fail(f"expected a {kind.__name__}")
+        if self.choices and value not in self.choices:
+            fail(f"expected one of {', '.join(self.choices)}")
+        if self.lo is not None and (value <= self.lo if self.lo_open else value < self.lo):
+            fail(f"must be {self.range_text()}")
+        if self.hi is not None and value > self.hi:
+            fail(f"must be {self.range_text()}")
+        return value
+
+
+def declare(node, params: Sequence[Param]) -> dict[str, Any]:
+    """Declare every parameter of `params` on `node`; returns the checked values by name."""
+    values = {}
+    for p in params:
+        try:
+            if p.kind is list:
+                # an empty default would be typed a byte array: declare the type, then set []
+                parameter = node.declare_parameter(p.name, Parameter.Type.STRING_ARRAY, p.descriptor())
+                if parameter.type_ == Parameter.Type.NOT_SET:
+                    node.set_parameters([Parameter(p.name, Parameter.Type.STRING_ARRAY, list(p.default))])
+                    parameter = node.get_parameter(p.name)
+            else:
+                parameter = node.declare_parameter(p.name, p.default, p.descriptor())
+        except ParameterException as error:
+            raise ParameterError(f"parameter {p.name}: {error}") from None
+        values[p.name] = p.check(parameter.value)
+    return values
+
+
+def add_live_callback(node, params: Sequence[Param], apply: Callable[[Mapping[str, Any]], None]) -> None:
+    """Check every set of a parameter of `params` and hand the live ones to `apply` (which may
+    refuse with a ParameterError); refuse a restart-only one with the reason."""
+    table = {p.name: p for p in params}
+
+    def on_set(parameters: list[Parameter]) -> SetParametersResult:
+        changes = {}
+        for parameter in parameters:
+            p = table.get(parameter.name)
+            if p is None:
+                continue                 # rclpy's own (use_sim_time)
+            if not p.live:
+                return SetParametersResult(successful=False, reason=f"{p.name} is {RESTART}")
+            try:
+                changes[p.name] = p.check(parameter.value)
+            except ParameterError as error:
+                return SetParametersResult(successful=False, reason=str(error))
+        if changes:
+            try:
+                apply(changes)
+            except ParameterError as error:
+                return SetParametersResult(successful=False, reason=str(error))
+        return SetParametersResult(successful=True)
+
+    node.add_on_set_parameters_callback(on_set)

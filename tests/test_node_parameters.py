@@ -1,0 +1,111 @@
+"""The nodes' ROS parameters as a stock `ros2 param` client sees them, over the parameter
+services: every parameter listed answers get (what `ros2 param dump` does), a live parameter
+takes effect, a restart-only one is refused with a reason, integers are taken for floats, and a
+bad value at start-up exits 2 with one line naming the parameter."""
+import subprocess
+import sys
+
+import pytest
+import rclpy
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.parameter import Parameter, parameter_value_to_python
+from rclpy.parameter_client import AsyncParameterClient
+
+from rosproc import REPOSITORY_ROOT
+from sim_node.node import PARAMETERS as SIM_PARAMETERS
+from sim_node.node import SimNode
+from tsc_ros.controller import PARAMETERS as CONTROLLER_PARAMETERS
+from tsc_ros.controller import ControllerNode
+from tsc_ros.rl_controller import DEFAULT_POLICY_DIR
+
+
+@pytest.fixture
+def ros():
+    """A context, an executor, and a parameter client of a given node name."""
+    context = rclpy.Context()
+    nodes = []
+
+    def start(node_class, *args):
+        rclpy.init(context=context, args=["--ros-args", *args])
+        node = node_class(context=context)
+        probe = rclpy.create_node("param_probe", context=context)
+        nodes.extend([node, probe])
+        executor = SingleThreadedExecutor(context=context)
+        executor.add_node(node)
+        executor.add_node(probe)
+        client = AsyncParameterClient(probe, node.get_fully_qualified_name())
+        assert client.wait_for_services(timeout_sec=20.0)
+
+        def call(future):
+            executor.spin_until_future_complete(future, timeout_sec=20.0)
+            assert future.done()
+            return future.result()
+        return node, client, call
+
+    try:
+        yield start
+    finally:
+        for node in nodes:
+            node.destroy_node()
+        rclpy.try_shutdown(context=context)
+
+
+def dump(client, call) -> dict:
+    """Name -> value of every parameter the node lists, as `ros2 param dump` gets them."""
+    names = call(client.list_parameters()).result.names
+    values = call(client.get_parameters(names)).values
+    assert len(values) == len(names)           # an uninitialized parameter would empty the answer
+    return {n: parameter_value_to_python(v) for n, v in zip(names, values)}
+
+
+def test_controller_parameters_dump_completely_and_live_ones_take_effect(ros):
+    node, client, call = ros(ControllerNode, "-r", "__ns:=/int3", "-p", "sim_timeout_s:=3")
+    assert node.sim_timeout_s == 3.0 and isinstance(node.sim_timeout_s, float)   # an integer for a float
+    dumped = dump(client, call)
+    assert {p.name for p in CONTROLLER_PARAMETERS} | {"use_sim_time"} <= set(dumped)
+    assert dumped["neighbours"] == [] and dumped["stale_after_s"] == 2.0 and dumped["controller"] == "fixed"
+    described = call(client.describe_parameters(["config", "stale_after_s"])).descriptors
+    assert described[0].read_only and described[0].description
+    assert not described[1].read_only and described[1].floating_point_range[0].from_value == 0.0
+
+    [result] = call(client.set_parameters([Parameter("stale_after_s", Parameter.Type.INTEGER, 5)])).results
+    assert result.successful and node.stale_after_s == 5.0
+    [result] = call(client.set_parameters([Parameter("stale_after_s", value=-1.0)])).results
+    assert not result.successful and "stale_after_s" in result.reason and node.stale_after_s == 5.0
+    for name, value in (("config", "other.yaml"), ("neighbours", ["int2"])):
+        [result] = call(client.set_parameters([Parameter(name, value=value)])).results
+        assert not result.successful and result.reason, name
+    assert node.layout.neighbours == ("int2", "int4")
+
+    [result] = call(client.set_parameters([Parameter("controller", value="maxpressure")])).results
+    assert result.successful and node.controller.name == "maxpressure" and node.kind == "maxpressure"
+    [result] = call(client.set_parameters([Parameter("controller", value="rl")])).results   # no policy
+    assert not result.successful and "policy" in result.reason and node.controller.name == "maxpressure"
+    [result] = call(client.set_parameters([Parameter("policy", value=str(DEFAULT_POLICY_DIR)),
+                                           Parameter("controller", value="rl")])).results[-1:]
+    assert result.successful and node.controller.name == "rl"
+
+
+def test_sim_node_parameters_dump_completely_and_rate_is_live(ros):
+    node, client, call = ros(SimNode, "-p", "duration:=60", "-p", "rate:=5")
+    assert node.settings.rate == 5.0
+    dumped = dump(client, call)
+    assert {p.name for p in SIM_PARAMETERS} | {"use_sim_time"} <= set(dumped)
+    [result] = call(client.set_parameters([Parameter("rate", value=20.0)])).results
+    assert result.successful and node.settings.rate == 20.0
+    [result] = call(client.set_parameters([Parameter("duration", value=10)])).results
+    assert not result.successful and result.reason and node.settings.spec.duration_s == 60
+
+
+@pytest.mark.parametrize("module,override,name", [
+    ("tsc_ros.controller", "stale_after_s:=-1", "stale_after_s"),
+    ("tsc_ros.controller", "controller:=3", "controller"),
+    ("sim_node", "rate:=0", "rate"),
+    ("sim_node", "seed:=x", "seed"),
+])
+def test_a_bad_parameter_exits_2_with_one_line_naming_it(module, override, name):
+    done = subprocess.run([sys.executable, "-m", module, "--ros-args", "-p", override],
+                          capture_output=True, text=True, timeout=120, cwd=REPOSITORY_ROOT)
+    assert done.returncode == 2, done.stderr
+    lines = [line for line in (done.stdout + done.stderr).splitlines() if line.strip()]
+    assert len(lines) == 1 and f"parameter {name}" in lines[0] and "Traceback" not in lines[0], lines
