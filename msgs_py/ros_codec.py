@@ -58,7 +58,8 @@ from collections.abc import Sequence
 
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.duration import Duration
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, LivelinessPolicy, QoSProfile, ReliabilityPolicy
 
 from msgs_py.messages import CorridorMetrics, DetectorFrame, GreenPlan, MessageError
 from msgs_py.ros_cdr import CdrError, cdr_key, read_diagnostic_array, write_diagnostic_array
@@ -81,15 +82,27 @@ CORRIDOR_FRAME_ID = "corridor"
 DETECTOR_QOS = QoSProfile(
     depth=10, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.RELIABLE,
     durability=DurabilityPolicy.VOLATILE)
+# Plans carry a liveliness lease: DDS asserts a plan publisher alive on its own, so a controller
+# that is killed, hangs in DDS or loses its host stops asserting, and after one lease the sim
+# node's subscription gets a liveliness event (sim_node.node reports it on /diagnostics). A plan
+# subscriber must ask for a lease at least this long (the default, infinite, matches).
+PLAN_LIVELINESS_LEASE_S = 1.0
 PLAN_QOS = QoSProfile(
     depth=10, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.RELIABLE,
-    durability=DurabilityPolicy.VOLATILE)
+    durability=DurabilityPolicy.VOLATILE, liveliness=LivelinessPolicy.AUTOMATIC,
+    liveliness_lease_duration=Duration(seconds=PLAN_LIVELINESS_LEASE_S))
 # The sim node's own plan subscriptions keep the last 100: nothing authenticates a publisher on
 # /<id>/green_plan, so a burst of bad plans racing the real one must not push it out of the
 # queue before it is read (it would cost a decision, safely: the executor's fallback). Depth is
 # not part of QoS matching, so any reliable publisher (a controller, `ros2 topic pub`) matches.
 PLAN_INBOX_QOS = QoSProfile(
     depth=100, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.VOLATILE, liveliness=LivelinessPolicy.AUTOMATIC,
+    liveliness_lease_duration=Duration(seconds=PLAN_LIVELINESS_LEASE_S))
+# /diagnostics as ROS's diagnostic tools expect it: reliable, keep last, volatile.
+DIAGNOSTICS_TOPIC = "/diagnostics"
+DIAGNOSTICS_QOS = QoSProfile(
+    depth=10, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.RELIABLE,
     durability=DurabilityPolicy.VOLATILE)
 METRICS_QOS = QoSProfile(
     depth=10, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.RELIABLE,
@@ -559,3 +572,26 @@ def decode_corridor_metrics(msg: DiagnosticArray) -> CorridorMetrics:
     if stamp_text is None:
         raise MessageError(f"{what}: missing key(s) stamp_s")
     return CorridorMetrics(stamp_s=_parse_float(stamp_text, "stamp_s", what), values=figures)
+
+
+# ---------------------------------------------------------------------------------------------
+# Health on /diagnostics
+# ---------------------------------------------------------------------------------------------
+
+HEALTH_LEVELS = {"OK": DiagnosticStatus.OK, "WARN": DiagnosticStatus.WARN, "ERROR": DiagnosticStatus.ERROR}
+
+
+def encode_health(stamp: Time, statuses: Sequence[tuple[str, str, str, str, Sequence[tuple[str, object]]]]) -> DiagnosticArray:
+    """A /diagnostics message: one DiagnosticStatus per (level OK|WARN|ERROR, name, hardware_id,
+    message, key/value pairs); values are written as text (floats by repr, booleans true/false)."""
+    def text(value) -> str:
+        if isinstance(value, bool):
+            return "true" if value else "false"
+        return repr(value) if isinstance(value, float) else str(value)
+
+    msg = DiagnosticArray()
+    msg.header.stamp = stamp
+    msg.status = [DiagnosticStatus(level=HEALTH_LEVELS[level], name=name, hardware_id=hardware_id, message=message,
+                                   values=[KeyValue(key=k, value=text(v)) for k, v in values])
+                  for level, name, hardware_id, message, values in statuses]
+    return msg

@@ -74,14 +74,17 @@ import libsumo
 import numpy as np
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
+from rclpy.clock import Clock, ClockType
+from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.task import Future
-from rosgraph_msgs.msg import Clock
+from rosgraph_msgs.msg import Clock as ClockMsg
 
 from msgs_py.messages import CorridorMetrics, DetectorFrame, MessageError
-from msgs_py.ros_codec import (DETECTOR_QOS, METRICS_QOS, METRICS_TOPIC, PLAN_INBOX_QOS, decode_green_plan,
+from msgs_py.ros_codec import (DETECTOR_QOS, DIAGNOSTICS_QOS, DIAGNOSTICS_TOPIC, METRICS_QOS, METRICS_TOPIC,
+                               PLAN_INBOX_QOS, decode_green_plan, encode_health,
                                detectors_topic, encode_corridor_metrics, serialize_detector_frame,
                                green_plan_topic, seconds_to_stamp)
 from sim_node.config import ConfigError
@@ -118,6 +121,7 @@ PARAMETERS = (
 CLOCK_QOS = QoSProfile(depth=1, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.BEST_EFFORT)
 
 _HANDSHAKE_POLL_S = 0.02
+HEALTH_PERIOD_S = 1.0      # wall s between /diagnostics messages
 
 
 class SimNodeError(RuntimeError):
@@ -149,13 +153,19 @@ class SimNode(Node):
         self.layouts = self.episode.network.layouts
         self.ids = tuple(self.layouts)
 
-        self._clock_pub = self.create_publisher(Clock, "/clock", CLOCK_QOS)
+        self._clock_pub = self.create_publisher(ClockMsg, "/clock", CLOCK_QOS)
         self._metrics_pub = self.create_publisher(DiagnosticArray, METRICS_TOPIC, METRICS_QOS)
         self._detector_pubs = {i: self.create_publisher(DiagnosticArray, detectors_topic(i), DETECTOR_QOS)
                                for i in self.ids}
-        self._plan_subs = {i: self.create_subscription(DiagnosticArray, green_plan_topic(i),
-                                                       functools.partial(self._on_plan, i), PLAN_INBOX_QOS)
-                           for i in self.ids}
+        self._plan_subs = {i: self.create_subscription(
+            DiagnosticArray, green_plan_topic(i), functools.partial(self._on_plan, i), PLAN_INBOX_QOS,
+            event_callbacks=SubscriptionEventCallbacks(liveliness=functools.partial(self._on_liveliness, i)))
+            for i in self.ids}
+        # health: once per wall second, and at once when a controller's liveliness changes
+        self._alive: dict[str, int | None] = {i: None for i in self.ids}   # None: never seen
+        self._missed_reported = {i: 0 for i in self.ids}
+        self._health_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, DIAGNOSTICS_QOS)
+        self.create_timer(HEALTH_PERIOD_S, self._publish_health, clock=Clock(clock_type=ClockType.STEADY_TIME))
 
         self.sim: Simulation | None = None
         self._finished = False
@@ -242,6 +252,45 @@ class SimNode(Node):
                                              f"{plan.green_s!r} s outside [{phase.min_green_s}, {phase.max_green_s}] "
                                              "is clipped into it")
 
+    def _on_liveliness(self, ident: str, event) -> None:
+        was, self._alive[ident] = self._alive[ident], event.alive_count
+        if event.alive_count == 0 and was:
+            self.get_logger().error(f"{ident}: the controller's plan publisher lost its liveliness "
+                                    f"({green_plan_topic(ident)}): no plans come from it")
+            self._publish_health()
+        elif event.alive_count > 0 and was == 0:
+            self.get_logger().info(f"{ident}: a plan publisher is alive again on {green_plan_topic(ident)}")
+            self._publish_health()
+
+    def _publish_health(self) -> None:
+        """/diagnostics: the sim node itself, then one status per intersection's controller as
+        seen from here (ERROR: its plan publisher is not alive; WARN: decisions missed since the
+        last report)."""
+        executors = self.sim.executors if self.sim is not None else {}
+        latency_ms = self._latencies_s[-1] * 1e3 if self._latencies_s else float("nan")
+        missed = sum(e.misses for e in executors.values())
+        statuses = [("OK", "sim_node", "corridor",
+                     f"{self.settings.mode}, t = {self.sim.now_s if self.sim else 0.0:g} s, {missed} missed decisions",
+                     (("mode", self.settings.mode), ("stamp_s", float(self.sim.now_s if self.sim else 0.0)),
+                      ("missed_decisions", missed), ("plan_timeouts", self.plan_timeouts),
+                      ("rejected_plans", sum(self.rejections.values())),
+                      ("last_decision_latency_ms", latency_ms), ("controller", self.settings.spec.controller)))]
+        for ident in self.ids:
+            executor = executors.get(ident)
+            misses = executor.misses if executor is not None else 0
+            alive = self._alive[ident]
+            if alive == 0:
+                level, text = "ERROR", "controller not alive: no plans come from it"
+            elif misses > self._missed_reported[ident]:
+                level, text = "WARN", f"{misses - self._missed_reported[ident]} decisions missed since the last report"
+            else:
+                level, text = "OK", "answering" if alive else "waiting for the controller"
+            self._missed_reported[ident] = misses
+            statuses.append((level, f"sim_node: {ident} controller", ident, text, (
+                ("alive", bool(alive)), ("decisions", executor.decisions if executor is not None else 0),
+                ("missed_decisions", misses))))
+        self._health_pub.publish(encode_health(self.get_clock().now().to_msg(), statuses))
+
     def _note(self, ident: str, kind: str, detail: str) -> None:
         """A taken plan that the executor changes (kind "clipped"): logged once per intersection."""
         if (ident, kind) not in self._logged_rejections:
@@ -259,7 +308,7 @@ class SimNode(Node):
     # -- frames out ------------------------------------------------------------------------
     def _publish(self, frames: dict[str, DetectorFrame]) -> None:
         now_s = self.sim.now_s
-        self._clock_pub.publish(Clock(clock=seconds_to_stamp(now_s)))
+        self._clock_pub.publish(ClockMsg(clock=seconds_to_stamp(now_s)))
         # frames nobody answers first: a controller that gets its due frame then finds its
         # neighbours' frames of the same second already there
         for ident in sorted(frames, key=lambda i: frames[i].decision_due):

@@ -61,7 +61,8 @@ from rclpy.task import Future
 
 from msgs_py.messages import DetectorFrame, GreenPlan, MessageError
 from msgs_py.ros_cdr import CdrError, read_header
-from msgs_py.ros_codec import (DETECTOR_QOS, PLAN_QOS, deserialize_detector_frame, detectors_topic,
+from msgs_py.ros_codec import (DETECTOR_QOS, DIAGNOSTICS_QOS, DIAGNOSTICS_TOPIC, PLAN_QOS, encode_health,
+                               deserialize_detector_frame, detectors_topic,
                                encode_green_plan, green_plan_topic, stamp_to_seconds)
 from sim_node.config import ConfigError, load_config
 from sim_node.layout import IntersectionLayout, Network, cached_network, read_network
@@ -72,6 +73,7 @@ _DUE_MARK = b"true"
 _MATCH_POLL_S = 0.005
 _SPIN_SLICE_S = 1.0
 _WATCHDOG_PERIOD_S = 0.5
+HEALTH_PERIOD_S = 1.0       # wall s between /diagnostics messages
 TEARDOWN_REPORT_S = 15.0    # stop requested and still running: dump every thread's traceback
 
 
@@ -195,6 +197,15 @@ class ControllerNode(Node):
         self._answered_id = -1
         self._subscribed: set[str] = set()
         self._install(*built)
+        # health, on /diagnostics once per wall second
+        self.answered = 0                 # decisions answered with a plan
+        self.failed = 0                   # due decisions the controller failed to answer
+        self._last_failed = False
+        self._stale: tuple[str, ...] = ()     # watched intersections absent at the last decision
+        self._last_latency_ms = float("nan")  # own due frame in -> plan out, wall ms
+        self._pending_since = 0.0
+        self._health_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, DIAGNOSTICS_QOS)
+        self.create_timer(HEALTH_PERIOD_S, self._publish_health, clock=Clock(clock_type=ClockType.STEADY_TIME))
         # wall clock: under use_sim_time the simulated clock stands still while lockstep waits
         self._wait_timer = self._make_wait_timer()
         if self.sim_timeout_s > 0:
@@ -306,7 +317,8 @@ class ControllerNode(Node):
         if frame is None or not frame.decision_due or frame.decision_id == self._answered_id:
             return
         self._pending = frame
-        self._pending_deadline = time.monotonic() + self.neighbour_wait_s
+        self._pending_since = time.monotonic()
+        self._pending_deadline = self._pending_since + self.neighbour_wait_s
         self._try_answer()
 
     def _on_neighbour_frame(self, ident: str, raw: bytes) -> None:
@@ -348,14 +360,38 @@ class ControllerNode(Node):
         self._wait_timer.cancel()
         self._pending = None
         self._answered_id = frame.decision_id
+        self._stale = tuple(n for n in self.watched if n not in fresh)
         try:
             plan = self.controller.plan(frame, NeighbourFrames(self, fresh))
         except Exception as error:   # a controller bug must cost one decision, not the node
+            self.failed += 1
+            self._last_failed = True
             self._warn_once("plan", f"{self.kind} controller failed on decision {frame.decision_id}: "
                                     f"{type(error).__name__}: {error}; no plan sent")
             return
+        self._last_failed = False
         if plan is not None:
             self._publish(plan)
+            self.answered += 1
+            self._last_latency_ms = (time.monotonic() - self._pending_since) * 1e3
+
+    def _publish_health(self) -> None:
+        """One status: ERROR when the last decision failed or the sim node is gone, WARN when a
+        watched intersection was absent (stale or silent) at the last decision, else OK."""
+        if self._last_failed or self.finished.done():
+            level = "ERROR"
+            text = "the sim node is gone" if self.finished.done() else "the controller failed on the last decision"
+        elif self._stale:
+            level, text = "WARN", f"absent at the last decision: {', '.join(self._stale)}"
+        else:
+            level, text = "OK", f"{self.answered} decisions answered"
+        age_s = time.monotonic() - self._last_own_at if self._last_own_at is not None else float("nan")
+        policy = self.params["policy"] if self.kind == "rl" else ""
+        self._health_pub.publish(encode_health(self.get_clock().now().to_msg(), [(
+            level, f"{self.ident}/controller", self.ident, text, (
+                ("controller", self.kind), ("policy", policy), ("answered_decisions", self.answered),
+                ("missed_decisions", self.failed), ("stale_neighbours", ",".join(self._stale)),
+                ("last_decision_latency_ms", self._last_latency_ms), ("last_frame_age_s", age_s)))]))
 
     def _publish(self, plan: GreenPlan) -> None:
         if self._plan_pub.get_subscription_count() == 0:

@@ -1,0 +1,73 @@
+"""Health on /diagnostics: every controller and the sim node report their status once per wall
+second, and a SIGKILLed controller turns into an ERROR of its intersection from the sim node
+(the plan topic's liveliness lease)."""
+import signal
+import sys
+import time
+
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+
+from msgs_py.ros_codec import DIAGNOSTICS_QOS, DIAGNOSTICS_TOPIC
+from rosproc import start_ros_process
+from sim_node.config import load_config
+from sim_node.layout import write_network
+from sim_node.network import load_network
+
+WAIT_S = 120.0     # a bound for a loaded machine, not a measured duration
+
+
+def test_every_node_reports_health_and_a_killed_controller_is_an_error(tmp_path, ros_domain_id):
+    cfg = load_config("corridor.yaml")
+    network_file = write_network(load_network(cfg), tmp_path / "network.json")
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    seen: list[tuple[float, DiagnosticStatus]] = []
+    node = rclpy.create_node("health_watch", context=context)
+    node.create_subscription(DiagnosticArray, DIAGNOSTICS_TOPIC,
+                             lambda msg: seen.extend((time.monotonic(), s) for s in msg.status), DIAGNOSTICS_QOS)
+    executor = rclpy.executors.SingleThreadedExecutor(context=context)
+    executor.add_node(node)
+
+    def spin_until(condition) -> bool:
+        deadline = time.monotonic() + WAIT_S
+        while time.monotonic() < deadline:
+            executor.spin_once(timeout_sec=0.1)
+            if condition():
+                return True
+        return False
+
+    controllers = {ident: start_ros_process(
+        [sys.executable, "-m", "tsc_ros.controller", "--ros-args", "-r", f"__ns:=/{ident}",
+         "-p", f"config:={cfg.path}", "-p", f"network:={network_file}", "-p", "controller:=maxpressure",
+         "-p", "use_sim_time:=true"], name=f"{ident}_controller", log_dir=tmp_path, domain_id=ros_domain_id)
+        for ident in cfg.ids}
+    sim = start_ros_process(
+        [sys.executable, "-m", "sim_node", "--ros-args", "-p", f"config:={cfg.path}", "-p", "controller:=maxpressure",
+         "-p", "duration:=3600", "-p", "mode:=realtime", "-p", "rate:=5.0", "-p", "handshake_timeout_s:=120.0"],
+        name="sim_node", log_dir=tmp_path, domain_id=ros_domain_id)
+    try:
+        names = {f"{i}/controller" for i in cfg.ids} | {f"sim_node: {i} controller" for i in cfg.ids} | {"sim_node"}
+        ok = lambda: names <= {s.name for _, s in seen if s.level == DiagnosticStatus.OK and
+                               dict((v.key, v.value) for v in s.values).get("alive", "true") == "true"}
+        assert spin_until(ok), sim.describe()
+        mine = [s for _, s in seen if s.name == "int3/controller"]
+        assert {v.key for v in mine[-1].values} >= {"controller", "policy", "missed_decisions", "stale_neighbours",
+                                                     "last_decision_latency_ms"}
+        controllers["int3"].popen.send_signal(signal.SIGKILL)
+        killed_at = time.monotonic()
+        error = lambda: any(t > killed_at and s.name == "sim_node: int3 controller" and s.level == DiagnosticStatus.ERROR
+                            for t, s in seen)
+        assert spin_until(error), sim.describe()
+        first = min(t for t, s in seen if t > killed_at and s.name == "sim_node: int3 controller"
+                    and s.level == DiagnosticStatus.ERROR)
+        print(f"ERROR on /diagnostics {first - killed_at:.2f} s after the SIGKILL")   # reported, not asserted
+        assert "lost its liveliness" in sim.stderr() + sim.stdout()
+        others = [s for t, s in seen if t > killed_at and s.name == "sim_node: int2 controller"]
+        assert others and others[-1].level != DiagnosticStatus.ERROR
+    finally:
+        sim.stop(timeout_s=30)
+        for process in controllers.values():
+            process.stop(timeout_s=30)
+        node.destroy_node()
+        rclpy.try_shutdown(context=context)
