@@ -3,10 +3,10 @@
     python -m sim_node --ros-args -p config:=corridor.yaml -p controller:=fixed \
         -p scenario:=peak -p seed:=0 -p duration:=3600 -p mode:=lockstep -p report:=run.json
 
-The episode is built by `trainer.evaluate.prepare_episode`, the same function the offline
-evaluator runs, so the start plan, the demand and the acyclic set (intersections whose controller
-says `acyclic`, i.e. MaxPressure) are those of an offline run with the same controller, scenario
-and seed. Every simulated second the node publishes `rosgraph_msgs/Clock` on /clock and one
+The episode is built by `sim_node.episode.prepare_episode`, the same function the offline
+evaluator runs, so the start plan, the demand and the acyclic set (every intersection for a
+controller kind the executor runs acyclic, i.e. MaxPressure) are those of an offline run with the
+same controller, scenario and seed. Every simulated second the node publishes `rosgraph_msgs/Clock` on /clock and one
 DetectorFrame per intersection on /<id>/detectors (msgs_py.ros_codec); plans arriving on
 /<id>/green_plan are decoded and handed to `Simulation.submit`, whose executors decide what runs.
 
@@ -51,7 +51,7 @@ The node spins only while it waits (lockstep: for due plans; realtime: for the n
 rclpy's EventsExecutor.
 
 At the end the node writes the JSON report (`report` parameter): the keys of
-`trainer.evaluate.summarize` (scenario, controller, seeds, att_s, ..., per_seed) plus mode,
+`sim_node.metrics.summarize` (scenario, controller, seeds, att_s, ..., per_seed) plus mode,
 missed_decisions, decision latency (wall time from publishing a frame with a decision due to the
 arrival of the first plan naming that decision: median, p99, max in ms, and the count),
 rejected_plans by kind, plan_timeouts, realtime_lag_s (realtime: wall seconds the schedule
@@ -61,9 +61,9 @@ is excluded).
 """
 from __future__ import annotations
 
+import dataclasses
 import functools
 import json
-import math
 import sys
 import time
 from collections import Counter
@@ -74,28 +74,54 @@ import libsumo
 import numpy as np
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
+from rclpy.clock import Clock, ClockType
+from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.task import Future
-from rcl_interfaces.msg import ParameterDescriptor
-from rosgraph_msgs.msg import Clock
+from rosgraph_msgs.msg import Clock as ClockMsg
 
 from msgs_py.messages import CorridorMetrics, DetectorFrame, MessageError
-from msgs_py.ros_codec import (DETECTOR_QOS, METRICS_QOS, METRICS_TOPIC, PLAN_INBOX_QOS, decode_green_plan,
+from msgs_py.ros_codec import (DETECTOR_QOS, DIAGNOSTICS_QOS, DIAGNOSTICS_TOPIC, METRICS_QOS, METRICS_TOPIC,
+                               PLAN_INBOX_QOS, decode_green_plan, encode_health,
                                detectors_topic, encode_corridor_metrics, serialize_detector_frame,
                                green_plan_topic, seconds_to_stamp)
 from sim_node.config import ConfigError
 from sim_node.simulation import Simulation
-from trainer.evaluate import Episode, EpisodeSpec, episode_metrics, prepare_episode, summarize
+from sim_node.episode import Episode, EpisodeSpec, episode_metrics, prepare_episode
+from sim_node.metrics import summarize
+from sim_node.ros_params import Param, add_live_callback, declare
+from sim_node.timing import NODE_CONTROLLERS
 
 MODES = ("lockstep", "realtime")
-NODE_CONTROLLERS = ("fixed", "maxpressure", "rl")
+
+PARAMETERS = (
+    Param("config", "corridor.yaml", "corridor YAML (a bare name resolves to the shipped params/)"),
+    Param("controller", "fixed", "the controllers' kind: for the report, the start plan and the acyclic set",
+          choices=NODE_CONTROLLERS),
+    Param("policy", "", "policy artifact directory of controller rl (for the report)"),
+    Param("scenario", "peak", "demand scenario of the config"),
+    Param("seed", 0, "seeds SUMO and the turning-ratio draw", lo=0),
+    Param("duration", 3600, "simulated seconds to run", lo=1),
+    Param("volume_scale", 1.0, "factor on every entry flow", lo=0.0, lo_open=True),
+    Param("turning_noise", 0.0, "turning-ratio randomization delta", lo=0.0, hi=1.0),
+    Param("mode", "lockstep", "lockstep: wait for every due plan; realtime: keep the rate", choices=MODES),
+    Param("rate", 1.0, "realtime: simulated s per wall s", lo=0.0, lo_open=True, live=True),
+    Param("plan_timeout_s", 2.0, "lockstep: wall s to wait for a due plan before it counts as missed",
+          lo=0.0, lo_open=True, live=True),
+    Param("handshake_timeout_s", 30.0, "wall s to wait for every controller before the first second",
+          lo=0.0, lo_open=True),
+    Param("metrics_period_s", 10, "simulated s between /corridor/metrics messages (0: off)", lo=0, live=True),
+    Param("report", "", "JSON report written at the end ('': none)"),
+    Param("state_log", "", "executed signal states, one line per change ('': none)"),
+)
 
 # /clock as rclpy's TimeSource reads it: the latest time only, best effort.
 CLOCK_QOS = QoSProfile(depth=1, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.BEST_EFFORT)
 
 _HANDSHAKE_POLL_S = 0.02
+HEALTH_PERIOD_S = 1.0      # wall s between /diagnostics messages
 
 
 class SimNodeError(RuntimeError):
@@ -118,36 +144,28 @@ class SimNode(Node):
 
     def __init__(self, **node_options):
         super().__init__("sim_node", **node_options)
-        any_type = ParameterDescriptor(dynamic_typing=True)
-        self.declare_parameter("config", "corridor.yaml")
-        self.declare_parameter("controller", "fixed")
-        self.declare_parameter("policy", "")
-        self.declare_parameter("scenario", "peak")
-        self.declare_parameter("seed", 0, any_type)
-        self.declare_parameter("duration", 3600, any_type)
-        self.declare_parameter("volume_scale", 1.0, any_type)
-        self.declare_parameter("turning_noise", 0.0, any_type)
-        self.declare_parameter("mode", "lockstep")
-        self.declare_parameter("rate", 1.0, any_type)
-        self.declare_parameter("plan_timeout_s", 2.0, any_type)
-        self.declare_parameter("handshake_timeout_s", 30.0, any_type)
-        self.declare_parameter("metrics_period_s", 10, any_type)
-        self.declare_parameter("report", "")
-        self.declare_parameter("state_log", "")
+        self.params = declare(self, PARAMETERS)
         self.settings = self._read_settings()
+        add_live_callback(self, PARAMETERS, self._apply_parameters)
         prepare_start = time.perf_counter()
         self.episode: Episode = prepare_episode(self.settings.spec)
         self._prepare_wall_s = time.perf_counter() - prepare_start
         self.layouts = self.episode.network.layouts
         self.ids = tuple(self.layouts)
 
-        self._clock_pub = self.create_publisher(Clock, "/clock", CLOCK_QOS)
+        self._clock_pub = self.create_publisher(ClockMsg, "/clock", CLOCK_QOS)
         self._metrics_pub = self.create_publisher(DiagnosticArray, METRICS_TOPIC, METRICS_QOS)
         self._detector_pubs = {i: self.create_publisher(DiagnosticArray, detectors_topic(i), DETECTOR_QOS)
                                for i in self.ids}
-        self._plan_subs = {i: self.create_subscription(DiagnosticArray, green_plan_topic(i),
-                                                       functools.partial(self._on_plan, i), PLAN_INBOX_QOS)
-                           for i in self.ids}
+        self._plan_subs = {i: self.create_subscription(
+            DiagnosticArray, green_plan_topic(i), functools.partial(self._on_plan, i), PLAN_INBOX_QOS,
+            event_callbacks=SubscriptionEventCallbacks(liveliness=functools.partial(self._on_liveliness, i)))
+            for i in self.ids}
+        # health: once per wall second, and at once when a controller's liveliness changes
+        self._alive: dict[str, int | None] = {i: None for i in self.ids}   # None: never seen
+        self._missed_reported = {i: 0 for i in self.ids}
+        self._health_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, DIAGNOSTICS_QOS)
+        self.create_timer(HEALTH_PERIOD_S, self._publish_health, clock=Clock(clock_type=ClockType.STEADY_TIME))
 
         self.sim: Simulation | None = None
         self._finished = False
@@ -168,46 +186,24 @@ class SimNode(Node):
         self._never = Future()
 
     # -- parameters ----------------------------------------------------------------------
-    def _param(self, name: str):
-        return self.get_parameter(name).value
-
-    def _number(self, name: str, kind: type, ok, why: str):
-        value = self._param(name)
-        try:
-            if isinstance(value, bool) or (kind is int and isinstance(value, float) and not value.is_integer()):
-                raise ValueError
-            number = kind(value)
-        except (TypeError, ValueError):
-            raise SimNodeError(f"parameter {name}={value!r}: expected {'an integer' if kind is int else 'a number'}") from None
-        if not (math.isfinite(number) and ok(number)):
-            raise SimNodeError(f"parameter {name}={value!r}: {why}")
-        return number
-
     def _read_settings(self) -> SimNodeSettings:
-        controller = self._param("controller")
-        if controller not in NODE_CONTROLLERS:
-            raise SimNodeError(f"parameter controller={controller!r}: expected one of {', '.join(NODE_CONTROLLERS)}")
-        mode = self._param("mode")
-        if mode not in MODES:
-            raise SimNodeError(f"parameter mode={mode!r}: expected one of {', '.join(MODES)}")
-        policy = self._param("policy") or None
-        if controller == "rl" and policy is None:
+        p = self.params
+        policy = p["policy"] or None
+        if p["controller"] == "rl" and policy is None:
             raise SimNodeError("parameter policy is empty: controller rl needs the policy artifact directory")
-        spec = EpisodeSpec(
-            config=str(self._param("config")), controller=controller, scenario=str(self._param("scenario")),
-            seed=self._number("seed", int, lambda v: v >= 0, "must be >= 0"),
-            duration_s=self._number("duration", int, lambda v: v >= 1, "must be >= 1 s"),
-            volume_scale=self._number("volume_scale", float, lambda v: v > 0, "must be > 0"),
-            turning_noise=self._number("turning_noise", float, lambda v: 0 <= v <= 1, "must lie in [0, 1]"),
-            policy=policy, state_log=self._param("state_log") or None)
-        report = self._param("report")
-        return SimNodeSettings(
-            spec=spec, mode=mode,
-            rate=self._number("rate", float, lambda v: v > 0, "must be > 0 (simulated s per wall s)"),
-            plan_timeout_s=self._number("plan_timeout_s", float, lambda v: v > 0, "must be > 0 s"),
-            handshake_timeout_s=self._number("handshake_timeout_s", float, lambda v: v > 0, "must be > 0 s"),
-            metrics_period_s=self._number("metrics_period_s", int, lambda v: v >= 0, "must be >= 0 (0: off)"),
-            report=Path(report) if report else None)
+        spec = EpisodeSpec(config=p["config"], controller=p["controller"], scenario=p["scenario"], seed=p["seed"],
+                           duration_s=p["duration"], volume_scale=p["volume_scale"],
+                           turning_noise=p["turning_noise"], policy=policy, state_log=p["state_log"] or None)
+        return SimNodeSettings(spec=spec, mode=p["mode"], rate=p["rate"], plan_timeout_s=p["plan_timeout_s"],
+                               handshake_timeout_s=p["handshake_timeout_s"],
+                               metrics_period_s=p["metrics_period_s"],
+                               report=Path(p["report"]) if p["report"] else None)
+
+    def _apply_parameters(self, changes) -> None:
+        """Live parameters: the next tick, wait or metrics message uses them."""
+        self.params.update(changes)
+        self.settings = dataclasses.replace(self.settings, **changes)
+        self.get_logger().info(", ".join(f"{k} = {v!r}" for k, v in changes.items()))
 
     # -- plans in --------------------------------------------------------------------------
     def _on_plan(self, ident: str, msg: DiagnosticArray) -> None:
@@ -256,6 +252,45 @@ class SimNode(Node):
                                              f"{plan.green_s!r} s outside [{phase.min_green_s}, {phase.max_green_s}] "
                                              "is clipped into it")
 
+    def _on_liveliness(self, ident: str, event) -> None:
+        was, self._alive[ident] = self._alive[ident], event.alive_count
+        if event.alive_count == 0 and was:
+            self.get_logger().error(f"{ident}: the controller's plan publisher lost its liveliness "
+                                    f"({green_plan_topic(ident)}): no plans come from it")
+            self._publish_health()
+        elif event.alive_count > 0 and was == 0:
+            self.get_logger().info(f"{ident}: a plan publisher is alive again on {green_plan_topic(ident)}")
+            self._publish_health()
+
+    def _publish_health(self) -> None:
+        """/diagnostics: the sim node itself, then one status per intersection's controller as
+        seen from here (ERROR: its plan publisher is not alive; WARN: decisions missed since the
+        last report)."""
+        executors = self.sim.executors if self.sim is not None else {}
+        latency_ms = self._latencies_s[-1] * 1e3 if self._latencies_s else float("nan")
+        missed = sum(e.misses for e in executors.values())
+        statuses = [("OK", "sim_node", "corridor",
+                     f"{self.settings.mode}, t = {self.sim.now_s if self.sim else 0.0:g} s, {missed} missed decisions",
+                     (("mode", self.settings.mode), ("stamp_s", float(self.sim.now_s if self.sim else 0.0)),
+                      ("missed_decisions", missed), ("plan_timeouts", self.plan_timeouts),
+                      ("rejected_plans", sum(self.rejections.values())),
+                      ("last_decision_latency_ms", latency_ms), ("controller", self.settings.spec.controller)))]
+        for ident in self.ids:
+            executor = executors.get(ident)
+            misses = executor.misses if executor is not None else 0
+            alive = self._alive[ident]
+            if alive == 0:
+                level, text = "ERROR", "controller not alive: no plans come from it"
+            elif misses > self._missed_reported[ident]:
+                level, text = "WARN", f"{misses - self._missed_reported[ident]} decisions missed since the last report"
+            else:
+                level, text = "OK", "answering" if alive else "waiting for the controller"
+            self._missed_reported[ident] = misses
+            statuses.append((level, f"sim_node: {ident} controller", ident, text, (
+                ("alive", bool(alive)), ("decisions", executor.decisions if executor is not None else 0),
+                ("missed_decisions", misses))))
+        self._health_pub.publish(encode_health(self.get_clock().now().to_msg(), statuses))
+
     def _note(self, ident: str, kind: str, detail: str) -> None:
         """A taken plan that the executor changes (kind "clipped"): logged once per intersection."""
         if (ident, kind) not in self._logged_rejections:
@@ -273,7 +308,7 @@ class SimNode(Node):
     # -- frames out ------------------------------------------------------------------------
     def _publish(self, frames: dict[str, DetectorFrame]) -> None:
         now_s = self.sim.now_s
-        self._clock_pub.publish(Clock(clock=seconds_to_stamp(now_s)))
+        self._clock_pub.publish(ClockMsg(clock=seconds_to_stamp(now_s)))
         # frames nobody answers first: a controller that gets its due frame then finds its
         # neighbours' frames of the same second already there
         for ident in sorted(frames, key=lambda i: frames[i].decision_due):
@@ -331,21 +366,20 @@ class SimNode(Node):
         start = time.perf_counter()
         episode = self.episode
         lockstep = settings.mode == "lockstep"
-        period = settings.metrics_period_s
         with Simulation(episode.network, episode.demand, episode.options) as sim:
             self.sim = sim
             frames = sim.observe()
             self._publish(frames)
-            tick = 1.0 / settings.rate
-            next_tick = time.monotonic() + tick
+            next_tick = time.monotonic() + 1.0 / settings.rate
             while not sim.done:
                 if lockstep:
                     self._await_plans(executor, frames)
-                else:
-                    next_tick = self._pace(executor, next_tick, tick)
+                else:      # rate and metrics_period_s are live: read at every second
+                    next_tick = self._pace(executor, next_tick, 1.0 / self.settings.rate)
                 frames = sim.advance()
                 self._arrived += libsumo.simulation.getArrivedNumber()
                 self._publish(frames)
+                period = self.settings.metrics_period_s
                 if period and int(sim.now_s) % period == 0:
                     self._publish_metrics()
             self._finished = True

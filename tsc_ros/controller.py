@@ -55,26 +55,32 @@ from collections.abc import Mapping
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.clock import Clock, ClockType
-from rclpy.exceptions import ParameterUninitializedException
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
-from rclpy.parameter import Parameter
 from rclpy.task import Future
 
 from msgs_py.messages import DetectorFrame, GreenPlan, MessageError
 from msgs_py.ros_cdr import CdrError, read_header
-from msgs_py.ros_codec import (DETECTOR_QOS, PLAN_QOS, deserialize_detector_frame, detectors_topic,
+from msgs_py.ros_codec import (DETECTOR_QOS, DIAGNOSTICS_QOS, DIAGNOSTICS_TOPIC, PLAN_QOS, encode_health,
+                               deserialize_detector_frame, detectors_topic,
                                encode_green_plan, green_plan_topic, stamp_to_seconds)
 from sim_node.config import ConfigError, load_config
-from sim_node.network import IntersectionLayout, Network, load_network
-from tsc_ros.control import Controller, make_controller, start_plan, watched
-
-NODE_CONTROLLERS = ("fixed", "maxpressure", "rl")
+from sim_node.layout import IntersectionLayout, Network, cached_network, read_network
+from sim_node.ros_params import Param, ParameterError, add_live_callback, declare
+from sim_node.timing import NODE_CONTROLLERS, check_controller, start_plan
+from tsc_ros.control import Controller, make_controller, watched
 _DUE_MARK = b"true"
 _MATCH_POLL_S = 0.005
 _SPIN_SLICE_S = 1.0
 _WATCHDOG_PERIOD_S = 0.5
+HEALTH_PERIOD_S = 1.0       # wall s between /diagnostics messages
 TEARDOWN_REPORT_S = 15.0    # stop requested and still running: dump every thread's traceback
+
+
+USAGE = """usage: python -m tsc_ros.controller --ros-args -r __ns:=/<id> [-p NAME:=VALUE ...] [--params-file FILE]
+
+The ROS 2 controller node of one intersection (namespace /<id>). Its parameters, diagnostics,
+lifecycle and exit statuses: docs/ros.md."""
 
 
 class ControllerNodeError(RuntimeError):
@@ -82,26 +88,27 @@ class ControllerNodeError(RuntimeError):
 
 
 def build_controller(config: str, intersection: str, kind: str, scenario: str,
-                     policy_dir: str | None = None,
-                     neighbours: tuple[str, ...] | None = None) -> tuple[IntersectionLayout, Controller]:
+                     policy_dir: str | None = None, neighbours: tuple[str, ...] | None = None,
+                     network_file: str | None = None) -> tuple[IntersectionLayout, Controller]:
     """The layout (neighbours overridden when given) and the controller of one intersection,
     built exactly as trainer.evaluate builds them."""
-    _, layout, controller = _build(config, intersection, kind, scenario, policy_dir, neighbours)
+    _, layout, controller = _build(config, intersection, kind, scenario, policy_dir, neighbours, network_file)
     return layout, controller
 
 
 def _build(config: str, intersection: str, kind: str, scenario: str, policy_dir: str | None,
-           neighbours: tuple[str, ...] | None) -> tuple[Network, IntersectionLayout, Controller]:
+           neighbours: tuple[str, ...] | None,
+           network_file: str | None) -> tuple[Network, IntersectionLayout, Controller]:
     cfg = load_config(config)
     if intersection not in cfg.ids:
         raise ControllerNodeError(f"parameter intersection={intersection!r}: not in {cfg.path} "
                                   f"(intersections: {', '.join(cfg.ids)})")
-    if kind not in NODE_CONTROLLERS:
-        raise ControllerNodeError(f"parameter controller={kind!r}: expected one of {', '.join(NODE_CONTROLLERS)}")
+    check_controller(kind, "parameter controller", NODE_CONTROLLERS)
     if scenario not in cfg.demand.scenarios:
         raise ControllerNodeError(f"parameter scenario={scenario!r}: not under demand.scenarios of {cfg.path} "
                                   f"(have {', '.join(cfg.demand.scenarios)})")
-    network = load_network(cfg)
+    # the network description sim_node.network wrote: no SUMO, no net file here
+    network = read_network(network_file, cfg) if network_file else cached_network(cfg)
     layout = network.layouts[intersection]
     if neighbours is not None:
         unknown = [n for n in neighbours if n not in cfg.ids or n == intersection]
@@ -143,67 +150,118 @@ class NeighbourFrames(Mapping):
         return ident in self._idents and self._node.frame(ident) is not None
 
 
+PARAMETERS = (
+    Param("intersection", "", "the intersection this node controls ('': the namespace)"),
+    Param("config", "corridor.yaml", "corridor YAML (a bare name resolves to the shipped params/)"),
+    Param("network", "", "network description JSON (python -m sim_node.network CONFIG --describe FILE; "
+                         "'': the one the last network build of this config on this machine filed)"),
+    Param("controller", "fixed", "decision logic; a set loads the new controller and swaps it in between "
+                                 "two decisions", choices=NODE_CONTROLLERS, live=True),
+    Param("policy", "", "policy artifact directory for controller rl; a set loads and checks it, then "
+                        "swaps it in between two decisions", live=True),
+    Param("scenario", "peak", "the scenario whose fixed-time plan every controller starts from"),
+    Param("neighbours", [], "intersections whose frames the controller reads ([]: the config's topology)"),
+    Param("stale_after_s", 2.0, "a neighbour frame further than this from the own frame's stamp counts as "
+                                "absent (simulated s)", lo=0.0, live=True),
+    Param("neighbour_wait_s", 0.5, "wall s to wait for neighbours' frames of the own frame's second",
+          lo=0.0, live=True),
+    Param("plan_match_wait_s", 2.0, "wall s to wait for the sim node's plan subscription before sending a plan",
+          lo=0.0, live=True),
+    Param("sim_timeout_s", 10.0, "wall s without own frames after which the sim node counts as gone and "
+                                 "the node exits 0 (0: never)", lo=0.0),
+)
+
+
 class ControllerNode(Node):
     """Answers the decisions of one intersection from its own and its neighbours' frames."""
 
     def __init__(self, **node_options):
         super().__init__("controller", **node_options)
-        self.declare_parameter("intersection", "")
-        self.declare_parameter("config", "corridor.yaml")
-        self.declare_parameter("controller", "fixed")
-        self.declare_parameter("policy", "")
-        self.declare_parameter("scenario", "peak")
-        self.declare_parameter("neighbours", Parameter.Type.STRING_ARRAY)
-        self.declare_parameter("stale_after_s", 2.0)
-        self.declare_parameter("neighbour_wait_s", 0.5)
-        self.declare_parameter("plan_match_wait_s", 2.0)
-        self.declare_parameter("sim_timeout_s", 10.0)
-        ident = self.get_parameter("intersection").value or self.get_namespace().strip("/")
-        try:
-            neighbours = self.get_parameter("neighbours").value
-        except ParameterUninitializedException:
-            neighbours = None       # not given: the config's topology
-        self.stale_after_s = float(self.get_parameter("stale_after_s").value)
-        self.neighbour_wait_s = float(self.get_parameter("neighbour_wait_s").value)
-        self.plan_match_wait_s = float(self.get_parameter("plan_match_wait_s").value)
-        self.sim_timeout_s = float(self.get_parameter("sim_timeout_s").value)
-        for name in ("stale_after_s", "neighbour_wait_s", "plan_match_wait_s", "sim_timeout_s"):
-            if not getattr(self, name) >= 0:
-                raise ControllerNodeError(f"parameter {name}={getattr(self, name)!r}: must be >= 0 s")
-        self.kind = self.get_parameter("controller").value
-        network, self.layout, self.controller = _build(
-            self.get_parameter("config").value, ident, self.kind,
-            self.get_parameter("scenario").value, self.get_parameter("policy").value or None,
-            tuple(neighbours) if neighbours is not None else None)
-        self.ident = ident
-        self.watched = watched(self.layout, self.controller)     # the intersections listened to
-        # what a frame of each intersection read here must look like
-        self._shapes = {i: (network.layouts[i].in_lanes, network.layouts[i].out_lanes, len(network.layouts[i].phases))
-                        for i in (ident, *self.watched)}
+        self.params = declare(self, PARAMETERS)
+        self.ident = self.params["intersection"] or self.get_namespace().strip("/")
+        self.stale_after_s = self.params["stale_after_s"]
+        self.neighbour_wait_s = self.params["neighbour_wait_s"]
+        self.plan_match_wait_s = self.params["plan_match_wait_s"]
+        self.sim_timeout_s = self.params["sim_timeout_s"]
+        built = self._build(self.params["controller"], self.params["policy"])
         self.finished = Future()         # done when the sim node is gone
         self._last_own_at: float | None = None
 
         # built last: the sim node's handshake takes matched topics as "controller ready"
-        self._plan_pub = self.create_publisher(DiagnosticArray, green_plan_topic(ident), PLAN_QOS)
+        self._plan_pub = self.create_publisher(DiagnosticArray, green_plan_topic(self.ident), PLAN_QOS)
         self._latest: dict[str, bytes] = {}
         self._decoded: dict[str, tuple[bytes, DetectorFrame | None]] = {}
         self._warned: set[str] = set()
         self._pending: DetectorFrame | None = None
         self._pending_deadline = 0.0
         self._answered_id = -1
-        self.create_subscription(DiagnosticArray, detectors_topic(ident), self._on_own_frame,
-                                 DETECTOR_QOS, raw=True)
-        for n in self.watched:
-            self.create_subscription(DiagnosticArray, detectors_topic(n),
-                                     lambda raw, n=n: self._on_neighbour_frame(n, raw), DETECTOR_QOS, raw=True)
+        self._subscribed: set[str] = set()
+        self._install(*built)
+        # health, on /diagnostics once per wall second
+        self.answered = 0                 # decisions answered with a plan
+        self.failed = 0                   # due decisions the controller failed to answer
+        self._last_failed = False
+        self._stale: tuple[str, ...] = ()     # watched intersections absent at the last decision
+        self._last_latency_ms = float("nan")  # own due frame in -> plan out, wall ms
+        self._pending_since = 0.0
+        self._health_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, DIAGNOSTICS_QOS)
+        self.create_timer(HEALTH_PERIOD_S, self._publish_health, clock=Clock(clock_type=ClockType.STEADY_TIME))
         # wall clock: under use_sim_time the simulated clock stands still while lockstep waits
-        self._wait_timer = self.create_timer(max(self.neighbour_wait_s, 1e-3), self._on_wait_timeout,
-                                             clock=Clock(clock_type=ClockType.STEADY_TIME), autostart=False)
+        self._wait_timer = self._make_wait_timer()
         if self.sim_timeout_s > 0:
             self.create_timer(min(_WATCHDOG_PERIOD_S, self.sim_timeout_s / 2), self._check_sim,
                               clock=Clock(clock_type=ClockType.STEADY_TIME))
-        self.get_logger().info(
-            f"{self.kind} controller for {ident}; listens to {', '.join(self.watched) or 'no other intersection'}")
+        add_live_callback(self, PARAMETERS, self._apply_parameters)
+
+    # -- building and swapping the controller ----------------------------------------------
+    def _build(self, kind: str, policy: str) -> tuple[str, Network, IntersectionLayout, Controller]:
+        neighbours = tuple(self.params["neighbours"]) or None       # []: the config's topology
+        network, layout, controller = _build(self.params["config"], self.ident, kind, self.params["scenario"],
+                                             policy or None, neighbours, self.params["network"] or None)
+        return kind, network, layout, controller
+
+    def _install(self, kind: str, network: Network, layout: IntersectionLayout, controller: Controller) -> None:
+        """Use `controller` from the next decision on, subscribed to whatever it reads."""
+        self.kind, self.layout, self.controller = kind, layout, controller
+        self.watched = watched(layout, controller)     # the intersections listened to
+        # what a frame of each intersection read here must look like
+        self._shapes = {i: (network.layouts[i].in_lanes, network.layouts[i].out_lanes, len(network.layouts[i].phases))
+                        for i in (self.ident, *self.watched)}
+        if self.ident not in self._subscribed:
+            self.create_subscription(DiagnosticArray, detectors_topic(self.ident), self._on_own_frame,
+                                     DETECTOR_QOS, raw=True)
+            self._subscribed.add(self.ident)
+        for n in self.watched:
+            if n not in self._subscribed:
+                self.create_subscription(DiagnosticArray, detectors_topic(n),
+                                         lambda raw, n=n: self._on_neighbour_frame(n, raw), DETECTOR_QOS, raw=True)
+                self._subscribed.add(n)
+        self.get_logger().info(f"{kind} controller for {self.ident}; listens to "
+                               f"{', '.join(self.watched) or 'no other intersection'}")
+
+    def _make_wait_timer(self):
+        return self.create_timer(max(self.neighbour_wait_s, 1e-3), self._on_wait_timeout,
+                                 clock=Clock(clock_type=ClockType.STEADY_TIME), autostart=False)
+
+    def _apply_parameters(self, changes: Mapping) -> None:
+        """The on-set callback's work (it runs between two callbacks, so never inside a decision)."""
+        if "controller" in changes or "policy" in changes:
+            kind = changes.get("controller", self.kind)
+            policy = changes.get("policy", self.params["policy"])
+            try:
+                built = self._build(kind, policy)
+            except (ControllerNodeError, ConfigError, ValueError) as error:
+                raise ParameterError(f"controller {kind!r} with policy {policy!r} not taken: {error}") from None
+            self.params.update(controller=kind, policy=policy)
+            self._install(*built)
+        for name in ("stale_after_s", "neighbour_wait_s", "plan_match_wait_s"):
+            if name in changes:
+                setattr(self, name, changes[name])
+                self.params[name] = changes[name]
+        if "neighbour_wait_s" in changes:
+            self._wait_timer.cancel()
+            self.destroy_timer(self._wait_timer)
+            self._wait_timer = self._make_wait_timer()
 
     # -- frames in -----------------------------------------------------------------------
     def _stamp_s(self, ident: str) -> float | None:
@@ -259,7 +317,8 @@ class ControllerNode(Node):
         if frame is None or not frame.decision_due or frame.decision_id == self._answered_id:
             return
         self._pending = frame
-        self._pending_deadline = time.monotonic() + self.neighbour_wait_s
+        self._pending_since = time.monotonic()
+        self._pending_deadline = self._pending_since + self.neighbour_wait_s
         self._try_answer()
 
     def _on_neighbour_frame(self, ident: str, raw: bytes) -> None:
@@ -301,14 +360,38 @@ class ControllerNode(Node):
         self._wait_timer.cancel()
         self._pending = None
         self._answered_id = frame.decision_id
+        self._stale = tuple(n for n in self.watched if n not in fresh)
         try:
             plan = self.controller.plan(frame, NeighbourFrames(self, fresh))
         except Exception as error:   # a controller bug must cost one decision, not the node
+            self.failed += 1
+            self._last_failed = True
             self._warn_once("plan", f"{self.kind} controller failed on decision {frame.decision_id}: "
                                     f"{type(error).__name__}: {error}; no plan sent")
             return
+        self._last_failed = False
         if plan is not None:
             self._publish(plan)
+            self.answered += 1
+            self._last_latency_ms = (time.monotonic() - self._pending_since) * 1e3
+
+    def _publish_health(self) -> None:
+        """One status: ERROR when the last decision failed or the sim node is gone, WARN when a
+        watched intersection was absent (stale or silent) at the last decision, else OK."""
+        if self._last_failed or self.finished.done():
+            level = "ERROR"
+            text = "the sim node is gone" if self.finished.done() else "the controller failed on the last decision"
+        elif self._stale:
+            level, text = "WARN", f"absent at the last decision: {', '.join(self._stale)}"
+        else:
+            level, text = "OK", f"{self.answered} decisions answered"
+        age_s = time.monotonic() - self._last_own_at if self._last_own_at is not None else float("nan")
+        policy = self.params["policy"] if self.kind == "rl" else ""
+        self._health_pub.publish(encode_health(self.get_clock().now().to_msg(), [(
+            level, f"{self.ident}/controller", self.ident, text, (
+                ("controller", self.kind), ("policy", policy), ("answered_decisions", self.answered),
+                ("missed_decisions", self.failed), ("stale_neighbours", ",".join(self._stale)),
+                ("last_decision_latency_ms", self._last_latency_ms), ("last_frame_age_s", age_s)))]))
 
     def _publish(self, plan: GreenPlan) -> None:
         if self._plan_pub.get_subscription_count() == 0:
@@ -320,6 +403,10 @@ class ControllerNode(Node):
 
 
 def main(argv: list[str] | None = None) -> int:
+    args = sys.argv[1:] if argv is None else argv[1:]
+    if {"-h", "--help"} & set(args[:args.index("--ros-args")] if "--ros-args" in args else args):
+        print(USAGE)
+        return 0
     from rclpy.experimental import EventsExecutor
     from rclpy.signals import SignalHandlerOptions
 
