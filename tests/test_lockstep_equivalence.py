@@ -24,7 +24,9 @@ LOCKSTEP_CONTROLLERS = [
     ("maxpressure", None),
     ("rl", "random"),
     ("rl", "random-global"),     # a global-scope policy: each node listens to the whole corridor
+    ("rl", "scratch"),           # the shipped from-scratch policy: it masks clip aliases (action_set.masking)
 ]
+SCRATCH_POLICY = Path(__file__).resolve().parents[1] / "params" / "policies" / "corridor_mappo_scratch"
 
 EXACT_KEYS = ("att_s", "awt_s", "ad_s", "throughput_vph", "completed", "unfinished", "teleported",
               "backlog", "att_completed_s", "awt_completed_s", "ad_completed_s", "duration_s",
@@ -36,6 +38,8 @@ def test_lockstep_ros_run_reproduces_the_offline_metrics_exactly(controller, pol
     offline_log, ros_log = tmp_path / "offline_states.log", tmp_path / "ros_states.log"
     if policy and policy.startswith("random"):
         policy = str(make_policy(tmp_path / "policy", seed=7, scope="global" if policy.endswith("global") else "neighbor"))
+    elif policy == "scratch":
+        policy = str(SCRATCH_POLICY)
     offline = run_episode(EpisodeSpec("corridor.yaml", controller, "offpeak", SEED, DURATION_S,
                                       policy=policy, state_log=str(offline_log)))
     report_path = tmp_path / "report.json"
