@@ -146,3 +146,23 @@ def test_dagger_rounds_without_a_clone_to_refine_exit_2(tmp_path):
                           timeout=60)
     assert done.returncode == 2 and "--bc-dagger 2 needs --bc-episodes" in done.stderr
     assert not (tmp_path / "run").exists()
+
+
+def test_one_worker_and_two_workers_train_the_same_policy(tmp_path):
+    """Rollouts depend only on the episode seed and the weights, so `--workers 1` with two episodes
+    per update gives the same transitions, updates and actor as `--workers 2` (the from-scratch
+    recipe's options, scaled down: the critic's own learning rate, the action mask, the
+    privileged reward and critic state)."""
+    recipe = ("--episodes", "4", "--duration", "120", "--episodes-per-update", "2", "--eval-seeds", "0",
+              "--critic-lr", "1e-3", "--update-epochs", "3", "--init-keep-prob", "0.5",
+              "--action-mask", "aliases", "--reward", "approach", "--critic-state", "approach",
+              "--critic-time", "--hidden", "16", "16")
+    one, two = tmp_path / "one", tmp_path / "two"
+    train(one, *recipe, "--workers", "1")
+    train(two, *recipe, "--workers", "2")
+    assert _rows(one) == _rows(two) and len(_rows(one)) == 4
+    with np.load(one / "actor.npz") as a, np.load(two / "actor.npz") as b:
+        for name in a.files:
+            np.testing.assert_array_equal(a[name], b[name])
+    manifest = json.loads((one / "manifest.json").read_text())
+    assert manifest["action_set"]["masking"] == "aliases"
