@@ -41,7 +41,8 @@ from sim_node.demand import scenario_demand
 from sim_node.layout import Network
 from sim_node.network import load_network
 from sim_node.simulation import Simulation, SimulationOptions
-from tsc_ros.actions import DEFAULT_ACTION_SET, action_values, frame_action_aliases, plan_from_action
+from tsc_ros.actions import (DEFAULT_ACTION_SET, action_values, frame_action_aliases, frame_action_mask,
+                             plan_from_action)
 from sim_node.timing import start_plan
 from tsc_ros.observation import JAM_SPACING_M, build_observation, global_state, observation_spec, reward
 
@@ -203,14 +204,19 @@ class CorridorEnv(ParallelEnv):
                     "tau_s": now - self._last_decision_s[a], "agent_index": k}
                 for k, a in enumerate(self.possible_agents)}
 
-    def action_mask(self, agent: str) -> np.ndarray | None:
-        """The actions `agent` may choose at its due decision (`tsc_ros.actions.action_aliases`:
-        an action the clip to [gmin, gmax] makes identical to a smaller one is masked), or None
-        when the env config masks nothing."""
+    def action_aliases(self, agent: str) -> tuple[int, ...] | None:
+        """For `agent`'s due decision, each action's alias (`tsc_ros.actions.action_aliases`: the
+        action the executor runs identically), or None when the env config masks nothing."""
         if self.env_config.action_mask == "none":
             return None
-        aliases = frame_action_aliases(self.frames[agent], self.layouts[agent].phases, self.deltas_s)
-        return np.array([a == k for k, a in enumerate(aliases)])
+        return frame_action_aliases(self.frames[agent], self.layouts[agent].phases, self.deltas_s)
+
+    def action_mask(self, agent: str) -> np.ndarray | None:
+        """The actions `agent` may choose at its due decision (those that are their own alias),
+        or None when the env config masks nothing."""
+        if self.env_config.action_mask == "none":
+            return None
+        return np.array(frame_action_mask(self.frames[agent], self.layouts[agent].phases, self.deltas_s))
 
     @property
     def state_dim(self) -> int:

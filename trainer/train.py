@@ -18,7 +18,9 @@ Transitions. For each agent, transition k is (observation and critic input at de
 action, the env's rewards summed until decision k+1 (already discounted inside the interval),
 tau = infos tau_s at decision k+1, done = 0); the last one of an episode is cut by the time
 limit, its tau is the time from the last decision to the end and V of the final observation
-bootstraps it. GAE discounts with gamma**tau (`trainer.mappo.semi_mdp_gae`).
+bootstraps it, except with `--critic-time`: a critic that knows the time left values the
+hour's end at 0, so that last transition is terminal (done = 1). GAE discounts with gamma**tau
+(`trainer.mappo.semi_mdp_gae`).
 
 Seeds. Training episode e of run seed S uses SUMO and turning-ratio seed 1000 + 10000 S + e
 (never the evaluation seeds 0..999), and its action sampling a generator seeded from (S, e), so
@@ -31,7 +33,11 @@ actor (`--init-keep-prob`), input normalisation from warm-up episodes (`--obs-no
 behaviour-cloning warm start from a reference Delta-t rule (`--bc-episodes`, with
 `--critic-warmup-updates` to fit the critic before the actor moves, and `--bc-dagger` rounds in
 which the clone drives and the teacher labels), a behaviour-cloning anchor during PPO
-(`--bc-coef`), and a time-aware critic (`--critic-time`).
+(`--bc-coef`), and a time-aware critic (`--critic-time`). What made MAPPO learn without any of
+the warm-start options: the critic's own learning rate and passes (`--critic-lr`,
+`--critic-epochs`, or more `--update-epochs`) and masking the actions the clip to [gmin, gmax]
+makes identical (`--action-mask aliases`). Privileged training signals, which the deployed actor
+never needs: `--reward approach` and `--critic-state approach` (trainer.env).
 """
 from __future__ import annotations
 
@@ -60,7 +66,7 @@ from trainer.env import (ACTION_MASKS, CRITIC_STATES, REWARDS, TURNING_STRATEGIE
 from trainer.mappo import (ALGOS, Actor, AgentTransitions, PPOConfig, act, build_models,
                            critic_input, evaluate_values, export_actor, merge_trajectories,
                            ppo_update)
-from tsc_ros.actions import ACTION_SETS, frame_action_aliases
+from tsc_ros.actions import ACTION_SETS
 from tsc_ros.observation import SCOPES
 from tsc_ros.policy import PolicyArtifactError, PolicyMismatchError, write_evaluation
 from tsc_ros.rl_controller import policy_expectations
@@ -132,11 +138,8 @@ def teacher_label(env: CorridorEnv, rule, agent: str) -> int:
     """The action index of `rule`'s plan for `agent`'s due decision; with action masking, the
     allowed action the executor runs identically (a masked label could never be learnt)."""
     index = list(env.deltas_s).index(rule.plan(env.frames[agent]).delta_s)
-    mask = env.action_mask(agent)
-    if mask is not None and not mask[index]:
-        aliases = frame_action_aliases(env.frames[agent], env.layouts[agent].phases, env.deltas_s)
-        index = aliases[index]
-    return index
+    aliases = env.action_aliases(agent)
+    return index if aliases is None else aliases[index]
 
 
 def greedy_actions(env: CorridorEnv, actor: Actor, obs: dict, infos: dict) -> dict[str, int]:

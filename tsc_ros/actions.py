@@ -50,3 +50,9 @@ def frame_action_aliases(frame: DetectorFrame, phases, deltas_s) -> tuple[int, .
     """`action_aliases` of the decision `frame` announces; `phases`: the layout's PhaseLayouts."""
     q = frame.next_phase_index
     return action_aliases(frame.green_s[q], phases[q].min_green_s, phases[q].max_green_s, deltas_s)
+
+
+def frame_action_mask(frame: DetectorFrame, phases, deltas_s) -> tuple[bool, ...]:
+    """The actions a masking policy may choose at `frame`'s decision: those that are their own
+    alias (`action_aliases`)."""
+    return tuple(a == k for k, a in enumerate(frame_action_aliases(frame, phases, deltas_s)))

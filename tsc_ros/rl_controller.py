@@ -22,7 +22,7 @@ from sim_node.config import PARAMS_DIR
 from sim_node.layout import IntersectionLayout, Network
 from sim_node.timing import ACYCLIC_CONTROLLERS
 
-from .actions import ACTION_SETS, frame_action_aliases, plan_from_action
+from .actions import ACTION_SETS, frame_action_mask, plan_from_action
 from .observation import ObservationSpec, build_observation, observation_spec
 from .policy import NumpyActor, PolicyMismatchError, load_artifact, pad_observation, read_manifest
 
@@ -128,8 +128,7 @@ class RLController:
     def action(self, frame: DetectorFrame, neighbours: Mapping[str, DetectorFrame]) -> int:
         mask = None
         if self.policy.masking == "aliases":
-            aliases = frame_action_aliases(frame, self.layout.phases, self.policy.deltas_s)
-            mask = [a == k for k, a in enumerate(aliases)]
+            mask = frame_action_mask(frame, self.layout.phases, self.policy.deltas_s)
         return self.policy.actor.greedy_action(self.observation(frame, neighbours), self.agent_index, mask)
 
     def plan(self, frame: DetectorFrame, neighbours: Mapping[str, DetectorFrame] | None = None) -> GreenPlan:
