@@ -53,7 +53,6 @@ from __future__ import annotations
 import functools
 import itertools
 import math
-import re
 from collections.abc import Sequence
 
 from builtin_interfaces.msg import Time
@@ -62,6 +61,7 @@ from rclpy.duration import Duration
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, LivelinessPolicy, QoSProfile, ReliabilityPolicy
 
 from msgs_py.messages import CorridorMetrics, DetectorFrame, GreenPlan, MessageError
+from msgs_py.names import detectors_topic, green_plan_topic  # noqa: F401  (re-exported)
 from msgs_py.ros_cdr import CdrError, cdr_key, read_diagnostic_array, write_diagnostic_array
 
 # ---------------------------------------------------------------------------------------------
@@ -108,25 +108,6 @@ METRICS_QOS = QoSProfile(
     depth=10, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.RELIABLE,
     durability=DurabilityPolicy.VOLATILE)
 
-_ROS_NAME_TOKEN = re.compile(r"[A-Za-z_][A-Za-z0-9_]*\Z")
-
-
-def _namespace(intersection: str) -> str:
-    if not _ROS_NAME_TOKEN.match(intersection):
-        raise ValueError(
-            f"intersection id {intersection!r} cannot be a ROS namespace: use letters, digits "
-            "and underscores, not starting with a digit")
-    return f"/{intersection}"
-
-
-def detectors_topic(intersection: str) -> str:
-    """``/<intersection>/detectors``: the sim node's DetectorFrame of that intersection."""
-    return f"{_namespace(intersection)}/detectors"
-
-
-def green_plan_topic(intersection: str) -> str:
-    """``/<intersection>/green_plan``: the controller's GreenPlan for that intersection."""
-    return f"{_namespace(intersection)}/green_plan"
 
 
 # ---------------------------------------------------------------------------------------------

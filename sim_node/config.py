@@ -7,21 +7,31 @@ to the copy shipped in the repository's `params/` folder.
 
 Two kinds of network share one schema (`network.kind`):
 - `generated`: an east-west arterial built by netconvert from the `intersections` list;
-- `sumo`: the user's own `.net.xml` plus route files; phases come from the net's TLS programs.
+- `sumo`: the user's own `.net.xml` plus route files (or a `.sumocfg` naming them and the
+  simulated window); phases come from the net's TLS programs, and every traffic light of the net
+  is an intersection unless `intersections` lists some.
+
+A route-file net needs no `demand:` block: its one scenario, `routes`, is the window
+`simulation.begin_s`..`end_s` (or the `.sumocfg`'s) of the user's own traffic.
 """
 from __future__ import annotations
 
+import gzip
 import hashlib
 import math
+import xml.etree.ElementTree as ET
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
 import yaml
 
+from msgs_py.names import ros_name
+
 PARAMS_DIR = Path(__file__).resolve().parent.parent / "params"
 APPROACHES = ("N", "E", "S", "W")
 TURNS = ("L", "T", "R")
+ROUTES_SCENARIO = "routes"      # the one scenario of a net whose traffic comes from route files
 
 
 class ConfigError(ValueError):
@@ -68,6 +78,7 @@ class GeneratedNetwork:
 class SumoNetwork:
     net_file: Path
     route_files: tuple[Path, ...] = ()
+    sumocfg: Path | None = None          # where net_file, route_files and the window came from
 
 
 @dataclass(frozen=True)
@@ -97,10 +108,11 @@ class DetectorSpec:
 
 @dataclass(frozen=True)
 class ScenarioSpec:
-    """A one-hour evaluation window of the 24-hour profile."""
+    """A one-hour evaluation window of the 24-hour profile (`hour`), or, for a route-file net,
+    its route files' traffic over the simulated window (`hour` None)."""
 
     name: str
-    hour: int
+    hour: int | None
 
 
 @dataclass(frozen=True)
@@ -149,6 +161,13 @@ class SimulationSpec:
     step_length_s: float = 1.0
     time_to_teleport_s: int = -1
     seed: int = 0
+    begin_s: int = 0                  # SUMO time of the window's start (route files: their clock)
+    end_s: int | None = None          # None: begin_s + the run's duration (default 3600 s)
+
+    @property
+    def window_s(self) -> int:
+        """The default length of a run: end_s - begin_s, else one hour."""
+        return 3600 if self.end_s is None else self.end_s - self.begin_s
 
 
 @dataclass(frozen=True)
@@ -169,6 +188,27 @@ class CorridorConfig:
     @property
     def ids(self) -> tuple[str, ...]:
         return tuple(i.id for i in self.intersections)
+
+    @property
+    def default_scenario(self) -> str:
+        """What a run without --scenario runs: the first configured scenario (`peak` for the
+        shipped configs), `routes` for a route-file net."""
+        return next(iter(self.demand.scenarios))
+
+    @property
+    def route_demand(self) -> bool:
+        """The traffic comes from the user's route files, not from demand.sources."""
+        return not self.demand.sources
+
+    def scenario(self, name: str | None, where: str = "--scenario") -> str:
+        """`name` (None: the default scenario) if the config has it, else a ConfigError."""
+        if name is None:
+            return self.default_scenario
+        if name not in self.demand.scenarios:
+            hint = " (a route-file net runs its route files: scenario 'routes')" if self.route_demand else ""
+            raise ConfigError(f"{self.path}: {where} {name!r}: not a scenario of this config "
+                              f"(have {', '.join(self.demand.scenarios)}){hint}")
+        return name
 
     def intersection(self, ident: str) -> IntersectionSpec:
         for spec in self.intersections:
@@ -268,8 +308,14 @@ def load_config(path: str | Path) -> CorridorConfig:
     top = _Section(path, "", raw)
     name = top.get("name", top.text, default=path.stem)
     signal = _read_signal(top.sub("signal"))
-    network = _read_network(top.sub("network", required=True), path)
+    network, window = _read_network(top.sub("network", required=True), path)
     intersections = _read_intersections(top, network)
+    names: dict[str, str] = {}
+    for spec in intersections:
+        other = names.setdefault(ros_name(spec.id), spec.id)
+        if other != spec.id:
+            raise ConfigError(f"{path}: intersections: ids {other!r} and {spec.id!r} both map to the "
+                              f"ROS name {ros_name(spec.id)!r}; rename one traffic light")
     ids = {i.id for i in intersections}
     for spec in intersections:
         for n in spec.neighbours or ():
@@ -279,7 +325,7 @@ def load_config(path: str | Path) -> CorridorConfig:
     demand = _read_demand(top.sub("demand", required=not isinstance(network, SumoNetwork)),
                           intersections, network)
     fixed = _read_fixed(top.sub("fixed_time"))
-    sim = _read_sim(top.sub("simulation"))
+    sim = _read_sim(top.sub("simulation"), window)
     reward = _read_reward(top.sub("reward"))
     top.done()
     structure = hashlib.sha256(repr((network if isinstance(network, GeneratedNetwork) else None,
@@ -305,8 +351,11 @@ def _read_signal(s: _Section) -> SignalTiming:
     return out
 
 
-def _read_network(s: _Section, cfg_path: Path) -> GeneratedNetwork | SumoNetwork:
+def _read_network(s: _Section, cfg_path: Path) -> tuple[GeneratedNetwork | SumoNetwork | GridNetwork,
+                                                           tuple[int | None, int | None]]:
+    """The network, and the simulated window (begin, end) a `.sumocfg` gives (else Nones)."""
     kind = s.get("kind", s.text, "generated")
+    window: tuple[int | None, int | None] = (None, None)
     if kind == "generated":
         out = GeneratedNetwork(
             arterial_lanes=s.get("arterial_lanes", s.number(3, 3, integer=True), 3),
@@ -314,9 +363,9 @@ def _read_network(s: _Section, cfg_path: Path) -> GeneratedNetwork | SumoNetwork
             cross_speed_kmh=s.get("cross_speed_kmh", s.number(10, 130), 40.0),
             entry_length_m=s.get("entry_length_m", s.number(50, 5000), 300.0))
     elif kind == "sumo":
-        def existing(key, value):
+        def existing(key, value, base: Path = cfg_path.parent):
             p = Path(s.text(key, value))
-            p = p if p.is_absolute() else (cfg_path.parent / p)
+            p = p if p.is_absolute() else (base / p)
             if not p.exists():
                 s.fail(key, value, f"no such file ({p})")
             return p.resolve()
@@ -328,8 +377,13 @@ def _read_network(s: _Section, cfg_path: Path) -> GeneratedNetwork | SumoNetwork
                 s.fail(key, value, "must be a file or a list of files")
             return tuple(existing(f"{key}[{i}]", v) for i, v in enumerate(value))
 
-        out = SumoNetwork(net_file=s.get("net_file", existing),
-                          route_files=s.get("route_files", files, ()))
+        sumocfg = s.get("sumocfg", existing, None)
+        net_file, route_files = None, ()
+        if sumocfg is not None:
+            net_file, route_files, window = _read_sumocfg(s, sumocfg)
+        net_file = s.get("net_file", existing, ... if net_file is None else net_file)
+        route_files = s.get("route_files", files, route_files)
+        out = SumoNetwork(net_file=net_file, route_files=route_files, sumocfg=sumocfg)
     elif kind == "grid":
         out = GridNetwork(rows=s.get("rows", s.number(1, 26, integer=True), 5),
                           cols=s.get("cols", s.number(1, 26, integer=True), 5),
@@ -340,7 +394,61 @@ def _read_network(s: _Section, cfg_path: Path) -> GeneratedNetwork | SumoNetwork
     else:
         s.fail(s.key("kind"), kind, "must be 'generated', 'sumo' or 'grid'")
     s.done()
-    return out
+    return out, window
+
+
+def _read_sumocfg(s: _Section, path: Path) -> tuple[Path, tuple[Path, ...], tuple[int | None, int | None]]:
+    """net-file, route-files and begin/end of a SUMO configuration file (paths relative to it).
+    Options of it that tsc-ros sets itself (step length, outputs, additional files) are not read."""
+    key = s.key("sumocfg")
+    try:
+        root = ET.parse(path).getroot()
+    except (ET.ParseError, OSError) as error:
+        s.fail(key, str(path), f"not a SUMO configuration file: {error}")
+
+    def option(name: str) -> str | None:
+        for elem in root.iter(name):
+            if elem.get("value") is not None:
+                return elem.get("value")
+        return None
+
+    net = option("net-file")
+    if net is None:
+        s.fail(key, str(path), "names no <net-file value=...>")
+    resolve = lambda v: (Path(v) if Path(v).is_absolute() else path.parent / v).resolve()
+    net_file = resolve(net)
+    routes = tuple(resolve(v.strip()) for v in (option("route-files") or "").split(",") if v.strip())
+    for f in (net_file, *routes):
+        if not f.exists():
+            s.fail(key, str(path), f"names {f.name}, which does not exist ({f})")
+
+    def seconds(name: str) -> int | None:
+        v = option(name)
+        if v is None:
+            return None
+        try:
+            value = float(v.split(":")[-1]) + sum(float(x) * m for x, m in zip(reversed(v.split(":")[:-1]), (60, 3600, 86400)))
+        except ValueError:
+            s.fail(key, str(path), f"<{name} value={v!r}> is not a time in seconds")
+        if value != int(value):
+            s.fail(key, str(path), f"<{name} value={v!r}> must be a whole second")
+        return int(value)
+
+    return net_file, routes, (seconds("begin"), seconds("end"))
+
+
+def net_traffic_lights(net_file: Path) -> tuple[str, ...]:
+    """The ids of the traffic lights a `.net.xml` (or `.net.xml.gz`) defines programs for, in file
+    order, read without SUMO."""
+    opener = gzip.open if net_file.suffix == ".gz" else open
+    ids: dict[str, None] = {}
+    with opener(net_file, "rb") as handle:
+        for _, elem in ET.iterparse(handle, events=("end",)):
+            if elem.tag == "tlLogic" and elem.get("id"):
+                ids.setdefault(elem.get("id"), None)
+            if elem.tag not in ("phase", "param"):
+                elem.clear()
+    return tuple(ids)
 
 
 def _read_phase(s: _Section, default_gmin: int, default_gmax: int) -> PhaseSpec:
@@ -379,6 +487,10 @@ def _read_intersections(top: _Section, network) -> tuple[IntersectionSpec, ...]:
     raw = top.raw.get("intersections")
     if raw is None and isinstance(network, GridNetwork):     # every junction of the grid
         raw = [{"id": f"{chr(ord('A') + c)}{r}"} for c in range(network.cols) for r in range(network.rows)]
+    if raw is None and isinstance(network, SumoNetwork):     # every traffic light of the net
+        raw = [{"id": ident} for ident in net_traffic_lights(network.net_file)]
+        if not raw:
+            top.fail("network.net_file", str(network.net_file), "the net has no traffic light")
     if not isinstance(raw, list) or not raw:
         top.fail("intersections", raw, "must be a non-empty list")
     out, seen = [], set()
@@ -506,11 +618,21 @@ def _read_demand(s: _Section, intersections, network) -> DemandSpec:
         sources=s.get("sources", shares, required) or {},
         turning=s.get("turning", turning, {}),
         scenarios=s.get("scenarios", scenarios,
-                        {"peak": ScenarioSpec("peak", 9), "offpeak": ScenarioSpec("offpeak", 21)}),
+                        {"peak": ScenarioSpec("peak", 9), "offpeak": ScenarioSpec("offpeak", 21)}
+                        if generated or s.has("sources") else {ROUTES_SCENARIO: ScenarioSpec(ROUTES_SCENARIO, None)}),
         default_turning=s.get("default_turning", lambda k, v: _ratios(s, k, v, TURNS),
                               {"L": 0.15, "T": 0.7, "R": 0.15}),
         randomization_delta=s.get("randomization_delta", s.number(0, 1), 0.2))
     s.done()
+    if not out.sources and s.has("scenarios"):
+        s.fail(s.key("scenarios"), s.raw["scenarios"], "needs demand.sources: a route-file net's one "
+               f"scenario is {ROUTES_SCENARIO!r}, its window simulation.begin_s..end_s")
+    if isinstance(network, SumoNetwork) and not out.sources and not network.route_files:
+        raise ConfigError(f"{s.path}: network.route_files (or a network.sumocfg naming them) or "
+                          "demand.sources is required: nothing would drive on the net")
+    if isinstance(network, SumoNetwork) and out.sources and network.route_files:
+        s.fail(s.key("sources"), s.raw["sources"], "network.route_files already give the traffic: "
+               "use demand.sources or route files, not both")
     if generated:
         valid = {"W", "E"} | {f"{i}.{side}" for i in ids for side in ("N", "S")}
         for src in out.sources:
@@ -535,10 +657,16 @@ def _read_fixed(s: _Section) -> FixedTimeSpec:
     return out
 
 
-def _read_sim(s: _Section) -> SimulationSpec:
+def _read_sim(s: _Section, window: tuple[int | None, int | None] = (None, None)) -> SimulationSpec:
+    """`begin_s`/`end_s` default to the `.sumocfg`'s begin/end when the network names one."""
+    begin = s.get("begin_s", s.number(0, 10 * 86400, integer=True), window[0] if window[0] is not None else 0)
+    end = s.get("end_s", s.number(0, 10 * 86400, integer=True), window[1])
+    if end is not None and end <= begin:
+        s.fail(s.key("end_s"), end, f"must be after begin_s = {begin}")
     out = SimulationSpec(
         step_length_s=s.get("step_length_s", s.number(1, 1), 1.0),
         time_to_teleport_s=s.get("time_to_teleport_s", s.number(-1, integer=True), -1),
-        seed=s.get("seed", s.number(0, 2**31 - 1, integer=True), 0))
+        seed=s.get("seed", s.number(0, 2**31 - 1, integer=True), 0),
+        begin_s=begin, end_s=end)
     s.done()
     return out

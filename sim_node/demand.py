@@ -32,9 +32,11 @@ class Demand:
     """What one episode's traffic is: flows per entry (veh/h) and the turning ratios used."""
 
     scenario: str
-    entry_vph: dict[str, float]
-    turning: TurningRatios
+    entry_vph: dict[str, float]       # empty for a route-file net
+    turning: TurningRatios            # empty for a route-file net
     duration_s: int
+    begin_s: int = 0                  # SUMO time at which the episode's window begins
+    scale: float = 1.0                # SUMO's --scale of the route files' traffic (route-file nets)
 
 
 def base_turning_ratios(cfg: CorridorConfig, network: Network) -> TurningRatios:
@@ -80,19 +82,28 @@ def randomize_turning_ratios(ratios: TurningRatios, delta: float, rng: np.random
 def scenario_demand(cfg: CorridorConfig, network: Network, scenario: str, *, duration_s: int = 3600,
                     volume_scale: float = 1.0, turning_noise: float = 0.0, seed: int = 0) -> Demand:
     """The demand of one episode: the scenario hour's entry flows, scaled, with turning ratios
-    drawn with `turning_noise` (delta) from a generator seeded by `seed`."""
-    if scenario not in cfg.demand.scenarios:
-        raise ConfigError(f"{cfg.path}: scenario {scenario!r} is not under demand.scenarios "
-                          f"(have {', '.join(cfg.demand.scenarios)})")
+    drawn with `turning_noise` (delta) from a generator seeded by `seed`.
+
+    A route-file net keeps its own routes: `volume_scale` becomes SUMO's `--scale` (vehicles
+    duplicated or dropped at random), and turning-ratio noise is refused, since its vehicles'
+    routes are fixed in the files (a ConfigError, never silently ignored)."""
+    scenario = cfg.scenario(scenario)
     if not volume_scale > 0:
         raise ValueError(f"volume scale = {volume_scale}: must be > 0")
+    begin = cfg.simulation.begin_s
+    if cfg.route_demand:
+        if turning_noise > 0:
+            raise ConfigError(f"{cfg.path}: turning-ratio randomization (delta = {turning_noise:g}) needs "
+                              "demand.sources: this net's traffic comes from its route files, whose "
+                              "routes are fixed; run with turning noise 0 (--turning static)")
+        return Demand(scenario, {}, {}, int(duration_s), begin, float(volume_scale))
     spec: ScenarioSpec = cfg.demand.scenarios[scenario]
     total = cfg.demand.profile_vph[spec.hour] * volume_scale
     entry = {name: share * total for name, share in network.source_shares().items()}
     base = base_turning_ratios(cfg, network)
     rng = np.random.default_rng(np.random.SeedSequence([seed, 0x7A11]))
     turning = randomize_turning_ratios(base, turning_noise, rng)
-    return Demand(scenario, entry, turning, int(duration_s))
+    return Demand(scenario, entry, turning, int(duration_s), begin)
 
 
 def enumerate_routes(network: Network, turning: TurningRatios, start_edge: str) -> list[tuple[tuple[str, ...], float]]:
@@ -141,7 +152,7 @@ def write_routes(network: Network, demand: Demand, path: Path) -> Path:
         for k, (edges, p) in enumerate(routes):
             rows.append(f'    <route id="{dist}_{k}" edges="{" ".join(edges)}" probability="{p:.9f}"/>')
         rows.append('  </routeDistribution>')
-        rows.append(f'  <flow id="{name}" type="car" route="{dist}" begin="0" end="{demand.duration_s}" '
+        rows.append(f'  <flow id="{name}" type="car" route="{dist}" begin="{demand.begin_s}" end="{demand.begin_s + demand.duration_s}" '
                     f'period="exp({vph / 3600.0:.9f})" departLane="best" departSpeed="max"/>')
     rows.append('</routes>')
     path.write_text("\n".join(rows) + "\n")

@@ -25,7 +25,7 @@ class EpisodeSpec:
     controller: str
     scenario: str
     seed: int
-    duration_s: int = 3600
+    duration_s: int = 3600            # 0: the config's window (simulation.end_s - begin_s)
     volume_scale: float = 1.0
     turning_noise: float = 0.0
     policy: str | None = None
@@ -53,9 +53,10 @@ def prepare_episode(spec: EpisodeSpec) -> Episode:
     check_controller(spec.controller, "controller", CONTROLLERS)
     cfg = load_config(spec.config)
     network = load_network(cfg)
-    demand = scenario_demand(cfg, network, spec.scenario, duration_s=spec.duration_s,
+    scenario = cfg.scenario(spec.scenario or None, "scenario")
+    demand = scenario_demand(cfg, network, scenario, duration_s=spec.duration_s or cfg.simulation.window_s,
                              volume_scale=spec.volume_scale, turning_noise=spec.turning_noise, seed=spec.seed)
-    plan = start_plan(network, spec.scenario)
+    plan = start_plan(network, scenario)
     acyclic = frozenset(network.layouts) if spec.controller in ACYCLIC_CONTROLLERS else frozenset()
     options = SimulationOptions(seed=spec.seed, start=plan.starts, acyclic=acyclic,
                                 actuated=spec.controller == "actuated",

@@ -14,7 +14,7 @@ from __future__ import annotations
 import json
 import os
 import tempfile
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -62,6 +62,11 @@ class IntersectionLayout:
     phases: tuple[PhaseLayout, ...]
     neighbours: tuple[str, ...]
     position_m: tuple[float, float] = (0.0, 0.0)   # junction centre in network coordinates
+    # what each incoming lane's detector covers: (lane, from m, to m) pieces, the controlled lane
+    # first, then lanes upstream of it until the configured range or another junction (a lane
+    # split by a short lane before the stop line still sees its queue); {} = the last range_m
+    # metres of the lane itself
+    detector_stretch: dict[str, tuple[tuple[str, float, float], ...]] = field(default_factory=dict)
 
     @property
     def n_links(self) -> int:
@@ -178,7 +183,9 @@ def read_network(path: str | Path, cfg: CorridorConfig) -> Network:
                 in_lanes=tuple(lay["in_lanes"]), out_lanes=tuple(lay["out_lanes"]),
                 lane_lengths_m={lane: float(m) for lane, m in lay["lane_lengths_m"].items()},
                 phases=tuple(PhaseLayout(**{**p, "served_links": tuple(p["served_links"])}) for p in lay["phases"]),
-                neighbours=tuple(lay["neighbours"]), position_m=tuple(lay["position_m"]))
+                neighbours=tuple(lay["neighbours"]), position_m=tuple(lay["position_m"]),
+                detector_stretch={lane: tuple((str(a), float(b), float(c)) for a, b, c in pieces)
+                                  for lane, pieces in lay.get("detector_stretch", {}).items()})
         network = Network(Path(raw["net_file"]), layouts, dict(raw["sources"]),
                           {edge: tuple(nxt) for edge, nxt in raw["successors"].items()}, cfg,
                           float(raw["speed_limit_mps"]))

@@ -239,6 +239,37 @@ def _topology_neighbours(net, ids: set[str], tls_of_node: dict[str, str], me: st
     return tuple(sorted(found))
 
 
+def _detector_stretch(net, lane_id: str, range_m: float, signalized: set[str],
+                      taken: set[str]) -> tuple[tuple[str, float, float], ...]:
+    """The (lane, from, to) pieces a detector of `range_m` metres upstream of the stop line of
+    `lane_id` covers: the lane's own last metres, then, while range is left, the lanes feeding it
+    across nodes that are no junction (one road in, as where OSM splits an edge or a lane count
+    changes), never past a signalized node. Each upstream lane counts towards one controlled lane
+    only (`taken`), so a vehicle is never counted twice."""
+    lane = net.getLane(lane_id)
+    length = lane.getLength()
+    pieces = [(lane_id, max(0.0, length - range_m), length)]
+    frontier = [(lane, range_m - length)]
+    while frontier:
+        here, left = frontier.pop(0)
+        if left <= 0:
+            continue
+        node = here.getEdge().getFromNode()
+        # the roads into this node, the reverse of the lane's own edge aside
+        roads_in = [e for e in node.getIncoming()
+                    if e.getFunction() != "internal" and e.getFromNode() != here.getEdge().getToNode()]
+        if node.getID() in signalized or len(roads_in) != 1:
+            continue
+        for up in here.getIncoming():
+            if up.getID() in taken or up.getEdge().getFunction() == "internal" or not up.allows("passenger"):
+                continue
+            taken.add(up.getID())
+            up_length = up.getLength()
+            pieces.append((up.getID(), max(0.0, up_length - left), up_length))
+            frontier.append((up, left - up_length))
+    return tuple(pieces)
+
+
 def load_network(cfg: CorridorConfig) -> Network:
     """Build (or find in cache) the net and read one layout per configured intersection."""
     if isinstance(cfg.network, SumoNetwork):
@@ -258,6 +289,7 @@ def load_network(cfg: CorridorConfig) -> Network:
     for tls in net.getTrafficLights():
         for in_lane, _, _ in tls.getConnections():
             tls_of_node[in_lane.getEdge().getToNode().getID()] = tls.getID()
+    signalized = set(tls_of_node)
     for spec in cfg.intersections:
         if spec.id not in tls_of_node.values():
             raise ConfigError(f"{cfg.path}: intersections.{spec.id}: traffic light controls no connection")
@@ -280,12 +312,14 @@ def load_network(cfg: CorridorConfig) -> Network:
         in_lanes = tuple(dict.fromkeys(l.in_lane for l in links))
         out_lanes = tuple(dict.fromkeys(l.out_lane for l in links))
         lengths = {lane: net.getLane(lane).getLength() for lane in (*in_lanes, *out_lanes)}
+        taken = set(in_lanes)
+        stretch = {lane: _detector_stretch(net, lane, cfg.detectors.range_m, signalized, taken) for lane in in_lanes}
         junction = next(n for n, t in tls_of_node.items() if t == spec.id)
         neighbours = spec.neighbours if spec.neighbours is not None else \
             _topology_neighbours(net, ids, tls_of_node, junction)
         layouts[spec.id] = IntersectionLayout(spec.id, links, in_lanes, out_lanes, lengths,
                                               tuple(phase_layouts), tuple(neighbours),
-                                              tuple(net.getNode(junction).getCoord()[:2]))
+                                              tuple(net.getNode(junction).getCoord()[:2]), stretch)
     successors = {}
     for edge in net.getEdges():
         back = edge.getFromNode().getID()

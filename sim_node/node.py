@@ -87,7 +87,7 @@ from msgs_py.ros_codec import (DETECTOR_QOS, DIAGNOSTICS_QOS, DIAGNOSTICS_TOPIC,
                                PLAN_INBOX_QOS, decode_green_plan, encode_health,
                                detectors_topic, encode_corridor_metrics, serialize_detector_frame,
                                green_plan_topic, seconds_to_stamp)
-from sim_node.config import ConfigError
+from sim_node.config import ConfigError, load_config
 from sim_node.simulation import Simulation
 from sim_node.episode import Episode, EpisodeSpec, episode_metrics, prepare_episode
 from sim_node.metrics import summarize
@@ -101,9 +101,9 @@ PARAMETERS = (
     Param("controller", "fixed", "the controllers' kind: for the report, the start plan and the acyclic set",
           choices=NODE_CONTROLLERS),
     Param("policy", "", "policy artifact directory of controller rl (for the report)"),
-    Param("scenario", "peak", "demand scenario of the config"),
+    Param("scenario", "", "demand scenario of the config ('': its first, 'routes' for a route-file net)"),
     Param("seed", 0, "seeds SUMO and the turning-ratio draw", lo=0),
-    Param("duration", 3600, "simulated seconds to run", lo=1),
+    Param("duration", 0, "simulated seconds to run (0: the config's window, simulation.end_s - begin_s, else 3600)", lo=0),
     Param("volume_scale", 1.0, "factor on every entry flow", lo=0.0, lo_open=True),
     Param("turning_noise", 0.0, "turning-ratio randomization delta", lo=0.0, hi=1.0),
     Param("mode", "lockstep", "lockstep: wait for every due plan; realtime: keep the rate", choices=MODES),
@@ -191,8 +191,10 @@ class SimNode(Node):
         policy = p["policy"] or None
         if p["controller"] == "rl" and policy is None:
             raise SimNodeError("parameter policy is empty: controller rl needs the policy artifact directory")
-        spec = EpisodeSpec(config=p["config"], controller=p["controller"], scenario=p["scenario"], seed=p["seed"],
-                           duration_s=p["duration"], volume_scale=p["volume_scale"],
+        cfg = load_config(p["config"])      # '' scenario and 0 duration: the config's own
+        spec = EpisodeSpec(config=p["config"], controller=p["controller"],
+                           scenario=cfg.scenario(p["scenario"] or None, "parameter scenario"), seed=p["seed"],
+                           duration_s=p["duration"] or cfg.simulation.window_s, volume_scale=p["volume_scale"],
                            turning_noise=p["turning_noise"], policy=policy, state_log=p["state_log"] or None)
         return SimNodeSettings(spec=spec, mode=p["mode"], rate=p["rate"], plan_timeout_s=p["plan_timeout_s"],
                                handshake_timeout_s=p["handshake_timeout_s"],

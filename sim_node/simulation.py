@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import shutil
 import tempfile
+from xml.sax.saxutils import quoteattr
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -38,6 +39,23 @@ _EDGE_VARS = (libsumo.constants.LAST_STEP_VEHICLE_NUMBER,
               libsumo.constants.LAST_STEP_VEHICLE_HALTING_NUMBER,
               libsumo.constants.VAR_PENDING_VEHICLES)
 _ACTIVE: list["Simulation"] = []
+
+
+def _stretch(layout, lane: str, range_m: float) -> tuple[tuple[str, float, float], ...]:
+    """The (lane, from, to) pieces the detector of incoming `lane` covers (`IntersectionLayout.
+    detector_stretch`; a layout without one: the lane's own last `range_m` metres)."""
+    pieces = layout.detector_stretch.get(lane)
+    if pieces:
+        return pieces
+    length = layout.lane_lengths_m[lane]
+    return ((lane, max(0.0, length - range_m), length),)
+
+
+def _stretch_ids(layout, lane: str) -> list[str]:
+    """SUMO ids of the lane-area detectors of incoming `lane`: `in:<lane>`, then `in:<lane>+k`
+    for the k-th upstream piece."""
+    n = len(layout.detector_stretch.get(lane) or ((lane,),))
+    return [f"in:{lane}"] + [f"in:{lane}+{k}" for k in range(1, n)]
 
 
 @dataclass
@@ -69,6 +87,8 @@ class Simulation:
         cfg: CorridorConfig = network.config
         self.cfg = cfg
         self.duration_s = demand.duration_s
+        # `now_s` and every stamp (frames, plans, the state log, /clock) count from the window's
+        # begin: SUMO's own clock reads demand.begin_s + now_s
         self.ids = tuple(network.layouts)
         self.executors: dict[str, SignalExecutor] = {}
         for ident, layout in network.layouts.items():
@@ -93,9 +113,12 @@ class Simulation:
         additional = [str(self._write_detectors())]
         if self.options.actuated:
             additional.append(str(self._write_actuated_programs()))
+        begin = self.demand.begin_s
+        scale = ["--scale", f"{self.demand.scale:g}"] if self.demand.scale != 1.0 else []
         return [str(SUMO_BIN / "sumo"), "--net-file", str(self.network.net_file),
                 "--route-files", ",".join(routes), "--additional-files", ",".join(additional),
-                "--step-length", "1", "--begin", "0", "--end", str(self.duration_s),
+                "--step-length", "1", "--begin", str(begin), "--end", str(begin + self.duration_s),
+                *scale,
                 "--seed", str(int(self.options.seed)),
                 "--time-to-teleport", str(cfg.simulation.time_to_teleport_s),
                 "--tripinfo-output", str(self._tripinfo),
@@ -112,10 +135,10 @@ class Simulation:
         self.now_s = 0.0
         self._lanearea_ids: dict[str, tuple[list[str], list[str]]] = {}
         for ident, layout in self.network.layouts.items():
-            ins = [f"in:{lane}" for lane in layout.in_lanes]
+            ins = [_stretch_ids(layout, lane) for lane in layout.in_lanes]
             outs = [f"out:{lane}" for lane in layout.out_lanes]
             self._lanearea_ids[ident] = (ins, outs)
-            for det in ins:
+            for det in (d for ids in ins for d in ids):
                 libsumo.lanearea.subscribe(det, _LANEAREA_VARS)
             for det in outs:     # outgoing lanes only need their count
                 libsumo.lanearea.subscribe(det, _LANEAREA_VARS[:1])
@@ -237,14 +260,14 @@ class Simulation:
         for layout in self.network.layouts.values():
             for lane in layout.in_lanes:
                 length = layout.lane_lengths_m[lane]
-                start = max(0.0, length - range_m)
-                rows.append(f'  <laneAreaDetector id="in:{lane}" lane="{lane}" pos="{start:.2f}" '
-                            f'endPos="{length:.2f}" period="86400" file="NUL" speedThreshold="0.1"/>')
-                rows.append(f'  <inductionLoop id="stop:{lane}" lane="{lane}" pos="{max(0.0, length - 0.5):.2f}" '
-                            f'period="1" file="NUL"/>')
+                for det, (piece, start, end) in zip(_stretch_ids(layout, lane), _stretch(layout, lane, range_m)):
+                    rows.append(f'  <laneAreaDetector id={quoteattr(det)} lane={quoteattr(piece)} pos="{start:.2f}" '
+                                f'endPos="{end:.2f}" period="86400" file="NUL" speedThreshold="0.1"/>')
+                rows.append(f'  <inductionLoop id={quoteattr("stop:" + lane)} lane={quoteattr(lane)} '
+                            f'pos="{max(0.0, length - 0.5):.2f}" period="1" file="NUL"/>')
             for lane in layout.out_lanes:
                 length = layout.lane_lengths_m[lane]
-                rows.append(f'  <laneAreaDetector id="out:{lane}" lane="{lane}" pos="0" '
+                rows.append(f'  <laneAreaDetector id={quoteattr("out:" + lane)} lane={quoteattr(lane)} pos="0" '
                             f'endPos="{min(range_m, length):.2f}" period="86400" file="NUL" speedThreshold="0.1"/>')
         rows.append("</additional>")
         path = self._workdir / "detectors.add.xml"
@@ -259,9 +282,21 @@ class Simulation:
         for ident, executor in self.executors.items():
             ins, outs = self._lanearea_ids[ident]
             layout = executor.layout
-            values = [area[det] for det in ins]
-            counts = tuple([int(v[n_var]) for v in values])
-            speeds = tuple([max(v[s_var], 0.0) if n else 0.0 for v, n in zip(values, counts)])
+            counts, halting, speeds = [], [], []
+            for dets in ins:
+                if len(dets) == 1:
+                    v = area[dets[0]]
+                    n = int(v[n_var])
+                    counts.append(n)
+                    halting.append(int(v[h_var]))
+                    speeds.append(max(v[s_var], 0.0) if n else 0.0)
+                else:       # a stretch of lanes: sums, and the mean speed over all its vehicles
+                    values = [area[d] for d in dets]
+                    ns = [int(v[n_var]) for v in values]
+                    n = sum(ns)
+                    counts.append(n)
+                    halting.append(sum(int(v[h_var]) for v in values))
+                    speeds.append(sum(max(v[s_var], 0.0) * k for v, k in zip(values, ns)) / n if n else 0.0)
             departures = tuple([int(loops[loop][_LOOP_PASSED]) for loop in self._loop_ids[ident]])
             due = executor.due
             if self.options.actuated:
@@ -277,8 +312,8 @@ class Simulation:
                 decision_due=due is not None and due.stamp_s == self.now_s,
                 decision_id=executor.decision_id, next_phase_index=next_phase,
                 green_s=green_s,
-                lane_ids=layout.in_lanes, counts=counts, halting=tuple([int(v[h_var]) for v in values]),
-                speeds_mps=speeds, departures=departures,
+                lane_ids=layout.in_lanes, counts=tuple(counts), halting=tuple(halting),
+                speeds_mps=tuple(speeds), departures=departures,
                 out_lane_ids=layout.out_lanes, out_counts=tuple([int(area[det][n_var]) for det in outs]))
         return frames
 

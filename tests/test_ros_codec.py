@@ -162,10 +162,18 @@ def test_topic_names_put_each_intersection_in_its_namespace():
     assert METRICS_TOPIC == "/corridor/metrics"
 
 
-@pytest.mark.parametrize("bad_id", ["", "3int", "int-3", "int 3", "/int3"])
-def test_topic_names_refuse_ids_that_are_not_ros_names(bad_id):
-    with pytest.raises(ValueError, match="ROS namespace"):
-        detectors_topic(bad_id)
+@pytest.mark.parametrize("ident, name", [("3int", "tl_3int"), ("25663423", "tl_25663423"),
+                                         ("int-3", "tl_int_3"), ("cluster_1#2", "tl_cluster_1_2"),
+                                         ("/int3", "tl__int3")])
+def test_ids_that_are_not_ros_names_map_to_one_that_is(ident, name):
+    from rclpy.validate_namespace import validate_namespace
+    assert detectors_topic(ident) == f"/{name}/detectors" and green_plan_topic(ident) == f"/{name}/green_plan"
+    validate_namespace(f"/{name}")      # raises if ROS refuses it
+
+
+def test_an_empty_id_has_no_topic():
+    with pytest.raises(ValueError, match="non-empty"):
+        detectors_topic("")
 
 
 @pytest.mark.parametrize("qos", [DETECTOR_QOS, PLAN_QOS, METRICS_QOS])

@@ -17,6 +17,7 @@ from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 from sim_node.config import ConfigError, load_config
+from sim_node.demand import scenario_demand
 from sim_node.episode import EpisodeSpec, episode_metrics, prepare_episode
 from sim_node.metrics import format_table, summarize
 from sim_node.network import load_network
@@ -59,22 +60,23 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m trainer.evaluate", description=__doc__.split("\n\n")[0])
     ap.add_argument("config", help="corridor YAML (a bare name resolves to the shipped params/)")
     ap.add_argument("--controller", choices=CONTROLLERS, default="fixed")
-    ap.add_argument("--scenario", default="peak")
+    ap.add_argument("--scenario", default=None,
+                    help="a scenario of the config (default: its first, peak for the corridor; 'routes' for a route-file net)")
     ap.add_argument("--seeds", type=int, default=5, help="number of seeds (default 5)")
     ap.add_argument("--seed-base", type=int, default=0, help="first seed (default 0)")
     ap.add_argument("--turning-noise", type=float, default=0.0, metavar="DELTA",
                     help="turning-ratio randomization delta in [0, 1] (default 0: the configured ratios)")
     ap.add_argument("--volume-scale", type=float, default=1.0, metavar="X")
-    ap.add_argument("--duration", type=int, default=3600, metavar="S", help="simulated seconds (default 3600)")
+    ap.add_argument("--duration", type=int, default=None, metavar="S",
+                    help="simulated seconds (default: the config's window, simulation.end_s - begin_s, else 3600)")
     ap.add_argument("--policy", default=None, metavar="DIR", help="policy artifact for --controller rl")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--json", default=None, metavar="PATH|-")
     args = ap.parse_args(argv)
     try:
         cfg = load_config(args.config)
-        if args.scenario not in cfg.demand.scenarios:
-            raise ConfigError(f"{cfg.path}: --scenario {args.scenario!r}: not under demand.scenarios "
-                              f"(have {', '.join(cfg.demand.scenarios)})")
+        args.scenario = cfg.scenario(args.scenario)
+        args.duration = cfg.simulation.window_s if args.duration is None else args.duration
         for name, value, ok in (("--seeds", args.seeds, args.seeds >= 1),
                                 ("--turning-noise", args.turning_noise, 0.0 <= args.turning_noise <= 1.0),
                                 ("--volume-scale", args.volume_scale, args.volume_scale > 0),
@@ -82,6 +84,8 @@ def main(argv: list[str] | None = None) -> int:
             if not ok:
                 raise ConfigError(f"{name} = {value}: out of range")
         network = load_network(cfg)   # build once here, so workers find it cached and errors surface now
+        scenario_demand(cfg, network, args.scenario, duration_s=args.duration, volume_scale=args.volume_scale,
+                        turning_noise=args.turning_noise)    # refuses what the demand cannot honour
         if args.controller == "rl":
             # refuse a policy of another corridor (or a broken artifact) before any worker starts
             from tsc_ros.rl_controller import load_policy_for

@@ -57,6 +57,7 @@ from pathlib import Path
 
 import yaml
 
+from msgs_py.names import green_plan_topic, ros_name
 from sim_node.config import ConfigError, load_config
 from sim_node.layout import Network, write_network
 from sim_node.metrics import format_table
@@ -86,9 +87,11 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
     ap.add_argument("--rate", type=float, default=1.0, metavar="X",
                     help="realtime: simulated seconds per wall second (default 1)")
-    ap.add_argument("--scenario", default="peak")
+    ap.add_argument("--scenario", default=None,
+                    help="a scenario of the config (default: its first, peak for the corridor; 'routes' for a route-file net)")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--duration", type=int, default=3600, metavar="S", help="simulated seconds (default 3600)")
+    ap.add_argument("--duration", type=int, default=None, metavar="S",
+                    help="simulated seconds (default: the config's window, simulation.end_s - begin_s, else 3600)")
     ap.add_argument("--report", default=None, metavar="PATH",
                     help="JSON report (default: report.json in the run directory)")
     ap.add_argument("--restart", action=argparse.BooleanOptionalAction, default=True,
@@ -123,9 +126,10 @@ class RunPlan:
 def validate(args: argparse.Namespace, say) -> RunPlan:
     """Everything checked before anything starts; raises ConfigError/BringupError."""
     cfg = load_config(args.config)
-    if args.scenario not in cfg.demand.scenarios:
-        raise ConfigError(f"{cfg.path}: --scenario {args.scenario!r}: not under demand.scenarios "
-                          f"(have {', '.join(cfg.demand.scenarios)})")
+    args.scenario = cfg.scenario(args.scenario)
+    args.duration = cfg.simulation.window_s if args.duration is None else args.duration
+    for ident in cfg.ids:      # every ROS name is valid before anything starts
+        green_plan_topic(ident)
     for name, value, ok in (("--duration", args.duration, args.duration >= 1),
                             ("--seed", args.seed, args.seed >= 0),
                             ("--rate", args.rate, args.rate > 0),
@@ -170,7 +174,7 @@ def node_parameters(plan: RunPlan, report: Path, network_file: Path) -> dict:
     # longest gap between frames of a live sim node, a lockstep wait or a realtime second
     sim_timeout_s = max(10.0, 3.0 * float(args.plan_timeout), 5.0 / float(args.rate))
     for ident in plan.ids:
-        params[f"/{ident}/controller"] = {"ros__parameters": {
+        params[f"/{ros_name(ident)}/controller"] = {"ros__parameters": {
             "intersection": ident, "config": str(plan.config), "network": str(network_file),
             "controller": plan.controller,
             "policy": str(plan.policy or ""), "scenario": args.scenario, "use_sim_time": True,
@@ -295,12 +299,12 @@ def main(argv: list[str] | None = None) -> int:
         bringup.say(text)
     domain = env["ROS_DOMAIN_ID"]
     bringup.say(f"run directory {run_dir} (params.yaml); ROS domain {domain}, loopback only; "
-                f"watch with: TSC_ROS_DOMAIN_ID={domain} python -m tsc_ros.echo /{plan.ids[0]}/green_plan")
+                f"watch with: TSC_ROS_DOMAIN_ID={domain} python -m tsc_ros.echo {green_plan_topic(plan.ids[0])}")
     previous = {s: signal.signal(s, lambda signum, _: setattr(bringup, "stop_signal", signum))
                 for s in (signal.SIGINT, signal.SIGTERM)}
     python = sys.executable
-    controllers = [Child(f"{i}/controller", [python, "-m", "tsc_ros.controller", "--ros-args",
-                                             "-r", f"__ns:=/{i}", "--params-file", str(params_file)])
+    controllers = [Child(f"{ros_name(i)}/controller", [python, "-m", "tsc_ros.controller", "--ros-args",
+                                                       "-r", f"__ns:=/{ros_name(i)}", "--params-file", str(params_file)])
                    for i in plan.ids]
     sim = Child("sim_node", [python, "-m", "sim_node", "--ros-args", "--params-file", str(params_file)])
     cpus = sorted(os.sched_getaffinity(0))

@@ -104,9 +104,10 @@ def _build(config: str, intersection: str, kind: str, scenario: str, policy_dir:
         raise ControllerNodeError(f"parameter intersection={intersection!r}: not in {cfg.path} "
                                   f"(intersections: {', '.join(cfg.ids)})")
     check_controller(kind, "parameter controller", NODE_CONTROLLERS)
-    if scenario not in cfg.demand.scenarios:
-        raise ControllerNodeError(f"parameter scenario={scenario!r}: not under demand.scenarios of {cfg.path} "
-                                  f"(have {', '.join(cfg.demand.scenarios)})")
+    try:
+        scenario = cfg.scenario(scenario or None, "parameter scenario")
+    except ConfigError as error:
+        raise ControllerNodeError(str(error)) from None
     # the network description sim_node.network wrote: no SUMO, no net file here
     network = read_network(network_file, cfg) if network_file else cached_network(cfg)
     layout = network.layouts[intersection]
@@ -151,7 +152,8 @@ class NeighbourFrames(Mapping):
 
 
 PARAMETERS = (
-    Param("intersection", "", "the intersection this node controls ('': the namespace)"),
+    Param("intersection", "", "the intersection id this node controls ('': the namespace, which is its "
+                              "ROS name, msgs_py.names.ros_name)"),
     Param("config", "corridor.yaml", "corridor YAML (a bare name resolves to the shipped params/)"),
     Param("network", "", "network description JSON (python -m sim_node.network CONFIG --describe FILE; "
                          "'': the one the last network build of this config on this machine filed)"),
@@ -159,7 +161,7 @@ PARAMETERS = (
                                  "two decisions", choices=NODE_CONTROLLERS, live=True),
     Param("policy", "", "policy artifact directory for controller rl; a set loads and checks it, then "
                         "swaps it in between two decisions", live=True),
-    Param("scenario", "peak", "the scenario whose fixed-time plan every controller starts from"),
+    Param("scenario", "", "the scenario whose fixed-time plan every controller starts from ('': the config's first)"),
     Param("neighbours", [], "intersections whose frames the controller reads ([]: the config's topology)"),
     Param("stale_after_s", 2.0, "a neighbour frame further than this from the own frame's stamp counts as "
                                 "absent (simulated s)", lo=0.0, live=True),
