@@ -82,7 +82,7 @@ def main(argv: list[str] | None = None) -> int:
               f"({log_path}):\n{log_path.read_text()[-4000:]}", file=sys.stderr)
         return 1
     report = json.loads(report_path.read_text())
-    violations = check_state_log(state_log, network.layouts, cfg.signal.yellow_s, cfg.signal.all_red_s)
+    violations = check_state_log(state_log, network.layouts)
     started = "started sim_node and 25" in log_path.read_text() if n_signals == 25 else None
     figures = {
         "config": str(cfg.path), "signals": n_signals, "processes": participants,

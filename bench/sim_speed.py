@@ -53,15 +53,14 @@ def core_run(network, demand, plan, seed: int) -> float:
 
 def static_programs(network, plan, path: Path) -> Path:
     """The fixed-time plan as SUMO static programs."""
-    cfg = network.config
     rows = ["<additional>"]
     for ident, layout in network.layouts.items():
         start = plan.starts[ident]
         rows.append(f'  <tlLogic id="{ident}" type="static" programID="bench" offset="{start.offset_s}">')
         for k, phase in enumerate(layout.phases):
             rows.append(f'    <phase duration="{start.greens_s[k]}" state="{phase.green_state}"/>')
-            rows.append(f'    <phase duration="{cfg.signal.yellow_s}" state="{layout.yellow_state(k)}"/>')
-            rows.append(f'    <phase duration="{cfg.signal.all_red_s}" state="{layout.all_red_state()}"/>')
+            for step in phase.transition:
+                rows.append(f'    <phase duration="{step.duration_s}" state="{step.state}"/>')
         rows.append("  </tlLogic>")
     path.write_text("\n".join(rows + ["</additional>"]) + "\n")
     return path

@@ -184,6 +184,7 @@ class CorridorConfig:
     reward: RewardSpec
     config_hash: str     # of what a trained policy depends on: network, phases, signal, detectors
     text_hash: str       # of the whole file
+    signal_given: bool = True   # signal: set in the file (a user's net: instead of its programs' intergreens)
 
     @property
     def ids(self) -> tuple[str, ...]:
@@ -330,10 +331,14 @@ def load_config(path: str | Path) -> CorridorConfig:
     top.done()
     structure = hashlib.sha256(repr((network if isinstance(network, GeneratedNetwork) else None,
                                      intersections, signal, detectors)).encode())
+    signal_given = bool(top.raw.get("signal"))
     if isinstance(network, SumoNetwork):
         structure.update(network.net_file.read_bytes())
+    if not isinstance(network, GeneratedNetwork) and signal_given:
+        structure.update(b"signal: configured intergreens")
     return CorridorConfig(path, name, network, intersections, signal, detectors, demand, fixed, sim,
-                          reward, structure.hexdigest()[:16], hashlib.sha256(text.encode()).hexdigest()[:16])
+                          reward, structure.hexdigest()[:16], hashlib.sha256(text.encode()).hexdigest()[:16],
+                          signal_given)
 
 
 def _read_reward(s: _Section) -> RewardSpec:

@@ -1,14 +1,17 @@
 """The signal executor: the safety layer between any controller and the signal heads.
 
-One executor per intersection runs the interval sequence green -> yellow -> all-red of a fixed
-cyclic phase order, one simulated second at a time. Controllers only advise: when the green of
+One executor per intersection runs the interval sequence green -> intergreen of a fixed cyclic
+phase order, one simulated second at a time. Each phase's intergreen is its layout's
+`transition`: the configured yellow and all-red, or the steps of a user net's own program (its
+yellows, reds and short no-yellow clearance steps); in acyclic mode a change of phase runs the
+phase's `generic_transition` (yellow on all its movements, then all red, as long as its own). Controllers only advise: when the green of
 the current phase ends a decision falls due, and a `GreenPlan` for it may set the green of the
 next phase. Whatever arrives or fails to arrive:
 
 - the phase order is the configured cycle (cyclic mode) or, in acyclic mode, every change of
   phase passes through the full yellow and all-red;
 - every green lies in [gmin, gmax] of its phase;
-- yellow and all-red always run their configured lengths.
+- yellow and all-red (every step of the intergreen) always run their configured lengths.
 
 A missing, late or invalid plan means the previous green of that phase (a *miss*). Plans are
 rejected, not repaired, when they name another intersection, another decision or phase, or a
@@ -26,7 +29,7 @@ from dataclasses import dataclass
 
 from msgs_py.messages import GreenPlan
 
-from .layout import IntersectionLayout
+from .layout import IntersectionLayout, Step
 
 
 @dataclass(frozen=True)
@@ -54,23 +57,26 @@ def round_green(value: float) -> int:
 
 
 class SignalExecutor:
-    def __init__(self, layout: IntersectionLayout, yellow_s: int, all_red_s: int, *,
-                 greens_s: tuple[int, ...] | None = None, offset_s: int = 0, acyclic: bool = False):
-        if yellow_s < 1 or all_red_s < 0:
-            raise ValueError(f"{layout.id}: yellow_s must be >= 1 and all_red_s >= 0")
+    def __init__(self, layout: IntersectionLayout, *, greens_s: tuple[int, ...] | None = None,
+                 offset_s: int = 0, acyclic: bool = False):
+        for k, phase in enumerate(layout.phases):
+            if not phase.transition or any(step.duration_s < 1 for step in phase.transition):
+                raise ValueError(f"{layout.id}: phase {k} ({phase.name}): its intergreen must have a step "
+                                 f"and every step last 1 s or more (got {phase.transition})")
         self.layout = layout
         self.id = layout.id
-        self.yellow_s, self.all_red_s = int(yellow_s), int(all_red_s)
         self.acyclic = acyclic
         phases = layout.phases
         greens = greens_s if greens_s is not None else tuple(p.initial_green_s for p in phases)
         if len(greens) != len(phases):
             raise ValueError(f"{self.id}: {len(greens)} greens for {len(phases)} phases")
         self.greens_s = [self._clip(k, g) for k, g in enumerate(greens)]
-        self._states = ([p.green_state for p in phases], [layout.yellow_state(k) for k in range(len(phases))],
-                        layout.all_red_state())
+        # the intergreen run after each phase's green: its own, or the generic one when acyclic
+        self._transitions: list[tuple[Step, ...]] = [
+            layout.generic_transition(k) if acyclic else p.transition for k, p in enumerate(phases)]
         self.phase_index = 0
         self.interval = "green"
+        self._step = -1               # index into the running intergreen (-1: green)
         self.remaining_s = self.greens_s[0]
         self.elapsed_s = 0            # since the current phase's green began
         self.decision_id = 0
@@ -90,20 +96,22 @@ class SignalExecutor:
 
     @property
     def cycle_s(self) -> int:
-        return sum(self.greens_s) + len(self.greens_s) * (self.yellow_s + self.all_red_s)
+        return sum(self.greens_s) + sum(sum(s.duration_s for s in t) for t in self._transitions)
 
     def _skip_into_cycle(self, offset_s: int) -> None:
         """Start so that phase 0's green begins `offset_s` seconds after t = 0 (mod the cycle)."""
         position = (-offset_s) % self.cycle_s
         for k, green in enumerate(self.greens_s):
-            for interval, length in (("green", green), ("yellow", self.yellow_s), ("all_red", self.all_red_s)):
+            into = 0                  # seconds of this phase (green and intergreen) before the interval
+            for step, (interval, length) in enumerate(
+                    [("green", green)] + [(s.interval, s.duration_s) for s in self._transitions[k]]):
                 if position < length:
-                    self.phase_index, self.interval = k, interval
+                    self.phase_index, self.interval, self._step = k, interval, step - 1
                     self.remaining_s = length - position
-                    self.elapsed_s = position + (0 if interval == "green" else green) + \
-                        (self.yellow_s if interval == "all_red" else 0)
+                    self.elapsed_s = into + position
                     return
                 position -= length
+                into += length
 
     # -- the per-second protocol ---------------------------------------------------------
     def poll(self, now_s: float) -> Decision | None:
@@ -164,11 +172,9 @@ class SignalExecutor:
     @property
     def state(self) -> str:
         """The state string of the interval in force."""
-        if self.interval == "green":
-            return self._states[0][self.phase_index]
-        if self.interval == "yellow":
-            return self._states[1][self.phase_index]
-        return self._states[2]
+        if self._step < 0:
+            return self.layout.phases[self.phase_index].green_state
+        return self._transitions[self.phase_index][self._step].state
 
     @staticmethod
     def _requested_s(plan: GreenPlan) -> int:
@@ -187,7 +193,7 @@ class SignalExecutor:
                 self.clipped += green != requested
         self._due, self._plan = None, None
         self.greens_s[phase_index] = green
-        self.phase_index, self.interval = phase_index, "green"
+        self.phase_index, self.interval, self._step = phase_index, "green", -1
         self.remaining_s, self.elapsed_s = green, 0
 
     def _next_interval(self) -> None:
@@ -203,9 +209,10 @@ class SignalExecutor:
                     self.remaining_s = extra
                     return
                 # at gmax the phase must change: the decision is answered, the cycle goes on
-            self.interval, self.remaining_s = "yellow", self.yellow_s
-        elif self.interval == "yellow":
-            self.interval, self.remaining_s = "all_red", self.all_red_s
+        steps = self._transitions[self.phase_index]
+        if self._step + 1 < len(steps):
+            self._step += 1
+            self.interval, self.remaining_s = steps[self._step].interval, steps[self._step].duration_s
         else:
             nxt = (self.phase_index + 1) % len(self.greens_s)
             if self.acyclic and self._plan is not None:

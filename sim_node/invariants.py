@@ -5,10 +5,11 @@ interval, state string, start and end second), either from the state log the sim
 (`SimulationOptions.state_log`, one line per change) or built in memory by tests. Checked:
 
 - every segment's state string is the configured one for its phase and interval;
-- the order: green(p) -> yellow(p) -> all-red(p) -> green(next), where next = p + 1 (mod the
-  number of phases) in cyclic mode and any phase in acyclic mode;
+- the order: green(p) -> each step of p's intergreen (its layout `transition`: yellow, all-red,
+  a net's own clearance steps; in acyclic mode its `generic_transition`) -> green(next), where
+  next = p + 1 (mod the number of phases) in cyclic mode and any phase in acyclic mode;
 - every complete green lasts within [gmin, gmax] of its phase;
-- every complete yellow and all-red lasts exactly its configured length (never shortened).
+- every complete intergreen step lasts exactly its configured length (never shortened).
 
 Segments cut by the start or the end of the run are checked for order and state only.
 
@@ -72,21 +73,27 @@ def read_state_log(path: Path) -> tuple[dict[str, list[Segment]], int]:
     return out, end_s
 
 
-def check_segments(layout: IntersectionLayout, segments: list[Segment], yellow_s: int, all_red_s: int,
-                   *, acyclic: bool = False, end_s: int | None = None) -> list[str]:
+def check_segments(layout: IntersectionLayout, segments: list[Segment], *, acyclic: bool = False,
+                   end_s: int | None = None) -> list[str]:
     """Violations of the invariants, as readable sentences (empty: all hold)."""
     bad: list[str] = []
     n = len(layout.phases)
     end_s = end_s if end_s is not None else (segments[-1].end_s if segments else 0)
-    expected_next = {"green": "yellow", "yellow": "all_red" if all_red_s > 0 else "green", "all_red": "green"}
+    steps_of = [layout.generic_transition(p) if acyclic else layout.phases[p].transition for p in range(n)]
+    step = -1                  # the intergreen step index of the segment (-1: green)
     for k, seg in enumerate(segments):
         where = f"{layout.id} t={seg.start_s}-{seg.end_s}s phase {seg.phase_index} {seg.interval}"
         if not 0 <= seg.phase_index < n:
             bad.append(f"{where}: no such phase")
+            step = None
             continue
-        want = {"green": layout.phases[seg.phase_index].green_state,
-                "yellow": layout.yellow_state(seg.phase_index),
-                "all_red": layout.all_red_state()}.get(seg.interval)
+        steps = steps_of[seg.phase_index]
+        if seg.interval == "green":
+            step, want = -1, layout.phases[seg.phase_index].green_state
+        else:
+            if k == 0 or step is None:     # cut by the start: whichever step it matches
+                step = next((i for i, st in enumerate(steps) if (st.interval, st.state) == (seg.interval, seg.state)), 0)
+            want = steps[step].state if 0 <= step < len(steps) else None
         if seg.state != want:
             bad.append(f"{where}: state {seg.state} is not the configured {want}")
         complete = k > 0 and seg.end_s < end_s
@@ -96,24 +103,29 @@ def check_segments(layout: IntersectionLayout, segments: list[Segment], yellow_s
                 p = layout.phases[seg.phase_index]
                 if not p.min_green_s <= length <= p.max_green_s:
                     bad.append(f"{where}: green of {length} s outside [{p.min_green_s}, {p.max_green_s}]")
-            elif seg.interval == "yellow" and length != yellow_s:
-                bad.append(f"{where}: yellow of {length} s, configured {yellow_s} s")
-            elif seg.interval == "all_red" and length != all_red_s:
-                bad.append(f"{where}: all-red of {length} s, configured {all_red_s} s")
+            elif 0 <= step < len(steps) and length != steps[step].duration_s:
+                name = seg.interval.replace("_", "-")
+                bad.append(f"{where}: {name} of {length} s, configured {steps[step].duration_s} s")
         if k + 1 < len(segments):
             nxt = segments[k + 1]
-            if nxt.interval != expected_next[seg.interval]:
-                bad.append(f"{where}: followed by {nxt.interval} (expected {expected_next[seg.interval]})")
-            elif nxt.interval == "green":
-                if not acyclic and nxt.phase_index != (seg.phase_index + 1) % n:
-                    bad.append(f"{where}: next green is phase {nxt.phase_index}, the cycle says "
-                               f"{(seg.phase_index + 1) % n}")
-            elif nxt.phase_index != seg.phase_index:
-                bad.append(f"{where}: {nxt.interval} of phase {nxt.phase_index} after phase {seg.phase_index}")
+            if step + 1 < len(steps):           # the next step of this phase's intergreen
+                expected = steps[step + 1].interval
+                if nxt.interval != expected or nxt.phase_index != seg.phase_index:
+                    bad.append(f"{where}: followed by {nxt.interval} of phase {nxt.phase_index} "
+                               f"(expected {expected} of phase {seg.phase_index})")
+                    step = None
+                    continue
+                step += 1
+            elif nxt.interval != "green":
+                bad.append(f"{where}: followed by {nxt.interval} (expected green)")
+                step = None
+            elif not acyclic and nxt.phase_index != (seg.phase_index + 1) % n:
+                bad.append(f"{where}: next green is phase {nxt.phase_index}, the cycle says "
+                           f"{(seg.phase_index + 1) % n}")
     return bad
 
 
-def check_state_log(path: Path, layouts: Mapping[str, IntersectionLayout], yellow_s: int, all_red_s: int,
+def check_state_log(path: Path, layouts: Mapping[str, IntersectionLayout],
                     acyclic: Iterable[str] = ()) -> list[str]:
     per, end_s = read_state_log(path)
     acyclic = set(acyclic)
@@ -122,7 +134,7 @@ def check_state_log(path: Path, layouts: Mapping[str, IntersectionLayout], yello
         if ident not in per:
             bad.append(f"{ident}: no executed states in {path}")
             continue
-        bad += check_segments(layout, per[ident], yellow_s, all_red_s, acyclic=ident in acyclic, end_s=end_s)
+        bad += check_segments(layout, per[ident], acyclic=ident in acyclic, end_s=end_s)
     return bad
 
 
@@ -137,8 +149,7 @@ def main(argv=None) -> int:
     try:
         cfg = load_config(args.config)
         network = load_network(cfg)
-        bad = check_state_log(Path(args.state_log), network.layouts, cfg.signal.yellow_s, cfg.signal.all_red_s,
-                              [a for a in args.acyclic.split(",") if a])
+        bad = check_state_log(Path(args.state_log), network.layouts, [a for a in args.acyclic.split(",") if a])
     except (ConfigError, ValueError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

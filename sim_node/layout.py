@@ -20,7 +20,7 @@ from typing import Any
 
 from .config import ConfigError, CorridorConfig
 
-DESCRIPTION_FORMAT = 1
+DESCRIPTION_FORMAT = 2
 
 
 def cache_root() -> Path:
@@ -42,6 +42,30 @@ class Link:
     turn: str          # L/T/R (U-turns count as L)
 
 
+INTERGREEN_INTERVALS = ("yellow", "all_red")
+
+
+@dataclass(frozen=True)
+class Step:
+    """One step of an intergreen: `interval` is `yellow` (the change interval: some movement of
+    the ending phase still shows y or G) or `all_red` (no movement may go), for `duration_s`."""
+
+    interval: str
+    state: str
+    duration_s: int
+
+
+def standard_transition(green_state: str, yellow_s: int, all_red_s: int) -> tuple[Step, ...]:
+    """Yellow on every movement of the phase for `yellow_s`, then all red for `all_red_s` (a step
+    of 0 s is left out)."""
+    steps = []
+    if yellow_s > 0:
+        steps.append(Step("yellow", "".join("y" if c in "Gg" else "r" for c in green_state), int(yellow_s)))
+    if all_red_s > 0:
+        steps.append(Step("all_red", "r" * len(green_state), int(all_red_s)))
+    return tuple(steps)
+
+
 @dataclass(frozen=True)
 class PhaseLayout:
     name: str
@@ -50,6 +74,13 @@ class PhaseLayout:
     max_green_s: int
     initial_green_s: int
     served_links: tuple[int, ...]  # link indices with G or g
+    # the intergreen after this green, to the next phase of the cycle: the configured yellow and
+    # all-red, or a user net's own program steps (its yellows, reds and short clearance steps)
+    transition: tuple[Step, ...] = ()
+
+    @property
+    def transition_s(self) -> int:
+        return sum(step.duration_s for step in self.transition)
 
 
 @dataclass(frozen=True)
@@ -67,6 +98,9 @@ class IntersectionLayout:
     # split by a short lane before the stop line still sees its queue); {} = the last range_m
     # metres of the lane itself
     detector_stretch: dict[str, tuple[tuple[str, float, float], ...]] = field(default_factory=dict)
+    # a user net's own program: the SUMO time (mod its cycle) at which its first green phase,
+    # phase 0 here, begins; the fixed-time baseline of a route-file net runs that program
+    program_start_s: int = 0
 
     @property
     def n_links(self) -> int:
@@ -77,6 +111,15 @@ class IntersectionLayout:
 
     def all_red_state(self) -> str:
         return "r" * self.n_links
+
+    def generic_transition(self, phase_index: int) -> tuple[Step, ...]:
+        """The intergreen after `phase_index` towards any phase (acyclic control): yellow on every
+        movement of the phase for as long as its own transition's change interval, then all red
+        for as long as its all-red. Equal to its own transition when that is the standard one."""
+        steps = self.phases[phase_index].transition
+        yellow = sum(s.duration_s for s in steps if s.interval == "yellow")
+        all_red = sum(s.duration_s for s in steps if s.interval == "all_red")
+        return standard_transition(self.phases[phase_index].green_state, yellow, all_red)
 
     @property
     def in_edges(self) -> tuple[str, ...]:
@@ -182,10 +225,13 @@ def read_network(path: str | Path, cfg: CorridorConfig) -> Network:
                 id=lay["id"], links=tuple(Link(**link) for link in lay["links"]),
                 in_lanes=tuple(lay["in_lanes"]), out_lanes=tuple(lay["out_lanes"]),
                 lane_lengths_m={lane: float(m) for lane, m in lay["lane_lengths_m"].items()},
-                phases=tuple(PhaseLayout(**{**p, "served_links": tuple(p["served_links"])}) for p in lay["phases"]),
+                phases=tuple(PhaseLayout(**{**p, "served_links": tuple(p["served_links"]),
+                                            "transition": tuple(Step(**step) for step in p["transition"])})
+                             for p in lay["phases"]),
                 neighbours=tuple(lay["neighbours"]), position_m=tuple(lay["position_m"]),
                 detector_stretch={lane: tuple((str(a), float(b), float(c)) for a, b, c in pieces)
-                                  for lane, pieces in lay.get("detector_stretch", {}).items()})
+                                  for lane, pieces in lay["detector_stretch"].items()},
+                program_start_s=int(lay["program_start_s"]))
         network = Network(Path(raw["net_file"]), layouts, dict(raw["sources"]),
                           {edge: tuple(nxt) for edge, nxt in raw["successors"].items()}, cfg,
                           float(raw["speed_limit_mps"]))

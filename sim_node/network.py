@@ -17,14 +17,14 @@ import shutil
 import subprocess
 import tempfile
 from pathlib import Path
-from xml.sax.saxutils import quoteattr
 
 import sumo
 import sumolib
 
 from .config import (APPROACHES, ConfigError, CorridorConfig, GeneratedNetwork, GridNetwork,
                      IntersectionSpec, PhaseSpec, SumoNetwork)
-from .layout import IntersectionLayout, Link, Network, PhaseLayout, cache_root, description_path, write_network
+from .layout import (IntersectionLayout, Link, Network, PhaseLayout, Step, cache_root, description_path,
+                     standard_transition, write_network)
 
 SUMO_BIN = Path(sumo.SUMO_HOME) / "bin"
 
@@ -188,31 +188,85 @@ def _state_from_movements(links: tuple[Link, ...], phase: PhaseSpec) -> str:
     return "".join(state)
 
 
-def _program_phases(net, tls_id: str, spec: IntersectionSpec, cfg: CorridorConfig) -> list[tuple[str, PhaseSpec]]:
-    """The green phases of the net's own program, in order: a phase with some G/g and no y."""
+CLEARANCE_MAX_S = 6     # a program step with greens, no yellow, that only ends movements of the
+                        # step before it and lasts at most this long is an intergreen, not a phase
+
+
+def _greens(state: str) -> set[int]:
+    return {i for i, c in enumerate(state) if c in "Gg"}
+
+
+def _program_phases(net, tls_id: str, spec: IntersectionSpec, cfg: CorridorConfig
+                    ) -> tuple[list[tuple[str, PhaseSpec, tuple[Step, ...]]], int]:
+    """The green phases of the net's own program, in order, each with the intergreen that
+    follows it in the program (its yellow, all-red and clearance steps), and the SUMO time at
+    which the first green phase starts (mod the cycle).
+
+    A step is an intergreen step when it shows yellow, shows no green, or is a short clearance
+    (no yellow, at most CLEARANCE_MAX_S, its greens a strict subset of the step before: it only
+    ends movements); every other step is a green phase. With `signal:` in the config, the
+    configured yellow and all-red replace the program's intergreens."""
     tls = net.getTLS(tls_id)
     programs = tls.getPrograms()
     if not programs:
         raise ConfigError(f"{cfg.path}: intersection {tls_id}: the net has no program for it")
     program = programs[sorted(programs)[0]]
-    greens = [p for p in program.getPhases() if any(c in "Gg" for c in p.state) and "y" not in p.state.lower()]
-    if len(greens) < 2:
-        raise ConfigError(f"{cfg.path}: intersection {tls_id}: its program has {len(greens)} green phases (need 2+)")
+    steps = [(p.state.replace("s", "r").replace("o", "r").replace("O", "G").replace("u", "r"), p) for p in program.getPhases()]
+    n = len(steps)
+
+    def is_green(k: int) -> bool:
+        state, phase = steps[k]
+        if "y" in state.lower() or not _greens(state):
+            return False
+        before = _greens(steps[(k - 1) % n][0])
+        return not (phase.duration <= CLEARANCE_MAX_S and _greens(state) < before)
+
+    green_at = [k for k in range(n) if is_green(k)]
+    if len(green_at) < 2:
+        raise ConfigError(f"{cfg.path}: intersection {tls_id}: its program has {len(green_at)} green phases (need 2+)")
+    if len(spec.phases) > len(green_at):
+        raise ConfigError(f"{cfg.path}: intersection {tls_id}: {len(spec.phases)} phases configured "
+                          f"but its program has {len(green_at)} green phases")
     out = []
-    for k, phase in enumerate(greens):
-        given = spec.phases[k] if k < len(spec.phases) else None
+    for j, k in enumerate(green_at):
+        state, phase = steps[k]
+        given = spec.phases[j] if j < len(spec.phases) else None
         if given is None:
             duration = int(round(phase.duration))
             gmin = int(round(phase.minDur)) if getattr(phase, "minDur", None) not in (None, -1) else min(10, duration)
             gmax = int(round(phase.maxDur)) if getattr(phase, "maxDur", None) not in (None, -1) and phase.maxDur < 1e5 else max(60, duration)
             gmin, gmax = max(1, min(gmin, duration)), max(gmax, duration, 1)
-            given = PhaseSpec(name=f"phase{k}", min_green_s=gmin, max_green_s=gmax,
+            given = PhaseSpec(name=f"phase{j}", min_green_s=gmin, max_green_s=gmax,
                               initial_green_s=max(gmin, min(duration, gmax)))
-        out.append((phase.state.replace("s", "r").replace("o", "r").replace("O", "G").replace("u", "r"), given))
-    if len(spec.phases) > len(greens):
-        raise ConfigError(f"{cfg.path}: intersection {tls_id}: {len(spec.phases)} phases configured "
-                          f"but its program has {len(greens)} green phases")
-    return out
+        if cfg.signal_given:
+            transition = standard_transition(state, cfg.signal.yellow_s, cfg.signal.all_red_s)
+        else:
+            nxt = green_at[(j + 1) % len(green_at)]
+            between = [steps[i % n] for i in range(k + 1, nxt if nxt > k else nxt + n)]
+            transition = _merge(tuple(Step("yellow" if "y" in st.lower() or _greens(st) else "all_red", st,
+                                           int(round(ph.duration))) for st, ph in between))
+            if not transition or any(s.duration_s < 1 for s in transition):
+                raise ConfigError(f"{cfg.path}: intersection {tls_id}: green phase {j} of its program is "
+                                  f"followed by {'no intergreen' if not transition else 'a step shorter than 1 s'}; "
+                                  "tsc-ros needs at least one whole-second intergreen step between green phases "
+                                  "(or set signal: {yellow_s: ..., all_red_s: ...} to use configured intergreens)")
+        out.append((state, given, transition))
+    # the program's step 0 starts at SUMO time `offset` (mod the cycle); the first green k later
+    cycle = sum(p.duration for _, p in steps)
+    first_green_s = int(round(float(program._offset if hasattr(program, "_offset") else 0)
+                              + sum(p.duration for _, p in steps[:green_at[0]]))) % max(1, int(round(cycle)))
+    return out, first_green_s
+
+
+def _merge(steps: tuple[Step, ...]) -> tuple[Step, ...]:
+    """Consecutive steps of one interval and state as one (a state log cannot tell them apart)."""
+    out: list[Step] = []
+    for step in steps:
+        if out and (out[-1].interval, out[-1].state) == (step.interval, step.state):
+            out[-1] = Step(step.interval, step.state, out[-1].duration_s + step.duration_s)
+        else:
+            out.append(step)
+    return tuple(out)
 
 
 def _topology_neighbours(net, ids: set[str], tls_of_node: dict[str, str], me: str) -> tuple[str, ...]:
@@ -298,17 +352,19 @@ def load_network(cfg: CorridorConfig) -> Network:
         links = _links(net, spec.id)
         if isinstance(cfg.network, GeneratedNetwork):
             phases = [(_state_from_movements(links, p), p) for p in spec.phases]
+            phases = [(st, p, standard_transition(st, cfg.signal.yellow_s, cfg.signal.all_red_s)) for st, p in phases]
+            program_start = 0
         else:
-            phases = _program_phases(net, spec.id, spec, cfg)
+            phases, program_start = _program_phases(net, spec.id, spec, cfg)
         phase_layouts = []
-        for k, (state, p) in enumerate(phases):
+        for k, (state, p, transition) in enumerate(phases):
             if len(state) != len(links):
                 raise ConfigError(f"{cfg.path}: {spec.id} phase {k}: state {state!r} has {len(state)} links, net has {len(links)}")
             served = tuple(i for i, c in enumerate(state) if c in "Gg")
             if not served:
                 raise ConfigError(f"{cfg.path}: {spec.id} phase {k} ({p.name}) serves no movement of this junction")
             phase_layouts.append(PhaseLayout(p.name or f"phase{k}", state, p.min_green_s, p.max_green_s,
-                                             p.initial_green_s, served))
+                                             p.initial_green_s, served, transition))
         in_lanes = tuple(dict.fromkeys(l.in_lane for l in links))
         out_lanes = tuple(dict.fromkeys(l.out_lane for l in links))
         lengths = {lane: net.getLane(lane).getLength() for lane in (*in_lanes, *out_lanes)}
@@ -319,7 +375,8 @@ def load_network(cfg: CorridorConfig) -> Network:
             _topology_neighbours(net, ids, tls_of_node, junction)
         layouts[spec.id] = IntersectionLayout(spec.id, links, in_lanes, out_lanes, lengths,
                                               tuple(phase_layouts), tuple(neighbours),
-                                              tuple(net.getNode(junction).getCoord()[:2]), stretch)
+                                              tuple(net.getNode(junction).getCoord()[:2]), stretch,
+                                              program_start)
     successors = {}
     for edge in net.getEdges():
         back = edge.getFromNode().getID()

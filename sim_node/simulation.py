@@ -94,8 +94,7 @@ class Simulation:
         for ident, layout in network.layouts.items():
             start = self.options.start.get(ident)
             self.executors[ident] = SignalExecutor(
-                layout, cfg.signal.yellow_s, cfg.signal.all_red_s,
-                greens_s=start.greens_s if start else None, offset_s=start.offset_s if start else 0,
+                layout, greens_s=start.greens_s if start else None, offset_s=start.offset_s if start else 0,
                 acyclic=ident in self.options.acyclic)
         self._workdir = Path(tempfile.mkdtemp(prefix="tsc-sim-"))
         self._tripinfo = self._workdir / "tripinfo.xml"
@@ -319,32 +318,34 @@ class Simulation:
 
     # -- SUMO's actuated reference -------------------------------------------------------
     def _read_actuated(self) -> None:
-        """Before a step: the phase SUMO's actuated program runs during it (green, yellow[,
-        all-red] per phase, as `_write_actuated_programs` wrote them), so the frame after the step
+        """Before a step: the phase SUMO's actuated program runs during it (each green, then its
+        intergreen steps, as `_write_actuated_programs` wrote them), so the frame after the step
         reports it as the executor's frames report theirs; no decision is ever due."""
-        per = 3 if self.cfg.signal.all_red_s > 0 else 2
         for ident, view in self._actuated.items():
-            k, step = divmod(libsumo.trafficlight.getPhase(ident), per)
-            interval = ("green", "yellow", "all_red")[step]
+            k, interval = self._actuated_steps[ident][libsumo.trafficlight.getPhase(ident)]
             if interval == "green" and (view.phase_index != k or view.interval != "green"):
                 view.green_began_s = self.now_s            # this step is the green's first second
-            elif interval == "yellow" and view.interval == "green":
+            elif interval != "green" and view.interval == "green":
                 view.greens_s[k] = self.now_s - view.green_began_s    # the green SUMO just ended
             view.phase_index, view.interval = k, interval
 
     def _write_actuated_programs(self) -> Path:
+        """SUMO's actuated program per intersection: each phase's green within [gmin, gmax],
+        extended by the gaps of its own detectors, then the phase's intergreen steps."""
         rows = ["<additional>"]
-        y, ar = self.cfg.signal.yellow_s, self.cfg.signal.all_red_s
+        self._actuated_steps: dict[str, list[tuple[int, str]]] = {}
         for ident, layout in self.network.layouts.items():
-            rows.append(f'  <tlLogic id="{ident}" type="actuated" programID="tsc_actuated" offset="0">')
+            steps = self._actuated_steps[ident] = []
+            rows.append(f'  <tlLogic id={quoteattr(ident)} type="actuated" programID="tsc_actuated" offset="0">')
             rows.append('    <param key="detector-gap" value="2.0"/>')
             rows.append('    <param key="max-gap" value="3.0"/>')
             for k, phase in enumerate(layout.phases):
                 rows.append(f'    <phase duration="{phase.initial_green_s}" minDur="{phase.min_green_s}" '
                             f'maxDur="{phase.max_green_s}" state="{phase.green_state}"/>')
-                rows.append(f'    <phase duration="{y}" state="{layout.yellow_state(k)}"/>')
-                if ar > 0:
-                    rows.append(f'    <phase duration="{ar}" state="{layout.all_red_state()}"/>')
+                steps.append((k, "green"))
+                for step in phase.transition:
+                    rows.append(f'    <phase duration="{step.duration_s}" state="{step.state}"/>')
+                    steps.append((k, step.interval))
             rows.append("  </tlLogic>")
         rows.append("</additional>")
         path = self._workdir / "actuated.add.xml"

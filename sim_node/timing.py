@@ -1,7 +1,8 @@
 """The coordinated fixed-time signal plan every run starts from, and the controller kinds.
 
-`fixed_time_plan`: expected lane flows of the scenario's peak demand (entry flows times exact
-route probabilities), Webster's optimum cycle C = (1.5 L + 5) / (1 - Y) over the critical lane
+`fixed_time_plan`: for a net whose traffic comes from route files, the net's own programs
+(`program_plan`: greens, intergreens and offsets as plain SUMO runs them); otherwise expected
+lane flows of the scenario's demand (entry flows times exact route probabilities), Webster's optimum cycle C = (1.5 L + 5) / (1 - Y) over the critical lane
 flow ratios, one common cycle (the longest) so that offsets hold, effective green split in
 proportion to each phase's critical ratio and clipped to [gmin, gmax] (lane flows in
 through-car equivalents: permissive left turns and right turns weigh more), and a one-way green
@@ -64,12 +65,28 @@ def expected_link_flows(network: Network, scenario: str) -> dict[tuple[str, int]
     return flows
 
 
+def program_plan(network: Network) -> FixedTimePlan:
+    """The net's own programs, as plain SUMO runs them: their greens, intergreens (the layouts'
+    transitions) and offsets, shifted to the simulated window's begin."""
+    begin = network.config.simulation.begin_s
+    starts, cycles = {}, {}
+    for ident, layout in network.layouts.items():
+        greens = tuple(p.initial_green_s for p in layout.phases)
+        cycle = sum(greens) + sum(p.transition_s for p in layout.phases)
+        starts[ident] = SignalStart(greens, (layout.program_start_s - begin) % cycle)
+        cycles[ident] = cycle
+    return FixedTimePlan(max(cycles.values()), starts, {i: float("nan") for i in network.layouts})
+
+
 def fixed_time_plan(network: Network, scenario: str = "peak") -> FixedTimePlan:
+    """Webster's plan of the scenario's expected flows with a green wave; for a net whose traffic
+    comes from route files (no demand.sources: no flows to plan for), the net's own programs."""
     cfg = network.config
+    if cfg.route_demand:
+        return program_plan(network)
     ft = cfg.fixed_time
     lost_s = ft.lost_time_per_phase_s
-    inter_s = cfg.signal.yellow_s + cfg.signal.all_red_s
-    flows = expected_link_flows(network, scenario) if cfg.demand.sources else {}
+    flows = expected_link_flows(network, scenario)
     ratios: dict[str, list[float]] = {}
     cycles = {}
     for ident, layout in network.layouts.items():
@@ -95,7 +112,7 @@ def fixed_time_plan(network: Network, scenario: str = "peak") -> FixedTimePlan:
     west = min(xs.values())
     v = ft.progression_speed_kmh / 3.6
     for ident, layout in network.layouts.items():
-        greens = _split(layout, ratios[ident], cycle - inter_s * len(layout.phases))
+        greens = _split(layout, ratios[ident], cycle - sum(p.transition_s for p in layout.phases))
         offset = int(round((xs[ident] - west) / v)) % cycle
         starts[ident] = SignalStart(tuple(greens), offset)
     return FixedTimePlan(cycle, starts, {i: sum(r) for i, r in ratios.items()})

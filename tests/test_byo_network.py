@@ -51,7 +51,7 @@ def test_baselines_run_safely_on_the_grid(grid_config, controller, tmp_path):
     cfg = load_config(grid_config)
     network = load_network(cfg)
     acyclic = network.layouts if controller == "maxpressure" else ()
-    assert check_state_log(log, network.layouts, cfg.signal.yellow_s, cfg.signal.all_red_s, acyclic) == []
+    assert check_state_log(log, network.layouts, acyclic) == []
 
 
 def test_grid_kind_builds_25_signals_with_fringe_sources():

@@ -9,16 +9,17 @@ import pytest
 from msgs_py.messages import GreenPlan
 from sim_node.executor import SignalExecutor
 from sim_node.invariants import check_segments, segments_from_seconds
-from sim_node.layout import IntersectionLayout, Link, PhaseLayout
+from sim_node.layout import IntersectionLayout, Link, PhaseLayout, standard_transition
 
 YELLOW, ALL_RED = 3, 2
 
 
 def three_phase_layout() -> IntersectionLayout:
     links = tuple(Link(k, f"in{k}", f"out{k}", f"e{k}", f"o{k}", "WENS"[k % 4], "TLR"[k % 3]) for k in range(6))
-    phases = (PhaseLayout("through", "GGrrrr", 15, 60, 30, (0, 1)),
-              PhaseLayout("left", "rrGgrr", 5, 20, 8, (2, 3)),
-              PhaseLayout("cross", "rrrrGG", 10, 40, 20, (4, 5)))
+    phases = tuple(PhaseLayout(name, state, gmin, gmax, g0, served, standard_transition(state, YELLOW, ALL_RED))
+                   for name, state, gmin, gmax, g0, served in (("through", "GGrrrr", 15, 60, 30, (0, 1)),
+                                                               ("left", "rrGgrr", 5, 20, 8, (2, 3)),
+                                                               ("cross", "rrrrGG", 10, 40, 20, (4, 5))))
     return IntersectionLayout("x1", links, tuple(l.in_lane for l in links), tuple(l.out_lane for l in links),
                               {}, phases, ())
 
@@ -43,7 +44,7 @@ def plan(decision, green, phase=None, ident="x1", decision_id=None):
 
 
 def test_executor_runs_the_requested_green_clipped_to_bounds():
-    ex = SignalExecutor(three_phase_layout(), YELLOW, ALL_RED)
+    ex = SignalExecutor(three_phase_layout())
     requests = iter([12.0, 100.0, 3.0])     # left: 12 ok; cross: 100 -> 40; through: 3 -> 15
     executed = run(ex, 30 + 5 + 12 + 5 + 40 + 5 + 15, lambda d, t: plan(d, next(requests)))
     segs = segments_from_seconds(executed)
@@ -53,14 +54,14 @@ def test_executor_runs_the_requested_green_clipped_to_bounds():
 
 
 def test_executor_never_shortens_yellow_or_all_red():
-    ex = SignalExecutor(three_phase_layout(), YELLOW, ALL_RED)
+    ex = SignalExecutor(three_phase_layout())
     segs = segments_from_seconds(run(ex, 400, lambda d, t: plan(d, 0.0)))
     assert {s.end_s - s.start_s for s in segs[:-1] if s.interval == "yellow"} == {YELLOW}
     assert {s.end_s - s.start_s for s in segs[:-1] if s.interval == "all_red"} == {ALL_RED}
 
 
 def test_missing_plan_keeps_previous_green_and_counts_a_miss():
-    ex = SignalExecutor(three_phase_layout(), YELLOW, ALL_RED, greens_s=(30, 9, 25))
+    ex = SignalExecutor(three_phase_layout(), greens_s=(30, 9, 25))
     segs = segments_from_seconds(run(ex, 200, lambda d, t: None))
     greens = [s.end_s - s.start_s for s in segs[:-1] if s.interval == "green"]
     assert greens[:4] == [30, 9, 25, 30]
@@ -75,7 +76,7 @@ def test_missing_plan_keeps_previous_green_and_counts_a_miss():
     (dict(green=math.inf), "non_finite"),
 ])
 def test_invalid_plans_are_rejected_by_kind(bad, kind):
-    ex = SignalExecutor(three_phase_layout(), YELLOW, ALL_RED)
+    ex = SignalExecutor(three_phase_layout())
     for _ in range(30):
         ex.tick()
     decision = ex.poll(30.0)
@@ -87,7 +88,7 @@ def test_invalid_plans_are_rejected_by_kind(bad, kind):
 
 
 def test_offset_starts_phase_zero_green_at_the_offset():
-    ex = SignalExecutor(three_phase_layout(), YELLOW, ALL_RED, offset_s=17)
+    ex = SignalExecutor(three_phase_layout(), offset_s=17)
     executed = run(ex, 200, lambda d, t: plan(d, d and ex.greens_s[d.next_phase_index]))
     starts = [s.start_s for s in segments_from_seconds(executed) if s.interval == "green" and s.phase_index == 0]
     cycle = 30 + 8 + 20 + 3 * (YELLOW + ALL_RED)
@@ -95,11 +96,11 @@ def test_offset_starts_phase_zero_green_at_the_offset():
 
 
 def test_acyclic_extension_stops_at_max_green():
-    ex = SignalExecutor(three_phase_layout(), YELLOW, ALL_RED, acyclic=True)
+    ex = SignalExecutor(three_phase_layout(), acyclic=True)
     segs = segments_from_seconds(run(ex, 300, lambda d, t: GreenPlan("x1", t, d.decision_id, ex.phase_index, 7.0)))
     first = segs[0]
     assert first.interval == "green" and first.end_s - first.start_s == 60   # 30 then 7-s steps, capped
-    assert check_segments(three_phase_layout(), segs, YELLOW, ALL_RED, acyclic=True) == []
+    assert check_segments(three_phase_layout(), segs, acyclic=True) == []
 
 
 def rogue_value(rng: random.Random) -> float:
@@ -113,7 +114,7 @@ def test_fuzzed_plans_never_break_the_invariants(acyclic):
     duplicate and missing plans: the executed states always satisfy the invariants."""
     rng = random.Random(20261213 + acyclic)
     layout = three_phase_layout()
-    ex = SignalExecutor(layout, YELLOW, ALL_RED, offset_s=11, acyclic=acyclic)
+    ex = SignalExecutor(layout, offset_s=11, acyclic=acyclic)
     executed = []
     t = 0
     while ex.decisions < 10_000:
@@ -127,15 +128,15 @@ def test_fuzzed_plans_never_break_the_invariants(acyclic):
         state = ex.tick()
         executed.append((ex.phase_index, ex.interval, state))
         t += 1
-    violations = check_segments(layout, segments_from_seconds(executed), YELLOW, ALL_RED, acyclic=acyclic)
+    violations = check_segments(layout, segments_from_seconds(executed), acyclic=acyclic)
     assert violations == []
     assert ex.rejections and ex.clipped > 0 and ex.misses > 0
 
 
 def test_checker_detects_a_shortened_yellow():
     layout = three_phase_layout()
-    ex = SignalExecutor(layout, YELLOW, ALL_RED)
+    ex = SignalExecutor(layout)
     executed = run(ex, 200, lambda d, t: None)
     k = next(i for i, (_, interval, _) in enumerate(executed) if interval == "yellow")
     tampered = executed[:k] + executed[k + 1:]        # one yellow second removed
-    assert any("yellow of 2 s" in v for v in check_segments(layout, segments_from_seconds(tampered), YELLOW, ALL_RED))
+    assert any("yellow of 2 s" in v for v in check_segments(layout, segments_from_seconds(tampered)))

@@ -41,7 +41,7 @@ def test_sumo_never_advances_a_phase_by_itself(corridor, tmp_path):
             for ident, executor in sim.executors.items():
                 assert libsumo.trafficlight.getRedYellowGreenState(ident) == executor.state
     assert decisions > 20
-    assert check_state_log(log, network.layouts, cfg.signal.yellow_s, cfg.signal.all_red_s) == []
+    assert check_state_log(log, network.layouts) == []
 
 
 def test_every_vehicle_is_counted_including_backlog(corridor):
@@ -80,7 +80,7 @@ def test_frames_under_sumo_actuated_report_the_phase_sumo_runs(corridor):
     [gmin, gmax]); no decision is ever due."""
     cfg, network = corridor
     demand = scenario_demand(cfg, network, "offpeak", duration_s=600, seed=2)
-    per_phase = 3 if cfg.signal.all_red_s > 0 else 2
+    per_phase = 3 if cfg.signal.all_red_s > 0 else 2     # the corridor: green, yellow, all-red per phase
     seen = {i: set() for i in network.layouts}
     with Simulation(network, demand, SimulationOptions(seed=2, actuated=True)) as sim:
         frames = sim.observe()

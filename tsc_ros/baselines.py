@@ -6,12 +6,21 @@ Both answer decisions from `DetectorFrame`s alone, so the same objects run offli
 Fixed time: the greens of the coordinated fixed-time plan (`sim_node.timing.fixed_time_plan`:
 Webster's cycle and splits, a green wave), never adjusted.
 
-MaxPressure (Varaiya 2013): at each decision, the phase whose served incoming lanes have the
-largest sum of (queue on the lane - mean vehicles on the outgoing lanes it feeds), queues being
-the halting vehicles within detector range (Varaiya's x(l, m); counting moving vehicles too was
-measurably worse on the corridor: peak ATT 141.1 vs 128.4 s over seeds 0-4).
+MaxPressure (Varaiya 2013), per movement: at each decision, the phase with the largest sum over
+the links it serves of w(l, m) = (queue on incoming lane l - vehicles on outgoing lane m) / n(l),
+n(l) being the number of links lane l feeds. A lane's queue is thus shared among its movements
+(detectors cannot tell which vehicle turns where): a phase that serves only some of a lane's links
+gets only their share, so vehicles that wait for another phase's link cannot hold a phase green
+(for a lane whose links one phase serves entirely this is the lane-level queue minus the mean of
+its outgoing lanes). Queues are the halting vehicles within detector range (Varaiya's x(l, m);
+counting moving vehicles too was measurably worse on the corridor: peak ATT 141.1 vs 128.4 s over
+seeds 0-4).
 Keeping the phase extends its green by `extension_s`; changing it runs yellow and all-red and
 gives the new phase its minimum green, after which it decides again (acyclic mode).
+
+No starvation: a phase with a halting vehicle on one of its lanes whose green ended `max_wait_s`
+(default 120 s) or longer ago is served next, whatever the pressures (the longest-waiting such
+phase first). Pressures alone can freeze: a queue that does not discharge keeps its pressure.
 """
 from __future__ import annotations
 
@@ -40,31 +49,44 @@ class MaxPressureController:
     name = "maxpressure"
     acyclic = name in ACYCLIC_CONTROLLERS
 
-    def __init__(self, layout: IntersectionLayout, extension_s: int = 5):
-        self.layout, self.extension_s = layout, int(extension_s)
+    def __init__(self, layout: IntersectionLayout, extension_s: int = 5, max_wait_s: float = 120.0):
+        self.layout, self.extension_s, self.max_wait_s = layout, int(extension_s), float(max_wait_s)
         in_pos = {lane: k for k, lane in enumerate(layout.in_lanes)}
         out_pos = {lane: k for k, lane in enumerate(layout.out_lanes)}
-        # per phase: (incoming lane, the outgoing lanes its served links feed); a lane counts
-        # once however many of its links the phase serves
-        self._lanes = []
-        for phase in layout.phases:
-            feeds: dict[int, list[int]] = {}
-            for k in phase.served_links:
-                link = layout.links[k]
-                feeds.setdefault(in_pos[link.in_lane], []).append(out_pos[link.out_lane])
-            self._lanes.append(sorted(feeds.items()))
+        fan_out: dict[str, int] = {}
+        for link in layout.links:
+            fan_out[link.in_lane] = fan_out.get(link.in_lane, 0) + 1
+        # per phase: (incoming lane, outgoing lane, 1 / n(incoming lane)) of every served link,
+        # and the incoming lanes it serves (where its waiting vehicles are)
+        self._links = [[(in_pos[layout.links[k].in_lane], out_pos[layout.links[k].out_lane],
+                         1.0 / fan_out[layout.links[k].in_lane]) for k in phase.served_links]
+                       for phase in layout.phases]
+        self._served_lanes = [sorted({i for i, _, _ in links}) for links in self._links]
+        self._green_ended_s = [0.0] * len(layout.phases)    # when each phase was last green
 
     def pressures(self, frame: DetectorFrame) -> list[float]:
-        """Per phase: sum over served incoming lanes of (halting vehicles on the lane - mean
-        vehicles on the outgoing lanes it feeds)."""
+        """Per phase: sum over its served links of (halting vehicles on the incoming lane -
+        vehicles on the outgoing lane) / links fed by the incoming lane."""
         c, o = frame.halting, frame.out_counts
-        return [float(sum(c[i] - sum(o[j] for j in outs) / len(outs) for i, outs in lanes))
-                for lanes in self._lanes]
+        return [float(sum((c[i] - o[j]) * share for i, j, share in links)) for links in self._links]
+
+    def starved(self, frame: DetectorFrame) -> list[int]:
+        """Phases other than the current one with a halting vehicle, red for max_wait_s or more,
+        the longest-waiting first."""
+        waits = [(frame.stamp_s - ended, k) for k, ended in enumerate(self._green_ended_s)
+                 if k != frame.phase_index and frame.stamp_s - ended >= self.max_wait_s
+                 and any(frame.halting[i] > 0 for i in self._served_lanes[k])]
+        return [k for _, k in sorted(waits, key=lambda wk: (-wk[0], wk[1]))]
 
     def plan(self, frame: DetectorFrame, neighbours: dict[str, DetectorFrame] | None = None) -> GreenPlan:
-        pressure = self.pressures(frame)
         current = frame.phase_index
-        best = max(range(len(pressure)), key=lambda k: (pressure[k], k == current, -k))
+        self._green_ended_s[current] = frame.stamp_s       # green until now
+        starved = self.starved(frame)
+        if starved:
+            best = starved[0]
+        else:
+            pressure = self.pressures(frame)
+            best = max(range(len(pressure)), key=lambda k: (pressure[k], k == current, -k))
         if best == current:
             green = float(self.extension_s)
         else:

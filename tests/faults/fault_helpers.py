@@ -140,7 +140,7 @@ def invariant_violations(state_log: Path, config: str = "corridor.yaml", acyclic
     """What sim_node.invariants finds wrong in a state log (empty: every invariant holds)."""
     cfg = load_config(config)
     network = load_network(cfg)
-    return check_state_log(Path(state_log), network.layouts, cfg.signal.yellow_s, cfg.signal.all_red_s, acyclic)
+    return check_state_log(Path(state_log), network.layouts, acyclic)
 
 
 def cut_log_violations(state_log: Path, config: str = "corridor.yaml", acyclic=()) -> tuple[list[str], int]:
