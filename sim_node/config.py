@@ -147,6 +147,15 @@ class FixedTimeSpec:
 
 
 @dataclass(frozen=True)
+class MaxPressureSpec:
+    """The MaxPressure baseline (tsc_ros.baselines.MaxPressureController)."""
+
+    queue: str = "vehicles"      # a lane's queue: vehicles within detector range, or only the halting ones
+    extension_s: int = 5         # keeping the phase extends its green by this much
+    max_wait_s: int = 120        # a phase with a halting vehicle red this long is served next
+
+
+@dataclass(frozen=True)
 class RewardSpec:
     """Weights of the per-second reward of an intersection (see tsc_ros.observation.reward)."""
 
@@ -182,6 +191,7 @@ class CorridorConfig:
     fixed_time: FixedTimeSpec
     simulation: SimulationSpec
     reward: RewardSpec
+    maxpressure: MaxPressureSpec
     config_hash: str     # of what a trained policy depends on: network, phases, signal, detectors
     text_hash: str       # of the whole file
     signal_given: bool = True   # signal: set in the file (a user's net: instead of its programs' intergreens)
@@ -328,6 +338,7 @@ def load_config(path: str | Path) -> CorridorConfig:
     fixed = _read_fixed(top.sub("fixed_time"))
     sim = _read_sim(top.sub("simulation"), window)
     reward = _read_reward(top.sub("reward"))
+    maxpressure = _read_maxpressure(top.sub("maxpressure"))
     top.done()
     structure = hashlib.sha256(repr((network if isinstance(network, GeneratedNetwork) else None,
                                      intersections, signal, detectors)).encode())
@@ -337,7 +348,7 @@ def load_config(path: str | Path) -> CorridorConfig:
     if not isinstance(network, GeneratedNetwork) and signal_given:
         structure.update(b"signal: configured intergreens")
     return CorridorConfig(path, name, network, intersections, signal, detectors, demand, fixed, sim,
-                          reward, structure.hexdigest()[:16], hashlib.sha256(text.encode()).hexdigest()[:16],
+                          reward, maxpressure, structure.hexdigest()[:16], hashlib.sha256(text.encode()).hexdigest()[:16],
                           signal_given)
 
 
@@ -345,6 +356,19 @@ def _read_reward(s: _Section) -> RewardSpec:
     w = s.number(0, 100)
     out = RewardSpec(travel_time=s.get("travel_time", w, 1.0), waiting_time=s.get("waiting_time", w, 1.0),
                      speed=s.get("speed", w, 0.5), throughput=s.get("throughput", w, 1.0))
+    s.done()
+    return out
+
+
+def _read_maxpressure(s: _Section) -> MaxPressureSpec:
+    def queue(key, value):
+        if value not in ("vehicles", "halting"):
+            s.fail(key, value, "must be 'vehicles' or 'halting'")
+        return value
+
+    out = MaxPressureSpec(queue=s.get("queue", queue, "vehicles"),
+                          extension_s=s.get("extension_s", s.number(1, 60, integer=True), 5),
+                          max_wait_s=s.get("max_wait_s", s.number(10, 3600, integer=True), 120))
     s.done()
     return out
 

@@ -210,7 +210,7 @@ def _program_phases(net, tls_id: str, spec: IntersectionSpec, cfg: CorridorConfi
     programs = tls.getPrograms()
     if not programs:
         raise ConfigError(f"{cfg.path}: intersection {tls_id}: the net has no program for it")
-    program = programs[sorted(programs)[0]]
+    program = list(programs.values())[-1]      # SUMO runs the last program the net defines
     steps = [(p.state.replace("s", "r").replace("o", "r").replace("O", "G").replace("u", "r"), p) for p in program.getPhases()]
     n = len(steps)
 

@@ -288,14 +288,15 @@ class Simulation:
                     n = int(v[n_var])
                     counts.append(n)
                     halting.append(int(v[h_var]))
-                    speeds.append(max(v[s_var], 0.0) if n else 0.0)
-                else:       # a stretch of lanes: sums, and the mean speed over all its vehicles
+                    speeds.append(v[s_var] if n and v[s_var] >= 0.0 else 0.0)   # SUMO: -1 empty, NaN on a sub-metre piece
+                else:       # a stretch of lanes: sums, and the mean speed over its vehicles
                     values = [area[d] for d in dets]
                     ns = [int(v[n_var]) for v in values]
-                    n = sum(ns)
-                    counts.append(n)
+                    counts.append(sum(ns))
                     halting.append(sum(int(v[h_var]) for v in values))
-                    speeds.append(sum(max(v[s_var], 0.0) * k for v, k in zip(values, ns)) / n if n else 0.0)
+                    timed = [(v[s_var], k) for v, k in zip(values, ns) if k and v[s_var] >= 0.0]
+                    weight = sum(k for _, k in timed)
+                    speeds.append(sum(x * k for x, k in timed) / weight if weight else 0.0)
             departures = tuple([int(loops[loop][_LOOP_PASSED]) for loop in self._loop_ids[ident]])
             due = executor.due
             if self.options.actuated:

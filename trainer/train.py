@@ -25,7 +25,8 @@ hour's end at 0, so that last transition is terminal (done = 1). GAE discounts w
 Seeds. Training episode e of run seed S uses SUMO and turning-ratio seed 1000 + 10000 S + e
 (never the evaluation seeds 0..999), and its action sampling a generator seeded from (S, e), so
 an episode's rollout depends only on the weights it is given, not on which worker runs it.
-Training uses the peak scenario only (the paper trains on the peak hour).
+Training uses the config's first scenario only (the corridor's peak hour: the paper trains on the
+peak hour; a route-file net's `routes`); the final evaluation runs every scenario of the config.
 
 Beyond the paper's plain MAPPO (docs/training.md says why each exists and what it changed):
 reward centering (`--reward-centering`, on by default), a keep-the-green prior for the untrained
@@ -60,6 +61,7 @@ import numpy as np
 import torch
 
 from sim_node.config import ConfigError, load_config
+from sim_node.demand import scenario_demand
 from sim_node.network import load_network
 from trainer.env import (ACTION_MASKS, CRITIC_STATES, REWARDS, TURNING_STRATEGIES, CorridorEnv, EnvConfig,
                          valid_volume_range)
@@ -72,7 +74,7 @@ from tsc_ros.policy import PolicyArtifactError, PolicyMismatchError, write_evalu
 from tsc_ros.rl_controller import policy_expectations
 
 TRAIN_SEED_BASE = 1000
-TRAIN_SCENARIO = "peak"
+DERIVED_ARGS = ("config_path", "train_scenario", "eval_scenarios")   # set from the config, not options
 CHECKPOINT_FILE = "checkpoint.pt"
 CSV_FILE = "training.csv"
 CURVE_FILE = "learning_curve.png"
@@ -377,7 +379,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     ap.add_argument("--volume-range", type=float, nargs=2, default=None, metavar=("LO", "HI"),
                     help="draw each training episode's volume scale from U(LO, HI) (demand randomization, "
                          "an extension of the paper; default: the peak volume in every episode)")
-    ap.add_argument("--duration", type=int, default=3600, metavar="S", help="episode length, simulated s")
+    ap.add_argument("--duration", type=int, default=None, metavar="S",
+                    help="episode length, simulated s (default: the config's window, simulation.end_s - begin_s, else 3600)")
     ap.add_argument("--workers", type=int, default=2,
                     help="rollout worker processes (default 2; 1 runs the rollouts in this process)")
     ap.add_argument("--episodes-per-update", type=int, default=None, metavar="K",
@@ -429,16 +432,16 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                     help="subtract each agent's mean reward per second of the batch (default on)")
     ap.add_argument("--obs-norm", choices=OBS_NORMS, default="none",
                     help="warmup: per-agent feature mean/std from one initial episode per worker")
-    ap.add_argument("--eval-duration", type=int, default=3600, metavar="S",
-                    help="simulated s of each final evaluation episode (default 3600)")
+    ap.add_argument("--eval-duration", type=int, default=None, metavar="S",
+                    help="simulated s of each final evaluation episode (default: as --duration's default, the config's window)")
     ap.add_argument("--eval-seeds", type=int, default=5,
                     help="final greedy evaluation seeds 0..K-1 per scenario (0: none)")
     args = ap.parse_args(argv)
-    for name, ok in (("--episodes", args.episodes >= 1), ("--duration", args.duration >= 60),
+    for name, ok in (("--episodes", args.episodes >= 1), ("--duration", args.duration is None or args.duration >= 60),
                      ("--workers", 1 <= args.workers <= 2),
                      ("--episodes-per-update", args.episodes_per_update is None or args.episodes_per_update >= 1),
                      ("--eval-seeds", 0 <= args.eval_seeds <= 100),
-                     ("--eval-duration", args.eval_duration >= 1),
+                     ("--eval-duration", args.eval_duration is None or args.eval_duration >= 1),
                      ("--init-keep-prob", args.init_keep_prob == 0 or 1 / 9 < args.init_keep_prob < 1),
                      ("--reward-scale", args.reward_scale > 0),
                      ("--critic-lr", args.critic_lr is None or args.critic_lr > 0),
@@ -476,7 +479,7 @@ def git_revision() -> str:
 
 
 def configs_of(args) -> tuple[EnvConfig, PPOConfig]:
-    env_config = EnvConfig(config=str(args.config_path), scenario=TRAIN_SCENARIO, scope=args.scope,
+    env_config = EnvConfig(config=str(args.config_path), scenario=args.train_scenario, scope=args.scope,
                            action_set=args.action_set, turning=args.turning,
                            volume_range=tuple(args.volume_range) if args.volume_range else None,
                            duration_s=args.duration, gamma=args.gamma, reward_scale=args.reward_scale,
@@ -610,7 +613,7 @@ def final_evaluation(args, out: Path) -> dict:
     result = {"seeds": list(range(args.eval_seeds)), "duration_s": args.eval_duration,
               "command": f"python -m trainer.evaluate {args.config} --controller rl --policy {out} "
                          f"--scenario SCENARIO --seeds {args.eval_seeds} --duration {args.eval_duration}"}
-    for scenario in ("peak", "offpeak"):
+    for scenario in args.eval_scenarios:
         specs = [EpisodeSpec(str(args.config_path), "rl", scenario, k, args.eval_duration, policy=str(out))
                  for k in range(args.eval_seeds)]
         summary = summarize("rl", scenario, evaluate(specs, args.workers))
@@ -624,9 +627,16 @@ def train(argv: list[str] | None = None) -> int:
     out = Path(args.out)
     try:
         cfg = load_config(args.config)
-        load_network(cfg)            # build once here; workers find it cached
+        network = load_network(cfg)            # build once here; workers find it cached
+        args.train_scenario, args.eval_scenarios = cfg.default_scenario, tuple(cfg.demand.scenarios)
+        window = cfg.simulation.window_s
+        args.duration = window if args.duration is None else args.duration
+        args.eval_duration = window if args.eval_duration is None else args.eval_duration
+        noise = cfg.demand.randomization_delta if args.turning == "randomized" else 0.0
+        scenario_demand(cfg, network, args.train_scenario, duration_s=args.duration,
+                        turning_noise=noise)   # refuses what the demand cannot honour
     except (ConfigError, ValueError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
+        print(f"error: {exc}" + (" (--turning randomized)" if "randomization" in str(exc) else ""), file=sys.stderr)
         return 2
     args.config_path = cfg.path
     torch.set_num_threads(1)
@@ -642,7 +652,7 @@ def train(argv: list[str] | None = None) -> int:
     command = command_line(argv)
     rows: list[dict] = []
     update, elapsed_before = 0, 0.0
-    fixed_args = {k: v for k, v in vars(args).items() if k not in RESUMABLE and k != "config_path"}
+    fixed_args = {k: v for k, v in vars(args).items() if k not in RESUMABLE and k not in DERIVED_ARGS}
     if args.resume:
         if not checkpoint_path.is_file():
             print(f"error: --resume: no checkpoint at {checkpoint_path}", file=sys.stderr)
@@ -763,7 +773,7 @@ def train(argv: list[str] | None = None) -> int:
     print(f"trained {len(rows)} episodes in {train_wall_s / 60:.1f} min; policy in {out}")
     if args.eval_seeds:
         evaluation.update(final_evaluation(args, out))
-        for scenario in ("peak", "offpeak"):
+        for scenario in args.eval_scenarios:
             e = evaluation[scenario]
             print(f"greedy rl {scenario:<8} ATT {e['att_s']:.1f} ± {e['att_s_std']:.1f} s "
                   f"(seeds 0..{args.eval_seeds - 1}, {args.eval_duration} s)")

@@ -12,9 +12,11 @@ n(l) being the number of links lane l feeds. A lane's queue is thus shared among
 (detectors cannot tell which vehicle turns where): a phase that serves only some of a lane's links
 gets only their share, so vehicles that wait for another phase's link cannot hold a phase green
 (for a lane whose links one phase serves entirely this is the lane-level queue minus the mean of
-its outgoing lanes). Queues are the halting vehicles within detector range (Varaiya's x(l, m);
-counting moving vehicles too was measurably worse on the corridor: peak ATT 141.1 vs 128.4 s over
-seeds 0-4).
+its outgoing lanes). A lane's queue is its vehicles within detector range (config
+`maxpressure.queue: vehicles`, the default) or only its halting ones (`halting`). Counting only
+halting vehicles makes the running phase's pressure collapse as soon as its queue starts to move,
+so MaxPressure flip-flops at minimum greens; counting every vehicle in range keeps a phase while
+its platoon arrives (docs/byo.md has the measurements on four networks).
 Keeping the phase extends its green by `extension_s`; changing it runs yellow and all-red and
 gives the new phase its minimum green, after which it decides again (acyclic mode).
 
@@ -49,8 +51,12 @@ class MaxPressureController:
     name = "maxpressure"
     acyclic = name in ACYCLIC_CONTROLLERS
 
-    def __init__(self, layout: IntersectionLayout, extension_s: int = 5, max_wait_s: float = 120.0):
+    def __init__(self, layout: IntersectionLayout, extension_s: int = 5, max_wait_s: float = 120.0,
+                 queue: str = "vehicles"):
+        if queue not in ("vehicles", "halting"):
+            raise ValueError(f"MaxPressure queue {queue!r}: expected 'vehicles' or 'halting'")
         self.layout, self.extension_s, self.max_wait_s = layout, int(extension_s), float(max_wait_s)
+        self.queue = queue
         in_pos = {lane: k for k, lane in enumerate(layout.in_lanes)}
         out_pos = {lane: k for k, lane in enumerate(layout.out_lanes)}
         fan_out: dict[str, int] = {}
@@ -65,9 +71,9 @@ class MaxPressureController:
         self._green_ended_s = [0.0] * len(layout.phases)    # when each phase was last green
 
     def pressures(self, frame: DetectorFrame) -> list[float]:
-        """Per phase: sum over its served links of (halting vehicles on the incoming lane -
-        vehicles on the outgoing lane) / links fed by the incoming lane."""
-        c, o = frame.halting, frame.out_counts
+        """Per phase: sum over its served links of (queue on the incoming lane - vehicles on the
+        outgoing lane) / links fed by the incoming lane."""
+        c, o = (frame.counts if self.queue == "vehicles" else frame.halting), frame.out_counts
         return [float(sum((c[i] - o[j]) * share for i, j, share in links)) for links in self._links]
 
     def starved(self, frame: DetectorFrame) -> list[int]:

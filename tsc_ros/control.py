@@ -9,6 +9,7 @@ from __future__ import annotations
 from typing import Mapping, Protocol
 
 from msgs_py.messages import DetectorFrame, GreenPlan
+from sim_node.config import MaxPressureSpec
 from sim_node.layout import IntersectionLayout
 from sim_node.timing import NODE_CONTROLLERS, FixedTimePlan, check_controller
 
@@ -26,14 +27,17 @@ class Controller(Protocol):
         """Answer the decision `frame` says is due."""
 
 
-def make_controller(kind: str, layout: IntersectionLayout, plan: FixedTimePlan, policy=None) -> Controller:
+def make_controller(kind: str, layout: IntersectionLayout, plan: FixedTimePlan, policy=None,
+                    maxpressure: MaxPressureSpec | None = None) -> Controller:
     """The controller of kind `kind` (one of NODE_CONTROLLERS) for `layout`; `policy` is the
-    loaded policy for rl (tsc_ros.rl_controller.load_policy_for)."""
+    loaded policy for rl (tsc_ros.rl_controller.load_policy_for), `maxpressure` the config's
+    settings of MaxPressure (default: MaxPressureSpec())."""
     check_controller(kind, "controller", NODE_CONTROLLERS)
     if kind == "fixed":
         return FixedTimeController(layout, plan.starts[layout.id])
     if kind == "maxpressure":
-        return MaxPressureController(layout)
+        mp = maxpressure or MaxPressureSpec()
+        return MaxPressureController(layout, mp.extension_s, mp.max_wait_s, mp.queue)
     from .rl_controller import RLController   # numpy only; no torch
     return RLController(layout, policy)
 
@@ -48,7 +52,8 @@ def episode_controllers(episode) -> dict[str, Controller]:
     if spec.controller == "rl":
         from .rl_controller import load_policy_for   # numpy only; no torch
         policy = load_policy_for(network, spec.policy)
-    return {i: make_controller(spec.controller, network.layouts[i], episode.plan, policy) for i in network.layouts}
+    return {i: make_controller(spec.controller, network.layouts[i], episode.plan, policy, network.config.maxpressure)
+            for i in network.layouts}
 
 
 def watched(layout: IntersectionLayout, controller: Controller) -> tuple[str, ...]:

@@ -123,7 +123,7 @@ def _build(config: str, intersection: str, kind: str, scenario: str, policy_dir:
             raise ControllerNodeError("parameter policy is empty: controller rl needs the policy artifact directory")
         from tsc_ros.rl_controller import load_policy_for   # numpy only; no torch
         policy = load_policy_for(network, policy_dir)
-    return network, layout, make_controller(kind, layout, start_plan(network, scenario), policy)
+    return network, layout, make_controller(kind, layout, start_plan(network, scenario), policy, cfg.maxpressure)
 
 
 class NeighbourFrames(Mapping):

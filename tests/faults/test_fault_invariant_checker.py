@@ -93,7 +93,7 @@ TAMPERING = {
     "short_yellow": (tamper_short_yellow, "yellow of 2 s, configured 3 s"),
     "green_below_gmin": (tamper_green_below_gmin, "green of 2 s outside [6, 30]"),
     "green_beyond_gmax": (tamper_green_beyond_gmax, "outside [15, 70]"),
-    "skipped_all_red": (tamper_skip_all_red, "followed by green (expected all_red)"),
+    "skipped_all_red": (tamper_skip_all_red, "(expected all_red of phase"),
     "out_of_order": (tamper_out_of_order, "the cycle says"),
     "wrong_state": (tamper_wrong_state, "is not the configured"),
 }

@@ -1,0 +1,199 @@
+"""A network brought as real ones arrive (tests/byo_nets.py: netconvert from plain XML, numeric
+traffic-light ids, one program without any yellow, an approach that ends in a sub-metre lane,
+route files from 07:00 and a .sumocfg) runs from a three-line YAML: offline and over ROS, every
+controller, and training.
+"""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from bringup_helpers import bringup_argv, finish, read_report
+from byo_nets import BEGIN_S, WINDOW_S, build_city, city_yaml
+from msgs_py.messages import DetectorFrame
+from msgs_py.names import green_plan_topic, ros_name
+from rosproc import start_ros_process
+from sim_node.config import ConfigError, load_config
+from sim_node.demand import scenario_demand
+from sim_node.invariants import check_state_log
+from sim_node.layout import IntersectionLayout, Link, PhaseLayout, standard_transition
+from sim_node.metrics import read_tripinfo
+from sim_node.network import SUMO_BIN, load_network
+from sim_node.simulation import Simulation, SimulationOptions
+from trainer.evaluate import EpisodeSpec, run_episode
+from tsc_ros.baselines import MaxPressureController
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def city(tmp_path_factory) -> Path:
+    folder = tmp_path_factory.mktemp("city")
+    build_city(folder)
+    return city_yaml(folder)
+
+
+def evaluate_cli(*args: str, cwd: Path) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "trainer.evaluate", *args], cwd=cwd,
+                          capture_output=True, text=True, timeout=300)
+
+
+def test_three_lines_name_the_net_its_traffic_lights_window_and_ros_names(city):
+    assert len(city.read_text().splitlines()) == 3
+    cfg = load_config(city)
+    assert cfg.ids == ("101", "202")                         # every traffic light of the net
+    assert cfg.route_demand and cfg.default_scenario == "routes"
+    assert (cfg.simulation.begin_s, cfg.simulation.end_s, cfg.simulation.window_s) == (BEGIN_S, BEGIN_S + WINDOW_S, WINDOW_S)
+    assert [ros_name(i) for i in cfg.ids] == ["tl_101", "tl_202"]
+    assert green_plan_topic("101") == "/tl_101/green_plan"
+
+
+def test_the_programs_intergreens_are_kept_and_no_yellow_clearance_is_no_phase(city):
+    network = load_network(load_config(city))
+    own = network.layouts["101"]                # netconvert's program: green, 3 s yellow, green, ...
+    assert [p.initial_green_s for p in own.phases] == [42, 42]
+    assert [[(s.interval, s.duration_s) for s in p.transition] for p in own.phases] == [[("yellow", 3)]] * 2
+    # the program starts with its phase 0 at offset 17 (SUMO: position (t - offset) mod cycle)
+    assert own.program_start_s == 17
+    no_yellow = network.layouts["202"]          # 30 s, 4 s clearance, 2 s red, 20 s, 4 s, 2 s
+    assert [p.initial_green_s for p in no_yellow.phases] == [30, 20]
+    for phase in no_yellow.phases:
+        clearance, red = phase.transition
+        assert (clearance.interval, clearance.duration_s, red.interval, red.duration_s) == ("yellow", 4, "all_red", 2)
+        assert "y" not in clearance.state and "G" in clearance.state     # a step that only ends movements
+
+
+def test_an_approach_ending_in_a_sub_metre_lane_sees_its_queue_upstream(city):
+    cfg = load_config(city)
+    network = load_network(cfg)
+    layout = network.layouts["202"]
+    short = [lane for lane in layout.in_lanes if layout.lane_lengths_m[lane] < 1.0]
+    assert short, layout.lane_lengths_m
+    for lane in short:
+        pieces = layout.detector_stretch[lane]
+        assert pieces[0][0] == lane and len(pieces) == 2
+        assert sum(end - start for _, start, end in pieces) == pytest.approx(cfg.detectors.range_m)
+    demand = scenario_demand(cfg, network, "routes", duration_s=WINDOW_S)
+    most = 0
+    with Simulation(network, demand, SimulationOptions(seed=0)) as sim:
+        while not sim.done:
+            frame: DetectorFrame = sim.advance()["202"]
+            most = max(most, max(frame.halting[layout.in_lanes.index(lane)] for lane in short))
+    assert most >= 3          # more queued vehicles than fit on the sub-metre lane itself
+
+
+def test_fixed_runs_the_nets_own_programs_as_plain_sumo_does(city):
+    ours = run_episode(EpisodeSpec(str(city), "fixed", "", 0, 0))
+    trip = city.parent / "plain-tripinfo.xml"
+    subprocess.run([str(SUMO_BIN / "sumo"), "-c", "city.sumocfg", "--seed", "0", "--time-to-teleport", "-1",
+                    "--tripinfo-output", str(trip), "--tripinfo-output.write-unfinished", "true",
+                    "--tripinfo-output.write-undeparted", "true", "--no-step-log", "true", "--no-warnings", "true"],
+                   cwd=city.parent, check=True, capture_output=True)
+    plain = read_tripinfo(trip, WINDOW_S, 0)
+    assert ours["completed"] == plain.completed > 300
+    assert ours["ad_s"] == pytest.approx(plain.ad_s, rel=0.01)
+    assert ours["att_s"] == pytest.approx(plain.att_s, rel=0.01)
+
+
+@pytest.mark.parametrize("controller", ["fixed", "maxpressure", "actuated"])
+def test_every_baseline_keeps_the_invariants_on_the_programs_intergreens(city, controller, tmp_path):
+    log = tmp_path / "states.log"
+    m = run_episode(EpisodeSpec(str(city), controller, "", 1, 0, state_log=str(log)))
+    assert m["completed"] > 300 and m["missed_decisions"] == 0
+    if controller != "actuated":         # SUMO runs the actuated program itself: no state log
+        network = load_network(load_config(city))
+        acyclic = network.layouts if controller == "maxpressure" else ()
+        assert check_state_log(log, network.layouts, acyclic) == []
+
+
+def test_maxpressure_beats_the_nets_own_fixed_programs(city):
+    att = {c: sum(run_episode(EpisodeSpec(str(city), c, "", s, 0))["att_s"] for s in (0, 1)) / 2
+           for c in ("fixed", "maxpressure")}
+    assert att["maxpressure"] < 0.95 * att["fixed"], att
+
+
+def test_route_file_options_are_honoured_or_refused(city):
+    cfg = load_config(city)
+    network = load_network(cfg)
+    assert scenario_demand(cfg, network, "routes", volume_scale=0.5).scale == 0.5
+    half = run_episode(EpisodeSpec(str(city), "fixed", "", 0, 0, volume_scale=0.5))
+    full = run_episode(EpisodeSpec(str(city), "fixed", "", 0, 0))
+    assert 0.35 < half["completed"] / full["completed"] < 0.65        # SUMO's --scale
+    with pytest.raises(ConfigError, match="turning-ratio randomization"):
+        scenario_demand(cfg, network, "routes", turning_noise=0.2)
+    for args, says in ((["--turning-noise", "0.2"], "turning-ratio randomization"),
+                       (["--scenario", "peak"], "'peak': not a scenario")):
+        done = evaluate_cli(str(city), "--controller", "fixed", "--seeds", "1", *args, cwd=city.parent)
+        assert done.returncode == 2 and says in done.stderr and "Traceback" not in done.stderr, done.stderr
+
+
+def test_lockstep_ros_run_on_the_net_equals_the_offline_run(city, tmp_path, ros_domain_id):
+    """Numeric ids over ROS (namespaces /tl_101, /tl_202), a window that starts at 07:00."""
+    offline = run_episode(EpisodeSpec(str(city), "maxpressure", "", 2, 300))
+    report = tmp_path / "report.json"
+    bringup = start_ros_process(bringup_argv("--controller", "maxpressure", "--seed", "2", "--duration", "300",
+                                             "--report", str(report), config=str(city)),
+                                name="bringup", log_dir=tmp_path, domain_id=ros_domain_id)
+    assert finish(bringup) == 0, bringup.describe()
+    [ros] = read_report(report)["per_seed"]
+    assert ros == offline and offline["decisions"] > 10
+
+
+def test_training_runs_end_to_end_and_the_policy_evaluates(city, tmp_path):
+    out = tmp_path / "policy"
+    refused = subprocess.run([sys.executable, "-m", "trainer.train", str(city), "--episodes", "1", "--out", str(out)],
+                             capture_output=True, text=True, timeout=300)
+    assert refused.returncode == 2 and "--turning" in refused.stderr and "Traceback" not in refused.stderr
+    done = subprocess.run([sys.executable, "-m", "trainer.train", str(city), "--turning", "static", "--episodes", "2",
+                           "--workers", "1", "--episodes-per-update", "2", "--duration", "300", "--eval-seeds", "1",
+                           "--eval-duration", "300", "--out", str(out)], capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert "greedy rl routes" in done.stdout
+    result = evaluate_cli(str(city), "--controller", "rl", "--policy", str(out), "--seeds", "1", "--duration", "300",
+                          "--json", "-", cwd=city.parent)
+    assert result.returncode == 0, result.stderr
+    report = json.loads(result.stdout[result.stdout.index("{"):])
+    assert report["scenario"] == "routes" and report["completed"] > 100 and report["per_seed"][0]["decisions"] > 10
+
+
+# --------------------------------------------------------------------------------------------
+# MaxPressure per movement, without SUMO
+# --------------------------------------------------------------------------------------------
+def shared_lane_layout() -> IntersectionLayout:
+    """One lane feeds a through link (phase 0) and a left link (phase 1); a second lane feeds
+    only phase 1."""
+    links = (Link(0, "a", "x", "A", "X", "W", "T"), Link(1, "a", "y", "A", "Y", "W", "L"),
+             Link(2, "b", "z", "B", "Z", "N", "T"))
+    phases = tuple(PhaseLayout(f"p{k}", state, 10, 60, 20, served, standard_transition(state, 3, 2))
+                   for k, (state, served) in enumerate((("Grr", (0,)), ("rGG", (1, 2)))))
+    return IntersectionLayout("j", links, ("a", "b"), ("x", "y", "z"), {}, phases, ())
+
+
+def frame_at(stamp_s: float, phase: int, halting: tuple[int, int], counts: tuple[int, int] | None = None) -> DetectorFrame:
+    counts = counts or halting
+    return DetectorFrame(intersection="j", stamp_s=stamp_s, phase_index=phase, interval="green", elapsed_s=10.0,
+                         decision_due=True, decision_id=1, next_phase_index=1 - phase, green_s=(20.0, 20.0),
+                         lane_ids=("a", "b"), counts=counts, halting=halting, speeds_mps=(0.0, 0.0),
+                         departures=(0, 0), out_lane_ids=("x", "y", "z"), out_counts=(0, 0, 0))
+
+
+def test_a_lanes_queue_is_shared_among_its_movements():
+    mp = MaxPressureController(shared_lane_layout(), queue="halting")
+    # lane a's 8 vehicles count half for each phase; phase 1 also has lane b's 3
+    assert mp.pressures(frame_at(0.0, 0, (8, 3))) == [4.0, 7.0]
+
+
+def test_no_phase_with_waiting_vehicles_is_starved_past_max_wait():
+    mp = MaxPressureController(shared_lane_layout(), max_wait_s=120, queue="halting")
+    # phase 1 holds a far larger pressure (41 vs 1), yet phase 0 (its share of lane a waiting,
+    # red since t = 0) is served once it has waited 120 s
+    assert mp.plan(frame_at(60.0, 1, (2, 40))).phase_index == 1
+    assert mp.plan(frame_at(119.0, 1, (2, 40))).phase_index == 1
+    assert mp.plan(frame_at(120.0, 1, (2, 40))).phase_index == 0
+    # a phase with nobody waiting is not forced
+    mp = MaxPressureController(shared_lane_layout(), max_wait_s=120, queue="halting")
+    assert mp.plan(frame_at(500.0, 1, (0, 40))).phase_index == 1
