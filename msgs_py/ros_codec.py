@@ -69,7 +69,8 @@ from msgs_py.ros_cdr import CdrError, cdr_key, read_diagnostic_array, write_diag
 # ---------------------------------------------------------------------------------------------
 
 MESSAGE_TYPE = DiagnosticArray
-"""The ROS type of every topic named here."""
+"""The ROS type of every topic named here but /clock."""
+MESSAGE_TYPE_NAME = "diagnostic_msgs/msg/DiagnosticArray"
 
 METRICS_TOPIC = "/corridor/metrics"
 CORRIDOR_FRAME_ID = "corridor"
@@ -107,6 +108,10 @@ DIAGNOSTICS_QOS = QoSProfile(
 METRICS_QOS = QoSProfile(
     depth=10, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.RELIABLE,
     durability=DurabilityPolicy.VOLATILE)
+# /clock as rclpy's TimeSource reads it: the latest time only, best effort.
+CLOCK_TOPIC = "/clock"
+CLOCK_TYPE = "rosgraph_msgs/msg/Clock"
+CLOCK_QOS = QoSProfile(depth=1, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.BEST_EFFORT)
 
 _ROS_NAME_TOKEN = re.compile(r"[A-Za-z_][A-Za-z0-9_]*\Z")
 
@@ -127,6 +132,22 @@ def detectors_topic(intersection: str) -> str:
 def green_plan_topic(intersection: str) -> str:
     """``/<intersection>/green_plan``: the controller's GreenPlan for that intersection."""
     return f"{_namespace(intersection)}/green_plan"
+
+
+def run_topics(intersections: Sequence[str], metrics: bool = True,
+               diagnostics: bool = False) -> list[tuple[str, str, QoSProfile]]:
+    """Every topic of a run of `intersections`, as (topic, type name, the publisher's QoS), in
+    the order a recorder registers them: /clock, then per intersection detectors and green_plan,
+    then /corridor/metrics (when `metrics`) and /diagnostics (when `diagnostics`)."""
+    topics = [(CLOCK_TOPIC, CLOCK_TYPE, CLOCK_QOS)]
+    for ident in intersections:
+        topics += [(detectors_topic(ident), MESSAGE_TYPE_NAME, DETECTOR_QOS),
+                   (green_plan_topic(ident), MESSAGE_TYPE_NAME, PLAN_QOS)]
+    if metrics:
+        topics.append((METRICS_TOPIC, MESSAGE_TYPE_NAME, METRICS_QOS))
+    if diagnostics:
+        topics.append((DIAGNOSTICS_TOPIC, MESSAGE_TYPE_NAME, DIAGNOSTICS_QOS))
+    return topics
 
 
 # ---------------------------------------------------------------------------------------------

@@ -11,6 +11,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
+import libsumo
+
+from msgs_py.messages import CorridorMetrics
+
 from .config import load_config
 from .demand import Demand, scenario_demand
 from .layout import Network
@@ -30,6 +34,7 @@ class EpisodeSpec:
     turning_noise: float = 0.0
     policy: str | None = None
     state_log: str | None = None
+    fcd_output: str | None = None      # SUMO's floating car data (vehicle positions every second)
 
 
 @dataclass
@@ -59,7 +64,8 @@ def prepare_episode(spec: EpisodeSpec) -> Episode:
     acyclic = frozenset(network.layouts) if spec.controller in ACYCLIC_CONTROLLERS else frozenset()
     options = SimulationOptions(seed=spec.seed, start=plan.starts, acyclic=acyclic,
                                 actuated=spec.controller == "actuated",
-                                state_log=Path(spec.state_log) if spec.state_log else None)
+                                state_log=Path(spec.state_log) if spec.state_log else None,
+                                fcd_output=Path(spec.fcd_output) if spec.fcd_output else None)
     return Episode(spec, network, demand, plan, options)
 
 
@@ -73,3 +79,15 @@ def episode_metrics(sim: Simulation, episode: Episode) -> dict:
     metrics["clipped_plans"] = sum(e.clipped for e in executors)
     metrics["seed"] = episode.spec.seed
     return metrics
+
+
+def running_metrics(sim: Simulation, arrived: int) -> CorridorMetrics:
+    """The running corridor figures at `sim`'s current second (what /corridor/metrics carries):
+    `arrived` (vehicles arrived so far, summed by the caller from getArrivedNumber after each
+    step), running, backlog (due to depart but not inserted), decisions and missed_decisions."""
+    executors = sim.executors.values()
+    return CorridorMetrics(sim.now_s, {
+        "arrived": float(arrived), "running": float(libsumo.vehicle.getIDCount()),
+        "backlog": float(len(libsumo.simulation.getPendingVehicles())),
+        "decisions": float(sum(e.decisions for e in executors)),
+        "missed_decisions": float(sum(e.misses for e in executors))})

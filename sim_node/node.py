@@ -78,18 +78,17 @@ from rclpy.clock import Clock, ClockType
 from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
-from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.task import Future
 from rosgraph_msgs.msg import Clock as ClockMsg
 
-from msgs_py.messages import CorridorMetrics, DetectorFrame, MessageError
-from msgs_py.ros_codec import (DETECTOR_QOS, DIAGNOSTICS_QOS, DIAGNOSTICS_TOPIC, METRICS_QOS, METRICS_TOPIC,
+from msgs_py.messages import DetectorFrame, MessageError
+from msgs_py.ros_codec import (CLOCK_QOS, CLOCK_TOPIC, DETECTOR_QOS, DIAGNOSTICS_QOS, DIAGNOSTICS_TOPIC, METRICS_QOS, METRICS_TOPIC,
                                PLAN_INBOX_QOS, decode_green_plan, encode_health,
                                detectors_topic, encode_corridor_metrics, serialize_detector_frame,
                                green_plan_topic, seconds_to_stamp)
 from sim_node.config import ConfigError
 from sim_node.simulation import Simulation
-from sim_node.episode import Episode, EpisodeSpec, episode_metrics, prepare_episode
+from sim_node.episode import Episode, EpisodeSpec, episode_metrics, prepare_episode, running_metrics
 from sim_node.metrics import summarize
 from sim_node.ros_params import Param, add_live_callback, declare
 from sim_node.timing import NODE_CONTROLLERS
@@ -115,10 +114,9 @@ PARAMETERS = (
     Param("metrics_period_s", 10, "simulated s between /corridor/metrics messages (0: off)", lo=0, live=True),
     Param("report", "", "JSON report written at the end ('': none)"),
     Param("state_log", "", "executed signal states, one line per change ('': none)"),
+    Param("fcd_output", "", "SUMO's floating car data, every vehicle every second ('': none)"),
+    Param("recorder", False, "wait in the handshake for a recorder (tsc_ros.recorder) on every topic too"),
 )
-
-# /clock as rclpy's TimeSource reads it: the latest time only, best effort.
-CLOCK_QOS = QoSProfile(depth=1, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.BEST_EFFORT)
 
 _HANDSHAKE_POLL_S = 0.02
 HEALTH_PERIOD_S = 1.0      # wall s between /diagnostics messages
@@ -153,7 +151,7 @@ class SimNode(Node):
         self.layouts = self.episode.network.layouts
         self.ids = tuple(self.layouts)
 
-        self._clock_pub = self.create_publisher(ClockMsg, "/clock", CLOCK_QOS)
+        self._clock_pub = self.create_publisher(ClockMsg, CLOCK_TOPIC, CLOCK_QOS)
         self._metrics_pub = self.create_publisher(DiagnosticArray, METRICS_TOPIC, METRICS_QOS)
         self._detector_pubs = {i: self.create_publisher(DiagnosticArray, detectors_topic(i), DETECTOR_QOS)
                                for i in self.ids}
@@ -193,7 +191,8 @@ class SimNode(Node):
             raise SimNodeError("parameter policy is empty: controller rl needs the policy artifact directory")
         spec = EpisodeSpec(config=p["config"], controller=p["controller"], scenario=p["scenario"], seed=p["seed"],
                            duration_s=p["duration"], volume_scale=p["volume_scale"],
-                           turning_noise=p["turning_noise"], policy=policy, state_log=p["state_log"] or None)
+                           turning_noise=p["turning_noise"], policy=policy, state_log=p["state_log"] or None,
+                           fcd_output=p["fcd_output"] or None)
         return SimNodeSettings(spec=spec, mode=p["mode"], rate=p["rate"], plan_timeout_s=p["plan_timeout_s"],
                                handshake_timeout_s=p["handshake_timeout_s"],
                                metrics_period_s=p["metrics_period_s"],
@@ -319,19 +318,20 @@ class SimNode(Node):
             self._detector_pubs[ident].publish(data)
 
     def _publish_metrics(self) -> None:
-        sim = self.sim
-        executors = sim.executors.values()
-        values = {"arrived": float(self._arrived), "running": float(libsumo.vehicle.getIDCount()),
-                  "backlog": float(len(libsumo.simulation.getPendingVehicles())),
-                  "decisions": float(sum(e.decisions for e in executors)),
-                  "missed_decisions": float(sum(e.misses for e in executors))}
-        self._metrics_pub.publish(encode_corridor_metrics(CorridorMetrics(sim.now_s, values)))
+        self._metrics_pub.publish(encode_corridor_metrics(running_metrics(self.sim, self._arrived)))
 
     # -- the run ---------------------------------------------------------------------------
     def wait_for_controllers(self) -> list[str]:
         """Block until every controller's plan publisher and detector subscriptions have matched
         (bounded by handshake_timeout_s); returns what is still missing (empty: all there)."""
-        readers = {i: 1 + sum(i in layout.neighbours for layout in self.layouts.values()) for i in self.ids}
+        recorder = int(self.params["recorder"])
+        readers = {i: recorder + 1 + sum(i in layout.neighbours for layout in self.layouts.values())
+                   for i in self.ids}
+        # the recorder subscribes to the sim node's topics once it hears every controller's plans
+        # (tsc_ros.recorder), so its subscriptions here mean it misses nothing
+        recorded = [(CLOCK_TOPIC, self._clock_pub), (DIAGNOSTICS_TOPIC, self._health_pub)]
+        if self.settings.metrics_period_s:
+            recorded.append((METRICS_TOPIC, self._metrics_pub))
         deadline = time.monotonic() + self.settings.handshake_timeout_s
         while True:
             missing = [f"{green_plan_topic(i)} has no publisher" for i in self.ids
@@ -339,6 +339,8 @@ class SimNode(Node):
             missing += [f"{detectors_topic(i)} has {self._detector_pubs[i].get_subscription_count()} of "
                         f"{readers[i]} subscriptions" for i in self.ids
                         if self._detector_pubs[i].get_subscription_count() < readers[i]]
+            missing += [f"{topic} has no recorder subscription" for topic, pub in recorded
+                        if recorder and pub.get_subscription_count() < 1]
             if not missing or time.monotonic() >= deadline:
                 return missing
             time.sleep(_HANDSHAKE_POLL_S)

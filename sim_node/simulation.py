@@ -60,6 +60,7 @@ class SimulationOptions:
                                               # every simulated second: a killed run leaves what ran)
     approach_truth: bool = False              # subscribe every approach edge (`approach_truth()`):
                                               # training's privileged reward and critic input
+    fcd_output: Path | None = None            # SUMO's floating car data (every vehicle every second)
 
 
 class Simulation:
@@ -102,7 +103,8 @@ class Simulation:
                 "--tripinfo-output.write-unfinished", "true",
                 "--tripinfo-output.write-undeparted", "true",
                 "--no-step-log", "true", "--no-warnings", "true", "--duration-log.disable", "true",
-                "--collision.action", "warn"]
+                "--collision.action", "warn",
+                *(["--fcd-output", str(self.options.fcd_output)] if self.options.fcd_output else [])]
 
     def _start_sumo(self) -> None:
         if _ACTIVE:

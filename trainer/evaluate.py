@@ -2,10 +2,16 @@
 
     python -m trainer.evaluate corridor.yaml --controller fixed|maxpressure|actuated|rl \
         --scenario peak|offpeak [--seeds N] [--turning-noise DELTA] [--volume-scale X] \
-        [--duration S] [--policy DIR] [--json PATH|-]
+        [--duration S] [--policy DIR] [--json PATH|-] [--record RUN.mcap [--metrics-period S]]
+        [--fcd FCD.xml]
 
 Seed k (k = 0..N-1, offset by --seed-base) seeds SUMO and the turning-ratio draw. Seeds run in
 parallel worker processes (libsumo allows one simulation per process).
+
+`--record RUN.mcap` (one seed only) writes the run as a ROS 2 bag with the topics, message types,
+QoS metadata and bytes of a lockstep ROS run of the same spec, logged at simulated time
+(docs/recording.md); `--fcd FCD.xml` (one seed only) keeps SUMO's floating car data for the
+time-space diagram of `python -m tsc_ros.plot`.
 """
 from __future__ import annotations
 
@@ -17,25 +23,53 @@ from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 from sim_node.config import ConfigError, load_config
-from sim_node.episode import EpisodeSpec, episode_metrics, prepare_episode
+import libsumo
+
+from sim_node.episode import EpisodeSpec, episode_metrics, prepare_episode, running_metrics
 from sim_node.metrics import format_table, summarize
 from sim_node.network import load_network
 from sim_node.simulation import Simulation
 from sim_node.timing import CONTROLLERS
 from tsc_ros.control import answer_due, episode_controllers
 
+METRICS_PERIOD_S = 10     # /corridor/metrics of a recorded run: the sim node's default period
 
-def run_episode(spec: EpisodeSpec) -> dict:
-    """One simulated episode; returns the metrics and control counters as a dict."""
+
+def run_episode(spec: EpisodeSpec, record: str | None = None, metrics_period_s: int = METRICS_PERIOD_S) -> dict:
+    """One simulated episode; returns the metrics and control counters as a dict.
+
+    `record`: write the run as an MCAP bag (msgs_py.bag.RunWriter): /clock, every frame and
+    plan, and /corridor/metrics every `metrics_period_s` simulated seconds (0: none), the topics
+    and bytes a lockstep ROS run of the same spec publishes."""
     episode = prepare_episode(spec)
     network, controllers = episode.network, episode_controllers(episode)
-    with Simulation(network, episode.demand, episode.options) as sim:
-        frames = sim.observe()
-        while not sim.done:
-            for p in answer_due(controllers, network.layouts, frames):
-                sim.submit(p)
-            frames = sim.advance()
-        return episode_metrics(sim, episode)
+    bag = None
+    if record:
+        from msgs_py.bag import RunWriter
+        bag = RunWriter(record, tuple(network.layouts), metrics=metrics_period_s > 0)
+    try:
+        with Simulation(network, episode.demand, episode.options) as sim:
+            frames = sim.observe()
+            arrived = 0
+            if bag:
+                bag.clock(sim.now_s)
+                bag.frames(frames)
+            while not sim.done:
+                for p in answer_due(controllers, network.layouts, frames):
+                    sim.submit(p)
+                    if bag:
+                        bag.plan(p)
+                frames = sim.advance()
+                if bag:
+                    arrived += libsumo.simulation.getArrivedNumber()
+                    bag.clock(sim.now_s)
+                    bag.frames(frames)
+                    if metrics_period_s and int(sim.now_s) % metrics_period_s == 0:
+                        bag.metrics(running_metrics(sim, arrived))
+            return episode_metrics(sim, episode)
+    finally:
+        if bag:
+            bag.close()
 
 
 def evaluate(specs: list[EpisodeSpec], workers: int = 2) -> list[dict]:
@@ -69,6 +103,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--policy", default=None, metavar="DIR", help="policy artifact for --controller rl")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--json", default=None, metavar="PATH|-")
+    ap.add_argument("--record", default=None, metavar="RUN.mcap", help="write the run as a ROS 2 bag (one seed)")
+    ap.add_argument("--metrics-period", type=int, default=METRICS_PERIOD_S, metavar="S",
+                    help=f"with --record: simulated s between /corridor/metrics messages (default {METRICS_PERIOD_S}; 0: none)")
+    ap.add_argument("--fcd", default=None, metavar="FCD.xml", help="SUMO floating car data of the run (one seed)")
     args = ap.parse_args(argv)
     try:
         cfg = load_config(args.config)
@@ -78,9 +116,18 @@ def main(argv: list[str] | None = None) -> int:
         for name, value, ok in (("--seeds", args.seeds, args.seeds >= 1),
                                 ("--turning-noise", args.turning_noise, 0.0 <= args.turning_noise <= 1.0),
                                 ("--volume-scale", args.volume_scale, args.volume_scale > 0),
-                                ("--duration", args.duration, args.duration >= 1)):
+                                ("--duration", args.duration, args.duration >= 1),
+                                ("--metrics-period", args.metrics_period, args.metrics_period >= 0)):
             if not ok:
                 raise ConfigError(f"{name} = {value}: out of range")
+        for option, value in (("--record", args.record), ("--fcd", args.fcd)):
+            if value is not None and args.seeds != 1:
+                raise ConfigError(f"{option} {value}: records one episode; give --seeds 1 (not {args.seeds})")
+            if value is not None and not Path(value).resolve().parent.is_dir():
+                raise ConfigError(f"{option} {value}: directory {Path(value).resolve().parent} does not exist")
+        if args.record is not None and args.controller == "actuated":
+            raise ConfigError("--record: the actuated reference runs inside SUMO and publishes no plans; "
+                              "record fixed, maxpressure or rl")
         network = load_network(cfg)   # build once here, so workers find it cached and errors surface now
         if args.controller == "rl":
             # refuse a policy of another corridor (or a broken artifact) before any worker starts
@@ -90,13 +137,20 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     specs = [EpisodeSpec(str(cfg.path), args.controller, args.scenario, args.seed_base + k, args.duration,
-                         args.volume_scale, args.turning_noise, args.policy) for k in range(args.seeds)]
+                         args.volume_scale, args.turning_noise, args.policy, fcd_output=args.fcd)
+             for k in range(args.seeds)]
     try:
-        result = summarize(args.controller, args.scenario, evaluate(specs, args.workers))
+        if args.record:
+            per_seed = [run_episode(specs[0], record=args.record, metrics_period_s=args.metrics_period)]
+        else:
+            per_seed = evaluate(specs, args.workers)
+        result = summarize(args.controller, args.scenario, per_seed)
     except (ConfigError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     print(format_table([result]))
+    if args.record:
+        print(f"recorded: {args.record}")
     if args.json:
         write_json(args.json, result)
     return 0
