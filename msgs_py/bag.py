@@ -143,12 +143,17 @@ def qos_entry(profile: QoSProfile) -> dict:
 
 def as_discovered(profile: QoSProfile) -> QoSProfile:
     """`profile` as a subscriber learns it from DDS discovery (what rosbag2 records): history
-    unknown and depth 0 (DDS does not announce them), unset durations infinite."""
+    unknown and depth 0 (DDS does not announce them), unset durations infinite, system-default
+    policies as Fast DDS resolves them (reliable, volatile, automatic liveliness)."""
     def ns(d: Duration) -> Duration:
         return Duration(nanoseconds=d.nanoseconds or INFINITE_NS)
-    return QoSProfile(history=HistoryPolicy.UNKNOWN, depth=0, reliability=profile.reliability,
-                      durability=profile.durability, deadline=ns(profile.deadline),
-                      lifespan=ns(profile.lifespan), liveliness=profile.liveliness,
+    def policy(value, default):
+        return default if value.name == "SYSTEM_DEFAULT" else value
+    return QoSProfile(history=HistoryPolicy.UNKNOWN, depth=0,
+                      reliability=policy(profile.reliability, ReliabilityPolicy.RELIABLE),
+                      durability=policy(profile.durability, DurabilityPolicy.VOLATILE),
+                      deadline=ns(profile.deadline), lifespan=ns(profile.lifespan),
+                      liveliness=policy(profile.liveliness, LivelinessPolicy.AUTOMATIC),
                       liveliness_lease_duration=ns(profile.liveliness_lease_duration),
                       avoid_ros_namespace_conventions=profile.avoid_ros_namespace_conventions)
 

@@ -66,6 +66,9 @@ def run_episode(spec: EpisodeSpec, record: str | None = None, metrics_period_s: 
                     bag.frames(frames)
                     if metrics_period_s and int(sim.now_s) % metrics_period_s == 0:
                         bag.metrics(running_metrics(sim, arrived))
+            if bag:     # the ROS controllers answer the last second's decisions too
+                for p in answer_due(controllers, network.layouts, frames):
+                    bag.plan(p)
             return episode_metrics(sim, episode)
     finally:
         if bag:

@@ -4,6 +4,7 @@
         [--mode lockstep|realtime] [--rate X] [--scenario peak|offpeak] [--seed S]
         [--duration S] [--report PATH] [--restart/--no-restart] [--pin/--no-pin] [--domain N]
         [--plan-timeout S] [--handshake-timeout S] [--metrics-period S] [--state-log PATH]
+        [--record RUN.mcap] [--fcd FCD.xml]
 
 This module owns starting, watching and stopping the processes of a run. In order:
 
@@ -33,6 +34,11 @@ This module owns starting, watching and stopping the processes of a run. In orde
    controllers and exits 1 with an error line naming the sim node (and the signal that killed
    it); no report. Controllers whose sim node is gone without bringup (e.g. bringup itself was
    killed) exit on their own after sim_timeout_s without frames (tsc_ros.controller).
+
+6. ``--record RUN.mcap``: one more child, the recorder (tsc_ros.recorder), writes every topic of
+   the run into an MCAP bag; the sim node waits for it in its handshake, and it is stopped last
+   with the others, after it has read what was still in flight (docs/recording.md). ``--fcd``
+   keeps SUMO's floating car data for tsc_ros.plot's time-space diagram.
 
 Exit status: 0 when every node ran and stopped cleanly, 1 when any node failed (even if restarted),
 2 for bad input, 128 + signal number when interrupted.
@@ -100,6 +106,8 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--metrics-period", type=int, default=10, metavar="S",
                     help="simulated seconds between /corridor/metrics messages (0: off)")
     ap.add_argument("--state-log", default=None, metavar="PATH", help="executed signal states, one line per change")
+    ap.add_argument("--record", default=None, metavar="RUN.mcap", help="record every topic into this MCAP bag")
+    ap.add_argument("--fcd", default=None, metavar="FCD.xml", help="SUMO floating car data of the run")
     ap.add_argument("--pin", action=argparse.BooleanOptionalAction, default=True,
                     help="give the sim node a CPU of its own, the controllers the others (default: on "
                          "when this process may use two or more CPUs)")
@@ -134,6 +142,9 @@ def validate(args: argparse.Namespace, say) -> RunPlan:
                             ("--metrics-period", args.metrics_period, args.metrics_period >= 0)):
         if not ok:
             raise BringupError(f"{name} = {value}: out of range")
+    for name, value in (("--record", args.record), ("--fcd", args.fcd), ("--state-log", args.state_log)):
+        if value is not None and not Path(value).resolve().parent.is_dir():
+            raise BringupError(f"{name} {value}: directory {Path(value).resolve().parent} does not exist")
     network = load_network(cfg)
     controller, policy = args.controller, Path(args.policy) if args.policy else None
     if controller is None:
@@ -164,8 +175,13 @@ def node_parameters(plan: RunPlan, report: Path, network_file: Path) -> dict:
            "scenario": args.scenario, "seed": args.seed, "duration": args.duration, "mode": args.mode,
            "rate": float(args.rate), "plan_timeout_s": float(args.plan_timeout),
            "handshake_timeout_s": float(args.handshake_timeout), "metrics_period_s": args.metrics_period,
-           "report": str(report), "state_log": str(Path(args.state_log).resolve()) if args.state_log else ""}
+           "report": str(report), "state_log": str(Path(args.state_log).resolve()) if args.state_log else "",
+           "fcd_output": str(Path(args.fcd).resolve()) if args.fcd else "", "recorder": bool(args.record)}
     params = {"/sim_node": {"ros__parameters": sim}}
+    if args.record:
+        params["/recorder"] = {"ros__parameters": {
+            "config": str(plan.config), "output": str(Path(args.record).resolve()),
+            "metrics": args.metrics_period > 0}}
     # a controller exits when its frames stop for this long (the sim node is gone): above the
     # longest gap between frames of a live sim node, a lockstep wait or a realtime second
     sim_timeout_s = max(10.0, 3.0 * float(args.plan_timeout), 5.0 / float(args.rate))
@@ -303,17 +319,20 @@ def main(argv: list[str] | None = None) -> int:
                                              "-r", f"__ns:=/{i}", "--params-file", str(params_file)])
                    for i in plan.ids]
     sim = Child("sim_node", [python, "-m", "sim_node", "--ros-args", "--params-file", str(params_file)])
+    recorder = (Child("recorder", [python, "-m", "tsc_ros.recorder", "--ros-args", "--params-file", str(params_file)])
+                if args.record else None)
+    helpers = [recorder] if recorder else []
     cpus = sorted(os.sched_getaffinity(0))
     if args.pin and len(cpus) >= 2:
         # Every frame the sim node publishes wakes the controllers that read it; sharing its CPU
         # with them, the sim node loses about as much time to their wake-ups as it spends
         # simulating. On a CPU of its own it only ever waits for a plan it asked for.
         sim.cpus = {cpus[0]}
-        for child in controllers:
+        for child in (*controllers, *helpers):
             child.cpus = set(cpus[1:])
         bringup.say(f"sim_node on CPU {cpus[0]}, controllers on CPU {', '.join(map(str, cpus[1:]))}")
     try:
-        for child in (*controllers, sim):
+        for child in (*helpers, *controllers, sim):
             bringup.start(child)
         bringup.say(f"started sim_node and {len(controllers)} {plan.controller} controllers "
                     f"({args.mode}{f' at {args.rate:g}x' if args.mode == 'realtime' else ''})")
@@ -334,6 +353,9 @@ def main(argv: list[str] | None = None) -> int:
                       f"(status {sim.popen.returncode}): the run did not finish")
     elif sim.popen.returncode != 0:
         failed.append(f"sim_node exited with status {sim.popen.returncode}")
+    for child in helpers:
+        if child.popen.returncode != 0:
+            failed.append(f"{child.name} exited with status {child.popen.returncode}")
     for child in controllers:
         if child.popen.returncode != 0 and not child.given_up:
             child.failures.append(f"exited with status {child.popen.returncode} at shutdown")
@@ -349,6 +371,8 @@ def main(argv: list[str] | None = None) -> int:
               f"rejected plans {result['rejected_plans'] or 'none'}, decision latency {latency}, "
               f"{result['sim_s_per_wall_s']:.0f} simulated s per wall s")
         print(f"report: {report}")
+        if recorder is not None and recorder.popen.returncode == 0:
+            print(f"recorded: {Path(args.record).resolve()}")
     elif sim.popen.returncode == 0:
         failed.append(f"sim_node wrote no report at {report}")
     for text in failed:
