@@ -52,6 +52,7 @@ SCHEMA_ENCODING = "ros2msg"
 MESSAGE_ENCODING = "cdr"
 ROS_DISTRO = "jazzy"
 LIBRARY = "tsc-ros msgs_py.bag"
+RUN_METADATA = "tsc_ros"
 _SEPARATOR = "=" * 80 + "\n"
 _MAGIC = b"\x89MCAP0\r\n"
 # rmw's RMW_DURATION_INFINITE, as DDS discovery reports an unset deadline, lifespan or lease
@@ -220,10 +221,14 @@ class BagWriter:
     def topics(self) -> tuple[str, ...]:
         return tuple(self._channels)
 
-    def close(self) -> None:
+    def close(self, run_info: dict[str, str] | None = None) -> None:
+        """Finish the bag; `run_info` (config, scenario, controller, seed, ...) goes into a
+        metadata record ``tsc_ros`` that replay and plot read."""
         if not self._closed:
             self._closed = True
             self._writer.add_metadata("rosbag2", {"ROS_DISTRO": ROS_DISTRO})
+            if run_info:
+                self._writer.add_metadata(RUN_METADATA, {k: str(v) for k, v in run_info.items()})
             self._writer.finish()
             self._file.close()
 
@@ -239,8 +244,10 @@ class RunWriter:
     topics, types and QoS metadata of the ROS run (msgs_py.ros_codec.run_topics, as a recorder
     discovers them) and the bytes the ROS nodes would publish, logged at their simulated time."""
 
-    def __init__(self, path: str | Path, intersections: Sequence[str], metrics: bool = True):
+    def __init__(self, path: str | Path, intersections: Sequence[str], metrics: bool = True,
+                 run_info: dict[str, str] | None = None):
         self._codec = ros_codec
+        self.run_info = run_info
         self.bag = BagWriter(path)
         for topic, type_name, qos in ros_codec.run_topics(intersections, metrics=metrics):
             self.bag.add_topic(topic, type_name, [as_discovered(qos)])
@@ -268,7 +275,7 @@ class RunWriter:
                        self._ns(metrics.stamp_s))
 
     def close(self) -> None:
-        self.bag.close()
+        self.bag.close(self.run_info)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -320,6 +327,7 @@ class Bag:
                 channel.metadata.get("offered_qos_profiles", ""), channel.metadata.get("topic_type_hash", ""),
                 schema.encoding, channel.message_encoding, schema.data.decode())
         self.topics: dict[str, TopicInfo] = topics
+        self.run_info: dict[str, str] = self.metadata.get(RUN_METADATA, {})
 
     def check_topics(self, topics: Iterable[str]) -> list[str]:
         """`topics` if every one is in the bag; BagError naming the first that is not."""

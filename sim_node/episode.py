@@ -91,3 +91,10 @@ def running_metrics(sim: Simulation, arrived: int) -> CorridorMetrics:
         "backlog": float(len(libsumo.simulation.getPendingVehicles())),
         "decisions": float(sum(e.decisions for e in executors)),
         "missed_decisions": float(sum(e.misses for e in executors))})
+
+
+def run_info(spec: EpisodeSpec, mode: str) -> dict[str, str]:
+    """What a bag records of the run it holds (its metadata record ``tsc_ros``, which replay and
+    plot read): config, controller, policy, scenario, seed, duration_s and mode."""
+    return {"config": str(spec.config), "controller": spec.controller, "policy": spec.policy or "",
+            "scenario": spec.scenario, "seed": str(spec.seed), "duration_s": str(spec.duration_s), "mode": mode}

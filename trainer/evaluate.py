@@ -25,7 +25,7 @@ from pathlib import Path
 from sim_node.config import ConfigError, load_config
 import libsumo
 
-from sim_node.episode import EpisodeSpec, episode_metrics, prepare_episode, running_metrics
+from sim_node.episode import EpisodeSpec, episode_metrics, prepare_episode, run_info, running_metrics
 from sim_node.metrics import format_table, summarize
 from sim_node.network import load_network
 from sim_node.simulation import Simulation
@@ -46,7 +46,7 @@ def run_episode(spec: EpisodeSpec, record: str | None = None, metrics_period_s: 
     bag = None
     if record:
         from msgs_py.bag import RunWriter
-        bag = RunWriter(record, tuple(network.layouts), metrics=metrics_period_s > 0)
+        bag = RunWriter(record, tuple(network.layouts), metrics=metrics_period_s > 0, run_info=run_info(spec, "offline"))
     try:
         with Simulation(network, episode.demand, episode.options) as sim:
             frames = sim.observe()

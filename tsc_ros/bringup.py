@@ -64,6 +64,7 @@ from pathlib import Path
 import yaml
 
 from sim_node.config import ConfigError, load_config
+from sim_node.episode import EpisodeSpec, run_info
 from sim_node.layout import Network, write_network
 from sim_node.metrics import format_table
 from sim_node.network import load_network
@@ -181,7 +182,9 @@ def node_parameters(plan: RunPlan, report: Path, network_file: Path) -> dict:
     if args.record:
         params["/recorder"] = {"ros__parameters": {
             "config": str(plan.config), "output": str(Path(args.record).resolve()),
-            "metrics": args.metrics_period > 0}}
+            "metrics": args.metrics_period > 0, "run_info": json.dumps(run_info(EpisodeSpec(
+                str(plan.config), plan.controller, args.scenario, args.seed, args.duration,
+                policy=str(plan.policy) if plan.policy else None), args.mode))}}
     # a controller exits when its frames stop for this long (the sim node is gone): above the
     # longest gap between frames of a live sim node, a lockstep wait or a realtime second
     sim_timeout_s = max(10.0, 3.0 * float(args.plan_timeout), 5.0 / float(args.rate))

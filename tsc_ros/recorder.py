@@ -23,6 +23,7 @@ recorder was killed has none) and exits 0; a bag it cannot write is exit 2.
 """
 from __future__ import annotations
 
+import json
 import signal
 import struct
 import sys
@@ -47,6 +48,7 @@ PARAMETERS = (
     Param("config", "corridor.yaml", "corridor YAML: which intersections' topics to record"),
     Param("output", "", "the MCAP bag to write"),
     Param("metrics", True, "record /corridor/metrics (the sim node publishes it when metrics_period_s > 0)"),
+    Param("run_info", "", "JSON object stored in the bag's metadata record tsc_ros (config, scenario, ...)"),
     Param("drain_s", 0.5, "at the end: wall s without a message after which the bag is closed",
           lo=0.0, lo_open=True),
 )
@@ -130,7 +132,7 @@ class RecorderNode(Node):
         for topic in self.topics:
             if topic not in self.bag.topics:
                 self._register(topic)
-        self.bag.close()
+        self.bag.close(json.loads(self.params["run_info"]) if self.params["run_info"] else None)
         self.get_logger().info(f"recorded {self.count} messages on {len(self.topics)} topics: {self.bag.path}")
 
 
