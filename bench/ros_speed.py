@@ -1,7 +1,7 @@
 """Lockstep ROS speed against the offline core, and decision latency, in one run.
 
     python bench/ros_speed.py [--controller fixed|maxpressure|rl] [--scenario peak]
-        [--duration S] [--seed S] [--repeats N]
+        [--duration S] [--seed S] [--repeats N] [--recorder]
 
 Offline: `trainer.evaluate.run_episode` in this process. ROS: `python -m tsc_ros.bringup ...
 --mode lockstep` as a subprocess (sim node + one controller process per intersection, loopback
@@ -11,6 +11,10 @@ run_episode covers; the wait for the controllers to come up is excluded) and the
 latency (a frame with a decision due published -> the plan's arrival at the sim node).
 Runs alternate (offline, ROS, offline, ROS, ..., offline) so that machine load hits both alike;
 each ROS run is compared with the mean of the offline runs either side of it.
+
+`--recorder`: each ROS run is followed by the same run with ``--record`` (tsc_ros.recorder
+writing every topic into an MCAP bag), and the recorder's cost is reported as the ratio of the
+recorded run's speed to the plain run's beside it (target >= 0.9: at most 10 % slower).
 
 Targets: ratio ROS / offline >= 0.6, p99 latency <= 5 ms. Exit status 1 if a ROS run's metrics
 differ from the offline ones (the lockstep promise), else 0; the targets are reported, not
@@ -36,6 +40,7 @@ from trainer.evaluate import EpisodeSpec, run_episode
 REPOSITORY = Path(__file__).resolve().parent.parent
 RATIO_TARGET = 0.6
 P99_TARGET_MS = 5.0
+RECORDER_TARGET = 0.9
 
 
 def offline_speed(spec: EpisodeSpec) -> tuple[float, dict]:
@@ -44,14 +49,17 @@ def offline_speed(spec: EpisodeSpec) -> tuple[float, dict]:
     return spec.duration_s / (time.perf_counter() - start), metrics
 
 
-def ros_run(spec: EpisodeSpec, policy: str | None, out_dir: Path, k: int) -> dict:
-    report = out_dir / f"ros_{k}.json"
+def ros_run(spec: EpisodeSpec, policy: str | None, out_dir: Path, k: int, record: bool = False) -> dict:
+    name = f"ros_{k}{'_rec' if record else ''}"
+    report = out_dir / f"{name}.json"
     argv = [sys.executable, "-m", "tsc_ros.bringup", spec.config, "--controller", spec.controller,
             "--scenario", spec.scenario, "--seed", str(spec.seed), "--duration", str(spec.duration_s),
             "--mode", "lockstep", "--report", str(report), "--metrics-period", "0"]
     if policy:
         argv += ["--policy", policy]
-    log = out_dir / f"ros_{k}.log"
+    if record:
+        argv += ["--record", str(out_dir / f"{name}.mcap")]
+    log = out_dir / f"{name}.log"
     with open(log, "w") as out:
         code = subprocess.run(argv, cwd=REPOSITORY, stdout=out, stderr=subprocess.STDOUT,
                               timeout=60 + spec.duration_s, env=os.environ.copy()).returncode
@@ -69,17 +77,23 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--duration", type=int, default=900, metavar="S")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--repeats", type=int, default=2, help="ROS runs (default 2)")
+    ap.add_argument("--recorder", action="store_true", help="also measure each ROS run with --record")
     args = ap.parse_args(argv)
     cfg = load_config(args.config)
     load_network(cfg)              # build once, so neither side pays netconvert
     spec = EpisodeSpec(str(cfg.path), args.controller, args.scenario, args.seed, args.duration, policy=args.policy)
-    offline, ros, identical = [], [], True
+    offline, ros, recorded, identical = [], [], [], True
     with tempfile.TemporaryDirectory(prefix="tsc-ros-speed-") as tmp:
         speed, reference = offline_speed(spec)
         offline.append(speed)
         for k in range(args.repeats):
             report = ros_run(spec, args.policy, Path(tmp), k)
             ros.append(report)
+            if args.recorder:
+                recorded.append(ros_run(spec, args.policy, Path(tmp), k, record=True))
+                if recorded[-1]["per_seed"][0] != report["per_seed"][0]:
+                    identical = False
+                    print(f"ROS run {k} with --record: metrics differ from the run without")
             speed, metrics = offline_speed(spec)
             offline.append(speed)
             differs = {key: (reference[key], report["per_seed"][0][key]) for key in (*METRIC_KEYS, "decisions")
@@ -101,6 +115,15 @@ def main(argv: list[str] | None = None) -> int:
               f"{report['decision_latency_median_ms']:>18.2f} {report['decision_latency_p99_ms']:>7.2f} "
               f"{report['decision_latency_max_ms']:>7.2f} {report['decision_latency_count']:>9} "
               f"{report['missed_decisions']:>6}")
+    if recorded:
+        print(f"{'run':<5} {'ROS sim s/wall s':>17} {'with --record':>14} {'ratio':>6}")
+        overheads = []
+        for k, (plain, rec) in enumerate(zip(ros, recorded)):
+            overheads.append(rec["sim_s_per_wall_s"] / plain["sim_s_per_wall_s"])
+            print(f"{k:<5} {plain['sim_s_per_wall_s']:>17.0f} {rec['sim_s_per_wall_s']:>14.0f} {overheads[-1]:>6.2f}")
+        overhead = statistics.median(overheads)
+        print(f"recorder: median ratio with/without --record {overhead:.2f} (target >= {RECORDER_TARGET}: "
+              f"{'met' if overhead >= RECORDER_TARGET else 'NOT met'})")
     ratio, p99 = statistics.median(ratios), statistics.median(p99s)
     print(f"median ratio {ratio:.2f} (target >= {RATIO_TARGET}: {'met' if ratio >= RATIO_TARGET else 'NOT met'}); "
           f"median p99 latency {p99:.2f} ms (target <= {P99_TARGET_MS:g} ms: "

@@ -17,6 +17,11 @@ and only once every plan subscription has matched its controller's publisher doe
 the sim node's topics. The sim node (parameter ``recorder``) waits in its handshake for those
 subscriptions, so its first second is published to a recorder that hears everything.
 
+The recorder runs at nice 10 (RECORDER_NICE): sharing a CPU with the controllers, it yields to
+them, so a lockstep run, which waits for their plans, is not slowed by the recording; its
+subscriptions are 5000 messages deep, room to catch up (bench/ros_speed.py --recorder measures
+the cost).
+
 On SIGINT or SIGTERM the node keeps reading until nothing has arrived for `drain_s` wall seconds
 (at most 10 drains), closes the bag (its summary and statistics are written then: a bag whose
 recorder was killed has none) and exits 0; a bag it cannot write is exit 2.
@@ -24,6 +29,7 @@ recorder was killed has none) and exits 0; a bag it cannot write is exit 2.
 from __future__ import annotations
 
 import json
+import os
 import signal
 import struct
 import sys
@@ -54,6 +60,7 @@ PARAMETERS = (
 )
 # deep enough that a recorder behind a lockstep run by seconds still gets every message
 RECORD_DEPTH = 5000
+RECORDER_NICE = 10
 _STAMP = struct.Struct("<iI")
 _POLL_S = 0.01
 _SPIN_SLICE_S = 0.2
@@ -140,6 +147,13 @@ def main(argv: list[str] | None = None) -> int:
     from rclpy.experimental import EventsExecutor
     from rclpy.signals import SignalHandlerOptions
 
+    # below the controllers: on a shared CPU a controller's answer (which a lockstep run waits
+    # for) goes first, and the recorder reads its deep queues while they idle. Set before any
+    # thread starts, so DDS's threads inherit it.
+    try:
+        os.nice(RECORDER_NICE)
+    except OSError:
+        pass
     stop = threading.Event()
     rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
     for signum in (signal.SIGINT, signal.SIGTERM):
