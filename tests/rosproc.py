@@ -131,6 +131,14 @@ class RosProcess:
         """Its exit code; raises subprocess.TimeoutExpired if it is still running."""
         return self.popen.wait(timeout=timeout_s)
 
+    def finish(self, timeout_s: float) -> int:
+        """Its exit code once it ends on its own within `timeout_s`; stopped either way (raises
+        subprocess.TimeoutExpired if it had to be stopped)."""
+        try:
+            return self.wait(timeout_s)
+        finally:
+            self.stop()
+
     def stop(self, timeout_s: float = 5.0) -> int:
         """End it: SIGINT (rclpy shuts down cleanly), SIGKILL if still alive after `timeout_s`.
 

@@ -128,10 +128,7 @@ def test_replay_drives_a_controller_node_without_sumo(bags, tmp_path, ros_domain
         replay = start_ros_process([sys.executable, "-m", "tsc_ros.replay", str(ros_bag), "--compare",
                                     "--rate", "0", "--wait", "30"],
                                    name="replay", log_dir=tmp_path, domain_id=ros_domain_id)
-        try:
-            code = replay.wait(120)
-        finally:
-            replay.stop()
+        code = replay.finish(120)
     finally:
         controller.stop()
     assert code == 0, replay.describe() + controller.describe()
