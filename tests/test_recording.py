@@ -20,6 +20,9 @@ from bringup_helpers import finish, start_bringup
 from msgs_py.bag import Bag, message_definition
 from msgs_py.ros_codec import PLAN_QOS
 from rosproc import start_ros_process
+from sim_node.config import load_config
+from sim_node.layout import write_network
+from sim_node.network import load_network
 from trainer.evaluate import main as evaluate_main
 
 DURATION = "240"
@@ -119,10 +122,12 @@ def test_replay_checks_the_recording_controller_and_finds_a_different_one(bags):
 
 def test_replay_drives_a_controller_node_without_sumo(bags, tmp_path, ros_domain_id):
     ros_bag, *_ = bags
+    network = write_network(load_network(load_config("corridor.yaml")), tmp_path / "network.json")
     # the controller imports no SUMO (tests/without_sumo.py hides it)
     controller = start_ros_process(
         [sys.executable, str(Path(__file__).parent / "without_sumo.py"), "tsc_ros.controller", "--ros-args",
-         "-r", "__ns:=/int3", "-p", "controller:=fixed", "-p", "scenario:=peak", "-p", "use_sim_time:=true"],
+         "-r", "__ns:=/int3", "-p", "controller:=fixed", "-p", "scenario:=peak", "-p", "use_sim_time:=true",
+         "-p", f"network:={network}"],
         name="controller", log_dir=tmp_path, domain_id=ros_domain_id)
     try:
         replay = start_ros_process([sys.executable, "-m", "tsc_ros.replay", str(ros_bag), "--compare",
