@@ -15,9 +15,15 @@ $(STAMP): pyproject.toml constraints.txt
 	touch $(STAMP)
 
 # The corridor on ROS 2: sim node + one controller process per intersection, lockstep, one
-# simulated peak hour, the default controller (the shipped policy when present, else fixed).
+# simulated peak hour, the default controller (the shipped policy when present, else fixed),
+# recorded as an MCAP bag; then its pictures (signal timing, queues, time-space diagram), whose
+# paths are printed. Everything goes to $(DEMO)/.
+DEMO   ?= demo-output
 demo: $(STAMP)
-	$(PY) -m tsc_ros.bringup corridor.yaml --mode lockstep --scenario peak --duration 3600
+	mkdir -p $(DEMO)
+	$(PY) -m tsc_ros.bringup corridor.yaml --mode lockstep --scenario peak --duration 3600 \
+		--record $(DEMO)/run.mcap --fcd $(DEMO)/fcd.xml --report $(DEMO)/report.json
+	$(PY) -m tsc_ros.plot $(DEMO)/run.mcap --out $(DEMO)/plots --fcd $(DEMO)/fcd.xml
 
 test: $(STAMP)
 	$(PY) -m pytest -q tests
@@ -26,4 +32,4 @@ bench: $(STAMP)
 	$(PY) bench/sim_speed.py
 
 clean:
-	rm -rf $(VENV) .cache
+	rm -rf $(VENV) .cache $(DEMO)
