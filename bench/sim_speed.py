@@ -4,10 +4,12 @@
 
 Both runs use the same network, the same route file and the same SUMO options. The core runs
 the fixed-time controller through the executors with every detector subscribed and a
-DetectorFrame built per intersection per second; the bare loop only calls simulationStep while
-SUMO runs the same fixed-time plan (greens, yellow, all-red, offsets) as its own static
-programs, so both move the same traffic. Runs alternate (core, bare, core, bare, ...) so machine load hits
-both alike; the ratio is core speed / bare speed (target >= 0.9).
+DetectorFrame built whenever one is read (a due decision's); the bare loop only calls
+simulationStep while SUMO runs the same fixed-time plan (greens, intergreens, offsets) as its own
+static programs, so both move the same traffic, once without detectors and once with the core's
+detectors in the net (what SUMO itself spends on them). Runs alternate (core, bare, bare with
+detectors, core, ...) so machine load hits them alike; the ratios are core speed / bare speed
+(target >= 0.9) and core / bare with the same detectors.
 """
 from __future__ import annotations
 
@@ -22,7 +24,7 @@ import libsumo
 from sim_node.config import load_config
 from sim_node.demand import scenario_demand, write_routes
 from sim_node.network import SUMO_BIN, load_network
-from sim_node.simulation import Simulation, SimulationOptions
+from sim_node.simulation import Simulation, SimulationOptions, write_detectors
 from sim_node.timing import start_plan
 from tsc_ros.control import answer_due, make_controller
 
@@ -66,13 +68,15 @@ def static_programs(network, plan, path: Path) -> Path:
     return path
 
 
-def bare_run(network, demand, plan, seed: int) -> float:
+def bare_run(network, demand, plan, seed: int, detectors: bool = False) -> float:
     work = Path(tempfile.mkdtemp(prefix="bench-bare-"))
     routes = write_routes(network, demand, work / "routes.rou.xml")
-    programs = static_programs(network, plan, work / "programs.add.xml")
+    additional = [str(static_programs(network, plan, work / "programs.add.xml"))]
+    if detectors:
+        additional.append(str(write_detectors(network, network.config.detectors.range_m, work / "detectors.add.xml")))
     start = _clock()
     libsumo.start([str(SUMO_BIN / "sumo"), "--net-file", str(network.net_file), "--route-files", str(routes),
-                   "--additional-files", str(programs),
+                   "--additional-files", ",".join(additional),
                    "--step-length", "1", "--begin", "0", "--end", str(demand.duration_s), "--seed", str(seed),
                    "--time-to-teleport", "-1", "--tripinfo-output", str(work / "tripinfo.xml"),
                    "--tripinfo-output.write-unfinished", "true", "--tripinfo-output.write-undeparted", "true",
@@ -96,24 +100,31 @@ def main() -> None:
     network = load_network(cfg)
     demand = scenario_demand(cfg, network, args.scenario, duration_s=args.duration, seed=0)
     plan = start_plan(network, args.scenario)
-    core, bare, vehicles = [], [], []
+    core, bare, bare_det, vehicles = [], [], [], []
     for k in range(args.repeats):
         speed, n_core = core_run(network, demand, plan, seed=k)
         core.append(speed)
         speed, n_bare = bare_run(network, demand, plan, seed=k)
         bare.append(speed)
-        vehicles.append((n_core, n_bare))
+        speed, n_det = bare_run(network, demand, plan, seed=k, detectors=True)
+        bare_det.append(speed)
+        vehicles.append((n_core, n_bare, n_det))
     print(f"scenario {args.scenario}, {args.duration} simulated s, {args.repeats} alternating repeats")
     for k, unit in ((0, "wall"), (1, "CPU")):
         c = [x[k] for x in core]
         b = [x[k] for x in bare]
-        pairs = [x / y for x, y in zip(c, b)]
-        print(f"sim-s per {unit}-s  core (fixed-time, detectors, frames): median {statistics.median(c):6.0f}  "
+        d = [x[k] for x in bare_det]
+        print(f"sim-s per {unit}-s  core (fixed-time, detectors, frames):  median {statistics.median(c):6.0f}  "
               f"runs {[round(x) for x in c]}")
-        print(f"sim-s per {unit}-s  bare libsumo stepping loop:           median {statistics.median(b):6.0f}  "
+        print(f"sim-s per {unit}-s  bare libsumo stepping loop:            median {statistics.median(b):6.0f}  "
               f"runs {[round(x) for x in b]}")
-        print(f"ratio core/bare ({unit}), median of the paired runs: {statistics.median(pairs):.3f}  (target >= 0.9)")
-    print(f"vehicles in the network at the end (core, bare) per repeat: {vehicles}")
+        print(f"sim-s per {unit}-s  bare loop with the core's detectors:   median {statistics.median(d):6.0f}  "
+              f"runs {[round(x) for x in d]}")
+        print(f"ratio core/bare ({unit}), median of the paired runs: "
+              f"{statistics.median([x / y for x, y in zip(c, b)]):.3f}  (target >= 0.9)")
+        print(f"ratio core/bare with detectors ({unit}), median of the paired runs: "
+              f"{statistics.median([x / y for x, y in zip(c, d)]):.3f}")
+    print(f"vehicles in the network at the end (core, bare, bare with detectors) per repeat: {vehicles}")
 
 
 if __name__ == "__main__":

@@ -22,7 +22,8 @@ import torch
 from trainer.env import ACTION_MASKS, CRITIC_STATES, REWARDS, CorridorEnv, EnvConfig
 from trainer.evaluate import EpisodeSpec, run_episode
 from trainer.mappo import PPOConfig, build_models
-from trainer.train import TRAIN_SCENARIO, episode_seed, run_rollout
+from sim_node.config import load_config
+from trainer.train import episode_seed, run_rollout
 
 
 def main() -> None:
@@ -38,7 +39,8 @@ def main() -> None:
     ap.add_argument("--critic-time", action="store_true")
     args = ap.parse_args()
     torch.set_num_threads(1)
-    env = CorridorEnv(EnvConfig(config=args.config, scenario=TRAIN_SCENARIO, scope=args.scope,
+    scenario = load_config(args.config).default_scenario      # what trainer.train trains on
+    env = CorridorEnv(EnvConfig(config=args.config, scenario=scenario, scope=args.scope,
                                 turning="randomized", duration_s=args.duration, reward=args.reward,
                                 critic_state=args.critic_state, action_mask=args.action_mask))
     ppo = PPOConfig(algo=args.algo)
@@ -52,12 +54,12 @@ def main() -> None:
         rollout_speed.append(result.sim_s / result.wall_s)
         rollout_decisions.append(result.decisions / result.wall_s)
         started = time.perf_counter()
-        run_episode(EpisodeSpec(str(env.cfg.path), "fixed", TRAIN_SCENARIO, seed, args.duration))
+        run_episode(EpisodeSpec(str(env.cfg.path), "fixed", scenario, seed, args.duration))
         core_speed.append(args.duration / (time.perf_counter() - started))
         print(f"repeat {k}: rollout {rollout_speed[-1]:.0f} sim-s/s, {rollout_decisions[-1]:.1f} "
               f"decisions/s ({result.decisions} decisions); core (fixed) {core_speed[-1]:.0f} sim-s/s")
     r, d, c = (statistics.median(v) for v in (rollout_speed, rollout_decisions, core_speed))
-    print(f"\n{args.duration} s peak episodes, {args.repeats} repeats, {args.algo}/{args.scope}, reward {args.reward}, "
+    print(f"\n{args.duration} s {scenario} episodes, {args.repeats} repeats, {args.algo}/{args.scope}, reward {args.reward}, "
           f"critic state {args.critic_state}{' + time' if args.critic_time else ''}, mask {args.action_mask}, one process")
     print(f"training rollout : {r:8.0f} simulated s per wall s   {d:7.1f} agent decisions per wall s")
     print(f"bare core (fixed): {c:8.0f} simulated s per wall s")

@@ -8,6 +8,11 @@ environment and the ROS sim node all drive it through the same three calls:
     sim.submit(plan)                       # any number of GreenPlans
     frames = sim.advance()                 # one second on; frames at the new second
 
+`frames` is a `Frames` mapping: a frame is built when it is first read (most seconds nobody
+reads most of them: offline, only a due decision's frame and its neighbours' are), and
+`frames.decision_due(id)` answers without building one. Frames belong to their second: reading
+one that was not built before the simulation moved on is an error, never a newer frame.
+
 Signals are driven with `setRedYellowGreenState` from the executors, so SUMO never advances a
 phase by itself (except in the `actuated` reference mode, where SUMO's own actuated controller
 runs the configured phases with the configured yellow and all-red).
@@ -17,6 +22,7 @@ from __future__ import annotations
 import shutil
 import tempfile
 from xml.sax.saxutils import quoteattr
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -31,10 +37,6 @@ from .metrics import TripMetrics, read_tripinfo
 from .layout import Network
 from .network import SUMO_BIN
 
-_LANEAREA_VARS = (libsumo.constants.LAST_STEP_VEHICLE_NUMBER,
-                  libsumo.constants.LAST_STEP_VEHICLE_HALTING_NUMBER,
-                  libsumo.constants.LAST_STEP_MEAN_SPEED)
-_LOOP_PASSED = libsumo.constants.VAR_LAST_INTERVAL_NUMBER   # vehicles that passed in the last 1-s period
 _EDGE_VARS = (libsumo.constants.LAST_STEP_VEHICLE_NUMBER,
               libsumo.constants.LAST_STEP_VEHICLE_HALTING_NUMBER,
               libsumo.constants.VAR_PENDING_VEHICLES)
@@ -79,6 +81,62 @@ class SimulationOptions:
     approach_truth: bool = False              # subscribe every approach edge (`approach_truth()`):
                                               # training's privileged reward and critic input
     fcd_output: Path | None = None            # SUMO's floating car data (every vehicle every second)
+
+
+def write_detectors(network: Network, range_m: float, path: Path) -> Path:
+    """The detectors of every intersection as a SUMO additional file: lane-area detectors over
+    each incoming lane's stretch (`_stretch`) and the first `range_m` metres of each outgoing
+    lane, and a 1-s induction loop at each stop line."""
+    rows = ["<additional>"]
+    for layout in network.layouts.values():
+        for lane in layout.in_lanes:
+            length = layout.lane_lengths_m[lane]
+            for det, (piece, start, end) in zip(_stretch_ids(layout, lane), _stretch(layout, lane, range_m)):
+                rows.append(f'  <laneAreaDetector id={quoteattr(det)} lane={quoteattr(piece)} pos="{start:.2f}" '
+                            f'endPos="{end:.2f}" period="86400" file="NUL" speedThreshold="0.1"/>')
+            rows.append(f'  <inductionLoop id={quoteattr("stop:" + lane)} lane={quoteattr(lane)} '
+                        f'pos="{max(0.0, length - 0.5):.2f}" period="1" file="NUL"/>')
+        for lane in layout.out_lanes:
+            length = layout.lane_lengths_m[lane]
+            rows.append(f'  <laneAreaDetector id={quoteattr("out:" + lane)} lane={quoteattr(lane)} pos="0" '
+                        f'endPos="{min(range_m, length):.2f}" period="86400" file="NUL" speedThreshold="0.1"/>')
+    rows.append("</additional>")
+    path.write_text("\n".join(rows) + "\n")
+    return path
+
+
+class Frames(Mapping[str, DetectorFrame]):
+    """The detector frames of one simulated second, by intersection, each built on first read."""
+
+    __slots__ = ("_sim", "stamp_s", "_built")
+
+    def __init__(self, sim: "Simulation"):
+        self._sim, self.stamp_s = sim, sim.now_s
+        self._built: dict[str, DetectorFrame] = {}
+
+    def __getitem__(self, ident: str) -> DetectorFrame:
+        frame = self._built.get(ident)
+        if frame is None:
+            sim = self._sim
+            if ident not in sim.executors:
+                raise KeyError(ident)
+            if sim.now_s != self.stamp_s or sim._closed:
+                raise RuntimeError(f"the frame of {ident} at t = {self.stamp_s:g} s was not read before "
+                                   f"the simulation moved on (t = {sim.now_s:g} s)")
+            frame = self._built[ident] = sim._frame(ident)
+        return frame
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._sim.ids)
+
+    def __len__(self) -> int:
+        return len(self._sim.ids)
+
+    def decision_due(self, ident: str) -> bool:
+        """Whether `ident` has a decision due at this second (no frame is built)."""
+        if self._sim.now_s != self.stamp_s:
+            raise RuntimeError(f"frames of t = {self.stamp_s:g} s asked after the simulation moved on")
+        return self._sim._due_now(ident)
 
 
 class Simulation:
@@ -139,12 +197,8 @@ class Simulation:
             ins = [_stretch_ids(layout, lane) for lane in layout.in_lanes]
             outs = [f"out:{lane}" for lane in layout.out_lanes]
             self._lanearea_ids[ident] = (ins, outs)
-            for det in (d for ids in ins for d in ids):
-                libsumo.lanearea.subscribe(det, _LANEAREA_VARS)
-            for det in outs:     # outgoing lanes only need their count
-                libsumo.lanearea.subscribe(det, _LANEAREA_VARS[:1])
-            for lane in layout.in_lanes:
-                libsumo.inductionloop.subscribe(f"stop:{lane}", [_LOOP_PASSED])
+            # no subscriptions: SUMO would assemble their results every step; a frame reads its
+            # detectors when it is built (a direct read costs about what a subscription read does)
         self._loop_ids = {i: [f"stop:{lane}" for lane in lay.in_lanes] for i, lay in self.network.layouts.items()}
         if self.options.approach_truth:
             for layout in self.network.layouts.values():
@@ -186,8 +240,8 @@ class Simulation:
         return self.now_s >= self.duration_s
 
     # -- the per-second protocol ---------------------------------------------------------
-    def observe(self) -> dict[str, DetectorFrame]:
-        return self._frames()
+    def observe(self) -> "Frames":
+        return Frames(self)
 
     @property
     def decisions_due(self) -> dict[str, Decision]:
@@ -215,7 +269,7 @@ class Simulation:
         self._teleported += libsumo.simulation.getStartingTeleportNumber()
         if not self.options.actuated:
             self._poll()
-        return self._frames()
+        return Frames(self)
 
     def _apply_states(self) -> None:
         changed = False
@@ -256,68 +310,52 @@ class Simulation:
 
     # -- detectors -----------------------------------------------------------------------
     def _write_detectors(self) -> Path:
-        range_m = self.cfg.detectors.range_m
-        rows = ["<additional>"]
-        for layout in self.network.layouts.values():
-            for lane in layout.in_lanes:
-                length = layout.lane_lengths_m[lane]
-                for det, (piece, start, end) in zip(_stretch_ids(layout, lane), _stretch(layout, lane, range_m)):
-                    rows.append(f'  <laneAreaDetector id={quoteattr(det)} lane={quoteattr(piece)} pos="{start:.2f}" '
-                                f'endPos="{end:.2f}" period="86400" file="NUL" speedThreshold="0.1"/>')
-                rows.append(f'  <inductionLoop id={quoteattr("stop:" + lane)} lane={quoteattr(lane)} '
-                            f'pos="{max(0.0, length - 0.5):.2f}" period="1" file="NUL"/>')
-            for lane in layout.out_lanes:
-                length = layout.lane_lengths_m[lane]
-                rows.append(f'  <laneAreaDetector id={quoteattr("out:" + lane)} lane={quoteattr(lane)} pos="0" '
-                            f'endPos="{min(range_m, length):.2f}" period="86400" file="NUL" speedThreshold="0.1"/>')
-        rows.append("</additional>")
-        path = self._workdir / "detectors.add.xml"
-        path.write_text("\n".join(rows) + "\n")
-        return path
+        return write_detectors(self.network, self.cfg.detectors.range_m, self._workdir / "detectors.add.xml")
 
-    def _frames(self) -> dict[str, DetectorFrame]:
-        area = libsumo.lanearea.getAllSubscriptionResults()
-        loops = libsumo.inductionloop.getAllSubscriptionResults()
-        n_var, h_var, s_var = _LANEAREA_VARS
-        frames = {}
-        for ident, executor in self.executors.items():
-            ins, outs = self._lanearea_ids[ident]
-            layout = executor.layout
-            counts, halting, speeds = [], [], []
-            for dets in ins:
-                if len(dets) == 1:
-                    v = area[dets[0]]
-                    n = int(v[n_var])
-                    counts.append(n)
-                    halting.append(int(v[h_var]))
-                    speeds.append(v[s_var] if n and v[s_var] >= 0.0 else 0.0)   # SUMO: -1 empty, NaN on a sub-metre piece
-                else:       # a stretch of lanes: sums, and the mean speed over its vehicles
-                    values = [area[d] for d in dets]
-                    ns = [int(v[n_var]) for v in values]
-                    counts.append(sum(ns))
-                    halting.append(sum(int(v[h_var]) for v in values))
-                    timed = [(v[s_var], k) for v, k in zip(values, ns) if k and v[s_var] >= 0.0]
-                    weight = sum(k for _, k in timed)
-                    speeds.append(sum(x * k for x, k in timed) / weight if weight else 0.0)
-            departures = tuple([int(loops[loop][_LOOP_PASSED]) for loop in self._loop_ids[ident]])
-            due = executor.due
-            if self.options.actuated:
-                view = self._actuated[ident]
-                phase, interval, elapsed = view.phase_index, view.interval, self.now_s - view.green_began_s
-                next_phase, green_s, due = (phase + 1) % len(layout.phases), tuple(view.greens_s), None
-            else:
-                phase, interval, elapsed = executor.phase_index, executor.interval, float(executor.elapsed_s)
-                next_phase, green_s = executor.next_phase_index, tuple([float(g) for g in executor.greens_s])
-            frames[ident] = DetectorFrame(
-                intersection=ident, stamp_s=self.now_s, phase_index=phase,
-                interval=interval, elapsed_s=elapsed,
-                decision_due=due is not None and due.stamp_s == self.now_s,
-                decision_id=executor.decision_id, next_phase_index=next_phase,
-                green_s=green_s,
-                lane_ids=layout.in_lanes, counts=tuple(counts), halting=tuple(halting),
-                speeds_mps=tuple(speeds), departures=departures,
-                out_lane_ids=layout.out_lanes, out_counts=tuple([int(area[det][n_var]) for det in outs]))
-        return frames
+    def _due_now(self, ident: str) -> bool:
+        due = self.executors[ident].due
+        return not self.options.actuated and due is not None and due.stamp_s == self.now_s
+
+    def _frame(self, ident: str) -> DetectorFrame:
+        """The DetectorFrame of `ident` at this second, read from its detectors."""
+        area = libsumo.lanearea
+        executor = self.executors[ident]
+        ins, outs = self._lanearea_ids[ident]
+        layout = executor.layout
+        counts, halting, speeds = [], [], []
+        for dets in ins:
+            if len(dets) == 1:
+                det = dets[0]
+                n = area.getLastStepVehicleNumber(det)
+                counts.append(n)
+                halting.append(area.getLastStepHaltingNumber(det))
+                speed = area.getLastStepMeanSpeed(det) if n else 0.0
+                speeds.append(speed if speed >= 0.0 else 0.0)    # SUMO: -1 empty, NaN on a sub-metre piece
+            else:       # a stretch of lanes: sums, and the mean speed over its vehicles
+                ns = [area.getLastStepVehicleNumber(d) for d in dets]
+                counts.append(sum(ns))
+                halting.append(sum(area.getLastStepHaltingNumber(d) for d in dets))
+                timed = [(area.getLastStepMeanSpeed(d), k) for d, k in zip(dets, ns) if k]
+                timed = [(x, k) for x, k in timed if x >= 0.0]
+                weight = sum(k for _, k in timed)
+                speeds.append(sum(x * k for x, k in timed) / weight if weight else 0.0)
+        passed = libsumo.inductionloop.getLastIntervalVehicleNumber
+        departures = tuple([passed(loop) for loop in self._loop_ids[ident]])
+        if self.options.actuated:
+            view = self._actuated[ident]
+            phase, interval, elapsed = view.phase_index, view.interval, self.now_s - view.green_began_s
+            next_phase, green_s = (phase + 1) % len(layout.phases), tuple(view.greens_s)
+        else:
+            phase, interval, elapsed = executor.phase_index, executor.interval, float(executor.elapsed_s)
+            next_phase, green_s = executor.next_phase_index, tuple([float(g) for g in executor.greens_s])
+        return DetectorFrame(
+            intersection=ident, stamp_s=self.now_s, phase_index=phase,
+            interval=interval, elapsed_s=elapsed, decision_due=self._due_now(ident),
+            decision_id=executor.decision_id, next_phase_index=next_phase,
+            green_s=green_s,
+            lane_ids=layout.in_lanes, counts=tuple(counts), halting=tuple(halting),
+            speeds_mps=tuple(speeds), departures=departures,
+            out_lane_ids=layout.out_lanes, out_counts=tuple([area.getLastStepVehicleNumber(det) for det in outs]))
 
     # -- SUMO's actuated reference -------------------------------------------------------
     def _read_actuated(self) -> None:

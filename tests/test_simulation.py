@@ -83,8 +83,7 @@ def test_frames_under_sumo_actuated_report_the_phase_sumo_runs(corridor):
     per_phase = 3 if cfg.signal.all_red_s > 0 else 2     # the corridor: green, yellow, all-red per phase
     seen = {i: set() for i in network.layouts}
     with Simulation(network, demand, SimulationOptions(seed=2, actuated=True)) as sim:
-        frames = sim.observe()
-        previous = frames
+        previous = dict(sim.observe())
         while not sim.done:
             sumo_phase = {i: libsumo.trafficlight.getPhase(i) for i in network.layouts}
             frames = sim.advance()
@@ -103,5 +102,29 @@ def test_frames_under_sumo_actuated_report_the_phase_sumo_runs(corridor):
                     ph = layout.phases[f.phase_index]
                     assert ran == p.elapsed_s and ph.min_green_s <= ran <= ph.max_green_s
                     seen[ident].add(f.phase_index)
-            previous = frames
+            previous = dict(frames)      # kept past the step: built now, while they are current
     assert all(seen[i] == set(range(len(network.layouts[i].phases))) for i in network.layouts)
+
+
+def test_frames_are_built_when_read_and_belong_to_their_second(corridor):
+    """A frame is read from the detectors when first asked for (so seconds nobody reads cost no
+    frame), `decision_due` needs none, and a frame of a past second is never handed out."""
+    cfg, network = corridor
+    demand = scenario_demand(cfg, network, "peak", duration_s=200, seed=0)
+    plan = start_plan(network, "peak")
+    with Simulation(network, demand, SimulationOptions(seed=0, start=plan.starts)) as sim:
+        for _ in range(150):
+            frames = sim.advance()
+        due = [i for i in frames if frames.decision_due(i)]
+        assert frames._built == {}                       # asking built nothing
+        frame = frames["int3"]
+        assert list(frames._built) == ["int3"] and frames["int3"] is frame
+        assert frame.stamp_s == sim.now_s and frame.decision_due == ("int3" in due)
+        assert sum(frame.counts) > 0 and sum(frame.halting) <= sum(frame.counts)
+        kept, unread = dict(frames), sim.observe()       # every frame built while current; none
+        sim.advance()
+        assert kept["int1"].stamp_s == sim.now_s - 1 and frames["int2"] is kept["int2"]
+        with pytest.raises(RuntimeError, match="int2 at t = 150 s was not read before"):
+            unread["int2"]
+        with pytest.raises(RuntimeError, match="moved on"):
+            unread.decision_due("int2")

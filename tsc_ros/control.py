@@ -72,9 +72,10 @@ def answer_due(controllers: Mapping[str, Controller], layouts: Mapping[str, Inte
                frames: Mapping[str, DetectorFrame]) -> list[GreenPlan]:
     """The plans for every decision that is due in `frames`."""
     plans = []
+    due = getattr(frames, "decision_due", None)     # sim_node.simulation.Frames: no frame built to ask
     for ident, controller in controllers.items():
-        frame = frames[ident]
-        if frame.decision_due:
+        if due(ident) if due is not None else frames[ident].decision_due:
+            frame = frames[ident]
             plan = controller.plan(frame, given_frames(layouts[ident], controller, frames))
             if plan is not None:
                 plans.append(plan)
