@@ -467,14 +467,14 @@ def _read_sumocfg(s: _Section, path: Path) -> tuple[Path, tuple[Path, ...], tupl
 
 
 def net_traffic_lights(net_file: Path) -> tuple[str, ...]:
-    """The ids of the traffic lights a `.net.xml` (or `.net.xml.gz`) defines programs for, in file
-    order, read without SUMO."""
+    """The ids of the road traffic lights a `.net.xml` (or `.net.xml.gz`) defines programs for, in
+    file order, read without SUMO."""
     opener = gzip.open if net_file.suffix == ".gz" else open
     ids: dict[str, None] = {}
     with opener(net_file, "rb") as handle:
         for _, elem in ET.iterparse(handle, events=("end",)):
-            if elem.tag == "tlLogic" and elem.get("id"):
-                ids.setdefault(elem.get("id"), None)
+            if elem.tag == "tlLogic" and elem.get("id") and not elem.get("type", "").startswith("rail"):
+                ids.setdefault(elem.get("id"), None)      # rail signals and crossings are no intersections
             if elem.tag not in ("phase", "param"):
                 elem.clear()
     return tuple(ids)
