@@ -91,6 +91,7 @@ from sim_node.simulation import Simulation
 from sim_node.episode import Episode, EpisodeSpec, episode_metrics, prepare_episode, running_metrics
 from sim_node.metrics import summarize
 from sim_node.ros_params import Param, add_live_callback, declare
+from sim_node.ros_teardown import close_node
 from sim_node.timing import NODE_CONTROLLERS
 
 MODES = ("lockstep", "realtime")
@@ -467,7 +468,7 @@ def main(argv: list[str] | None = None) -> int:
     from rclpy.experimental import EventsExecutor
 
     rclpy.init(args=argv)
-    node = None
+    node = executor = None
     code = 0
     try:
         try:
@@ -486,9 +487,7 @@ def main(argv: list[str] | None = None) -> int:
     except (KeyboardInterrupt, ExternalShutdownException):
         code = 130
     finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
+        close_node(executor, node)
     return code
 
 

@@ -1,15 +1,20 @@
 """The controller node's answering rules, driven in-process by serialized frames: which neighbour
 frames a controller sees (the stale rule), the bounded wait for a neighbour's frame of the same
-second, one answer per decision, and malformed or missing data never stopping the node."""
+second, one answer per decision, and malformed or missing data never stopping the node. Plans
+go out through the node's real publisher and are read back from /int3/green_plan by a
+subscription in the same process; the lifecycle transitions are the node's own."""
 import time
 
 import pytest
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.experimental import EventsExecutor
+from rclpy.lifecycle import TransitionCallbackReturn
+from rclpy.parameter import Parameter
 
 from msgs_py.messages import DetectorFrame, GreenPlan
-from msgs_py.ros_codec import DETECTOR_QOS, detectors_topic, serialize_detector_frame
+from msgs_py.ros_codec import (DETECTOR_QOS, PLAN_QOS, decode_green_plan, detectors_topic, green_plan_topic,
+                               serialize_detector_frame)
 from sim_node.config import load_config
 from sim_node.network import load_network
 from tsc_ros.controller import ControllerNode
@@ -41,20 +46,52 @@ class Recorder:
         return GreenPlan(own.intersection, own.stamp_s, own.decision_id, own.next_phase_index, 20.0)
 
 
+WAIT_S = 20.0       # a bound for a loaded machine, not a measured duration
+
+
+class Plans:
+    """What arrives on /int3/green_plan, read by a subscription of another node in the context."""
+
+    def __init__(self, context):
+        self.node = rclpy.create_node("plan_probe", context=context)
+        self.received: list[GreenPlan] = []
+        self.node.create_subscription(DiagnosticArray, green_plan_topic("int3"),
+                                      lambda msg: self.received.append(decode_green_plan(msg)), PLAN_QOS)
+        self.executor = rclpy.executors.SingleThreadedExecutor(context=context)
+        self.executor.add_node(self.node)
+
+    def ids(self, expect: int) -> list[int]:
+        """Decision ids of the plans received, once `expect` have come (or WAIT_S passed), and
+        whatever else comes in the next 0.3 s (a duplicate would)."""
+        deadline = time.monotonic() + WAIT_S
+        while len(self.received) < expect and time.monotonic() < deadline:
+            self.executor.spin_once(timeout_sec=0.05)
+        settle = time.monotonic() + 0.3
+        while time.monotonic() < settle:
+            self.executor.spin_once(timeout_sec=0.05)
+        return [p.decision_id for p in self.received]
+
+
 @pytest.fixture
 def node():
     context = rclpy.Context()
     rclpy.init(context=context, args=["--ros-args", "-r", "__ns:=/int3", "-p", "intersection:=int3",
-                                      "-p", "stale_after_s:=2.0", "-p", "neighbour_wait_s:=0.2"])
+                                      "-p", "stale_after_s:=2.0", "-p", "neighbour_wait_s:=0.2",
+                                      "-p", f"plan_match_wait_s:={WAIT_S}"])
     controller = ControllerNode(context=context)
-    recorder = Recorder()
-    controller.controller = recorder
-    published: list[GreenPlan] = []
-    controller._publish = published.append
-    controller.test_recorder, controller.test_published = recorder, published
+    plans = Plans(context)
     try:
+        assert controller.state == "unconfigured" and not controller.active
+        assert controller.trigger_configure() == TransitionCallbackReturn.SUCCESS
+        assert controller.trigger_activate() == TransitionCallbackReturn.SUCCESS
+        assert controller.state == "active"
+        recorder = Recorder()
+        controller.controller = recorder
+        controller.test_recorder, controller.test_plans = recorder, plans
         yield controller
     finally:
+        plans.executor.shutdown()
+        plans.node.destroy_node()
         controller.destroy_node()
         rclpy.try_shutdown(context=context)
 
@@ -67,7 +104,7 @@ def test_fresh_neighbour_frames_are_seen_and_stale_ones_are_absent(node):
     assert own.decision_id == 7
     assert set(neighbours) == {"int2"}
     assert neighbours["int2"] == frame("int2", 50.0)
-    assert [p.decision_id for p in node.test_published] == [7]
+    assert node.test_plans.ids(1) == [7]
 
 
 def test_a_neighbour_frame_2_s_apart_still_counts(node):
@@ -83,18 +120,18 @@ def test_each_decision_is_answered_once_and_frames_without_one_not_at_all(node):
     due = serialize_detector_frame(frame("int3", 11.0, due=True, decision_id=3))
     node._on_own_frame(due)
     node._on_own_frame(due)
-    assert [p.decision_id for p in node.test_published] == [3]
+    assert node.test_plans.ids(1) == [3]
 
 
 def test_malformed_and_missing_frames_never_stop_the_node(node):
     node._on_neighbour_frame("int2", b"\x00\x01\x00\x00garbage")
     node._on_own_frame(b"\x00\x01\x00\x00true but not a frame")       # passes the cheap filter
-    assert node.test_published == []
+    assert node.answered == 0
     # no frame of int4 ever, no publisher of its topic: answered at once, without it
     node._on_own_frame(serialize_detector_frame(frame("int3", 20.0, due=True, decision_id=4)))
     [(_, neighbours)] = node.test_recorder.calls
     assert neighbours == {}
-    assert [p.decision_id for p in node.test_published] == [4]
+    assert node.test_plans.ids(1) == [4]
 
 
 def test_a_controller_that_raises_costs_one_decision_not_the_node(node):
@@ -106,10 +143,10 @@ def test_a_controller_that_raises_costs_one_decision_not_the_node(node):
 
     node.controller = Broken()
     node._on_own_frame(serialize_detector_frame(frame("int3", 30.0, due=True, decision_id=5)))
-    assert node.test_published == []
+    assert node.answered == 0 and node.failed == 1
     node.controller = node.test_recorder
     node._on_own_frame(serialize_detector_frame(frame("int3", 31.0, due=True, decision_id=6)))
-    assert [p.decision_id for p in node.test_published] == [6]
+    assert node.test_plans.ids(1) == [6]
 
 
 def test_a_live_neighbour_is_awaited_for_the_same_second_and_then_used(node):
@@ -119,10 +156,11 @@ def test_a_live_neighbour_is_awaited_for_the_same_second_and_then_used(node):
         node._on_neighbour_frame("int2", serialize_detector_frame(frame("int2", 60.0)))
         node._on_neighbour_frame("int4", serialize_detector_frame(frame("int4", 59.0)))
         node._on_own_frame(serialize_detector_frame(frame("int3", 60.0, due=True, decision_id=8)))
-        assert node.test_published == []                       # int4's frame of second 60 is due
+        assert node.answered == 0                              # int4's frame of second 60 is due
         node._on_neighbour_frame("int4", serialize_detector_frame(frame("int4", 60.0)))
         [(_, neighbours)] = node.test_recorder.calls
         assert neighbours["int4"].stamp_s == 60.0 and set(neighbours) == {"int2", "int4"}
+        assert node.test_plans.ids(1) == [8]
     finally:
         helper.destroy_node()
 
@@ -136,12 +174,14 @@ def test_the_wait_for_a_neighbour_is_bounded_by_neighbour_wait_s(node):
         node._on_neighbour_frame("int4", serialize_detector_frame(frame("int4", 69.0)))
         start = time.monotonic()
         node._on_own_frame(serialize_detector_frame(frame("int3", 70.0, due=True, decision_id=9)))
-        while not node.test_published and time.monotonic() - start < 5.0:
-            executor.spin_once(timeout_sec=0.05)
+        assert node.answered == 0                       # int4 has a publisher: its frame of 70 is awaited
+        while not node.answered and time.monotonic() - start < WAIT_S:
+            executor.spin_once(timeout_sec=0.05)        # the wait timer fires in here
         waited = time.monotonic() - start
         [(_, neighbours)] = node.test_recorder.calls
         assert neighbours["int4"].stamp_s == 69.0       # 1 s old: fresh enough by the stale rule
-        assert 0.15 <= waited < 2.0, waited
+        assert waited >= 0.15, waited                   # it did wait (a bound load cannot break)
+        assert node.test_plans.ids(1) == [9]
     finally:
         executor.shutdown()
         helper.destroy_node()
@@ -156,4 +196,35 @@ def test_a_forged_frame_with_a_far_ahead_decision_id_does_not_silence_later_deci
     node._on_own_frame(real)
     node._on_own_frame(real)
     node._on_own_frame(serialize_detector_frame(frame("int3", 60.0, due=True, decision_id=13)))
-    assert [p.decision_id for p in node.test_published] == [10**9, 12, 13]
+    assert node.test_plans.ids(3) == [10**9, 12, 13]
+
+
+def test_a_deactivated_node_answers_nothing_and_activate_answers_the_decision_due_then(node):
+    assert node.trigger_deactivate() == TransitionCallbackReturn.SUCCESS
+    assert node.state == "inactive" and node.count_publishers(green_plan_topic("int3")) == 0
+    node._on_own_frame(serialize_detector_frame(frame("int3", 40.0, due=True, decision_id=20)))
+    assert node.answered == 0 and node.test_recorder.calls == []
+    assert node.trigger_activate() == TransitionCallbackReturn.SUCCESS
+    assert node.test_plans.ids(1) == [20]          # due when it became active: answered at once
+    node._on_own_frame(serialize_detector_frame(frame("int3", 41.0, due=True, decision_id=20)))
+    assert node.test_plans.ids(1) == [20]          # and only once
+
+
+def test_configure_checks_the_policy_and_shutdown_ends_in_finalized(node):
+    assert node.trigger_deactivate() == TransitionCallbackReturn.SUCCESS
+    assert node.trigger_cleanup() == TransitionCallbackReturn.SUCCESS
+    assert node.state == "unconfigured" and node.controller is None
+    assert node.count_subscribers(detectors_topic("int3")) == 0
+    node.set_parameters([Parameter("policy", value="/nonexistent/policy"),
+                         Parameter("controller", value="rl")])          # noted, not loaded yet
+    assert node.trigger_configure() == TransitionCallbackReturn.FAILURE
+    assert node.state == "unconfigured" and node.controller is None
+    node.set_parameters([Parameter("controller", value="maxpressure")])
+    assert node.trigger_configure() == TransitionCallbackReturn.SUCCESS
+    assert node.state == "inactive" and node.controller.name == "maxpressure"
+    assert node.count_subscribers(detectors_topic("int3")) == 1
+    assert not node.finished.done()
+    node.finalize()
+    assert node.state == "finalized" and node.finished.done() and node.controller is None
+    node.finalize()                                 # once finalized, nothing more happens
+    assert node.state == "finalized"

@@ -8,6 +8,7 @@ import sys
 import pytest
 import rclpy
 from rclpy.executors import SingleThreadedExecutor
+from rclpy.lifecycle import TransitionCallbackReturn
 from rclpy.parameter import Parameter, parameter_value_to_python
 from rclpy.parameter_client import AsyncParameterClient
 
@@ -60,6 +61,7 @@ def dump(client, call) -> dict:
 
 def test_controller_parameters_dump_completely_and_live_ones_take_effect(ros):
     node, client, call = ros(ControllerNode, "-r", "__ns:=/int3", "-p", "sim_timeout_s:=3")
+    assert node.trigger_configure() == TransitionCallbackReturn.SUCCESS    # builds the controller
     assert node.sim_timeout_s == 3.0 and isinstance(node.sim_timeout_s, float)   # an integer for a float
     dumped = dump(client, call)
     assert {p.name for p in CONTROLLER_PARAMETERS} | {"use_sim_time"} <= set(dumped)
@@ -84,6 +86,7 @@ def test_controller_parameters_dump_completely_and_live_ones_take_effect(ros):
     [result] = call(client.set_parameters([Parameter("policy", value=str(DEFAULT_POLICY_DIR)),
                                            Parameter("controller", value="rl")])).results[-1:]
     assert result.successful and node.controller.name == "rl"
+    assert node.controller.label == f"rl:{DEFAULT_POLICY_DIR.name}"          # what its plans say
 
 
 def test_sim_node_parameters_dump_completely_and_rate_is_live(ros):

@@ -79,7 +79,7 @@ def test_rl_controller_plans_equal_the_envs_greedy_torch_actions_on_the_same_fra
                 assert (answer.intersection, answer.decision_id, answer.phase_index) == \
                     (agent, frame.decision_id, q)
                 assert answer.green_s == frame.green_s[q] + env.deltas_s[action]
-                assert answer.controller == "rl"
+                assert answer.controller == f"rl:{controllers[agent].policy.directory.name}"
                 compared += 1
                 chosen.add(action)
             obs, _, _, _, infos = env.step(actions)

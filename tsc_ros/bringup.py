@@ -23,11 +23,18 @@ This module owns starting, watching and stopping the processes of a run. In orde
    (``--pin``, the default) the sim node gets the first one to itself and the controllers share
    the others: every frame it publishes wakes the controllers, and on a shared CPU those
    wake-ups preempt it (measured: lockstep about 1.5x faster pinned on a 2-CPU machine).
-4. Runs until the sim node finishes (it writes the report), then stops the controllers with
-   SIGINT, prints the metrics table (sim_node.metrics.format_table) and the ROS figures. Ctrl-C or
-   SIGTERM stops every child the same way (SIGKILL after a timeout).
+4. Drives the controllers' lifecycle (they are managed nodes, started with autostart off):
+   configure, then activate, each controller as soon as its lifecycle services answer
+   (tsc_ros.lifecycle, the standard lifecycle_msgs services); the sim node's handshake waits for
+   their plan publishers, which exist only once they are active. Runs until the sim node
+   finishes (it writes the report), then requests the shutdown transition of every controller,
+   which ends in finalized and the process's exit; one that does not answer within
+   SHUTDOWN_ANSWER_S gets SIGINT (the same transition, from inside), and SIGKILL after
+   STOP_TIMEOUT_S. Prints which controllers reached finalized, the metrics table
+   (sim_node.metrics.format_table) and the ROS figures. Ctrl-C or SIGTERM stops every child the
+   same way.
 5. A controller that exits while the sim node runs is restarted (``--restart``, the default; at
-   most MAX_RESTARTS times per controller). In lockstep the decisions it misses meanwhile fall
+   most MAX_RESTARTS times per controller) and brought to active again. In lockstep the decisions it misses meanwhile fall
    back to the previous green and count as missed. The run goes on and writes its report, and
    the exit status is still 1, with an error line naming the controller and its restarts
    (tests/faults/test_fault_processes.py). A sim node that dies ends the run: bringup stops the
@@ -40,8 +47,9 @@ This module owns starting, watching and stopping the processes of a run. In orde
    with the others, after it has read what was still in flight (docs/recording.md). ``--fcd``
    keeps SUMO's floating car data for tsc_ros.plot's time-space diagram.
 
-Exit status: 0 when every node ran and stopped cleanly, 1 when any node failed (even if restarted),
-2 for bad input, 128 + signal number when interrupted.
+Exit status: 0 when every node ran and stopped cleanly (every controller finalized), 1 when any
+node failed (even if restarted, or refused a transition), 2 for bad input, 128 + signal number
+when interrupted.
 
 Default controller: rl with the shipped policy params/policies/corridor_mappo_neighbor_randomized/
 when that directory exists, else fixed (the log says which).
@@ -61,7 +69,10 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import rclpy
 import yaml
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.signals import SignalHandlerOptions
 
 from msgs_py.names import green_plan_topic, ros_name
 from sim_node.config import ConfigError, load_config
@@ -69,15 +80,17 @@ from sim_node.episode import EpisodeSpec, run_info
 from sim_node.layout import Network, write_network
 from sim_node.metrics import format_table
 from sim_node.network import load_network
+from sim_node.ros_teardown import close_node
 from sim_node.timing import NODE_CONTROLLERS
+from tsc_ros.lifecycle import ManagedNode
 from tsc_ros.rl_controller import DEFAULT_POLICY_DIR as DEFAULT_POLICY
-from tsc_ros.rosenv import RosEnvironmentError, ros_environment
+from tsc_ros.rosenv import RosEnvironmentError, apply_ros_environment, ros_environment
 MAX_RESTARTS = 3
-# SIGINT to SIGKILL: 26 nodes tearing down DDS at once on a loaded 2-core machine have taken
-# over 10 s, and more than 20 s, for one of them, which a clean shutdown must not turn into a
-# failure. A controller that hangs in teardown prints its threads' tracebacks after
-# tsc_ros.controller.TEARDOWN_REPORT_S, before this kill.
-STOP_TIMEOUT_S = 45.0
+# The shutdown transition asked, no answer yet: SIGINT (the node runs the same transition itself).
+SHUTDOWN_ANSWER_S = 10.0
+# Stop asked (transition or signal) to SIGKILL. A node that has not finished its teardown by
+# tsc_ros.controller.TEARDOWN_REPORT_S prints its threads' tracebacks before this kill.
+STOP_TIMEOUT_S = 20.0
 _POLL_S = 0.05
 
 
@@ -197,7 +210,7 @@ def node_parameters(plan: RunPlan, report: Path, network_file: Path) -> dict:
             "intersection": ident, "config": str(plan.config), "network": str(network_file),
             "controller": plan.controller,
             "policy": str(plan.policy or ""), "scenario": args.scenario, "use_sim_time": True,
-            "sim_timeout_s": sim_timeout_s}}
+            "sim_timeout_s": sim_timeout_s, "autostart": False}}
     return params
 
 
@@ -211,16 +224,45 @@ class Child:
     given_up: bool = False          # exited, restarts used up or off: left down
     cpus: set[int] | None = None    # CPU affinity (None: inherit)
     failures: list[str] = field(default_factory=list)
+    managed: ManagedNode | None = None   # a lifecycle node: driven to active, at the end to finalized
 
 
 class Bringup:
     """Starts, watches and stops the children of one run."""
 
-    def __init__(self, env: dict[str, str], run_dir: Path, restart: bool):
+    def __init__(self, env: dict[str, str], run_dir: Path, restart: bool, node=None):
         self.env, self.run_dir, self.restart = env, run_dir, restart
+        self.node = node                # the lifecycle manager's rclpy node
+        self.executor = None
+        if node is not None:
+            self.executor = SingleThreadedExecutor(context=node.context)
+            self.executor.add_node(node)
         self.children: list[Child] = []
         self._print_lock = threading.Lock()
         self.stop_signal: int | None = None
+
+    def manage(self, child: Child, name: str) -> None:
+        """`child` runs the managed node `name`: bring it to active once it is up."""
+        child.managed = ManagedNode(self.node, name)
+        child.managed.bring_up()
+
+    def pause(self) -> None:
+        """One poll interval, spent answering the lifecycle services' responses."""
+        if self.executor is None:
+            time.sleep(_POLL_S)
+            return
+        self.executor.spin_once(timeout_sec=_POLL_S)
+        for child in self.children:
+            managed = child.managed
+            if managed is None or child.popen.poll() is not None:
+                continue
+            was = managed.reached, managed.error
+            managed.step()
+            if managed.error is not None and was[1] is None:
+                child.failures.append(managed.error)
+                self.say(f"{child.name} {managed.error}")
+            elif managed.reached and not was[0]:
+                self.say(f"{child.name} {managed.state}")
 
     def say(self, text: str) -> None:
         with self._print_lock:
@@ -249,23 +291,41 @@ class Bringup:
                 self.say(f"cannot pin {child.name} to CPUs {sorted(child.cpus)}: {error}")
         child.reader = threading.Thread(target=self._pump, args=(child, child.popen.stdout), daemon=True)
         child.reader.start()
+        if child.managed is not None:
+            child.managed.restart()
         if child not in self.children:
             self.children.append(child)
 
     def stop_all(self) -> None:
-        """SIGINT to every running child (rclpy shuts down cleanly), SIGKILL after the timeout."""
+        """The shutdown transition to every running managed child, SIGINT to the others (rclpy
+        shuts down cleanly) and to a managed one that does not answer within
+        SHUTDOWN_ANSWER_S, SIGKILL to whatever still runs after STOP_TIMEOUT_S."""
         running = [c for c in self.children if c.popen.poll() is None]
         for child in running:
-            child.popen.send_signal(signal.SIGINT)
-        deadline = time.monotonic() + STOP_TIMEOUT_S
+            if child.managed is not None:
+                child.managed.shut_down()
+            else:
+                child.popen.send_signal(signal.SIGINT)
+        asked = time.monotonic()
+        deadline = asked + STOP_TIMEOUT_S
+        signalled = {id(c) for c in running if c.managed is None}
+        while any(c.popen.poll() is None for c in running) and time.monotonic() < deadline:
+            self.pause()
+            for child in running:
+                if (id(child) not in signalled and child.popen.poll() is None
+                        and time.monotonic() - asked > SHUTDOWN_ANSWER_S and not child.managed.reached):
+                    self.say(f"{child.name} did not answer the shutdown transition within "
+                             f"{SHUTDOWN_ANSWER_S:g} s: SIGINT")
+                    child.popen.send_signal(signal.SIGINT)
+                    signalled.add(id(child))
         for child in running:
-            try:
-                child.popen.wait(timeout=max(deadline - time.monotonic(), 0.1))
-            except subprocess.TimeoutExpired:
+            if child.popen.poll() is None:
                 self.say(f"{child.name} did not stop within {STOP_TIMEOUT_S:g} s: killing it")
                 child.popen.kill()
                 child.popen.wait(timeout=STOP_TIMEOUT_S)
                 child.failures.append("killed at shutdown")
+            elif child.managed is not None and not child.managed.reached:
+                child.failures.append("did not reach finalized")
         for child in self.children:
             if child.reader is not None:
                 child.reader.join(timeout=STOP_TIMEOUT_S)
@@ -287,7 +347,7 @@ class Bringup:
                 else:
                     child.given_up = True
                     self.say(f"{child.name} exited with status {code}; not restarting it")
-            time.sleep(_POLL_S)
+            self.pause()
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -313,7 +373,12 @@ def main(argv: list[str] | None = None) -> int:
     params_file = run_dir / "params.yaml"
     params_file.write_text(yaml.safe_dump(node_parameters(plan, report, network_file), sort_keys=False))
 
-    bringup = Bringup(env, run_dir, args.restart)
+    # bringup itself is on the graph too: the lifecycle manager of the controllers
+    apply_ros_environment(int(env["ROS_DOMAIN_ID"]))
+    context = rclpy.Context()
+    rclpy.init(context=context, signal_handler_options=SignalHandlerOptions.NO)
+    manager = rclpy.create_node("bringup", context=context)
+    bringup = Bringup(env, run_dir, args.restart, manager)
     for text in messages:
         bringup.say(text)
     domain = env["ROS_DOMAIN_ID"]
@@ -339,6 +404,8 @@ def main(argv: list[str] | None = None) -> int:
             child.cpus = set(cpus[1:])
         bringup.say(f"sim_node on CPU {cpus[0]}, controllers on CPU {', '.join(map(str, cpus[1:]))}")
     try:
+        for ident, child in zip(plan.ids, controllers):
+            bringup.manage(child, f"/{ros_name(ident)}/controller")
         for child in (*helpers, *controllers, sim):
             bringup.start(child)
         bringup.say(f"started sim_node and {len(controllers)} {plan.controller} controllers "
@@ -348,6 +415,10 @@ def main(argv: list[str] | None = None) -> int:
         bringup.stop_all()
         for s, handler in previous.items():
             signal.signal(s, handler)
+        close_node(bringup.executor, manager, context)
+    finalized = [c.name for c in controllers if c.managed.reached and c.managed.goal == "finalized"]
+    if len(finalized) == len(controllers):
+        bringup.say(f"every controller reached finalized ({len(controllers)})")
 
     if bringup.stop_signal is not None:
         bringup.say(f"stopped by signal {signal.Signals(bringup.stop_signal).name}")

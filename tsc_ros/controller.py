@@ -35,6 +35,21 @@ intersection's layout (a frame of the wrong length), are logged (once per topic 
 ignored: a neighbour's counts as absent, an own frame is not answered. Missing data never stops
 the node.
 
+Lifecycle: the node is a managed node (rclpy.lifecycle, the standard lifecycle_msgs services,
+so `ros2 lifecycle get|set /<id>/controller` works). It starts unconfigured with its parameters
+declared; configure builds the controller (loads and checks the policy; a failure leaves the node
+unconfigured and logs why) and subscribes to the frames it reads; activate creates the plan
+publisher and answers from then on (a decision that is due at that moment included);
+deactivate removes the plan publisher, so the node stops answering and the sim node's signal
+executor keeps the previous green (a missed decision, logged and counted there); cleanup drops
+the controller and the subscriptions; shutdown, from any state, ends in finalized and the
+process exits 0. SIGINT and SIGTERM are the same shutdown transition. With `autostart` (the
+default) the node configures and activates itself at start-up and exits 2 if configure fails;
+bringup starts its controllers with autostart off and drives the transitions itself
+(tsc_ros.lifecycle). A live set of `policy` or `controller` in a configured node builds and
+checks the new controller first and swaps it in between two decisions, so a running
+intersection changes its policy without a restart and without a missed decision.
+
 The sim node gone: once frames have arrived, if no message arrives on the own /<id>/detectors
 for `sim_timeout_s` of wall time (default 10 s; 0: never), the node logs that the sim node is
 gone and exits with status 0. DDS alone would take the participant lease (20 s) to notice a
@@ -46,6 +61,7 @@ from __future__ import annotations
 
 import dataclasses
 import faulthandler
+import functools
 import signal
 import sys
 import threading
@@ -56,7 +72,7 @@ import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.clock import Clock, ClockType
 from rclpy.executors import ExternalShutdownException
-from rclpy.node import Node
+from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from rclpy.task import Future
 
 from msgs_py.messages import DetectorFrame, GreenPlan, MessageError
@@ -67,6 +83,7 @@ from msgs_py.ros_codec import (DETECTOR_QOS, DIAGNOSTICS_QOS, DIAGNOSTICS_TOPIC,
 from sim_node.config import ConfigError, load_config
 from sim_node.layout import IntersectionLayout, Network, cached_network, read_network
 from sim_node.ros_params import Param, ParameterError, add_live_callback, declare
+from sim_node.ros_teardown import close_node
 from sim_node.timing import NODE_CONTROLLERS, check_controller, start_plan
 from tsc_ros.control import Controller, make_controller, watched
 _DUE_MARK = b"true"
@@ -74,7 +91,8 @@ _MATCH_POLL_S = 0.005
 _SPIN_SLICE_S = 1.0
 _WATCHDOG_PERIOD_S = 0.5
 HEALTH_PERIOD_S = 1.0       # wall s between /diagnostics messages
-TEARDOWN_REPORT_S = 15.0    # stop requested and still running: dump every thread's traceback
+TEARDOWN_REPORT_S = 10.0    # stop requested and still running: dump every thread's traceback
+SUCCESS, FAILURE = TransitionCallbackReturn.SUCCESS, TransitionCallbackReturn.FAILURE
 
 
 USAGE = """usage: python -m tsc_ros.controller --ros-args -r __ns:=/<id> [-p NAME:=VALUE ...] [--params-file FILE]
@@ -171,10 +189,26 @@ PARAMETERS = (
           lo=0.0, live=True),
     Param("sim_timeout_s", 10.0, "wall s without own frames after which the sim node counts as gone and "
                                  "the node exits 0 (0: never)", lo=0.0),
+    Param("autostart", True, "configure and activate at start-up, exit 2 if configure fails (false: stay "
+                             "unconfigured until a lifecycle manager, bringup or `ros2 lifecycle set`, "
+                             "drives the transitions)"),
 )
 
 
-class ControllerNode(Node):
+def _transition(callback):
+    """A lifecycle callback that logs what it raised (rclpy turns an exception into ERROR
+    without a word) and then reports ERROR."""
+    @functools.wraps(callback)
+    def run(self, state: LifecycleState) -> TransitionCallbackReturn:
+        try:
+            return callback(self, state)
+        except Exception as error:
+            self.get_logger().error(f"{callback.__name__[3:]} failed: {type(error).__name__}: {error}")
+            return TransitionCallbackReturn.ERROR
+    return run
+
+
+class ControllerNode(LifecycleNode):
     """Answers the decisions of one intersection from its own and its neighbours' frames."""
 
     def __init__(self, **node_options):
@@ -185,20 +219,25 @@ class ControllerNode(Node):
         self.neighbour_wait_s = self.params["neighbour_wait_s"]
         self.plan_match_wait_s = self.params["plan_match_wait_s"]
         self.sim_timeout_s = self.params["sim_timeout_s"]
-        built = self._build(self.params["controller"], self.params["policy"])
-        self.finished = Future()         # done when the sim node is gone
+        self.autostart = self.params["autostart"]
+        self.finished = Future()         # done when finalized (or the sim node is gone)
+        self.sim_gone = False
         self._last_own_at: float | None = None
 
-        # built last: the sim node's handshake takes matched topics as "controller ready"
-        self._plan_pub = self.create_publisher(DiagnosticArray, green_plan_topic(self.ident), PLAN_QOS)
+        # configure builds these; activate adds the plan publisher
+        self.kind = self.params["controller"]
+        self.controller: Controller | None = None
+        self.layout: IntersectionLayout | None = None
+        self.watched: tuple[str, ...] = ()
+        self._shapes: dict = {}
+        self._frame_subs: dict = {}
+        self._plan_pub = None
         self._latest: dict[str, bytes] = {}
         self._decoded: dict[str, tuple[bytes, DetectorFrame | None]] = {}
         self._warned: set[str] = set()
         self._pending: DetectorFrame | None = None
         self._pending_deadline = 0.0
         self._answered_id = -1
-        self._subscribed: set[str] = set()
-        self._install(*built)
         # health, on /diagnostics once per wall second
         self.answered = 0                 # decisions answered with a plan
         self.failed = 0                   # due decisions the controller failed to answer
@@ -215,6 +254,84 @@ class ControllerNode(Node):
                               clock=Clock(clock_type=ClockType.STEADY_TIME))
         add_live_callback(self, PARAMETERS, self._apply_parameters)
 
+    @property
+    def state(self) -> str:
+        """The lifecycle state: unconfigured, inactive, active, finalized (or a transition)."""
+        return self._state_machine.current_state[1]
+
+    @property
+    def active(self) -> bool:
+        return self._plan_pub is not None
+
+    # -- the lifecycle -------------------------------------------------------------------
+    @_transition
+    def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
+        try:
+            self._install(*self._build(self.params["controller"], self.params["policy"]))
+        except (ControllerNodeError, ConfigError, ValueError) as error:
+            self.get_logger().error(str(error))
+            return FAILURE
+        return SUCCESS
+
+    @_transition
+    def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        # the sim node's handshake takes a plan publisher as "controller ready"
+        self._plan_pub = self.create_publisher(DiagnosticArray, green_plan_topic(self.ident), PLAN_QOS)
+        self.get_logger().info(f"active: answering the decisions of {self.ident} ({self._label()})")
+        frame = self.frame(self.ident)      # a decision due right now is answered, not missed
+        if frame is not None and frame.decision_due and frame.decision_id != self._answered_id:
+            self._take_due(frame)
+        return SUCCESS
+
+    @_transition
+    def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self._stop_answering()
+        self.get_logger().info(f"inactive: not answering; the signal executor keeps the previous green of "
+                               f"{self.ident}")
+        return SUCCESS
+
+    @_transition
+    def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self._release()
+        self.get_logger().info("unconfigured: controller and subscriptions released")
+        return SUCCESS
+
+    @_transition
+    def on_shutdown(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self._release()
+        self.get_logger().info(f"finalized (from {state.label})")
+        if not self.finished.done():
+            self.finished.set_result(True)
+        return SUCCESS
+
+    @_transition
+    def on_error(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self._release()
+        return SUCCESS                       # back to unconfigured
+
+    def finalize(self) -> None:
+        """The shutdown transition, from whatever primary state the node is in (SIGINT,
+        SIGTERM, the sim node gone); nothing if it is finalized already."""
+        if self.state != "finalized":
+            self.trigger_shutdown()
+
+    def _stop_answering(self) -> None:
+        self._wait_timer.cancel()
+        self._pending = None
+        if self._plan_pub is not None:
+            self.destroy_publisher(self._plan_pub)
+            self._plan_pub = None
+
+    def _release(self) -> None:
+        """Back to what __init__ left: no plan publisher, no controller, no subscriptions."""
+        self._stop_answering()
+        for subscription in self._frame_subs.values():
+            self.destroy_subscription(subscription)
+        self._frame_subs.clear()
+        self._latest.clear()
+        self._decoded.clear()
+        self.controller, self.layout, self.watched = None, None, ()
+
     # -- building and swapping the controller ----------------------------------------------
     def _build(self, kind: str, policy: str) -> tuple[str, Network, IntersectionLayout, Controller]:
         neighbours = tuple(self.params["neighbours"]) or None       # []: the config's topology
@@ -229,33 +346,40 @@ class ControllerNode(Node):
         # what a frame of each intersection read here must look like
         self._shapes = {i: (network.layouts[i].in_lanes, network.layouts[i].out_lanes, len(network.layouts[i].phases))
                         for i in (self.ident, *self.watched)}
-        if self.ident not in self._subscribed:
-            self.create_subscription(DiagnosticArray, detectors_topic(self.ident), self._on_own_frame,
-                                     DETECTOR_QOS, raw=True)
-            self._subscribed.add(self.ident)
+        if self.ident not in self._frame_subs:
+            self._frame_subs[self.ident] = self.create_subscription(
+                DiagnosticArray, detectors_topic(self.ident), self._on_own_frame, DETECTOR_QOS, raw=True)
         for n in self.watched:
-            if n not in self._subscribed:
-                self.create_subscription(DiagnosticArray, detectors_topic(n),
-                                         lambda raw, n=n: self._on_neighbour_frame(n, raw), DETECTOR_QOS, raw=True)
-                self._subscribed.add(n)
+            if n not in self._frame_subs:
+                self._frame_subs[n] = self.create_subscription(
+                    DiagnosticArray, detectors_topic(n), lambda raw, n=n: self._on_neighbour_frame(n, raw),
+                    DETECTOR_QOS, raw=True)
         self.get_logger().info(f"{kind} controller for {self.ident}; listens to "
                                f"{', '.join(self.watched) or 'no other intersection'}")
+
+    def _label(self) -> str:
+        if self.controller is None:
+            return self.kind
+        return getattr(self.controller, "label", self.controller.name)
 
     def _make_wait_timer(self):
         return self.create_timer(max(self.neighbour_wait_s, 1e-3), self._on_wait_timeout,
                                  clock=Clock(clock_type=ClockType.STEADY_TIME), autostart=False)
 
     def _apply_parameters(self, changes: Mapping) -> None:
-        """The on-set callback's work (it runs between two callbacks, so never inside a decision)."""
+        """The on-set callback's work (it runs between two callbacks, so never inside a decision).
+        Unconfigured, a new controller or policy is only noted: configure loads and checks it."""
         if "controller" in changes or "policy" in changes:
             kind = changes.get("controller", self.kind)
             policy = changes.get("policy", self.params["policy"])
-            try:
-                built = self._build(kind, policy)
-            except (ControllerNodeError, ConfigError, ValueError) as error:
-                raise ParameterError(f"controller {kind!r} with policy {policy!r} not taken: {error}") from None
+            if self.controller is not None:
+                try:
+                    built = self._build(kind, policy)
+                except (ControllerNodeError, ConfigError, ValueError) as error:
+                    raise ParameterError(f"controller {kind!r} with policy {policy!r} not taken: {error}") from None
+                self._install(*built)
+            self.kind = kind
             self.params.update(controller=kind, policy=policy)
-            self._install(*built)
         for name in ("stale_after_s", "neighbour_wait_s", "plan_match_wait_s"):
             if name in changes:
                 setattr(self, name, changes[name])
@@ -316,8 +440,11 @@ class ControllerNode(Node):
         # one answer per decision: a repeat of the last answered one is dropped; any other id is
         # answered (the sim node takes only the plan of the decision it owes), so a forged frame
         # with a far-ahead id costs one rejected plan, not the decisions that follow
-        if frame is None or not frame.decision_due or frame.decision_id == self._answered_id:
+        if frame is None or not frame.decision_due or frame.decision_id == self._answered_id or not self.active:
             return
+        self._take_due(frame)
+
+    def _take_due(self, frame: DetectorFrame) -> None:
         self._pending = frame
         self._pending_since = time.monotonic()
         self._pending_deadline = self._pending_since + self.neighbour_wait_s
@@ -336,7 +463,8 @@ class ControllerNode(Node):
         if silent_s > self.sim_timeout_s:
             self.get_logger().warning(
                 f"no message on {detectors_topic(self.ident)} for {silent_s:.1f} s (sim_timeout_s "
-                f"{self.sim_timeout_s:g}): the sim node is gone; exiting")
+                f"{self.sim_timeout_s:g}): the sim node is gone; shutting down")
+            self.sim_gone = True
             self.finished.set_result(True)
 
     def _on_wait_timeout(self) -> None:
@@ -368,7 +496,7 @@ class ControllerNode(Node):
         except Exception as error:   # a controller bug must cost one decision, not the node
             self.failed += 1
             self._last_failed = True
-            self._warn_once("plan", f"{self.kind} controller failed on decision {frame.decision_id}: "
+            self._warn_once("plan", f"{self._label()} controller failed on decision {frame.decision_id}: "
                                     f"{type(error).__name__}: {error}; no plan sent")
             return
         self._last_failed = False
@@ -378,11 +506,14 @@ class ControllerNode(Node):
             self._last_latency_ms = (time.monotonic() - self._pending_since) * 1e3
 
     def _publish_health(self) -> None:
-        """One status: ERROR when the last decision failed or the sim node is gone, WARN when a
-        watched intersection was absent (stale or silent) at the last decision, else OK."""
-        if self._last_failed or self.finished.done():
+        """One status: ERROR when the last decision failed or the sim node is gone, WARN when the
+        node is not active (it answers nothing) or a watched intersection was absent (stale or
+        silent) at the last decision, else OK."""
+        if self._last_failed or self.sim_gone:
             level = "ERROR"
-            text = "the sim node is gone" if self.finished.done() else "the controller failed on the last decision"
+            text = "the sim node is gone" if self.sim_gone else "the controller failed on the last decision"
+        elif not self.active:
+            level, text = "WARN", f"{self.state}: not answering decisions"
         elif self._stale:
             level, text = "WARN", f"absent at the last decision: {', '.join(self._stale)}"
         else:
@@ -391,8 +522,9 @@ class ControllerNode(Node):
         policy = self.params["policy"] if self.kind == "rl" else ""
         self._health_pub.publish(encode_health(self.get_clock().now().to_msg(), [(
             level, f"{self.ident}/controller", self.ident, text, (
-                ("controller", self.kind), ("policy", policy), ("answered_decisions", self.answered),
-                ("missed_decisions", self.failed), ("stale_neighbours", ",".join(self._stale)),
+                ("state", self.state), ("controller", self._label()), ("policy", policy),
+                ("answered_decisions", self.answered), ("missed_decisions", self.failed),
+                ("stale_neighbours", ",".join(self._stale)),
                 ("last_decision_latency_ms", self._last_latency_ms), ("last_frame_age_s", age_s)))]))
 
     def _publish(self, plan: GreenPlan) -> None:
@@ -426,7 +558,7 @@ def main(argv: list[str] | None = None) -> int:
 
     for signum in (signal.SIGINT, signal.SIGTERM):
         signal.signal(signum, request_stop)
-    node = None
+    node = executor = None
     try:
         try:
             node = ControllerNode()
@@ -435,19 +567,23 @@ def main(argv: list[str] | None = None) -> int:
             return 2
         executor = EventsExecutor()
         executor.add_node(node)
+        if node.autostart:
+            if node.trigger_configure() != SUCCESS:
+                return 2                  # on_configure logged the one line saying why
+            node.trigger_activate()
         # Not executor.spin(): EventsExecutor.spin() of rclpy 7.1 (Jazzy) busy-waits and never
         # sees SIGINT/SIGTERM. Spinning on a future that never completes stays inside the
         # executor between messages (spin_once returns to Python after every one, about 1.6x
         # the CPU per message) and returns at each slice, so a shutdown is noticed.
         while rclpy.ok() and not stop.is_set() and not node.finished.done():
             executor.spin_until_future_complete(node.finished, timeout_sec=_SPIN_SLICE_S)
+        node.finalize()          # a signal or the sim node gone: the same transition to finalized
     except ExternalShutdownException:     # the context was shut down from elsewhere
         pass
     finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
-        faulthandler.cancel_dump_traceback_later()
+        # the hang report stays armed until the process is gone: a teardown that hangs says where
+        close_node(executor, node)
+    return 0
     return 0
 
 

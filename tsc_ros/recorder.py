@@ -49,6 +49,7 @@ from msgs_py.ros_cdr import CdrError, read_header
 from msgs_py.ros_codec import CLOCK_TOPIC, DIAGNOSTICS_TOPIC, run_topics
 from sim_node.config import ConfigError, load_config
 from sim_node.ros_params import Param, declare
+from sim_node.ros_teardown import close_node
 
 PARAMETERS = (
     Param("config", "corridor.yaml", "corridor YAML: which intersections' topics to record"),
@@ -158,7 +159,7 @@ def main(argv: list[str] | None = None) -> int:
     rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
     for signum in (signal.SIGINT, signal.SIGTERM):
         signal.signal(signum, lambda *_: stop.set())
-    node = None
+    node = executor = None
     never = Future()
     try:
         try:
@@ -180,9 +181,7 @@ def main(argv: list[str] | None = None) -> int:
     except ExternalShutdownException:
         pass
     finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
+        close_node(executor, node)
     return 0
 
 

@@ -153,6 +153,7 @@ def play(bag: Bag, topics: list[str], rate: float, wait_s: float, compare: bool,
     from rosgraph_msgs.msg import Clock
 
     from msgs_py.ros_codec import CLOCK_TOPIC, PLAN_INBOX_QOS, deserialize_detector_frame
+    from sim_node.ros_teardown import close_node
 
     rclpy.init()
     node = rclpy.create_node("replay")
@@ -224,8 +225,7 @@ def play(bag: Bag, topics: list[str], rate: float, wait_s: float, compare: bool,
         return report(plan_differences(recorded, produced, live), compared, live,
                       f"compare live controllers with {bag.path.name}")
     finally:
-        node.destroy_node()
-        rclpy.try_shutdown()
+        close_node(executor, node)
 
 
 def _parser() -> argparse.ArgumentParser:

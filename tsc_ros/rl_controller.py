@@ -100,6 +100,8 @@ def load_policy_for(network: Network, policy_dir: str | Path | None = None) -> L
 class RLController:
     """Answers one intersection's decisions with the policy's greedy Delta-t for the next green.
 
+    Its plans name the controller and the policy: `rl:<the artifact directory's name>`
+    (`rl:corridor_mappo_neighbor_randomized` for the shipped one), so a policy swap shows in them.
     The observation comes from the intersection's own frame and its neighbours' frames, laid out
     as the policy's observation spec says (a neighbour whose frame is missing fills its slot
     with zeros and presence 0, as in training). Cyclic: it never picks the phase.
@@ -115,6 +117,7 @@ class RLController:
             raise PolicyMismatchError(policy.directory, "intersections", layout.id,
                                       policy.manifest["intersections"])
         self.layout, self.policy = layout, policy
+        self.label = f"{self.name}:{policy.directory.name}"
         self.agent_index = policy.agent_index(layout.id)
         # the other intersections the observation has slots for: the neighbours (`neighbor`
         # scope), every other intersection (`global`), none (`local`); a ROS node subscribes to these
@@ -133,4 +136,4 @@ class RLController:
 
     def plan(self, frame: DetectorFrame, neighbours: Mapping[str, DetectorFrame] | None = None) -> GreenPlan:
         delta_s = self.policy.deltas_s[self.action(frame, neighbours or {})]
-        return plan_from_action(frame, delta_s, self.name)
+        return plan_from_action(frame, delta_s, self.label)
