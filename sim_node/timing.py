@@ -18,9 +18,10 @@ which the executor runs acyclic (`ACYCLIC_CONTROLLERS`).
 """
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
 
-from .config import ConfigError, CorridorConfig
+from .config import ConfigError, CorridorConfig, FixedTimeSpec
 from .demand import base_turning_ratios, enumerate_routes
 from .executor import SignalStart
 from .layout import IntersectionLayout, Network
@@ -84,12 +85,19 @@ def fixed_time_plan(network: Network, scenario: str = "peak") -> FixedTimePlan:
     cfg = network.config
     if cfg.route_demand:
         return program_plan(network)
-    ft = cfg.fixed_time
+    return webster_plan(network.layouts, expected_link_flows(network, scenario), cfg.fixed_time)
+
+
+def webster_plan(layouts: Mapping[str, IntersectionLayout], flows: Mapping[tuple[str, int], float],
+                 ft: FixedTimeSpec) -> FixedTimePlan:
+    """Webster's plan for veh/h `flows` on (intersection, link index): per phase the critical
+    lane flow ratio y (lane flows in through-car equivalents over the saturation flow), per
+    intersection C = (1.5 L + 5) / (1 - Y) clipped to [min_cycle_s, max_cycle_s], the longest
+    of them for all, greens split in proportion to y, and a green wave at progression speed."""
     lost_s = ft.lost_time_per_phase_s
-    flows = expected_link_flows(network, scenario)
     ratios: dict[str, list[float]] = {}
     cycles = {}
-    for ident, layout in network.layouts.items():
+    for ident, layout in layouts.items():
         y = []
         for phase in layout.phases:
             # lane flows in through-car equivalents while this phase runs: a left turn that
@@ -108,10 +116,10 @@ def fixed_time_plan(network: Network, scenario: str = "peak") -> FixedTimePlan:
         cycles[ident] = min(max(c0, ft.min_cycle_s), ft.max_cycle_s)
     cycle = int(round(max(cycles.values())))
     starts = {}
-    xs = {i: l.position_m[0] for i, l in network.layouts.items()}
+    xs = {i: l.position_m[0] for i, l in layouts.items()}
     west = min(xs.values())
     v = ft.progression_speed_kmh / 3.6
-    for ident, layout in network.layouts.items():
+    for ident, layout in layouts.items():
         greens = _split(layout, ratios[ident], cycle - sum(p.transition_s for p in layout.phases))
         offset = int(round((xs[ident] - west) / v)) % cycle
         starts[ident] = SignalStart(tuple(greens), offset)

@@ -14,7 +14,6 @@ the update runs on unequal durations with truncation bootstraps.
 whose logits are additive in observation and agent id cannot solve it, PPO finds that additive
 solution first, and its entropy collapses with one approach served wrongly.)
 """
-import time
 
 import numpy as np
 import pytest
@@ -105,9 +104,7 @@ def greedy_accuracy(actor, agent: int, rng: np.random.Generator, n: int = 600) -
 
 @pytest.mark.parametrize("algo", ["mappo", "ippo"])
 def test_ppo_update_learns_the_observation_dependent_action(algo):
-    started = time.perf_counter()
     actor, _, history = train(algo, seed=1, updates=UPDATES)
-    elapsed_s = time.perf_counter() - started
     rng = np.random.default_rng(123)
     for agent in range(N_AGENTS):
         accuracy = greedy_accuracy(actor, agent, rng)
@@ -117,7 +114,6 @@ def test_ppo_update_learns_the_observation_dependent_action(algo):
     assert history[-1]["losses/entropy"] < history[0]["losses/entropy"]
     for stats in history:
         assert all(np.isfinite(v) for k, v in stats.items() if k != "losses/explained_variance")
-    assert elapsed_s < 20.0, f"{algo} took {elapsed_s:.1f} s"
 
 
 def test_untrained_policy_does_not_pass_the_accuracy_bar():

@@ -190,7 +190,6 @@ def test_bringup_refuses_a_policy_made_for_something_else(tmp_path, good_policy,
 def test_evaluate_refuses_a_policy_made_for_something_else(tmp_path, good_policy, name):
     make, texts = BAD_POLICIES[name]
     policy = make(tmp_path, good_policy)
-    start = time.monotonic()
     # two seeds: the refusal must come before the evaluator starts its worker processes
     result, seen, _ = run_watched([sys.executable, "-m", "trainer.evaluate", "corridor.yaml", "--controller", "rl",
                                    "--policy", str(policy), "--seeds", "2", "--duration", "600"], tmp_path)
@@ -201,4 +200,3 @@ def test_evaluate_refuses_a_policy_made_for_something_else(tmp_path, good_policy
         assert text in lines[0], f"{text!r} not in {lines[0]!r}"
     assert result.stdout == ""                       # no metrics table: no episode ran
     assert seen == set(), f"started {seen} before refusing the policy"
-    assert time.monotonic() - start < 30

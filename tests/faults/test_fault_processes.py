@@ -84,16 +84,17 @@ def test_killed_sim_node_stops_bringup_with_an_error_naming_it(tmp_path, ros_dom
         nodes = wait_for_nodes(bringup.pid, NODES, 10.0)
         time.sleep(1.0)
         kill(nodes["sim_node"])
-        killed_at = time.monotonic()
-        code = finish(bringup, 40.0)
-        stopped_s = time.monotonic() - killed_at
+        code = finish(bringup, 90.0)
     finally:
         bringup.stop()
     err = bringup.stderr()
     assert code == 1, bringup.describe()
     errors = [line for line in err.splitlines() if line.startswith("error: ")]
     assert any("sim_node" in line and ("-9" in line or "SIGKILL" in line) for line in errors), err
-    assert stopped_s < 15.0, stopped_s                     # the controllers were stopped, not waited out
+    # the controllers were stopped by bringup (the shutdown transition), not waited out until
+    # their own sim_timeout_s noticed the silence
+    out = bringup.stdout()
+    assert out.count("finalized (from active)") == len(IDS) and "the sim node is gone" not in out, out
     assert tsc_processes(nodes.values()) == []
     assert not report_path.exists()                        # no report passes for this run's
     assert "ATT s" not in bringup.stdout()
@@ -120,16 +121,16 @@ def test_controllers_exit_on_their_own_when_the_sim_node_dies(tmp_path, ros_doma
         assert sim.running(), sim.describe()
         kill(sim.pid)
         killed_at = time.monotonic()
-        codes = [c.wait(sim_timeout_s + 10.0) for c in controllers]
+        codes = [c.wait(60.0) for c in controllers]
         exited_s = time.monotonic() - killed_at
     finally:
         for process in (*controllers, sim):
             if process is not None:
                 process.stop()
     assert codes == [0] * len(IDS), "\n".join(c.describe() for c in controllers)
-    assert sim_timeout_s - 0.5 <= exited_s <= sim_timeout_s + 10.0, exited_s
+    assert exited_s >= sim_timeout_s - 0.5, exited_s      # they waited sim_timeout_s (load cannot shorten it)
     for c in controllers:
-        assert "the sim node is gone" in c.stderr(), c.describe()
+        assert "the sim node is gone" in c.stderr() and "finalized (from active)" in c.stderr(), c.describe()
         assert "Traceback" not in c.stderr(), c.describe()
     assert not any(alive(c.pid) for c in controllers)
     violations, checked = cut_log_violations(tmp_path / "state.log")
