@@ -4,7 +4,8 @@
         [--plan-timeout S] [--json PATH|-]
 
 Runs `python -m tsc_ros.bringup grid5x5.yaml --mode lockstep` as a subprocess: the sim node plus
-25 controller processes, 26 DDS participants on one loopback domain (tsc_ros.rosenv; bringup
+25 controller processes, 27 DDS participants on one loopback domain (bringup is one: it drives the
+controllers' lifecycle) (tsc_ros.rosenv; bringup
 picks an isolated domain). Then checks the sim node's state log with the invariant checker and
 prints: simulated seconds per wall second (the sim node's figure: simulated time over the wall
 time from building the episode to closing SUMO, handshake excluded; and end to end: over the
@@ -59,7 +60,7 @@ def main(argv: list[str] | None = None) -> int:
     cfg = load_config(args.config)
     network = load_network(cfg)                 # build once, so no node pays netgenerate
     n_signals = len(network.layouts)
-    participants = n_signals + 1
+    participants = n_signals + 2               # the controllers, the sim node and bringup (their lifecycle manager)
     work = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="tsc-grid-load-"))
     work.mkdir(parents=True, exist_ok=True)
     report_path, state_log, log_path = work / "report.json", work / "state.log", work / "bringup.log"
@@ -85,7 +86,7 @@ def main(argv: list[str] | None = None) -> int:
     violations = check_state_log(state_log, network.layouts)
     started = "started sim_node and 25" in log_path.read_text() if n_signals == 25 else None
     figures = {
-        "config": str(cfg.path), "signals": n_signals, "processes": participants,
+        "config": str(cfg.path), "signals": n_signals, "processes": participants - 1,
         "dds_participants": participants, "max_initial_peers_range": peers_range(),
         "controller": args.controller, "duration_s": args.duration, "pin": args.pin,
         "sim_s_per_wall_s": report["sim_s_per_wall_s"], "sim_node_wall_s": report["wall_s"],
@@ -99,7 +100,7 @@ def main(argv: list[str] | None = None) -> int:
         "invariant_violations": len(violations), "completed": report["completed"],
         "att_s": report["att_s"], "work_dir": str(work),
     }
-    print(f"{cfg.name}: {n_signals} signals, {participants} ROS processes (DDS participants; the profile "
+    print(f"{cfg.name}: {n_signals} signals, {participants - 1} node processes and bringup: {participants} DDS participants (the profile "
           f"announces to {figures['max_initial_peers_range']} participant ids), {args.controller}, lockstep, "
           f"{args.duration} simulated s, pin {'on' if args.pin else 'off'}")
     print(f"simulated s per wall s: {report['sim_s_per_wall_s']:.1f} (sim node, handshake excluded; "

@@ -1,7 +1,7 @@
 """Load: the 25-signal grid (params/grid5x5.yaml) runs in lockstep through ROS with no missed decision.
 
 Runs bench/grid_load.py, the load benchmark, for a short simulated span: bringup starts the sim
-node and 25 controller processes (26 DDS participants on one loopback domain, within the Fast DDS
+node and 25 controller processes (27 DDS participants with bringup on one loopback domain, within the Fast DDS
 profile's maxInitialPeersRange), the run finishes with every node up, no decision is missed or
 timed out, and the invariant checker finds zero violations in the state log. The full hour is
 `python bench/grid_load.py` (see its docstring); this is the same code path, shorter.
@@ -26,7 +26,7 @@ def test_grid_of_25_signals_runs_lockstep_through_ros_without_missed_decisions(t
                       "--no-pin", "--keep", str(tmp_path / "run"), "--json", str(figures_path)], 150.0)
     assert done.returncode == 0, (done.stdout, done.stderr)
     figures = json.loads(figures_path.read_text())
-    assert figures["signals"] == 25 and figures["processes"] == 26
+    assert figures["signals"] == 25 and figures["processes"] == 26 and figures["dds_participants"] == 27
     assert figures["dds_participants"] <= figures["max_initial_peers_range"], figures
     assert figures["decisions"] >= 50, figures
     assert figures["missed_decisions"] == 0 and figures["plan_timeouts"] == 0, figures
@@ -36,4 +36,5 @@ def test_grid_of_25_signals_runs_lockstep_through_ros_without_missed_decisions(t
     log = (tmp_path / "run" / "bringup.log").read_text()
     assert "started sim_node and 25 fixed controllers" in log
     assert "restarting" not in log and "Traceback" not in log
+    assert "every controller reached finalized (25)" in log, log[-3000:]
     print(done.stdout)
