@@ -4,8 +4,9 @@ configure, activate, deactivate, cleanup and shutdown from another process; conf
 broken policy and leaves the node unconfigured; the plan publisher exists only while active; the
 shutdown transition ends the process with status 0. Under bringup (lockstep, rl) int3's policy
 is swapped mid-run with a live parameter set, as `ros2 param set /int3/controller policy DIR`
-does: no decision is missed, int3's plans name the old policy up to the swap and the new one
-after it, and every controller reports the transition to finalized at the end."""
+does: no decision is missed, int3's plans (every one of them, from the run's recording) name
+the old policy up to the swap and the new one after it, and every controller reports the
+transition to finalized at the end."""
 from __future__ import annotations
 
 import sys
@@ -20,11 +21,13 @@ from rclpy.parameter_client import AsyncParameterClient
 from rclpy.qos import QoSProfile
 
 from bringup_helpers import finish, read_report, start_bringup
+from msgs_py.bag import Bag
 from msgs_py.ros_codec import PLAN_QOS, decode_green_plan, green_plan_topic
 from rosproc import REPOSITORY_ROOT, start_ros_process
 from sim_node.config import load_config
 from sim_node.layout import write_network
 from sim_node.network import load_network
+from tsc_ros.replay import recorded_plans
 
 WAIT_S = 60.0      # a bound for a loaded machine, not a measured duration
 POLICIES = REPOSITORY_ROOT / "params" / "policies"
@@ -114,24 +117,24 @@ def test_a_controller_is_driven_through_its_lifecycle_over_the_standard_services
 
 
 def test_int3_swaps_its_policy_in_a_lockstep_run_without_a_missed_decision(tmp_path, ros_domain_id):
-    report_path = tmp_path / "report.json"
+    report_path, bag_path = tmp_path / "report.json", tmp_path / "run.mcap"
     probe = Probe()
-    plans: dict[str, list] = {i: [] for i in IDS}
+    seen: dict[str, list] = {i: [] for i in IDS}          # what the probe hears, to time the swap
     finals: dict[str, list[str]] = {i: [] for i in IDS}
     for ident in IDS:
         probe.node.create_subscription(DiagnosticArray, green_plan_topic(ident),
-                                       lambda msg, i=ident: plans[i].append(decode_green_plan(msg)), PLAN_QOS)
+                                       lambda msg, i=ident: seen[i].append(decode_green_plan(msg)), PLAN_QOS)
         probe.node.create_subscription(TransitionEvent, f"/{ident}/controller/transition_event",
                                        lambda msg, i=ident: finals[i].append(msg.goal_state.label),
                                        QoSProfile(depth=10))
     params = AsyncParameterClient(probe.node, "/int3/controller")
     bringup = start_bringup(tmp_path, ros_domain_id, "--controller", "rl", "--policy", str(OLD),
                             "--duration", "600", "--report", str(report_path), "--metrics-period", "0",
-                            "--plan-timeout", "20")
+                            "--plan-timeout", "20", "--record", str(bag_path))
     try:
         assert params.wait_for_services(timeout_sec=WAIT_S), bringup.describe()
         # as soon as int3 has answered with the old policy: swap, while the run goes on
-        assert probe.until(lambda: len(plans["int3"]) >= 1), bringup.describe()
+        assert probe.until(lambda: len(seen["int3"]) >= 1), bringup.describe()
         swap = params.set_parameters([Parameter("policy", value=str(NEW))])
         assert probe.until(swap.done), bringup.describe()
         assert swap.result().results[0].successful, swap.result().results[0].reason
@@ -147,16 +150,17 @@ def test_int3_swaps_its_policy_in_a_lockstep_run_without_a_missed_decision(tmp_p
     assert report["rejected_plans"] == {}, report
 
     old, new = f"rl:{OLD.name}", f"rl:{NEW.name}"
-    names = [p.controller for p in plans["int3"]]
+    plans = recorded_plans(Bag(bag_path))                    # every plan of the run, by decision
+    int3 = [plans[k] for k in sorted(k for k in plans if k[0] == "int3")]
+    ids = [p.decision_id for p in int3]
+    assert ids == list(range(ids[0], ids[0] + len(ids))) and len(ids) >= 10, ids   # each decision answered
+    names = [p.controller for p in int3]
     swapped_at = names.index(new)
     print(f"int3: {swapped_at} plans by {old}, then {len(names) - swapped_at} by {new}")   # reported, not asserted
-    assert set(names[:swapped_at]) == {old} and set(names[swapped_at:]) == {new}, names
-    assert len(names) - swapped_at >= 5, names              # the run went on well after the swap
-    ids = [p.decision_id for p in plans["int3"]]
-    assert ids == list(range(ids[0], ids[0] + len(ids))), ids   # every decision answered once, in order
+    assert swapped_at >= 1 and set(names[:swapped_at]) == {old} and set(names[swapped_at:]) == {new}, names
     for ident in IDS:
         if ident != "int3":
-            assert plans[ident] and {p.controller for p in plans[ident]} == {old}, ident
+            assert {p.controller for k, p in plans.items() if k[0] == ident} == {old}, ident
     out = bringup.stdout()
     assert "every controller reached finalized (5)" in out, out
     assert out.count("finalized (from active)") == 5, out

@@ -1,5 +1,6 @@
-"""DDS stays on loopback for a whole bringup: while it runs, every UDP socket of bringup, the sim
-node and every controller process is bound to 127.0.0.1 (sampled from /proc, tests/rosproc.py).
+"""DDS stays on loopback for a whole bringup: while it runs, every UDP socket of bringup (the
+controllers' lifecycle manager), the sim node and every controller process is bound to 127.0.0.1
+(sampled from /proc, tests/rosproc.py).
 """
 import os
 
@@ -35,7 +36,7 @@ def test_every_udp_socket_of_a_running_bringup_binds_loopback(tmp_path, ros_doma
     ros_pids = [pid for pid in seen if "sim_node" in commands[pid] or "tsc_ros.controller" in commands[pid]]
     assert sum("sim_node" in commands[p] for p in ros_pids) == 1, commands
     assert sum("tsc_ros.controller" in commands[p] for p in ros_pids) == N_INTERSECTIONS, commands
-    assert bringup.pid not in seen            # bringup itself speaks no DDS
+    assert bringup.pid in seen                # bringup is on DDS too: the controllers' lifecycle manager
     for pid, binds in seen.items():
         assert loopback_violations(binds) == [], f"{commands[pid]}: {sorted(map(str, binds))}"
     assert not [p for p in descendants(os.getpid()) if "tsc_ros" in command_line(p) or "sim_node" in command_line(p)]
