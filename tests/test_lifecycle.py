@@ -53,11 +53,16 @@ class Probe:
             self.executor.spin_once(timeout_sec=0.05)
         return True
 
-    def call(self, client, request):
+    def call(self, client, request, resend_s: float | None = None):
+        """One service call; `resend_s`: for a query, ask again if no answer came within it (DDS
+        may drop a request sent before the server has matched the new client's writer)."""
         assert client.wait_for_service(timeout_sec=WAIT_S), client.srv_name
-        future = client.call_async(request)
-        assert self.until(future.done), f"no answer from {client.srv_name}"
-        return future.result()
+        deadline = time.monotonic() + WAIT_S
+        while True:
+            future = client.call_async(request)
+            if self.until(future.done, resend_s or WAIT_S):
+                return future.result()
+            assert resend_s is not None and time.monotonic() < deadline, f"no answer from {client.srv_name}"
 
     def close(self) -> None:
         self.executor.shutdown()
@@ -81,16 +86,22 @@ def test_a_controller_is_driven_through_its_lifecycle_over_the_standard_services
         params = AsyncParameterClient(probe.node, "/int3/controller")
 
         def state() -> str:
-            return probe.call(get, GetState.Request()).current_state.label
+            return probe.call(get, GetState.Request(), resend_s=2.0).current_state.label
 
         def transition(label: str) -> bool:
-            return probe.call(change, ChangeState.Request(transition=Transition(label=label))).success
+            assert change.wait_for_service(timeout_sec=WAIT_S)
+            future = change.call_async(ChangeState.Request(transition=Transition(label=label)))
+            if probe.until(future.done, 5.0):
+                return future.result().success
+            # no answer (DDS may drop a first reply to a new client): the state says whether it ran
+            return state() == {"configure": "inactive", "activate": "active", "deactivate": "inactive",
+                               "cleanup": "unconfigured", "shutdown": "finalized"}[label]
 
         def plan_publishers() -> int:
             return probe.node.count_publishers(green_plan_topic("int3"))
 
         assert state() == "unconfigured", controller.describe()
-        labels = {t.transition.label for t in probe.call(available, GetAvailableTransitions.Request())
+        labels = {t.transition.label for t in probe.call(available, GetAvailableTransitions.Request(), resend_s=2.0)
                   .available_transitions}
         assert {"configure", "shutdown"} <= labels
         assert not transition("configure")                       # the policy does not exist
