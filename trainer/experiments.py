@@ -3,6 +3,7 @@
     python -m trainer.experiments corridor.yaml --out docs/results [--seeds N] [--episodes N]
         [--duration S] [--workers 2] [--recipe bc|plain] [--train-arg ARG ...]
         [--only baselines,table2,table3,table4,generalisation,figures]
+        [--backend local|ray [--ray-address ADDR]]
 
 Every cell trains with the same recipe. `bc` (default) is run I's in docs/training.md: PPO
 settings and a behaviour-cloning warm start from the queue rule (`--bc-episodes 8`), plus, for
@@ -26,7 +27,10 @@ Cells (each training run has its own seed; evaluation seeds are 0..N-1, never tr
   vehicle count on its critical lane over the peak hour (the paper's Figure 8).
 
 Resumable: a training cell whose `manifest.json` exists and an evaluation cell whose JSON exists
-are skipped, so an interrupted run continues where it stopped. Everything lands in `--out`,
+are skipped, so an interrupted run continues where it stopped. `--backend ray` runs every cell
+still to do as a Ray task of `--workers` CPUs (a cell's evaluations after its training), as many
+at once as the cluster holds, then writes the README from the cells on disk like a local run
+(docs/cluster.md); the results are the same as on the local backend. Everything lands in `--out`,
 including `README.md` with the tables, the figures and the exact commands.
 """
 from __future__ import annotations
@@ -47,6 +51,8 @@ from sim_node.simulation import Simulation, SimulationOptions
 from sim_node.episode import EpisodeSpec
 from sim_node.metrics import summarize
 from sim_node.timing import expected_link_flows, start_plan
+from trainer.cluster import (ClusterError, add_backend_options, backend_options_error, check_address, ray_session,
+                             require_path, run_tasks)
 from trainer.evaluate import evaluate
 from tsc_ros.control import answer_due, make_controller
 
@@ -89,6 +95,69 @@ def cell(cells: list[dict], **match) -> dict:
     return next(c for c in cells if all(c[k] == v for k, v in match.items()))
 
 
+# the generalisation table's columns: (volume scale, turning noise)
+GENERALISATION = [(v, 0.0) for v in VOLUME_SCALES] + [(1.0, n) for n in TURNING_NOISES]
+
+
+def part_policies(part: str, cells: list[dict]) -> list[dict]:
+    """The training cells a part of the set shows, in its table's order."""
+    if part == "table2":
+        return [cell(cells, algo="mappo", scope=sc, turning=t, action_set="exp2")
+                for t in ("static", "randomized") for sc in ("local", "neighbor", "global")]
+    if part == "table3":
+        return [cell(cells, algo=a, scope="neighbor", turning="randomized", action_set="exp2") for a in ("ippo", "mappo")]
+    if part == "table4":
+        return [cell(cells, algo="mappo", scope="neighbor", turning="randomized", action_set=a)
+                for a in ("exp2", "exp3", "linear-small", "linear-large")]
+    if part == "generalisation":
+        return [cell(cells, algo="mappo", scope="neighbor", turning=t, action_set="exp2") for t in ("randomized", "static")]
+    if part == "figures":
+        return [cell(cells, algo="mappo", scope="neighbor", turning="randomized", action_set="exp2")]
+    return []
+
+
+def generalisation_methods(cells: list[dict]) -> list[tuple[str, str, dict | None]]:
+    """(label, controller, training cell or None) of the generalisation table's rows."""
+    return [(c, c, None) for c in ("fixed", "maxpressure")] + \
+        [(c["name"], "rl", c) for c in part_policies("generalisation", cells)]
+
+
+def part_evaluations(part: str, cells: list[dict]) -> list[tuple[str, str, str, dict | None, float, float]]:
+    """The evaluation cells a part shows: (label, controller, scenario, training cell or None,
+    volume scale, turning noise)."""
+    if part == "baselines":
+        return [(c, c, s, None, 1.0, 0.0) for c in BASELINES for s in SCENARIOS]
+    if part in ("table2", "table3", "table4"):
+        return [(c["name"], "rl", s, c, 1.0, 0.0) for c in part_policies(part, cells) for s in SCENARIOS]
+    if part == "generalisation":
+        return [(label, controller, "peak", c, v, n) for label, controller, c in generalisation_methods(cells)
+                for v, n in GENERALISATION]
+    return []
+
+
+def needs_baselines(parts: set[str]) -> bool:
+    return bool(parts & {"baselines", "table2", "table3", "table4", "generalisation"})
+
+
+# -- the cells' work (a call here, or a Ray task with --backend ray) ----------------------------
+
+def train_cell(argv: list[str]) -> None:
+    """One training cell: trainer.train with `argv` (on this machine's worker processes)."""
+    from trainer.train import main as train_main
+
+    if train_main(argv) != 0:
+        raise RuntimeError(f"training failed: python -m trainer.train {' '.join(shlex.quote(a) for a in argv)}")
+
+
+def evaluate_cell(label: str, controller: str, scenario: str, specs: list[EpisodeSpec], workers: int) -> dict:
+    """One evaluation cell: every seed's episode (on `workers` processes), summarised."""
+    for path in {s.config for s in specs} | {s.policy for s in specs if s.policy}:
+        require_path(path, "input")
+    result = summarize(controller, scenario, evaluate(specs, workers))
+    result["label"] = label
+    return result
+
+
 class Runner:
     def __init__(self, args):
         self.args = args
@@ -98,44 +167,88 @@ class Runner:
         self.results: dict[tuple[str, str, float, float], dict] = {}   # (label, scenario, volume, noise)
 
     # -- training ------------------------------------------------------------------------
-    def policy(self, c: dict) -> Path:
-        from trainer.train import main as train_main
+    def run_dir(self, c: dict) -> Path:
+        return self.out / "runs" / c["name"]
 
-        run = self.out / "runs" / c["name"]
+    def train_argv(self, c: dict) -> list[str]:
+        """trainer.train's arguments of a training cell (with --resume when it was interrupted)."""
+        run = self.run_dir(c)
         argv = [self.args.config, "--algo", c["algo"], "--scope", c["scope"], "--turning", c["turning"],
                 "--action-set", c["action_set"], "--episodes", str(self.args.episodes), "--out", str(run),
                 "--seed", str(c["seed"]), "--duration", str(self.args.duration), "--workers",
                 str(self.args.workers), "--eval-seeds", "0", *recipe_args(self.args.recipe, c["algo"]),
                 *self.args.train_args]
-        self.commands.append("python -m trainer.train " + " ".join(shlex.quote(a) for a in argv))
-        if (run / "manifest.json").exists():
-            return run
-        resume = ["--resume"] if (run / "checkpoint.pt").exists() else []
-        if train_main(argv + resume) != 0:
-            raise RuntimeError(f"training {c['name']} failed")
+        return argv + (["--resume"] if (run / "checkpoint.pt").exists() else [])
+
+    def policy(self, c: dict) -> Path:
+        run = self.run_dir(c)
+        argv = self.train_argv(c)
+        self.commands.append("python -m trainer.train " + " ".join(shlex.quote(a) for a in argv if a != "--resume"))
+        if not (run / "manifest.json").exists():
+            train_cell(argv)
         return run
 
     # -- evaluation ----------------------------------------------------------------------
+    def eval_path(self, label: str, scenario: str, volume_scale: float, turning_noise: float) -> Path:
+        return self.out / "eval" / f"{label}_{scenario}_v{volume_scale:g}_n{turning_noise:g}.json"
+
+    def eval_specs(self, controller: str, scenario: str, policy: Path | None, volume_scale: float,
+                   turning_noise: float) -> list[EpisodeSpec]:
+        return [EpisodeSpec(self.config, controller, scenario, k, self.args.duration, volume_scale, turning_noise,
+                            str(policy) if policy else None) for k in range(self.args.seeds)]
+
+    def store(self, path: Path, result: dict) -> None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(result, indent=2) + "\n")
+
     def evaluated(self, label: str, controller: str, scenario: str, policy: Path | None = None,
                   volume_scale: float = 1.0, turning_noise: float = 0.0) -> dict:
-        key = f"{label}_{scenario}_v{volume_scale:g}_n{turning_noise:g}"
-        path = self.out / "eval" / f"{key}.json"
+        path = self.eval_path(label, scenario, volume_scale, turning_noise)
         extra = "" if policy is None else f" --policy {policy}"
         self.commands.append(f"python -m trainer.evaluate {self.args.config} --controller {controller}{extra} "
                              f"--scenario {scenario} --seeds {self.args.seeds} --volume-scale {volume_scale:g} "
                              f"--turning-noise {turning_noise:g} --duration {self.args.duration}")
         if path.exists():
             result = json.loads(path.read_text())
-            self.results[(label, scenario, volume_scale, turning_noise)] = result
-            return result
-        specs = [EpisodeSpec(self.config, controller, scenario, k, self.args.duration, volume_scale, turning_noise,
-                             str(policy) if policy else None) for k in range(self.args.seeds)]
-        result = summarize(controller, scenario, evaluate(specs, self.args.workers))
-        result["label"] = label
-        path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(json.dumps(result, indent=2) + "\n")
+        else:
+            result = evaluate_cell(label, controller, scenario,
+                                   self.eval_specs(controller, scenario, policy, volume_scale, turning_noise),
+                                   self.args.workers)
+            self.store(path, result)
         self.results[(label, scenario, volume_scale, turning_noise)] = result
         return result
+
+    # -- every cell at once (--backend ray) ------------------------------------------------
+    def compute_on_ray(self, parts: set[str]) -> None:
+        """Every training and evaluation cell of `parts` that is not on disk yet, each as a Ray
+        task of --workers CPUs, an evaluation of a policy after its training; the results land
+        where a local run puts them, so the pass that writes the README finds every cell done.
+        Starts Ray only when there is something to compute."""
+        cells = training_cells()
+        wanted = [p for p in PARTS if p in parts or (p == "baselines" and needs_baselines(parts))]
+        calls, training_index, evaluations = [], {}, {}
+        for c in (c for p in wanted for c in part_policies(p, cells)):
+            if c["name"] not in training_index and not (self.run_dir(c) / "manifest.json").exists():
+                training_index[c["name"]] = len(calls)
+                calls.append((train_cell, (self.train_argv(c),), []))
+        for label, controller, scenario, c, v, n in (e for p in wanted for e in part_evaluations(p, cells)):
+            path = self.eval_path(label, scenario, v, n)
+            if path in evaluations or path.exists():
+                continue
+            evaluations[path] = len(calls)
+            specs = self.eval_specs(controller, scenario, None if c is None else self.run_dir(c), v, n)
+            after = [training_index[c["name"]]] if c is not None and c["name"] in training_index else []
+            calls.append((evaluate_cell, (label, controller, scenario, specs, self.args.workers), after))
+        if not calls:
+            return
+        paths = {k: path for path, k in evaluations.items()}
+
+        def finished(k: int, result) -> None:
+            if k in paths:                    # an evaluation (a training cell wrote its own run directory)
+                self.store(paths[k], result)
+
+        with ray_session(self.args.ray_address):
+            run_tasks(calls, self.args.workers, finished)
 
 
 def table(rows: list[tuple[str, dict, dict]]) -> list[str]:
@@ -328,8 +441,10 @@ def run(args) -> int:
            f"seeds; every training run has its own seed (listed with its command below) and trains on the "
            f"peak scenario only, for {args.episodes} episodes, with the `{args.recipe}` recipe "
            f"(trainer.experiments' docstring; the commands below are complete).", ""]
+    if args.backend == "ray":
+        r.compute_on_ray(parts)
     base = {}
-    if parts & {"baselines", "table2", "table3", "table4", "generalisation"}:
+    if needs_baselines(parts):
         for c in BASELINES:
             base[c] = {s: r.evaluated(c, c, s) for s in SCENARIOS}
         doc += ["## Baselines", ""] + table([(c, base[c]["peak"], base[c]["offpeak"]) for c in BASELINES]) + [""]
@@ -340,35 +455,31 @@ def run(args) -> int:
         return (c["name"], *[r.evaluated(c["name"], "rl", s, p) for s in SCENARIOS])
 
     if "table2" in parts:
-        rows = [rl_row(cell(cells, algo="mappo", scope=sc, turning=t, action_set="exp2"))
-                for t in ("static", "randomized") for sc in ("local", "neighbor", "global")]
+        rows = [rl_row(c) for c in part_policies("table2", cells)]
         doc += ["## Overall comparison (the paper's Table 2)", ""] + \
             table([(c, base[c]["peak"], base[c]["offpeak"]) for c in BASELINES] + rows) + [""]
     if "table3" in parts:
-        rows = [rl_row(cell(cells, algo=a, scope="neighbor", turning="randomized", action_set="exp2"))
-                for a in ("ippo", "mappo")]
+        rows = [rl_row(c) for c in part_policies("table3", cells)]
         doc += ["## CTDE (MAPPO) vs non-CTDE (IPPO), neighbour observation, randomized (Table 3)", ""] + table(rows) + [""]
     if "table4" in parts:
-        rows = [rl_row(cell(cells, algo="mappo", scope="neighbor", turning="randomized", action_set=a))
-                for a in ("exp2", "exp3", "linear-small", "linear-large")]
+        rows = [rl_row(c) for c in part_policies("table4", cells)]
         doc += ["## Action sets, MAPPO neighbour randomized (Table 4)", ""] + table(rows) + [""]
     if "generalisation" in parts:
-        methods = [(c, c, None) for c in ("fixed", "maxpressure")]
-        for t in ("randomized", "static"):
-            c = cell(cells, algo="mappo", scope="neighbor", turning=t, action_set="exp2")
-            policies[c["name"]] = p = r.policy(c)
-            methods.append((c["name"], "rl", p))
+        methods = []
+        for label, controller, c in generalisation_methods(cells):
+            if c is not None:
+                policies[c["name"]] = r.policy(c)
+            methods.append((label, controller, None if c is None else policies[c["name"]]))
         doc += ["## Generalisation: peak ATT s under unseen volume and turning noise", "",
                 "| method | " + " | ".join(f"volume ×{v:g}" for v in VOLUME_SCALES) + " | " +
                 " | ".join(f"noise δ={n:g}" for n in TURNING_NOISES) + " |",
                 "|" + " --- |" * (1 + len(VOLUME_SCALES) + len(TURNING_NOISES))]
         for label, controller, p in methods:
-            vals = [r.evaluated(label, controller, "peak", p, volume_scale=v) for v in VOLUME_SCALES] + \
-                   [r.evaluated(label, controller, "peak", p, turning_noise=n) for n in TURNING_NOISES]
+            vals = [r.evaluated(label, controller, "peak", p, volume_scale=v, turning_noise=n) for v, n in GENERALISATION]
             doc.append(f"| {label} | " + " | ".join(f"{x['att_s']:.1f} ± {x['att_s_std']:.1f}" for x in vals) + " |")
         doc.append("")
     if "figures" in parts:
-        c = cell(cells, algo="mappo", scope="neighbor", turning="randomized", action_set="exp2")
+        [c] = part_policies("figures", cells)
         policies.setdefault(c["name"], r.policy(c))
         plot_learning_curves(policies, out / "learning_curves.png")
         data = green_vs_demand(r.config, policies[c["name"]], args.duration, seed=0)
@@ -405,7 +516,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seeds", type=int, default=5, help="evaluation seeds per cell (default 5)")
     ap.add_argument("--episodes", type=int, default=120, help="training episodes per policy (default 120, as the shipped policy)")
     ap.add_argument("--duration", type=int, default=3600, help="simulated s per episode (default 3600)")
-    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--workers", type=int, default=2,
+                    help="worker processes of each training and evaluation cell (default 2)")
+    add_backend_options(ap, "every cell still to do is a Ray task of --workers CPUs, as many at once as the "
+                            "cluster holds (local: one cell after another)")
     ap.add_argument("--only", default="", help=f"comma-separated parts: {','.join(PARTS)}")
     ap.add_argument("--recipe", choices=sorted(RECIPES), default="bc",
                     help="training recipe of every cell (default bc: run I's, peak volume only)")
@@ -416,13 +530,29 @@ def main(argv: list[str] | None = None) -> int:
     if args.seeds < 1 or args.episodes < 1 or args.duration < 1:
         print("error: --seeds, --episodes and --duration must be >= 1", file=sys.stderr)
         return 2
+    if not 1 <= args.workers <= 4096:
+        print(f"error: --workers = {args.workers}: out of range", file=sys.stderr)
+        return 2
+    if backend_options_error(args):
+        print(f"error: {backend_options_error(args)}", file=sys.stderr)
+        return 2
     try:
         load_network(load_config(args.config))
-    except (ConfigError, ValueError) as exc:
+        if args.ray_address is not None:
+            check_address(args.ray_address)
+    except (ConfigError, ValueError, ClusterError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    return run(args)
+    try:
+        return run(args)
+    except ClusterError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    # the importable module's main: the cells' functions are then pickled as references to
+    # trainer.experiments (Ray would copy __main__'s)
+    from trainer.experiments import main as importable_main
+
+    sys.exit(importable_main())

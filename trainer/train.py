@@ -2,11 +2,13 @@
 
     python -m trainer.train corridor.yaml --algo mappo|ippo --scope local|neighbor|global \
         --turning static|randomized --action-set exp2|exp3|linear-small|linear-large \
-        --episodes N --out DIR [--seed S] [--resume] [--duration S] [--workers 2] [...]
+        --episodes N --out DIR [--seed S] [--resume] [--duration S] [--workers 2]
+        [--backend local|ray [--ray-address ADDR]] [...]
 
 This module owns the plumbing around `trainer.mappo`: it runs episodes of `trainer.env` in
 worker processes (spawn context, one libsumo simulation per process; `--workers 1` runs them
-in the main process), turns each agent's event-
+in the main process; `--backend ray`: Ray actors, on a cluster or a local Ray, trainer.cluster),
+turns each agent's event-
 driven steps into semi-MDP transitions, feeds them to the learner in the main process, and
 writes `DIR/`: `training.csv` (one row per episode), TensorBoard events (`DIR/tb/`),
 `checkpoint.pt` after every update (`--resume` continues exactly: same weights, optimiser state,
@@ -43,6 +45,7 @@ never needs: `--reward approach` and `--critic-state approach` (trainer.env).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import csv
 import dataclasses
 import json
@@ -63,6 +66,7 @@ import torch
 from sim_node.config import ConfigError, load_config
 from sim_node.demand import scenario_demand
 from sim_node.network import load_network
+from trainer.cluster import ClusterError, add_backend_options, backend_options_error, ray_session
 from trainer.env import (ACTION_MASKS, CRITIC_STATES, REWARDS, TURNING_STRATEGIES, CorridorEnv, EnvConfig,
                          valid_volume_range)
 from trainer.mappo import (ALGOS, Actor, AgentTransitions, PPOConfig, act, build_models,
@@ -84,7 +88,7 @@ WARMUP_EPISODE = 9_000      # episode index of the --obs-norm warm-up episodes (
 TEACHER_EPISODE = 8_000     # episode index of the --bc-episodes teacher episodes (seeds 9000+...)
 DAGGER_EPISODE = 7_000      # episode index of the --bc-dagger episodes (seeds 8000+...)
 # arguments that may differ between a run and its --resume (everything else must match)
-RESUMABLE = {"episodes", "resume", "workers", "eval_seeds", "eval_duration", "out"}
+RESUMABLE = {"episodes", "resume", "workers", "eval_seeds", "eval_duration", "out", "backend", "ray_address"}
 
 
 def episode_seed(run_seed: int, episode: int) -> int:
@@ -294,6 +298,20 @@ class InProcessRollouts:
         _WORKER.clear()
 
 
+def rollout_pool(backend: str, workers: int, init_args: tuple):
+    """The run's rollout workers, one interface (`map(fn, tasks)` in task order, a context
+    manager) on either backend: local, a pool of spawned processes (`--workers 1`: this
+    process); ray, Ray actors (trainer.cluster, inside a trainer.cluster.ray_session). Every
+    worker holds the state `_init_worker(*init_args)` builds and runs the same task functions."""
+    if backend == "ray":
+        from trainer.cluster import RayRollouts
+
+        return RayRollouts(workers, _init_worker, init_args)
+    if workers == 1:
+        return InProcessRollouts(*init_args)
+    return multiprocessing.get_context("spawn").Pool(workers, initializer=_init_worker, initargs=init_args)
+
+
 def teacher_rollout(env: CorridorEnv, rule: str, seed: int, volume_range: tuple[float, float] | None = None,
                     student: Actor | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
     """One episode labelled by a reference Delta-t rule (trainer.diagnose.DeltaRule): every due
@@ -382,7 +400,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     ap.add_argument("--duration", type=int, default=None, metavar="S",
                     help="episode length, simulated s (default: the config's window, simulation.end_s - begin_s, else 3600)")
     ap.add_argument("--workers", type=int, default=2,
-                    help="rollout worker processes (default 2; 1 runs the rollouts in this process)")
+                    help="rollout workers, one simulation each (default 2; with --backend local at most 2, "
+                         "1 runs the rollouts in this process)")
+    add_backend_options(ap, "the rollout workers are Ray actors, the learner stays in this process")
     ap.add_argument("--episodes-per-update", type=int, default=None, metavar="K",
                     help="episodes per PPO update (default: --workers)")
     ap.add_argument("--lr", type=float, default=5e-4, help="Adam learning rate of the actor (and of the "
@@ -438,7 +458,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                     help="final greedy evaluation seeds 0..K-1 per scenario (0: none)")
     args = ap.parse_args(argv)
     for name, ok in (("--episodes", args.episodes >= 1), ("--duration", args.duration is None or args.duration >= 60),
-                     ("--workers", 1 <= args.workers <= 2),
+                     ("--workers", 1 <= args.workers <= (2 if args.backend == "local" else 4096)),
                      ("--episodes-per-update", args.episodes_per_update is None or args.episodes_per_update >= 1),
                      ("--eval-seeds", 0 <= args.eval_seeds <= 100),
                      ("--eval-duration", args.eval_duration is None or args.eval_duration >= 1),
@@ -453,6 +473,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                      ("--bc-volume-range", valid_volume_range(args.bc_volume_range))):
         if not ok:
             ap.error(f"{name} = {getattr(args, name[2:].replace('-', '_'))}: out of range")
+    if backend_options_error(args):
+        ap.error(backend_options_error(args))
     if args.bc_dagger and not args.bc_episodes:
         ap.error(f"--bc-dagger {args.bc_dagger} needs --bc-episodes (the clone the DAgger rounds refine)")
     args.reward_centering = args.reward_centering == "on"
@@ -672,6 +694,16 @@ def train(argv: list[str] | None = None) -> int:
     elif checkpoint_path.exists():
         print(f"error: {out} already holds a run (use --resume, or another --out)", file=sys.stderr)
         return 2
+    workers = contextlib.ExitStack()      # the rollout workers (and the Ray session they run in)
+    try:
+        if args.backend == "ray":
+            workers.enter_context(ray_session(args.ray_address))
+        pool = workers.enter_context(rollout_pool(args.backend, args.workers,
+                                                  (env_config, ppo, args.critic_time, args.bc_rule)))
+    except ClusterError as exc:
+        workers.close()
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     out.mkdir(parents=True, exist_ok=True)
 
     from torch.utils.tensorboard import SummaryWriter
@@ -681,12 +713,9 @@ def train(argv: list[str] | None = None) -> int:
     epu = args.episodes_per_update
     n_updates = math.ceil(args.episodes / epu)
     started = time.perf_counter()
-    ctx = multiprocessing.get_context("spawn")
     bar = tqdm(total=n_updates * epu, initial=len(rows), unit="ep", dynamic_ncols=True,
                desc=f"{args.algo}/{args.scope}/{args.turning}")
-    pool = InProcessRollouts(env_config, ppo, args.critic_time, args.bc_rule) if args.workers == 1 else \
-        ctx.Pool(args.workers, initializer=_init_worker, initargs=(env_config, ppo, args.critic_time, args.bc_rule))
-    with pool:
+    with workers:
         if update == 0 and args.bc_episodes and not args.resume:
             # warm start: clone the teacher rule on its own episodes, normalising with their states
             bc_range = tuple(args.bc_volume_range) if args.bc_volume_range else None
@@ -793,4 +822,8 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    # the importable module's main: the functions the rollout workers run are then pickled as
+    # references to trainer.train (Ray would copy __main__'s, each with its own module state)
+    from trainer.train import main as importable_main
+
+    sys.exit(importable_main())
