@@ -122,6 +122,11 @@ def ray_session(address: str | None = None, num_cpus: int | None = None) -> Iter
     if ray.is_initialized():
         yield
         return
+    # Ray decides at import whether 127.0.0.1 stays the node address; imported before the
+    # environment above was set, it would bind the default route's interface instead
+    if local and getattr(ray._private.ray_constants, "ENABLE_RAY_CLUSTER", False):
+        raise ClusterError("Ray was imported in this process before trainer.cluster could keep it on loopback "
+                           "(set RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0 before importing ray)")
     try:
         if address is None:
             with _environment(NO_OUTSIDE_HTTP):
@@ -166,8 +171,8 @@ class RolloutActor:
     """One rollout worker: trainer.train's worker state (its own SUMO) in an actor process."""
 
     def __init__(self, init: Callable, init_args: tuple) -> None:
-        config = getattr(init_args[0], "config", None)
-        if config:
+        config = getattr(init_args[0], "config", "")
+        if Path(config).is_absolute():           # a bare name is a shipped config (params/)
             require_path(config, "config")
         init(*init_args)
 
