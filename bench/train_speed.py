@@ -1,8 +1,10 @@
-"""Training rollout speed beside the bare simulation core, measured in the same run.
+"""Training rollout speed beside the bare simulation core, or per backend and worker count,
+measured in the same run.
 
     python bench/train_speed.py [--duration S] [--repeats N] [--scope neighbor] [--algo mappo]
         [--reward detector|approach] [--critic-state frames|approach] [--action-mask none|aliases]
         [--critic-time]
+    python bench/train_speed.py --backend local ray --workers 1 2 [--episodes-per-worker K] [...]
 
 A training rollout is `trainer.train.run_rollout`: the PettingZoo env over the core, every
 agent's observation and the critic state built at each decision, torch sampling and values,
@@ -10,19 +12,94 @@ transitions recorded. The bare core is `trainer.evaluate.run_episode` with the f
 controller on the same scenario. Runs alternate (rollout, core, rollout, core, ...) in this one
 process, so machine load hits both alike. Printed: agent decisions per wall second and
 simulated seconds per wall second (median over repeats), and the rollout / core ratio.
+
+With --backend: rollout throughput of trainer.train's rollout workers (`trainer.train.rollout_pool`,
+the pool a training run uses) per backend and worker count. Each measurement is one `map` of
+K episodes per worker with the same weights, timed from submission to the last result, on a pool
+built beforehand (its start-up is not in the figure); the measurements alternate (every worker
+count and backend once per repeat) so machine load hits all alike, and the same episode seeds
+run on every backend, whose results must be identical. The local Ray (this machine's cores) is
+started once; its start-up is printed apart. Printed: simulated s per wall s (median over
+repeats), the Ray backend's overhead against local at each worker count, and each backend's
+scaling from the fewest to the most workers.
 """
 from __future__ import annotations
 
 import argparse
+import contextlib
+import os
 import statistics
 import time
 
 import torch
 
+from sim_node.config import load_config
+from trainer.cluster import BACKENDS, ray_session
 from trainer.env import ACTION_MASKS, CRITIC_STATES, REWARDS, CorridorEnv, EnvConfig
 from trainer.evaluate import EpisodeSpec, run_episode
 from trainer.mappo import PPOConfig, build_models
-from trainer.train import TRAIN_SCENARIO, episode_seed, run_rollout
+from trainer.train import _worker_rollout, episode_seed, rollout_pool, run_rollout
+
+
+def _pid_after(seconds: float) -> int:
+    time.sleep(seconds)
+    return os.getpid()
+
+
+def wait_for_workers(pool, workers: int) -> None:
+    """Until every worker has started and built its simulation (a process pool's workers start in
+    the background; Ray actors are ready when the pool returns): tasks that each hold a worker
+    for a moment, until they have run in `workers` different processes."""
+    seen: set[int] = set()
+    for _ in range(600):
+        seen |= set(pool.map(_pid_after, [0.1] * workers))
+        if len(seen) >= workers:
+            return
+    raise RuntimeError(f"only {len(seen)} of {workers} workers started")
+
+
+def compare_backends(args, env_config: EnvConfig, ppo: PPOConfig, actor, critic) -> None:
+    weights = (actor.state_dict(), critic.state_dict())
+    speed = {(b, w): [] for b in args.backend for w in args.workers}
+    ray_start_s = None
+    with contextlib.ExitStack() as stack:
+        if "ray" in args.backend:
+            started = time.perf_counter()
+            stack.enter_context(ray_session())
+            ray_start_s = time.perf_counter() - started
+        for k in range(args.repeats):
+            for w in args.workers:
+                episodes = range(1000 * k + 100 * w, 1000 * k + 100 * w + w * args.episodes_per_worker)
+                tasks = [(e, 0, *weights) for e in episodes]
+                returns = {}
+                for backend in args.backend:
+                    with rollout_pool(backend, w, (env_config, ppo, args.critic_time, "queue")) as pool:
+                        wait_for_workers(pool, w)
+                        started = time.perf_counter()
+                        results = pool.map(_worker_rollout, tasks)
+                        wall = time.perf_counter() - started
+                    speed[backend, w].append(sum(r.sim_s for r in results) / wall)
+                    returns[backend] = [r.episode_return for r in results]
+                    print(f"repeat {k}: {backend:<5} {w} worker(s), {len(tasks)} episodes in {wall:6.1f} s: "
+                          f"{speed[backend, w][-1]:6.0f} sim-s/s", flush=True)
+                assert len({tuple(v) for v in returns.values()}) == 1, f"backends disagree: {returns}"
+    median = {key: statistics.median(v) for key, v in speed.items()}
+    print(f"\nrollout throughput, simulated s per wall s (median of {args.repeats}), {args.duration} s peak episodes, "
+          f"{args.episodes_per_worker} per worker per measurement, {ppo.algo}/{args.scope}; same results on every "
+          f"backend")
+    print(f"{'workers':>7}  " + "  ".join(f"{b:>8}" for b in args.backend)
+          + ("   ray overhead vs local" if set(BACKENDS) <= set(args.backend) else ""))
+    for w in args.workers:
+        line = f"{w:>7}  " + "  ".join(f"{median[b, w]:8.0f}" for b in args.backend)
+        if set(BACKENDS) <= set(args.backend):
+            line += f"   {100 * (median['local', w] / median['ray', w] - 1):+6.1f} % wall time"
+        print(line)
+    lo, hi = min(args.workers), max(args.workers)
+    if hi > lo:
+        print(f"scaling {lo} -> {hi} workers: " + ", ".join(f"{b} x{median[b, hi] / median[b, lo]:.2f}"
+                                                          for b in args.backend))
+    if ray_start_s is not None:
+        print(f"local Ray start-up (not in the figures): {ray_start_s:.1f} s")
 
 
 def main() -> None:
@@ -36,14 +113,23 @@ def main() -> None:
     ap.add_argument("--critic-state", choices=CRITIC_STATES, default="frames")
     ap.add_argument("--action-mask", choices=ACTION_MASKS, default="none")
     ap.add_argument("--critic-time", action="store_true")
+    ap.add_argument("--backend", nargs="+", choices=BACKENDS, default=None,
+                    help="compare trainer.train's rollout workers on these backends (instead of rollout vs core)")
+    ap.add_argument("--workers", nargs="+", type=int, default=[1, 2], help="with --backend: worker counts (default 1 2)")
+    ap.add_argument("--episodes-per-worker", type=int, default=2, metavar="K")
     args = ap.parse_args()
     torch.set_num_threads(1)
-    env = CorridorEnv(EnvConfig(config=args.config, scenario=TRAIN_SCENARIO, scope=args.scope,
-                                turning="randomized", duration_s=args.duration, reward=args.reward,
-                                critic_state=args.critic_state, action_mask=args.action_mask))
+    cfg = load_config(args.config)
+    env_config = EnvConfig(config=str(cfg.path), scenario=cfg.default_scenario, scope=args.scope,
+                           turning="randomized", duration_s=args.duration, reward=args.reward,
+                           critic_state=args.critic_state, action_mask=args.action_mask)
+    env = CorridorEnv(env_config)
     ppo = PPOConfig(algo=args.algo)
     actor, critic, _ = build_models(ppo, env.spec.obs_dim, env.state_dim + int(args.critic_time),
                                     len(env.possible_agents), len(env.deltas_s))
+    if args.backend:
+        compare_backends(args, env_config, ppo, actor, critic)
+        return
     rollout_speed, rollout_decisions, core_speed = [], [], []
     for k in range(args.repeats):
         seed = episode_seed(0, k)
@@ -52,7 +138,7 @@ def main() -> None:
         rollout_speed.append(result.sim_s / result.wall_s)
         rollout_decisions.append(result.decisions / result.wall_s)
         started = time.perf_counter()
-        run_episode(EpisodeSpec(str(env.cfg.path), "fixed", TRAIN_SCENARIO, seed, args.duration))
+        run_episode(EpisodeSpec(str(env.cfg.path), "fixed", cfg.default_scenario, seed, args.duration))
         core_speed.append(args.duration / (time.perf_counter() - started))
         print(f"repeat {k}: rollout {rollout_speed[-1]:.0f} sim-s/s, {rollout_decisions[-1]:.1f} "
               f"decisions/s ({result.decisions} decisions); core (fixed) {core_speed[-1]:.0f} sim-s/s")

@@ -34,6 +34,7 @@ from pathlib import Path
 BACKENDS = ("local", "ray")
 LOOPBACK = "127.0.0.1"
 ACTOR_RESTARTS = 3           # a rollout worker whose process dies is restarted this often
+TASK_RETRIES = 2             # a task whose process or host dies is run again this often (not on an exception)
 CONNECT_TIMEOUT_S = 5.0      # a --ray-address that does not accept a connection within this is refused
 LOCAL_OBJECT_STORE_BYTES = 512 * 1024 ** 2   # rollouts return a few MB; Ray's default is 30 % of RAM
 # Ray reads these when it is imported and when it starts its processes: a Ray on this machine
@@ -229,12 +230,13 @@ def run_tasks(calls: Sequence[tuple[Callable, tuple, list[int]]], num_cpus: int,
               on_result: Callable[[int, object], object] | None = None) -> None:
     """Run each (fn, args, after) as a Ray task of `num_cpus` CPUs once the calls whose indices
     are in `after` have finished (their results are not passed on), as many at once as the
-    cluster's CPUs allow; `on_result(index, fn(*args))` as each one finishes. A failed call
-    raises its exception here (the tasks still running are cancelled with the session)."""
+    cluster's CPUs allow; `on_result(index, fn(*args))` as each one finishes. A call whose
+    process dies runs again (TASK_RETRIES); one that raises raises its exception here (the
+    tasks still running are cancelled with the session)."""
     import ray
 
     require_cpus(num_cpus, "--workers")
-    remote = ray.remote(num_cpus=num_cpus, max_retries=0)(_call)
+    remote = ray.remote(num_cpus=num_cpus, max_retries=TASK_RETRIES)(_call)
     refs: list = []
     for fn, args, after in calls:
         refs.append(remote.options(name=fn.__name__).remote(fn, args, *[refs[k] for k in after]))

@@ -142,10 +142,12 @@ def needs_baselines(parts: set[str]) -> bool:
 # -- the cells' work (a call here, or a Ray task with --backend ray) ----------------------------
 
 def train_cell(argv: list[str]) -> None:
-    """One training cell: trainer.train with `argv` (on this machine's worker processes)."""
-    from trainer.train import main as train_main
+    """One training cell: trainer.train with `argv` (on this machine's worker processes), with
+    --resume when its run directory holds the checkpoint of an interrupted attempt."""
+    from trainer.train import CHECKPOINT_FILE, main as train_main
 
-    if train_main(argv) != 0:
+    run = Path(argv[argv.index("--out") + 1])
+    if train_main(argv + (["--resume"] if (run / CHECKPOINT_FILE).exists() else [])) != 0:
         raise RuntimeError(f"training failed: python -m trainer.train {' '.join(shlex.quote(a) for a in argv)}")
 
 
@@ -171,19 +173,18 @@ class Runner:
         return self.out / "runs" / c["name"]
 
     def train_argv(self, c: dict) -> list[str]:
-        """trainer.train's arguments of a training cell (with --resume when it was interrupted)."""
+        """trainer.train's arguments of a training cell."""
         run = self.run_dir(c)
-        argv = [self.args.config, "--algo", c["algo"], "--scope", c["scope"], "--turning", c["turning"],
+        return [self.args.config, "--algo", c["algo"], "--scope", c["scope"], "--turning", c["turning"],
                 "--action-set", c["action_set"], "--episodes", str(self.args.episodes), "--out", str(run),
                 "--seed", str(c["seed"]), "--duration", str(self.args.duration), "--workers",
                 str(self.args.workers), "--eval-seeds", "0", *recipe_args(self.args.recipe, c["algo"]),
                 *self.args.train_args]
-        return argv + (["--resume"] if (run / "checkpoint.pt").exists() else [])
 
     def policy(self, c: dict) -> Path:
         run = self.run_dir(c)
         argv = self.train_argv(c)
-        self.commands.append("python -m trainer.train " + " ".join(shlex.quote(a) for a in argv if a != "--resume"))
+        self.commands.append("python -m trainer.train " + " ".join(shlex.quote(a) for a in argv))
         if not (run / "manifest.json").exists():
             train_cell(argv)
         return run
