@@ -70,9 +70,10 @@ def is_loopback(host: str) -> bool:
         return False
 
 
-def assert_loopback_only(pids: set[int]) -> None:
-    """Every socket of the processes is bound to loopback and talks to loopback (or to no one)."""
-    held = sockets_of(pids)
+def assert_loopback_only(pids: set[int], held: list | None = None) -> None:
+    """Every socket of the processes (or `held`, seen before) is bound to loopback and talks to
+    loopback (or to no one)."""
+    held = sockets_of(pids) if held is None else held
     assert held, "no socket found: the check would see nothing"
     for state, local, peer in held:
         assert is_loopback(local.rsplit(":", 1)[0]), (state, local, peer)
@@ -208,23 +209,26 @@ def test_workers_beyond_the_clusters_cpus_exit_2(ray_address, tmp_path):
     assert "Traceback" not in done.stderr and not (tmp_path / "run").exists()
 
 
-def run_watching_ray(module: str, *args: str) -> tuple[subprocess.CompletedProcess, set[int]]:
-    """Run a command line; also the Ray processes it started, seen while it ran."""
+def run_watching_ray(module: str, *args: str) -> tuple[subprocess.CompletedProcess, set[int], list]:
+    """Run a command line; also the Ray processes it started and their sockets, seen while it ran."""
     cmd = [sys.executable, "-m", module, *args]
     proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     seen: set[int] = set()
+    sockets: list = []
     output: list[str] = []
     reader = threading.Thread(target=lambda: output.extend(proc.communicate()))
     reader.start()
     deadline = time.monotonic() + 600
     while reader.is_alive() and time.monotonic() < deadline:
-        seen |= set(ray_processes(descendants(proc.pid)))
-        reader.join(timeout=0.2)
+        running = set(ray_processes(descendants(proc.pid)))
+        seen |= running
+        sockets += sockets_of(running) if running else []
+        reader.join(timeout=0.5)
     if reader.is_alive():
         proc.kill()
         reader.join()
     wait_gone(seen, f"after {module}")
-    return subprocess.CompletedProcess(cmd, proc.returncode, *output), seen
+    return subprocess.CompletedProcess(cmd, proc.returncode, *output), seen, sockets
 
 
 def test_the_experiment_set_on_ray_gives_the_local_results_and_resumes(tmp_path):
@@ -234,9 +238,10 @@ def test_the_experiment_set_on_ray_gives_the_local_results_and_resumes(tmp_path)
     done = run("trainer.experiments", *tiny, "--out", str(local))
     assert done.returncode == 0, done.stderr[-3000:]
     # without --ray-address: a local Ray with this machine's cores, started and stopped by the run
-    done, seen = run_watching_ray("trainer.experiments", *tiny, "--out", str(on_ray), "--backend", "ray")
+    done, seen, sockets = run_watching_ray("trainer.experiments", *tiny, "--out", str(on_ray), "--backend", "ray")
     assert done.returncode == 0, done.stderr[-3000:]
     assert seen, "the run started no Ray process"
+    assert_loopback_only(seen, sockets)
     assert sorted(p.name for p in (local / "eval").iterdir()) == sorted(p.name for p in (on_ray / "eval").iterdir())
     for path in (local / "eval").iterdir():
         assert json.loads(path.read_text()) == json.loads((on_ray / "eval" / path.name).read_text()), path.name
@@ -247,7 +252,7 @@ def test_the_experiment_set_on_ray_gives_the_local_results_and_resumes(tmp_path)
     assert readme[0][3:] == readme[1][3:]
     assert any(line.startswith("| ippo_neighbor_randomized_exp2 |") for line in readme[0])
     cells = {p: p.stat().st_mtime_ns for p in [*(on_ray / "eval").iterdir(), *(on_ray / "runs").glob("*/manifest.json")]}
-    again, seen = run_watching_ray("trainer.experiments", *tiny, "--out", str(on_ray), "--backend", "ray")
+    again, seen, _ = run_watching_ray("trainer.experiments", *tiny, "--out", str(on_ray), "--backend", "ray")
     assert again.returncode == 0, again.stderr[-3000:]
     assert not seen and "trained" not in again.stdout            # every cell resumed: nothing for Ray to do
     assert {p: p.stat().st_mtime_ns for p in cells} == cells

@@ -137,7 +137,7 @@ def ray_session(address: str | None = None, num_cpus: int | None = None) -> Iter
         else:
             ray.init(address=address, _node_ip_address=LOOPBACK if local else None, logging_level="warning")
     except (ConnectionError, ValueError) as exc:
-        raise ClusterError(f"--ray-address {address}: {exc}") from None
+        raise ClusterError(f"--ray-address {address}: {exc}" if address else f"local Ray: {exc}") from None
     try:
         yield
     finally:
