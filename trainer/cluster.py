@@ -19,8 +19,8 @@ and weights), so the rerun returns what the first attempt would have. `run_tasks
 functions as Ray tasks (trainer.experiments' cells).
 
 On a cluster every host needs the project and its Python environment at the same path, and
-what a task reads or writes (the run directory, the network cache) on a filesystem every host
-mounts at the same path: docs/cluster.md.
+the experiment set's run directory on a filesystem every host mounts at the same path (a cell
+writes or reads policies there); each host builds its own network cache: docs/cluster.md.
 """
 from __future__ import annotations
 
