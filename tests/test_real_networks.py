@@ -52,6 +52,17 @@ def test_three_lines_name_the_net_its_traffic_lights_window_and_ros_names(city):
     assert green_plan_topic("101") == "/tl_101/green_plan"
 
 
+def test_a_controller_in_the_namespace_of_a_ros_name_controls_its_traffic_light(city):
+    """Started by hand as `-r __ns:=/tl_101` without an `intersection` parameter, a controller
+    node takes its namespace for the id; the ROS name is mapped back to the config's id."""
+    from tsc_ros.controller import ControllerNodeError, build_controller
+    load_network(load_config(city))          # files the description a controller reads
+    layout, _ = build_controller(str(city), "tl_101", "maxpressure", "")
+    assert layout.id == "101"
+    with pytest.raises(ControllerNodeError, match="tl_999"):
+        build_controller(str(city), "tl_999", "maxpressure", "")
+
+
 def test_the_programs_intergreens_are_kept_and_no_yellow_clearance_is_no_phase(city):
     network = load_network(load_config(city))
     own = network.layouts["101"]                # netconvert's program: green, 3 s yellow, green, ...

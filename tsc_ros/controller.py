@@ -76,6 +76,7 @@ from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackRet
 from rclpy.task import Future
 
 from msgs_py.messages import DetectorFrame, GreenPlan, MessageError
+from msgs_py.names import ros_name
 from msgs_py.ros_cdr import CdrError, read_header
 from msgs_py.ros_codec import (DETECTOR_QOS, DIAGNOSTICS_QOS, DIAGNOSTICS_TOPIC, PLAN_QOS, encode_health,
                                deserialize_detector_frame, detectors_topic,
@@ -118,6 +119,8 @@ def _build(config: str, intersection: str, kind: str, scenario: str, policy_dir:
            neighbours: tuple[str, ...] | None,
            network_file: str | None) -> tuple[Network, IntersectionLayout, Controller]:
     cfg = load_config(config)
+    intersection = {ros_name(i): i for i in cfg.ids}.get(intersection, intersection) \
+        if intersection not in cfg.ids else intersection      # a namespace names it by its ROS name
     if intersection not in cfg.ids:
         raise ControllerNodeError(f"parameter intersection={intersection!r}: not in {cfg.path} "
                                   f"(intersections: {', '.join(cfg.ids)})")
@@ -337,6 +340,7 @@ class ControllerNode(LifecycleNode):
         neighbours = tuple(self.params["neighbours"]) or None       # []: the config's topology
         network, layout, controller = _build(self.params["config"], self.ident, kind, self.params["scenario"],
                                              policy or None, neighbours, self.params["network"] or None)
+        self.ident = layout.id        # the config's id, also when the namespace gave its ROS name
         return kind, network, layout, controller
 
     def _install(self, kind: str, network: Network, layout: IntersectionLayout, controller: Controller) -> None:
