@@ -200,6 +200,8 @@ class Simulation:
             # no subscriptions: SUMO would assemble their results every step; a frame reads its
             # detectors when it is built (a direct read costs about what a subscription read does)
         self._loop_ids = {i: [f"stop:{lane}" for lane in lay.in_lanes] for i, lay in self.network.layouts.items()}
+        self._single_ids = {i: [d for d, in ins] if all(len(d) == 1 for d in ins) else None
+                            for i, (ins, _) in self._lanearea_ids.items()}
         if self.options.approach_truth:
             for layout in self.network.layouts.values():
                 for edge in layout.in_edges:
@@ -319,23 +321,23 @@ class Simulation:
     def _frame(self, ident: str) -> DetectorFrame:
         """The DetectorFrame of `ident` at this second, read from its detectors."""
         area = libsumo.lanearea
+        number, halted, speed_of = area.getLastStepVehicleNumber, area.getLastStepHaltingNumber, area.getLastStepMeanSpeed
         executor = self.executors[ident]
         ins, outs = self._lanearea_ids[ident]
         layout = executor.layout
-        counts, halting, speeds = [], [], []
-        for dets in ins:
-            if len(dets) == 1:
-                det = dets[0]
-                n = area.getLastStepVehicleNumber(det)
-                counts.append(n)
-                halting.append(area.getLastStepHaltingNumber(det))
-                speed = area.getLastStepMeanSpeed(det) if n else 0.0
-                speeds.append(speed if speed >= 0.0 else 0.0)    # SUMO: -1 empty, NaN on a sub-metre piece
-            else:       # a stretch of lanes: sums, and the mean speed over its vehicles
-                ns = [area.getLastStepVehicleNumber(d) for d in dets]
+        singles = self._single_ids[ident]
+        if singles is not None:          # one detector per lane (the common case), read in bulk
+            counts = [number(d) for d in singles]
+            halting = [halted(d) for d in singles]
+            speeds = [speed_of(d) if n else 0.0 for d, n in zip(singles, counts)]
+            speeds = [v if v >= 0.0 else 0.0 for v in speeds]     # SUMO: -1 empty, NaN on a sub-metre piece
+        else:
+            counts, halting, speeds = [], [], []
+            for dets in ins:   # a stretch of lanes: sums, and the mean speed over its vehicles
+                ns = [number(d) for d in dets]
                 counts.append(sum(ns))
-                halting.append(sum(area.getLastStepHaltingNumber(d) for d in dets))
-                timed = [(area.getLastStepMeanSpeed(d), k) for d, k in zip(dets, ns) if k]
+                halting.append(sum(halted(d) for d in dets))
+                timed = [(speed_of(d), k) for d, k in zip(dets, ns) if k]
                 timed = [(x, k) for x, k in timed if x >= 0.0]
                 weight = sum(k for _, k in timed)
                 speeds.append(sum(x * k for x, k in timed) / weight if weight else 0.0)
@@ -355,7 +357,7 @@ class Simulation:
             green_s=green_s,
             lane_ids=layout.in_lanes, counts=tuple(counts), halting=tuple(halting),
             speeds_mps=tuple(speeds), departures=departures,
-            out_lane_ids=layout.out_lanes, out_counts=tuple([area.getLastStepVehicleNumber(det) for det in outs]))
+            out_lane_ids=layout.out_lanes, out_counts=tuple([number(det) for det in outs]))
 
     # -- SUMO's actuated reference -------------------------------------------------------
     def _read_actuated(self) -> None:
