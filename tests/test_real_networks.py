@@ -208,3 +208,21 @@ def test_no_phase_with_waiting_vehicles_is_starved_past_max_wait():
     # a phase with nobody waiting is not forced
     mp = MaxPressureController(shared_lane_layout(), max_wait_s=120, queue="halting")
     assert mp.plan(frame_at(500.0, 1, (0, 40))).phase_index == 1
+
+
+def test_a_program_without_an_intergreen_between_two_greens_is_refused_with_its_name(city, tmp_path):
+    """The executor never switches from one green straight to another: such a program is a
+    config error naming the traffic light, not a run that skips the yellow."""
+    text = (city.parent / "city.net.xml").read_text()
+    start = text.index('<tlLogic id="202" type="static" programID="own"')
+    end = text.index("</tlLogic>", start)
+    text = text[:start] + ('<tlLogic id="202" type="static" programID="own" offset="0">\n'
+                           '        <phase duration="30" state="rrrGGGgrrrGGGg"/>\n'
+                           '        <phase duration="20" state="GGgrrrrGGgrrrr"/>\n    ') + text[end:]
+    (tmp_path / "bad.net.xml").write_text(text)
+    config = tmp_path / "bad.yaml"
+    config.write_text(f"network: {{kind: sumo, net_file: bad.net.xml, route_files: [{city.parent / 'city.rou.xml'}]}}\n")
+    with pytest.raises(ConfigError, match=r"intersection 202: green phase 0 of its program is followed by no intergreen"):
+        load_network(load_config(config))
+    done = evaluate_cli(str(config), "--controller", "fixed", "--seeds", "1", cwd=tmp_path)
+    assert done.returncode == 2 and "bad.yaml" in done.stderr and "Traceback" not in done.stderr, done.stderr
