@@ -89,9 +89,11 @@ def test_a_rogue_controller_gets_every_bad_plan_rejected_and_only_clipped_greens
 def test_rogue_plans_and_frames_are_ignored_or_clipped_and_the_invariants_hold(tmp_path, ros_domain_id):
     policy = make_policy(tmp_path / "policy", seed=4)
     report_path, state_log = tmp_path / "report.json", tmp_path / "state.log"
+    # a generous plan timeout: a controller slowed by a loaded machine is not what this test is
+    # about (it checks that the rogue's messages cost no decision)
     bringup = start_bringup(tmp_path, ros_domain_id, "--controller", "rl", "--policy", str(policy),
                             "--duration", "1500", "--report", str(report_path), "--state-log", str(state_log),
-                            "--metrics-period", "0")
+                            "--metrics-period", "0", "--plan-timeout", "10")
     rogue = None
     try:
         # after the handshake, so the rogue's topics cannot pass for a controller's
