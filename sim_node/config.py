@@ -146,6 +146,9 @@ class FixedTimeSpec:
     max_cycle_s: int = 150
 
 
+MAXPRESSURE_QUEUES = ("vehicles", "halting")
+
+
 @dataclass(frozen=True)
 class MaxPressureSpec:
     """The MaxPressure baseline (tsc_ros.baselines.MaxPressureController)."""
@@ -362,8 +365,8 @@ def _read_reward(s: _Section) -> RewardSpec:
 
 def _read_maxpressure(s: _Section) -> MaxPressureSpec:
     def queue(key, value):
-        if value not in ("vehicles", "halting"):
-            s.fail(key, value, "must be 'vehicles' or 'halting'")
+        if value not in MAXPRESSURE_QUEUES:
+            s.fail(key, value, f"must be one of {', '.join(MAXPRESSURE_QUEUES)}")
         return value
 
     out = MaxPressureSpec(queue=s.get("queue", queue, "vehicles"),

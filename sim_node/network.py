@@ -253,7 +253,7 @@ def _program_phases(net, tls_id: str, spec: IntersectionSpec, cfg: CorridorConfi
         out.append((state, given, transition))
     # the program's step 0 starts at SUMO time `offset` (mod the cycle); the first green k later
     cycle = sum(p.duration for _, p in steps)
-    first_green_s = int(round(float(program._offset if hasattr(program, "_offset") else 0)
+    first_green_s = int(round(float(program.getOffset())
                               + sum(p.duration for _, p in steps[:green_at[0]]))) % max(1, int(round(cycle)))
     return out, first_green_s
 

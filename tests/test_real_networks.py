@@ -17,7 +17,7 @@ from byo_nets import BEGIN_S, WINDOW_S, build_city, city_yaml
 from msgs_py.messages import DetectorFrame
 from msgs_py.names import green_plan_topic, ros_name
 from rosproc import start_ros_process
-from sim_node.config import ConfigError, load_config
+from sim_node.config import ConfigError, MaxPressureSpec, load_config
 from sim_node.demand import scenario_demand
 from sim_node.invariants import check_state_log
 from sim_node.layout import IntersectionLayout, Link, PhaseLayout, standard_transition
@@ -193,20 +193,20 @@ def frame_at(stamp_s: float, phase: int, halting: tuple[int, int], counts: tuple
 
 
 def test_a_lanes_queue_is_shared_among_its_movements():
-    mp = MaxPressureController(shared_lane_layout(), queue="halting")
+    mp = MaxPressureController(shared_lane_layout(), MaxPressureSpec(queue="halting"))
     # lane a's 8 vehicles count half for each phase; phase 1 also has lane b's 3
     assert mp.pressures(frame_at(0.0, 0, (8, 3))) == [4.0, 7.0]
 
 
 def test_no_phase_with_waiting_vehicles_is_starved_past_max_wait():
-    mp = MaxPressureController(shared_lane_layout(), max_wait_s=120, queue="halting")
+    mp = MaxPressureController(shared_lane_layout(), MaxPressureSpec(queue="halting", max_wait_s=120))
     # phase 1 holds a far larger pressure (41 vs 1), yet phase 0 (its share of lane a waiting,
     # red since t = 0) is served once it has waited 120 s
     assert mp.plan(frame_at(60.0, 1, (2, 40))).phase_index == 1
     assert mp.plan(frame_at(119.0, 1, (2, 40))).phase_index == 1
     assert mp.plan(frame_at(120.0, 1, (2, 40))).phase_index == 0
     # a phase with nobody waiting is not forced
-    mp = MaxPressureController(shared_lane_layout(), max_wait_s=120, queue="halting")
+    mp = MaxPressureController(shared_lane_layout(), MaxPressureSpec(queue="halting", max_wait_s=120))
     assert mp.plan(frame_at(500.0, 1, (0, 40))).phase_index == 1
 
 

@@ -658,7 +658,7 @@ def train(argv: list[str] | None = None) -> int:
         scenario_demand(cfg, network, args.train_scenario, duration_s=args.duration,
                         turning_noise=noise)   # refuses what the demand cannot honour
     except (ConfigError, ValueError) as exc:
-        print(f"error: {exc}" + (" (--turning randomized)" if "randomization" in str(exc) else ""), file=sys.stderr)
+        print(f"error: {exc}", file=sys.stderr)
         return 2
     args.config_path = cfg.path
     torch.set_num_threads(1)

@@ -27,6 +27,7 @@ phase first). Pressures alone can freeze: a queue that does not discharge keeps 
 from __future__ import annotations
 
 from msgs_py.messages import DetectorFrame, GreenPlan
+from sim_node.config import MaxPressureSpec
 from sim_node.executor import SignalStart
 from sim_node.layout import IntersectionLayout
 from sim_node.timing import ACYCLIC_CONTROLLERS
@@ -51,12 +52,10 @@ class MaxPressureController:
     name = "maxpressure"
     acyclic = name in ACYCLIC_CONTROLLERS
 
-    def __init__(self, layout: IntersectionLayout, extension_s: int = 5, max_wait_s: float = 120.0,
-                 queue: str = "vehicles"):
-        if queue not in ("vehicles", "halting"):
-            raise ValueError(f"MaxPressure queue {queue!r}: expected 'vehicles' or 'halting'")
-        self.layout, self.extension_s, self.max_wait_s = layout, int(extension_s), float(max_wait_s)
-        self.queue = queue
+    def __init__(self, layout: IntersectionLayout, spec: MaxPressureSpec = MaxPressureSpec()):
+        """`spec`: the config's `maxpressure` settings (checked when the config is read)."""
+        self.layout, self.extension_s, self.max_wait_s = layout, int(spec.extension_s), float(spec.max_wait_s)
+        self.queue = spec.queue
         in_pos = {lane: k for k, lane in enumerate(layout.in_lanes)}
         out_pos = {lane: k for k, lane in enumerate(layout.out_lanes)}
         fan_out: dict[str, int] = {}

@@ -36,8 +36,7 @@ def make_controller(kind: str, layout: IntersectionLayout, plan: FixedTimePlan, 
     if kind == "fixed":
         return FixedTimeController(layout, plan.starts[layout.id])
     if kind == "maxpressure":
-        mp = maxpressure or MaxPressureSpec()
-        return MaxPressureController(layout, mp.extension_s, mp.max_wait_s, mp.queue)
+        return MaxPressureController(layout, maxpressure or MaxPressureSpec())
     from .rl_controller import RLController   # numpy only; no torch
     return RLController(layout, policy)
 
