@@ -17,10 +17,11 @@ from msgs_py.messages import CorridorMetrics
 
 from .config import load_config
 from .demand import Demand, scenario_demand
+from .executor import check_actuation
 from .layout import Network
 from .network import load_network
 from .simulation import Simulation, SimulationOptions
-from .timing import ACYCLIC_CONTROLLERS, CONTROLLERS, FixedTimePlan, check_controller, start_plan
+from .timing import ACYCLIC_CONTROLLERS, CONTROLLERS, CYCLIC_CONTROLLERS, FixedTimePlan, check_controller, start_plan
 
 
 @dataclass(frozen=True)
@@ -35,6 +36,7 @@ class EpisodeSpec:
     policy: str | None = None
     state_log: str | None = None
     fcd_output: str | None = None      # SUMO's floating car data (vehicle positions every second)
+    actuation: tuple[str, ...] = ()    # local actuation of cyclic signals (sim_node.executor.ACTUATIONS)
 
 
 @dataclass
@@ -63,7 +65,11 @@ def prepare_episode(spec: EpisodeSpec) -> Episode:
                              volume_scale=spec.volume_scale, turning_noise=spec.turning_noise, seed=spec.seed)
     plan = start_plan(network, scenario)
     acyclic = frozenset(network.layouts) if spec.controller in ACYCLIC_CONTROLLERS else frozenset()
-    options = SimulationOptions(seed=spec.seed, start=plan.starts, acyclic=acyclic,
+    actuation = check_actuation(spec.actuation)
+    if actuation and spec.controller not in CYCLIC_CONTROLLERS:
+        raise ValueError(f"local actuation ({', '.join(sorted(actuation))}) is for the cyclic controllers; "
+                         f"{spec.controller} runs its own phase logic")
+    options = SimulationOptions(seed=spec.seed, start=plan.starts, acyclic=acyclic, actuation=actuation,
                                 actuated=spec.controller == "actuated",
                                 state_log=Path(spec.state_log) if spec.state_log else None,
                                 fcd_output=Path(spec.fcd_output) if spec.fcd_output else None)

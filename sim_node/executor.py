@@ -13,6 +13,18 @@ next phase. Whatever arrives or fails to arrive:
 - every green lies in [gmin, gmax] of its phase;
 - yellow and all-red (every step of the intergreen) always run their configured lengths.
 
+Local actuation (`actuation`, optional, cyclic mode only; what a field controller's own detector
+logic does under an adaptive system that sets its greens): each second `poll` is told which
+phases have a *call*, a vehicle within detector range on a lane the phase serves.
+
+- `gap_out`: a green that has run its gmin ends early when its own phase has no call and
+  another phase has one (the planned green is then a maximum; it stays the base Delta-t adjusts).
+- `skip`: at a decision, the next phase is the first one after the current phase, in cycle order,
+  that has a call; a phase with a waiting vehicle is thus never skipped, and with no call anywhere
+  the cycle goes on as configured. Leaving a phase towards any but its successor runs the
+  phase's `generic_transition` (yellow on all its movements, then all red). Two-phase signals
+  never skip.
+
 A missing, late or invalid plan means the previous green of that phase (a *miss*). Plans are
 rejected, not repaired, when they name another intersection, another decision or phase, or a
 non-finite green; a finite green outside [gmin, gmax] is clipped (counted as `clipped`).
@@ -52,13 +64,25 @@ class SignalStart:
     offset_s: int = 0
 
 
+ACTUATIONS = ("gap_out", "skip")
+
+
+def check_actuation(values, what: str = "actuation") -> frozenset[str]:
+    """`values` (names from ACTUATIONS) as a frozenset; ValueError naming `what` otherwise."""
+    values = frozenset(values)
+    unknown = sorted(values - set(ACTUATIONS))
+    if unknown:
+        raise ValueError(f"{what}: unknown {', '.join(map(repr, unknown))}; expected some of {', '.join(ACTUATIONS)}")
+    return values
+
+
 def round_green(value: float) -> int:
     return int(math.floor(value + 0.5))
 
 
 class SignalExecutor:
     def __init__(self, layout: IntersectionLayout, *, greens_s: tuple[int, ...] | None = None,
-                 offset_s: int = 0, acyclic: bool = False):
+                 offset_s: int = 0, acyclic: bool = False, actuation=frozenset()):
         for k, phase in enumerate(layout.phases):
             if not phase.transition or any(step.duration_s < 1 for step in phase.transition):
                 raise ValueError(f"{layout.id}: phase {k} ({phase.name}): its intergreen must have a step "
@@ -66,6 +90,12 @@ class SignalExecutor:
         self.layout = layout
         self.id = layout.id
         self.acyclic = acyclic
+        self.actuation = check_actuation(actuation, f"{layout.id}: actuation")
+        if acyclic and self.actuation:
+            raise ValueError(f"{layout.id}: local actuation ({', '.join(sorted(self.actuation))}) is for cyclic "
+                             "control; an acyclic controller chooses its phases itself")
+        self._skip = "skip" in self.actuation and len(layout.phases) >= 3
+        self._gap_out = "gap_out" in self.actuation
         phases = layout.phases
         greens = greens_s if greens_s is not None else tuple(p.initial_green_s for p in phases)
         if len(greens) != len(phases):
@@ -77,6 +107,7 @@ class SignalExecutor:
         self.phase_index = 0
         self.interval = "green"
         self._step = -1               # index into the running intergreen (-1: green)
+        self._intergreen: tuple[Step, ...] = ()     # the intergreen running or next
         self.remaining_s = self.greens_s[0]
         self.elapsed_s = 0            # since the current phase's green began
         self.decision_id = 0
@@ -86,6 +117,8 @@ class SignalExecutor:
         self.decisions = 0
         self.rejections: Counter[str] = Counter()
         self.clipped = 0
+        self.gap_outs = 0
+        self.skips = 0
         self.now_s = 0.0
         self._skip_into_cycle(int(offset_s))
 
@@ -107,6 +140,7 @@ class SignalExecutor:
                     [("green", green)] + [(s.interval, s.duration_s) for s in self._transitions[k]]):
                 if position < length:
                     self.phase_index, self.interval, self._step = k, interval, step - 1
+                    self._intergreen = self._transitions[k]
                     self.remaining_s = length - position
                     self.elapsed_s = into + position
                     return
@@ -114,13 +148,28 @@ class SignalExecutor:
                 into += length
 
     # -- the per-second protocol ---------------------------------------------------------
-    def poll(self, now_s: float) -> Decision | None:
-        """At time `now_s`: returns the decision that falls due now, if any (once)."""
+    def poll(self, now_s: float, calls: tuple[bool, ...] | None = None) -> Decision | None:
+        """At time `now_s`: returns the decision that falls due now, if any (once). `calls`:
+        per phase, whether a vehicle is in detector range on a lane it serves (needed, and
+        only read, with local actuation)."""
         self.now_s = now_s
-        if self.interval == "green" and self.remaining_s == 0 and self._due is None:
+        if self.actuation and calls is None:
+            raise ValueError(f"{self.id}: local actuation needs the phases' calls every second")
+        if self.interval != "green" or self._due is not None:
+            return None
+        p = self.phase_index
+        if (self._gap_out and self.remaining_s > 0 and self.elapsed_s >= self.layout.phases[p].min_green_s
+                and not calls[p] and any(c for k, c in enumerate(calls) if k != p)):
+            self.remaining_s = 0        # gap out: this phase's approach is empty, another waits
+            self.gap_outs += 1
+        if self.remaining_s == 0:
             self.decision_id += 1
             self.decisions += 1
-            nxt = (self.phase_index + 1) % len(self.greens_s)
+            n = len(self.greens_s)
+            nxt = (p + 1) % n
+            if self._skip:
+                nxt = next(((p + j) % n for j in range(1, n) if calls[(p + j) % n]), nxt)
+                self.skips += (nxt - p - 1) % n
             self._due = Decision(self.id, self.decision_id, nxt, now_s)
             self._plan = None
             return self._due
@@ -174,7 +223,7 @@ class SignalExecutor:
         """The state string of the interval in force."""
         if self._step < 0:
             return self.layout.phases[self.phase_index].green_state
-        return self._transitions[self.phase_index][self._step].state
+        return self._intergreen[self._step].state
 
     @staticmethod
     def _requested_s(plan: GreenPlan) -> int:
@@ -209,7 +258,10 @@ class SignalExecutor:
                     self.remaining_s = extra
                     return
                 # at gmax the phase must change: the decision is answered, the cycle goes on
-        steps = self._transitions[self.phase_index]
+            self._intergreen = self._transitions[self.phase_index]
+            if self._due is not None and self._due.next_phase_index != (self.phase_index + 1) % len(self.greens_s):
+                self._intergreen = self.layout.generic_transition(self.phase_index)   # a skip
+        steps = self._intergreen
         if self._step + 1 < len(steps):
             self._step += 1
             self.interval, self.remaining_s = steps[self._step].interval, steps[self._step].duration_s
@@ -217,6 +269,8 @@ class SignalExecutor:
             nxt = (self.phase_index + 1) % len(self.greens_s)
             if self.acyclic and self._plan is not None:
                 nxt = self._plan.phase_index
+            elif self._due is not None:
+                nxt = self._due.next_phase_index      # the successor, or the phase a skip leads to
             self._start_green(nxt)
 
     # -- reporting -----------------------------------------------------------------------

@@ -11,6 +11,8 @@ needs neither SUMO nor the net file.
 """
 from __future__ import annotations
 
+import functools
+
 import json
 import os
 import tempfile
@@ -111,6 +113,21 @@ class IntersectionLayout:
 
     def all_red_state(self) -> str:
         return "r" * self.n_links
+
+    @functools.cached_property
+    def _served_in_lanes(self) -> tuple[tuple[int, ...], ...]:
+        pos = {lane: k for k, lane in enumerate(self.in_lanes)}
+        return tuple(tuple(sorted({pos[self.links[k].in_lane] for k in phase.served_links}))
+                     for phase in self.phases)
+
+    def served_in_lanes(self, phase_index: int) -> tuple[int, ...]:
+        """Indices into `in_lanes` of the incoming lanes phase `phase_index` gives green to."""
+        return self._served_in_lanes[phase_index]
+
+    def phase_calls(self, counts) -> tuple[bool, ...]:
+        """Per phase, whether `counts` (vehicles in detector range per incoming lane, in
+        `in_lanes` order) has a vehicle on a lane the phase serves: its *call*."""
+        return tuple([any(counts[i] for i in lanes) for lanes in self._served_in_lanes])
 
     def generic_transition(self, phase_index: int) -> tuple[Step, ...]:
         """The intergreen after `phase_index` towards any phase (acyclic control): yellow on every

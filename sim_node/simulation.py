@@ -75,6 +75,8 @@ class SimulationOptions:
     seed: int = 0
     start: dict[str, SignalStart] = field(default_factory=dict)  # missing: initial greens, offset 0
     acyclic: frozenset[str] = frozenset()     # intersections run in acyclic mode (MaxPressure)
+    actuation: frozenset[str] = frozenset()   # local actuation of the cyclic executors
+                                              # (sim_node.executor.ACTUATIONS: gap_out, skip)
     actuated: bool = False                    # SUMO's own actuated controllers (reference)
     state_log: Path | None = None             # executed signal states, one line per change (flushed
                                               # every simulated second: a killed run leaves what ran)
@@ -154,7 +156,8 @@ class Simulation:
             start = self.options.start.get(ident)
             self.executors[ident] = SignalExecutor(
                 layout, greens_s=start.greens_s if start else None, offset_s=start.offset_s if start else 0,
-                acyclic=ident in self.options.acyclic)
+                acyclic=ident in self.options.acyclic,
+                actuation=frozenset() if ident in self.options.acyclic else self.options.actuation)
         self._workdir = Path(tempfile.mkdtemp(prefix="tsc-sim-"))
         self._tripinfo = self._workdir / "tripinfo.xml"
         self._teleported = 0
@@ -289,7 +292,8 @@ class Simulation:
 
     def _poll(self) -> None:
         for ident, executor in self.executors.items():
-            decision = executor.poll(self.now_s)
+            calls = executor.layout.phase_calls(self._in_counts(ident)) if executor.actuation else None
+            decision = executor.poll(self.now_s, calls)
             if decision is not None:
                 self._decisions[ident] = decision
 
@@ -318,6 +322,14 @@ class Simulation:
         due = self.executors[ident].due
         return not self.options.actuated and due is not None and due.stamp_s == self.now_s
 
+    def _in_counts(self, ident: str) -> list[int]:
+        """Vehicles within detector range per incoming lane of `ident` (a frame's `counts`)."""
+        number = libsumo.lanearea.getLastStepVehicleNumber
+        singles = self._single_ids[ident]
+        if singles is not None:
+            return [number(d) for d in singles]
+        return [sum(number(d) for d in dets) for dets in self._lanearea_ids[ident][0]]
+
     def _frame(self, ident: str) -> DetectorFrame:
         """The DetectorFrame of `ident` at this second, read from its detectors."""
         area = libsumo.lanearea
@@ -327,7 +339,7 @@ class Simulation:
         layout = executor.layout
         singles = self._single_ids[ident]
         if singles is not None:          # one detector per lane (the common case), read in bulk
-            counts = [number(d) for d in singles]
+            counts = self._in_counts(ident)
             halting = [halted(d) for d in singles]
             speeds = [speed_of(d) if n else 0.0 for d, n in zip(singles, counts)]
             speeds = [v if v >= 0.0 else 0.0 for v in speeds]     # SUMO: -1 empty, NaN on a sub-metre piece

@@ -23,12 +23,25 @@ from dataclasses import dataclass
 
 from .config import ConfigError, CorridorConfig, FixedTimeSpec
 from .demand import base_turning_ratios, enumerate_routes
-from .executor import SignalStart
+from .executor import ACTUATIONS, SignalStart, check_actuation
 from .layout import IntersectionLayout, Network
 
 CONTROLLERS = ("fixed", "maxpressure", "actuated", "rl")
 NODE_CONTROLLERS = ("fixed", "maxpressure", "rl")
 ACYCLIC_CONTROLLERS = frozenset({"maxpressure"})
+# the kinds a cyclic executor runs, the ones local actuation (sim_node.executor) applies to
+CYCLIC_CONTROLLERS = tuple(k for k in NODE_CONTROLLERS if k not in ACYCLIC_CONTROLLERS)
+
+
+def parse_actuation(text: str, where: str) -> tuple[str, ...]:
+    """`gap_out,skip`-style text (or `none`/empty) as the local actuation's names, in
+    ACTUATIONS order; ConfigError naming `where` for anything else."""
+    names = [] if text.strip() in ("", "none") else [t.strip() for t in text.split(",")]
+    try:
+        chosen = check_actuation(names, f"{where}={text!r}")
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
+    return tuple(a for a in ACTUATIONS if a in chosen)
 
 
 def check_controller(kind: str, where: str, allowed: tuple[str, ...] = CONTROLLERS) -> str:

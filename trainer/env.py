@@ -80,6 +80,7 @@ class EnvConfig:
     reward: str = "detector"          # REWARDS: the detector frame's, or the whole approach's
     critic_state: str = "frames"      # CRITIC_STATES: every frame, or frames + whole approaches
     action_mask: str = "none"         # ACTION_MASKS: "aliases" masks actions the clip makes equal
+    actuation: tuple[str, ...] = ()   # the signal's local actuation (sim_node.executor.ACTUATIONS)
 
 
 class CorridorEnv(ParallelEnv):
@@ -149,7 +150,8 @@ class CorridorEnv(ParallelEnv):
                                  volume_scale=self.episode_volume_scale, turning_noise=self.turning_noise(),
                                  seed=self.episode_seed)
         self.sim = Simulation(self.network, demand, SimulationOptions(
-            seed=self.episode_seed, start=self.plan.starts, approach_truth=self._truth))
+            seed=self.episode_seed, start=self.plan.starts, approach_truth=self._truth,
+            actuation=frozenset(ec.actuation)))
         self.agents = list(self.possible_agents)
         self.frames = self.sim.observe()
         self._last_decision_s = {a: 0.0 for a in self.agents}

@@ -30,7 +30,7 @@ from sim_node.episode import EpisodeSpec, episode_metrics, prepare_episode, run_
 from sim_node.metrics import format_table, summarize
 from sim_node.network import load_network
 from sim_node.simulation import Simulation
-from sim_node.timing import CONTROLLERS
+from sim_node.timing import CONTROLLERS, CYCLIC_CONTROLLERS, parse_actuation
 from tsc_ros.control import answer_due, episode_controllers
 
 METRICS_PERIOD_S = 10     # /corridor/metrics of a recorded run: the sim node's default period
@@ -107,6 +107,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--duration", type=int, default=None, metavar="S",
                     help="simulated seconds (default: the config's window, simulation.end_s - begin_s, else 3600)")
     ap.add_argument("--policy", default=None, metavar="DIR", help="policy artifact for --controller rl")
+    ap.add_argument("--actuation", default=None, metavar="gap_out,skip",
+                    help="local actuation of the cyclic signals (fixed, rl): gap_out, skip, both comma-separated, "
+                         "or none (default: none; for rl, what the policy was trained with)")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--json", default=None, metavar="PATH|-")
     ap.add_argument("--record", default=None, metavar="RUN.mcap", help="write the run as a ROS 2 bag (one seed)")
@@ -136,15 +139,25 @@ def main(argv: list[str] | None = None) -> int:
         network = load_network(cfg)   # build once here, so workers find it cached and errors surface now
         scenario_demand(cfg, network, args.scenario, duration_s=args.duration, volume_scale=args.volume_scale,
                         turning_noise=args.turning_noise)    # refuses what the demand cannot honour
+        actuation = None if args.actuation is None else parse_actuation(args.actuation, "--actuation")
         if args.controller == "rl":
             # refuse a policy of another corridor (or a broken artifact) before any worker starts
             from tsc_ros.rl_controller import load_policy_for
-            load_policy_for(network, args.policy)
+            trained = load_policy_for(network, args.policy).actuation
+            if actuation is not None and actuation != trained:
+                raise ConfigError(f"--actuation {args.actuation}: the policy was trained with actuation "
+                                  f"{','.join(trained) or 'none'}, and runs only so")
+            actuation = trained
+        actuation = tuple(actuation or ())
+        if actuation and args.controller not in CYCLIC_CONTROLLERS:
+            raise ConfigError(f"--actuation {args.actuation}: local actuation is for the cyclic controllers "
+                              f"({', '.join(CYCLIC_CONTROLLERS)}), not {args.controller}")
     except (ConfigError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     specs = [EpisodeSpec(str(cfg.path), args.controller, args.scenario, args.seed_base + k, args.duration,
-                         args.volume_scale, args.turning_noise, args.policy, fcd_output=args.fcd)
+                         args.volume_scale, args.turning_noise, args.policy, fcd_output=args.fcd,
+                         actuation=actuation)
              for k in range(args.seeds)]
     try:
         if args.record:
@@ -152,6 +165,8 @@ def main(argv: list[str] | None = None) -> int:
         else:
             per_seed = evaluate(specs, args.workers)
         result = summarize(args.controller, args.scenario, per_seed)
+        if actuation:
+            result["actuation"] = list(actuation)
     except (ConfigError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

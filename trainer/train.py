@@ -66,6 +66,7 @@ import torch
 from sim_node.config import ConfigError, load_config
 from sim_node.demand import scenario_demand
 from sim_node.network import load_network
+from sim_node.timing import parse_actuation
 from trainer.cluster import ClusterError, add_backend_options, backend_options_error, ray_session
 from trainer.env import (ACTION_MASKS, CRITIC_STATES, REWARDS, TURNING_STRATEGIES, CorridorEnv, EnvConfig,
                          valid_volume_range)
@@ -416,6 +417,10 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     ap.add_argument("--action-mask", choices=ACTION_MASKS, default="none",
                     help="aliases: mask every action that the clip to [gmin, gmax] makes identical to one of "
                          "smaller |Delta-t| (at rollout, update and in the deployed actor; default none)")
+    ap.add_argument("--actuation", default="none", metavar="gap_out,skip",
+                    help="the signal's local actuation during training and in deployment (recorded in the "
+                         "manifest): gap_out ends a green past gmin when its lanes are empty and another "
+                         "phase has a call; skip passes over phases without a call (default none: the paper's)")
     ap.add_argument("--critic-state", choices=CRITIC_STATES, default="frames",
                     help="MAPPO critic input: every intersection's frame features, or those plus every "
                          "approach's vehicles, halting and backlog end to end (privileged, training only)")
@@ -505,7 +510,8 @@ def configs_of(args) -> tuple[EnvConfig, PPOConfig]:
                            action_set=args.action_set, turning=args.turning,
                            volume_range=tuple(args.volume_range) if args.volume_range else None,
                            duration_s=args.duration, gamma=args.gamma, reward_scale=args.reward_scale,
-                           reward=args.reward, critic_state=args.critic_state, action_mask=args.action_mask)
+                           reward=args.reward, critic_state=args.critic_state, action_mask=args.action_mask,
+                           actuation=parse_actuation(args.actuation, "--actuation"))
     ppo = PPOConfig(algo=args.algo, gamma=args.gamma, gae_lambda=args.gae_lambda,
                     ent_coef=args.ent_coef, lr_actor=args.lr,
                     lr_critic=args.lr if args.critic_lr is None else args.critic_lr,
@@ -620,7 +626,8 @@ def manifest_for(args, env: CorridorEnv, command: str) -> dict:
         "intersections": expect["intersections"], "neighbours": expect["neighbours"],
         "scope": args.scope, "observation_layout": expect["observation_layout"],
         "action_set": {"name": args.action_set, "values_s": [float(v) for v in env.deltas_s],
-                       "masking": args.action_mask},
+                       "masking": args.action_mask,
+                       **({"actuation": list(env.env_config.actuation)} if env.env_config.actuation else {})},
         "training_command": command,
         "seed": int(args.seed), "git_revision": git_revision(), "evaluation": {},
     }
@@ -636,7 +643,8 @@ def final_evaluation(args, out: Path) -> dict:
               "command": f"python -m trainer.evaluate {args.config} --controller rl --policy {out} "
                          f"--scenario SCENARIO --seeds {args.eval_seeds} --duration {args.eval_duration}"}
     for scenario in args.eval_scenarios:
-        specs = [EpisodeSpec(str(args.config_path), "rl", scenario, k, args.eval_duration, policy=str(out))
+        specs = [EpisodeSpec(str(args.config_path), "rl", scenario, k, args.eval_duration, policy=str(out),
+                             actuation=parse_actuation(args.actuation, "--actuation"))
                  for k in range(args.eval_seeds)]
         summary = summarize("rl", scenario, evaluate(specs, args.workers))
         result[scenario] = {k: summary[k] for k in summary if k not in ("per_seed", "controller")}
@@ -654,6 +662,7 @@ def train(argv: list[str] | None = None) -> int:
         window = cfg.simulation.window_s
         args.duration = window if args.duration is None else args.duration
         args.eval_duration = window if args.eval_duration is None else args.eval_duration
+        parse_actuation(args.actuation, "--actuation")
         noise = cfg.demand.randomization_delta if args.turning == "randomized" else 0.0
         scenario_demand(cfg, network, args.train_scenario, duration_s=args.duration,
                         turning_noise=noise)   # refuses what the demand cannot honour

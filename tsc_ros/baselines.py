@@ -66,7 +66,7 @@ class MaxPressureController:
         self._links = [[(in_pos[layout.links[k].in_lane], out_pos[layout.links[k].out_lane],
                          1.0 / fan_out[layout.links[k].in_lane]) for k in phase.served_links]
                        for phase in layout.phases]
-        self._served_lanes = [sorted({i for i, _, _ in links}) for links in self._links]
+        self._served_lanes = [layout.served_in_lanes(k) for k in range(len(layout.phases))]
         self._green_ended_s = [0.0] * len(layout.phases)    # when each phase was last green
 
     def pressures(self, frame: DetectorFrame) -> list[float]:

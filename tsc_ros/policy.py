@@ -26,12 +26,15 @@ Artifact = a directory holding two files:
     obs_dim            int                  common padded observation length (>= every layout sum)
     normalisation      {"mean": list[list[float]], "std": list[list[float]]}
                                             shape [n_agents][obs_dim] each; see NumpyActor
-    action_set         {"name": str, "values_s": list[float][, "masking": str]}
+    action_set         {"name": str, "values_s": list[float][, "masking": str]
+                        [, "actuation": list[str]]}
                                             action index k adjusts the next green by values_s[k] s;
                                             masking "aliases": the actor chooses only among
                                             actions the clip keeps distinct
                                             (tsc_ros.actions.action_aliases); absent or "none":
-                                            among all
+                                            among all; actuation: the signal's local actuation
+                                            the policy was trained with and must run with
+                                            (sim_node.executor.ACTUATIONS; absent: none)
     hidden_sizes       list[int]            widths of the hidden layers
     activation         str                  "tanh" (hidden layers; the output layer is linear)
     training_command   str                  the command line that trained the policy
@@ -58,6 +61,8 @@ from pathlib import Path
 from typing import Any, Mapping
 
 import numpy as np
+
+from sim_node.executor import ACTUATIONS
 
 FORMAT_VERSION = 1
 ACTOR_FILE = "actor.npz"
@@ -318,11 +323,16 @@ def validate_manifest(manifest: Any, source: Path | str) -> None:
                                        f"positions {n_used}..{obs_dim - 1}")
 
     action_set = manifest["action_set"]
-    if (not isinstance(action_set, dict) or set(action_set) - {"masking"} != {"name", "values_s"}
+    if (not isinstance(action_set, dict) or set(action_set) - {"masking", "actuation"} != {"name", "values_s"}
             or not isinstance(action_set["name"], str) or not action_set["name"]):
-        raise bad("action_set", "must be an object {'name': str, 'values_s': [seconds][, 'masking': str]}")
+        raise bad("action_set", "must be an object {'name': str, 'values_s': [seconds][, 'masking': str]"
+                                "[, 'actuation': [names]]}")
     if action_set.get("masking", "none") not in MASKINGS:
         raise bad("action_set", f"'masking' must be one of {MASKINGS}, found {action_set['masking']!r}")
+    actuation = action_set.get("actuation", [])
+    if (not isinstance(actuation, list) or len(set(map(str, actuation))) != len(actuation)
+            or not set(map(str, actuation)) <= set(ACTUATIONS)):
+        raise bad("action_set", f"'actuation' must be a list of distinct names from {ACTUATIONS}, found {actuation!r}")
     values_s = action_set["values_s"]
     if (not isinstance(values_s, list) or not values_s
             or not all(_is_number(v) for v in values_s) or len(set(values_s)) != len(values_s)):

@@ -20,6 +20,7 @@ from typing import Mapping
 from msgs_py.messages import DetectorFrame, GreenPlan
 from sim_node.config import PARAMS_DIR
 from sim_node.layout import IntersectionLayout, Network
+from sim_node.executor import ACTUATIONS
 from sim_node.timing import ACYCLIC_CONTROLLERS
 
 from .actions import ACTION_SETS, frame_action_mask, plan_from_action
@@ -71,6 +72,8 @@ class LoadedPolicy:
     spec: ObservationSpec
     deltas_s: tuple[float, ...]
     masking: str = "none"       # the manifest's action_set.masking
+    actuation: tuple[str, ...] = ()   # the manifest's action_set.actuation: the signal's local
+                                      # actuation the policy was trained with (it must run with it)
 
     def agent_index(self, ident: str) -> int:
         return self.manifest["intersections"].index(ident)
@@ -93,8 +96,10 @@ def load_policy_for(network: Network, policy_dir: str | Path | None = None) -> L
         raise PolicyMismatchError(directory, "action_set", f"one of {sorted(ACTION_SETS)}", name)
     if [float(v) for v in ACTION_SETS[name]] != [float(v) for v in values]:
         raise PolicyMismatchError(directory, "action_set", list(ACTION_SETS[name]), values)
+    trained = set(manifest["action_set"].get("actuation", []))
     return LoadedPolicy(directory, actor, manifest, spec, tuple(float(v) for v in values),
-                        manifest["action_set"].get("masking", "none"))
+                        manifest["action_set"].get("masking", "none"),
+                        tuple(a for a in ACTUATIONS if a in trained))
 
 
 class RLController:
