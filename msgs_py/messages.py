@@ -31,7 +31,9 @@ class DetectorFrame:
     its yellow and all-red, the phase being left; `elapsed_s` counts from that phase's green
     start. `decision_due` is true on the second the green of the current phase ended: the
     controller then owes a plan for `next_phase_index` naming `decision_id`. `green_s[p]` is the
-    green the signal last ran (or will run) for phase p: the base Delta-t adjusts.
+    green the signal last ran (or will run) for phase p: the base Delta-t adjusts (under local
+    actuation, the green planned for p: gap-out may have ended it earlier). With local actuation's
+    skip, `next_phase_index` is the phase the cycle goes to, past those without a call.
     """
 
     intersection: str

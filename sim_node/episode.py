@@ -84,6 +84,9 @@ def episode_metrics(sim: Simulation, episode: Episode) -> dict:
     metrics["decisions"] = sum(e.decisions for e in executors)
     metrics["missed_decisions"] = 0 if episode.actuated else sum(e.misses for e in executors)
     metrics["clipped_plans"] = sum(e.clipped for e in executors)
+    if episode.options.actuation:     # what local actuation did: greens ended early, phases passed over
+        metrics["gap_outs"] = sum(e.gap_outs for e in executors)
+        metrics["skips"] = sum(e.skips for e in executors)
     metrics["seed"] = episode.spec.seed
     return metrics
 
@@ -102,6 +105,7 @@ def running_metrics(sim: Simulation, arrived: int) -> CorridorMetrics:
 
 def run_info(spec: EpisodeSpec, mode: str) -> dict[str, str]:
     """What a bag records of the run it holds (its metadata record ``tsc_ros``, which replay and
-    plot read): config, controller, policy, scenario, seed, duration_s and mode."""
+    plot read): config, controller, policy, scenario, seed, duration_s, actuation and mode."""
     return {"config": str(spec.config), "controller": spec.controller, "policy": spec.policy or "",
-            "scenario": spec.scenario, "seed": str(spec.seed), "duration_s": str(spec.duration_s), "mode": mode}
+            "scenario": spec.scenario, "seed": str(spec.seed), "duration_s": str(spec.duration_s),
+            "actuation": ",".join(spec.actuation), "mode": mode}

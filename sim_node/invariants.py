@@ -7,13 +7,15 @@ interval, state string, start and end second), either from the state log the sim
 - every segment's state string is the configured one for its phase and interval;
 - the order: green(p) -> each step of p's intergreen (its layout `transition`: yellow, all-red,
   a net's own clearance steps; in acyclic mode its `generic_transition`) -> green(next), where
-  next = p + 1 (mod the number of phases) in cyclic mode and any phase in acyclic mode;
+  next = p + 1 (mod the number of phases) in cyclic mode and any phase in acyclic mode; with
+  local actuation's skip (`skipping`), next is any other phase, and the intergreen towards any
+  but p + 1 is p's `generic_transition`;
 - every complete green lasts within [gmin, gmax] of its phase;
 - every complete intergreen step lasts exactly its configured length (never shortened).
 
 Segments cut by the start or the end of the run are checked for order and state only.
 
-    python -m sim_node.invariants STATE_LOG --config corridor.yaml [--acyclic int1,int2]
+    python -m sim_node.invariants STATE_LOG --config corridor.yaml [--acyclic int1,int2] [--skipping int1,...]
 """
 from __future__ import annotations
 
@@ -74,20 +76,30 @@ def read_state_log(path: Path) -> tuple[dict[str, list[Segment]], int]:
 
 
 def check_segments(layout: IntersectionLayout, segments: list[Segment], *, acyclic: bool = False,
-                   end_s: int | None = None) -> list[str]:
+                   skipping: bool = False, end_s: int | None = None) -> list[str]:
     """Violations of the invariants, as readable sentences (empty: all hold)."""
     bad: list[str] = []
     n = len(layout.phases)
     end_s = end_s if end_s is not None else (segments[-1].end_s if segments else 0)
     steps_of = [layout.generic_transition(p) if acyclic else layout.phases[p].transition for p in range(n)]
     step = -1                  # the intergreen step index of the segment (-1: green)
+    steps = ()
     for k, seg in enumerate(segments):
         where = f"{layout.id} t={seg.start_s}-{seg.end_s}s phase {seg.phase_index} {seg.interval}"
         if not 0 <= seg.phase_index < n:
             bad.append(f"{where}: no such phase")
             step = None
             continue
-        steps = steps_of[seg.phase_index]
+        if seg.interval == "green" or k == 0 or step is None:
+            steps = steps_of[seg.phase_index]
+        if skipping and seg.interval == "green":
+            # the intergreen after this green: towards the next green shown, if it skips
+            ahead = next((s for s in segments[k + 1:] if s.interval == "green"), None)
+            if ahead is not None and ahead.phase_index not in (seg.phase_index, (seg.phase_index + 1) % n):
+                steps = layout.generic_transition(seg.phase_index)
+        elif skipping and (k == 0 or step is None) and not any(
+                (st.interval, st.state) == (seg.interval, seg.state) for st in steps):
+            steps = layout.generic_transition(seg.phase_index)     # cut by the start, within a skip
         if seg.interval == "green":
             step, want = -1, layout.phases[seg.phase_index].green_state
         else:
@@ -119,22 +131,25 @@ def check_segments(layout: IntersectionLayout, segments: list[Segment], *, acycl
             elif nxt.interval != "green":
                 bad.append(f"{where}: followed by {nxt.interval} (expected green)")
                 step = None
-            elif not acyclic and nxt.phase_index != (seg.phase_index + 1) % n:
+            elif skipping and nxt.phase_index == seg.phase_index:
+                bad.append(f"{where}: next green is the same phase {nxt.phase_index} (a skip leads to another)")
+            elif not acyclic and not skipping and nxt.phase_index != (seg.phase_index + 1) % n:
                 bad.append(f"{where}: next green is phase {nxt.phase_index}, the cycle says "
                            f"{(seg.phase_index + 1) % n}")
     return bad
 
 
 def check_state_log(path: Path, layouts: Mapping[str, IntersectionLayout],
-                    acyclic: Iterable[str] = ()) -> list[str]:
+                    acyclic: Iterable[str] = (), skipping: Iterable[str] = ()) -> list[str]:
     per, end_s = read_state_log(path)
-    acyclic = set(acyclic)
+    acyclic, skipping = set(acyclic), set(skipping)
     bad = []
     for ident, layout in layouts.items():
         if ident not in per:
             bad.append(f"{ident}: no executed states in {path}")
             continue
-        bad += check_segments(layout, per[ident], acyclic=ident in acyclic, end_s=end_s)
+        bad += check_segments(layout, per[ident], acyclic=ident in acyclic, skipping=ident in skipping,
+                              end_s=end_s)
     return bad
 
 
@@ -145,11 +160,13 @@ def main(argv=None) -> int:
     ap.add_argument("state_log")
     ap.add_argument("--config", default="corridor.yaml")
     ap.add_argument("--acyclic", default="", help="comma-separated intersections run acyclic (MaxPressure)")
+    ap.add_argument("--skipping", default="", help="comma-separated intersections run with local actuation's skip")
     args = ap.parse_args(argv)
     try:
         cfg = load_config(args.config)
         network = load_network(cfg)
-        bad = check_state_log(Path(args.state_log), network.layouts, [a for a in args.acyclic.split(",") if a])
+        bad = check_state_log(Path(args.state_log), network.layouts, [a for a in args.acyclic.split(",") if a],
+                              [a for a in args.skipping.split(",") if a])
     except (ConfigError, ValueError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

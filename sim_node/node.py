@@ -92,7 +92,7 @@ from sim_node.episode import Episode, EpisodeSpec, episode_metrics, prepare_epis
 from sim_node.metrics import summarize
 from sim_node.ros_params import Param, add_live_callback, declare
 from sim_node.ros_teardown import close_node
-from sim_node.timing import NODE_CONTROLLERS
+from sim_node.timing import NODE_CONTROLLERS, parse_actuation
 
 MODES = ("lockstep", "realtime")
 
@@ -101,6 +101,8 @@ PARAMETERS = (
     Param("controller", "fixed", "the controllers' kind: for the report, the start plan and the acyclic set",
           choices=NODE_CONTROLLERS),
     Param("policy", "", "policy artifact directory of controller rl (for the report)"),
+    Param("actuation", "", "local actuation of the cyclic signals: gap_out, skip, comma-separated "
+          "('': none; for rl, what its policy was trained with)"),
     Param("scenario", "", "demand scenario of the config ('': its first, 'routes' for a route-file net)"),
     Param("seed", 0, "seeds SUMO and the turning-ratio draw", lo=0),
     Param("duration", 0, "simulated seconds to run (0: the config's window, simulation.end_s - begin_s, else 3600)", lo=0),
@@ -195,7 +197,8 @@ class SimNode(Node):
                            scenario=cfg.scenario(p["scenario"] or None, "parameter scenario"), seed=p["seed"],
                            duration_s=p["duration"] or cfg.simulation.window_s, volume_scale=p["volume_scale"],
                            turning_noise=p["turning_noise"], policy=policy, state_log=p["state_log"] or None,
-                           fcd_output=p["fcd_output"] or None)
+                           fcd_output=p["fcd_output"] or None,
+                           actuation=parse_actuation(p["actuation"], "parameter actuation"))
         return SimNodeSettings(spec=spec, mode=p["mode"], rate=p["rate"], plan_timeout_s=p["plan_timeout_s"],
                                handshake_timeout_s=p["handshake_timeout_s"],
                                metrics_period_s=p["metrics_period_s"],

@@ -44,6 +44,24 @@ def parse_actuation(text: str, where: str) -> tuple[str, ...]:
     return tuple(a for a in ACTUATIONS if a in chosen)
 
 
+def run_actuation(controller: str, requested: str | None, trained: tuple[str, ...] = (),
+                  where: str = "--actuation") -> tuple[str, ...]:
+    """The local actuation a run of `controller` uses: `requested` (text, None: not given), which
+    for rl must be what the policy was `trained` with (its default), and which only the cyclic
+    controllers take. ConfigError naming `where` otherwise."""
+    actuation = None if requested is None else parse_actuation(requested, where)
+    if controller == "rl":
+        if actuation is not None and actuation != tuple(trained):
+            raise ConfigError(f"{where}={requested!r}: the policy was trained with actuation "
+                              f"{','.join(trained) or 'none'}, and runs only so")
+        actuation = tuple(trained)
+    actuation = actuation or ()
+    if actuation and controller not in CYCLIC_CONTROLLERS:
+        raise ConfigError(f"{where}={requested!r}: local actuation is for the cyclic controllers "
+                          f"({', '.join(CYCLIC_CONTROLLERS)}), not {controller}")
+    return actuation
+
+
 def check_controller(kind: str, where: str, allowed: tuple[str, ...] = CONTROLLERS) -> str:
     """`kind` if it is one of `allowed`, else a ConfigError naming `where` (a parameter, an option)."""
     if kind not in allowed:

@@ -20,11 +20,12 @@ SEED = 3
 # equivalence depends on the observation, inference and plan path being the same, not on how well
 # the weights were learnt (bringup passes --policy to every controller node).
 LOCKSTEP_CONTROLLERS = [
-    ("fixed", None),
-    ("maxpressure", None),
-    ("rl", "random"),
-    ("rl", "random-global"),     # a global-scope policy: each node listens to the whole corridor
-    ("rl", "scratch"),           # the shipped from-scratch policy: it masks clip aliases (action_set.masking)
+    ("fixed", None, ""),
+    ("fixed", None, "gap_out,skip"),   # local actuation: the executor reads calls from the detectors
+    ("maxpressure", None, ""),
+    ("rl", "random", ""),
+    ("rl", "random-global", ""),     # a global-scope policy: each node listens to the whole corridor
+    ("rl", "scratch", ""),           # the shipped from-scratch policy: it masks clip aliases (action_set.masking)
 ]
 SCRATCH_POLICY = Path(__file__).resolve().parents[1] / "params" / "policies" / "corridor_mappo_scratch"
 
@@ -33,21 +34,25 @@ EXACT_KEYS = ("att_s", "awt_s", "ad_s", "throughput_vph", "completed", "unfinish
               "decisions", "missed_decisions", "clipped_plans", "seed")
 
 
-@pytest.mark.parametrize("controller,policy", LOCKSTEP_CONTROLLERS, ids=[p or c for c, p in LOCKSTEP_CONTROLLERS])
-def test_lockstep_ros_run_reproduces_the_offline_metrics_exactly(controller, policy, tmp_path, ros_domain_id):
+@pytest.mark.parametrize("controller,policy,actuation", LOCKSTEP_CONTROLLERS,
+                         ids=[(p or c) + (f"-{a}" if a else "") for c, p, a in LOCKSTEP_CONTROLLERS])
+def test_lockstep_ros_run_reproduces_the_offline_metrics_exactly(controller, policy, actuation, tmp_path, ros_domain_id):
     offline_log, ros_log = tmp_path / "offline_states.log", tmp_path / "ros_states.log"
     if policy and policy.startswith("random"):
         policy = str(make_policy(tmp_path / "policy", seed=7, scope="global" if policy.endswith("global") else "neighbor"))
     elif policy == "scratch":
         policy = str(SCRATCH_POLICY)
     offline = run_episode(EpisodeSpec("corridor.yaml", controller, "offpeak", SEED, DURATION_S,
-                                      policy=policy, state_log=str(offline_log)))
+                                      policy=policy, state_log=str(offline_log),
+                                      actuation=tuple(actuation.split(",")) if actuation else ()))
     report_path = tmp_path / "report.json"
     options = ["--controller", controller, "--scenario", "offpeak", "--seed", str(SEED),
                "--duration", str(DURATION_S), "--mode", "lockstep", "--report", str(report_path),
                "--state-log", str(ros_log)]
     if policy:
         options += ["--policy", policy]
+    if actuation:
+        options += ["--actuation", actuation]
     bringup = start_bringup(tmp_path, ros_domain_id, *options)
     assert finish(bringup) == 0, bringup.describe()
     report = read_report(report_path)
@@ -56,5 +61,7 @@ def test_lockstep_ros_run_reproduces_the_offline_metrics_exactly(controller, pol
     assert {k: ros[k] for k in EXACT_KEYS} == {k: offline[k] for k in EXACT_KEYS}
     assert ros == offline                     # nothing else differs either
     assert offline["decisions"] > 20 and offline["completed"] > 0
+    if actuation:
+        assert offline["gap_outs"] > 0 and offline["skips"] > 0
     assert report["missed_decisions"] == 0 and report["rejected_plans"] == {}
     assert ros_log.read_text() == offline_log.read_text()   # the same signal states, second by second

@@ -30,7 +30,7 @@ from sim_node.episode import EpisodeSpec, episode_metrics, prepare_episode, run_
 from sim_node.metrics import format_table, summarize
 from sim_node.network import load_network
 from sim_node.simulation import Simulation
-from sim_node.timing import CONTROLLERS, CYCLIC_CONTROLLERS, parse_actuation
+from sim_node.timing import CONTROLLERS, run_actuation
 from tsc_ros.control import answer_due, episode_controllers
 
 METRICS_PERIOD_S = 10     # /corridor/metrics of a recorded run: the sim node's default period
@@ -139,19 +139,12 @@ def main(argv: list[str] | None = None) -> int:
         network = load_network(cfg)   # build once here, so workers find it cached and errors surface now
         scenario_demand(cfg, network, args.scenario, duration_s=args.duration, volume_scale=args.volume_scale,
                         turning_noise=args.turning_noise)    # refuses what the demand cannot honour
-        actuation = None if args.actuation is None else parse_actuation(args.actuation, "--actuation")
+        trained = ()
         if args.controller == "rl":
             # refuse a policy of another corridor (or a broken artifact) before any worker starts
             from tsc_ros.rl_controller import load_policy_for
             trained = load_policy_for(network, args.policy).actuation
-            if actuation is not None and actuation != trained:
-                raise ConfigError(f"--actuation {args.actuation}: the policy was trained with actuation "
-                                  f"{','.join(trained) or 'none'}, and runs only so")
-            actuation = trained
-        actuation = tuple(actuation or ())
-        if actuation and args.controller not in CYCLIC_CONTROLLERS:
-            raise ConfigError(f"--actuation {args.actuation}: local actuation is for the cyclic controllers "
-                              f"({', '.join(CYCLIC_CONTROLLERS)}), not {args.controller}")
+        actuation = run_actuation(args.controller, args.actuation, trained)
     except (ConfigError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

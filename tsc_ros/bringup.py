@@ -81,7 +81,7 @@ from sim_node.layout import Network, write_network
 from sim_node.metrics import format_table
 from sim_node.network import load_network
 from sim_node.ros_teardown import close_node
-from sim_node.timing import NODE_CONTROLLERS
+from sim_node.timing import NODE_CONTROLLERS, run_actuation
 from tsc_ros.lifecycle import ManagedNode
 from tsc_ros.rl_controller import DEFAULT_POLICY_DIR as DEFAULT_POLICY
 from tsc_ros.rosenv import RosEnvironmentError, apply_ros_environment, ros_environment
@@ -104,6 +104,9 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--controller", choices=NODE_CONTROLLERS, default=None,
                     help="default: rl with the shipped policy if present, else fixed")
     ap.add_argument("--policy", default=None, metavar="DIR", help="policy artifact for rl")
+    ap.add_argument("--actuation", default=None, metavar="gap_out,skip",
+                    help="local actuation of the cyclic signals (fixed, rl): gap_out, skip, or both comma-separated "
+                         "(default: none; for rl, what the policy was trained with)")
     ap.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
     ap.add_argument("--rate", type=float, default=1.0, metavar="X",
                     help="realtime: simulated seconds per wall second (default 1)")
@@ -143,6 +146,7 @@ class RunPlan:
     policy: Path | None
     args: argparse.Namespace
     network: Network
+    actuation: tuple[str, ...] = ()     # the signals' local actuation (the rl policy's own)
 
 
 def validate(args: argparse.Namespace, say) -> RunPlan:
@@ -172,6 +176,7 @@ def validate(args: argparse.Namespace, say) -> RunPlan:
         else:
             controller = "fixed"
             say(f"no shipped policy at {DEFAULT_POLICY}: controller fixed")
+    trained: tuple[str, ...] = ()
     if controller == "rl":
         if policy is None:
             if not DEFAULT_POLICY.is_dir():
@@ -180,9 +185,10 @@ def validate(args: argparse.Namespace, say) -> RunPlan:
         if not policy.is_dir():
             raise BringupError(f"--policy {policy}: not a directory")
         from tsc_ros.rl_controller import load_policy_for
-        load_policy_for(network, str(policy))     # refuses a policy of another corridor
+        trained = load_policy_for(network, str(policy)).actuation    # refuses a policy of another corridor
         policy = policy.resolve()
-    return RunPlan(cfg.path, tuple(network.layouts), controller, policy, args, network)
+    actuation = run_actuation(controller, args.actuation, trained)
+    return RunPlan(cfg.path, tuple(network.layouts), controller, policy, args, network, actuation)
 
 
 def node_parameters(plan: RunPlan, report: Path, network_file: Path) -> dict:
@@ -190,6 +196,7 @@ def node_parameters(plan: RunPlan, report: Path, network_file: Path) -> dict:
     network from `network_file` (sim_node.layout), not from SUMO."""
     args = plan.args
     sim = {"config": str(plan.config), "controller": plan.controller, "policy": str(plan.policy or ""),
+           "actuation": ",".join(plan.actuation),
            "scenario": args.scenario, "seed": args.seed, "duration": args.duration, "mode": args.mode,
            "rate": float(args.rate), "plan_timeout_s": float(args.plan_timeout),
            "handshake_timeout_s": float(args.handshake_timeout), "metrics_period_s": args.metrics_period,
@@ -201,7 +208,7 @@ def node_parameters(plan: RunPlan, report: Path, network_file: Path) -> dict:
             "config": str(plan.config), "output": str(Path(args.record).resolve()),
             "metrics": args.metrics_period > 0, "run_info": json.dumps(run_info(EpisodeSpec(
                 str(plan.config), plan.controller, args.scenario, args.seed, args.duration,
-                policy=str(plan.policy) if plan.policy else None), args.mode))}}
+                policy=str(plan.policy) if plan.policy else None, actuation=plan.actuation), args.mode))}}
     # a controller exits when its frames stop for this long (the sim node is gone): above the
     # longest gap between frames of a live sim node, a lockstep wait or a realtime second
     sim_timeout_s = max(10.0, 3.0 * float(args.plan_timeout), 5.0 / float(args.rate))

@@ -1,0 +1,149 @@
+"""Local actuation of cyclic signals (sim_node.executor: gap_out, skip): what it does, and that
+the safety invariants hold under it whatever the calls and the plans."""
+from __future__ import annotations
+
+import random
+from dataclasses import replace
+
+import pytest
+
+from msgs_py.messages import GreenPlan
+from sim_node.executor import SignalExecutor
+from sim_node.invariants import check_segments, segments_from_seconds
+from sim_node.layout import Step
+from test_executor import three_phase_layout
+
+from sim_node.config import ConfigError
+from sim_node.timing import parse_actuation
+
+
+def own_program_layout():
+    """The three-phase layout with a net's own intergreen after phase 0 (two yellow steps), so
+    that its generic transition (one yellow, then all red) differs from it."""
+    layout = three_phase_layout()
+    own = (Step("yellow", "yyrrrr", 2), Step("yellow", "yrrrrr", 1), Step("all_red", "rrrrrr", 2))
+    return replace(layout, phases=(replace(layout.phases[0], transition=own), *layout.phases[1:]))
+
+
+def drive(executor, seconds, calls_at, answer=lambda d, t: None):
+    """Run `executor` for `seconds` with calls_at(t) as each second's calls; returns the
+    executed (phase, interval, state) per second and the decisions that fell due."""
+    executed, decisions = [], []
+    for t in range(seconds):
+        decision = executor.poll(float(t), calls_at(t))
+        if decision is not None:
+            decisions.append(decision)
+            plan = answer(decision, t)
+            if plan is not None:
+                executor.submit(plan)
+        state = executor.tick()
+        executed.append((executor.phase_index, executor.interval, state))
+    return executed, decisions
+
+
+def greens(executed):
+    return [(s.phase_index, s.end_s - s.start_s) for s in segments_from_seconds(executed) if s.interval == "green"]
+
+
+def test_gap_out_ends_a_green_at_gmin_when_its_lanes_are_empty_and_another_phase_waits():
+    ex = SignalExecutor(three_phase_layout(), actuation={"gap_out"})
+    executed, _ = drive(ex, 120, lambda t: (False, True, True))
+    assert greens(executed)[:3] == [(0, 15), (1, 8), (2, 20)]    # phase 0 gapped out at gmin 15
+    assert ex.gap_outs >= 1
+    assert check_segments(three_phase_layout(), segments_from_seconds(executed)) == []
+
+
+def test_gap_out_keeps_the_green_when_nobody_else_waits_or_its_own_lanes_are_busy():
+    for calls in ((False, False, False), (True, True, True)):
+        ex = SignalExecutor(three_phase_layout(), actuation={"gap_out"})
+        executed, _ = drive(ex, 80, lambda t: calls)
+        assert greens(executed)[:3] == [(0, 30), (1, 8), (2, 20)]
+        assert ex.gap_outs == 0
+
+
+def test_gap_out_keeps_the_planned_green_as_the_base_of_delta_t():
+    ex = SignalExecutor(three_phase_layout(), actuation={"gap_out"})
+    drive(ex, 120, lambda t: (False, True, True))
+    assert ex.greens_s[0] == 30          # ran 15 s, planned 30: Delta-t adjusts 30 next time
+
+
+def test_skip_passes_over_a_phase_without_a_call_through_the_generic_intergreen():
+    layout = own_program_layout()
+    ex = SignalExecutor(layout, actuation={"skip"})
+    executed, decisions = drive(ex, 300, lambda t: (True, False, True))
+    order = [p for p, _ in greens(executed)]
+    assert order[:5] == [0, 2, 0, 2, 0]
+    assert {d.next_phase_index for d in decisions} == {0, 2} and ex.skips >= 3
+    segs = segments_from_seconds(executed)
+    after_0 = [s for k, s in enumerate(segs) if k and segs[k - 1].interval == "green" and segs[k - 1].phase_index == 0]
+    assert {(s.interval, s.state, s.end_s - s.start_s) for s in after_0[:-1]} == {("yellow", "yyrrrr", 3)}
+    assert check_segments(layout, segs, skipping=True) == []
+    # the same run is not a plain cycle, and the configured intergreen was not what ran after 0
+    assert check_segments(layout, segs) != []
+
+
+def test_skip_never_passes_over_a_phase_with_a_call_and_goes_on_when_nobody_calls():
+    for calls in ((True, True, True), (False, False, False)):
+        ex = SignalExecutor(own_program_layout(), actuation={"skip"})
+        executed, _ = drive(ex, 300, lambda t: calls)
+        assert [p for p, _ in greens(executed)][:6] == [0, 1, 2, 0, 1, 2]
+        assert ex.skips == 0
+        assert check_segments(own_program_layout(), segments_from_seconds(executed)) == []
+
+
+def test_a_two_phase_signal_never_skips():
+    layout = three_phase_layout()
+    two = replace(layout, phases=(layout.phases[0], layout.phases[2]))
+    ex = SignalExecutor(two, actuation={"skip"})
+    executed, _ = drive(ex, 200, lambda t: (True, False))
+    assert [p for p, _ in greens(executed)][:4] == [0, 1, 0, 1]
+
+
+def test_a_plan_for_a_skipped_phase_is_out_of_order_and_the_decision_names_the_phase_after():
+    ex = SignalExecutor(three_phase_layout(), actuation={"skip"})
+    calls = (True, False, True)
+    for t in range(30):
+        assert ex.poll(float(t), calls) is None
+        ex.tick()
+    decision = ex.poll(30.0, calls)
+    assert decision.next_phase_index == 2
+    assert ex.submit(GreenPlan("x1", 30.0, decision.decision_id, 1, 10.0)) == "out_of_order"
+    assert ex.submit(GreenPlan("x1", 30.0, decision.decision_id, 2, 33.0)) is None
+
+
+def test_fuzzed_calls_and_plans_never_break_the_invariants():
+    """Random calls every second and rogue plans (NaN, huge, wrong phase, duplicates, none):
+    greens within [gmin, gmax], intergreens whole (the generic one on every skip), and the
+    order a cycle with skips."""
+    rng = random.Random(20261217)
+    layout = own_program_layout()
+    ex = SignalExecutor(layout, offset_s=7, actuation={"gap_out", "skip"})
+    executed = []
+    t = 0
+    while ex.decisions < 5000:
+        calls = tuple(rng.random() < 0.6 for _ in layout.phases)
+        decision = ex.poll(float(t), calls)
+        if decision is not None:
+            for _ in range(rng.randint(0, 2)):
+                phase = rng.choice([decision.next_phase_index, decision.next_phase_index, 0, 1, 2, 7])
+                green = rng.choice([float("nan"), 1e12, -5.0, rng.uniform(0, 90)])
+                ex.submit(GreenPlan("x1", float(t), decision.decision_id, phase, green))
+        state = ex.tick()
+        executed.append((ex.phase_index, ex.interval, state))
+        t += 1
+    assert check_segments(layout, segments_from_seconds(executed), skipping=True) == []
+    assert ex.gap_outs > 100 and ex.skips > 100 and ex.misses > 0
+
+
+def test_actuation_is_refused_with_acyclic_control_unknown_names_and_missing_calls():
+    with pytest.raises(ValueError, match="cyclic control"):
+        SignalExecutor(three_phase_layout(), acyclic=True, actuation={"skip"})
+    with pytest.raises(ValueError, match="unknown 'rest'"):
+        SignalExecutor(three_phase_layout(), actuation={"rest"})
+    ex = SignalExecutor(three_phase_layout(), actuation={"gap_out"})
+    with pytest.raises(ValueError, match="calls"):
+        ex.poll(0.0)
+    assert parse_actuation("skip,gap_out", "--actuation") == ("gap_out", "skip")
+    assert parse_actuation("none", "--actuation") == ()
+    with pytest.raises(ConfigError, match="--actuation='gap'"):
+        parse_actuation("gap", "--actuation")
