@@ -147,3 +147,58 @@ def test_actuation_is_refused_with_acyclic_control_unknown_names_and_missing_cal
     assert parse_actuation("none", "--actuation") == ()
     with pytest.raises(ConfigError, match="--actuation='gap'"):
         parse_actuation("gap", "--actuation")
+
+
+# -- the policy carries its actuation; evaluate and bringup run it only so -----------------------
+
+def _policy_with(tmp_path, actuation):
+    import sys
+    from pathlib import Path
+    sys.path.insert(0, str(Path(__file__).parent / "faults"))
+    from fault_helpers import make_policy, rewrite_manifest
+    directory = make_policy(tmp_path / "policy", seed=3)
+    if actuation is not None:
+        rewrite_manifest(directory, lambda m: m["action_set"].__setitem__("actuation", actuation))
+    return directory
+
+
+def test_a_policy_loads_with_its_actuation_and_a_bad_one_is_refused(tmp_path):
+    from sim_node.config import load_config
+    from sim_node.network import load_network
+    from tsc_ros.policy import PolicyArtifactError
+    from tsc_ros.rl_controller import load_policy_for
+    network = load_network(load_config("corridor.yaml"))
+    assert load_policy_for(network, _policy_with(tmp_path / "a", None)).actuation == ()
+    assert load_policy_for(network, _policy_with(tmp_path / "b", ["skip", "gap_out"])).actuation == ("gap_out", "skip")
+    with pytest.raises(PolicyArtifactError, match="actuation"):
+        load_policy_for(network, _policy_with(tmp_path / "c", ["rest"]))
+
+
+def test_evaluate_runs_a_policy_with_its_own_actuation_and_refuses_another(tmp_path, capsys):
+    from trainer.evaluate import main
+    policy = str(_policy_with(tmp_path, ["gap_out", "skip"]))
+    out = tmp_path / "r.json"
+    assert main(["corridor.yaml", "--controller", "rl", "--policy", policy, "--scenario", "offpeak",
+                 "--seeds", "1", "--duration", "300", "--json", str(out)]) == 0
+    import json
+    result = json.loads(out.read_text())
+    assert result["actuation"] == ["gap_out", "skip"] and result["per_seed"][0]["gap_outs"] > 0
+    assert main(["corridor.yaml", "--controller", "rl", "--policy", policy, "--actuation", "none",
+                 "--seeds", "1", "--duration", "60"]) == 2
+    assert "trained with actuation gap_out,skip" in capsys.readouterr().err
+    assert main(["corridor.yaml", "--controller", "maxpressure", "--actuation", "skip",
+                 "--seeds", "1", "--duration", "60"]) == 2
+    assert "not maxpressure" in capsys.readouterr().err
+
+
+def test_bringup_passes_the_policy_actuation_to_the_sim_node(tmp_path):
+    from tsc_ros.bringup import _parser, node_parameters, validate
+    parse_args = _parser().parse_args
+    policy = str(_policy_with(tmp_path, ["gap_out", "skip"]))
+    plan = validate(parse_args(["corridor.yaml", "--controller", "rl", "--policy", policy]), lambda _: None)
+    assert plan.actuation == ("gap_out", "skip")
+    params = node_parameters(plan, tmp_path / "report.json", tmp_path / "net.json")
+    assert params["/sim_node"]["ros__parameters"]["actuation"] == "gap_out,skip"
+    with pytest.raises(ConfigError, match="trained with actuation"):
+        validate(parse_args(["corridor.yaml", "--controller", "rl", "--policy", policy, "--actuation", "skip"]),
+                 lambda _: None)
