@@ -110,15 +110,20 @@ def test_fixed_runs_the_nets_own_programs_as_plain_sumo_does(city):
     assert ours["att_s"] == pytest.approx(plain.att_s, rel=0.01)
 
 
-@pytest.mark.parametrize("controller", ["fixed", "maxpressure", "actuated"])
+@pytest.mark.parametrize("controller", ["fixed", "fixed+actuation", "maxpressure", "actuated"])
 def test_every_baseline_keeps_the_invariants_on_the_programs_intergreens(city, controller, tmp_path):
     log = tmp_path / "states.log"
-    m = run_episode(EpisodeSpec(str(city), controller, "", 1, 0, state_log=str(log)))
+    controller, _, actuated = controller.partition("+")
+    actuation = ("gap_out", "skip") if actuated else ()
+    m = run_episode(EpisodeSpec(str(city), controller, "", 1, 0, state_log=str(log), actuation=actuation))
     assert m["completed"] > 300 and m["missed_decisions"] == 0
+    if actuation:          # greens gap out before the nets' own intergreens; two-phase signals never skip
+        assert m["gap_outs"] > 0 and m["skips"] == 0
     if controller != "actuated":         # SUMO runs the actuated program itself: no state log
         network = load_network(load_config(city))
         acyclic = network.layouts if controller == "maxpressure" else ()
-        assert check_state_log(log, network.layouts, acyclic) == []
+        skipping = network.layouts if actuation else ()
+        assert check_state_log(log, network.layouts, acyclic, skipping) == []
 
 
 def test_maxpressure_beats_the_nets_own_fixed_programs(city):
