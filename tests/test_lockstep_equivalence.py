@@ -26,8 +26,9 @@ LOCKSTEP_CONTROLLERS = [
     ("rl", "random", ""),
     ("rl", "random-global", ""),     # a global-scope policy: each node listens to the whole corridor
     ("rl", "scratch", ""),           # the shipped from-scratch policy: it masks clip aliases (action_set.masking)
+    ("rl", "scratch_actuated", "gap_out,skip"),   # trained with local actuation; bringup takes it from the manifest
 ]
-SCRATCH_POLICY = Path(__file__).resolve().parents[1] / "params" / "policies" / "corridor_mappo_scratch"
+POLICIES = Path(__file__).resolve().parents[1] / "params" / "policies"
 
 EXACT_KEYS = ("att_s", "awt_s", "ad_s", "throughput_vph", "completed", "unfinished", "teleported",
               "backlog", "att_completed_s", "awt_completed_s", "ad_completed_s", "duration_s",
@@ -40,8 +41,8 @@ def test_lockstep_ros_run_reproduces_the_offline_metrics_exactly(controller, pol
     offline_log, ros_log = tmp_path / "offline_states.log", tmp_path / "ros_states.log"
     if policy and policy.startswith("random"):
         policy = str(make_policy(tmp_path / "policy", seed=7, scope="global" if policy.endswith("global") else "neighbor"))
-    elif policy == "scratch":
-        policy = str(SCRATCH_POLICY)
+    elif policy and policy.startswith("scratch"):
+        policy = str(POLICIES / f"corridor_mappo_{policy}")
     offline = run_episode(EpisodeSpec("corridor.yaml", controller, "offpeak", SEED, DURATION_S,
                                       policy=policy, state_log=str(offline_log),
                                       actuation=tuple(actuation.split(",")) if actuation else ()))
@@ -51,7 +52,7 @@ def test_lockstep_ros_run_reproduces_the_offline_metrics_exactly(controller, pol
                "--state-log", str(ros_log)]
     if policy:
         options += ["--policy", policy]
-    if actuation:
+    if actuation and controller != "rl":     # rl: bringup runs the policy's own
         options += ["--actuation", actuation]
     bringup = start_bringup(tmp_path, ros_domain_id, *options)
     assert finish(bringup) == 0, bringup.describe()

@@ -51,6 +51,10 @@ def episode_controllers(episode) -> dict[str, Controller]:
     if spec.controller == "rl":
         from .rl_controller import load_policy_for   # numpy only; no torch
         policy = load_policy_for(network, spec.policy)
+        if tuple(spec.actuation) != policy.actuation:     # what was trained is what runs
+            raise ValueError(f"policy {policy.directory}: trained with actuation "
+                             f"{','.join(policy.actuation) or 'none'}, the episode runs "
+                             f"{','.join(spec.actuation) or 'none'}")
     return {i: make_controller(spec.controller, network.layouts[i], episode.plan, policy, network.config.maxpressure)
             for i in network.layouts}
 
