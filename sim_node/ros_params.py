@@ -2,12 +2,14 @@
 description and a range, read-only where a change needs a restart, checked the same way at
 start-up and on `ros2 param set`.
 
-A number parameter takes an integer where it expects a float (`-p sim_timeout_s:=3`), so it is
-declared with dynamic typing and its value converted here; any other wrong type or value is a
-`ParameterError` naming the parameter (a node exits 2 on one at start-up). Live parameters are
-applied by the node's callback (`add_live_callback`); a read-only one is refused by rclpy with
-its reason in the description, a restart-only string array (declared writable so that its empty
-default can be set) by the callback.
+A number parameter takes an integer where it expects a float (`-p sim_timeout_s:=3`,
+`ros2 param set ... stale_after_s 3`) and keeps it as the double it is declared as (what
+`ros2 param get` and `dump` show): an integer given at start-up is converted before the
+parameter is declared, one given later by the node's pre-set callback. Any other wrong type or
+value is a `ParameterError` naming the parameter (a node exits 2 on one at start-up). Live
+parameters are applied by the node's callback (`add_live_callback`); a read-only one is refused
+by rclpy ("Trying to set a read-only parameter"; its description says why), a restart-only
+string array (declared writable so that its empty default can be set) by the callback.
 
 Imports rclpy only: the controller node uses it where SUMO is not installed.
 """
@@ -63,7 +65,6 @@ class Param:
                                 additional_constraints=self.range_text())
         if self.kind is float:
             d.type = ParameterType.PARAMETER_DOUBLE
-            d.dynamic_typing = True          # an integer is a float too
             d.floating_point_range = [FloatingPointRange(
                 from_value=-math.inf if self.lo is None else float(self.lo),
                 to_value=math.inf if self.hi is None else float(self.hi))]
@@ -116,6 +117,13 @@ def declare(node, params: Sequence[Param]) -> dict[str, Any]:
                 if parameter.type_ == Parameter.Type.NOT_SET:
                     node.set_parameters([Parameter(p.name, Parameter.Type.STRING_ARRAY, list(p.default))])
                     parameter = node.get_parameter(p.name)
+            elif p.kind is float:
+                # whatever was given (an integer too) is read first, checked and converted, then
+                # the parameter is declared with its type and range and that value
+                probe = node.declare_parameter(p.name, p.default, ParameterDescriptor(dynamic_typing=True))
+                value = p.check(probe.value)
+                node.undeclare_parameter(p.name)
+                parameter = node.declare_parameter(p.name, value, p.descriptor(), ignore_override=True)
             else:
                 parameter = node.declare_parameter(p.name, p.default, p.descriptor())
         except ParameterException as error:
@@ -128,6 +136,12 @@ def add_live_callback(node, params: Sequence[Param], apply: Callable[[Mapping[st
     """Check every set of a parameter of `params` and hand the live ones to `apply` (which may
     refuse with a ParameterError); refuse a restart-only one with the reason."""
     table = {p.name: p for p in params}
+    floats = {p.name for p in params if p.kind is float}
+
+    def as_declared(parameters: list[Parameter]) -> list[Parameter]:
+        """An integer set on a float parameter becomes the double it is declared as."""
+        return [Parameter(q.name, Parameter.Type.DOUBLE, float(q.value))
+                if q.name in floats and q.type_ == Parameter.Type.INTEGER else q for q in parameters]
 
     def on_set(parameters: list[Parameter]) -> SetParametersResult:
         changes = {}
@@ -148,4 +162,5 @@ def add_live_callback(node, params: Sequence[Param], apply: Callable[[Mapping[st
                 return SetParametersResult(successful=False, reason=str(error))
         return SetParametersResult(successful=True)
 
+    node.add_pre_set_parameters_callback(as_declared)
     node.add_on_set_parameters_callback(on_set)

@@ -7,6 +7,7 @@ import sys
 
 import pytest
 import rclpy
+from rcl_interfaces.msg import ParameterType
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.lifecycle import TransitionCallbackReturn
 from rclpy.parameter import Parameter, parameter_value_to_python
@@ -59,19 +60,22 @@ def dump(client, call) -> dict:
     return {n: parameter_value_to_python(v) for n, v in zip(names, values)}
 
 
-def test_controller_parameters_dump_completely_and_live_ones_take_effect(ros):
+def test_controller_parameters_dump_completely_and_live_ones_take_effect(ros, tmp_path):
     node, client, call = ros(ControllerNode, "-r", "__ns:=/int3", "-p", "sim_timeout_s:=3")
     assert node.trigger_configure() == TransitionCallbackReturn.SUCCESS    # builds the controller
     assert node.sim_timeout_s == 3.0 and isinstance(node.sim_timeout_s, float)   # an integer for a float
     dumped = dump(client, call)
     assert {p.name for p in CONTROLLER_PARAMETERS} | {"use_sim_time"} <= set(dumped)
     assert dumped["neighbours"] == [] and dumped["stale_after_s"] == 2.0 and dumped["controller"] == "fixed"
+    assert dumped["sim_timeout_s"] == 3.0 and isinstance(dumped["sim_timeout_s"], float)   # a double, as declared
     described = call(client.describe_parameters(["config", "stale_after_s"])).descriptors
     assert described[0].read_only and described[0].description
     assert not described[1].read_only and described[1].floating_point_range[0].from_value == 0.0
 
     [result] = call(client.set_parameters([Parameter("stale_after_s", Parameter.Type.INTEGER, 5)])).results
     assert result.successful and node.stale_after_s == 5.0
+    [value] = call(client.get_parameters(["stale_after_s"])).values
+    assert value.type == ParameterType.PARAMETER_DOUBLE and value.double_value == 5.0   # still a double
     [result] = call(client.set_parameters([Parameter("stale_after_s", value=-1.0)])).results
     assert not result.successful and "stale_after_s" in result.reason and node.stale_after_s == 5.0
     for name, value in (("config", "other.yaml"), ("neighbours", ["int2"])):
@@ -87,6 +91,10 @@ def test_controller_parameters_dump_completely_and_live_ones_take_effect(ros):
                                            Parameter("controller", value="rl")])).results[-1:]
     assert result.successful and node.controller.name == "rl"
     assert node.controller.label == f"rl:{DEFAULT_POLICY_DIR.name}"          # what its plans say
+    missing = str(tmp_path / "no_policy")
+    [result] = call(client.set_parameters([Parameter("policy", value=missing)])).results
+    assert not result.successful and node.controller.label == f"rl:{DEFAULT_POLICY_DIR.name}"
+    assert result.reason.startswith(f"parameter policy={missing!r}: ") and "manifest.json" in result.reason
 
 
 def test_sim_node_parameters_dump_completely_and_rate_is_live(ros):

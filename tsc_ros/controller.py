@@ -380,7 +380,9 @@ class ControllerNode(LifecycleNode):
                 try:
                     built = self._build(kind, policy)
                 except (ControllerNodeError, ConfigError, ValueError) as error:
-                    raise ParameterError(f"controller {kind!r} with policy {policy!r} not taken: {error}") from None
+                    name = "policy" if "policy" in changes else "controller"
+                    raise ParameterError(f"parameter {name}={changes[name]!r}: {error} (the running "
+                                         f"{self._label()} controller stays)") from None
                 self._install(*built)
             self.kind = kind
             self.params.update(controller=kind, policy=policy)
@@ -587,7 +589,6 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         # the hang report stays armed until the process is gone: a teardown that hangs says where
         close_node(executor, node)
-    return 0
     return 0
 
 
