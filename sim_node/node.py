@@ -163,6 +163,7 @@ class SimNode(Node):
         # health: once per wall second, and at once when a controller's liveliness changes
         self._alive: dict[str, int | None] = {i: None for i in self.ids}   # None: never seen
         self._missed_reported = {i: 0 for i in self.ids}
+        self._waiting_for: list[str] = []     # the handshake: what is not matched yet
         self._health_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, DIAGNOSTICS_QOS)
         self.create_timer(HEALTH_PERIOD_S, self._publish_health, clock=Clock(clock_type=ClockType.STEADY_TIME))
 
@@ -271,8 +272,10 @@ class SimNode(Node):
         executors = self.sim.executors if self.sim is not None else {}
         latency_ms = self._latencies_s[-1] * 1e3 if self._latencies_s else float("nan")
         missed = sum(e.misses for e in executors.values())
-        statuses = [("OK", "sim_node", "corridor",
-                     f"{self.settings.mode}, t = {self.sim.now_s if self.sim else 0.0:g} s, {missed} missed decisions",
+        text = (f"{self.settings.mode}, t = {self.sim.now_s:g} s, {missed} missed decisions" if self.sim else
+                f"handshake: waiting for the controllers ({'; '.join(self._waiting_for)})" if self._waiting_for else
+                f"{self.settings.mode}, not started")
+        statuses = [("OK", "sim_node", "corridor", text,
                      (("mode", self.settings.mode), ("stamp_s", float(self.sim.now_s if self.sim else 0.0)),
                       ("missed_decisions", missed), ("plan_timeouts", self.plan_timeouts),
                       ("rejected_plans", sum(self.rejections.values())),
@@ -324,9 +327,10 @@ class SimNode(Node):
         self._metrics_pub.publish(encode_corridor_metrics(running_metrics(self.sim, self._arrived)))
 
     # -- the run ---------------------------------------------------------------------------
-    def wait_for_controllers(self) -> list[str]:
+    def wait_for_controllers(self, executor) -> list[str]:
         """Block until every controller's plan publisher and detector subscriptions have matched
-        (bounded by handshake_timeout_s); returns what is still missing (empty: all there)."""
+        (bounded by handshake_timeout_s); returns what is still missing (empty: all there).
+        Spins `executor` meanwhile, so /diagnostics says the node is waiting, and for whom."""
         recorder = int(self.params["recorder"])
         readers = {i: recorder + 1 + sum(i in layout.neighbours for layout in self.layouts.values())
                    for i in self.ids}
@@ -344,9 +348,10 @@ class SimNode(Node):
                         if self._detector_pubs[i].get_subscription_count() < readers[i]]
             missing += [f"{topic} has no recorder subscription" for topic, pub in recorded
                         if recorder and pub.get_subscription_count() < 1]
+            self._waiting_for = missing
             if not missing or time.monotonic() >= deadline:
                 return missing
-            time.sleep(_HANDSHAKE_POLL_S)
+            executor.spin_until_future_complete(self._never, timeout_sec=_HANDSHAKE_POLL_S)
 
     def run(self, executor) -> dict:
         """Handshake, simulate the episode, write the report; returns the report."""
@@ -357,7 +362,7 @@ class SimNode(Node):
                  + (f" at {settings.rate:g}x" if settings.mode == "realtime" else "")
                  + f"; waiting up to {settings.handshake_timeout_s:g} s for the controllers of {', '.join(self.ids)}")
         handshake_start = time.monotonic()
-        missing = self.wait_for_controllers()
+        missing = self.wait_for_controllers(executor)
         handshake_s = time.monotonic() - handshake_start
         if missing:
             text = "; ".join(missing)

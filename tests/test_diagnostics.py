@@ -71,3 +71,32 @@ def test_every_node_reports_health_and_a_killed_controller_is_an_error(tmp_path,
             process.stop(timeout_s=30)
         node.destroy_node()
         rclpy.try_shutdown(context=context)
+
+
+def test_the_sim_node_reports_health_while_it_waits_for_its_controllers(ros_domain_id):
+    """No controller comes: all through the handshake /diagnostics says whom the sim node waits
+    for (it spins while it waits), and the wait ends with what is missing."""
+    from sim_node.node import SimNode
+
+    context = rclpy.Context()
+    rclpy.init(context=context, args=["--ros-args", "-p", "duration:=60", "-p", "handshake_timeout_s:=10.0"])
+    sim = SimNode(context=context)
+    probe = rclpy.create_node("health_watch", context=context)
+    seen: list[DiagnosticStatus] = []
+    probe.create_subscription(DiagnosticArray, DIAGNOSTICS_TOPIC, lambda msg: seen.extend(msg.status),
+                              DIAGNOSTICS_QOS)
+    executor = rclpy.executors.SingleThreadedExecutor(context=context)
+    executor.add_node(sim)
+    executor.add_node(probe)
+    try:
+        missing = sim.wait_for_controllers(executor)
+        assert "/int3/green_plan has no publisher" in missing
+        waiting = [s for s in seen if s.name == "sim_node" and s.message.startswith("handshake: waiting")]
+        assert waiting and "/int3/green_plan has no publisher" in waiting[-1].message
+        idle = [s for s in seen if s.name == "sim_node: int3 controller"]
+        assert idle and idle[-1].message == "waiting for the controller"
+    finally:
+        executor.shutdown()
+        sim.destroy_node()
+        probe.destroy_node()
+        rclpy.try_shutdown(context=context)
