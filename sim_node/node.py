@@ -90,34 +90,9 @@ from sim_node.config import ConfigError, load_config
 from sim_node.simulation import Simulation
 from sim_node.episode import Episode, EpisodeSpec, episode_metrics, prepare_episode, running_metrics
 from sim_node.metrics import summarize
-from sim_node.ros_params import Param, add_live_callback, declare
+from sim_node.parameters import SIM_PARAMETERS
+from sim_node.ros_params import add_live_callback, declare
 from sim_node.ros_teardown import close_node
-from sim_node.timing import NODE_CONTROLLERS
-
-MODES = ("lockstep", "realtime")
-
-PARAMETERS = (
-    Param("config", "corridor.yaml", "corridor YAML (a bare name resolves to the shipped params/)"),
-    Param("controller", "fixed", "the controllers' kind: for the report, the start plan and the acyclic set",
-          choices=NODE_CONTROLLERS),
-    Param("policy", "", "policy artifact directory of controller rl (for the report)"),
-    Param("scenario", "", "demand scenario of the config ('': its first, 'routes' for a route-file net)"),
-    Param("seed", 0, "seeds SUMO and the turning-ratio draw", lo=0),
-    Param("duration", 0, "simulated seconds to run (0: the config's window, simulation.end_s - begin_s, else 3600)", lo=0),
-    Param("volume_scale", 1.0, "factor on every entry flow", lo=0.0, lo_open=True),
-    Param("turning_noise", 0.0, "turning-ratio randomization delta", lo=0.0, hi=1.0),
-    Param("mode", "lockstep", "lockstep: wait for every due plan; realtime: keep the rate", choices=MODES),
-    Param("rate", 1.0, "realtime: simulated s per wall s", lo=0.0, lo_open=True, live=True),
-    Param("plan_timeout_s", 2.0, "lockstep: wall s to wait for a due plan before it counts as missed",
-          lo=0.0, lo_open=True, live=True),
-    Param("handshake_timeout_s", 30.0, "wall s to wait for every controller before the first second",
-          lo=0.0, lo_open=True),
-    Param("metrics_period_s", 10, "simulated s between /corridor/metrics messages (0: off)", lo=0, live=True),
-    Param("report", "", "JSON report written at the end ('': none)"),
-    Param("state_log", "", "executed signal states, one line per change ('': none)"),
-    Param("fcd_output", "", "SUMO's floating car data, every vehicle every second ('': none)"),
-    Param("recorder", False, "wait in the handshake for a recorder (tsc_ros.recorder) on every topic too"),
-)
 
 _HANDSHAKE_POLL_S = 0.02
 HEALTH_PERIOD_S = 1.0      # wall s between /diagnostics messages
@@ -143,9 +118,9 @@ class SimNode(Node):
 
     def __init__(self, **node_options):
         super().__init__("sim_node", **node_options)
-        self.params = declare(self, PARAMETERS)
+        self.params = declare(self, SIM_PARAMETERS)
         self.settings = self._read_settings()
-        add_live_callback(self, PARAMETERS, self._apply_parameters)
+        add_live_callback(self, SIM_PARAMETERS, self._apply_parameters)
         prepare_start = time.perf_counter()
         self.episode: Episode = prepare_episode(self.settings.spec)
         self._prepare_wall_s = time.perf_counter() - prepare_start

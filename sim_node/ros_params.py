@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass
 from typing import Any
 
 from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor, ParameterType,
@@ -25,85 +24,28 @@ from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescr
 from rclpy.exceptions import ParameterException
 from rclpy.parameter import Parameter
 
-RESTART = "read at start-up; change it by restarting the node"
+from .parameters import RESTART, Param, ParameterError
+
 _INT_LIMIT = 2 ** 62
 
 
-class ParameterError(ValueError):
-    """A parameter value a node cannot take (the message names the parameter)."""
-
-
-@dataclass(frozen=True)
-class Param:
-    """One parameter: its default fixes the type (bool, int, float, str or a list of str)."""
-
-    name: str
-    default: Any
-    description: str
-    lo: float | None = None          # inclusive lower bound, exclusive with lo_open
-    hi: float | None = None          # inclusive upper bound
-    lo_open: bool = False
-    choices: tuple[str, ...] = ()
-    live: bool = False               # applied while running; else read-only
-
-    @property
-    def kind(self) -> type:
-        return list if isinstance(self.default, list) else type(self.default)
-
-    def range_text(self) -> str:
-        if self.choices:
-            return " | ".join(self.choices)
-        if self.lo is None and self.hi is None:
-            return ""
-        low = "" if self.lo is None else f"{'>' if self.lo_open else '>='} {self.lo:g}"
-        high = "" if self.hi is None else f"<= {self.hi:g}"
-        return ", ".join(t for t in (low, high) if t)
-
-    def descriptor(self) -> ParameterDescriptor:
-        text = self.description + ("" if self.live else f" ({RESTART})")
-        d = ParameterDescriptor(description=text, read_only=not self.live and self.kind is not list,
-                                additional_constraints=self.range_text())
-        if self.kind is float:
-            d.type = ParameterType.PARAMETER_DOUBLE
-            d.floating_point_range = [FloatingPointRange(
-                from_value=-math.inf if self.lo is None else float(self.lo),
-                to_value=math.inf if self.hi is None else float(self.hi))]
-        elif self.kind is int:
-            d.type = ParameterType.PARAMETER_INTEGER
-            d.integer_range = [IntegerRange(from_value=-_INT_LIMIT if self.lo is None else int(self.lo),
-                                            to_value=_INT_LIMIT if self.hi is None else int(self.hi), step=1)]
-        elif self.kind is list:
-            d.type = ParameterType.PARAMETER_STRING_ARRAY
-        return d
-
-    def check(self, value: Any) -> Any:
-        """The value converted to this parameter's type; ParameterError when it is wrong."""
-        def fail(why: str):
-            raise ParameterError(f"parameter {self.name}={value!r}: {why}")
-
-        kind = self.kind
-        if kind is float:
-            if isinstance(value, bool) or not isinstance(value, (int, float)):
-                fail("expected a number")
-            value = float(value)
-            if not math.isfinite(value):
-                fail("must be finite")
-        elif kind is int:
-            if isinstance(value, bool) or not isinstance(value, int):
-                fail("expected an integer")
-        elif kind is list:
-            if not isinstance(value, (list, tuple)) or not all(isinstance(v, str) for v in value):
-                fail("expected a list of strings")
-            value = list(value)
-        elif not isinstance(value, kind):
-            fail(f"expected a {kind.__name__}")
-        if self.choices and value not in self.choices:
-            fail(f"expected one of {', '.join(self.choices)}")
-        if self.lo is not None and (value <= self.lo if self.lo_open else value < self.lo):
-            fail(f"must be {self.range_text()}")
-        if self.hi is not None and value > self.hi:
-            fail(f"must be {self.range_text()}")
-        return value
+def descriptor(p: Param) -> ParameterDescriptor:
+    """The typed ROS descriptor of `p`: description, range, read-only unless live."""
+    text = p.description + ("" if p.live else f" ({RESTART})")
+    d = ParameterDescriptor(description=text, read_only=not p.live and p.kind is not list,
+                            additional_constraints=p.range_text())
+    if p.kind is float:
+        d.type = ParameterType.PARAMETER_DOUBLE
+        d.floating_point_range = [FloatingPointRange(
+            from_value=-math.inf if p.lo is None else float(p.lo),
+            to_value=math.inf if p.hi is None else float(p.hi))]
+    elif p.kind is int:
+        d.type = ParameterType.PARAMETER_INTEGER
+        d.integer_range = [IntegerRange(from_value=-_INT_LIMIT if p.lo is None else int(p.lo),
+                                        to_value=_INT_LIMIT if p.hi is None else int(p.hi), step=1)]
+    elif p.kind is list:
+        d.type = ParameterType.PARAMETER_STRING_ARRAY
+    return d
 
 
 def declare(node, params: Sequence[Param]) -> dict[str, Any]:
@@ -113,7 +55,7 @@ def declare(node, params: Sequence[Param]) -> dict[str, Any]:
         try:
             if p.kind is list:
                 # an empty default would be typed a byte array: declare the type, then set []
-                parameter = node.declare_parameter(p.name, Parameter.Type.STRING_ARRAY, p.descriptor())
+                parameter = node.declare_parameter(p.name, Parameter.Type.STRING_ARRAY, descriptor(p))
                 if parameter.type_ == Parameter.Type.NOT_SET:
                     node.set_parameters([Parameter(p.name, Parameter.Type.STRING_ARRAY, list(p.default))])
                     parameter = node.get_parameter(p.name)
@@ -123,9 +65,9 @@ def declare(node, params: Sequence[Param]) -> dict[str, Any]:
                 probe = node.declare_parameter(p.name, p.default, ParameterDescriptor(dynamic_typing=True))
                 value = p.check(probe.value)
                 node.undeclare_parameter(p.name)
-                parameter = node.declare_parameter(p.name, value, p.descriptor(), ignore_override=True)
+                parameter = node.declare_parameter(p.name, value, descriptor(p), ignore_override=True)
             else:
-                parameter = node.declare_parameter(p.name, p.default, p.descriptor())
+                parameter = node.declare_parameter(p.name, p.default, descriptor(p))
         except ParameterException as error:
             raise ParameterError(f"parameter {p.name}: {error}") from None
         values[p.name] = p.check(parameter.value)

@@ -14,7 +14,7 @@ from rclpy.parameter import Parameter, parameter_value_to_python
 from rclpy.parameter_client import AsyncParameterClient
 
 from rosproc import REPOSITORY_ROOT
-from sim_node.node import PARAMETERS as SIM_PARAMETERS
+from sim_node.parameters import SIM_PARAMETERS
 from sim_node.node import SimNode
 from tsc_ros.controller import PARAMETERS as CONTROLLER_PARAMETERS
 from tsc_ros.controller import ControllerNode

@@ -29,11 +29,12 @@ from sim_node.demand import scenario_demand
 from sim_node.episode import EpisodeSpec, episode_metrics, prepare_episode, run_info, running_metrics
 from sim_node.metrics import format_table, summarize
 from sim_node.network import load_network
+from sim_node.parameters import SIM_PARAMETERS, param
 from sim_node.simulation import Simulation
 from sim_node.timing import CONTROLLERS
 from tsc_ros.control import answer_due, episode_controllers
 
-METRICS_PERIOD_S = 10     # /corridor/metrics of a recorded run: the sim node's default period
+METRICS_PERIOD_S = param(SIM_PARAMETERS, "metrics_period_s").default   # of a recorded run: the sim node's
 
 
 def run_episode(spec: EpisodeSpec, record: str | None = None, metrics_period_s: int = METRICS_PERIOD_S) -> dict:
@@ -117,14 +118,14 @@ def main(argv: list[str] | None = None) -> int:
     try:
         cfg = load_config(args.config)
         args.scenario = cfg.scenario(args.scenario)
-        args.duration = cfg.simulation.window_s if args.duration is None else args.duration
-        for name, value, ok in (("--seeds", args.seeds, args.seeds >= 1),
-                                ("--turning-noise", args.turning_noise, 0.0 <= args.turning_noise <= 1.0),
-                                ("--volume-scale", args.volume_scale, args.volume_scale > 0),
-                                ("--duration", args.duration, args.duration >= 1),
-                                ("--metrics-period", args.metrics_period, args.metrics_period >= 0)):
-            if not ok:
-                raise ConfigError(f"{name} = {value}: out of range")
+        if args.seeds < 1:
+            raise ConfigError(f"--seeds = {args.seeds}: out of range")
+        for option, name in (("--turning-noise", "turning_noise"), ("--volume-scale", "volume_scale"),
+                             ("--duration", "duration"), ("--metrics-period", "metrics_period_s")):
+            value = getattr(args, option[2:].replace("-", "_"))
+            if value is not None:     # the range of the sim node's parameter for the same thing
+                param(SIM_PARAMETERS, name).check(value, option)
+        args.duration = args.duration or cfg.simulation.window_s      # None or 0: the config's window
         for option, value in (("--record", args.record), ("--fcd", args.fcd)):
             if value is not None and args.seeds != 1:
                 raise ConfigError(f"{option} {value}: records one episode; give --seeds 1 (not {args.seeds})")

@@ -80,6 +80,7 @@ from sim_node.episode import EpisodeSpec, run_info
 from sim_node.layout import Network, write_network
 from sim_node.metrics import format_table
 from sim_node.network import load_network
+from sim_node.parameters import MODES, SIM_PARAMETERS, param
 from sim_node.ros_teardown import close_node
 from sim_node.timing import NODE_CONTROLLERS
 from tsc_ros.lifecycle import ManagedNode
@@ -104,7 +105,7 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--controller", choices=NODE_CONTROLLERS, default=None,
                     help="default: rl with the shipped policy if present, else fixed")
     ap.add_argument("--policy", default=None, metavar="DIR", help="policy artifact for rl")
-    ap.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
+    ap.add_argument("--mode", choices=MODES, default=param(SIM_PARAMETERS, "mode").default)
     ap.add_argument("--rate", type=float, default=1.0, metavar="X",
                     help="realtime: simulated seconds per wall second (default 1)")
     ap.add_argument("--scenario", default=None,
@@ -116,11 +117,11 @@ def _parser() -> argparse.ArgumentParser:
                     help="JSON report (default: report.json in the run directory)")
     ap.add_argument("--restart", action=argparse.BooleanOptionalAction, default=True,
                     help="restart a controller that exits during the run (default: on)")
-    ap.add_argument("--plan-timeout", type=float, default=2.0, metavar="S",
+    ap.add_argument("--plan-timeout", type=float, default=param(SIM_PARAMETERS, "plan_timeout_s").default, metavar="S",
                     help="lockstep: wall seconds to wait for a due plan before it counts as missed")
     ap.add_argument("--handshake-timeout", type=float, default=60.0, metavar="S",
                     help="wall seconds the sim node waits for every controller before stepping")
-    ap.add_argument("--metrics-period", type=int, default=10, metavar="S",
+    ap.add_argument("--metrics-period", type=int, default=param(SIM_PARAMETERS, "metrics_period_s").default, metavar="S",
                     help="simulated seconds between /corridor/metrics messages (0: off)")
     ap.add_argument("--state-log", default=None, metavar="PATH", help="executed signal states, one line per change")
     ap.add_argument("--record", default=None, metavar="RUN.mcap", help="record every topic into this MCAP bag")
@@ -149,17 +150,15 @@ def validate(args: argparse.Namespace, say) -> RunPlan:
     """Everything checked before anything starts; raises ConfigError/BringupError."""
     cfg = load_config(args.config)
     args.scenario = cfg.scenario(args.scenario)
-    args.duration = cfg.simulation.window_s if args.duration is None else args.duration
     for ident in cfg.ids:      # every ROS name is valid before anything starts
         green_plan_topic(ident)
-    for name, value, ok in (("--duration", args.duration, args.duration >= 1),
-                            ("--seed", args.seed, args.seed >= 0),
-                            ("--rate", args.rate, args.rate > 0),
-                            ("--plan-timeout", args.plan_timeout, args.plan_timeout > 0),
-                            ("--handshake-timeout", args.handshake_timeout, args.handshake_timeout > 0),
-                            ("--metrics-period", args.metrics_period, args.metrics_period >= 0)):
-        if not ok:
-            raise BringupError(f"{name} = {value}: out of range")
+    for option, name in (("--duration", "duration"), ("--seed", "seed"), ("--rate", "rate"),
+                         ("--plan-timeout", "plan_timeout_s"), ("--handshake-timeout", "handshake_timeout_s"),
+                         ("--metrics-period", "metrics_period_s")):
+        value = getattr(args, option[2:].replace("-", "_"))
+        if value is not None:         # the sim node's own range for the parameter the option sets
+            param(SIM_PARAMETERS, name).check(value, option)
+    args.duration = args.duration or cfg.simulation.window_s      # None or 0: the config's window
     for name, value in (("--record", args.record), ("--fcd", args.fcd), ("--state-log", args.state_log)):
         if value is not None and not Path(value).resolve().parent.is_dir():
             raise BringupError(f"{name} {value}: directory {Path(value).resolve().parent} does not exist")

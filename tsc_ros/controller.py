@@ -83,7 +83,8 @@ from msgs_py.ros_codec import (DETECTOR_QOS, DIAGNOSTICS_QOS, DIAGNOSTICS_TOPIC,
                                encode_green_plan, green_plan_topic, stamp_to_seconds)
 from sim_node.config import ConfigError, load_config
 from sim_node.layout import IntersectionLayout, Network, cached_network, read_network
-from sim_node.ros_params import Param, ParameterError, add_live_callback, declare
+from sim_node.parameters import Param, ParameterError
+from sim_node.ros_params import add_live_callback, declare
 from sim_node.ros_teardown import close_node
 from sim_node.timing import NODE_CONTROLLERS, check_controller, start_plan
 from tsc_ros.control import Controller, make_controller, watched

@@ -48,7 +48,8 @@ from msgs_py.bag import BagError, BagWriter
 from msgs_py.ros_cdr import CdrError, read_header
 from msgs_py.ros_codec import CLOCK_TOPIC, DIAGNOSTICS_TOPIC, run_topics
 from sim_node.config import ConfigError, load_config
-from sim_node.ros_params import Param, declare
+from sim_node.parameters import Param
+from sim_node.ros_params import declare
 from sim_node.ros_teardown import close_node
 
 PARAMETERS = (

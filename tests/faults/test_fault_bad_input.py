@@ -126,6 +126,31 @@ def test_bringup_refuses_malformed_yaml_naming_file_and_line(tmp_path):
     assert_refused(result, seen, left, str(path), "line", "malformed YAML")
 
 
+@pytest.mark.parametrize("option,value,says", [
+    ("--rate", "0", "--rate=0.0: must be > 0"),
+    ("--seed", "-1", "--seed=-1: must be >= 0"),
+    ("--plan-timeout", "-2", "--plan-timeout=-2.0: must be > 0"),
+    ("--metrics-period", "-5", "--metrics-period=-5: must be >= 0"),
+])
+def test_bringup_refuses_an_option_out_of_the_sim_nodes_range(tmp_path, option, value, says):
+    # the option sets a sim node parameter: the parameter's own range (sim_node.parameters) decides
+    result, seen, left = run_watched([sys.executable, "-m", "tsc_ros.bringup", "corridor.yaml", "--controller", "fixed",
+                                      "--duration", "60", option, value], tmp_path)
+    assert_refused(result, seen, left, says)
+
+
+@pytest.mark.parametrize("option,value,says", [
+    ("--volume-scale", "0", "--volume-scale=0.0: must be > 0"),
+    ("--turning-noise", "1.5", "--turning-noise=1.5: must be >= 0, <= 1"),
+])
+def test_evaluate_refuses_an_option_out_of_the_sim_nodes_range(tmp_path, option, value, says):
+    result, seen, _ = run_watched([sys.executable, "-m", "trainer.evaluate", "corridor.yaml", "--controller", "fixed",
+                                   "--seeds", "2", "--duration", "60", option, value], tmp_path)
+    assert result.returncode == 2, (result.stdout, result.stderr)
+    lines = [line for line in result.stderr.splitlines() if line.strip()]
+    assert lines == [f"error: {says}"], result.stderr
+
+
 # ---------------------------------------------------------------------------------------------
 # Policy artifacts that do not fit the corridor
 # ---------------------------------------------------------------------------------------------

@@ -1,0 +1,110 @@
+"""What the nodes' parameters are, as plain data: one `Param` per parameter (its type from the
+default, description, range or choices, live or read at start-up) and the one check of a value.
+
+The ROS nodes declare their tables with typed descriptors (`sim_node.ros_params`); the command
+lines that hand values to a node or run the same episode offline (`tsc_ros.bringup`,
+`trainer.evaluate`) check their options against the same entries, so every range is written
+once. `SIM_PARAMETERS` is the sim node's table (sim_node.node declares it). Imports neither ROS
+nor SUMO.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+from .timing import NODE_CONTROLLERS
+
+RESTART = "read at start-up; change it by restarting the node"
+
+
+class ParameterError(ValueError):
+    """A parameter value a node cannot take (the message names the parameter)."""
+
+
+@dataclass(frozen=True)
+class Param:
+    """One parameter: its default fixes the type (bool, int, float, str or a list of str)."""
+
+    name: str
+    default: Any
+    description: str
+    lo: float | None = None          # inclusive lower bound, exclusive with lo_open
+    hi: float | None = None          # inclusive upper bound
+    lo_open: bool = False
+    choices: tuple[str, ...] = ()
+    live: bool = False               # applied while running; else read-only
+
+    @property
+    def kind(self) -> type:
+        return list if isinstance(self.default, list) else type(self.default)
+
+    def range_text(self) -> str:
+        if self.choices:
+            return " | ".join(self.choices)
+        if self.lo is None and self.hi is None:
+            return ""
+        low = "" if self.lo is None else f"{'>' if self.lo_open else '>='} {self.lo:g}"
+        high = "" if self.hi is None else f"<= {self.hi:g}"
+        return ", ".join(t for t in (low, high) if t)
+
+    def check(self, value: Any, label: str | None = None) -> Any:
+        """The value converted to this parameter's type; ParameterError when it is wrong, naming
+        `label` (a command-line option giving this parameter) or else the parameter."""
+        def fail(why: str):
+            raise ParameterError(f"{label or 'parameter ' + self.name}={value!r}: {why}")
+
+        kind = self.kind
+        if kind is float:
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                fail("expected a number")
+            value = float(value)
+            if not math.isfinite(value):
+                fail("must be finite")
+        elif kind is int:
+            if isinstance(value, bool) or not isinstance(value, int):
+                fail("expected an integer")
+        elif kind is list:
+            if not isinstance(value, (list, tuple)) or not all(isinstance(v, str) for v in value):
+                fail("expected a list of strings")
+            value = list(value)
+        elif not isinstance(value, kind):
+            fail(f"expected a {kind.__name__}")
+        if self.choices and value not in self.choices:
+            fail(f"expected one of {', '.join(self.choices)}")
+        if self.lo is not None and (value <= self.lo if self.lo_open else value < self.lo):
+            fail(f"must be {self.range_text()}")
+        if self.hi is not None and value > self.hi:
+            fail(f"must be {self.range_text()}")
+        return value
+
+
+def param(table: tuple[Param, ...], name: str) -> Param:
+    """The entry `name` of `table`."""
+    return next(p for p in table if p.name == name)
+
+
+MODES = ("lockstep", "realtime")
+
+SIM_PARAMETERS = (
+    Param("config", "corridor.yaml", "corridor YAML (a bare name resolves to the shipped params/)"),
+    Param("controller", "fixed", "the controllers' kind: for the report, the start plan and the acyclic set",
+          choices=NODE_CONTROLLERS),
+    Param("policy", "", "policy artifact directory of controller rl (for the report)"),
+    Param("scenario", "", "demand scenario of the config ('': its first, 'routes' for a route-file net)"),
+    Param("seed", 0, "seeds SUMO and the turning-ratio draw", lo=0),
+    Param("duration", 0, "simulated seconds to run (0: the config's window, simulation.end_s - begin_s, else 3600)", lo=0),
+    Param("volume_scale", 1.0, "factor on every entry flow", lo=0.0, lo_open=True),
+    Param("turning_noise", 0.0, "turning-ratio randomization delta", lo=0.0, hi=1.0),
+    Param("mode", "lockstep", "lockstep: wait for every due plan; realtime: keep the rate", choices=MODES),
+    Param("rate", 1.0, "realtime: simulated s per wall s", lo=0.0, lo_open=True, live=True),
+    Param("plan_timeout_s", 2.0, "lockstep: wall s to wait for a due plan before it counts as missed",
+          lo=0.0, lo_open=True, live=True),
+    Param("handshake_timeout_s", 30.0, "wall s to wait for every controller before the first second",
+          lo=0.0, lo_open=True),
+    Param("metrics_period_s", 10, "simulated s between /corridor/metrics messages (0: off)", lo=0, live=True),
+    Param("report", "", "JSON report written at the end ('': none)"),
+    Param("state_log", "", "executed signal states, one line per change ('': none)"),
+    Param("fcd_output", "", "SUMO's floating car data, every vehicle every second ('': none)"),
+    Param("recorder", False, "wait in the handshake for a recorder (tsc_ros.recorder) on every topic too"),
+)
