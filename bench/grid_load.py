@@ -33,6 +33,7 @@ sys.path.insert(0, str(REPOSITORY))
 from sim_node.config import load_config            # noqa: E402
 from sim_node.invariants import check_state_log    # noqa: E402
 from sim_node.network import load_network          # noqa: E402
+from sim_node.timing import NODE_CONTROLLERS        # noqa: E402
 from tsc_ros.rosenv import FASTDDS_PROFILE         # noqa: E402
 from trainer.evaluate import write_json          # noqa: E402
 
@@ -46,7 +47,7 @@ def peers_range() -> int:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python bench/grid_load.py", description=__doc__.split("\n\n")[0])
     ap.add_argument("--config", default="grid5x5.yaml")
-    ap.add_argument("--controller", default="fixed", choices=("fixed", "maxpressure"))
+    ap.add_argument("--controller", default="fixed", choices=[c for c in NODE_CONTROLLERS if c != "rl"])   # no policy for the grid
     ap.add_argument("--scenario", default="peak")
     ap.add_argument("--duration", type=int, default=3600, metavar="S", help="simulated seconds (default 3600)")
     ap.add_argument("--seed", type=int, default=0)

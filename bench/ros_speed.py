@@ -35,6 +35,7 @@ from pathlib import Path
 from sim_node.config import load_config
 from sim_node.metrics import METRIC_KEYS
 from sim_node.network import load_network
+from sim_node.timing import NODE_CONTROLLERS
 from trainer.evaluate import EpisodeSpec, run_episode
 
 REPOSITORY = Path(__file__).resolve().parent.parent
@@ -71,7 +72,7 @@ def ros_run(spec: EpisodeSpec, policy: str | None, out_dir: Path, k: int, record
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python bench/ros_speed.py", description=__doc__.split("\n\n")[0])
     ap.add_argument("--config", default="corridor.yaml")
-    ap.add_argument("--controller", default="fixed", choices=("fixed", "maxpressure", "rl"))
+    ap.add_argument("--controller", default="fixed", choices=NODE_CONTROLLERS)
     ap.add_argument("--policy", default=None, metavar="DIR")
     ap.add_argument("--scenario", default="peak")
     ap.add_argument("--duration", type=int, default=900, metavar="S")

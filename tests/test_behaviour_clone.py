@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from trainer.diagnose import DeltaRule
+from tsc_ros.baselines import DeltaRule
 from trainer.env import CorridorEnv, EnvConfig
 from trainer.mappo import PPOConfig, build_models
 from trainer.train import teacher_rollout

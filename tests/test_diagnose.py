@@ -1,4 +1,4 @@
-"""The reference Delta-t rules (trainer.diagnose.DeltaRule: diagnostics and the behaviour-cloning
+"""The reference Delta-t rules (tsc_ros.baselines.DeltaRule: diagnostics and the behaviour-cloning
 teachers of trainer.train) and the diagnose CLI."""
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import pytest
 from msgs_py.messages import DetectorFrame
 from sim_node.config import load_config
 from sim_node.network import load_network
-from trainer.diagnose import DeltaRule
+from tsc_ros.baselines import DeltaRule
 
 LAYOUT = load_network(load_config("corridor.yaml")).layouts["int3"]   # arterial, left, cross
 

@@ -9,8 +9,8 @@ the episode and all intersections of the per-second reward terms of `tsc_ros.obs
 (vehicles in range, halting, speed ratio, stop-line departures) and of the configured reward,
 also per 600-s window (when in the hour a policy gains or loses).
 
-This module owns these diagnostics and the reference Delta-t rules used to check that the
-training reward ranks policies as ATT does: `rule:zero` (keep every green), `rule:min` /
+This module owns these diagnostics; it runs the reference Delta-t rules (`tsc_ros.baselines.DeltaRule`,
+with the other reference controllers) to check that the training reward ranks policies as ATT does: `rule:zero` (keep every green), `rule:min` /
 `rule:max` (always the largest cut / extension, -8 s / +8 s in exp2, i.e. drift to the minimum /
 maximum greens), `rule:queue` (green = 4 s + 2 s per vehicle on the longest lane the next phase
 serves, reached with the action-set step nearest to it) and `rule:queue-floor`: the first phase
@@ -30,47 +30,13 @@ import sys
 
 import numpy as np
 
-from msgs_py.messages import DetectorFrame, GreenPlan
-from sim_node.layout import IntersectionLayout
 from sim_node.simulation import Simulation
-from tsc_ros.actions import ACTION_SETS, plan_from_action
+from tsc_ros.baselines import RULES, DeltaRule
 from tsc_ros.control import answer_due, episode_controllers
-from tsc_ros.observation import reward
+from tsc_ros.observation import reward, reward_terms
 from sim_node.episode import EpisodeSpec, prepare_episode
 
-RULES = ("zero", "min", "max", "queue", "queue-floor")
 WINDOW_S = 600      # reward sums are also printed per window of this many simulated seconds
-
-
-class DeltaRule:
-    """A reference Delta-t rule over the exp2 action set (see the module docstring)."""
-
-    acyclic = False
-
-    def __init__(self, layout: IntersectionLayout, rule: str, base_s: float = 4.0, per_vehicle_s: float = 2.0,
-                 action_set: str = "exp2", floor_s: float = 25.0, floor_queue: int = 3):
-        self.layout, self.rule, self.name = layout, rule, f"rule:{rule}"
-        self.base_s, self.per_vehicle_s = base_s, per_vehicle_s
-        self.floor_s, self.floor_queue = floor_s, floor_queue
-        self.values = np.array(ACTION_SETS[action_set], dtype=float)
-        self.lanes = [sorted({layout.links[k].in_lane for k in p.served_links}) for p in layout.phases]
-
-    def plan(self, frame: DetectorFrame, neighbours=None) -> GreenPlan:
-        q = frame.next_phase_index
-        if self.rule in ("zero", "min", "max"):
-            delta = {"zero": 0.0, "min": float(self.values.min()), "max": float(self.values.max())}[self.rule]
-        else:
-            index = {lane: k for k, lane in enumerate(frame.lane_ids)}
-            queues = [max(frame.counts[index[lane]] for lane in lanes) for lanes in self.lanes]
-            phase = self.layout.phases[q]
-            target = self.base_s + self.per_vehicle_s * queues[q]
-            if self.rule == "queue-floor" and q != 0:
-                target = self.per_vehicle_s * queues[q]
-            elif self.rule == "queue-floor" and max(queues[1:], default=0) <= self.floor_queue:
-                target = max(target, self.floor_s)
-            target = min(max(target, phase.min_green_s), phase.max_green_s)
-            delta = float(self.values[np.argmin(np.abs(self.values - (target - frame.green_s[q])))])
-        return plan_from_action(frame, delta, self.name)
 
 
 def diagnose(config: str, controller: str, policy: str | None, scenario: str, seed: int, duration_s: int,
@@ -112,9 +78,8 @@ def diagnose(config: str, controller: str, policy: str | None, scenario: str, se
             for ident, frame in frames.items():
                 if frame.decision_due:
                     greens[(ident, frame.phase_index)].append(frame.green_s[frame.phase_index])
-                vehicles = sum(frame.counts)
-                speed = (sum(c * v for c, v in zip(frame.counts, frame.speeds_mps)) / vehicles) if vehicles else speed_limit
-                terms += (vehicles, sum(frame.halting), speed / speed_limit, sum(frame.departures))
+                vehicles, halting, mean_speed, departures = reward_terms(frame, speed_limit)
+                terms += (vehicles, halting, mean_speed / speed_limit, departures)
                 r = reward(frame, cfg.reward, speed_limit)
                 total_reward += r
                 per_window[int(sim.now_s - 1) // WINDOW_S] += r

@@ -50,14 +50,14 @@ from sim_node.network import load_network
 from sim_node.simulation import Simulation, SimulationOptions
 from sim_node.episode import EpisodeSpec
 from sim_node.metrics import summarize
-from sim_node.timing import expected_link_flows, start_plan
+from sim_node.timing import CONTROLLERS, expected_link_flows, start_plan
 from trainer.cluster import (ClusterError, add_backend_options, backend_options_error, check_address, ray_session,
                              require_path, run_tasks)
 from trainer.evaluate import evaluate
 from tsc_ros.control import answer_due, make_controller
 
 PARTS = ("baselines", "table2", "table3", "table4", "generalisation", "figures")
-BASELINES = ("fixed", "maxpressure", "actuated")
+BASELINES = tuple(c for c in CONTROLLERS if c != "rl")     # fixed, maxpressure, actuated
 SCENARIOS = ("peak", "offpeak")
 VOLUME_SCALES = (0.5, 0.7, 0.9, 1.0, 1.1)
 TURNING_NOISES = (0.1, 0.3, 0.5)

@@ -162,7 +162,7 @@ def run_rollout(env: CorridorEnv, actor: Actor, critic, algo: str, episode: int,
                 generator: torch.Generator | None, greedy: bool = False, critic_time: bool = False,
                 teacher: dict | None = None) -> EpisodeResult:
     """One episode with the given networks; each agent's decisions become one trajectory.
-    `teacher` (agent -> trainer.diagnose.DeltaRule): each decision also records the rule's
+    `teacher` (agent -> tsc_ros.baselines.DeltaRule): each decision also records the rule's
     action for its state (the behaviour-cloning anchor of `--bc-coef`)."""
     started = time.perf_counter()
     obs, infos = env.reset(seed=seed)
@@ -264,8 +264,8 @@ _WORKER: dict = {}
 
 
 def teacher_rules(env: CorridorEnv, rule: str) -> dict:
-    """agent -> the reference Delta-t rule `rule` (trainer.diagnose.DeltaRule) of its layout."""
-    from trainer.diagnose import DeltaRule
+    """agent -> the reference Delta-t rule `rule` (tsc_ros.baselines.DeltaRule) of its layout."""
+    from tsc_ros.baselines import DeltaRule
 
     return {a: DeltaRule(env.layouts[a], rule, action_set=env.env_config.action_set) for a in env.possible_agents}
 
@@ -314,7 +314,7 @@ def rollout_pool(backend: str, workers: int, init_args: tuple):
 
 def teacher_rollout(env: CorridorEnv, rule: str, seed: int, volume_range: tuple[float, float] | None = None,
                     student: Actor | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
-    """One episode labelled by a reference Delta-t rule (trainer.diagnose.DeltaRule): every due
+    """One episode labelled by a reference Delta-t rule (tsc_ros.baselines.DeltaRule): every due
     agent's (observation, agent index, the rule's action index), and the episode's metrics.
     Without `student` the rule also acts; with one, the student's greedy action is taken and the
     rule only labels the states the student leads to (DAgger: the clone learns to recover from
@@ -431,7 +431,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     ap.add_argument("--bc-episodes", type=int, default=0, metavar="N",
                     help="warm-start the actor by cloning --bc-rule on N teacher episodes (default 0: off)")
     ap.add_argument("--bc-rule", default="queue", choices=("queue", "queue-floor"),
-                    help="the teacher (trainer.diagnose.DeltaRule; default queue)")
+                    help="the teacher (tsc_ros.baselines.DeltaRule; default queue)")
     ap.add_argument("--bc-smoothing", type=float, default=0.2, metavar="EPS",
                     help="label smoothing of the behaviour-cloning fit (default 0.2: the clone still explores)")
     ap.add_argument("--bc-volume-range", type=float, nargs=2, default=None, metavar=("LO", "HI"),

@@ -1,4 +1,4 @@
-"""The reference controllers: fixed time and MaxPressure.
+"""The reference controllers: fixed time, MaxPressure and the reference Delta-t rules.
 
 Both answer decisions from `DetectorFrame`s alone, so the same objects run offline
 (`trainer.evaluate`) and inside the ROS controller node.
@@ -23,14 +23,25 @@ gives the new phase its minimum green, after which it decides again (acyclic mod
 No starvation: a phase with a halting vehicle on one of its lanes whose green ended `max_wait_s`
 (default 120 s) or longer ago is served next, whatever the pressures (the longest-waiting such
 phase first). Pressures alone can freeze: a queue that does not discharge keeps its pressure.
+
+Reference Delta-t rules (`DeltaRule`, `RULES`): fixed adjustments over an action set, run by
+`trainer.diagnose` (rule:<name>) and, as teachers, by `trainer.train --bc-episodes`; not
+controllers the project ships (no ROS controller node runs them). The rules are described in
+trainer.diagnose.
 """
 from __future__ import annotations
+
+import numpy as np
 
 from msgs_py.messages import DetectorFrame, GreenPlan
 from sim_node.config import MaxPressureSpec
 from sim_node.executor import SignalStart
 from sim_node.layout import IntersectionLayout
 from sim_node.timing import ACYCLIC_CONTROLLERS
+
+from .actions import ACTION_SETS, plan_from_action
+
+RULES = ("zero", "min", "max", "queue", "queue-floor")
 
 
 class FixedTimeController:
@@ -97,3 +108,34 @@ class MaxPressureController:
         else:
             green = float(self.layout.phases[best].min_green_s)
         return GreenPlan(frame.intersection, frame.stamp_s, frame.decision_id, best, green, 0.0, self.name)
+
+
+class DeltaRule:
+    """A reference Delta-t rule over an action set (exp2 by default; trainer.diagnose describes each)."""
+
+    acyclic = False
+
+    def __init__(self, layout: IntersectionLayout, rule: str, base_s: float = 4.0, per_vehicle_s: float = 2.0,
+                 action_set: str = "exp2", floor_s: float = 25.0, floor_queue: int = 3):
+        self.layout, self.rule, self.name = layout, rule, f"rule:{rule}"
+        self.base_s, self.per_vehicle_s = base_s, per_vehicle_s
+        self.floor_s, self.floor_queue = floor_s, floor_queue
+        self.values = np.array(ACTION_SETS[action_set], dtype=float)
+        self.lanes = [sorted({layout.links[k].in_lane for k in p.served_links}) for p in layout.phases]
+
+    def plan(self, frame: DetectorFrame, neighbours=None) -> GreenPlan:
+        q = frame.next_phase_index
+        if self.rule in ("zero", "min", "max"):
+            delta = {"zero": 0.0, "min": float(self.values.min()), "max": float(self.values.max())}[self.rule]
+        else:
+            index = {lane: k for k, lane in enumerate(frame.lane_ids)}
+            queues = [max(frame.counts[index[lane]] for lane in lanes) for lanes in self.lanes]
+            phase = self.layout.phases[q]
+            target = self.base_s + self.per_vehicle_s * queues[q]
+            if self.rule == "queue-floor" and q != 0:
+                target = self.per_vehicle_s * queues[q]
+            elif self.rule == "queue-floor" and max(queues[1:], default=0) <= self.floor_queue:
+                target = max(target, self.floor_s)
+            target = min(max(target, phase.min_green_s), phase.max_green_s)
+            delta = float(self.values[np.argmin(np.abs(self.values - (target - frame.green_s[q])))])
+        return plan_from_action(frame, delta, self.name)

@@ -134,6 +134,14 @@ def global_state(spec: ObservationSpec, frames: Mapping[str, DetectorFrame]) -> 
     return np.concatenate([local_features(spec, frames[i]) for i in spec.intersections])
 
 
+def reward_terms(frame: DetectorFrame, speed_limit_mps: float) -> tuple[float, float, float, float]:
+    """What one second's reward weighs: vehicles within range, halting ones, their count-weighted
+    mean speed (m/s; the speed limit with no vehicle) and stop-line departures."""
+    vehicles = float(sum(frame.counts))
+    mean_speed = (sum(c * v for c, v in zip(frame.counts, frame.speeds_mps)) / vehicles) if vehicles else speed_limit_mps
+    return vehicles, float(sum(frame.halting)), mean_speed, float(sum(frame.departures))
+
+
 def reward(frame: DetectorFrame, weights, speed_limit_mps: float) -> float:
     """One second's reward of an intersection, from its own detectors.
 
@@ -142,9 +150,6 @@ def reward(frame: DetectorFrame, weights, speed_limit_mps: float) -> float:
     the count-weighted mean speed rewards keeping traffic moving, and each stop-line crossing is
     throughput. `weights` is a RewardSpec (travel_time, waiting_time, speed, throughput).
     """
-    vehicles = float(sum(frame.counts))
-    halting = float(sum(frame.halting))
-    moved = float(sum(frame.departures))
-    mean_speed = (sum(c * v for c, v in zip(frame.counts, frame.speeds_mps)) / vehicles) if vehicles else speed_limit_mps
+    vehicles, halting, mean_speed, moved = reward_terms(frame, speed_limit_mps)
     return (-weights.travel_time * vehicles - weights.waiting_time * halting
             + weights.speed * mean_speed / speed_limit_mps + weights.throughput * moved)
