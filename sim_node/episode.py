@@ -3,7 +3,7 @@
 The offline evaluator (`trainer.evaluate`) and the ROS sim node (`sim_node.node`) both build their
 run with `prepare_episode`, so the network, the demand, the start plan and the acyclic set of a
 lockstep ROS run are exactly those of the offline run with the same spec. The controllers are not
-part of it: they are built above this layer (`tsc_ros.control.episode_controllers`) or run in
+part of it: they are built above this layer (`tsc_ros.decision.episode_controllers`) or run in
 their own processes.
 """
 from __future__ import annotations

@@ -59,5 +59,5 @@ def test_controller_help_imports_no_simulator_or_torch():
     assert "--ros-args" in done.stdout
     imported = [line.rsplit("|", 1)[-1].strip() for line in done.stderr.splitlines()
                 if line.startswith("import time:") and "|" in line]
-    assert {"rclpy", "sim_node.layout", "tsc_ros.control"} <= set(imported)     # the listing is real
+    assert {"rclpy", "sim_node.layout", "tsc_ros.decision"} <= set(imported)     # the listing is real
     assert [m for m in imported if m.split(".")[0] in BLOCKED] == []

@@ -15,7 +15,7 @@ import torch
 from sim_node.config import load_config
 from sim_node.network import load_network
 from sim_node.timing import start_plan
-from tsc_ros.control import given_frames, make_controller
+from tsc_ros.decision import given_frames, make_controller
 from tsc_ros.policy import PolicyMismatchError
 from tsc_ros.rl_controller import DEFAULT_POLICY_DIR, RLController, load_policy_for, policy_expectations
 from trainer.env import CorridorEnv, EnvConfig

@@ -32,7 +32,7 @@ from sim_node.network import load_network
 from sim_node.parameters import SIM_PARAMETERS, param
 from sim_node.simulation import Simulation
 from sim_node.timing import CONTROLLERS
-from tsc_ros.control import answer_due, episode_controllers
+from tsc_ros.decision import answer_due, episode_controllers
 
 METRICS_PERIOD_S = param(SIM_PARAMETERS, "metrics_period_s").default   # of a recorded run: the sim node's
 

@@ -54,7 +54,7 @@ from sim_node.timing import CONTROLLERS, expected_link_flows, start_plan
 from trainer.cluster import (ClusterError, add_backend_options, backend_options_error, check_address, ray_session,
                              require_path, run_tasks)
 from trainer.evaluate import evaluate
-from tsc_ros.control import answer_due, make_controller
+from tsc_ros.decision import answer_due, make_controller
 
 PARTS = ("baselines", "table2", "table3", "table4", "generalisation", "figures")
 BASELINES = tuple(c for c in CONTROLLERS if c != "rl")     # fixed, maxpressure, actuated

@@ -4,10 +4,10 @@
         -p config:=corridor.yaml -p controller:=fixed|maxpressure|rl -p policy:=DIR \
         -p scenario:=peak -p use_sim_time:=true
 
-The node builds its controller with `tsc_ros.control.make_controller` from the same start plan
+The node builds its controller with `tsc_ros.decision.make_controller` from the same start plan
 (`start_plan(network, scenario)`) as the offline evaluator, and answers with the same call,
 `controller.plan(frame, neighbours)`, where `neighbours` holds what
-`tsc_ros.control.given_frames(layout, controller, frames)` would (the watched intersections'
+`tsc_ros.decision.given_frames(layout, controller, frames)` would (the watched intersections'
 frames at hand, in that order) minus stale ones, so a plan depends on nothing but detector frames: what was evaluated
 offline is what runs here. It never imports torch (the RL actor is numpy;
 tests/test_controller_imports.py checks it).
@@ -87,7 +87,7 @@ from sim_node.parameters import Param, ParameterError
 from sim_node.ros_params import add_live_callback, declare
 from sim_node.ros_teardown import close_node
 from sim_node.timing import NODE_CONTROLLERS, check_controller, start_plan
-from tsc_ros.control import Controller, make_controller, watched
+from tsc_ros.decision import Controller, make_controller, watched
 _DUE_MARK = b"true"
 _MATCH_POLL_S = 0.005
 _SPIN_SLICE_S = 1.0

@@ -118,7 +118,7 @@ def report(differences: list[str], compared: int, intersections: Iterable[str], 
 # ---------------------------------------------------------------------------------------------
 
 def check(bag: Bag, kind: str, config: str, scenario: str, policy: str | None, network_file: str | None) -> int:
-    from tsc_ros.control import given_frames
+    from tsc_ros.decision import given_frames
     from tsc_ros.controller import build_controller
 
     seconds = recorded_frames(bag)
