@@ -2,7 +2,9 @@
 
 The offline evaluator, the RL environment's evaluation and the ROS controller node all build
 their controllers here and hand them the same frames, so a controller behaves identically on
-every path.
+every path. The decision logic is here and in the controllers themselves (tsc_ros.baselines;
+tsc_ros.rl_controller, a trained policy as a controller); tsc_ros.controller is the ROS node
+that runs one of them at an intersection.
 """
 from __future__ import annotations
 
