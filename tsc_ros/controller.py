@@ -584,6 +584,9 @@ def main(argv: list[str] | None = None) -> int:
         # the CPU per message) and returns at each slice, so a shutdown is noticed.
         while rclpy.ok() and not stop.is_set() and not node.finished.done():
             executor.spin_until_future_complete(node.finished, timeout_sec=_SPIN_SLICE_S)
+        # however the run ended (a signal, the shutdown transition from a lifecycle manager, the
+        # sim node gone), a teardown that hangs from here on prints every thread's traceback
+        faulthandler.dump_traceback_later(TEARDOWN_REPORT_S, exit=False)
         node.finalize()          # a signal or the sim node gone: the same transition to finalized
     except ExternalShutdownException:     # the context was shut down from elsewhere
         pass
