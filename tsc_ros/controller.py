@@ -593,6 +593,12 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         # the hang report stays armed until the process is gone: a teardown that hangs says where
         close_node(executor, node)
+        # the status is decided: a signal from now on (a supervisor stopping what it thinks still
+        # runs) must not turn it into death by that signal while the native teardown finishes at
+        # interpreter exit, which can take seconds on a loaded machine (Python restores the
+        # default handlers then, but leaves an ignored signal ignored)
+        for signum in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(signum, signal.SIG_IGN)
     return 0
 
 
