@@ -90,36 +90,10 @@ from sim_node.config import ConfigError, load_config
 from sim_node.simulation import Simulation
 from sim_node.episode import Episode, EpisodeSpec, episode_metrics, prepare_episode, running_metrics
 from sim_node.metrics import summarize
-from sim_node.ros_params import Param, add_live_callback, declare
+from sim_node.parameters import SIM_PARAMETERS
+from sim_node.ros_params import add_live_callback, declare
 from sim_node.ros_teardown import close_node
-from sim_node.timing import NODE_CONTROLLERS, parse_actuation
-
-MODES = ("lockstep", "realtime")
-
-PARAMETERS = (
-    Param("config", "corridor.yaml", "corridor YAML (a bare name resolves to the shipped params/)"),
-    Param("controller", "fixed", "the controllers' kind: for the report, the start plan and the acyclic set",
-          choices=NODE_CONTROLLERS),
-    Param("policy", "", "policy artifact directory of controller rl (for the report)"),
-    Param("actuation", "", "local actuation of the cyclic signals: gap_out, skip, comma-separated "
-          "('': none; for rl, what its policy was trained with)"),
-    Param("scenario", "", "demand scenario of the config ('': its first, 'routes' for a route-file net)"),
-    Param("seed", 0, "seeds SUMO and the turning-ratio draw", lo=0),
-    Param("duration", 0, "simulated seconds to run (0: the config's window, simulation.end_s - begin_s, else 3600)", lo=0),
-    Param("volume_scale", 1.0, "factor on every entry flow", lo=0.0, lo_open=True),
-    Param("turning_noise", 0.0, "turning-ratio randomization delta", lo=0.0, hi=1.0),
-    Param("mode", "lockstep", "lockstep: wait for every due plan; realtime: keep the rate", choices=MODES),
-    Param("rate", 1.0, "realtime: simulated s per wall s", lo=0.0, lo_open=True, live=True),
-    Param("plan_timeout_s", 2.0, "lockstep: wall s to wait for a due plan before it counts as missed",
-          lo=0.0, lo_open=True, live=True),
-    Param("handshake_timeout_s", 30.0, "wall s to wait for every controller before the first second",
-          lo=0.0, lo_open=True),
-    Param("metrics_period_s", 10, "simulated s between /corridor/metrics messages (0: off)", lo=0, live=True),
-    Param("report", "", "JSON report written at the end ('': none)"),
-    Param("state_log", "", "executed signal states, one line per change ('': none)"),
-    Param("fcd_output", "", "SUMO's floating car data, every vehicle every second ('': none)"),
-    Param("recorder", False, "wait in the handshake for a recorder (tsc_ros.recorder) on every topic too"),
-)
+from sim_node.timing import parse_actuation
 
 _HANDSHAKE_POLL_S = 0.02
 HEALTH_PERIOD_S = 1.0      # wall s between /diagnostics messages
@@ -145,9 +119,9 @@ class SimNode(Node):
 
     def __init__(self, **node_options):
         super().__init__("sim_node", **node_options)
-        self.params = declare(self, PARAMETERS)
+        self.params = declare(self, SIM_PARAMETERS)
         self.settings = self._read_settings()
-        add_live_callback(self, PARAMETERS, self._apply_parameters)
+        add_live_callback(self, SIM_PARAMETERS, self._apply_parameters)
         prepare_start = time.perf_counter()
         self.episode: Episode = prepare_episode(self.settings.spec)
         self._prepare_wall_s = time.perf_counter() - prepare_start
@@ -165,6 +139,7 @@ class SimNode(Node):
         # health: once per wall second, and at once when a controller's liveliness changes
         self._alive: dict[str, int | None] = {i: None for i in self.ids}   # None: never seen
         self._missed_reported = {i: 0 for i in self.ids}
+        self._waiting_for: list[str] = []     # the handshake: what is not matched yet
         self._health_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, DIAGNOSTICS_QOS)
         self.create_timer(HEALTH_PERIOD_S, self._publish_health, clock=Clock(clock_type=ClockType.STEADY_TIME))
 
@@ -274,8 +249,10 @@ class SimNode(Node):
         executors = self.sim.executors if self.sim is not None else {}
         latency_ms = self._latencies_s[-1] * 1e3 if self._latencies_s else float("nan")
         missed = sum(e.misses for e in executors.values())
-        statuses = [("OK", "sim_node", "corridor",
-                     f"{self.settings.mode}, t = {self.sim.now_s if self.sim else 0.0:g} s, {missed} missed decisions",
+        text = (f"{self.settings.mode}, t = {self.sim.now_s:g} s, {missed} missed decisions" if self.sim else
+                f"handshake: waiting for the controllers ({'; '.join(self._waiting_for)})" if self._waiting_for else
+                f"{self.settings.mode}, not started")
+        statuses = [("OK", "sim_node", "corridor", text,
                      (("mode", self.settings.mode), ("stamp_s", float(self.sim.now_s if self.sim else 0.0)),
                       ("missed_decisions", missed), ("plan_timeouts", self.plan_timeouts),
                       ("rejected_plans", sum(self.rejections.values())),
@@ -327,9 +304,10 @@ class SimNode(Node):
         self._metrics_pub.publish(encode_corridor_metrics(running_metrics(self.sim, self._arrived)))
 
     # -- the run ---------------------------------------------------------------------------
-    def wait_for_controllers(self) -> list[str]:
+    def wait_for_controllers(self, executor) -> list[str]:
         """Block until every controller's plan publisher and detector subscriptions have matched
-        (bounded by handshake_timeout_s); returns what is still missing (empty: all there)."""
+        (bounded by handshake_timeout_s); returns what is still missing (empty: all there).
+        Spins `executor` meanwhile, so /diagnostics says the node is waiting, and for whom."""
         recorder = int(self.params["recorder"])
         readers = {i: recorder + 1 + sum(i in layout.neighbours for layout in self.layouts.values())
                    for i in self.ids}
@@ -347,9 +325,10 @@ class SimNode(Node):
                         if self._detector_pubs[i].get_subscription_count() < readers[i]]
             missing += [f"{topic} has no recorder subscription" for topic, pub in recorded
                         if recorder and pub.get_subscription_count() < 1]
+            self._waiting_for = missing
             if not missing or time.monotonic() >= deadline:
                 return missing
-            time.sleep(_HANDSHAKE_POLL_S)
+            executor.spin_until_future_complete(self._never, timeout_sec=_HANDSHAKE_POLL_S)
 
     def run(self, executor) -> dict:
         """Handshake, simulate the episode, write the report; returns the report."""
@@ -360,7 +339,7 @@ class SimNode(Node):
                  + (f" at {settings.rate:g}x" if settings.mode == "realtime" else "")
                  + f"; waiting up to {settings.handshake_timeout_s:g} s for the controllers of {', '.join(self.ids)}")
         handshake_start = time.monotonic()
-        missing = self.wait_for_controllers()
+        missing = self.wait_for_controllers(executor)
         handshake_s = time.monotonic() - handshake_start
         if missing:
             text = "; ".join(missing)

@@ -4,10 +4,10 @@
         -p config:=corridor.yaml -p controller:=fixed|maxpressure|rl -p policy:=DIR \
         -p scenario:=peak -p use_sim_time:=true
 
-The node builds its controller with `tsc_ros.control.make_controller` from the same start plan
+The node builds its controller with `tsc_ros.decision.make_controller` from the same start plan
 (`start_plan(network, scenario)`) as the offline evaluator, and answers with the same call,
 `controller.plan(frame, neighbours)`, where `neighbours` holds what
-`tsc_ros.control.given_frames(layout, controller, frames)` would (the watched intersections'
+`tsc_ros.decision.given_frames(layout, controller, frames)` would (the watched intersections'
 frames at hand, in that order) minus stale ones, so a plan depends on nothing but detector frames: what was evaluated
 offline is what runs here. It never imports torch (the RL actor is numpy;
 tests/test_controller_imports.py checks it).
@@ -83,10 +83,11 @@ from msgs_py.ros_codec import (DETECTOR_QOS, DIAGNOSTICS_QOS, DIAGNOSTICS_TOPIC,
                                encode_green_plan, green_plan_topic, stamp_to_seconds)
 from sim_node.config import ConfigError, load_config
 from sim_node.layout import IntersectionLayout, Network, cached_network, read_network
-from sim_node.ros_params import Param, ParameterError, add_live_callback, declare
+from sim_node.parameters import Param, ParameterError
+from sim_node.ros_params import add_live_callback, declare
 from sim_node.ros_teardown import close_node
 from sim_node.timing import NODE_CONTROLLERS, check_controller, start_plan
-from tsc_ros.control import Controller, make_controller, watched
+from tsc_ros.decision import Controller, make_controller, watched
 _DUE_MARK = b"true"
 _MATCH_POLL_S = 0.005
 _SPIN_SLICE_S = 1.0
@@ -380,7 +381,9 @@ class ControllerNode(LifecycleNode):
                 try:
                     built = self._build(kind, policy)
                 except (ControllerNodeError, ConfigError, ValueError) as error:
-                    raise ParameterError(f"controller {kind!r} with policy {policy!r} not taken: {error}") from None
+                    name = "policy" if "policy" in changes else "controller"
+                    raise ParameterError(f"parameter {name}={changes[name]!r}: {error} (the running "
+                                         f"{self._label()} controller stays)") from None
                 self._install(*built)
             self.kind = kind
             self.params.update(controller=kind, policy=policy)
@@ -581,13 +584,21 @@ def main(argv: list[str] | None = None) -> int:
         # the CPU per message) and returns at each slice, so a shutdown is noticed.
         while rclpy.ok() and not stop.is_set() and not node.finished.done():
             executor.spin_until_future_complete(node.finished, timeout_sec=_SPIN_SLICE_S)
+        # however the run ended (a signal, the shutdown transition from a lifecycle manager, the
+        # sim node gone), a teardown that hangs from here on prints every thread's traceback
+        faulthandler.dump_traceback_later(TEARDOWN_REPORT_S, exit=False)
         node.finalize()          # a signal or the sim node gone: the same transition to finalized
     except ExternalShutdownException:     # the context was shut down from elsewhere
         pass
     finally:
         # the hang report stays armed until the process is gone: a teardown that hangs says where
         close_node(executor, node)
-    return 0
+        # the status is decided: a signal from now on (a supervisor stopping what it thinks still
+        # runs) must not turn it into death by that signal while the native teardown finishes at
+        # interpreter exit, which can take seconds on a loaded machine (Python restores the
+        # default handlers then, but leaves an ignored signal ignored)
+        for signum in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(signum, signal.SIG_IGN)
     return 0
 
 
