@@ -40,6 +40,7 @@ demand:
   scenarios:
     peak: {hour: 9}          # 09:00-10:00, ~4800 veh/h
     offpeak: {hour: 21}      # 21:00-22:00, ~1800 veh/h
+    day: {begin: "00:00", duration_s: 86400}   # the profile itself, hour by hour (65,100 vehicles)
   sources:                   # share of the entering volume per entry point (normalised)
     W: 1300
     E: 1100
@@ -71,6 +72,13 @@ fixed_time:                  # the fixed-time baseline: Webster cycle and splits
   right_turn_pcu: 1.2
   min_cycle_s: 60
   max_cycle_s: 150
+  periods:                   # time-of-day plans on the day: each runs Webster's plan of its busiest hour
+    night: "00:00"
+    am_peak: "06:00"
+    midday: "10:00"
+    pm_peak: "15:00"
+    evening: "19:00"
+    late_evening: "22:00"
 
 simulation:
   time_to_teleport_s: -1     # teleporting off: jams stay jams

@@ -106,13 +106,49 @@ class DetectorSpec:
     range_m: float = 50.0
 
 
+DAY_S = 86400
+
+
 @dataclass(frozen=True)
 class ScenarioSpec:
-    """A one-hour evaluation window of the 24-hour profile (`hour`), or, for a route-file net,
-    its route files' traffic over the simulated window (`hour` None)."""
+    """A one-hour evaluation window of the 24-hour profile (`hour`: that hour's volume, constant
+    however long the run), a window of the profile itself (`begin_s`, `duration_s`: the volume
+    follows the profile hour by hour, e.g. the whole day), or, for a route-file net, its route
+    files' traffic over the simulated window (all None)."""
 
     name: str
     hour: int | None
+    begin_s: int | None = None        # a profile window: its time of day (s after 00:00)
+    duration_s: int | None = None     # a profile window: its default length
+
+    @property
+    def follows_profile(self) -> bool:
+        return self.begin_s is not None
+
+
+def clock_text(seconds: float) -> str:
+    """Seconds after 00:00 as HH:MM (24:00 for the end of the day)."""
+    minutes = int(round(seconds / 60.0))
+    return f"{minutes // 60:02d}:{minutes % 60:02d}"
+
+
+def parse_clock(text: Any, where: str) -> int:
+    """'HH:MM' (00:00 to 23:59) as seconds after 00:00; a ConfigError naming `where` otherwise."""
+    parts = text.split(":") if isinstance(text, str) else []
+    ok = len(parts) == 2 and all(p.isdigit() and len(p) == 2 for p in parts)
+    hours, minutes = (int(parts[0]), int(parts[1])) if ok else (-1, -1)
+    if not (0 <= hours <= 23 and 0 <= minutes <= 59):
+        raise ConfigError(f"{where} {text!r}: expected a time of day HH:MM from 00:00 to 23:59")
+    return hours * 3600 + minutes * 60
+
+
+@dataclass(frozen=True)
+class PlanPeriodSpec:
+    """One period of the day of the time-of-day fixed-time plans: from `begin_s` (time of day)
+    until the next period's begin (the last one until the first's, the next day)."""
+
+    name: str
+    begin_s: int
 
 
 @dataclass(frozen=True)
@@ -144,6 +180,12 @@ class FixedTimeSpec:
     right_turn_pcu: float = 1.2
     min_cycle_s: int = 60
     max_cycle_s: int = 150
+    # time-of-day plans of `fixed` on a window of the profile (scenario day): each period runs
+    # Webster's plan of its busiest profile hour (the periods traffic engineers split a weekday in)
+    periods: tuple[PlanPeriodSpec, ...] = (
+        PlanPeriodSpec("night", 0), PlanPeriodSpec("am_peak", 6 * 3600), PlanPeriodSpec("midday", 10 * 3600),
+        PlanPeriodSpec("pm_peak", 15 * 3600), PlanPeriodSpec("evening", 19 * 3600),
+        PlanPeriodSpec("late_evening", 22 * 3600))
 
 
 MAXPRESSURE_QUEUES = ("vehicles", "halting")
@@ -223,6 +265,33 @@ class CorridorConfig:
             raise ConfigError(f"{self.path}: {where} {name!r}: not a scenario of this config "
                               f"(have {', '.join(self.demand.scenarios)}){hint}")
         return name
+
+    def window(self, scenario: str, begin: str | int | None = None, duration_s: int | None = None,
+               where: tuple[str, str] = ("--begin", "--duration")) -> tuple[int | None, int]:
+        """The run's window of `scenario` (checked by `scenario`): (time of day of its begin, or
+        None for a scenario that fixes its hour or a route-file net; its length in s). `begin`
+        ('HH:MM' or seconds after 00:00) and `duration_s` override a profile window's own; a
+        window must end by 24:00, and `begin` is refused for a scenario that fixes its hour.
+        `where` names the options (or parameters) in the errors."""
+        spec = self.demand.scenarios[scenario]
+        if duration_s is not None and duration_s < 1:
+            raise ConfigError(f"{where[1]} {duration_s}: out of range (must be >= 1 simulated s)")
+        if not spec.follows_profile:
+            if begin is not None:
+                fixed = (f"fixes its hour ({spec.hour:02d}:00)" if spec.hour is not None
+                         else "runs its route files over simulation.begin_s..end_s")
+                raise ConfigError(f"{self.path}: {where[0]} {begin}: scenario {scenario!r} {fixed}; "
+                                  f"{where[0]} needs a scenario that follows the 24-hour profile "
+                                  f"({', '.join(n for n, s in self.demand.scenarios.items() if s.follows_profile) or 'none here'})")
+            return None, self.simulation.window_s if duration_s is None else int(duration_s)
+        begin_s = spec.begin_s if begin is None else (begin if isinstance(begin, int) else parse_clock(begin, where[0]))
+        if duration_s is None:
+            duration_s = spec.duration_s if begin is None else DAY_S - begin_s
+        if begin_s + duration_s > DAY_S:
+            raise ConfigError(f"{self.path}: {where[1]} {duration_s}: the window from {clock_text(begin_s)} "
+                              f"would end at {clock_text(begin_s + duration_s)}, past the 24-hour profile "
+                              f"(at most {DAY_S - begin_s} s from {clock_text(begin_s)})")
+        return begin_s, int(duration_s)
 
     def intersection(self, ident: str) -> IntersectionSpec:
         for spec in self.intersections:
@@ -632,11 +701,16 @@ def _read_demand(s: _Section, intersections, network) -> DemandSpec:
 
     def scenarios(key, value):
         if not isinstance(value, dict) or not value:
-            s.fail(key, value, "must map scenario names to {hour: H}")
+            s.fail(key, value, "must map scenario names to {hour: H} or {begin: HH:MM, duration_s: S}")
         out = {}
         for name, spec in value.items():
             sec = _Section(s.path, f"{key}.{name}", spec)
-            out[name] = ScenarioSpec(name=str(name), hour=sec.get("hour", sec.number(0, 23, integer=True)))
+            if sec.has("hour") or not (sec.has("begin") or sec.has("duration_s")):
+                out[name] = ScenarioSpec(name=str(name), hour=sec.get("hour", sec.number(0, 23, integer=True)))
+            else:       # a window of the profile
+                begin = sec.get("begin", lambda k, v: parse_clock(v, f"{s.path}: {k} ="), 0)
+                duration = sec.get("duration_s", sec.number(1, DAY_S - begin, integer=True), DAY_S - begin)
+                out[name] = ScenarioSpec(name=str(name), hour=None, begin_s=begin, duration_s=duration)
             sec.done()
         return out
 
@@ -650,7 +724,8 @@ def _read_demand(s: _Section, intersections, network) -> DemandSpec:
         sources=s.get("sources", shares, required) or {},
         turning=s.get("turning", turning, {}),
         scenarios=s.get("scenarios", scenarios,
-                        {"peak": ScenarioSpec("peak", 9), "offpeak": ScenarioSpec("offpeak", 21)}
+                        {"peak": ScenarioSpec("peak", 9), "offpeak": ScenarioSpec("offpeak", 21),
+                         "day": ScenarioSpec("day", None, 0, DAY_S)}
                         if generated or s.has("sources") else {ROUTES_SCENARIO: ScenarioSpec(ROUTES_SCENARIO, None)}),
         default_turning=s.get("default_turning", lambda k, v: _ratios(s, k, v, TURNS),
                               {"L": 0.15, "T": 0.7, "R": 0.15}),
@@ -675,6 +750,17 @@ def _read_demand(s: _Section, intersections, network) -> DemandSpec:
 
 
 def _read_fixed(s: _Section) -> FixedTimeSpec:
+    def _periods(key: str, value: Any) -> tuple[PlanPeriodSpec, ...]:
+        """fixed_time.periods: {name: HH:MM, ...}, the begin of each period of the day."""
+        if not isinstance(value, dict) or not value:
+            s.fail(key, value, "must map period names to their begin (HH:MM)")
+        out = sorted((PlanPeriodSpec(str(name), parse_clock(begin, f"{s.path}: {key}.{name} ="))
+                      for name, begin in value.items()), key=lambda p: p.begin_s)
+        for a, b in zip(out, out[1:]):
+            if a.begin_s == b.begin_s:
+                s.fail(key, value, f"periods {a.name!r} and {b.name!r} both begin at {clock_text(a.begin_s)}")
+        return tuple(out)
+
     out = FixedTimeSpec(
         progression_speed_kmh=s.get("progression_speed_kmh", s.number(5, 130), 45.0),
         saturation_flow_vphpl=s.get("saturation_flow_vphpl", s.number(300, 3000), 1800.0),
@@ -682,7 +768,8 @@ def _read_fixed(s: _Section) -> FixedTimeSpec:
         permissive_left_pcu=s.get("permissive_left_pcu", s.number(1, 10), 2.0),
         right_turn_pcu=s.get("right_turn_pcu", s.number(1, 5), 1.2),
         min_cycle_s=s.get("min_cycle_s", s.number(20, 600, integer=True), 60),
-        max_cycle_s=s.get("max_cycle_s", s.number(20, 600, integer=True), 150))
+        max_cycle_s=s.get("max_cycle_s", s.number(20, 600, integer=True), 150),
+        periods=s.get("periods", _periods, FixedTimeSpec.periods))
     if out.min_cycle_s > out.max_cycle_s:
         s.fail(s.key("min_cycle_s"), out.min_cycle_s, f"is greater than max_cycle_s = {out.max_cycle_s}")
     s.done()

@@ -20,7 +20,7 @@ from .demand import Demand, scenario_demand
 from .layout import Network
 from .network import load_network
 from .simulation import Simulation, SimulationOptions
-from .timing import ACYCLIC_CONTROLLERS, CONTROLLERS, FixedTimePlan, check_controller, start_plan
+from .timing import ACYCLIC_CONTROLLERS, CONTROLLERS, FixedTimePlan, PlanPeriod, check_controller, time_of_day_plans
 
 
 @dataclass(frozen=True)
@@ -35,6 +35,7 @@ class EpisodeSpec:
     policy: str | None = None
     state_log: str | None = None
     fcd_output: str | None = None      # SUMO's floating car data (vehicle positions every second)
+    begin: str | None = None           # a profile window's begin HH:MM (None: the scenario's)
 
 
 @dataclass
@@ -46,6 +47,7 @@ class Episode:
     demand: Demand
     plan: FixedTimePlan
     options: SimulationOptions
+    periods: tuple[PlanPeriod, ...] = ()     # the time-of-day plans of the run (the first: `plan`)
 
     @property
     def actuated(self) -> bool:
@@ -59,15 +61,16 @@ def prepare_episode(spec: EpisodeSpec) -> Episode:
     cfg = load_config(spec.config)
     network = load_network(cfg)
     scenario = cfg.scenario(spec.scenario or None, "scenario")
-    demand = scenario_demand(cfg, network, scenario, duration_s=spec.duration_s or cfg.simulation.window_s,
+    demand = scenario_demand(cfg, network, scenario, duration_s=spec.duration_s or None, begin=spec.begin,
                              volume_scale=spec.volume_scale, turning_noise=spec.turning_noise, seed=spec.seed)
-    plan = start_plan(network, scenario)
+    periods = time_of_day_plans(network, scenario, spec.begin, demand.duration_s)
+    plan = periods[0].plan      # start_plan: every controller starts from it
     acyclic = frozenset(network.layouts) if spec.controller in ACYCLIC_CONTROLLERS else frozenset()
     options = SimulationOptions(seed=spec.seed, start=plan.starts, acyclic=acyclic,
                                 actuated=spec.controller == "actuated",
                                 state_log=Path(spec.state_log) if spec.state_log else None,
                                 fcd_output=Path(spec.fcd_output) if spec.fcd_output else None)
-    return Episode(spec, network, demand, plan, options)
+    return Episode(spec, network, demand, plan, options, periods)
 
 
 def episode_metrics(sim: Simulation, episode: Episode) -> dict:
@@ -98,4 +101,5 @@ def run_info(spec: EpisodeSpec, mode: str) -> dict[str, str]:
     """What a bag records of the run it holds (its metadata record ``tsc_ros``, which replay and
     plot read): config, controller, policy, scenario, seed, duration_s and mode."""
     return {"config": str(spec.config), "controller": spec.controller, "policy": spec.policy or "",
-            "scenario": spec.scenario, "seed": str(spec.seed), "duration_s": str(spec.duration_s), "mode": mode}
+            "scenario": spec.scenario, "seed": str(spec.seed), "duration_s": str(spec.duration_s), "mode": mode,
+            "begin": spec.begin or ""}

@@ -227,7 +227,8 @@ class Simulation:
                 if self._state_log:
                     self._state_log.write(f"END {self.now_s:.0f}\n")
                     self._state_log.close()
-            self._metrics = read_tripinfo(self._tripinfo, int(self.now_s), self._teleported)
+            self._metrics = read_tripinfo(self._tripinfo, int(self.now_s), self._teleported,
+                                          self.demand.begin_s, self.demand.clock_s)
             shutil.rmtree(self._workdir, ignore_errors=True)
         return self._metrics
 

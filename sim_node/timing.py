@@ -8,6 +8,13 @@ proportion to each phase's critical ratio and clipped to [gmin, gmax] (lane flow
 through-car equivalents: permissive left turns and right turns weigh more), and a one-way green
 wave: phase 0 of each intersection starts (x - x_west) / v_progression after the first.
 
+On a window of the profile (scenario `day`, `--begin`), `fixed` runs time-of-day plans
+(`time_of_day_plans`): the day is split into the periods of `fixed_time.periods` (night, AM peak,
+midday, PM peak, evening, late evening), and each period runs Webster's plan of its busiest
+profile hour. The fixed-time controller takes a new period's greens from the first decision at or
+after its begin and seeks the new offsets (tsc_ros.baselines); every green still goes through the
+executor, so the phase order, [gmin, gmax] and the intergreens hold across the switch.
+
 Every controller starts from this plan (`start_plan`), as a field controller takes over from the
 running plan; the fixed-time controller (tsc_ros.baselines) then keeps its greens. It lives here,
 below the controllers, because the simulation starts its signals from it too.
@@ -45,11 +52,25 @@ class FixedTimePlan:
     critical_ratio: dict[str, float]      # Y per intersection
 
 
-def expected_link_flows(network: Network, scenario: str) -> dict[tuple[str, int], float]:
-    """Expected veh/h on every (intersection, link index) for the scenario's configured ratios."""
+@dataclass(frozen=True)
+class PlanPeriod:
+    """One time-of-day plan: `plan` runs from stamp `begin_s` (s after the window's begin) to
+    the next period's begin."""
+
+    name: str
+    begin_s: int
+    clock_s: int | None          # its begin as a time of day (None: a scenario that fixes its hour)
+    design_vph: float            # the entering volume its plan is designed for
+    plan: FixedTimePlan
+
+
+def expected_link_flows(network: Network, scenario: str, total_vph: float | None = None) -> dict[tuple[str, int], float]:
+    """Expected veh/h on every (intersection, link index) for the scenario's configured ratios
+    (`total_vph`: that entering volume instead of the scenario hour's)."""
     cfg: CorridorConfig = network.config
     spec = cfg.demand.scenarios[scenario]
-    total = cfg.demand.profile_vph[spec.hour] if cfg.demand.profile_vph else 0.0
+    total = total_vph if total_vph is not None else (
+        cfg.demand.profile_vph[spec.hour] if cfg.demand.profile_vph and spec.hour is not None else 0.0)
     turning = base_turning_ratios(cfg, network)
     link_of: dict[tuple[str, str], list[tuple[str, int]]] = {}
     for ident, layout in network.layouts.items():
@@ -79,13 +100,43 @@ def program_plan(network: Network) -> FixedTimePlan:
     return FixedTimePlan(max(cycles.values()), starts, {i: float("nan") for i in network.layouts})
 
 
-def fixed_time_plan(network: Network, scenario: str = "peak") -> FixedTimePlan:
-    """Webster's plan of the scenario's expected flows with a green wave; for a net whose traffic
-    comes from route files (no demand.sources: no flows to plan for), the net's own programs."""
+def fixed_time_plan(network: Network, scenario: str = "peak", begin: str | int | None = None) -> FixedTimePlan:
+    """Webster's plan of the scenario's expected flows with a green wave (a window of the
+    profile: the plan of the period in force at its begin); for a net whose traffic comes from
+    route files (no demand.sources: no flows to plan for), the net's own programs."""
+    return time_of_day_plans(network, scenario, begin)[0].plan
+
+
+def time_of_day_plans(network: Network, scenario: str, begin: str | int | None = None,
+                      duration_s: int | None = None) -> tuple[PlanPeriod, ...]:
+    """The fixed-time plans of a run, in order: one for a scenario that fixes its hour (its
+    hour's plan) or a route-file net (its programs); for a window of the profile (from `begin`,
+    default the scenario's; `duration_s` None: to the window's end) one per period of
+    `fixed_time.periods` it overlaps, each Webster's plan of the busiest profile hour of its
+    period (the first one from the window's begin, stamp 0)."""
     cfg = network.config
     if cfg.route_demand:
-        return program_plan(network)
-    return webster_plan(network.layouts, expected_link_flows(network, scenario), cfg.fixed_time)
+        return (PlanPeriod(scenario, 0, None, float("nan"), program_plan(network)),)
+    clock, duration_s = cfg.window(scenario, begin, duration_s)
+    if clock is None:
+        hour = cfg.demand.scenarios[scenario].hour
+        return (PlanPeriod(scenario, 0, None, cfg.demand.profile_vph[hour],
+                           webster_plan(network.layouts, expected_link_flows(network, scenario), cfg.fixed_time)),)
+    periods = cfg.fixed_time.periods
+    out = []
+    for k, period in enumerate(periods):
+        end = periods[k + 1].begin_s if k + 1 < len(periods) else periods[0].begin_s + 86400
+        # the period's hours, wrapping past midnight (the last period runs until the first's begin)
+        hours = {(h // 3600) % 24 for h in range(period.begin_s, end, 3600)} | {((end - 1) // 3600) % 24}
+        design = max(cfg.demand.profile_vph[h] for h in hours)
+        # the times of day it runs within [0, 24 h): [begin, end), and [0, end - 24 h) when it wraps
+        for lo, hi in ((period.begin_s, min(end, 86400)), (0, end - 86400)):
+            a, b = max(lo, clock), min(hi, clock + duration_s)
+            if a < b:
+                plan = webster_plan(network.layouts, expected_link_flows(network, scenario, design), cfg.fixed_time)
+                out.append(PlanPeriod(period.name, a - clock, a, design, plan))
+    out.sort(key=lambda p: p.begin_s)
+    return tuple(out)
 
 
 def webster_plan(layouts: Mapping[str, IntersectionLayout], flows: Mapping[tuple[str, int], float],
@@ -142,7 +193,8 @@ def _split(layout: IntersectionLayout, y: list[float], green_total_s: int) -> li
     return greens
 
 
-def start_plan(network: Network, scenario: str) -> FixedTimePlan:
+def start_plan(network: Network, scenario: str, begin: str | int | None = None) -> FixedTimePlan:
     """Every controller starts from the coordinated fixed-time plan of the scenario (greens and
-    green-wave offsets), as a field controller would take over from the running plan."""
-    return fixed_time_plan(network, scenario)
+    green-wave offsets; a window of the profile: its first period's), as a field controller would
+    take over from the running plan."""
+    return fixed_time_plan(network, scenario, begin)

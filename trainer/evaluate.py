@@ -1,9 +1,12 @@
 """Offline evaluation of a controller on a scenario over several seeds.
 
     python -m trainer.evaluate corridor.yaml --controller fixed|maxpressure|actuated|rl \
-        --scenario peak|offpeak [--seeds N] [--turning-noise DELTA] [--volume-scale X] \
-        [--duration S] [--policy DIR] [--json PATH|-] [--record RUN.mcap [--metrics-period S]]
-        [--fcd FCD.xml]
+        --scenario peak|offpeak|day [--begin HH:MM] [--seeds N] [--turning-noise DELTA] \
+        [--volume-scale X] [--duration S] [--policy DIR] [--json PATH|-] \
+        [--record RUN.mcap [--metrics-period S]] [--fcd FCD.xml]
+
+`--scenario day` runs the 24-hour profile (`--begin HH:MM --duration S`: any window of it); the
+metrics table is followed by the same figures per simulated hour (`per_hour` in the JSON).
 
 Seed k (k = 0..N-1, offset by --seed-base) seeds SUMO and the turning-ratio draw. Seeds run in
 parallel worker processes (libsumo allows one simulation per process).
@@ -27,7 +30,7 @@ import libsumo
 
 from sim_node.demand import scenario_demand
 from sim_node.episode import EpisodeSpec, episode_metrics, prepare_episode, run_info, running_metrics
-from sim_node.metrics import format_table, summarize
+from sim_node.metrics import format_hours, format_table, summarize
 from sim_node.network import load_network
 from sim_node.simulation import Simulation
 from sim_node.timing import CONTROLLERS
@@ -99,6 +102,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--controller", choices=CONTROLLERS, default="fixed")
     ap.add_argument("--scenario", default=None,
                     help="a scenario of the config (default: its first, peak for the corridor; 'routes' for a route-file net)")
+    ap.add_argument("--begin", default=None, metavar="HH:MM",
+                    help="a scenario that follows the profile (day): the window's begin (default: the scenario's)")
     ap.add_argument("--seeds", type=int, default=5, help="number of seeds (default 5)")
     ap.add_argument("--seed-base", type=int, default=0, help="first seed (default 0)")
     ap.add_argument("--turning-noise", type=float, default=0.0, metavar="DELTA",
@@ -117,7 +122,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         cfg = load_config(args.config)
         args.scenario = cfg.scenario(args.scenario)
-        args.duration = cfg.simulation.window_s if args.duration is None else args.duration
+        _, args.duration = cfg.window(args.scenario, args.begin, args.duration)
         for name, value, ok in (("--seeds", args.seeds, args.seeds >= 1),
                                 ("--turning-noise", args.turning_noise, 0.0 <= args.turning_noise <= 1.0),
                                 ("--volume-scale", args.volume_scale, args.volume_scale > 0),
@@ -135,7 +140,7 @@ def main(argv: list[str] | None = None) -> int:
                               "record fixed, maxpressure or rl")
         network = load_network(cfg)   # build once here, so workers find it cached and errors surface now
         scenario_demand(cfg, network, args.scenario, duration_s=args.duration, volume_scale=args.volume_scale,
-                        turning_noise=args.turning_noise)    # refuses what the demand cannot honour
+                        turning_noise=args.turning_noise, begin=args.begin)    # refuses what the demand cannot honour
         if args.controller == "rl":
             # refuse a policy of another corridor (or a broken artifact) before any worker starts
             from tsc_ros.rl_controller import load_policy_for
@@ -144,7 +149,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     specs = [EpisodeSpec(str(cfg.path), args.controller, args.scenario, args.seed_base + k, args.duration,
-                         args.volume_scale, args.turning_noise, args.policy, fcd_output=args.fcd)
+                         args.volume_scale, args.turning_noise, args.policy, fcd_output=args.fcd, begin=args.begin)
              for k in range(args.seeds)]
     try:
         if args.record:
@@ -156,6 +161,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     print(format_table([result]))
+    if len(result.get("per_hour", ())) > 1:
+        print()
+        print(format_hours(result))
     if args.record:
         print(f"recorded: {args.record}")
     if args.json:

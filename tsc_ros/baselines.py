@@ -4,7 +4,13 @@ Both answer decisions from `DetectorFrame`s alone, so the same objects run offli
 (`trainer.evaluate`) and inside the ROS controller node.
 
 Fixed time: the greens of the coordinated fixed-time plan (`sim_node.timing.fixed_time_plan`:
-Webster's cycle and splits, a green wave), never adjusted.
+Webster's cycle and splits, a green wave), never adjusted. On a window of the profile it runs the
+time-of-day plans (`sim_node.timing.time_of_day_plans`): each decision takes the greens of the
+period in force at its stamp, and after a switch the controller seeks the new plan's offset the
+short way: at each decision for phase 0 (the arterial) it lengthens or shortens that green by the
+offset error, at most MAX_OFFSET_STEP of the cycle per cycle and within [gmin, gmax], until phase
+0 starts on the new plan's offset again. The executor enforces the phase order, [gmin, gmax] and
+the intergreens whatever the plan asks, so the switch keeps every safety invariant.
 
 MaxPressure (Varaiya 2013), per movement: at each decision, the phase with the largest sum over
 the links it serves of w(l, m) = (queue on incoming lane l - vehicles on outgoing lane m) / n(l),
@@ -26,6 +32,8 @@ phase first). Pressures alone can freeze: a queue that does not discharge keeps 
 """
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 from msgs_py.messages import DetectorFrame, GreenPlan
 from sim_node.config import MaxPressureSpec
 from sim_node.executor import SignalStart
@@ -33,19 +41,53 @@ from sim_node.layout import IntersectionLayout
 from sim_node.timing import ACYCLIC_CONTROLLERS
 
 
+MAX_OFFSET_STEP = 0.2      # share of the cycle by which one cycle may be stretched or cut
+
+
 class FixedTimeController:
-    """Answers every decision with the plan's green for the next phase (no adjustment)."""
+    """Answers every decision with the plan's green for the next phase: one plan, or the
+    time-of-day plans `periods` ((begin stamp, SignalStart) in order, the first at 0), switching
+    at each period's begin and then seeking its offset."""
 
     name = "fixed"
 
-    def __init__(self, layout: IntersectionLayout, start: SignalStart):
+    def __init__(self, layout: IntersectionLayout, start: SignalStart,
+                 periods: Sequence[tuple[float, SignalStart]] = ()):
         self.layout, self.greens_s = layout, start.greens_s
+        self.periods = tuple(periods) or ((0.0, start),)
+        transitions = sum(p.transition_s for p in layout.phases)
+        # the cycle each plan really runs: its greens clipped as the executor clips them
+        self._cycles = [sum(min(max(g, p.min_green_s), p.max_green_s) for g, p in zip(st.greens_s, layout.phases))
+                        + transitions for _, st in self.periods]
+
+    def period_at(self, stamp_s: float) -> int:
+        """The index of the period in force at `stamp_s`."""
+        return max(k for k, (begin, _) in enumerate(self.periods) if begin <= stamp_s or k == 0)
 
     def plan(self, frame: DetectorFrame, neighbours: dict[str, DetectorFrame] | None = None) -> GreenPlan:
         q = frame.next_phase_index
-        green = float(self.greens_s[q])
+        k = self.period_at(frame.stamp_s)
+        start = self.periods[k][1]
+        self.greens_s = start.greens_s
+        green = float(start.greens_s[q])
+        if q == 0 and len(self.periods) > 1:
+            green += self.offset_correction(frame, green, start.offset_s, self._cycles[k])
         return GreenPlan(frame.intersection, frame.stamp_s, frame.decision_id, q, green,
                          green - frame.green_s[q], self.name)
+
+    def offset_correction(self, frame: DetectorFrame, green_s: float, offset_s: int, cycle_s: int) -> float:
+        """Seconds to add to phase 0's green `green_s`, which begins after the ending phase's
+        intergreen, so that the next phase 0 begins on `offset_s` (mod `cycle_s`): the shorter
+        way round, at most MAX_OFFSET_STEP of the cycle, within [gmin, gmax] of phase 0."""
+        begins = frame.stamp_s + self.layout.phases[frame.phase_index].transition_s
+        error = (begins - offset_s) % cycle_s           # how late this cycle begins
+        if error == 0:
+            return 0.0
+        delta = -error if error <= cycle_s / 2 else cycle_s - error
+        bound = MAX_OFFSET_STEP * cycle_s
+        phase = self.layout.phases[0]
+        delta = min(max(delta, -bound), bound)
+        return float(min(max(green_s + delta, phase.min_green_s), phase.max_green_s) - green_s)
 
 
 class MaxPressureController:

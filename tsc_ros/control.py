@@ -6,12 +6,12 @@ every path.
 """
 from __future__ import annotations
 
-from typing import Mapping, Protocol
+from typing import Mapping, Protocol, Sequence
 
 from msgs_py.messages import DetectorFrame, GreenPlan
 from sim_node.config import MaxPressureSpec
 from sim_node.layout import IntersectionLayout
-from sim_node.timing import NODE_CONTROLLERS, FixedTimePlan, check_controller
+from sim_node.timing import NODE_CONTROLLERS, FixedTimePlan, PlanPeriod, check_controller
 
 from .baselines import FixedTimeController, MaxPressureController
 
@@ -28,13 +28,16 @@ class Controller(Protocol):
 
 
 def make_controller(kind: str, layout: IntersectionLayout, plan: FixedTimePlan, policy=None,
-                    maxpressure: MaxPressureSpec | None = None) -> Controller:
+                    maxpressure: MaxPressureSpec | None = None,
+                    periods: Sequence[PlanPeriod] = ()) -> Controller:
     """The controller of kind `kind` (one of NODE_CONTROLLERS) for `layout`; `policy` is the
     loaded policy for rl (tsc_ros.rl_controller.load_policy_for), `maxpressure` the config's
-    settings of MaxPressure (default: MaxPressureSpec())."""
+    settings of MaxPressure (default: MaxPressureSpec()), `periods` the time-of-day plans fixed
+    time runs (sim_node.timing.time_of_day_plans; empty: `plan` throughout)."""
     check_controller(kind, "controller", NODE_CONTROLLERS)
     if kind == "fixed":
-        return FixedTimeController(layout, plan.starts[layout.id])
+        return FixedTimeController(layout, plan.starts[layout.id],
+                                   [(p.begin_s, p.plan.starts[layout.id]) for p in periods])
     if kind == "maxpressure":
         return MaxPressureController(layout, maxpressure or MaxPressureSpec())
     from .rl_controller import RLController   # numpy only; no torch
@@ -51,8 +54,8 @@ def episode_controllers(episode) -> dict[str, Controller]:
     if spec.controller == "rl":
         from .rl_controller import load_policy_for   # numpy only; no torch
         policy = load_policy_for(network, spec.policy)
-    return {i: make_controller(spec.controller, network.layouts[i], episode.plan, policy, network.config.maxpressure)
-            for i in network.layouts}
+    return {i: make_controller(spec.controller, network.layouts[i], episode.plan, policy, network.config.maxpressure,
+                               episode.periods) for i in network.layouts}
 
 
 def watched(layout: IntersectionLayout, controller: Controller) -> tuple[str, ...]:
