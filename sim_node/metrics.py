@@ -163,17 +163,28 @@ def format_table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def format_hours(report: dict) -> str:
-    """The per-hour table of one `summarize` report (mean ± std over its seeds)."""
+def format_hours(report: dict, ros: list[dict] | None = None) -> str:
+    """The per-hour table of one `summarize` report (mean ± std over its seeds); `ros`: a ROS
+    run's hourly `ros_per_period` (sim_node.node), whose decisions, misses and latency p99 join
+    each row."""
     head = (f"{'hour':<11} {'due':>7} {'ATT s':>14} {'AWT s':>14} {'AD s':>14} {'VC veh/h':>15} "
             f"{'unfinished':>10} {'backlog':>8}")
+    if ros:
+        head += f" {'decisions':>9} {'missed':>6} {'p99 ms':>7}"
     lines = [f"{report['controller']} on {report['scenario']}, per simulated hour "
              f"(seeds {', '.join(map(str, report['seeds']))})", head, "-" * len(head)]
+    by_hour = {r["period"]: r for r in ros or ()}
     for r in report.get("per_hour", []):
         label = f"{r['clock']}" if r["clock"] is not None else f"+{r['begin_s'] // 3600:d} h"
         if r["duration_s"] < 3600:
             label += f" ({r['duration_s']} s)"
         cell = lambda k, w, f=".1f": f"{r[k]:{f}} ± {r[k + '_std']:{f}}".rjust(w)
-        lines.append(f"{label:<11} {r['due']:>7.0f} {cell('att_s', 14)} {cell('awt_s', 14)} {cell('ad_s', 14)} "
-                     f"{cell('throughput_vph', 15, '.0f')} {r['unfinished']:>10.1f} {r['backlog']:>8.1f}")
+        line = (f"{label:<11} {r['due']:>7.0f} {cell('att_s', 14)} {cell('awt_s', 14)} {cell('ad_s', 14)} "
+                f"{cell('throughput_vph', 15, '.0f')} {r['unfinished']:>10.1f} {r['backlog']:>8.1f}")
+        if ros:
+            h = by_hour.get(r["hour"], {})
+            p99 = h.get("decision_latency_p99_ms")
+            line += (f" {h.get('decisions', 0):>9} {h.get('missed_decisions', 0):>6} "
+                     f"{'n/a' if p99 is None else f'{p99:.2f}':>7}")
+        lines.append(line)
     return "\n".join(lines)

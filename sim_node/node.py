@@ -2,6 +2,7 @@
 
     python -m sim_node --ros-args -p config:=corridor.yaml -p controller:=fixed \
         -p scenario:=peak -p seed:=0 -p duration:=3600 -p mode:=lockstep -p report:=run.json
+    (-p scenario:=day -p begin:=06:00 -p duration:=21600: a window of the 24-hour profile)
 
 The episode is built by `sim_node.episode.prepare_episode`, the same function the offline
 evaluator runs, so the start plan, the demand and the acyclic set (every intersection for a
@@ -57,7 +58,11 @@ arrival of the first plan naming that decision: median, p99, max in ms, and the 
 rejected_plans by kind, plan_timeouts, realtime_lag_s (realtime: wall seconds the schedule
 slipped because the machine could not keep the rate), and sim_s_per_wall_s (simulated seconds over the wall time
 from building the episode to closing SUMO, the same span `run_episode` covers; the handshake wait
-is excluded).
+is excluded). Per simulated hour: `per_hour` (the trip metrics, sim_node.metrics); per
+`figures_period_s` of simulated time (an hour unless set): `ros_per_period` (decisions and missed
+decisions that fell due by its end, decision latency median/p99 of the decisions due in it); at
+the end of each such period the node logs one line ``period K (HH:MM-HH:MM) done: ...`` with
+them, which bench/soak.py reads to sample the processes' memory.
 """
 from __future__ import annotations
 
@@ -86,7 +91,7 @@ from msgs_py.ros_codec import (CLOCK_QOS, CLOCK_TOPIC, DETECTOR_QOS, DIAGNOSTICS
                                PLAN_INBOX_QOS, decode_green_plan, encode_health,
                                detectors_topic, encode_corridor_metrics, serialize_detector_frame,
                                green_plan_topic, seconds_to_stamp)
-from sim_node.config import ConfigError, load_config
+from sim_node.config import ConfigError, clock_text, load_config
 from sim_node.simulation import Simulation
 from sim_node.episode import Episode, EpisodeSpec, episode_metrics, prepare_episode, running_metrics
 from sim_node.metrics import summarize
@@ -103,7 +108,8 @@ PARAMETERS = (
     Param("policy", "", "policy artifact directory of controller rl (for the report)"),
     Param("scenario", "", "demand scenario of the config ('': its first, 'routes' for a route-file net)"),
     Param("seed", 0, "seeds SUMO and the turning-ratio draw", lo=0),
-    Param("duration", 0, "simulated seconds to run (0: the config's window, simulation.end_s - begin_s, else 3600)", lo=0),
+    Param("duration", 0, "simulated seconds to run (0: the scenario's window, else simulation.end_s - begin_s, else 3600)", lo=0),
+    Param("begin", "", "a scenario that follows the profile (day): the window's begin HH:MM ('': the scenario's)"),
     Param("volume_scale", 1.0, "factor on every entry flow", lo=0.0, lo_open=True),
     Param("turning_noise", 0.0, "turning-ratio randomization delta", lo=0.0, hi=1.0),
     Param("mode", "lockstep", "lockstep: wait for every due plan; realtime: keep the rate", choices=MODES),
@@ -114,6 +120,8 @@ PARAMETERS = (
           lo=0.0, lo_open=True),
     Param("metrics_period_s", 10, "simulated s between /corridor/metrics messages (0: off)", lo=0, live=True),
     Param("report", "", "JSON report written at the end ('': none)"),
+    Param("figures_period_s", 3600, "simulated s per row of the report's ros_per_period and per "
+                                    "'period done' log line", lo=1),
     Param("state_log", "", "executed signal states, one line per change ('': none)"),
     Param("fcd_output", "", "SUMO's floating car data, every vehicle every second ('': none)"),
     Param("recorder", False, "wait in the handshake for a recorder (tsc_ros.recorder) on every topic too"),
@@ -171,8 +179,11 @@ class SimNode(Node):
         self._awaiting: dict[str, int] = {}       # lockstep: intersection -> decision id waited for
         self._closed: dict[str, tuple[int, bool]] = {}   # lockstep: last decision whose wait is
                                                          # over, and whether a plan answered it
-        self._due_sent: dict[tuple[str, int], float] = {}   # (id, decision) -> perf_counter at publish
+        self._due_sent: dict[tuple[str, int], tuple[float, float]] = {}   # (id, decision) ->
+                                                                          # (perf_counter at publish, stamp)
         self._latencies_s: list[float] = []
+        self._latency_periods: list[int] = []    # the figures period of each latency's decision
+        self._periods: list[dict] = []           # ros_per_period, one per figures period done
         self.rejections: Counter[str] = Counter()
         self._logged_rejections: set[tuple[str, str]] = set()
         self.plan_timeouts = 0
@@ -190,12 +201,14 @@ class SimNode(Node):
         policy = p["policy"] or None
         if p["controller"] == "rl" and policy is None:
             raise SimNodeError("parameter policy is empty: controller rl needs the policy artifact directory")
-        cfg = load_config(p["config"])      # '' scenario and 0 duration: the config's own
-        spec = EpisodeSpec(config=p["config"], controller=p["controller"],
-                           scenario=cfg.scenario(p["scenario"] or None, "parameter scenario"), seed=p["seed"],
-                           duration_s=p["duration"] or cfg.simulation.window_s, volume_scale=p["volume_scale"],
+        cfg = load_config(p["config"])      # '' scenario, '' begin and 0 duration: the config's own
+        scenario = cfg.scenario(p["scenario"] or None, "parameter scenario")
+        _, duration = cfg.window(scenario, p["begin"] or None, p["duration"] or None,
+                                 ("parameter begin", "parameter duration"))
+        spec = EpisodeSpec(config=p["config"], controller=p["controller"], scenario=scenario, seed=p["seed"],
+                           duration_s=duration, volume_scale=p["volume_scale"],
                            turning_noise=p["turning_noise"], policy=policy, state_log=p["state_log"] or None,
-                           fcd_output=p["fcd_output"] or None)
+                           fcd_output=p["fcd_output"] or None, begin=p["begin"] or None)
         return SimNodeSettings(spec=spec, mode=p["mode"], rate=p["rate"], plan_timeout_s=p["plan_timeout_s"],
                                handshake_timeout_s=p["handshake_timeout_s"],
                                metrics_period_s=p["metrics_period_s"],
@@ -222,7 +235,8 @@ class SimNode(Node):
             return
         sent = self._due_sent.pop((ident, plan.decision_id), None)
         if sent is not None:
-            self._latencies_s.append(arrival - sent)
+            self._latencies_s.append(arrival - sent[0])
+            self._latency_periods.append(int(sent[1] // self.params["figures_period_s"]))
         awaited = False
         if self.settings.mode == "lockstep":
             # the first plan the executor takes for an awaited decision is the answer; nothing
@@ -317,7 +331,7 @@ class SimNode(Node):
             frame = frames[ident]
             data = serialize_detector_frame(frame)     # the bytes of encode_detector_frame, faster
             if frame.decision_due:
-                self._due_sent[(ident, frame.decision_id)] = time.perf_counter()
+                self._due_sent[(ident, frame.decision_id)] = (time.perf_counter(), frame.stamp_s)
             self._detector_pubs[ident].publish(data)
 
     def _publish_metrics(self) -> None:
@@ -387,10 +401,38 @@ class SimNode(Node):
                 period = self.settings.metrics_period_s
                 if period and int(sim.now_s) % period == 0:
                     self._publish_metrics()
+                if int(sim.now_s) % self.params["figures_period_s"] == 0 or sim.done:
+                    self._period_done(sim)
             self._finished = True
             per_seed = episode_metrics(sim, episode)
         wall_s += time.perf_counter() - start
         return self._write_report(per_seed, wall_s, handshake_s)
+
+    def _period_done(self, sim: Simulation) -> None:
+        """The ROS figures of the figures period that just ended (`ros_per_period`), logged. The
+        latencies of the last second's plans still in flight join it when they arrive (the report
+        is written after)."""
+        k, period = len(self._periods), self.params["figures_period_s"]
+        executors = sim.executors.values()
+        decisions, missed = sum(e.decisions for e in executors), sum(e.misses for e in executors)
+        before = self._periods[-1] if self._periods else {"decisions_total": 0, "missed_total": 0}
+        clock = sim.demand.clock_s
+        row = {"period": k, "begin_s": k * period, "end_s": int(sim.now_s),
+               "clock": None if clock is None else clock_text(clock + k * period),
+               "decisions": decisions - before["decisions_total"],
+               "missed_decisions": missed - before["missed_total"],
+               "decisions_total": decisions, "missed_total": missed}
+        self._periods.append(row)
+        lat = self._period_latencies_ms(k)
+        span = (f"{row['clock']}-{clock_text(clock + sim.now_s)}" if clock is not None
+                else f"t = {row['begin_s']}-{row['end_s']} s")
+        self.get_logger().info(
+            f"period {k} ({span}) done: {row['decisions']} decisions, {row['missed_decisions']} missed, "
+            f"decision latency p99 {np.percentile(lat, 99) if lat.size else float('nan'):.2f} ms, "
+            f"t = {sim.now_s:.0f} s")
+
+    def _period_latencies_ms(self, k: int) -> np.ndarray:
+        return np.asarray([v for v, h in zip(self._latencies_s, self._latency_periods) if h == k]) * 1e3
 
     def _await_plans(self, executor, frames: dict[str, DetectorFrame]) -> None:
         for ident, frame in frames.items():
@@ -433,6 +475,14 @@ class SimNode(Node):
             return time.monotonic() + tick
         return next_tick + tick
 
+    def _period_row(self, row: dict) -> dict:
+        lat = self._period_latencies_ms(row["period"])
+        out = {k: v for k, v in row.items() if not k.endswith("_total")}
+        out.update({"decision_latency_count": int(lat.size),
+                    "decision_latency_median_ms": float(np.median(lat)) if lat.size else None,
+                    "decision_latency_p99_ms": float(np.percentile(lat, 99)) if lat.size else None})
+        return out
+
     def _write_report(self, per_seed: dict, wall_s: float, handshake_s: float) -> dict:
         spec = self.settings.spec
         report = summarize(spec.controller, spec.scenario, [per_seed])
@@ -452,6 +502,8 @@ class SimNode(Node):
             "wall_s": wall_s,
             "handshake_s": handshake_s,
             "sim_s_per_wall_s": spec.duration_s / wall_s,
+            "figures_period_s": self.params["figures_period_s"],
+            "ros_per_period": [self._period_row(row) for row in self._periods],
         })
         if self.settings.report is not None:
             self.settings.report.parent.mkdir(parents=True, exist_ok=True)

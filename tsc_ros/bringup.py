@@ -1,8 +1,8 @@
 """Bringup: the whole corridor on ROS 2, one sim node plus one controller process per intersection.
 
     python -m tsc_ros.bringup corridor.yaml [--controller rl|fixed|maxpressure] [--policy DIR]
-        [--mode lockstep|realtime] [--rate X] [--scenario peak|offpeak] [--seed S]
-        [--duration S] [--report PATH] [--restart/--no-restart] [--pin/--no-pin] [--domain N]
+        [--mode lockstep|realtime] [--rate X] [--scenario peak|offpeak|day] [--begin HH:MM]
+        [--seed S] [--duration S] [--report PATH] [--restart/--no-restart] [--pin/--no-pin] [--domain N]
         [--plan-timeout S] [--handshake-timeout S] [--metrics-period S] [--state-log PATH]
         [--record RUN.mcap] [--fcd FCD.xml]
 
@@ -78,7 +78,7 @@ from msgs_py.names import green_plan_topic, ros_name
 from sim_node.config import ConfigError, load_config
 from sim_node.episode import EpisodeSpec, run_info
 from sim_node.layout import Network, write_network
-from sim_node.metrics import format_table
+from sim_node.metrics import format_hours, format_table
 from sim_node.network import load_network
 from sim_node.ros_teardown import close_node
 from sim_node.timing import NODE_CONTROLLERS
@@ -109,6 +109,8 @@ def _parser() -> argparse.ArgumentParser:
                     help="realtime: simulated seconds per wall second (default 1)")
     ap.add_argument("--scenario", default=None,
                     help="a scenario of the config (default: its first, peak for the corridor; 'routes' for a route-file net)")
+    ap.add_argument("--begin", default=None, metavar="HH:MM",
+                    help="a scenario that follows the profile (day): the window's begin (default: the scenario's)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--duration", type=int, default=None, metavar="S",
                     help="simulated seconds (default: the config's window, simulation.end_s - begin_s, else 3600)")
@@ -122,6 +124,8 @@ def _parser() -> argparse.ArgumentParser:
                     help="wall seconds the sim node waits for every controller before stepping")
     ap.add_argument("--metrics-period", type=int, default=10, metavar="S",
                     help="simulated seconds between /corridor/metrics messages (0: off)")
+    ap.add_argument("--figures-period", type=int, default=3600, metavar="S",
+                    help="simulated s per row of the report's ros_per_period (decisions, misses, latency; default 3600)")
     ap.add_argument("--state-log", default=None, metavar="PATH", help="executed signal states, one line per change")
     ap.add_argument("--record", default=None, metavar="RUN.mcap", help="record every topic into this MCAP bag")
     ap.add_argument("--fcd", default=None, metavar="FCD.xml", help="SUMO floating car data of the run")
@@ -149,7 +153,7 @@ def validate(args: argparse.Namespace, say) -> RunPlan:
     """Everything checked before anything starts; raises ConfigError/BringupError."""
     cfg = load_config(args.config)
     args.scenario = cfg.scenario(args.scenario)
-    args.duration = cfg.simulation.window_s if args.duration is None else args.duration
+    _, args.duration = cfg.window(args.scenario, args.begin, args.duration)
     for ident in cfg.ids:      # every ROS name is valid before anything starts
         green_plan_topic(ident)
     for name, value, ok in (("--duration", args.duration, args.duration >= 1),
@@ -157,7 +161,8 @@ def validate(args: argparse.Namespace, say) -> RunPlan:
                             ("--rate", args.rate, args.rate > 0),
                             ("--plan-timeout", args.plan_timeout, args.plan_timeout > 0),
                             ("--handshake-timeout", args.handshake_timeout, args.handshake_timeout > 0),
-                            ("--metrics-period", args.metrics_period, args.metrics_period >= 0)):
+                            ("--metrics-period", args.metrics_period, args.metrics_period >= 0),
+                            ("--figures-period", args.figures_period, args.figures_period >= 1)):
         if not ok:
             raise BringupError(f"{name} = {value}: out of range")
     for name, value in (("--record", args.record), ("--fcd", args.fcd), ("--state-log", args.state_log)):
@@ -190,10 +195,11 @@ def node_parameters(plan: RunPlan, report: Path, network_file: Path) -> dict:
     network from `network_file` (sim_node.layout), not from SUMO."""
     args = plan.args
     sim = {"config": str(plan.config), "controller": plan.controller, "policy": str(plan.policy or ""),
-           "scenario": args.scenario, "seed": args.seed, "duration": args.duration, "mode": args.mode,
-           "rate": float(args.rate), "plan_timeout_s": float(args.plan_timeout),
+           "scenario": args.scenario, "begin": args.begin or "", "seed": args.seed, "duration": args.duration,
+           "mode": args.mode, "rate": float(args.rate), "plan_timeout_s": float(args.plan_timeout),
            "handshake_timeout_s": float(args.handshake_timeout), "metrics_period_s": args.metrics_period,
-           "report": str(report), "state_log": str(Path(args.state_log).resolve()) if args.state_log else "",
+           "figures_period_s": args.figures_period, "report": str(report),
+           "state_log": str(Path(args.state_log).resolve()) if args.state_log else "",
            "fcd_output": str(Path(args.fcd).resolve()) if args.fcd else "", "recorder": bool(args.record)}
     params = {"/sim_node": {"ros__parameters": sim}}
     if args.record:
@@ -201,7 +207,7 @@ def node_parameters(plan: RunPlan, report: Path, network_file: Path) -> dict:
             "config": str(plan.config), "output": str(Path(args.record).resolve()),
             "metrics": args.metrics_period > 0, "run_info": json.dumps(run_info(EpisodeSpec(
                 str(plan.config), plan.controller, args.scenario, args.seed, args.duration,
-                policy=str(plan.policy) if plan.policy else None), args.mode))}}
+                policy=str(plan.policy) if plan.policy else None, begin=args.begin), args.mode))}}
     # a controller exits when its frames stop for this long (the sim node is gone): above the
     # longest gap between frames of a live sim node, a lockstep wait or a realtime second
     sim_timeout_s = max(10.0, 3.0 * float(args.plan_timeout), 5.0 / float(args.rate))
@@ -209,7 +215,8 @@ def node_parameters(plan: RunPlan, report: Path, network_file: Path) -> dict:
         params[f"/{ros_name(ident)}/controller"] = {"ros__parameters": {
             "intersection": ident, "config": str(plan.config), "network": str(network_file),
             "controller": plan.controller,
-            "policy": str(plan.policy or ""), "scenario": args.scenario, "use_sim_time": True,
+            "policy": str(plan.policy or ""), "scenario": args.scenario, "begin": args.begin or "",
+            "use_sim_time": True,
             "sim_timeout_s": sim_timeout_s, "autostart": False}}
     return params
 
@@ -443,6 +450,9 @@ def main(argv: list[str] | None = None) -> int:
     if report.is_file() and sim.popen.returncode == 0:
         result = json.loads(report.read_text())
         print(format_table([result]))
+        if len(result.get("per_hour", ())) > 1:
+            hourly = result["figures_period_s"] == 3600
+            print(format_hours(result, result["ros_per_period"] if hourly else None))
         latency = ("n/a" if result["decision_latency_count"] == 0 else
                    f"median {result['decision_latency_median_ms']:.2f} ms, p99 {result['decision_latency_p99_ms']:.2f} ms")
         print(f"{result['mode']}: {result['missed_decisions']} missed of {result['decisions']} decisions, "

@@ -2,10 +2,10 @@
 
     python -m tsc_ros.controller --ros-args -r __ns:=/int3 -p intersection:=int3 \
         -p config:=corridor.yaml -p controller:=fixed|maxpressure|rl -p policy:=DIR \
-        -p scenario:=peak -p use_sim_time:=true
+        -p scenario:=peak -p use_sim_time:=true   (-p scenario:=day -p begin:=06:00: a window of the profile)
 
 The node builds its controller with `tsc_ros.control.make_controller` from the same start plan
-(`start_plan(network, scenario)`) as the offline evaluator, and answers with the same call,
+and time-of-day plans (`time_of_day_plans(network, scenario, begin)`) as the offline evaluator, and answers with the same call,
 `controller.plan(frame, neighbours)`, where `neighbours` holds what
 `tsc_ros.control.given_frames(layout, controller, frames)` would (the watched intersections'
 frames at hand, in that order) minus stale ones, so a plan depends on nothing but detector frames: what was evaluated
@@ -85,7 +85,7 @@ from sim_node.config import ConfigError, load_config
 from sim_node.layout import IntersectionLayout, Network, cached_network, read_network
 from sim_node.ros_params import Param, ParameterError, add_live_callback, declare
 from sim_node.ros_teardown import close_node
-from sim_node.timing import NODE_CONTROLLERS, check_controller, start_plan
+from sim_node.timing import NODE_CONTROLLERS, check_controller, time_of_day_plans
 from tsc_ros.control import Controller, make_controller, watched
 _DUE_MARK = b"true"
 _MATCH_POLL_S = 0.005
@@ -108,16 +108,16 @@ class ControllerNodeError(RuntimeError):
 
 def build_controller(config: str, intersection: str, kind: str, scenario: str,
                      policy_dir: str | None = None, neighbours: tuple[str, ...] | None = None,
-                     network_file: str | None = None) -> tuple[IntersectionLayout, Controller]:
+                     network_file: str | None = None, begin: str | None = None) -> tuple[IntersectionLayout, Controller]:
     """The layout (neighbours overridden when given) and the controller of one intersection,
     built exactly as trainer.evaluate builds them."""
-    _, layout, controller = _build(config, intersection, kind, scenario, policy_dir, neighbours, network_file)
+    _, layout, controller = _build(config, intersection, kind, scenario, policy_dir, neighbours, network_file, begin)
     return layout, controller
 
 
 def _build(config: str, intersection: str, kind: str, scenario: str, policy_dir: str | None,
            neighbours: tuple[str, ...] | None,
-           network_file: str | None) -> tuple[Network, IntersectionLayout, Controller]:
+           network_file: str | None, begin: str | None = None) -> tuple[Network, IntersectionLayout, Controller]:
     cfg = load_config(config)
     intersection = {ros_name(i): i for i in cfg.ids}.get(intersection, intersection) \
         if intersection not in cfg.ids else intersection      # a namespace names it by its ROS name
@@ -127,6 +127,7 @@ def _build(config: str, intersection: str, kind: str, scenario: str, policy_dir:
     check_controller(kind, "parameter controller", NODE_CONTROLLERS)
     try:
         scenario = cfg.scenario(scenario or None, "parameter scenario")
+        cfg.window(scenario, begin or None, None, ("parameter begin", "parameter duration"))
     except ConfigError as error:
         raise ControllerNodeError(str(error)) from None
     # the network description sim_node.network wrote: no SUMO, no net file here
@@ -144,7 +145,8 @@ def _build(config: str, intersection: str, kind: str, scenario: str, policy_dir:
             raise ControllerNodeError("parameter policy is empty: controller rl needs the policy artifact directory")
         from tsc_ros.rl_controller import load_policy_for   # numpy only; no torch
         policy = load_policy_for(network, policy_dir)
-    return network, layout, make_controller(kind, layout, start_plan(network, scenario), policy, cfg.maxpressure)
+    periods = time_of_day_plans(network, scenario, begin or None)     # to the day's end: no duration needed
+    return network, layout, make_controller(kind, layout, periods[0].plan, policy, cfg.maxpressure, periods)
 
 
 class NeighbourFrames(Mapping):
@@ -183,6 +185,8 @@ PARAMETERS = (
     Param("policy", "", "policy artifact directory for controller rl; a set loads and checks it, then "
                         "swaps it in between two decisions", live=True),
     Param("scenario", "", "the scenario whose fixed-time plan every controller starts from ('': the config's first)"),
+    Param("begin", "", "a scenario that follows the profile (day): the window's begin HH:MM, for the "
+                       "time-of-day plans of fixed time ('': the scenario's)"),
     Param("neighbours", [], "intersections whose frames the controller reads ([]: the config's topology)"),
     Param("stale_after_s", 2.0, "a neighbour frame further than this from the own frame's stamp counts as "
                                 "absent (simulated s)", lo=0.0, live=True),
@@ -339,7 +343,8 @@ class ControllerNode(LifecycleNode):
     def _build(self, kind: str, policy: str) -> tuple[str, Network, IntersectionLayout, Controller]:
         neighbours = tuple(self.params["neighbours"]) or None       # []: the config's topology
         network, layout, controller = _build(self.params["config"], self.ident, kind, self.params["scenario"],
-                                             policy or None, neighbours, self.params["network"] or None)
+                                             policy or None, neighbours, self.params["network"] or None,
+                                             self.params["begin"] or None)
         self.ident = layout.id        # the config's id, also when the namespace gave its ROS name
         return kind, network, layout, controller
 

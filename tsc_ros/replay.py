@@ -117,13 +117,14 @@ def report(differences: list[str], compared: int, intersections: Iterable[str], 
 # --check: a controller in this process
 # ---------------------------------------------------------------------------------------------
 
-def check(bag: Bag, kind: str, config: str, scenario: str, policy: str | None, network_file: str | None) -> int:
+def check(bag: Bag, kind: str, config: str, scenario: str, policy: str | None, network_file: str | None,
+          begin: str | None = None) -> int:
     from tsc_ros.control import given_frames
     from tsc_ros.controller import build_controller
 
     seconds = recorded_frames(bag)
     ids = sorted({i for frames in seconds.values() for i in frames})
-    built = {i: build_controller(config, i, kind, scenario, policy, network_file=network_file) for i in ids}
+    built = {i: build_controller(config, i, kind, scenario, policy, network_file=network_file, begin=begin) for i in ids}
     produced: dict[tuple[str, int], GreenPlan] = {}
     for stamp in sorted(seconds):
         frames = seconds[stamp]
@@ -265,7 +266,8 @@ def main(argv: list[str] | None = None) -> int:
             scenario = args.scenario or info.get("scenario") or "peak"
             policy = args.policy or (info.get("policy") if args.check == info.get("controller") else None) or None
             try:
-                return check(bag, args.check, config, scenario, policy, args.network)
+                return check(bag, args.check, config, scenario, policy, args.network,
+                             info.get("begin") if scenario == info.get("scenario") else None)
             except (ConfigError, ControllerNodeError, ValueError) as error:
                 raise ReplayError(str(error)) from None
         topics = bag.check_topics(args.topics) if args.topics else list(bag.topics)
