@@ -8,12 +8,12 @@ sockets can be sampled too.
 from __future__ import annotations
 
 import json
-import os
 import subprocess
 import sys
 from pathlib import Path
 
 from rosproc import RosProcess, start_ros_process
+from tsc_ros.bringup import descendants  # noqa: F401  (the helpers' callers use it from here)
 
 BRINGUP_TIMEOUT_S = 60.0
 
@@ -39,27 +39,6 @@ def finish(process: RosProcess, timeout_s: float = BRINGUP_TIMEOUT_S) -> int:
 
 def read_report(path: Path) -> dict:
     return json.loads(path.read_text())
-
-
-def descendants(pid: int) -> list[int]:
-    """Every live process below `pid` (children, their children, ...), from /proc."""
-    children: dict[int, list[int]] = {}
-    for entry in os.listdir("/proc"):
-        if not entry.isdigit():
-            continue
-        try:
-            with open(f"/proc/{entry}/stat") as stat:
-                # the name field may hold spaces; the parent pid is the 2nd field after ')'
-                ppid = int(stat.read().rsplit(")", 1)[1].split()[1])
-        except (FileNotFoundError, ProcessLookupError, IndexError, ValueError):
-            continue
-        children.setdefault(ppid, []).append(int(entry))
-    found, frontier = [], [pid]
-    while frontier:
-        for child in children.get(frontier.pop(), []):
-            found.append(child)
-            frontier.append(child)
-    return found
 
 
 def command_line(pid: int) -> str:

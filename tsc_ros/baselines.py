@@ -33,6 +33,7 @@ phase first). Pressures alone can freeze: a queue that does not discharge keeps 
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 from msgs_py.messages import DetectorFrame, GreenPlan
 from sim_node.config import MaxPressureSpec
@@ -41,7 +42,20 @@ from sim_node.layout import IntersectionLayout
 from sim_node.timing import ACYCLIC_CONTROLLERS
 
 
-MAX_OFFSET_STEP = 0.2      # share of the cycle by which one cycle may be stretched or cut
+MAX_OFFSET_STEP = 0.2      # share of the cycle by which one green may be stretched or cut
+
+
+@dataclass(frozen=True)
+class _TimedPlan:
+    """One plan of a fixed-time controller as the executor runs it."""
+
+    begin_s: float                 # stamp from which it is in force
+    start: SignalStart
+    greens_s: tuple[int, ...]      # clipped into [gmin, gmax] as the executor clips them
+    cycle_s: int
+    phase_starts_s: tuple[int, ...]    # each phase's green begin within the cycle, phase 0 at 0
+    lengthen_s: int                # how much longer / shorter the greens may run in one cycle
+    shorten_s: int
 
 
 class FixedTimeController:
@@ -54,40 +68,51 @@ class FixedTimeController:
     def __init__(self, layout: IntersectionLayout, start: SignalStart,
                  periods: Sequence[tuple[float, SignalStart]] = ()):
         self.layout, self.greens_s = layout, start.greens_s
-        self.periods = tuple(periods) or ((0.0, start),)
-        transitions = sum(p.transition_s for p in layout.phases)
-        # the cycle each plan really runs: its greens clipped as the executor clips them
-        self._cycles = [sum(min(max(g, p.min_green_s), p.max_green_s) for g, p in zip(st.greens_s, layout.phases))
-                        + transitions for _, st in self.periods]
+        self.periods = tuple(self._timed(b, st) for b, st in (tuple(periods) or ((0.0, start),)))
 
-    def period_at(self, stamp_s: float) -> int:
-        """The index of the period in force at `stamp_s`."""
-        return max(k for k, (begin, _) in enumerate(self.periods) if begin <= stamp_s or k == 0)
+    def _timed(self, begin_s: float, start: SignalStart) -> _TimedPlan:
+        phases = self.layout.phases
+        greens = tuple(min(max(int(g), p.min_green_s), p.max_green_s) for g, p in zip(start.greens_s, phases))
+        starts, t = [], 0
+        for g, p in zip(greens, phases):
+            starts.append(t)
+            t += g + p.transition_s
+        return _TimedPlan(begin_s, start, greens, t, tuple(starts),
+                          sum(p.max_green_s - g for g, p in zip(greens, phases)),
+                          sum(g - p.min_green_s for g, p in zip(greens, phases)))
+
+    def period_at(self, stamp_s: float) -> _TimedPlan:
+        """The plan in force at `stamp_s`."""
+        return [p for k, p in enumerate(self.periods) if p.begin_s <= stamp_s or k == 0][-1]
 
     def plan(self, frame: DetectorFrame, neighbours: dict[str, DetectorFrame] | None = None) -> GreenPlan:
         q = frame.next_phase_index
-        k = self.period_at(frame.stamp_s)
-        start = self.periods[k][1]
-        self.greens_s = start.greens_s
-        green = float(start.greens_s[q])
-        if q == 0 and len(self.periods) > 1:
-            green += self.offset_correction(frame, green, start.offset_s, self._cycles[k])
+        timed = self.period_at(frame.stamp_s)
+        self.greens_s = timed.start.greens_s
+        green = float(timed.start.greens_s[q])
+        if len(self.periods) > 1:
+            green += self.offset_correction(frame, timed)
         return GreenPlan(frame.intersection, frame.stamp_s, frame.decision_id, q, green,
                          green - frame.green_s[q], self.name)
 
-    def offset_correction(self, frame: DetectorFrame, green_s: float, offset_s: int, cycle_s: int) -> float:
-        """Seconds to add to phase 0's green `green_s`, which begins after the ending phase's
-        intergreen, so that the next phase 0 begins on `offset_s` (mod `cycle_s`): the shorter
-        way round, at most MAX_OFFSET_STEP of the cycle, within [gmin, gmax] of phase 0."""
+    def offset_correction(self, frame: DetectorFrame, timed: _TimedPlan) -> float:
+        """Seconds to add to the green of the phase due, which begins after the ending phase's
+        intergreen, so that the next phase begins where `timed` (its offset, greens and
+        intergreens) has it: the way round (longer or shorter greens) that the plan's room to
+        [gmin, gmax] closes in fewer cycles, at most MAX_OFFSET_STEP of the cycle per green."""
+        q, cycle = frame.next_phase_index, timed.cycle_s
         begins = frame.stamp_s + self.layout.phases[frame.phase_index].transition_s
-        error = (begins - offset_s) % cycle_s           # how late this cycle begins
-        if error == 0:
+        late = (begins - timed.start.offset_s - timed.phase_starts_s[q]) % cycle
+        if late == 0:
             return 0.0
-        delta = -error if error <= cycle_s / 2 else cycle_s - error
-        bound = MAX_OFFSET_STEP * cycle_s
-        phase = self.layout.phases[0]
+        early = cycle - late
+        shorter = late / timed.shorten_s if timed.shorten_s else float("inf")
+        longer = early / timed.lengthen_s if timed.lengthen_s else float("inf")
+        delta = -late if shorter <= longer else early
+        bound = MAX_OFFSET_STEP * cycle
         delta = min(max(delta, -bound), bound)
-        return float(min(max(green_s + delta, phase.min_green_s), phase.max_green_s) - green_s)
+        phase, green = self.layout.phases[q], timed.greens_s[q]
+        return float(min(max(green + delta, phase.min_green_s), phase.max_green_s) - green)
 
 
 class MaxPressureController:
