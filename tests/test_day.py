@@ -163,7 +163,7 @@ def test_plan_switch_reaches_the_new_plan_and_keeps_every_invariant(tmp_path):
 # metrics per simulated hour
 # ---------------------------------------------------------------------------------------------
 
-def test_metrics_per_hour_add_up_to_the_totals(corridor, capsys):
+def test_metrics_per_hour_add_up_to_the_totals(corridor, tmp_path, capsys):
     cfg, _ = corridor
     spec = EpisodeSpec("corridor.yaml", "maxpressure", "day", 1, 2 * 3600 + 600, begin="03:00")
     record = run_episode(spec)
@@ -179,6 +179,15 @@ def test_metrics_per_hour_add_up_to_the_totals(corridor, capsys):
     assert report["per_hour"][1]["att_s"] == hours[1]["att_s"] and report["per_hour"][1]["att_s_std"] == 0
     table = format_hours(report)
     assert "04:00" in table and "05:00 (600 s)" in table
+    # the figure of ATT per hour, one line per report
+    from tsc_ros import plot
+    paths = []
+    for name in ("a", "b"):
+        paths.append(tmp_path / f"{name}.json")
+        paths[-1].write_text(json.dumps(report))
+    assert plot.main([*map(str, paths), "--out", str(tmp_path / "fig")]) == 0
+    assert (tmp_path / "fig" / "att_per_hour.png").stat().st_size > 0
+    capsys.readouterr()
     # the evaluate CLI prints the same table after the totals
     assert evaluate.main(["corridor.yaml", "--controller", "fixed", "--scenario", "day", "--begin", "02:00",
                           "--duration", "4000", "--seeds", "1"]) == 0

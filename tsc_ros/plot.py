@@ -2,7 +2,7 @@
 
     python -m tsc_ros.plot RUN.mcap --out DIR [--fcd FCD.xml] [--window START:END] [--config YAML]
     python -m tsc_ros.plot STATE_LOG --out DIR [--fcd FCD.xml] [--window START:END] --config YAML
-    python -m tsc_ros.plot REPORT.json --out DIR
+    python -m tsc_ros.plot REPORT.json [REPORT.json ...] --out DIR
 
 From a bag (bringup or trainer.evaluate ``--record``), per intersection:
 
@@ -18,7 +18,10 @@ arterial over time, eastbound and westbound, with the signal each stop line show
 traffic in that direction (green, yellow, red), where platoons riding a green wave draw unbroken
 diagonal bands. SUMO's sumolib reads the network and the floating car data.
 
-From a report JSON: ``metrics.png``, the headline metrics per seed.
+From a report JSON: ``metrics.png``, the headline metrics per seed. From reports of runs longer
+than an hour (a day, `trainer.evaluate --scenario day --json` or bringup's report), also
+``att_per_hour.png``: ATT per simulated hour (mean over seeds, the band ± std), one line per
+report, e.g. one per controller; with several reports only this figure.
 
 ``--window START:END`` limits the time axis (simulated s; default: the 600 s in the middle of the
 run, or all of a shorter one). The network comes from ``--config`` (default: the one the bag
@@ -294,6 +297,44 @@ def metrics_figure(report: dict, source: Path, out: Path) -> Path:
     return path
 
 
+def hours_figure(reports: list[tuple[Path, dict]], out: Path) -> Path:
+    """ATT per simulated hour of each report, one line each, labelled by its controller."""
+    fig, ax = plt.subplots(figsize=(10, 4.5))
+    labels = None
+    for source, report in reports:
+        hours = report.get("per_hour")
+        if not isinstance(hours, list) or len(hours) < 2:
+            raise PlotError(f"{source}: no per-hour metrics (a run of more than an hour has per_hour)")
+        x = [h["begin_s"] / 3600.0 for h in hours]
+        y = [h["att_s"] for h in hours]
+        std = [h.get("att_s_std", 0.0) for h in hours]
+        seeds = report.get("seeds", [])
+        line, = ax.plot(x, y, marker="o", markersize=3,
+                        label=f"{report.get('controller', '?')} ({len(seeds)} seed{'s' if len(seeds) != 1 else ''})")
+        ax.fill_between(x, [a - b for a, b in zip(y, std)], [a + b for a, b in zip(y, std)],
+                        color=line.get_color(), alpha=0.15)
+        labels = labels or [h["clock"] or f"+{h['begin_s'] // 3600} h" for h in hours]
+    ax.set_xticks([h for h in range(len(labels))][::2], labels[::2], rotation=45, fontsize=8)
+    ax.set_xlabel("simulated hour (vehicles by scheduled departure)")
+    ax.set_ylabel("ATT, s per vehicle")
+    first = reports[0][1]
+    ax.set_title(f"Average travel time per hour on {first.get('scenario', '?')}")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    path = out / "att_per_hour.png"
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def _read_report(source: Path) -> dict:
+    try:
+        return json.loads(source.read_text())
+    except json.JSONDecodeError as error:
+        raise PlotError(f"{source}: not JSON ({error})") from None
+
+
 # ---------------------------------------------------------------------------------------------
 # Command line
 # ---------------------------------------------------------------------------------------------
@@ -330,11 +371,11 @@ def plot(source: Path, out: Path, fcd: Path | None = None, window: str | None = 
     kind = _kind(source)
     out.mkdir(parents=True, exist_ok=True)
     if kind == "report":
-        try:
-            report = json.loads(source.read_text())
-        except json.JSONDecodeError as error:
-            raise PlotError(f"{source}: not JSON ({error})") from None
-        return [metrics_figure(report, source, out)]
+        report = _read_report(source)
+        paths = [metrics_figure(report, source, out)]
+        if len(report.get("per_hour") or ()) > 1:
+            paths.append(hours_figure([(source, report)], out))
+        return paths
     timeline = timeline_from_bag(source) if kind == "bag" else timeline_from_state_log(source)
     lo, hi = _window(window, timeline.end_s)
     network = None
@@ -367,7 +408,8 @@ def plot(source: Path, out: Path, fcd: Path | None = None, window: str | None = 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m tsc_ros.plot", description=__doc__.split("\n\n")[0])
-    ap.add_argument("source", help="an MCAP bag, a state log or a JSON report of a run")
+    ap.add_argument("source", nargs="+", help="an MCAP bag, a state log or a JSON report of a run (several "
+                                              "reports: their ATT per hour in one figure)")
     ap.add_argument("--out", required=True, metavar="DIR", help="directory for the PNG files")
     ap.add_argument("--fcd", default=None, metavar="FCD.xml", help="SUMO floating car data: the time-space diagram")
     ap.add_argument("--window", default=None, metavar="START:END", help="simulated seconds to show")
@@ -376,7 +418,16 @@ def main(argv: list[str] | None = None) -> int:
     from msgs_py.bag import BagError
     from tsc_ros.replay import ReplayError
     try:
-        paths = plot(Path(args.source), Path(args.out), Path(args.fcd) if args.fcd else None, args.window, args.config)
+        if len(args.source) > 1:
+            sources = [Path(s) for s in args.source]
+            bad = [s for s in sources if _kind(s) != "report"]
+            if bad:
+                raise PlotError(f"{bad[0]}: several sources must all be JSON reports")
+            Path(args.out).mkdir(parents=True, exist_ok=True)
+            paths = [hours_figure([(s, _read_report(s)) for s in sources], Path(args.out))]
+        else:
+            paths = plot(Path(args.source[0]), Path(args.out), Path(args.fcd) if args.fcd else None, args.window,
+                         args.config)
     except (PlotError, BagError, ReplayError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
