@@ -2,7 +2,7 @@
 
     python bench/soak.py [--config corridor.yaml] [--controller rl|fixed|maxpressure]
         [--scenario day] [--begin HH:MM] [--duration S] [--modes lockstep,realtime] [--rate X]
-        [--period S] [--rss-bound-mb MB] [--latency-flat X] [--seed S] [--out DIR]
+        [--period S] [--rss-bound-mb MB] [--latency-flat X] [--seed S] [--plan-timeout S] [--out DIR]
 
 Each mode runs ``python -m tsc_ros.bringup CONFIG --scenario day --mode MODE`` (default: the
 whole 24-hour profile; realtime at ``--rate`` simulated s per wall s) with a state log and a
@@ -106,7 +106,8 @@ def run_mode(args, mode: str, out_dir: Path) -> SoakRun:
             "--mode", mode, "--seed", str(args.seed), "--report", str(report), "--state-log", str(state_log),
             "--figures-period", str(args.period), "--metrics-period", "0"]
     for option, value in (("--controller", args.controller), ("--begin", args.begin),
-                          ("--duration", args.duration), ("--policy", args.policy)):
+                          ("--duration", args.duration), ("--policy", args.policy),
+                          ("--plan-timeout", args.plan_timeout)):
         if value is not None:
             argv += [option, str(value)]
     if mode == "realtime":
@@ -210,6 +211,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rss-bound-mb", type=float, default=RSS_BOUND_MB)
     ap.add_argument("--latency-flat", type=float, default=LATENCY_FLAT)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--plan-timeout", type=float, default=None, metavar="S",
+                    help="bringup's --plan-timeout (lockstep: wall s before a due plan counts as missed)")
     ap.add_argument("--out", default=None, metavar="DIR", help="keep reports, logs and state logs here")
     args = ap.parse_args(argv)
     modes = [m for m in args.modes.split(",") if m]
