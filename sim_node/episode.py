@@ -21,7 +21,7 @@ from .executor import check_actuation
 from .layout import Network
 from .network import load_network
 from .simulation import Simulation, SimulationOptions
-from .timing import ACYCLIC_CONTROLLERS, CONTROLLERS, CYCLIC_CONTROLLERS, FixedTimePlan, check_controller, start_plan
+from .timing import ACYCLIC_CONTROLLERS, CONTROLLERS, CYCLIC_CONTROLLERS, FixedTimePlan, PlanPeriod, check_controller, time_of_day_plans
 
 
 @dataclass(frozen=True)
@@ -37,6 +37,7 @@ class EpisodeSpec:
     state_log: str | None = None
     fcd_output: str | None = None      # SUMO's floating car data (vehicle positions every second)
     actuation: tuple[str, ...] = ()    # local actuation of cyclic signals (sim_node.executor.ACTUATIONS)
+    begin: str | None = None           # a profile window's begin HH:MM (None: the scenario's)
 
 
 @dataclass
@@ -48,6 +49,7 @@ class Episode:
     demand: Demand
     plan: FixedTimePlan
     options: SimulationOptions
+    periods: tuple[PlanPeriod, ...] = ()     # the time-of-day plans of the run (the first: `plan`)
 
     @property
     def actuated(self) -> bool:
@@ -61,9 +63,10 @@ def prepare_episode(spec: EpisodeSpec) -> Episode:
     cfg = load_config(spec.config)
     network = load_network(cfg)
     scenario = cfg.scenario(spec.scenario or None, "scenario")
-    demand = scenario_demand(cfg, network, scenario, duration_s=spec.duration_s or cfg.simulation.window_s,
+    demand = scenario_demand(cfg, network, scenario, duration_s=spec.duration_s or None, begin=spec.begin,
                              volume_scale=spec.volume_scale, turning_noise=spec.turning_noise, seed=spec.seed)
-    plan = start_plan(network, scenario)
+    periods = time_of_day_plans(network, scenario, spec.begin, demand.duration_s)
+    plan = periods[0].plan      # start_plan: every controller starts from it
     acyclic = frozenset(network.layouts) if spec.controller in ACYCLIC_CONTROLLERS else frozenset()
     actuation = check_actuation(spec.actuation)
     if actuation and spec.controller not in CYCLIC_CONTROLLERS:
@@ -73,7 +76,7 @@ def prepare_episode(spec: EpisodeSpec) -> Episode:
                                 actuated=spec.controller == "actuated",
                                 state_log=Path(spec.state_log) if spec.state_log else None,
                                 fcd_output=Path(spec.fcd_output) if spec.fcd_output else None)
-    return Episode(spec, network, demand, plan, options)
+    return Episode(spec, network, demand, plan, options, periods)
 
 
 def episode_metrics(sim: Simulation, episode: Episode) -> dict:
@@ -108,4 +111,4 @@ def run_info(spec: EpisodeSpec, mode: str) -> dict[str, str]:
     plot read): config, controller, policy, scenario, seed, duration_s, actuation and mode."""
     return {"config": str(spec.config), "controller": spec.controller, "policy": spec.policy or "",
             "scenario": spec.scenario, "seed": str(spec.seed), "duration_s": str(spec.duration_s),
-            "actuation": ",".join(spec.actuation), "mode": mode}
+            "actuation": ",".join(spec.actuation), "mode": mode, "begin": spec.begin or ""}

@@ -95,7 +95,8 @@ SIM_PARAMETERS = (
           "('': none; for rl, what its policy was trained with)"),
     Param("scenario", "", "demand scenario of the config ('': its first, 'routes' for a route-file net)"),
     Param("seed", 0, "seeds SUMO and the turning-ratio draw", lo=0),
-    Param("duration", 0, "simulated seconds to run (0: the config's window, simulation.end_s - begin_s, else 3600)", lo=0),
+    Param("duration", 0, "simulated seconds to run (0: the scenario's window, else simulation.end_s - begin_s, else 3600)", lo=0),
+    Param("begin", "", "a scenario that follows the profile (day): the window's begin HH:MM ('': the scenario's)"),
     Param("volume_scale", 1.0, "factor on every entry flow", lo=0.0, lo_open=True),
     Param("turning_noise", 0.0, "turning-ratio randomization delta", lo=0.0, hi=1.0),
     Param("mode", "lockstep", "lockstep: wait for every due plan; realtime: keep the rate", choices=MODES),
@@ -106,6 +107,8 @@ SIM_PARAMETERS = (
           lo=0.0, lo_open=True),
     Param("metrics_period_s", 10, "simulated s between /corridor/metrics messages (0: off)", lo=0, live=True),
     Param("report", "", "JSON report written at the end ('': none)"),
+    Param("figures_period_s", 3600, "simulated s per row of the report's ros_per_period and per "
+                                    "'period done' log line", lo=1),
     Param("state_log", "", "executed signal states, one line per change ('': none)"),
     Param("fcd_output", "", "SUMO's floating car data, every vehicle every second ('': none)"),
     Param("recorder", False, "wait in the handshake for a recorder (tsc_ros.recorder) on every topic too"),

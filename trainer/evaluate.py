@@ -1,9 +1,12 @@
 """Offline evaluation of a controller on a scenario over several seeds.
 
     python -m trainer.evaluate corridor.yaml --controller fixed|maxpressure|actuated|rl \
-        --scenario peak|offpeak [--seeds N] [--turning-noise DELTA] [--volume-scale X] \
-        [--duration S] [--policy DIR] [--json PATH|-] [--record RUN.mcap [--metrics-period S]]
-        [--fcd FCD.xml]
+        --scenario peak|offpeak|day [--begin HH:MM] [--seeds N] [--turning-noise DELTA] \
+        [--volume-scale X] [--duration S] [--policy DIR] [--json PATH|-] \
+        [--record RUN.mcap [--metrics-period S]] [--fcd FCD.xml]
+
+`--scenario day` runs the 24-hour profile (`--begin HH:MM --duration S`: any window of it); the
+metrics table is followed by the same figures per simulated hour (`per_hour` in the JSON).
 
 Seed k (k = 0..N-1, offset by --seed-base) seeds SUMO and the turning-ratio draw. Seeds run in
 parallel worker processes (libsumo allows one simulation per process).
@@ -27,7 +30,7 @@ import libsumo
 
 from sim_node.demand import scenario_demand
 from sim_node.episode import EpisodeSpec, episode_metrics, prepare_episode, run_info, running_metrics
-from sim_node.metrics import format_table, summarize
+from sim_node.metrics import format_hours, format_table, summarize
 from sim_node.network import load_network
 from sim_node.parameters import SIM_PARAMETERS, param
 from sim_node.simulation import Simulation
@@ -100,6 +103,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--controller", choices=CONTROLLERS, default="fixed")
     ap.add_argument("--scenario", default=None,
                     help="a scenario of the config (default: its first, peak for the corridor; 'routes' for a route-file net)")
+    ap.add_argument("--begin", default=None, metavar="HH:MM",
+                    help="a scenario that follows the profile (day): the window's begin (default: the scenario's)")
     ap.add_argument("--seeds", type=int, default=5, help="number of seeds (default 5)")
     ap.add_argument("--seed-base", type=int, default=0, help="first seed (default 0)")
     ap.add_argument("--turning-noise", type=float, default=0.0, metavar="DELTA",
@@ -128,7 +133,7 @@ def main(argv: list[str] | None = None) -> int:
             value = getattr(args, option[2:].replace("-", "_"))
             if value is not None:     # the range of the sim node's parameter for the same thing
                 param(SIM_PARAMETERS, name).check(value, option)
-        args.duration = args.duration or cfg.simulation.window_s      # None or 0: the config's window
+        _, args.duration = cfg.window(args.scenario, args.begin, args.duration or None)   # None or 0: the window's
         for option, value in (("--record", args.record), ("--fcd", args.fcd)):
             if value is not None and args.seeds != 1:
                 raise ConfigError(f"{option} {value}: records one episode; give --seeds 1 (not {args.seeds})")
@@ -139,7 +144,7 @@ def main(argv: list[str] | None = None) -> int:
                               "record fixed, maxpressure or rl")
         network = load_network(cfg)   # build once here, so workers find it cached and errors surface now
         scenario_demand(cfg, network, args.scenario, duration_s=args.duration, volume_scale=args.volume_scale,
-                        turning_noise=args.turning_noise)    # refuses what the demand cannot honour
+                        turning_noise=args.turning_noise, begin=args.begin)    # refuses what the demand cannot honour
         trained = ()
         if args.controller == "rl":
             # refuse a policy of another corridor (or a broken artifact) before any worker starts
@@ -151,7 +156,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     specs = [EpisodeSpec(str(cfg.path), args.controller, args.scenario, args.seed_base + k, args.duration,
                          args.volume_scale, args.turning_noise, args.policy, fcd_output=args.fcd,
-                         actuation=actuation)
+                         actuation=actuation, begin=args.begin)
              for k in range(args.seeds)]
     try:
         if args.record:
@@ -165,6 +170,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     print(format_table([result]))
+    if len(result.get("per_hour", ())) > 1:
+        print()
+        print(format_hours(result))
     if args.record:
         print(f"recorded: {args.record}")
     if args.json:

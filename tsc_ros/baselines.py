@@ -4,7 +4,13 @@ Both answer decisions from `DetectorFrame`s alone, so the same objects run offli
 (`trainer.evaluate`) and inside the ROS controller node.
 
 Fixed time: the greens of the coordinated fixed-time plan (`sim_node.timing.fixed_time_plan`:
-Webster's cycle and splits, a green wave), never adjusted.
+Webster's cycle and splits, a green wave), never adjusted. On a window of the profile it runs the
+time-of-day plans (`sim_node.timing.time_of_day_plans`): each decision takes the greens of the
+period in force at its stamp, and after a switch the controller seeks the new plan's offset the
+short way: at each decision for phase 0 (the arterial) it lengthens or shortens that green by the
+offset error, at most MAX_OFFSET_STEP of the cycle per cycle and within [gmin, gmax], until phase
+0 starts on the new plan's offset again. The executor enforces the phase order, [gmin, gmax] and
+the intergreens whatever the plan asks, so the switch keeps every safety invariant.
 
 MaxPressure (Varaiya 2013), per movement: at each decision, the phase with the largest sum over
 the links it serves of w(l, m) = (queue on incoming lane l - vehicles on outgoing lane m) / n(l),
@@ -31,6 +37,9 @@ trainer.diagnose.
 """
 from __future__ import annotations
 
+from collections.abc import Sequence
+from dataclasses import dataclass
+
 import numpy as np
 
 from msgs_py.messages import DetectorFrame, GreenPlan
@@ -44,19 +53,77 @@ from .actions import ACTION_SETS, plan_from_action
 RULES = ("zero", "min", "max", "queue", "queue-floor")
 
 
+MAX_OFFSET_STEP = 0.2      # share of the cycle by which one green may be stretched or cut
+
+
+@dataclass(frozen=True)
+class _TimedPlan:
+    """One plan of a fixed-time controller as the executor runs it."""
+
+    begin_s: float                 # stamp from which it is in force
+    start: SignalStart
+    greens_s: tuple[int, ...]      # clipped into [gmin, gmax] as the executor clips them
+    cycle_s: int
+    phase_starts_s: tuple[int, ...]    # each phase's green begin within the cycle, phase 0 at 0
+    lengthen_s: int                # how much longer / shorter the greens may run in one cycle
+    shorten_s: int
+
+
 class FixedTimeController:
-    """Answers every decision with the plan's green for the next phase (no adjustment)."""
+    """Answers every decision with the plan's green for the next phase: one plan, or the
+    time-of-day plans `periods` ((begin stamp, SignalStart) in order, the first at 0), switching
+    at each period's begin and then seeking its offset."""
 
     name = "fixed"
 
-    def __init__(self, layout: IntersectionLayout, start: SignalStart):
+    def __init__(self, layout: IntersectionLayout, start: SignalStart,
+                 periods: Sequence[tuple[float, SignalStart]] = ()):
         self.layout, self.greens_s = layout, start.greens_s
+        self.periods = tuple(self._timed(b, st) for b, st in (tuple(periods) or ((0.0, start),)))
+
+    def _timed(self, begin_s: float, start: SignalStart) -> _TimedPlan:
+        phases = self.layout.phases
+        greens = tuple(min(max(int(g), p.min_green_s), p.max_green_s) for g, p in zip(start.greens_s, phases))
+        starts, t = [], 0
+        for g, p in zip(greens, phases):
+            starts.append(t)
+            t += g + p.transition_s
+        return _TimedPlan(begin_s, start, greens, t, tuple(starts),
+                          sum(p.max_green_s - g for g, p in zip(greens, phases)),
+                          sum(g - p.min_green_s for g, p in zip(greens, phases)))
+
+    def period_at(self, stamp_s: float) -> _TimedPlan:
+        """The plan in force at `stamp_s`."""
+        return [p for k, p in enumerate(self.periods) if p.begin_s <= stamp_s or k == 0][-1]
 
     def plan(self, frame: DetectorFrame, neighbours: dict[str, DetectorFrame] | None = None) -> GreenPlan:
         q = frame.next_phase_index
-        green = float(self.greens_s[q])
+        timed = self.period_at(frame.stamp_s)
+        self.greens_s = timed.start.greens_s
+        green = float(timed.start.greens_s[q])
+        if len(self.periods) > 1:
+            green += self.offset_correction(frame, timed)
         return GreenPlan(frame.intersection, frame.stamp_s, frame.decision_id, q, green,
                          green - frame.green_s[q], self.name)
+
+    def offset_correction(self, frame: DetectorFrame, timed: _TimedPlan) -> float:
+        """Seconds to add to the green of the phase due, which begins after the ending phase's
+        intergreen, so that the next phase begins where `timed` (its offset, greens and
+        intergreens) has it: the way round (longer or shorter greens) that the plan's room to
+        [gmin, gmax] closes in fewer cycles, at most MAX_OFFSET_STEP of the cycle per green."""
+        q, cycle = frame.next_phase_index, timed.cycle_s
+        begins = frame.stamp_s + self.layout.phases[frame.phase_index].transition_s
+        late = (begins - timed.start.offset_s - timed.phase_starts_s[q]) % cycle
+        if late == 0:
+            return 0.0
+        early = cycle - late
+        shorter = late / timed.shorten_s if timed.shorten_s else float("inf")
+        longer = early / timed.lengthen_s if timed.lengthen_s else float("inf")
+        delta = -late if shorter <= longer else early
+        bound = MAX_OFFSET_STEP * cycle
+        delta = min(max(delta, -bound), bound)
+        phase, green = self.layout.phases[q], timed.greens_s[q]
+        return float(min(max(green + delta, phase.min_green_s), phase.max_green_s) - green)
 
 
 class MaxPressureController:

@@ -1,8 +1,8 @@
 """Bringup: the whole corridor on ROS 2, one sim node plus one controller process per intersection.
 
     python -m tsc_ros.bringup corridor.yaml [--controller rl|fixed|maxpressure] [--policy DIR]
-        [--mode lockstep|realtime] [--rate X] [--scenario peak|offpeak] [--seed S]
-        [--duration S] [--report PATH] [--restart/--no-restart] [--pin/--no-pin] [--domain N]
+        [--mode lockstep|realtime] [--rate X] [--scenario peak|offpeak|day] [--begin HH:MM]
+        [--seed S] [--duration S] [--report PATH] [--restart/--no-restart] [--pin/--no-pin] [--domain N]
         [--plan-timeout S] [--handshake-timeout S] [--metrics-period S] [--state-log PATH]
         [--record RUN.mcap] [--fcd FCD.xml]
 
@@ -78,7 +78,7 @@ from msgs_py.names import green_plan_topic, ros_name
 from sim_node.config import ConfigError, load_config
 from sim_node.episode import EpisodeSpec, run_info
 from sim_node.layout import Network, write_network
-from sim_node.metrics import format_table
+from sim_node.metrics import format_hours, format_table
 from sim_node.network import load_network
 from sim_node.parameters import MODES, SIM_PARAMETERS, param
 from sim_node.ros_teardown import close_node
@@ -113,6 +113,8 @@ def _parser() -> argparse.ArgumentParser:
                     help="realtime: simulated seconds per wall second (default 1)")
     ap.add_argument("--scenario", default=None,
                     help="a scenario of the config (default: its first, peak for the corridor; 'routes' for a route-file net)")
+    ap.add_argument("--begin", default=None, metavar="HH:MM",
+                    help="a scenario that follows the profile (day): the window's begin (default: the scenario's)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--duration", type=int, default=None, metavar="S",
                     help="simulated seconds (default: the config's window, simulation.end_s - begin_s, else 3600)")
@@ -126,6 +128,8 @@ def _parser() -> argparse.ArgumentParser:
                     help="wall seconds the sim node waits for every controller before stepping")
     ap.add_argument("--metrics-period", type=int, default=param(SIM_PARAMETERS, "metrics_period_s").default, metavar="S",
                     help="simulated seconds between /corridor/metrics messages (0: off)")
+    ap.add_argument("--figures-period", type=int, default=3600, metavar="S",
+                    help="simulated s per row of the report's ros_per_period (decisions, misses, latency; default 3600)")
     ap.add_argument("--state-log", default=None, metavar="PATH", help="executed signal states, one line per change")
     ap.add_argument("--record", default=None, metavar="RUN.mcap", help="record every topic into this MCAP bag")
     ap.add_argument("--fcd", default=None, metavar="FCD.xml", help="SUMO floating car data of the run")
@@ -158,11 +162,11 @@ def validate(args: argparse.Namespace, say) -> RunPlan:
         green_plan_topic(ident)
     for option, name in (("--duration", "duration"), ("--seed", "seed"), ("--rate", "rate"),
                          ("--plan-timeout", "plan_timeout_s"), ("--handshake-timeout", "handshake_timeout_s"),
-                         ("--metrics-period", "metrics_period_s")):
+                         ("--metrics-period", "metrics_period_s"), ("--figures-period", "figures_period_s")):
         value = getattr(args, option[2:].replace("-", "_"))
         if value is not None:         # the sim node's own range for the parameter the option sets
             param(SIM_PARAMETERS, name).check(value, option)
-    args.duration = args.duration or cfg.simulation.window_s      # None or 0: the config's window
+    _, args.duration = cfg.window(args.scenario, args.begin, args.duration or None)   # None or 0: the window's
     for name, value in (("--record", args.record), ("--fcd", args.fcd), ("--state-log", args.state_log)):
         if value is not None and not Path(value).resolve().parent.is_dir():
             raise BringupError(f"{name} {value}: directory {Path(value).resolve().parent} does not exist")
@@ -196,10 +200,11 @@ def node_parameters(plan: RunPlan, report: Path, network_file: Path) -> dict:
     args = plan.args
     sim = {"config": str(plan.config), "controller": plan.controller, "policy": str(plan.policy or ""),
            "actuation": ",".join(plan.actuation),
-           "scenario": args.scenario, "seed": args.seed, "duration": args.duration, "mode": args.mode,
-           "rate": float(args.rate), "plan_timeout_s": float(args.plan_timeout),
+           "scenario": args.scenario, "begin": args.begin or "", "seed": args.seed, "duration": args.duration,
+           "mode": args.mode, "rate": float(args.rate), "plan_timeout_s": float(args.plan_timeout),
            "handshake_timeout_s": float(args.handshake_timeout), "metrics_period_s": args.metrics_period,
-           "report": str(report), "state_log": str(Path(args.state_log).resolve()) if args.state_log else "",
+           "figures_period_s": args.figures_period, "report": str(report),
+           "state_log": str(Path(args.state_log).resolve()) if args.state_log else "",
            "fcd_output": str(Path(args.fcd).resolve()) if args.fcd else "", "recorder": bool(args.record)}
     params = {"/sim_node": {"ros__parameters": sim}}
     if args.record:
@@ -207,7 +212,8 @@ def node_parameters(plan: RunPlan, report: Path, network_file: Path) -> dict:
             "config": str(plan.config), "output": str(Path(args.record).resolve()),
             "metrics": args.metrics_period > 0, "run_info": json.dumps(run_info(EpisodeSpec(
                 str(plan.config), plan.controller, args.scenario, args.seed, args.duration,
-                policy=str(plan.policy) if plan.policy else None, actuation=plan.actuation), args.mode))}}
+                policy=str(plan.policy) if plan.policy else None, actuation=plan.actuation,
+                begin=args.begin), args.mode))}}
     # a controller exits when its frames stop for this long (the sim node is gone): above the
     # longest gap between frames of a live sim node, a lockstep wait or a realtime second
     sim_timeout_s = max(10.0, 3.0 * float(args.plan_timeout), 5.0 / float(args.rate))
@@ -215,9 +221,32 @@ def node_parameters(plan: RunPlan, report: Path, network_file: Path) -> dict:
         params[f"/{ros_name(ident)}/controller"] = {"ros__parameters": {
             "intersection": ident, "config": str(plan.config), "network": str(network_file),
             "controller": plan.controller,
-            "policy": str(plan.policy or ""), "scenario": args.scenario, "use_sim_time": True,
+            "policy": str(plan.policy or ""), "scenario": args.scenario, "begin": args.begin or "",
+            "use_sim_time": True,
             "sim_timeout_s": sim_timeout_s, "autostart": False}}
     return params
+
+
+def descendants(pid: int) -> list[int]:
+    """Every live process below `pid` (children, their children, ...), from /proc (what bringup started: tests and
+    bench/soak.py sample them)."""
+    children: dict[int, list[int]] = {}
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        try:
+            with open(f"/proc/{entry}/stat") as stat:
+                # the name field may hold spaces; the parent pid is the 2nd field after ')'
+                ppid = int(stat.read().rsplit(")", 1)[1].split()[1])
+        except (FileNotFoundError, ProcessLookupError, IndexError, ValueError):
+            continue
+        children.setdefault(ppid, []).append(int(entry))
+    found, frontier = [], [pid]
+    while frontier:
+        for child in children.get(frontier.pop(), []):
+            found.append(child)
+            frontier.append(child)
+    return found
 
 
 @dataclass
@@ -449,6 +478,9 @@ def main(argv: list[str] | None = None) -> int:
     if report.is_file() and sim.popen.returncode == 0:
         result = json.loads(report.read_text())
         print(format_table([result]))
+        if len(result.get("per_hour", ())) > 1:
+            hourly = result["figures_period_s"] == 3600
+            print(format_hours(result, result["ros_per_period"] if hourly else None))
         latency = ("n/a" if result["decision_latency_count"] == 0 else
                    f"median {result['decision_latency_median_ms']:.2f} ms, p99 {result['decision_latency_p99_ms']:.2f} ms")
         print(f"{result['mode']}: {result['missed_decisions']} missed of {result['decisions']} decisions, "
