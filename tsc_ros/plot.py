@@ -310,7 +310,9 @@ def hours_figure(reports: list[tuple[Path, dict]], out: Path) -> Path:
         std = [h.get("att_s_std", 0.0) for h in hours]
         seeds = report.get("seeds", [])
         line, = ax.plot(x, y, marker="o", markersize=3,
-                        label=f"{report.get('controller', '?')} ({len(seeds)} seed{'s' if len(seeds) != 1 else ''})")
+                        label=f"{report.get('controller', '?')}"
+                              f"{' + ' + ','.join(report['actuation']) if report.get('actuation') else ''}"
+                              f" ({len(seeds)} seed{'s' if len(seeds) != 1 else ''})")
         ax.fill_between(x, [a - b for a, b in zip(y, std)], [a + b for a, b in zip(y, std)],
                         color=line.get_color(), alpha=0.15)
         labels = labels or [h["clock"] or f"+{h['begin_s'] // 3600} h" for h in hours]
