@@ -32,6 +32,7 @@ intersections:               # west to east; x_m is the position along the arter
 
 detectors:
   range_m: 100               # vehicles are counted within this distance of the stop line
+  presence_m: 30             # stop-bar presence zone (local actuation `presence`): what holds a green
 
 demand:
   # Total entering volume per hour of a weekday (veh/h), 00:00 first.

@@ -104,6 +104,9 @@ class SignalTiming:
 @dataclass(frozen=True)
 class DetectorSpec:
     range_m: float = 50.0
+    # the stop-bar presence zone (local actuation `presence`), <= range_m; out of the repr, so out
+    # of config_hash: a policy trained with `presence` records it in its manifest instead
+    presence_m: float = field(default=30.0, repr=False)
 
 
 DAY_S = 86400
@@ -645,7 +648,11 @@ def _read_intersections(top: _Section, network) -> tuple[IntersectionSpec, ...]:
 
 
 def _read_detectors(s: _Section) -> DetectorSpec:
-    out = DetectorSpec(range_m=s.get("range_m", s.number(5, 1000), 50.0))
+    range_m = s.get("range_m", s.number(5, 1000), 50.0)
+    presence_m = s.get("presence_m", s.number(1, 1000), min(30.0, range_m))
+    if presence_m > range_m:
+        s.fail(s.key("presence_m"), presence_m, f"must not exceed range_m ({range_m:g})")
+    out = DetectorSpec(range_m=range_m, presence_m=presence_m)
     s.done()
     return out
 

@@ -19,6 +19,10 @@ phases have a *call*, a vehicle within detector range on a lane the phase serves
 
 - `gap_out`: a green that has run its gmin ends early when its own phase has no call and
   another phase has one (the planned green is then a maximum; it stays the base Delta-t adjusts).
+- `presence` (with `gap_out`): the green's own phase holds it only while a vehicle is in the
+  stop-bar presence zone of a lane it serves (the last `detectors.presence_m` metres) or halts
+  within detector range on one, as a field controller's stop-bar detection and passage timing
+  do; without it, any vehicle within detector range holds the green.
 - `skip`: at a decision, the next phase is the first one after the current phase, in cycle order,
   that has a call; a phase with a waiting vehicle is thus never skipped, and with no call anywhere
   the cycle goes on as configured. Leaving a phase towards any but its successor runs the
@@ -64,7 +68,7 @@ class SignalStart:
     offset_s: int = 0
 
 
-ACTUATIONS = ("gap_out", "skip")
+ACTUATIONS = ("gap_out", "skip", "presence")
 
 
 def check_actuation(values, what: str = "actuation") -> frozenset[str]:
@@ -73,6 +77,8 @@ def check_actuation(values, what: str = "actuation") -> frozenset[str]:
     unknown = sorted(values - set(ACTUATIONS))
     if unknown:
         raise ValueError(f"{what}: unknown {', '.join(map(repr, unknown))}; expected some of {', '.join(ACTUATIONS)}")
+    if "presence" in values and "gap_out" not in values:
+        raise ValueError(f"{what}: 'presence' sets what holds a green under 'gap_out'; it needs gap_out")
     return values
 
 
@@ -96,6 +102,7 @@ class SignalExecutor:
                              "control; an acyclic controller chooses its phases itself")
         self._skip = "skip" in self.actuation and len(layout.phases) >= 3
         self._gap_out = "gap_out" in self.actuation
+        self._presence = "presence" in self.actuation
         phases = layout.phases
         greens = greens_s if greens_s is not None else tuple(p.initial_green_s for p in phases)
         if len(greens) != len(phases):
@@ -148,19 +155,28 @@ class SignalExecutor:
                 into += length
 
     # -- the per-second protocol ---------------------------------------------------------
-    def poll(self, now_s: float, calls: tuple[bool, ...] | None = None) -> Decision | None:
+    @property
+    def needs_hold(self) -> bool:
+        """Whether `poll` at this second needs `hold` (presence gap-out may end the green now)."""
+        return (self._presence and self.interval == "green" and self._due is None and self.remaining_s > 0
+                and self.elapsed_s >= self.layout.phases[self.phase_index].min_green_s)
+
+    def poll(self, now_s: float, calls: tuple[bool, ...] | None = None, hold: bool | None = None) -> Decision | None:
         """At time `now_s`: returns the decision that falls due now, if any (once). `calls`:
         per phase, whether a vehicle is in detector range on a lane it serves (needed, and
-        only read, with local actuation)."""
+        only read, with local actuation). `hold`: with `presence`, whether the current green
+        has a vehicle in its presence zone or halting in range (needed when `needs_hold`)."""
         self.now_s = now_s
         if self.actuation and calls is None:
             raise ValueError(f"{self.id}: local actuation needs the phases' calls every second")
+        if self.needs_hold and hold is None:
+            raise ValueError(f"{self.id}: presence gap-out needs the green's hold every second")
         if self.interval != "green" or self._due is not None:
             return None
         p = self.phase_index
         if (self._gap_out and self.remaining_s > 0 and self.elapsed_s >= self.layout.phases[p].min_green_s
-                and not calls[p] and any(c for k, c in enumerate(calls) if k != p)):
-            self.remaining_s = 0        # gap out: this phase's approach is empty, another waits
+                and not (hold if self._presence else calls[p]) and any(c for k, c in enumerate(calls) if k != p)):
+            self.remaining_s = 0        # gap out: nothing holds this green, another phase waits
             self.gap_outs += 1
         if self.remaining_s == 0:
             self.decision_id += 1

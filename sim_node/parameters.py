@@ -91,7 +91,7 @@ SIM_PARAMETERS = (
     Param("controller", "fixed", "the controllers' kind: for the report, the start plan and the acyclic set",
           choices=NODE_CONTROLLERS),
     Param("policy", "", "policy artifact directory of controller rl (for the report)"),
-    Param("actuation", "", "local actuation of the cyclic signals: gap_out, skip, comma-separated "
+    Param("actuation", "", "local actuation of the cyclic signals: gap_out, skip, presence, comma-separated "
           "('': none; for rl, what its policy was trained with)"),
     Param("scenario", "", "demand scenario of the config ('': its first, 'routes' for a route-file net)"),
     Param("seed", 0, "seeds SUMO and the turning-ratio draw", lo=0),

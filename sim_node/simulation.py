@@ -53,11 +53,29 @@ def _stretch(layout, lane: str, range_m: float) -> tuple[tuple[str, float, float
     return ((lane, max(0.0, length - range_m), length),)
 
 
+def _zone(pieces, zone_m: float) -> tuple[tuple[str, float, float], ...]:
+    """The last `zone_m` metres before the stop line of a detector stretch `pieces` (stop-line
+    piece first, each ending where the next lane downstream begins)."""
+    out, left = [], zone_m
+    for piece, start, end in pieces:
+        if left <= 0:
+            break
+        take = min(end - start, left)
+        out.append((piece, end - take, end))
+        left -= take
+    return tuple(out)
+
+
 def _stretch_ids(layout, lane: str) -> list[str]:
     """SUMO ids of the lane-area detectors of incoming `lane`: `in:<lane>`, then `in:<lane>+k`
     for the k-th upstream piece."""
     n = len(layout.detector_stretch.get(lane) or ((lane,),))
     return [f"in:{lane}"] + [f"in:{lane}+{k}" for k in range(1, n)]
+
+
+def _zone_ids(layout, lane: str) -> list[str]:
+    """SUMO ids of the presence-zone detectors of incoming `lane` (as `_stretch_ids`, `zone:`)."""
+    return ["zone:" + d[3:] for d in _stretch_ids(layout, lane)]
 
 
 @dataclass
@@ -76,7 +94,8 @@ class SimulationOptions:
     start: dict[str, SignalStart] = field(default_factory=dict)  # missing: initial greens, offset 0
     acyclic: frozenset[str] = frozenset()     # intersections run in acyclic mode (MaxPressure)
     actuation: frozenset[str] = frozenset()   # local actuation of the cyclic executors
-                                              # (sim_node.executor.ACTUATIONS: gap_out, skip)
+                                              # (sim_node.executor.ACTUATIONS: gap_out, skip,
+                                              # presence)
     actuated: bool = False                    # SUMO's own actuated controllers (reference)
     state_log: Path | None = None             # executed signal states, one line per change (flushed
                                               # every simulated second: a killed run leaves what ran)
@@ -85,17 +104,24 @@ class SimulationOptions:
     fcd_output: Path | None = None            # SUMO's floating car data (every vehicle every second)
 
 
-def write_detectors(network: Network, range_m: float, path: Path) -> Path:
+def write_detectors(network: Network, range_m: float, path: Path, presence_m: float | None = None) -> Path:
     """The detectors of every intersection as a SUMO additional file: lane-area detectors over
     each incoming lane's stretch (`_stretch`) and the first `range_m` metres of each outgoing
-    lane, and a 1-s induction loop at each stop line."""
+    lane, and a 1-s induction loop at each stop line; with `presence_m`, also lane-area
+    detectors `zone:<lane>[+k]` over the last `presence_m` metres of each incoming stretch (the
+    stop-bar presence zones of local actuation `presence`)."""
     rows = ["<additional>"]
     for layout in network.layouts.values():
         for lane in layout.in_lanes:
             length = layout.lane_lengths_m[lane]
-            for det, (piece, start, end) in zip(_stretch_ids(layout, lane), _stretch(layout, lane, range_m)):
+            stretch = _stretch(layout, lane, range_m)
+            for det, (piece, start, end) in zip(_stretch_ids(layout, lane), stretch):
                 rows.append(f'  <laneAreaDetector id={quoteattr(det)} lane={quoteattr(piece)} pos="{start:.2f}" '
                             f'endPos="{end:.2f}" period="86400" file="NUL" speedThreshold="0.1"/>')
+            if presence_m is not None:
+                for det, (piece, start, end) in zip(_zone_ids(layout, lane), _zone(stretch, presence_m)):
+                    rows.append(f'  <laneAreaDetector id={quoteattr(det)} lane={quoteattr(piece)} pos="{start:.2f}" '
+                                f'endPos="{end:.2f}" period="86400" file="NUL" speedThreshold="0.1"/>')
             rows.append(f'  <inductionLoop id={quoteattr("stop:" + lane)} lane={quoteattr(lane)} '
                         f'pos="{max(0.0, length - 0.5):.2f}" period="1" file="NUL"/>')
         for lane in layout.out_lanes:
@@ -205,6 +231,11 @@ class Simulation:
         self._loop_ids = {i: [f"stop:{lane}" for lane in lay.in_lanes] for i, lay in self.network.layouts.items()}
         self._single_ids = {i: [d for d, in ins] if all(len(d) == 1 for d in ins) else None
                             for i, (ins, _) in self._lanearea_ids.items()}
+        # presence zones per incoming lane (their pieces), where local actuation `presence` runs
+        self._zone_ids = {i: [_zone_ids(lay, lane)[:len(_zone(_stretch(lay, lane, self.cfg.detectors.range_m),
+                                                              self.cfg.detectors.presence_m))]
+                              for lane in lay.in_lanes]
+                          for i, lay in self.network.layouts.items() if "presence" in self.executors[i].actuation}
         if self.options.approach_truth:
             for layout in self.network.layouts.values():
                 for edge in layout.in_edges:
@@ -214,6 +245,7 @@ class Simulation:
             self._state_log.write("# t_s intersection phase_index interval green_s state\n")
         self._last_state: dict[str, str] = {}
         self._decisions: dict[str, Decision] = {}
+        self._counts_now: dict[str, list[int]] = {}     # this second's `_in_counts`, by intersection
         self._actuated = {i: _ActuatedView([float(g) for g in e.greens_s])
                           for i, e in self.executors.items()} if self.options.actuated else {}
         if not self.options.actuated:
@@ -272,6 +304,7 @@ class Simulation:
             self._apply_states()
         libsumo.simulationStep()
         self.now_s += 1.0
+        self._counts_now = {}
         self._teleported += libsumo.simulation.getStartingTeleportNumber()
         if not self.options.actuated:
             self._poll()
@@ -294,7 +327,8 @@ class Simulation:
     def _poll(self) -> None:
         for ident, executor in self.executors.items():
             calls = executor.layout.phase_calls(self._in_counts(ident)) if executor.actuation else None
-            decision = executor.poll(self.now_s, calls)
+            hold = self._hold(ident) if executor.needs_hold else None
+            decision = executor.poll(self.now_s, calls, hold)
             if decision is not None:
                 self._decisions[ident] = decision
 
@@ -317,19 +351,39 @@ class Simulation:
 
     # -- detectors -----------------------------------------------------------------------
     def _write_detectors(self) -> Path:
-        return write_detectors(self.network, self.cfg.detectors.range_m, self._workdir / "detectors.add.xml")
+        presence = self.cfg.detectors.presence_m if "presence" in self.options.actuation else None
+        return write_detectors(self.network, self.cfg.detectors.range_m, self._workdir / "detectors.add.xml", presence)
 
     def _due_now(self, ident: str) -> bool:
         due = self.executors[ident].due
         return not self.options.actuated and due is not None and due.stamp_s == self.now_s
 
     def _in_counts(self, ident: str) -> list[int]:
-        """Vehicles within detector range per incoming lane of `ident` (a frame's `counts`)."""
-        number = libsumo.lanearea.getLastStepVehicleNumber
-        singles = self._single_ids[ident]
-        if singles is not None:
-            return [number(d) for d in singles]
-        return [sum(number(d) for d in dets) for dets in self._lanearea_ids[ident][0]]
+        """Vehicles within detector range per incoming lane of `ident` (a frame's `counts`), read
+        once per simulated second (local actuation's calls and the frame share the reading)."""
+        counts = self._counts_now.get(ident)
+        if counts is None:
+            number = libsumo.lanearea.getLastStepVehicleNumber
+            singles = self._single_ids[ident]
+            if singles is not None:
+                counts = [number(d) for d in singles]
+            else:
+                counts = [sum(number(d) for d in dets) for dets in self._lanearea_ids[ident][0]]
+            self._counts_now[ident] = counts
+        return counts
+
+    def _hold(self, ident: str) -> bool:
+        """Whether the current green of `ident` is held under presence gap-out: a vehicle in the
+        presence zone of a lane its phase serves, or halting within detector range on one."""
+        area = libsumo.lanearea
+        executor = self.executors[ident]
+        zones, stretches = self._zone_ids[ident], self._lanearea_ids[ident][0]
+        for i in executor.layout.served_in_lanes(executor.phase_index):
+            if any(area.getLastStepVehicleNumber(d) for d in zones[i]):
+                return True
+            if any(area.getLastStepHaltingNumber(d) for d in stretches[i]):
+                return True
+        return False
 
     def _frame(self, ident: str) -> DetectorFrame:
         """The DetectorFrame of `ident` at this second, read from its detectors."""

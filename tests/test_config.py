@@ -38,6 +38,15 @@ def test_bare_name_resolves_to_shipped_params(tmp_path, monkeypatch):
     assert resolve_config_path("corridor.yaml") == (tmp_path / "corridor.yaml").resolve()
 
 
+def test_presence_zone_defaults_within_the_detector_range_and_stays_out_of_the_config_hash(tmp_path):
+    shipped = load_config(SHIPPED)
+    assert shipped.detectors.presence_m == 30.0
+    assert load_config(write(tmp_path, lambda r: r["detectors"].update(range_m=20))).detectors.presence_m == 20.0
+    # a policy trained without local actuation `presence` does not depend on the zone
+    other = load_config(write(tmp_path, lambda r: r["detectors"].update(presence_m=45)))
+    assert other.detectors.presence_m == 45.0 and other.config_hash == shipped.config_hash
+
+
 @pytest.mark.parametrize("mutate, key, value", [
     (lambda r: r["signal"].update(yellow_s=-3), "signal.yellow_s", "-3"),
     (lambda r: r["signal"].update(all_red_s=1.5), "signal.all_red_s", "1.5"),
@@ -46,6 +55,7 @@ def test_bare_name_resolves_to_shipped_params(tmp_path, monkeypatch):
     (lambda r: r["demand"]["turning"]["int3"]["W"].update(L=0.5), "demand.turning.int3.W", "0.5"),
     (lambda r: r.update(colour="red"), "colour", "red"),
     (lambda r: r["detectors"].update(rnage_m=30), "detectors.rnage_m", "30"),
+    (lambda r: r["detectors"].update(presence_m=150), "detectors.presence_m", "150"),
     (lambda r: r["intersections"][2].update(phase_plan="four_phase"), "intersections[2].phase_plan", "four_phase"),
     (lambda r: r["demand"]["sources"].update(Q=10), "demand.sources.Q", ""),
     (lambda r: r["demand"].update(profile_vph=[1, 2, 3]), "demand.profile_vph", "[1, 2, 3]"),

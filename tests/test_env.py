@@ -207,3 +207,43 @@ def test_volume_range_draws_each_episodes_volume_from_its_seed_and_scales_the_de
     env.close()
     with pytest.raises(ValueError, match="volume range"):
         make_env(volume_range=(0.0, 1.0))
+
+
+def test_scenario_mix_runs_a_share_of_episodes_in_another_scenario_from_its_own_start_plan():
+    from sim_node.demand import scenario_demand
+    from sim_node.timing import start_plan
+    env = make_env(duration_s=60, scenario_mix=(("offpeak", 0.25),))
+    drawn = [env.scenario_of(seed) for seed in range(400)]
+    assert drawn == [env.scenario_of(seed) for seed in range(400)]            # reproducible per seed
+    assert set(drawn) == {"peak", "offpeak"} and 0.18 < drawn.count("offpeak") / 400 < 0.32
+    assert make_env(duration_s=60).scenario_of(5) == "peak"
+    seed = drawn.index("offpeak")
+    env.reset(seed=seed)
+    offpeak = scenario_demand(env.cfg, env.network, "offpeak", seed=seed)
+    assert env.sim.demand.entry_vph == offpeak.entry_vph
+    plan = start_plan(env.network, "offpeak").starts
+    assert {i: tuple(e.greens_s) for i, e in env.sim.executors.items()} == {i: tuple(s.greens_s) for i, s in plan.items()}
+    env.close()
+    for bad in ((("offpeak", 1.0),), (("offpeak", 0.2), ("offpeak", 0.1)), (("offpeak", -0.1),)):
+        with pytest.raises(ValueError, match="scenario mix"):
+            make_env(scenario_mix=bad)
+
+
+def test_train_refuses_a_scenario_mix_it_cannot_run(capsys):
+    from trainer.train import main
+    for text, says in (("peak=0.2", "not another scenario"), ("rush=0.2", "not another scenario"),
+                       ("offpeak=1.5", "sum to less than 1"), ("offpeak", "SCENARIO=SHARE")):
+        assert main(["corridor.yaml", "--out", "/nonexistent/run", "--episodes", "1",
+                     "--scenario-mix", text]) == 2
+        assert says in capsys.readouterr().err
+
+
+def test_training_logs_each_episodes_scenario_under_a_mix(tmp_path):
+    import csv
+    from trainer.train import main
+    out = tmp_path / "run"
+    assert main(["corridor.yaml", "--out", str(out), "--duration", "60", "--workers", "1", "--episodes-per-update",
+                 "2", "--eval-seeds", "0", "--episodes", "2", "--scenario-mix", "offpeak=0.5"]) == 0
+    env = make_env(scenario_mix=(("offpeak", 0.5),))
+    rows = list(csv.DictReader(open(out / "training.csv")))
+    assert len(rows) == 2 and all(r["scenario"] == env.scenario_of(int(r["seed"])) for r in rows)

@@ -202,3 +202,111 @@ def test_bringup_passes_the_policy_actuation_to_the_sim_node(tmp_path):
     with pytest.raises(ConfigError, match="trained with actuation"):
         validate(parse_args(["corridor.yaml", "--controller", "rl", "--policy", policy, "--actuation", "skip"]),
                  lambda _: None)
+
+
+# -- presence: the stop-bar zone, not the whole detector range, holds a green -----------------
+
+def test_presence_gap_out_follows_the_hold_not_the_call():
+    """With `presence`, a green whose lanes still have vehicles in range (a call) gaps out when
+    nothing is in its stop-bar zone or halting (no hold), and keeps running while held."""
+    gmins = [p.min_green_s for p in three_phase_layout().phases]
+    for hold, expected in ((False, list(enumerate(gmins))), (True, [(0, 30), (1, 8), (2, 20)])):
+        ex = SignalExecutor(three_phase_layout(), actuation={"gap_out", "presence"})
+        executed = []
+        for t in range(120):
+            ex.poll(float(t), (True, True, True), hold if ex.needs_hold else None)
+            state = ex.tick()
+            executed.append((ex.phase_index, ex.interval, state))
+        assert greens(executed)[:3] == expected
+        assert check_segments(three_phase_layout(), segments_from_seconds(executed)) == []
+
+
+def test_presence_needs_gap_out_and_a_hold_every_second_gap_out_may_fire():
+    with pytest.raises(ValueError, match="needs gap_out"):
+        SignalExecutor(three_phase_layout(), actuation={"skip", "presence"})
+    with pytest.raises(ConfigError, match="needs gap_out"):
+        parse_actuation("presence", "--actuation")
+    assert parse_actuation("presence,skip,gap_out", "--actuation") == ("gap_out", "skip", "presence")
+    ex = SignalExecutor(three_phase_layout(), actuation={"gap_out", "presence"})
+    for t in range(15):                      # before gmin nothing can gap out: no hold needed
+        assert not ex.needs_hold
+        ex.poll(float(t), (True, True, True))
+        ex.tick()
+    assert ex.needs_hold
+    with pytest.raises(ValueError, match="hold"):
+        ex.poll(15.0, (True, True, True))
+
+
+def test_the_presence_zone_is_the_last_metres_of_the_detector_stretch():
+    from sim_node.simulation import _zone
+    assert _zone((("a", 40.0, 100.0),), 30.0) == (("a", 70.0, 100.0),)
+    assert _zone((("a", 0.0, 20.0), ("b", 50.0, 130.0)), 30.0) == (("a", 0.0, 20.0), ("b", 120.0, 130.0))
+    assert _zone((("a", 0.0, 30.0), ("b", 50.0, 130.0)), 30.0) == (("a", 0.0, 30.0),)
+
+
+def test_presence_zone_detectors_end_every_green_the_whole_range_would_hold(tmp_path):
+    """On the corridor: a zone detector over the last presence_m metres of every incoming lane,
+    more gap-outs than with the whole range holding the greens, and the invariants kept."""
+    import xml.etree.ElementTree as ET
+    from sim_node.config import load_config
+    from sim_node.episode import EpisodeSpec, prepare_episode
+    from trainer.evaluate import run_episode
+    from sim_node.invariants import check_state_log
+    from sim_node.network import load_network
+    cfg = load_config("corridor.yaml")
+    network = load_network(cfg)
+    counts = {}
+    for actuation in (("gap_out", "skip"), ("gap_out", "skip", "presence")):
+        log = tmp_path / f"{len(actuation)}.log"
+        m = run_episode(EpisodeSpec("corridor.yaml", "fixed", "peak", 2, 600, state_log=str(log), actuation=actuation))
+        assert check_state_log(log, network.layouts, (), network.layouts) == []
+        counts[actuation[-1]] = m["gap_outs"]
+    assert counts["presence"] > counts["skip"] > 0
+    from sim_node.simulation import Simulation
+    episode = prepare_episode(EpisodeSpec("corridor.yaml", "fixed", "peak", 2, 10, actuation=("gap_out", "presence")))
+    with Simulation(episode.network, episode.demand, episode.options) as sim:
+        zones = {d.get("id"): float(d.get("endPos")) - float(d.get("pos"))
+                 for d in ET.parse(sim._workdir / "detectors.add.xml").getroot()
+                 if d.get("id", "").startswith("zone:")}
+    lanes = [lane for lay in network.layouts.values() for lane in lay.in_lanes]
+    assert sorted(zones) == sorted(f"zone:{lane}" for lane in lanes)
+    assert all(v == pytest.approx(min(cfg.detectors.presence_m, network.layouts[next(
+        i for i, lay in network.layouts.items() if d[5:] in lay.in_lanes)].lane_lengths_m[d[5:]]), abs=0.01)
+        for d, v in zones.items())
+
+
+def test_a_policy_with_presence_carries_its_zone_and_runs_only_with_it(tmp_path):
+    _policy_with(tmp_path / "path", None)      # puts tests/faults on the path
+    from fault_helpers import rewrite_manifest
+    from sim_node.config import load_config
+    from sim_node.network import load_network
+    from tsc_ros.policy import PolicyArtifactError, PolicyMismatchError
+    from tsc_ros.rl_controller import load_policy_for
+    network = load_network(load_config("corridor.yaml"))
+    directory = _policy_with(tmp_path / "a", ["gap_out", "skip", "presence"])
+    with pytest.raises(PolicyArtifactError, match="presence_m"):          # a zone is required
+        load_policy_for(network, directory)
+    rewrite_manifest(directory, lambda m: m["action_set"].__setitem__("presence_m", 45.0))
+    with pytest.raises(PolicyMismatchError, match="presence_m"):          # and must be the config's
+        load_policy_for(network, directory)
+    rewrite_manifest(directory, lambda m: m["action_set"].__setitem__("presence_m", 30.0))
+    assert load_policy_for(network, directory).actuation == ("gap_out", "skip", "presence")
+    other = _policy_with(tmp_path / "b", ["gap_out"])
+    rewrite_manifest(other, lambda m: m["action_set"].__setitem__("presence_m", 30.0))
+    with pytest.raises(PolicyArtifactError, match="presence_m"):          # and only with presence
+        load_policy_for(network, other)
+
+
+def test_training_with_presence_records_the_zone_and_the_policy_runs_with_it(tmp_path):
+    import json
+    from sim_node.config import load_config
+    from sim_node.network import load_network
+    from trainer.train import main
+    from tsc_ros.rl_controller import load_policy_for
+    out = tmp_path / "run"
+    assert main(["corridor.yaml", "--out", str(out), "--duration", "120", "--workers", "1", "--episodes-per-update",
+                 "1", "--eval-seeds", "0", "--episodes", "1", "--actuation", "presence,gap_out,skip"]) == 0
+    action_set = json.loads((out / "manifest.json").read_text())["action_set"]
+    assert action_set["actuation"] == ["gap_out", "skip", "presence"] and action_set["presence_m"] == 30.0
+    policy = load_policy_for(load_network(load_config("corridor.yaml")), out)
+    assert policy.actuation == ("gap_out", "skip", "presence")

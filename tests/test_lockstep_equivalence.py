@@ -21,7 +21,7 @@ SEED = 3
 # the weights were learnt (bringup passes --policy to every controller node).
 LOCKSTEP_CONTROLLERS = [
     ("fixed", None, ""),
-    ("fixed", None, "gap_out,skip"),   # local actuation: the executor reads calls from the detectors
+    ("fixed", None, "gap_out,skip,presence"),   # local actuation: calls and stop-bar zones from the detectors
     ("maxpressure", None, ""),
     ("rl", "random", ""),
     ("rl", "random-global", ""),     # a global-scope policy: each node listens to the whole corridor

@@ -114,7 +114,7 @@ def test_fixed_runs_the_nets_own_programs_as_plain_sumo_does(city):
 def test_every_baseline_keeps_the_invariants_on_the_programs_intergreens(city, controller, tmp_path):
     log = tmp_path / "states.log"
     controller, _, actuated = controller.partition("+")
-    actuation = ("gap_out", "skip") if actuated else ()
+    actuation = ("gap_out", "skip", "presence") if actuated else ()   # zones across the nets' short lanes
     m = run_episode(EpisodeSpec(str(city), controller, "", 1, 0, state_log=str(log), actuation=actuation))
     assert m["completed"] > 300 and m["missed_decisions"] == 0
     if actuation:          # greens gap out before the nets' own intergreens; two-phase signals never skip

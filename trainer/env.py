@@ -52,6 +52,12 @@ CRITIC_STATES = ("frames", "approach")
 ACTION_MASKS = ("none", "aliases")
 
 
+def valid_scenario_mix(mix) -> bool:
+    """() or ((scenario, share), ...) with distinct names, shares > 0 and their sum < 1."""
+    names = [name for name, _ in mix]
+    return len(set(names)) == len(names) and all(share > 0 for _, share in mix) and sum(s for _, s in mix) < 1
+
+
 def valid_volume_range(volume_range: tuple[float, float] | None) -> bool:
     """None (no demand randomization) or (lo, hi) with 0 < lo <= hi."""
     return volume_range is None or 0 < volume_range[0] <= volume_range[1]
@@ -64,7 +70,9 @@ class EnvConfig:
     Randomization), unless `turning_noise` is given explicitly. `volume_range` (lo, hi), if set,
     draws each episode's volume scale uniformly from [lo, hi] with the episode's seed (demand
     randomization, an extension of the paper, which trains on the peak volume only); otherwise
-    every episode runs at `volume_scale`."""
+    every episode runs at `volume_scale`. `scenario_mix` ((scenario, share), ...), if set, runs
+    each episode in one of those scenarios with its share (drawn with the episode's seed, from
+    its own start plan), the remaining share in `scenario`."""
 
     config: str = "corridor.yaml"
     scenario: str = "peak"
@@ -81,6 +89,7 @@ class EnvConfig:
     critic_state: str = "frames"      # CRITIC_STATES: every frame, or frames + whole approaches
     action_mask: str = "none"         # ACTION_MASKS: "aliases" masks actions the clip makes equal
     actuation: tuple[str, ...] = ()   # the signal's local actuation (sim_node.executor.ACTUATIONS)
+    scenario_mix: tuple[tuple[str, float], ...] = ()   # other scenarios and their shares of episodes
 
 
 class CorridorEnv(ParallelEnv):
@@ -107,7 +116,11 @@ class CorridorEnv(ParallelEnv):
         self.agents: list[str] = []
         self.spec = observation_spec(self.layouts, ec.scope, self.cfg.detectors.range_m)
         self.deltas_s = action_values(ec.action_set)
-        self.plan = start_plan(self.network, ec.scenario)
+        if not valid_scenario_mix(ec.scenario_mix):
+            raise ValueError(f"scenario mix {ec.scenario_mix}: expected shares > 0 summing to less than 1")
+        # every scenario an episode may run, with the plan its signals start from
+        self.plans = {name: start_plan(self.network, name) for name in (ec.scenario, *dict(ec.scenario_mix))}
+        self.plan = self.plans[ec.scenario]
         self.speed_limit_mps = self.network.speed_limit_mps
         self.sim: Simulation | None = None
         self.frames = {}
@@ -140,17 +153,31 @@ class CorridorEnv(ParallelEnv):
         rng = np.random.default_rng(np.random.SeedSequence([seed, 0x701E]))
         return float(rng.uniform(*volume_range))
 
+    def scenario_of(self, seed: int) -> str:
+        """The episode's scenario: `scenario`, or one of `scenario_mix` with its share, drawn with
+        the episode seed (independently of the volume draw)."""
+        ec = self.env_config
+        if not ec.scenario_mix:
+            return ec.scenario
+        u = float(np.random.default_rng(np.random.SeedSequence([seed, 0x5CE7])).uniform())
+        for name, share in ec.scenario_mix:
+            if u < share:
+                return name
+            u -= share
+        return ec.scenario
+
     def reset(self, seed: int | None = None, options: dict | None = None):
         self.close()
         ec = self.env_config
         self.episode_seed = int(seed) if seed is not None else 0
+        self.episode_scenario = self.scenario_of(self.episode_seed)
         # options={"volume_range": (lo, hi)}: this episode draws its volume from that range
         self.episode_volume_scale = self.volume_scale(self.episode_seed, (options or {}).get("volume_range"))
-        demand = scenario_demand(self.cfg, self.network, ec.scenario, duration_s=ec.duration_s,
+        demand = scenario_demand(self.cfg, self.network, self.episode_scenario, duration_s=ec.duration_s,
                                  volume_scale=self.episode_volume_scale, turning_noise=self.turning_noise(),
                                  seed=self.episode_seed)
         self.sim = Simulation(self.network, demand, SimulationOptions(
-            seed=self.episode_seed, start=self.plan.starts, approach_truth=self._truth,
+            seed=self.episode_seed, start=self.plans[self.episode_scenario].starts, approach_truth=self._truth,
             actuation=frozenset(ec.actuation)))
         self.agents = list(self.possible_agents)
         self.frames = self.sim.observe()
@@ -243,6 +270,7 @@ class CorridorEnv(ParallelEnv):
         m["decisions"] = sum(e.decisions for e in self.sim.executors.values())
         m["missed_decisions"] = sum(e.misses for e in self.sim.executors.values())
         m["volume_scale"] = self.episode_volume_scale
+        m["scenario"] = self.episode_scenario
         return m
 
     def close(self):

@@ -114,8 +114,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="simulated seconds (default: the config's window, simulation.end_s - begin_s, else 3600)")
     ap.add_argument("--policy", default=None, metavar="DIR", help="policy artifact for --controller rl")
     ap.add_argument("--actuation", default=None, metavar="gap_out,skip",
-                    help="local actuation of the cyclic signals (fixed, rl): gap_out, skip, both comma-separated, "
-                         "or none (default: none; for rl, what the policy was trained with)")
+                    help="local actuation of the cyclic signals (fixed, rl): gap_out, skip, presence (with gap_out), "
+                         "comma-separated, or none (default: none; for rl, what the policy was trained with)")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--json", default=None, metavar="PATH|-")
     ap.add_argument("--record", default=None, metavar="RUN.mcap", help="write the run as a ROS 2 bag (one seed)")

@@ -27,8 +27,9 @@ hour's end at 0, so that last transition is terminal (done = 1). GAE discounts w
 Seeds. Training episode e of run seed S uses SUMO and turning-ratio seed 1000 + 10000 S + e
 (never the evaluation seeds 0..999), and its action sampling a generator seeded from (S, e), so
 an episode's rollout depends only on the weights it is given, not on which worker runs it.
-Training uses the config's first scenario only (the corridor's peak hour: the paper trains on the
-peak hour; a route-file net's `routes`); the final evaluation runs every scenario of the config.
+Training uses the config's first scenario (the corridor's peak hour: the paper trains on the peak
+hour; a route-file net's `routes`), and with `--scenario-mix` others of the config for a share of
+the episodes; the final evaluation runs every scenario of the config.
 
 Beyond the paper's plain MAPPO (docs/training.md says why each exists and what it changed):
 reward centering (`--reward-centering`, on by default), a keep-the-green prior for the untrained
@@ -69,7 +70,7 @@ from sim_node.network import load_network
 from sim_node.timing import parse_actuation
 from trainer.cluster import ClusterError, add_backend_options, backend_options_error, ray_session
 from trainer.env import (ACTION_MASKS, CRITIC_STATES, REWARDS, TURNING_STRATEGIES, CorridorEnv, EnvConfig,
-                         valid_volume_range)
+                         valid_scenario_mix, valid_volume_range)
 from trainer.mappo import (ALGOS, Actor, AgentTransitions, PPOConfig, act, build_models,
                            critic_input, evaluate_values, export_actor, merge_trajectories,
                            ppo_update)
@@ -398,6 +399,10 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     ap.add_argument("--volume-range", type=float, nargs=2, default=None, metavar=("LO", "HI"),
                     help="draw each training episode's volume scale from U(LO, HI) (demand randomization, "
                          "an extension of the paper; default: the peak volume in every episode)")
+    ap.add_argument("--scenario-mix", default=None, metavar="SCENARIO=SHARE[,...]",
+                    help="run this share of the training episodes in other scenarios of the config, drawn "
+                         "per episode from its seed (e.g. offpeak=0.25; the rest: the config's first scenario, "
+                         "the paper's peak hour)")
     ap.add_argument("--duration", type=int, default=None, metavar="S",
                     help="episode length, simulated s (default: the config's window, simulation.end_s - begin_s, else 3600)")
     ap.add_argument("--workers", type=int, default=2,
@@ -420,7 +425,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     ap.add_argument("--actuation", default="none", metavar="gap_out,skip",
                     help="the signal's local actuation during training and in deployment (recorded in the "
                          "manifest): gap_out ends a green past gmin when its lanes are empty and another "
-                         "phase has a call; skip passes over phases without a call (default none: the paper's)")
+                         "phase has a call; skip passes over phases without a call; presence (with gap_out): only a "
+                         "vehicle in the stop-bar zone (detectors.presence_m) or halting in range holds a "
+                         "green (default none: the paper's)")
     ap.add_argument("--critic-state", choices=CRITIC_STATES, default="frames",
                     help="MAPPO critic input: every intersection's frame features, or those plus every "
                          "approach's vehicles, halting and backlog end to end (privileged, training only)")
@@ -505,13 +512,35 @@ def git_revision() -> str:
         return "unknown"
 
 
+def parse_scenario_mix(text: str | None) -> tuple[tuple[str, float], ...]:
+    """`offpeak=0.25,...` as ((scenario, share), ...); ValueError naming --scenario-mix otherwise."""
+    if not text:
+        return ()
+    mix = []
+    for part in text.split(","):
+        name, _, share = part.partition("=")
+        try:
+            value = float(share)
+        except ValueError:
+            value = float("nan")
+        if not name.strip() or not math.isfinite(value):
+            raise ValueError(f"--scenario-mix={text!r}: expected SCENARIO=SHARE[,...], found {part!r}")
+        mix.append((name.strip(), value))
+    mix = tuple(mix)
+    if not valid_scenario_mix(mix):
+        raise ValueError(f"--scenario-mix={text!r}: shares must be > 0 and sum to less than 1, "
+                         "each scenario named once")
+    return mix
+
+
 def configs_of(args) -> tuple[EnvConfig, PPOConfig]:
     env_config = EnvConfig(config=str(args.config_path), scenario=args.train_scenario, scope=args.scope,
                            action_set=args.action_set, turning=args.turning,
                            volume_range=tuple(args.volume_range) if args.volume_range else None,
                            duration_s=args.duration, gamma=args.gamma, reward_scale=args.reward_scale,
                            reward=args.reward, critic_state=args.critic_state, action_mask=args.action_mask,
-                           actuation=parse_actuation(args.actuation, "--actuation"))
+                           actuation=parse_actuation(args.actuation, "--actuation"),
+                           scenario_mix=parse_scenario_mix(args.scenario_mix))
     ppo = PPOConfig(algo=args.algo, gamma=args.gamma, gae_lambda=args.gae_lambda,
                     ent_coef=args.ent_coef, lr_actor=args.lr,
                     lr_critic=args.lr if args.critic_lr is None else args.critic_lr,
@@ -527,6 +556,7 @@ def configs_of(args) -> tuple[EnvConfig, PPOConfig]:
 
 CSV_COLUMNS = ("episode", "update", "seed", "return", "att_s", "awt_s", "ad_s", "throughput_vph",
                "unfinished", "backlog", "decisions", "sim_s", "rollout_wall_s", "elapsed_s", "volume_scale",
+               "scenario",
                "losses/policy_loss", "losses/value_loss", "losses/entropy", "losses/approx_kl",
                "losses/clipfrac", "losses/explained_variance", "losses/explained_variance_fitted")
 
@@ -627,7 +657,9 @@ def manifest_for(args, env: CorridorEnv, command: str) -> dict:
         "scope": args.scope, "observation_layout": expect["observation_layout"],
         "action_set": {"name": args.action_set, "values_s": [float(v) for v in env.deltas_s],
                        "masking": args.action_mask,
-                       **({"actuation": list(env.env_config.actuation)} if env.env_config.actuation else {})},
+                       **({"actuation": list(env.env_config.actuation)} if env.env_config.actuation else {}),
+                       **({"presence_m": float(env.cfg.detectors.presence_m)}
+                          if "presence" in env.env_config.actuation else {})},
         "training_command": command,
         "seed": int(args.seed), "git_revision": git_revision(), "evaluation": {},
     }
@@ -666,6 +698,12 @@ def train(argv: list[str] | None = None) -> int:
         noise = cfg.demand.randomization_delta if args.turning == "randomized" else 0.0
         scenario_demand(cfg, network, args.train_scenario, duration_s=args.duration,
                         turning_noise=noise)   # refuses what the demand cannot honour
+        for name, _ in parse_scenario_mix(args.scenario_mix):
+            if name == args.train_scenario or name not in cfg.demand.scenarios:
+                others = [n for n in cfg.demand.scenarios if n != args.train_scenario]
+                raise ValueError(f"--scenario-mix={args.scenario_mix!r}: {name!r} is not another scenario of "
+                                 f"{cfg.path} (training runs {args.train_scenario}; others: {', '.join(others) or 'none'})")
+            scenario_demand(cfg, network, name, duration_s=args.duration, turning_noise=noise)
     except (ConfigError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -776,7 +814,7 @@ def train(argv: list[str] | None = None) -> int:
                 row = {"episode": r.episode, "update": update, "seed": r.seed, "return": r.episode_return,
                        **{k: float(m[k]) for k in ("att_s", "awt_s", "ad_s", "throughput_vph")},
                        "unfinished": m["unfinished"], "backlog": m["backlog"], "decisions": r.decisions,
-                       "volume_scale": float(m["volume_scale"]),
+                       "volume_scale": float(m["volume_scale"]), "scenario": m["scenario"],
                        "sim_s": r.sim_s, "rollout_wall_s": r.wall_s, "elapsed_s": elapsed, **stats}
                 rows.append(row)
                 for key in ("return", "att_s", "awt_s", "throughput_vph"):

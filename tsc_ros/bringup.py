@@ -106,7 +106,8 @@ def _parser() -> argparse.ArgumentParser:
                     help="default: rl with the shipped policy if present, else fixed")
     ap.add_argument("--policy", default=None, metavar="DIR", help="policy artifact for rl")
     ap.add_argument("--actuation", default=None, metavar="gap_out,skip",
-                    help="local actuation of the cyclic signals (fixed, rl): gap_out, skip, or both comma-separated "
+                    help="local actuation of the cyclic signals (fixed, rl): gap_out, skip, presence (with gap_out), "
+                         "comma-separated "
                          "(default: none; for rl, what the policy was trained with)")
     ap.add_argument("--mode", choices=MODES, default=param(SIM_PARAMETERS, "mode").default)
     ap.add_argument("--rate", type=float, default=1.0, metavar="X",

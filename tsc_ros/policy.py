@@ -27,14 +27,16 @@ Artifact = a directory holding two files:
     normalisation      {"mean": list[list[float]], "std": list[list[float]]}
                                             shape [n_agents][obs_dim] each; see NumpyActor
     action_set         {"name": str, "values_s": list[float][, "masking": str]
-                        [, "actuation": list[str]]}
+                        [, "actuation": list[str]][, "presence_m": float]}
                                             action index k adjusts the next green by values_s[k] s;
                                             masking "aliases": the actor chooses only among
                                             actions the clip keeps distinct
                                             (tsc_ros.actions.action_aliases); absent or "none":
                                             among all; actuation: the signal's local actuation
                                             the policy was trained with and must run with
-                                            (sim_node.executor.ACTUATIONS; absent: none)
+                                            (sim_node.executor.ACTUATIONS; absent: none);
+                                            presence_m: with actuation `presence`, the
+                                            config's detectors.presence_m it was trained with
     hidden_sizes       list[int]            widths of the hidden layers
     activation         str                  "tanh" (hidden layers; the output layer is linear)
     training_command   str                  the command line that trained the policy
@@ -323,16 +325,21 @@ def validate_manifest(manifest: Any, source: Path | str) -> None:
                                        f"positions {n_used}..{obs_dim - 1}")
 
     action_set = manifest["action_set"]
-    if (not isinstance(action_set, dict) or set(action_set) - {"masking", "actuation"} != {"name", "values_s"}
+    if (not isinstance(action_set, dict)
+            or set(action_set) - {"masking", "actuation", "presence_m"} != {"name", "values_s"}
             or not isinstance(action_set["name"], str) or not action_set["name"]):
         raise bad("action_set", "must be an object {'name': str, 'values_s': [seconds][, 'masking': str]"
-                                "[, 'actuation': [names]]}")
+                                "[, 'actuation': [names]][, 'presence_m': metres]}")
     if action_set.get("masking", "none") not in MASKINGS:
         raise bad("action_set", f"'masking' must be one of {MASKINGS}, found {action_set['masking']!r}")
     actuation = action_set.get("actuation", [])
     if (not isinstance(actuation, list) or len(set(map(str, actuation))) != len(actuation)
             or not set(map(str, actuation)) <= set(ACTUATIONS)):
         raise bad("action_set", f"'actuation' must be a list of distinct names from {ACTUATIONS}, found {actuation!r}")
+    if ("presence" in actuation) != ("presence_m" in action_set) or (
+            "presence_m" in action_set and not (_is_number(action_set["presence_m"]) and action_set["presence_m"] > 0)):
+        raise bad("action_set", "'presence_m' (metres > 0) must be given exactly when 'actuation' has 'presence', "
+                                f"found {action_set.get('presence_m')!r}")
     values_s = action_set["values_s"]
     if (not isinstance(values_s, list) or not values_s
             or not all(_is_number(v) for v in values_s) or len(set(values_s)) != len(values_s)):

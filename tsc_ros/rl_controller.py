@@ -97,6 +97,10 @@ def load_policy_for(network: Network, policy_dir: str | Path | None = None) -> L
     if [float(v) for v in ACTION_SETS[name]] != [float(v) for v in values]:
         raise PolicyMismatchError(directory, "action_set", list(ACTION_SETS[name]), values)
     trained = set(manifest["action_set"].get("actuation", []))
+    if "presence" in trained:     # its greens were learnt with this stop-bar presence zone
+        zone, here = manifest["action_set"].get("presence_m"), network.config.detectors.presence_m
+        if zone is None or float(zone) != float(here):
+            raise PolicyMismatchError(directory, "action_set.presence_m", here, zone)
     return LoadedPolicy(directory, actor, manifest, spec, tuple(float(v) for v in values),
                         manifest["action_set"].get("masking", "none"),
                         tuple(a for a in ACTUATIONS if a in trained))
