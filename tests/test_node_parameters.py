@@ -108,14 +108,23 @@ def test_sim_node_parameters_dump_completely_and_rate_is_live(ros):
     assert not result.successful and result.reason and node.settings.spec.duration_s == 60
 
 
+def test_a_sim_node_started_alone_runs_an_rl_policy_with_its_own_actuation(ros):
+    node, _, _ = ros(SimNode, "-p", "duration:=60", "-p", "controller:=rl",
+                     "-p", "policy:=params/policies/corridor_mappo_scratch_actuated")
+    assert node.settings.spec.actuation == ("gap_out", "skip")
+
+
 @pytest.mark.parametrize("module,override,name", [
     ("tsc_ros.controller", "stale_after_s:=-1", "stale_after_s"),
     ("tsc_ros.controller", "controller:=3", "controller"),
     ("sim_node", "rate:=0", "rate"),
     ("sim_node", "seed:=x", "seed"),
+    # an rl policy runs with the actuation it was trained with, also when the sim node starts alone
+    ("sim_node", "controller:=rl -p policy:=params/policies/corridor_mappo_scratch_actuated -p actuation:=none",
+     "actuation"),
 ])
 def test_a_bad_parameter_exits_2_with_one_line_naming_it(module, override, name):
-    done = subprocess.run([sys.executable, "-m", module, "--ros-args", "-p", override],
+    done = subprocess.run([sys.executable, "-m", module, "--ros-args", "-p", *override.split()],
                           capture_output=True, text=True, timeout=120, cwd=REPOSITORY_ROOT)
     assert done.returncode == 2, done.stderr
     lines = [line for line in (done.stdout + done.stderr).splitlines() if line.strip()]
