@@ -41,7 +41,8 @@ def test_bare_name_resolves_to_shipped_params(tmp_path, monkeypatch):
 def test_presence_zone_defaults_within_the_detector_range_and_stays_out_of_the_config_hash(tmp_path):
     shipped = load_config(SHIPPED)
     assert shipped.detectors.presence_m == 30.0
-    assert load_config(write(tmp_path, lambda r: r["detectors"].update(range_m=20))).detectors.presence_m == 20.0
+    unset = load_config(write(tmp_path, lambda r: r.update(detectors={"range_m": 20})))      # no presence_m
+    assert unset.detectors.presence_m == 20.0
     # a policy trained without local actuation `presence` does not depend on the zone
     other = load_config(write(tmp_path, lambda r: r["detectors"].update(presence_m=45)))
     assert other.detectors.presence_m == 45.0 and other.config_hash == shipped.config_hash

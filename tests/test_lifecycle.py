@@ -31,7 +31,8 @@ from tsc_ros.replay import recorded_plans
 
 WAIT_S = 60.0      # a bound for a loaded machine, not a measured duration
 POLICIES = REPOSITORY_ROOT / "params" / "policies"
-OLD, NEW = POLICIES / "corridor_mappo_neighbor_randomized", POLICIES / "corridor_mappo_scratch"
+# two policies trained with the same local actuation (none), so that the swap is allowed
+OLD, NEW = POLICIES / "corridor_mappo_neighbor_randomized", POLICIES / "corridor_mappo_scratch_noactuation"
 IDS = ("int1", "int2", "int3", "int4", "int5")
 
 

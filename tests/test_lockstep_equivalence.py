@@ -21,12 +21,12 @@ SEED = 3
 # the weights were learnt (bringup passes --policy to every controller node).
 LOCKSTEP_CONTROLLERS = [
     ("fixed", None, ""),
-    ("fixed", None, "gap_out,skip,presence"),   # local actuation: calls and stop-bar zones from the detectors
+    ("fixed", None, "gap_out,skip"),   # local actuation: the executor reads calls from the detectors
     ("maxpressure", None, ""),
     ("rl", "random", ""),
     ("rl", "random-global", ""),     # a global-scope policy: each node listens to the whole corridor
-    ("rl", "scratch", ""),           # the shipped from-scratch policy: it masks clip aliases (action_set.masking)
-    ("rl", "scratch_actuated", "gap_out,skip"),   # trained with local actuation; bringup takes it from the manifest
+    ("rl", "scratch_noactuation", ""),   # from scratch without actuation: it masks clip aliases (action_set.masking)
+    ("rl", "scratch", "gap_out,skip,presence"),   # the default: trained with local actuation, stop-bar zones; bringup takes it from the manifest
 ]
 POLICIES = Path(__file__).resolve().parents[1] / "params" / "policies"
 

@@ -110,8 +110,8 @@ def test_sim_node_parameters_dump_completely_and_rate_is_live(ros):
 
 def test_a_sim_node_started_alone_runs_an_rl_policy_with_its_own_actuation(ros):
     node, _, _ = ros(SimNode, "-p", "duration:=60", "-p", "controller:=rl",
-                     "-p", "policy:=params/policies/corridor_mappo_scratch_actuated")
-    assert node.settings.spec.actuation == ("gap_out", "skip")
+                     "-p", "policy:=params/policies/corridor_mappo_scratch")
+    assert node.settings.spec.actuation == ("gap_out", "skip", "presence")
 
 
 @pytest.mark.parametrize("module,override,name", [
@@ -120,7 +120,7 @@ def test_a_sim_node_started_alone_runs_an_rl_policy_with_its_own_actuation(ros):
     ("sim_node", "rate:=0", "rate"),
     ("sim_node", "seed:=x", "seed"),
     # an rl policy runs with the actuation it was trained with, also when the sim node starts alone
-    ("sim_node", "controller:=rl -p policy:=params/policies/corridor_mappo_scratch_actuated -p actuation:=none",
+    ("sim_node", "controller:=rl -p policy:=params/policies/corridor_mappo_scratch -p actuation:=gap_out,skip",
      "actuation"),
 ])
 def test_a_bad_parameter_exits_2_with_one_line_naming_it(module, override, name):
@@ -129,3 +129,21 @@ def test_a_bad_parameter_exits_2_with_one_line_naming_it(module, override, name)
     assert done.returncode == 2, done.stderr
     lines = [line for line in (done.stdout + done.stderr).splitlines() if line.strip()]
     assert len(lines) == 1 and f"parameter {name}" in lines[0] and "Traceback" not in lines[0], lines
+
+
+def test_a_controller_refuses_a_policy_trained_with_other_actuation_than_the_signals_run(ros):
+    node, client, call = ros(ControllerNode, "-r", "__ns:=/int3", "-p", "actuation:=none", "-p", "controller:=rl",
+                             "-p", f"policy:={DEFAULT_POLICY_DIR}")
+    assert node.trigger_configure() != TransitionCallbackReturn.SUCCESS        # trained with gap_out,skip,presence
+
+
+def test_a_policy_swap_is_refused_when_the_new_policy_was_trained_with_other_actuation(ros):
+    node, client, call = ros(ControllerNode, "-r", "__ns:=/int2", "-p", "actuation:=gap_out,skip,presence")
+    assert node.trigger_configure() == TransitionCallbackReturn.SUCCESS
+    [result] = call(client.set_parameters([Parameter("policy", value=str(DEFAULT_POLICY_DIR)),
+                                           Parameter("controller", value="rl")])).results[-1:]
+    assert result.successful and node.controller.label == f"rl:{DEFAULT_POLICY_DIR.name}"
+    other = str(DEFAULT_POLICY_DIR.parent / "corridor_mappo_neighbor_randomized")
+    [result] = call(client.set_parameters([Parameter("policy", value=other)])).results
+    assert not result.successful and "trained with local actuation none" in result.reason
+    assert node.controller.label == f"rl:{DEFAULT_POLICY_DIR.name}"              # the running one stays

@@ -130,7 +130,8 @@ def test_the_shipped_policy_loads_by_default_for_the_shipped_corridor():
     policy = load_policy_for(network, None)
     assert policy.directory == DEFAULT_POLICY_DIR
     assert policy.manifest["scope"] == "neighbor" and policy.manifest["algo"] == "mappo"
-    assert policy.manifest["evaluation"]["peak"]["seeds"] == [0, 1, 2, 3, 4]
+    assert policy.manifest["evaluation"]["peak"]["seeds"] == list(range(20))
+    assert policy.actuation == ("gap_out", "skip", "presence") and policy.masking == "aliases"
 
 
 def test_rl_controller_module_runs_an_episode_without_importing_torch(artifact):

@@ -51,7 +51,7 @@ Exit status: 0 when every node ran and stopped cleanly (every controller finaliz
 node failed (even if restarted, or refused a transition), 2 for bad input, 128 + signal number
 when interrupted.
 
-Default controller: rl with the shipped policy params/policies/corridor_mappo_neighbor_randomized/
+Default controller: rl with the shipped policy params/policies/corridor_mappo_scratch/
 when that directory exists, else fixed (the log says which).
 """
 from __future__ import annotations
@@ -221,7 +221,7 @@ def node_parameters(plan: RunPlan, report: Path, network_file: Path) -> dict:
     for ident in plan.ids:
         params[f"/{ros_name(ident)}/controller"] = {"ros__parameters": {
             "intersection": ident, "config": str(plan.config), "network": str(network_file),
-            "controller": plan.controller,
+            "controller": plan.controller, "actuation": ",".join(plan.actuation) or "none",
             "policy": str(plan.policy or ""), "scenario": args.scenario, "begin": args.begin or "",
             "use_sim_time": True,
             "sim_timeout_s": sim_timeout_s, "autostart": False}}

@@ -86,7 +86,7 @@ from sim_node.layout import IntersectionLayout, Network, cached_network, read_ne
 from sim_node.parameters import Param, ParameterError
 from sim_node.ros_params import add_live_callback, declare
 from sim_node.ros_teardown import close_node
-from sim_node.timing import NODE_CONTROLLERS, check_controller, time_of_day_plans
+from sim_node.timing import NODE_CONTROLLERS, check_controller, parse_actuation, time_of_day_plans
 from tsc_ros.decision import Controller, make_controller, watched
 _DUE_MARK = b"true"
 _MATCH_POLL_S = 0.005
@@ -185,6 +185,8 @@ PARAMETERS = (
                                  "two decisions", choices=NODE_CONTROLLERS, live=True),
     Param("policy", "", "policy artifact directory for controller rl; a set loads and checks it, then "
                         "swaps it in between two decisions", live=True),
+    Param("actuation", "", "the local actuation the signals run (the sim node's; bringup sets it, 'none' for "
+                           "none): an rl policy trained with another is refused ('': not checked)"),
     Param("scenario", "", "the scenario whose fixed-time plan every controller starts from ('': the config's first)"),
     Param("begin", "", "a scenario that follows the profile (day): the window's begin HH:MM, for the "
                        "time-of-day plans of fixed time ('': the scenario's)"),
@@ -346,6 +348,17 @@ class ControllerNode(LifecycleNode):
         network, layout, controller = _build(self.params["config"], self.ident, kind, self.params["scenario"],
                                              policy or None, neighbours, self.params["network"] or None,
                                              self.params["begin"] or None)
+        running = self.params["actuation"]
+        trained = getattr(getattr(controller, "policy", None), "actuation", None)
+        if trained is not None and running:      # what was trained is what runs, also after a swap
+            try:
+                signals = parse_actuation(running, "parameter actuation")
+            except ConfigError as error:
+                raise ControllerNodeError(str(error)) from None
+            if signals != trained:
+                raise ControllerNodeError(
+                    f"policy {policy}: trained with local actuation {','.join(trained) or 'none'}, "
+                    f"the signals run {','.join(signals) or 'none'} (parameter actuation)")
         self.ident = layout.id        # the config's id, also when the namespace gave its ROS name
         return kind, network, layout, controller
 

@@ -1,7 +1,7 @@
 """The trained policy as a controller: load an exported actor for a corridor and answer decisions.
 
 This module owns the deployment side of a trained policy: finding the artifact (the shipped
-`params/policies/corridor_mappo_neighbor_randomized/` by default), checking its manifest against
+`params/policies/corridor_mappo_scratch/` by default), checking its manifest against
 the corridor it is about to control, and the `RLController` that turns a decision's detector
 frames into a `GreenPlan`. numpy only: it must never import torch (the controller nodes run
 without it), and it builds observations with `tsc_ros.observation`, the function the training
@@ -27,7 +27,7 @@ from .actions import ACTION_SETS, frame_action_mask, plan_from_action
 from .observation import ObservationSpec, build_observation, observation_spec
 from .policy import NumpyActor, PolicyMismatchError, load_artifact, pad_observation, read_manifest
 
-DEFAULT_POLICY_DIR = PARAMS_DIR / "policies" / "corridor_mappo_neighbor_randomized"
+DEFAULT_POLICY_DIR = PARAMS_DIR / "policies" / "corridor_mappo_scratch"
 
 
 def observation_layout(spec: ObservationSpec) -> dict[str, list[dict]]:
@@ -110,7 +110,7 @@ class RLController:
     """Answers one intersection's decisions with the policy's greedy Delta-t for the next green.
 
     Its plans name the controller and the policy: `rl:<the artifact directory's name>`
-    (`rl:corridor_mappo_neighbor_randomized` for the shipped one), so a policy swap shows in them.
+    (`rl:corridor_mappo_scratch` for the shipped one), so a policy swap shows in them.
     The observation comes from the intersection's own frame and its neighbours' frames, laid out
     as the policy's observation spec says (a neighbour whose frame is missing fills its slot
     with zeros and presence 0, as in training). Cyclic: it never picks the phase.
