@@ -132,7 +132,8 @@ def run_mode(args, mode: str, out_dir: Path) -> SoakRun:
         network = load_network(cfg)
         kind = run.report["controller"] if run.report else args.controller
         acyclic = network.layouts if kind in ACYCLIC_CONTROLLERS else ()
-        run.violations = check_state_log(state_log, network.layouts, acyclic)
+        skipping = network.layouts if "skip" in (run.report or {}).get("actuation", []) else ()
+        run.violations = check_state_log(state_log, network.layouts, acyclic, skipping)
     else:
         run.violations = [f"no state log at {state_log}"]
     return run

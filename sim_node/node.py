@@ -483,6 +483,8 @@ class SimNode(Node):
     def _write_report(self, per_seed: dict, wall_s: float, handshake_s: float) -> dict:
         spec = self.settings.spec
         report = summarize(spec.controller, spec.scenario, [per_seed])
+        if spec.actuation:         # as trainer.evaluate's JSON says it
+            report["actuation"] = list(spec.actuation)
         latencies_ms = np.asarray(self._latencies_s) * 1e3
         report.update({
             "mode": self.settings.mode,

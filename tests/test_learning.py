@@ -1,0 +1,34 @@
+"""Learning does not regress: a short from-scratch MAPPO run with the shipped policy's learner
+settings beats the policy it starts from.
+
+The net is tests/byo_nets.py's two-signal city with a heavy main road (1800 veh/h each way) and
+light side streets, whose own programs split the greens about evenly. With `--init-keep-prob
+0.5` the untrained greedy policy keeps every green, i.e. runs the net's own programs, which is
+what `--controller fixed` runs; 40 training episodes of the 900-s window must cut its ATT by
+at least 15 % (measured: 130.6 -> 87.6 s on seed 0, with training seed 0 or 1; 16 episodes were
+not enough to move the greedy policy off its keep prior).
+"""
+from __future__ import annotations
+
+import json
+
+from byo_nets import build_city, city_yaml
+from trainer.evaluate import main as evaluate
+from trainer.train import main as train
+
+RECIPE = ["--algo", "mappo", "--scope", "neighbor", "--action-set", "exp2", "--gamma", "0.995", "--lr", "3e-4",
+          "--critic-lr", "1e-3", "--update-epochs", "15", "--init-keep-prob", "0.5", "--action-mask", "aliases"]
+
+
+def test_a_short_from_scratch_run_beats_the_policy_it_starts_from(tmp_path):
+    build_city(tmp_path, main_vph=1800, side_vph=150)
+    config = str(city_yaml(tmp_path))
+    run = tmp_path / "run"
+    assert train([config, *RECIPE, "--turning", "static", "--episodes", "40", "--workers", "2",
+                  "--seed", "0", "--eval-seeds", "0", "--out", str(run)]) == 0
+    att = {}
+    for controller, extra in (("fixed", []), ("rl", ["--policy", str(run)])):
+        out = tmp_path / f"{controller}.json"
+        assert evaluate([config, "--controller", controller, "--seeds", "1", "--json", str(out), *extra]) == 0
+        att[controller] = json.loads(out.read_text())["att_s"]
+    assert att["rl"] < 0.85 * att["fixed"], att
