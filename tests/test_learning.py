@@ -5,8 +5,8 @@ The net is tests/byo_nets.py's two-signal city with a heavy main road (1800 veh/
 light side streets, whose own programs split the greens about evenly. With `--init-keep-prob
 0.5` the untrained greedy policy keeps every green, i.e. runs the net's own programs, which is
 what `--controller fixed` runs; 40 training episodes of the 900-s window must cut its ATT by
-at least 15 % (measured: 130.6 -> 87.6 s on seed 0, with training seed 0 or 1; 16 episodes were
-not enough to move the greedy policy off its keep prior).
+at least 15 % (measured on evaluation seed 0: 130.6 -> 87.6 s with training seed 0, 87.2 s with
+training seed 1; 16 episodes were not enough to move the greedy policy off its keep prior).
 """
 from __future__ import annotations
 
