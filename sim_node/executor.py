@@ -169,15 +169,16 @@ class SignalExecutor:
         self.now_s = now_s
         if self.actuation and calls is None:
             raise ValueError(f"{self.id}: local actuation needs the phases' calls every second")
-        if self.needs_hold and hold is None:
-            raise ValueError(f"{self.id}: presence gap-out needs the green's hold every second")
         if self.interval != "green" or self._due is not None:
             return None
         p = self.phase_index
         if (self._gap_out and self.remaining_s > 0 and self.elapsed_s >= self.layout.phases[p].min_green_s
-                and not (hold if self._presence else calls[p]) and any(c for k, c in enumerate(calls) if k != p)):
-            self.remaining_s = 0        # gap out: nothing holds this green, another phase waits
-            self.gap_outs += 1
+                and any(c for k, c in enumerate(calls) if k != p)):
+            if self._presence and hold is None:
+                raise ValueError(f"{self.id}: presence gap-out needs the green's hold every second")
+            if not (hold if self._presence else calls[p]):
+                self.remaining_s = 0        # gap out: nothing holds this green, another phase waits
+                self.gap_outs += 1
         if self.remaining_s == 0:
             self.decision_id += 1
             self.decisions += 1

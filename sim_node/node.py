@@ -98,25 +98,10 @@ from sim_node.metrics import summarize
 from sim_node.parameters import SIM_PARAMETERS
 from sim_node.ros_params import add_live_callback, declare
 from sim_node.ros_teardown import close_node
-from sim_node.timing import parse_actuation, run_actuation
+from sim_node.timing import parse_actuation
 
 _HANDSHAKE_POLL_S = 0.02
 HEALTH_PERIOD_S = 1.0      # wall s between /diagnostics messages
-
-
-def _trained_actuation(policy: str, cfg) -> tuple[str, ...]:
-    """The local actuation an rl policy was trained with (its manifest's `action_set`), which the
-    sim node must run; SimNodeError when it cannot be read or its presence zone is not the config's."""
-    from tsc_ros.policy import PolicyArtifactError, read_manifest     # numpy only, no torch
-    try:
-        action_set = read_manifest(policy)["action_set"]
-    except PolicyArtifactError as error:
-        raise SimNodeError(f"parameter policy={policy!r}: {error}") from error
-    trained = parse_actuation(",".join(action_set.get("actuation", [])), f"{policy}: action_set.actuation")
-    if "presence" in trained and float(action_set["presence_m"]) != cfg.detectors.presence_m:
-        raise SimNodeError(f"parameter policy={policy!r}: trained with detectors.presence_m = "
-                           f"{action_set['presence_m']:g}, {cfg.path} has {cfg.detectors.presence_m:g}")
-    return trained
 
 
 class SimNodeError(RuntimeError):
@@ -194,14 +179,11 @@ class SimNode(Node):
         scenario = cfg.scenario(p["scenario"] or None, "parameter scenario")
         _, duration = cfg.window(scenario, p["begin"] or None, p["duration"] or None,
                                  ("parameter begin", "parameter duration"))
-        # '' for rl: what its policy was trained with; anything else must be that
-        trained = _trained_actuation(policy, cfg) if p["controller"] == "rl" else ()
-        actuation = run_actuation(p["controller"], p["actuation"] or None, trained, "parameter actuation")
         spec = EpisodeSpec(config=p["config"], controller=p["controller"], scenario=scenario, seed=p["seed"],
                            duration_s=duration, volume_scale=p["volume_scale"],
                            turning_noise=p["turning_noise"], policy=policy, state_log=p["state_log"] or None,
                            fcd_output=p["fcd_output"] or None, begin=p["begin"] or None,
-                           actuation=actuation)
+                           actuation=parse_actuation(p["actuation"], "parameter actuation"))
         return SimNodeSettings(spec=spec, mode=p["mode"], rate=p["rate"], plan_timeout_s=p["plan_timeout_s"],
                                handshake_timeout_s=p["handshake_timeout_s"],
                                metrics_period_s=p["metrics_period_s"],

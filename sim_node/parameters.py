@@ -92,7 +92,8 @@ SIM_PARAMETERS = (
           choices=NODE_CONTROLLERS),
     Param("policy", "", "policy artifact directory of controller rl (for the report)"),
     Param("actuation", "", "local actuation of the cyclic signals: gap_out, skip, presence, comma-separated "
-          "('': none; for rl, what its policy was trained with)"),
+          "('': none); for rl, the one its policy was trained with: the controllers refuse a policy trained "
+          "with another (their parameter actuation; bringup sets both)"),
     Param("scenario", "", "demand scenario of the config ('': its first, 'routes' for a route-file net)"),
     Param("seed", 0, "seeds SUMO and the turning-ratio draw", lo=0),
     Param("duration", 0, "simulated seconds to run (0: the scenario's window, else simulation.end_s - begin_s, else 3600)", lo=0),

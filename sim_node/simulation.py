@@ -73,9 +73,11 @@ def _stretch_ids(layout, lane: str) -> list[str]:
     return [f"in:{lane}"] + [f"in:{lane}+{k}" for k in range(1, n)]
 
 
-def _zone_ids(layout, lane: str) -> list[str]:
-    """SUMO ids of the presence-zone detectors of incoming `lane` (as `_stretch_ids`, `zone:`)."""
-    return ["zone:" + d[3:] for d in _stretch_ids(layout, lane)]
+def _zone_detectors(layout, lane: str, range_m: float, presence_m: float) -> list[tuple[str, tuple[str, float, float]]]:
+    """The presence-zone detectors of incoming `lane`, (SUMO id, piece): the last `presence_m`
+    metres of its stretch, ids as `_stretch_ids` with `zone:` for `in:`."""
+    pieces = _zone(_stretch(layout, lane, range_m), presence_m)
+    return [("zone:" + d[3:], piece) for d, piece in zip(_stretch_ids(layout, lane), pieces)]
 
 
 @dataclass
@@ -114,14 +116,12 @@ def write_detectors(network: Network, range_m: float, path: Path, presence_m: fl
     for layout in network.layouts.values():
         for lane in layout.in_lanes:
             length = layout.lane_lengths_m[lane]
-            stretch = _stretch(layout, lane, range_m)
-            for det, (piece, start, end) in zip(_stretch_ids(layout, lane), stretch):
+            areas = list(zip(_stretch_ids(layout, lane), _stretch(layout, lane, range_m)))
+            if presence_m is not None:
+                areas += _zone_detectors(layout, lane, range_m, presence_m)
+            for det, (piece, start, end) in areas:
                 rows.append(f'  <laneAreaDetector id={quoteattr(det)} lane={quoteattr(piece)} pos="{start:.2f}" '
                             f'endPos="{end:.2f}" period="86400" file="NUL" speedThreshold="0.1"/>')
-            if presence_m is not None:
-                for det, (piece, start, end) in zip(_zone_ids(layout, lane), _zone(stretch, presence_m)):
-                    rows.append(f'  <laneAreaDetector id={quoteattr(det)} lane={quoteattr(piece)} pos="{start:.2f}" '
-                                f'endPos="{end:.2f}" period="86400" file="NUL" speedThreshold="0.1"/>')
             rows.append(f'  <inductionLoop id={quoteattr("stop:" + lane)} lane={quoteattr(lane)} '
                         f'pos="{max(0.0, length - 0.5):.2f}" period="1" file="NUL"/>')
         for lane in layout.out_lanes:
@@ -232,9 +232,8 @@ class Simulation:
         self._single_ids = {i: [d for d, in ins] if all(len(d) == 1 for d in ins) else None
                             for i, (ins, _) in self._lanearea_ids.items()}
         # presence zones per incoming lane (their pieces), where local actuation `presence` runs
-        self._zone_ids = {i: [_zone_ids(lay, lane)[:len(_zone(_stretch(lay, lane, self.cfg.detectors.range_m),
-                                                              self.cfg.detectors.presence_m))]
-                              for lane in lay.in_lanes]
+        ranges = self.cfg.detectors.range_m, self.cfg.detectors.presence_m
+        self._zone_ids = {i: [[d for d, _ in _zone_detectors(lay, lane, *ranges)] for lane in lay.in_lanes]
                           for i, lay in self.network.layouts.items() if "presence" in self.executors[i].actuation}
         if self.options.approach_truth:
             for layout in self.network.layouts.values():

@@ -61,7 +61,8 @@ def dump(client, call) -> dict:
 
 
 def test_controller_parameters_dump_completely_and_live_ones_take_effect(ros, tmp_path):
-    node, client, call = ros(ControllerNode, "-r", "__ns:=/int3", "-p", "sim_timeout_s:=3")
+    node, client, call = ros(ControllerNode, "-r", "__ns:=/int3", "-p", "sim_timeout_s:=3",
+                             "-p", "actuation:=gap_out,skip,presence")     # the default policy's
     assert node.trigger_configure() == TransitionCallbackReturn.SUCCESS    # builds the controller
     assert node.sim_timeout_s == 3.0 and isinstance(node.sim_timeout_s, float)   # an integer for a float
     dumped = dump(client, call)
@@ -108,19 +109,14 @@ def test_sim_node_parameters_dump_completely_and_rate_is_live(ros):
     assert not result.successful and result.reason and node.settings.spec.duration_s == 60
 
 
-def test_a_sim_node_started_alone_runs_an_rl_policy_with_its_own_actuation(ros):
-    node, _, _ = ros(SimNode, "-p", "duration:=60", "-p", "controller:=rl",
-                     "-p", "policy:=params/policies/corridor_mappo_scratch")
-    assert node.settings.spec.actuation == ("gap_out", "skip", "presence")
-
-
 @pytest.mark.parametrize("module,override,name", [
     ("tsc_ros.controller", "stale_after_s:=-1", "stale_after_s"),
     ("tsc_ros.controller", "controller:=3", "controller"),
     ("sim_node", "rate:=0", "rate"),
     ("sim_node", "seed:=x", "seed"),
-    # an rl policy runs with the actuation it was trained with, also when the sim node starts alone
-    ("sim_node", "controller:=rl -p policy:=params/policies/corridor_mappo_scratch -p actuation:=gap_out,skip",
+    ("sim_node", "actuation:=presence", "actuation"),          # presence needs gap_out
+    # a controller started by hand runs a policy only with the actuation it was trained with
+    ("tsc_ros.controller", "intersection:=int3 -p controller:=rl -p policy:=params/policies/corridor_mappo_scratch",
      "actuation"),
 ])
 def test_a_bad_parameter_exits_2_with_one_line_naming_it(module, override, name):

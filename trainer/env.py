@@ -120,7 +120,6 @@ class CorridorEnv(ParallelEnv):
             raise ValueError(f"scenario mix {ec.scenario_mix}: expected shares > 0 summing to less than 1")
         # every scenario an episode may run, with the plan its signals start from
         self.plans = {name: start_plan(self.network, name) for name in (ec.scenario, *dict(ec.scenario_mix))}
-        self.plan = self.plans[ec.scenario]
         self.speed_limit_mps = self.network.speed_limit_mps
         self.sim: Simulation | None = None
         self.frames = {}

@@ -221,7 +221,7 @@ def node_parameters(plan: RunPlan, report: Path, network_file: Path) -> dict:
     for ident in plan.ids:
         params[f"/{ros_name(ident)}/controller"] = {"ros__parameters": {
             "intersection": ident, "config": str(plan.config), "network": str(network_file),
-            "controller": plan.controller, "actuation": ",".join(plan.actuation) or "none",
+            "controller": plan.controller, "actuation": ",".join(plan.actuation),
             "policy": str(plan.policy or ""), "scenario": args.scenario, "begin": args.begin or "",
             "use_sim_time": True,
             "sim_timeout_s": sim_timeout_s, "autostart": False}}

@@ -109,16 +109,20 @@ class ControllerNodeError(RuntimeError):
 
 def build_controller(config: str, intersection: str, kind: str, scenario: str,
                      policy_dir: str | None = None, neighbours: tuple[str, ...] | None = None,
-                     network_file: str | None = None, begin: str | None = None) -> tuple[IntersectionLayout, Controller]:
+                     network_file: str | None = None, begin: str | None = None,
+                     actuation: str = "") -> tuple[IntersectionLayout, Controller]:
     """The layout (neighbours overridden when given) and the controller of one intersection,
     built exactly as trainer.evaluate builds them."""
-    _, layout, controller = _build(config, intersection, kind, scenario, policy_dir, neighbours, network_file, begin)
+    _, layout, controller = _build(config, intersection, kind, scenario, policy_dir, neighbours, network_file, begin,
+                                   actuation)
     return layout, controller
 
 
 def _build(config: str, intersection: str, kind: str, scenario: str, policy_dir: str | None,
-           neighbours: tuple[str, ...] | None,
-           network_file: str | None, begin: str | None = None) -> tuple[Network, IntersectionLayout, Controller]:
+           neighbours: tuple[str, ...] | None, network_file: str | None, begin: str | None = None,
+           actuation: str = "") -> tuple[Network, IntersectionLayout, Controller]:
+    """`actuation`: the local actuation the signals run ('' or 'none': none); an rl policy
+    trained with another is refused (what was trained is what runs)."""
     cfg = load_config(config)
     intersection = {ros_name(i): i for i in cfg.ids}.get(intersection, intersection) \
         if intersection not in cfg.ids else intersection      # a namespace names it by its ROS name
@@ -146,6 +150,14 @@ def _build(config: str, intersection: str, kind: str, scenario: str, policy_dir:
             raise ControllerNodeError("parameter policy is empty: controller rl needs the policy artifact directory")
         from tsc_ros.rl_controller import load_policy_for   # numpy only; no torch
         policy = load_policy_for(network, policy_dir)
+        try:
+            signals = parse_actuation(actuation, "parameter actuation")
+        except ConfigError as error:
+            raise ControllerNodeError(str(error)) from None
+        if signals != policy.actuation:
+            raise ControllerNodeError(
+                f"policy {policy_dir}: trained with local actuation {','.join(policy.actuation) or 'none'}, "
+                f"the signals run {','.join(signals) or 'none'} (parameter actuation)")
     periods = time_of_day_plans(network, scenario, begin or None)     # to the day's end: no duration needed
     return network, layout, make_controller(kind, layout, periods[0].plan, policy, cfg.maxpressure, periods)
 
@@ -185,8 +197,8 @@ PARAMETERS = (
                                  "two decisions", choices=NODE_CONTROLLERS, live=True),
     Param("policy", "", "policy artifact directory for controller rl; a set loads and checks it, then "
                         "swaps it in between two decisions", live=True),
-    Param("actuation", "", "the local actuation the signals run (the sim node's; bringup sets it, 'none' for "
-                           "none): an rl policy trained with another is refused ('': not checked)"),
+    Param("actuation", "", "the local actuation the signals run, as the sim node's parameter ('': none; "
+                           "bringup sets both): an rl policy trained with another is refused"),
     Param("scenario", "", "the scenario whose fixed-time plan every controller starts from ('': the config's first)"),
     Param("begin", "", "a scenario that follows the profile (day): the window's begin HH:MM, for the "
                        "time-of-day plans of fixed time ('': the scenario's)"),
@@ -347,18 +359,7 @@ class ControllerNode(LifecycleNode):
         neighbours = tuple(self.params["neighbours"]) or None       # []: the config's topology
         network, layout, controller = _build(self.params["config"], self.ident, kind, self.params["scenario"],
                                              policy or None, neighbours, self.params["network"] or None,
-                                             self.params["begin"] or None)
-        running = self.params["actuation"]
-        trained = getattr(getattr(controller, "policy", None), "actuation", None)
-        if trained is not None and running:      # what was trained is what runs, also after a swap
-            try:
-                signals = parse_actuation(running, "parameter actuation")
-            except ConfigError as error:
-                raise ControllerNodeError(str(error)) from None
-            if signals != trained:
-                raise ControllerNodeError(
-                    f"policy {policy}: trained with local actuation {','.join(trained) or 'none'}, "
-                    f"the signals run {','.join(signals) or 'none'} (parameter actuation)")
+                                             self.params["begin"] or None, self.params["actuation"])
         self.ident = layout.id        # the config's id, also when the namespace gave its ROS name
         return kind, network, layout, controller
 

@@ -118,13 +118,15 @@ def report(differences: list[str], compared: int, intersections: Iterable[str], 
 # ---------------------------------------------------------------------------------------------
 
 def check(bag: Bag, kind: str, config: str, scenario: str, policy: str | None, network_file: str | None,
-          begin: str | None = None) -> int:
+          begin: str | None = None, actuation: str = "") -> int:
     from tsc_ros.decision import given_frames
     from tsc_ros.controller import build_controller
 
     seconds = recorded_frames(bag)
     ids = sorted({i for frames in seconds.values() for i in frames})
-    built = {i: build_controller(config, i, kind, scenario, policy, network_file=network_file, begin=begin) for i in ids}
+    # `actuation`: the recorded signals' (an rl policy trained with another is refused)
+    built = {i: build_controller(config, i, kind, scenario, policy, network_file=network_file, begin=begin,
+                                 actuation=actuation) for i in ids}
     produced: dict[tuple[str, int], GreenPlan] = {}
     for stamp in sorted(seconds):
         frames = seconds[stamp]
@@ -267,7 +269,8 @@ def main(argv: list[str] | None = None) -> int:
             policy = args.policy or (info.get("policy") if args.check == info.get("controller") else None) or None
             try:
                 return check(bag, args.check, config, scenario, policy, args.network,
-                             info.get("begin") if scenario == info.get("scenario") else None)
+                             info.get("begin") if scenario == info.get("scenario") else None,
+                             info.get("actuation", ""))
             except (ConfigError, ControllerNodeError, ValueError) as error:
                 raise ReplayError(str(error)) from None
         topics = bag.check_topics(args.topics) if args.topics else list(bag.topics)
