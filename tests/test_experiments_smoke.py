@@ -1,6 +1,7 @@
 """trainer.experiments runs end to end on a tiny budget and resumes without redoing cells."""
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 
@@ -21,8 +22,14 @@ def test_experiments_write_tables_figures_and_resume(tmp_path):
     commands = [line for line in readme.splitlines() if line.startswith("python -m trainer.train")]
     mappo = next(c for c in commands if "--algo mappo" in c)
     ippo = next(c for c in commands if "--algo ippo" in c)
-    assert "--bc-episodes 8" in mappo and "--bc-episodes 8" in ippo           # the default bc recipe
-    assert "--critic-time" in mappo and "--critic-time" not in ippo           # IPPO's critic has no time input
+    for command in (mappo, ippo):                                  # the default: the shipped recipe, from scratch
+        assert "--actuation gap_out,skip,presence" in command and "--critic-lr 1e-3" in command
+        assert "--bc-episodes" not in command and "--critic-time" not in command
+    # the policies are evaluated with the local actuation they were trained with
+    evaluated = json.loads((out / "eval" / "mappo_neighbor_randomized_exp2_peak_v1_n0.json").read_text())
+    assert evaluated["actuation"] == ["gap_out", "skip", "presence"]
+    assert sum(r["gap_outs"] for r in evaluated["per_seed"]) > 0
+    assert "actuation" not in json.loads((out / "eval" / "maxpressure_peak_v1_n0.json").read_text())
     assert (out / "figure8.png").stat().st_size > 0 and (out / "learning_curves.png").stat().st_size > 0
     again = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert again.returncode == 0 and "trained" not in again.stdout      # every cell was resumed
@@ -50,3 +57,11 @@ def test_claim_verdicts_come_from_paired_per_seed_differences():
         results = {(mappo, "peak", 1.0, 0.0): result(a), (ippo, "peak", 1.0, 0.0): result(b)}
         [row] = [line for line in claims_table(results)[2:]]
         assert row.endswith(f"| {verdict} |") and "230.6 vs 298.4" in row, row
+
+
+def test_recipes_flags():
+    from trainer.experiments import recipe_args
+
+    assert recipe_args("bc", "mappo")[-1] == "--critic-time" and "--critic-time" not in recipe_args("bc", "ippo")
+    assert recipe_args("scratch", "mappo") == recipe_args("scratch", "ippo")
+    assert "--bc-episodes" not in recipe_args("scratch", "mappo") and recipe_args("plain", "mappo") == []

@@ -1,19 +1,21 @@
 """The paper's experiments on the corridor, with one command: tables, figures, seeds.
 
     python -m trainer.experiments corridor.yaml --out docs/results [--seeds N] [--episodes N]
-        [--duration S] [--workers 2] [--recipe bc|plain] [--train-arg ARG ...]
+        [--duration S] [--workers 2] [--recipe scratch|bc|plain] [--train-arg ARG ...]
         [--only baselines,table2,table3,table4,generalisation,figures]
         [--backend local|ray [--ray-address ADDR]]
 
-Every cell trains with the same recipe. `bc` (default) is run I's in docs/training.md: PPO
-settings and a behaviour-cloning warm start from the queue rule (`--bc-episodes 8`), plus, for
-MAPPO, the critic's view of the elapsed time (`--critic-time`; IPPO's critic sees only the
-actor's observation, so it has none). It trains on the peak volume only, as the paper does (the
-shipped policy, run U, starts from a DAgger clone of `rule:queue-floor` instead and keeps a
-behaviour-cloning anchor during PPO, neither of which is part of the paper's method).
-`plain` is trainer.train's defaults: MAPPO from scratch, which did not learn within a budget
-like this one (docs/training.md, run A). `--train-arg` appends to the recipe (the last value of
-a repeated flag wins).
+Every cell trains with the same recipe. `scratch` (default) is the shipped policy's, run ZP's in
+docs/training.md: MAPPO's (or IPPO's) PPO from scratch, no teacher and no cloning, with the
+critic's own learning rate, 15 epochs per update, half the actions kept at the start, the
+clipped-alias mask and the signals' local actuation (gap-out, skip, stop-bar presence) that the
+deployed policy runs with. It trains on the peak volume only, as the paper does. The shipped
+policy trained for 650 episodes; its training ATT levels off after about 160, and `--episodes`
+sets the budget of every cell. `bc` is the earlier run I's: a behaviour-cloning warm start from
+the queue rule (`--bc-episodes 8`) and, for MAPPO, the critic's view of the elapsed time
+(`--critic-time`; IPPO's critic sees only the actor's observation, so it has none). `plain` is
+trainer.train's defaults, which did not learn within a budget like this one (docs/training.md,
+run A). `--train-arg` appends to the recipe (the last value of a repeated flag wins).
 
 Cells (each training run has its own seed; evaluation seeds are 0..N-1, never trained on):
 - baselines: fixed, maxpressure, actuated at peak and off-peak;
@@ -37,6 +39,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+from dataclasses import replace
 import json
 import shlex
 import sys
@@ -45,16 +48,15 @@ from pathlib import Path
 import numpy as np
 
 from sim_node.config import ConfigError, load_config
-from sim_node.demand import scenario_demand
 from sim_node.network import load_network
-from sim_node.simulation import Simulation, SimulationOptions
-from sim_node.episode import EpisodeSpec
+from sim_node.simulation import Simulation
+from sim_node.episode import EpisodeSpec, prepare_episode
 from sim_node.metrics import summarize
-from sim_node.timing import CONTROLLERS, expected_link_flows, start_plan
+from sim_node.timing import CONTROLLERS, expected_link_flows
 from trainer.cluster import (ClusterError, add_backend_options, backend_options_error, check_address, ray_session,
                              require_path, run_tasks)
 from trainer.evaluate import evaluate
-from tsc_ros.decision import answer_due, make_controller
+from tsc_ros.decision import answer_due, episode_controllers
 
 PARTS = ("baselines", "table2", "table3", "table4", "generalisation", "figures")
 BASELINES = tuple(c for c in CONTROLLERS if c != "rl")     # fixed, maxpressure, actuated
@@ -62,6 +64,8 @@ SCENARIOS = ("peak", "offpeak")
 VOLUME_SCALES = (0.5, 0.7, 0.9, 1.0, 1.1)
 TURNING_NOISES = (0.1, 0.3, 0.5)
 RECIPES = {
+    "scratch": ("--gamma", "0.995", "--lr", "3e-4", "--critic-lr", "1e-3", "--update-epochs", "15",
+                "--init-keep-prob", "0.5", "--action-mask", "aliases", "--actuation", "gap_out,skip,presence"),
     "bc": ("--gamma", "0.995", "--gae-lambda", "0.95", "--ent-coef", "0.001", "--lr", "2e-4",
            "--episodes-per-update", "2", "--obs-norm", "warmup", "--init-keep-prob", "0",
            "--bc-episodes", "8", "--critic-warmup-updates", "5"),
@@ -155,8 +159,15 @@ def evaluate_cell(label: str, controller: str, scenario: str, specs: list[Episod
     """One evaluation cell: every seed's episode (on `workers` processes), summarised."""
     for path in {s.config for s in specs} | {s.policy for s in specs if s.policy}:
         require_path(path, "input")
+    if controller == "rl":
+        from tsc_ros.rl_controller import load_policy_for
+        network = load_network(load_config(specs[0].config))
+        trained = {s.policy: load_policy_for(network, s.policy).actuation for s in specs}
+        specs = [replace(s, actuation=trained[s.policy]) for s in specs]
     result = summarize(controller, scenario, evaluate(specs, workers))
     result["label"] = label
+    if specs[0].actuation:
+        result["actuation"] = list(specs[0].actuation)
     return result
 
 
@@ -195,6 +206,9 @@ class Runner:
 
     def eval_specs(self, controller: str, scenario: str, policy: Path | None, volume_scale: float,
                    turning_noise: float) -> list[EpisodeSpec]:
+        """Every evaluation seed's episode; an rl policy runs with the local actuation it was
+        trained with, read from its manifest when the episodes start (the policy may not exist
+        yet when a Ray run plans its cells)."""
         return [EpisodeSpec(self.config, controller, scenario, k, self.args.duration, volume_scale, turning_noise,
                             str(policy) if policy else None) for k in range(self.args.seeds)]
 
@@ -339,8 +353,11 @@ def claims_table(results: dict) -> list[str]:
 def green_vs_demand(config: str, policy: Path, duration_s: int, seed: int) -> dict:
     """One greedy RL peak episode: the busiest intersection's primary phase (phase 0) green at each
     of its decisions, and the vehicles on its critical lane at that moment."""
-    cfg = load_config(config)
-    network = load_network(cfg)
+    from tsc_ros.rl_controller import load_policy_for
+    network = load_network(load_config(config))
+    trained = load_policy_for(network, str(policy)).actuation   # the signals run as the policy was trained
+    episode = prepare_episode(EpisodeSpec(config, "rl", "peak", seed, duration_s, policy=str(policy),
+                                          actuation=trained))
     flows = expected_link_flows(network, "peak")
     busiest = max(network.layouts, key=lambda i: sum(v for (j, _), v in flows.items() if j == i))
     layout = network.layouts[busiest]
@@ -350,13 +367,9 @@ def green_vs_demand(config: str, policy: Path, duration_s: int, seed: int) -> di
         lane_flow[lane] = lane_flow.get(lane, 0.0) + flows.get((busiest, k), 0.0)
     critical = max(lane_flow, key=lane_flow.get)
     lane_index = layout.in_lanes.index(critical)
-    plan = start_plan(network, "peak")
-    from tsc_ros.rl_controller import load_policy_for
-    loaded = load_policy_for(network, str(policy))
-    controllers = {i: make_controller("rl", network.layouts[i], plan, loaded) for i in network.layouts}
-    demand = scenario_demand(cfg, network, "peak", duration_s=duration_s, seed=seed)
+    controllers = episode_controllers(episode)
     times, greens, counts = [], [], []
-    with Simulation(network, demand, SimulationOptions(seed=seed, start=plan.starts)) as sim:
+    with Simulation(network, episode.demand, episode.options) as sim:
         frames = sim.observe()
         while not sim.done:
             for p in answer_due(controllers, network.layouts, frames):
@@ -372,7 +385,7 @@ def green_vs_demand(config: str, policy: Path, duration_s: int, seed: int) -> di
     n = min(len(times), len(greens))
     p0 = layout.phases[0]
     return {"intersection": busiest, "critical_lane": critical, "time_s": times[:n], "green_s": greens[:n],
-            "count": counts[:n], "fixed_green_s": plan.starts[busiest].greens_s[0],
+            "count": counts[:n], "fixed_green_s": episode.plan.starts[busiest].greens_s[0],
             "min_green_s": p0.min_green_s, "max_green_s": p0.max_green_s, "seed": seed}
 
 
@@ -499,10 +512,12 @@ def run(args) -> int:
                 "the per-seed results above: a claim holds when A's mean is lower, clearly so when the "
                 "paired difference is more than two standard errors from zero. Read it with two caveats: "
                 "each policy is one training run (one training seed), so the spread is over evaluation "
-                "seeds only and a difference between two policies also contains training-seed luck; and "
-                "every cell starts from the same behaviour-cloning warm start (the recipe above), which "
-                "on this corridor accounts for most of a policy's performance (docs/training.md, runs I "
-                "and J), so the cells differ less than policies trained from scratch would.", ""] + claims + [""]
+                "seeds only and a difference between two policies also contains training-seed luck"
+                + ("; and every cell starts from the same behaviour-cloning warm start (the recipe above), "
+                   "which on this corridor accounts for most of a policy's performance (docs/training.md, "
+                   "runs I and J), so the cells differ less than policies trained from scratch would."
+                   if args.recipe == "bc" else ". The shipped recipe's three training seeds give an idea "
+                   "of that luck (docs/training.md)." if args.recipe == "scratch" else "."), ""] + claims + [""]
     doc += ["## Commands", "", "```"] + list(dict.fromkeys(r.commands)) + ["```", ""]
     (out / "README.md").write_text("\n".join(doc))
     print(f"wrote {out / 'README.md'}")
@@ -515,15 +530,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("config")
     ap.add_argument("--out", default="docs/results")
     ap.add_argument("--seeds", type=int, default=5, help="evaluation seeds per cell (default 5)")
-    ap.add_argument("--episodes", type=int, default=120, help="training episodes per policy (default 120, as the shipped policy)")
+    ap.add_argument("--episodes", type=int, default=650,
+                    help="training episodes per policy (default 650, as the shipped policy)")
     ap.add_argument("--duration", type=int, default=3600, help="simulated s per episode (default 3600)")
     ap.add_argument("--workers", type=int, default=2,
                     help="worker processes of each training and evaluation cell (default 2)")
     add_backend_options(ap, "every cell still to do is a Ray task of --workers CPUs, as many at once as the "
                             "cluster holds (local: one cell after another)")
     ap.add_argument("--only", default="", help=f"comma-separated parts: {','.join(PARTS)}")
-    ap.add_argument("--recipe", choices=sorted(RECIPES), default="bc",
-                    help="training recipe of every cell (default bc: run I's, peak volume only)")
+    ap.add_argument("--recipe", choices=sorted(RECIPES), default="scratch",
+                    help="training recipe of every cell (default scratch: the shipped policy's, run ZP's, "
+                         "peak volume only)")
     ap.add_argument("--train-arg", action="append", default=[], dest="train_args", metavar="ARG",
                     help="extra argument passed to every trainer.train run (repeatable)")
     args = ap.parse_args(argv)
