@@ -3,13 +3,14 @@ measured in the same run.
 
     python bench/train_speed.py [--duration S] [--repeats N] [--scope neighbor] [--algo mappo]
         [--reward detector|approach] [--critic-state frames|approach] [--action-mask none|aliases]
-        [--critic-time]
+        [--critic-time] [--actuation gap_out,skip,presence]
     python bench/train_speed.py --backend local ray --workers 1 2 [--episodes-per-worker K] [...]
 
 A training rollout is `trainer.train.run_rollout`: the PettingZoo env over the core, every
 agent's observation and the critic state built at each decision, torch sampling and values,
 transitions recorded. The bare core is `trainer.evaluate.run_episode` with the fixed-time
-controller on the same scenario. Runs alternate (rollout, core, rollout, core, ...) in this one
+controller on the same scenario, with the same local actuation (`--actuation`, the shipped
+recipe's is gap_out,skip,presence; default none). Runs alternate (rollout, core, rollout, core, ...) in this one
 process, so machine load hits both alike. Printed: agent decisions per wall second and
 simulated seconds per wall second (median over repeats), and the rollout / core ratio.
 
@@ -34,6 +35,7 @@ import time
 import torch
 
 from sim_node.config import load_config
+from sim_node.timing import parse_actuation
 from trainer.cluster import BACKENDS, ray_session
 from trainer.env import ACTION_MASKS, CRITIC_STATES, REWARDS, CorridorEnv, EnvConfig
 from trainer.evaluate import EpisodeSpec, run_episode
@@ -113,6 +115,8 @@ def main() -> None:
     ap.add_argument("--critic-state", choices=CRITIC_STATES, default="frames")
     ap.add_argument("--action-mask", choices=ACTION_MASKS, default="none")
     ap.add_argument("--critic-time", action="store_true")
+    ap.add_argument("--actuation", default="", metavar="gap_out,skip,presence",
+                    help="local actuation of the signals, in the rollout and the core alike (default none)")
     ap.add_argument("--backend", nargs="+", choices=BACKENDS, default=None,
                     help="compare trainer.train's rollout workers on these backends (instead of rollout vs core)")
     ap.add_argument("--workers", nargs="+", type=int, default=[1, 2], help="with --backend: worker counts (default 1 2)")
@@ -122,7 +126,8 @@ def main() -> None:
     cfg = load_config(args.config)
     env_config = EnvConfig(config=str(cfg.path), scenario=cfg.default_scenario, scope=args.scope,
                            turning="randomized", duration_s=args.duration, reward=args.reward,
-                           critic_state=args.critic_state, action_mask=args.action_mask)
+                           critic_state=args.critic_state, action_mask=args.action_mask,
+                           actuation=parse_actuation(args.actuation, "--actuation"))
     env = CorridorEnv(env_config)
     ppo = PPOConfig(algo=args.algo)
     actor, critic, _ = build_models(ppo, env.spec.obs_dim, env.state_dim + int(args.critic_time),
@@ -138,13 +143,15 @@ def main() -> None:
         rollout_speed.append(result.sim_s / result.wall_s)
         rollout_decisions.append(result.decisions / result.wall_s)
         started = time.perf_counter()
-        run_episode(EpisodeSpec(str(env.cfg.path), "fixed", cfg.default_scenario, seed, args.duration))
+        run_episode(EpisodeSpec(str(env.cfg.path), "fixed", cfg.default_scenario, seed, args.duration,
+                                actuation=env_config.actuation))
         core_speed.append(args.duration / (time.perf_counter() - started))
         print(f"repeat {k}: rollout {rollout_speed[-1]:.0f} sim-s/s, {rollout_decisions[-1]:.1f} "
               f"decisions/s ({result.decisions} decisions); core (fixed) {core_speed[-1]:.0f} sim-s/s")
     r, d, c = (statistics.median(v) for v in (rollout_speed, rollout_decisions, core_speed))
     print(f"\n{args.duration} s peak episodes, {args.repeats} repeats, {args.algo}/{args.scope}, reward {args.reward}, "
-          f"critic state {args.critic_state}{' + time' if args.critic_time else ''}, mask {args.action_mask}, one process")
+          f"critic state {args.critic_state}{' + time' if args.critic_time else ''}, mask {args.action_mask}, "
+          f"actuation {args.actuation or 'none'}, one process")
     print(f"training rollout : {r:8.0f} simulated s per wall s   {d:7.1f} agent decisions per wall s")
     print(f"bare core (fixed): {c:8.0f} simulated s per wall s")
     print(f"rollout / core   : {r / c:8.2f}")

@@ -25,6 +25,7 @@ from xml.sax.saxutils import quoteattr
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import NamedTuple
 
 import libsumo
 
@@ -131,6 +132,16 @@ def write_detectors(network: Network, range_m: float, path: Path, presence_m: fl
     rows.append("</additional>")
     path.write_text("\n".join(rows) + "\n")
     return path
+
+
+class Readings(NamedTuple):
+    """One second's readings of an intersection's incoming detectors (`Simulation.readings`), as
+    its DetectorFrame carries them, in `IntersectionLayout.in_lanes` order (departures: one per
+    stop-line loop)."""
+    counts: tuple[int, ...]
+    halting: tuple[int, ...]
+    speeds_mps: tuple[float, ...]
+    departures: tuple[int, ...]
 
 
 class Frames(Mapping[str, DetectorFrame]):
@@ -384,13 +395,12 @@ class Simulation:
                 return True
         return False
 
-    def _frame(self, ident: str) -> DetectorFrame:
-        """The DetectorFrame of `ident` at this second, read from its detectors."""
+    def readings(self, ident: str) -> "Readings":
+        """What the incoming detectors of `ident` read at this second: a frame's counts, halting,
+        speeds_mps and departures, without the frame (the training reward reads them every second;
+        a frame is built only when something reads it)."""
         area = libsumo.lanearea
         number, halted, speed_of = area.getLastStepVehicleNumber, area.getLastStepHaltingNumber, area.getLastStepMeanSpeed
-        executor = self.executors[ident]
-        ins, outs = self._lanearea_ids[ident]
-        layout = executor.layout
         singles = self._single_ids[ident]
         if singles is not None:          # one detector per lane (the common case), read in bulk
             counts = self._in_counts(ident)
@@ -399,7 +409,7 @@ class Simulation:
             speeds = [v if v >= 0.0 else 0.0 for v in speeds]     # SUMO: -1 empty, NaN on a sub-metre piece
         else:
             counts, halting, speeds = [], [], []
-            for dets in ins:   # a stretch of lanes: sums, and the mean speed over its vehicles
+            for dets in self._lanearea_ids[ident][0]:   # a stretch of lanes: sums, and the mean speed over its vehicles
                 ns = [number(d) for d in dets]
                 counts.append(sum(ns))
                 halting.append(sum(halted(d) for d in dets))
@@ -408,7 +418,16 @@ class Simulation:
                 weight = sum(k for _, k in timed)
                 speeds.append(sum(x * k for x, k in timed) / weight if weight else 0.0)
         passed = libsumo.inductionloop.getLastIntervalVehicleNumber
-        departures = tuple([passed(loop) for loop in self._loop_ids[ident]])
+        return Readings(tuple(counts), tuple(halting), tuple(speeds),
+                        tuple([passed(loop) for loop in self._loop_ids[ident]]))
+
+    def _frame(self, ident: str) -> DetectorFrame:
+        """The DetectorFrame of `ident` at this second, read from its detectors."""
+        number = libsumo.lanearea.getLastStepVehicleNumber
+        executor = self.executors[ident]
+        outs = self._lanearea_ids[ident][1]
+        layout = executor.layout
+        counts, halting, speeds, departures = self.readings(ident)
         if self.options.actuated:
             view = self._actuated[ident]
             phase, interval, elapsed = view.phase_index, view.interval, self.now_s - view.green_began_s
@@ -421,8 +440,8 @@ class Simulation:
             interval=interval, elapsed_s=elapsed, decision_due=self._due_now(ident),
             decision_id=executor.decision_id, next_phase_index=next_phase,
             green_s=green_s,
-            lane_ids=layout.in_lanes, counts=tuple(counts), halting=tuple(halting),
-            speeds_mps=tuple(speeds), departures=departures,
+            lane_ids=layout.in_lanes, counts=counts, halting=halting,
+            speeds_mps=speeds, departures=departures,
             out_lane_ids=layout.out_lanes, out_counts=tuple([number(det) for det in outs]))
 
     # -- SUMO's actuated reference -------------------------------------------------------

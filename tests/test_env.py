@@ -24,18 +24,19 @@ def make_env(**overrides) -> CorridorEnv:
 
 @pytest.fixture
 def recorded(monkeypatch):
-    """Every frame the simulation produces, by second: {t: {intersection: DetectorFrame}}."""
+    """Every frame the simulation produces, by second: {t: {intersection: DetectorFrame}}. The
+    env's rewards come from `Simulation.readings`; the tests check them against these frames."""
     frames: dict[float, dict] = {}
     advance, observe = Simulation.advance, Simulation.observe
 
-    def recording_advance(self):
+    def recording_advance(self):     # every frame built now (the env builds them only at decisions)
         out = advance(self)
-        frames[self.now_s] = out
+        frames[self.now_s] = {i: out[i] for i in out}
         return out
 
     def recording_observe(self):
         out = observe(self)
-        frames[self.now_s] = out
+        frames[self.now_s] = {i: out[i] for i in out}
         return out
 
     monkeypatch.setattr(Simulation, "advance", recording_advance)

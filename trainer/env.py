@@ -214,14 +214,14 @@ class CorridorEnv(ParallelEnv):
             self.frames = self.sim.advance()
             now = self.sim.now_s
             truth = self.sim.approach_truth() if ec.reward == "approach" else None
-            for agent, frame in self.frames.items():
+            for agent in self.possible_agents:     # the frames themselves are built only at decisions
                 r = approach_reward(truth[agent], self.cfg.reward) if truth else \
-                    reward(frame, self.cfg.reward, self.speed_limit_mps)
+                    reward(self.sim.readings(agent), self.cfg.reward, self.speed_limit_mps)
                 rewards[agent] += ec.gamma ** (now - 1.0 - self._last_decision_s[agent]) * r * ec.reward_scale
         return rewards
 
     def _any_due(self) -> bool:
-        return any(f.decision_due for f in self.frames.values())
+        return any(self.frames.decision_due(a) for a in self.possible_agents)
 
     def _observations(self) -> dict:
         return {a: build_observation(self.spec, a, self.frames) for a in self.possible_agents}

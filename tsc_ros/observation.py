@@ -136,14 +136,16 @@ def global_state(spec: ObservationSpec, frames: Mapping[str, DetectorFrame]) -> 
 
 def reward_terms(frame: DetectorFrame, speed_limit_mps: float) -> tuple[float, float, float, float]:
     """What one second's reward weighs: vehicles within range, halting ones, their count-weighted
-    mean speed (m/s; the speed limit with no vehicle) and stop-line departures."""
+    mean speed (m/s; the speed limit with no vehicle) and stop-line departures. `frame` is a
+    DetectorFrame or anything with its counts, halting, speeds_mps and departures (the training
+    env passes `sim_node.simulation.Readings`, the same readings without the frame built)."""
     vehicles = float(sum(frame.counts))
     mean_speed = (sum(c * v for c, v in zip(frame.counts, frame.speeds_mps)) / vehicles) if vehicles else speed_limit_mps
     return vehicles, float(sum(frame.halting)), mean_speed, float(sum(frame.departures))
 
 
 def reward(frame: DetectorFrame, weights, speed_limit_mps: float) -> float:
-    """One second's reward of an intersection, from its own detectors.
+    """One second's reward of an intersection, from its own detectors (`frame` as `reward_terms`'s).
 
     Each vehicle within range accrues a second of travel time and each halting one a second of
     waiting (so their sums are the travel and waiting time spent near the stop line this second),
