@@ -3,14 +3,20 @@ measured in the same run.
 
     python bench/train_speed.py [--duration S] [--repeats N] [--scope neighbor] [--algo mappo]
         [--reward detector|approach] [--critic-state frames|approach] [--action-mask none|aliases]
-        [--critic-time] [--actuation gap_out,skip,presence]
+        [--critic-time] [--actuation gap_out,skip,presence] [--traffic same|sampled]
     python bench/train_speed.py --backend local ray --workers 1 2 [--episodes-per-worker K] [...]
 
 A training rollout is `trainer.train.run_rollout`: the PettingZoo env over the core, every
 agent's observation and the critic state built at each decision, torch sampling and values,
 transitions recorded. The bare core is `trainer.evaluate.run_episode` with the fixed-time
 controller on the same scenario, with the same local actuation (`--actuation`, the shipped
-recipe's is gap_out,skip,presence; default none). Runs alternate (rollout, core, rollout, core, ...) in this one
+recipe's is gap_out,skip,presence; default none). With `--traffic same` (default) both simulate
+the same traffic, so the ratio is the rollout's own overhead: the env runs static turning ratios
+and the actor, untrained with the keep prior of `--init-keep-prob 0.5`, acts greedily (every
+decision keeps the green, as fixed time does); the trips printed for both must match. With
+`--traffic sampled` the rollout samples its actions and trains on randomized turning ratios, as a
+training run's first episodes do (its random greens congest the corridor, so SUMO simulates more
+vehicles than the core). Runs alternate (rollout, core, rollout, core, ...) in this one
 process, so machine load hits both alike. Printed: agent decisions per wall second and
 simulated seconds per wall second (median over repeats), and the rollout / core ratio.
 
@@ -40,7 +46,7 @@ from trainer.cluster import BACKENDS, ray_session
 from trainer.env import ACTION_MASKS, CRITIC_STATES, REWARDS, CorridorEnv, EnvConfig
 from trainer.evaluate import EpisodeSpec, run_episode
 from trainer.mappo import PPOConfig, build_models
-from trainer.train import _worker_rollout, episode_seed, rollout_pool, run_rollout
+from trainer.train import _worker_rollout, episode_seed, rollout_pool, run_rollout, set_keep_prior
 
 
 def _pid_after(seconds: float) -> int:
@@ -115,6 +121,9 @@ def main() -> None:
     ap.add_argument("--critic-state", choices=CRITIC_STATES, default="frames")
     ap.add_argument("--action-mask", choices=ACTION_MASKS, default="none")
     ap.add_argument("--critic-time", action="store_true")
+    ap.add_argument("--traffic", choices=("same", "sampled"), default="same",
+                    help="same: the rollout keeps every green, the core's traffic (default); sampled: "
+                         "sampled actions on randomized turning ratios")
     ap.add_argument("--actuation", default="", metavar="gap_out,skip,presence",
                     help="local actuation of the signals, in the rollout and the core alike (default none)")
     ap.add_argument("--backend", nargs="+", choices=BACKENDS, default=None,
@@ -124,8 +133,9 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(1)
     cfg = load_config(args.config)
+    same = args.traffic == "same"
     env_config = EnvConfig(config=str(cfg.path), scenario=cfg.default_scenario, scope=args.scope,
-                           turning="randomized", duration_s=args.duration, reward=args.reward,
+                           turning="static" if same else "randomized", duration_s=args.duration, reward=args.reward,
                            critic_state=args.critic_state, action_mask=args.action_mask,
                            actuation=parse_actuation(args.actuation, "--actuation"))
     env = CorridorEnv(env_config)
@@ -135,23 +145,30 @@ def main() -> None:
     if args.backend:
         compare_backends(args, env_config, ppo, actor, critic)
         return
+    if same:
+        set_keep_prior(actor, list(env.deltas_s).index(0), 0.5)
     rollout_speed, rollout_decisions, core_speed = [], [], []
     for k in range(args.repeats):
         seed = episode_seed(0, k)
         generator = torch.Generator().manual_seed(k)
-        result = run_rollout(env, actor, critic, ppo.algo, k, seed, generator, critic_time=args.critic_time)
+        result = run_rollout(env, actor, critic, ppo.algo, k, seed, generator, greedy=same,
+                             critic_time=args.critic_time)
         rollout_speed.append(result.sim_s / result.wall_s)
         rollout_decisions.append(result.decisions / result.wall_s)
         started = time.perf_counter()
-        run_episode(EpisodeSpec(str(env.cfg.path), "fixed", cfg.default_scenario, seed, args.duration,
-                                actuation=env_config.actuation))
+        core = run_episode(EpisodeSpec(str(env.cfg.path), "fixed", cfg.default_scenario, seed, args.duration,
+                                       actuation=env_config.actuation))
         core_speed.append(args.duration / (time.perf_counter() - started))
+        trips = (result.metrics["completed"], core["completed"])
         print(f"repeat {k}: rollout {rollout_speed[-1]:.0f} sim-s/s, {rollout_decisions[-1]:.1f} "
-              f"decisions/s ({result.decisions} decisions); core (fixed) {core_speed[-1]:.0f} sim-s/s")
+              f"decisions/s ({result.decisions} decisions, {trips[0]} trips); core (fixed) "
+              f"{core_speed[-1]:.0f} sim-s/s ({trips[1]} trips)")
+        if same and trips[0] != trips[1]:
+            raise SystemExit(f"--traffic same: the rollout moved {trips[0]} trips, the core {trips[1]}")
     r, d, c = (statistics.median(v) for v in (rollout_speed, rollout_decisions, core_speed))
     print(f"\n{args.duration} s peak episodes, {args.repeats} repeats, {args.algo}/{args.scope}, reward {args.reward}, "
           f"critic state {args.critic_state}{' + time' if args.critic_time else ''}, mask {args.action_mask}, "
-          f"actuation {args.actuation or 'none'}, one process")
+          f"actuation {args.actuation or 'none'}, traffic {args.traffic}, one process")
     print(f"training rollout : {r:8.0f} simulated s per wall s   {d:7.1f} agent decisions per wall s")
     print(f"bare core (fixed): {c:8.0f} simulated s per wall s")
     print(f"rollout / core   : {r / c:8.2f}")

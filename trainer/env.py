@@ -123,6 +123,7 @@ class CorridorEnv(ParallelEnv):
         self.speed_limit_mps = self.network.speed_limit_mps
         self.sim: Simulation | None = None
         self.frames = {}
+        self._memo_of, self._memo_features = None, {}
         self._capacity = {i: np.array([lay.edge_length_m(e) / JAM_SPACING_M for e in lay.in_edges])
                           for i, lay in self.layouts.items()}
 
@@ -220,11 +221,18 @@ class CorridorEnv(ParallelEnv):
                 rewards[agent] += ec.gamma ** (now - 1.0 - self._last_decision_s[agent]) * r * ec.reward_scale
         return rewards
 
+    def _memo(self) -> dict[str, np.ndarray]:
+        """The local features of this second's frames, by intersection (observations and state
+        share them)."""
+        if self._memo_of is not self.frames:
+            self._memo_of, self._memo_features = self.frames, {}
+        return self._memo_features
+
     def _any_due(self) -> bool:
         return any(self.frames.decision_due(a) for a in self.possible_agents)
 
     def _observations(self) -> dict:
-        return {a: build_observation(self.spec, a, self.frames) for a in self.possible_agents}
+        return {a: build_observation(self.spec, a, self.frames, self._memo()) for a in self.possible_agents}
 
     def _infos(self) -> dict:
         now = self.sim.now_s
@@ -252,7 +260,7 @@ class CorridorEnv(ParallelEnv):
         return self.spec.state_dim + (extra if self.env_config.critic_state == "approach" else 0)
 
     def state(self) -> np.ndarray:
-        frames = global_state(self.spec, self.frames)
+        frames = global_state(self.spec, self.frames, self._memo())
         if self.env_config.critic_state == "frames":
             return frames
         truth = self.sim.approach_truth()

@@ -115,23 +115,37 @@ def local_features(spec: ObservationSpec, frame: DetectorFrame) -> np.ndarray:
     return out
 
 
-def build_observation(spec: ObservationSpec, ident: str, frames: Mapping[str, DetectorFrame]) -> np.ndarray:
+def _features(spec: ObservationSpec, frames: Mapping[str, DetectorFrame], ident: str,
+              memo: dict[str, np.ndarray] | None) -> np.ndarray:
+    if memo is None:
+        return local_features(spec, frames[ident])
+    out = memo.get(ident)
+    if out is None:
+        out = memo[ident] = local_features(spec, frames[ident])
+    return out
+
+
+def build_observation(spec: ObservationSpec, ident: str, frames: Mapping[str, DetectorFrame],
+                      memo: dict[str, np.ndarray] | None = None) -> np.ndarray:
     """The actor's input for `ident`: its own frame must be present; a missing other frame
-    gives a zero slot with presence 0."""
-    parts = [local_features(spec, frames[ident])]
+    gives a zero slot with presence 0. `memo`: the local features of `frames` computed so far,
+    by intersection (one dict per set of frames: every agent's observation and the critic's
+    state of one second then compute each intersection's features once)."""
+    parts = [_features(spec, frames, ident, memo)]
     slots = spec.slots(ident)
     for k in range(spec.max_slots):
         other = slots[k] if k < len(slots) else None
         if other is not None and other in frames:
             parts.append(np.ones(1, dtype=np.float32))
-            parts.append(local_features(spec, frames[other]))
+            parts.append(_features(spec, frames, other, memo))
         else:
             parts.append(np.zeros(1 + spec.local_dim, dtype=np.float32))
     return np.concatenate(parts)
 
 
-def global_state(spec: ObservationSpec, frames: Mapping[str, DetectorFrame]) -> np.ndarray:
-    return np.concatenate([local_features(spec, frames[i]) for i in spec.intersections])
+def global_state(spec: ObservationSpec, frames: Mapping[str, DetectorFrame],
+                 memo: dict[str, np.ndarray] | None = None) -> np.ndarray:
+    return np.concatenate([_features(spec, frames, i, memo) for i in spec.intersections])
 
 
 def reward_terms(frame: DetectorFrame, speed_limit_mps: float) -> tuple[float, float, float, float]:
