@@ -38,6 +38,7 @@ import os
 import statistics
 import time
 
+import numpy as np
 import torch
 
 from sim_node.config import load_config
@@ -150,8 +151,7 @@ def main() -> None:
     rollout_speed, rollout_decisions, core_speed = [], [], []
     for k in range(args.repeats):
         seed = episode_seed(0, k)
-        generator = torch.Generator().manual_seed(k)
-        result = run_rollout(env, actor, critic, ppo.algo, k, seed, generator, greedy=same,
+        result = run_rollout(env, actor, critic, ppo.algo, k, seed, np.random.default_rng(k), greedy=same,
                              critic_time=args.critic_time)
         rollout_speed.append(result.sim_s / result.wall_s)
         rollout_decisions.append(result.decisions / result.wall_s)

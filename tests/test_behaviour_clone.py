@@ -76,9 +76,9 @@ def test_training_rollouts_record_the_teachers_action_of_every_decision():
     actor, critic, _ = build_models(PPOConfig(), env.spec.obs_dim, env.spec.state_dim, len(env.possible_agents),
                                     len(env.deltas_s))
     try:
-        result = run_rollout(env, actor, critic, "mappo", 0, 7, torch.Generator().manual_seed(0),
+        result = run_rollout(env, actor, critic, "mappo", 0, 7, np.random.default_rng(0),
                              teacher=teacher_rules(env, "queue"))
-        plain = run_rollout(env, actor, critic, "mappo", 0, 7, torch.Generator().manual_seed(0))
+        plain = run_rollout(env, actor, critic, "mappo", 0, 7, np.random.default_rng(0))
     finally:
         env.close()
     for with_labels, without in zip(result.trajectories, plain.trajectories):

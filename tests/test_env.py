@@ -9,7 +9,7 @@ from pettingzoo.test import parallel_api_test
 
 from sim_node.simulation import Simulation
 from trainer.env import CorridorEnv, EnvConfig
-from trainer.mappo import PPOConfig, build_models
+from trainer.mappo import PPOConfig, build_models, evaluate_values
 from trainer.train import run_rollout
 from tsc_ros.observation import reward
 
@@ -171,7 +171,7 @@ def test_trainer_transitions_are_the_semi_mdp_intervals_between_an_agents_decisi
     actor, critic, _ = build_models(ppo, env.spec.obs_dim, env.spec.state_dim,
                                     len(env.possible_agents), len(env.deltas_s))
     try:
-        result = run_rollout(env, actor, critic, "mappo", 0, 1003, torch.Generator().manual_seed(0))
+        result = run_rollout(env, actor, critic, "mappo", 0, 1003, np.random.default_rng(0))
     finally:
         env.close()
     end_s = max(recorded)
@@ -186,7 +186,11 @@ def test_trainer_transitions_are_the_semi_mdp_intervals_between_an_agents_decisi
         np.testing.assert_allclose(traj.reward, expected, rtol=1e-9, atol=1e-9)
         assert traj.state.shape == (len(traj), env.spec.state_dim)
         assert not traj.done.any()      # the time limit truncates; it never terminates
+        # the values, computed in one batch after the episode, are the critic's at each decision
+        one_by_one = [evaluate_values(critic, traj.state[k:k + 1], traj.agent_index)[0] for k in range(len(traj))]
+        np.testing.assert_allclose(traj.value, one_by_one, rtol=1e-5, atol=1e-5)
     assert result.decisions == sum(len(t) for t in result.trajectories)
+    assert len({t.agent_index for t in result.trajectories}) == len(env.possible_agents)
 
 
 def test_volume_range_draws_each_episodes_volume_from_its_seed_and_scales_the_demand():

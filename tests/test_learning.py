@@ -4,9 +4,11 @@ settings beats the policy it starts from.
 The net is tests/byo_nets.py's two-signal city with a heavy main road (1800 veh/h each way) and
 light side streets, whose own programs split the greens about evenly. With `--init-keep-prob
 0.5` the untrained greedy policy keeps every green, i.e. runs the net's own programs, which is
-what `--controller fixed` runs; 40 training episodes of the 900-s window must cut its ATT by
-at least 15 % (measured on evaluation seed 0: 130.6 -> 87.6 s with training seed 0, 87.2 s with
-training seed 1; 16 episodes were not enough to move the greedy policy off its keep prior).
+what `--controller fixed` runs; 60 training episodes of the 900-s window must cut its ATT by
+at least 15 %. Measured on evaluation seed 0 (fixed: 130.6 s), with rollouts sampling on the
+numpy actor: 83.5 and 89.5 s after 60 episodes with training seeds 0 and 1; after 40 episodes
+124.0, 99.2, 87.1, 86.1 and 89.7 s with training seeds 0-4 (40 is too few to be safe from an
+unlucky draw; 16 did not move the greedy policy off its keep prior).
 """
 from __future__ import annotations
 
@@ -24,7 +26,7 @@ def test_a_short_from_scratch_run_beats_the_policy_it_starts_from(tmp_path):
     build_city(tmp_path, main_vph=1800, side_vph=150)
     config = str(city_yaml(tmp_path))
     run = tmp_path / "run"
-    assert train([config, *RECIPE, "--turning", "static", "--episodes", "40", "--workers", "2",
+    assert train([config, *RECIPE, "--turning", "static", "--episodes", "60", "--workers", "2",
                   "--seed", "0", "--eval-seeds", "0", "--out", str(run)]) == 0
     att = {}
     for controller, extra in (("fixed", []), ("rl", ["--policy", str(run)])):

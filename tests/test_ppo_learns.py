@@ -178,3 +178,42 @@ def test_the_behaviour_cloning_anchor_pulls_the_policy_to_the_teacher_and_needs_
     with pytest.raises(ValueError, match="teacher actions and some do not"):
         merge_trajectories([AgentTransitions(**trajectory), AgentTransitions(**trajectory, teacher_action=teacher)],
                            cfg)
+
+
+def test_rollout_sampling_on_the_numpy_actor_matches_the_torch_actor():
+    """Rollouts sample on the deployed numpy forward pass; the update recomputes log-probs with
+    the torch actor: both give the same log-probabilities and the same greedy action (masks
+    included), and sampling follows the probabilities and never picks a masked action."""
+    from trainer.mappo import act, numpy_actor, sample_actions
+
+    actor, _, _ = build_models(PPOConfig(), 12, 20, 3, 9)
+    with torch.no_grad():
+        for param in actor.parameters():
+            param.add_(torch.randn(param.shape, generator=torch.Generator().manual_seed(3)) * 0.5)
+    actor.set_input_normalisation(np.full((3, 12), 0.2), np.full((3, 12), 0.7))
+    policy = numpy_actor(actor)
+    rng = np.random.default_rng(0)
+    obs = rng.normal(size=(64, 12)).astype(np.float32)
+    index = rng.integers(0, 3, size=64)
+    mask = rng.random((64, 9)) < 0.6
+    mask[:, 4] = True                                   # keep is always allowed
+    for m in (None, mask):
+        greedy_np, lp_np = sample_actions(policy, obs, index, True, None, mask=m)
+        greedy_t, lp_t = act(actor, obs, index, True, None, mask=m)
+        assert np.array_equal(greedy_np, greedy_t)
+        assert np.allclose(lp_np, lp_t, atol=1e-5)
+    drawn, lp = sample_actions(policy, obs, index, False, np.random.default_rng(1), mask=mask)
+    assert mask[np.arange(64), drawn].all()
+    _, lp_torch = act(actor, obs, index, False, torch.Generator().manual_seed(0), mask=mask)
+    with torch.no_grad():     # the sampled actions' log-probs as the update recomputes them
+        from trainer.mappo import masked_log_softmax
+        full = masked_log_softmax(actor(torch.as_tensor(obs), torch.as_tensor(index)), torch.as_tensor(mask))
+    assert np.allclose(lp, full[np.arange(64), drawn].numpy(), atol=1e-5)
+    # frequencies follow the probabilities: one state, many draws
+    one = np.repeat(obs[:1], 20000, axis=0)
+    picks, _ = sample_actions(policy, one, np.repeat(index[:1], 20000), False, np.random.default_rng(2),
+                              mask=np.repeat(mask[:1], 20000, axis=0))
+    expected = np.exp(full[0].numpy().astype(np.float64))
+    assert np.allclose(np.bincount(picks, minlength=9) / 20000, expected, atol=0.015)
+    with pytest.raises(ValueError, match="numpy Generator"):
+        sample_actions(policy, obs, index, False, None)

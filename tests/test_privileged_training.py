@@ -118,7 +118,7 @@ def test_masked_rollouts_never_take_an_alias_and_the_update_keeps_their_log_prob
     with torch.no_grad():                      # make -8 s the favourite everywhere
         actor.layers[-1].bias[list(env.deltas_s).index(-8)] = 5.0
     try:
-        result = run_rollout(env, actor, critic, "mappo", 0, 5, torch.Generator().manual_seed(1),
+        result = run_rollout(env, actor, critic, "mappo", 0, 5, np.random.default_rng(1),
                              critic_time=True)
     finally:
         env.close()
@@ -173,7 +173,7 @@ def test_critic_epochs_give_the_critic_more_steps_than_the_actor():
     env = CorridorEnv(EnvConfig(duration_s=200))
     cfg, actor, critic, optimisers = _models(env, update_epochs=2, critic_epochs=7, num_minibatches=2)
     try:
-        result = run_rollout(env, actor, critic, "mappo", 0, 7, torch.Generator().manual_seed(2),
+        result = run_rollout(env, actor, critic, "mappo", 0, 7, np.random.default_rng(2),
                              critic_time=True)
     finally:
         env.close()

@@ -31,7 +31,7 @@ import torch.nn.functional as F
 from torch import nn
 
 # pad_observation is re-exported: rollouts pad with the very helper the controller nodes use.
-from tsc_ros.policy import FORMAT_VERSION, layer_shapes, pad_observation, save_artifact
+from tsc_ros.policy import FORMAT_VERSION, NumpyActor, layer_shapes, pad_observation, save_artifact
 
 __all__ = [
     "PPOConfig", "Actor", "Critic", "ValueNorm", "Optimisers", "build_models", "critic_input",
@@ -505,6 +505,36 @@ def masked_log_softmax(logits: torch.Tensor, mask: torch.Tensor | None) -> torch
     if mask is not None:
         logits = logits.masked_fill(~mask, MASKED_LOGIT)
     return torch.log_softmax(logits, dim=-1)
+
+
+def numpy_actor(actor: Actor) -> NumpyActor:
+    """The deployed forward pass (tsc_ros.policy.NumpyActor, float64 over the artifact's float32
+    weights) with `actor`'s current weights and normalisation: what a rollout samples from, so
+    the behaviour policy is exactly what the controllers run once the actor is exported."""
+    return NumpyActor(actor_weights(actor), actor.input_mean.detach().cpu().numpy(),
+                      actor.input_std.detach().cpu().numpy())
+
+
+def sample_actions(policy: NumpyActor, obs_batch: np.ndarray, agent_index: np.ndarray, greedy: bool,
+                   rng: np.random.Generator | None, mask: np.ndarray | None = None
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """`act` on the numpy actor (a rollout's per-decision call: no torch): (action (B,) int64,
+    log_prob (B,) float64). Sampling inverts the CDF at one uniform draw of `rng` per row;
+    `mask` and greedy ties as `act`."""
+    logits = np.atleast_2d(policy.logits(obs_batch, agent_index))
+    if mask is not None:
+        logits = np.where(np.asarray(mask, dtype=bool), logits, MASKED_LOGIT)
+    z = logits - logits.max(axis=-1, keepdims=True)
+    log_probs = z - np.log(np.exp(z).sum(axis=-1, keepdims=True))
+    if greedy:
+        action = log_probs.argmax(axis=-1)
+    else:
+        if rng is None:
+            raise ValueError("sample_actions: sampling needs a numpy Generator (pass greedy=True to argmax)")
+        cdf = np.cumsum(np.exp(log_probs), axis=-1)
+        u = rng.random(len(cdf)) * cdf[:, -1]
+        action = (cdf > u[:, None]).argmax(axis=-1)     # a masked action adds 0 to the CDF: never chosen
+    return action.astype(np.int64), log_probs[np.arange(len(action)), action]
 
 
 @torch.no_grad()

@@ -25,8 +25,10 @@ hour's end at 0, so that last transition is terminal (done = 1). GAE discounts w
 (`trainer.mappo.semi_mdp_gae`).
 
 Seeds. Training episode e of run seed S uses SUMO and turning-ratio seed 1000 + 10000 S + e
-(never the evaluation seeds 0..999), and its action sampling a generator seeded from (S, e), so
-an episode's rollout depends only on the weights it is given, not on which worker runs it.
+(never the evaluation seeds 0..999), and its action sampling a numpy generator seeded from (S, e),
+so an episode's rollout depends only on the weights it is given, not on which worker runs it.
+Rollouts sample from the numpy actor the controllers run (`trainer.mappo.numpy_actor`); the
+update recomputes the log-probabilities with the torch actor (the same function in float32).
 Training uses the config's first scenario (the corridor's peak hour: the paper trains on the peak
 hour; a route-file net's `routes`), and with `--scenario-mix` others of the config for a share of
 the episodes; the final evaluation runs every scenario of the config.
@@ -73,7 +75,7 @@ from trainer.env import (ACTION_MASKS, CRITIC_STATES, REWARDS, TURNING_STRATEGIE
                          valid_scenario_mix, valid_volume_range)
 from trainer.mappo import (ALGOS, Actor, AgentTransitions, PPOConfig, act, build_models,
                            critic_input, evaluate_values, export_actor, merge_trajectories,
-                           ppo_update)
+                           numpy_actor, ppo_update, sample_actions)
 from tsc_ros.actions import ACTION_SETS
 from tsc_ros.observation import SCOPES
 from tsc_ros.policy import PolicyArtifactError, PolicyMismatchError, write_evaluation
@@ -161,15 +163,19 @@ def greedy_actions(env: CorridorEnv, actor: Actor, obs: dict, infos: dict) -> di
 
 
 def run_rollout(env: CorridorEnv, actor: Actor, critic, algo: str, episode: int, seed: int,
-                generator: torch.Generator | None, greedy: bool = False, critic_time: bool = False,
+                rng: np.random.Generator | None, greedy: bool = False, critic_time: bool = False,
                 teacher: dict | None = None) -> EpisodeResult:
     """One episode with the given networks; each agent's decisions become one trajectory.
+    Actions are sampled from `rng` on the numpy actor the controllers run (`numpy_actor`); the
+    critic's values of every decision and of the episode's end are computed in one batch after
+    the episode (the same networks throughout, so the same values as per decision).
     `teacher` (agent -> tsc_ros.baselines.DeltaRule): each decision also records the rule's
     action for its state (the behaviour-cloning anchor of `--bc-coef`)."""
     started = time.perf_counter()
+    policy = numpy_actor(actor)
     obs, infos = env.reset(seed=seed)
     agents = list(env.possible_agents)
-    rows = {a: {k: [] for k in ("obs", "state", "action", "log_prob", "value", "reward", "duration",
+    rows = {a: {k: [] for k in ("obs", "state", "action", "log_prob", "critic_in", "reward", "duration",
                                 "teacher_action", "mask")} for a in agents}
     open_reward: dict[str, float | None] = {a: None for a in agents}   # None: no open transition
     total_return, decisions = 0.0, 0
@@ -179,10 +185,9 @@ def run_rollout(env: CorridorEnv, actor: Actor, critic, algo: str, episode: int,
         if due:
             observations, index, state = decision_inputs(env, algo, obs, due, critic_time)
             masks = decision_masks(env, due)
-            chosen, log_prob = act(actor, observations, index, greedy, generator, mask=masks)
+            chosen, log_prob = sample_actions(policy, observations, index, greedy, rng, mask=masks)
             inputs = critic_input(algo, observations, None if state is None else
                                   np.tile(state, (len(due), 1)))
-            values = evaluate_values(critic, inputs, index)
             for k, a in enumerate(due):
                 r = rows[a]
                 r["obs"].append(observations[k])
@@ -194,7 +199,7 @@ def run_rollout(env: CorridorEnv, actor: Actor, critic, algo: str, episode: int,
                 if masks is not None:
                     r["mask"].append(masks[k])
                 r["log_prob"].append(float(log_prob[k]))
-                r["value"].append(float(values[k]))
+                r["critic_in"].append(inputs[k])
                 open_reward[a] = 0.0
                 actions[a] = int(chosen[k])
             decisions += len(due)
@@ -212,7 +217,12 @@ def run_rollout(env: CorridorEnv, actor: Actor, critic, algo: str, episode: int,
     end_obs, end_index, end_state = decision_inputs(env, algo, obs, agents, critic_time)
     end_inputs = critic_input(algo, end_obs, None if end_state is None else
                               np.tile(end_state, (len(agents), 1)))
-    last_values = evaluate_values(critic, end_inputs, end_index)
+    counts = [len(rows[a]["critic_in"]) for a in agents]
+    all_values = evaluate_values(
+        critic, np.concatenate([np.stack(rows[a]["critic_in"]) for a, n in zip(agents, counts) if n] + [end_inputs]),
+        np.concatenate([np.full(n, k, dtype=np.int64) for k, n in enumerate(counts) if n] + [end_index]))
+    bounds = np.cumsum([0] + counts)
+    last_values = all_values[bounds[-1]:]
     metrics = env.metrics()
     trajectories = []
     for k, a in enumerate(agents):
@@ -228,7 +238,7 @@ def run_rollout(env: CorridorEnv, actor: Actor, critic, algo: str, episode: int,
             done[-1] = 1.0
         trajectories.append(AgentTransitions(
             agent_index=k, obs=np.stack(r["obs"]), action=np.array(r["action"]),
-            log_prob=np.array(r["log_prob"]), value=np.array(r["value"]),
+            log_prob=np.array(r["log_prob"]), value=all_values[bounds[k]:bounds[k + 1]],
             reward=np.array(r["reward"]), duration=np.array(r["duration"]),
             done=done, last_value=float(last_values[k]),
             state=np.stack(r["state"]) if r["state"] else None,
@@ -375,9 +385,9 @@ def _worker_rollout(task: tuple) -> EpisodeResult:
     w = _WORKER
     w["actor"].load_state_dict(actor_state)
     w["critic"].load_state_dict(critic_state)
-    generator = torch.Generator().manual_seed(sampling_seed(run_seed, episode))
+    rng = np.random.default_rng(sampling_seed(run_seed, episode))
     return run_rollout(w["env"], w["actor"], w["critic"], w["ppo"].algo, episode,
-                       episode_seed(run_seed, episode), generator, critic_time=w["critic_time"],
+                       episode_seed(run_seed, episode), rng, critic_time=w["critic_time"],
                        teacher=w["teacher"])
 
 
