@@ -166,3 +166,54 @@ def test_one_worker_and_two_workers_train_the_same_policy(tmp_path):
             np.testing.assert_array_equal(a[name], b[name])
     manifest = json.loads((one / "manifest.json").read_text())
     assert manifest["action_set"]["masking"] == "aliases"
+
+
+def test_select_every_exports_the_best_check_and_resumes_with_its_checks(tmp_path):
+    """--select-every: greedy checks on the selection seeds (never report seeds) between updates;
+    the exported actor is the best check's; a resumed run keeps the checks and ends as the
+    straight run does."""
+    import torch
+
+    common = ("--duration", "120", "--eval-duration", "120", "--workers", "1", "--episodes-per-update", "2",
+              "--eval-seeds", "0", "--select-every", "2", "--select-seeds", "1", "--select-scenarios", "peak,offpeak",
+              "--init-keep-prob", "0.5",
+              "--lr", "3e-3", "--seed", "3")
+    straight = tmp_path / "straight"
+    done = train(straight, "--episodes", "6", *common)
+    checks = list(csv.DictReader(open(straight / "selection.csv")))
+    assert [int(c["episode"]) for c in checks] == [2, 4, 6]
+    assert {"peak_att_s", "offpeak_att_s", "score_att_s"} <= set(checks[0])
+    scores = [float(c["score_att_s"]) for c in checks]
+    for c in checks:
+        assert float(c["score_att_s"]) == pytest.approx((float(c["peak_att_s"]) + float(c["offpeak_att_s"])) / 2,
+                                                        rel=1e-5)
+    manifest = json.loads((straight / "manifest.json").read_text())
+    chosen = manifest["evaluation"]["selection"]
+    assert chosen["seeds"] == [100] and chosen["checks"] == 3 and chosen["every_episodes"] == 2
+    assert chosen["scenarios"] == ["peak", "offpeak"]
+    assert chosen["episode"] == int(checks[int(np.argmin(scores))]["episode"])
+    assert f"episode {chosen['episode']}" in done.stdout
+    # the artifact holds the best check's weights
+    best = torch.load(straight / "checkpoint.pt", weights_only=False)["best"]
+    weights = np.load(straight / "actor.npz")
+    for name in ("layers.0.weight", "layers.2.bias"):
+        np.testing.assert_array_equal(weights[name], best["actor"][name].numpy().astype(np.float32))
+    # interrupted after 4 episodes and resumed: the same checks and the same exported actor
+    resumed = tmp_path / "resumed"
+    train(resumed, "--episodes", "4", *common)
+    train(resumed, "--episodes", "6", "--resume", *common)
+    assert (resumed / "selection.csv").read_text() == (straight / "selection.csv").read_text()
+    again = np.load(resumed / "actor.npz")
+    for name in weights.files:
+        np.testing.assert_array_equal(again[name], weights[name])
+
+
+def test_select_every_must_fit_the_updates_and_seeds_need_it(tmp_path):
+    done = train(tmp_path / "a", "--episodes", "4", "--workers", "1", "--episodes-per-update", "2",
+                 "--select-every", "3", check=False)
+    assert done.returncode == 2 and "--select-every 3" in done.stderr and "multiple" in done.stderr
+    done = train(tmp_path / "b", "--episodes", "4", "--select-seeds", "3", check=False)
+    assert done.returncode == 2 and "--select-seeds needs --select-every" in done.stderr
+    done = train(tmp_path / "c", "--episodes", "2", "--select-every", "2", "--select-scenarios", "peak,rush", check=False)
+    assert done.returncode == 2 and "--select-scenarios='peak,rush'" in done.stderr and "offpeak" in done.stderr
+    assert not any((tmp_path / d).exists() for d in "abc")

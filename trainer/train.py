@@ -33,6 +33,14 @@ Training uses the config's first scenario (the corridor's peak hour: the paper t
 hour; a route-file net's `routes`), and with `--scenario-mix` others of the config for a share of
 the episodes; the final evaluation runs every scenario of the config.
 
+Checkpoint selection (`--select-every K [--select-seeds N] [--select-scenarios A,B]`, off by
+default): every K episodes and after the last update the greedy policy is exported as the
+controllers load it and evaluated on selection seeds 100..100+N-1 (never a report seed) in the
+selection scenarios; the actor of the lowest mean ATT over them is exported instead of the
+last one, `selection.csv` lists every check, and the manifest's `evaluation.selection` says
+which episode was kept. The checks and the best actor are in the checkpoint, so `--resume`
+continues them.
+
 Beyond the paper's plain MAPPO (docs/training.md says why each exists and what it changed):
 reward centering (`--reward-centering`, on by default), a keep-the-green prior for the untrained
 actor (`--init-keep-prob`), input normalisation from warm-up episodes (`--obs-norm warmup`), a
@@ -82,7 +90,7 @@ from tsc_ros.policy import PolicyArtifactError, PolicyMismatchError, write_evalu
 from tsc_ros.rl_controller import policy_expectations
 
 TRAIN_SEED_BASE = 1000
-DERIVED_ARGS = ("config_path", "train_scenario", "eval_scenarios")   # set from the config, not options
+DERIVED_ARGS = ("config_path", "train_scenario", "eval_scenarios", "select_scenario_names")   # set from the config, not options
 CHECKPOINT_FILE = "checkpoint.pt"
 CSV_FILE = "training.csv"
 CURVE_FILE = "learning_curve.png"
@@ -92,6 +100,8 @@ WARMUP_EPISODE = 9_000      # episode index of the --obs-norm warm-up episodes (
 TEACHER_EPISODE = 8_000     # episode index of the --bc-episodes teacher episodes (seeds 9000+...)
 DAGGER_EPISODE = 7_000      # episode index of the --bc-dagger episodes (seeds 8000+...)
 # arguments that may differ between a run and its --resume (everything else must match)
+SELECT_SEED_BASE = 100       # selection seeds: above the report seeds 0..99 (--eval-seeds <= 100)
+SELECTION_FILE = "selection.csv"
 RESUMABLE = {"episodes", "resume", "workers", "eval_seeds", "eval_duration", "out", "backend", "ray_address"}
 
 
@@ -478,6 +488,16 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                     help="simulated s of each final evaluation episode (default: as --duration's default, the config's window)")
     ap.add_argument("--eval-seeds", type=int, default=5,
                     help="final greedy evaluation seeds 0..K-1 per scenario (0: none)")
+    ap.add_argument("--select-every", type=int, default=None, metavar="K",
+                    help="every K training episodes (a multiple of --episodes-per-update) and at the end, "
+                         "evaluate the greedy policy on the selection seeds in every scenario of the config, and "
+                         "export the best (lowest mean ATT over the scenarios) instead of the last (default: off)")
+    ap.add_argument("--select-scenarios", default=None, metavar="A,B",
+                    help="with --select-every: the scenarios the checks run (default: every scenario of the "
+                         "config, as the final evaluation)")
+    ap.add_argument("--select-seeds", type=int, default=None, metavar="N",
+                    help=f"with --select-every: selection seeds {SELECT_SEED_BASE}..{SELECT_SEED_BASE}+N-1, never a "
+                         f"report seed (default 5)")
     args = ap.parse_args(argv)
     for name, ok in (("--episodes", args.episodes >= 1), ("--duration", args.duration is None or args.duration >= 60),
                      ("--workers", 1 <= args.workers <= (2 if args.backend == "local" else 4096)),
@@ -492,7 +512,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                      ("--bc-dagger", 0 <= args.bc_dagger <= 100),
                      ("--bc-coef", 0 <= args.bc_coef <= 100),
                      ("--volume-range", valid_volume_range(args.volume_range)),
-                     ("--bc-volume-range", valid_volume_range(args.bc_volume_range))):
+                     ("--bc-volume-range", valid_volume_range(args.bc_volume_range)),
+                     ("--select-every", args.select_every is None or args.select_every >= 1),
+                     ("--select-seeds", args.select_seeds is None or 1 <= args.select_seeds <= 100)):
         if not ok:
             ap.error(f"{name} = {getattr(args, name[2:].replace('-', '_'))}: out of range")
     if backend_options_error(args):
@@ -506,6 +528,12 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         ap.error(f"--critic-state {args.critic_state} needs --algo mappo (the IPPO critic sees the actor's observation)")
     if args.episodes_per_update is None:
         args.episodes_per_update = args.workers
+    for name in ("select_seeds", "select_scenarios"):
+        if getattr(args, name) is not None and args.select_every is None:
+            ap.error(f"--{name.replace('_', '-')} needs --select-every (when to check)")
+    if args.select_every is not None and args.select_every % args.episodes_per_update:
+        ap.error(f"--select-every {args.select_every}: not a multiple of --episodes-per-update "
+                 f"{args.episodes_per_update} (checks run between updates)")
     return args
 
 
@@ -693,6 +721,36 @@ def final_evaluation(args, out: Path) -> dict:
     return result
 
 
+def selection_check(args, actor: Actor, env: CorridorEnv, command: str, out: Path) -> dict:
+    """The greedy policy of `actor` now, exported as the controllers load it (into
+    out/selection/) and run by trainer.evaluate on the selection seeds in each selection
+    scenario: {"<scenario>_att_s": mean ATT, ..., "score_att_s": their mean}."""
+    from sim_node.episode import EpisodeSpec
+    from trainer.evaluate import evaluate
+
+    candidate = out / "selection"
+    export_actor(actor, candidate, manifest_for(args, env, command))
+    seeds = range(SELECT_SEED_BASE, SELECT_SEED_BASE + (args.select_seeds or 5))
+    actuation = parse_actuation(args.actuation, "--actuation")
+    row = {}
+    for scenario in args.select_scenario_names:
+        specs = [EpisodeSpec(str(args.config_path), "rl", scenario, k, args.eval_duration, policy=str(candidate),
+                             actuation=actuation) for k in seeds]
+        row[f"{scenario}_att_s"] = float(np.mean([r["att_s"] for r in evaluate(specs, args.workers)]))
+    row["score_att_s"] = float(np.mean(list(row.values())))
+    return row
+
+
+def write_selection(path: Path, checks: list[dict]) -> None:
+    tmp = path.with_suffix(".csv.tmp")
+    with open(tmp, "w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=list(checks[0]))
+        writer.writeheader()
+        for row in checks:
+            writer.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in row.items()})
+    os.replace(tmp, path)
+
+
 def train(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     args = parse_args(argv)
@@ -705,6 +763,13 @@ def train(argv: list[str] | None = None) -> int:
         args.duration = window if args.duration is None else args.duration
         args.eval_duration = window if args.eval_duration is None else args.eval_duration
         parse_actuation(args.actuation, "--actuation")
+        args.select_scenario_names = args.eval_scenarios
+        if args.select_scenarios is not None:
+            args.select_scenario_names = tuple(n.strip() for n in args.select_scenarios.split(","))
+            unknown = [n for n in args.select_scenario_names if n not in cfg.demand.scenarios]
+            if unknown or not args.select_scenario_names:
+                raise ValueError(f"--select-scenarios={args.select_scenarios!r}: expected scenarios of {cfg.path} "
+                                 f"({', '.join(cfg.demand.scenarios)})")
         noise = cfg.demand.randomization_delta if args.turning == "randomized" else 0.0
         scenario_demand(cfg, network, args.train_scenario, duration_s=args.duration,
                         turning_noise=noise)   # refuses what the demand cannot honour
@@ -730,6 +795,8 @@ def train(argv: list[str] | None = None) -> int:
     checkpoint_path = out / CHECKPOINT_FILE
     command = command_line(argv)
     rows: list[dict] = []
+    checks: list[dict] = []          # --select-every: every check, and the best actor so far
+    best: dict | None = None
     update, elapsed_before = 0, 0.0
     fixed_args = {k: v for k, v in vars(args).items() if k not in RESUMABLE and k not in DERIVED_ARGS}
     if args.resume:
@@ -747,6 +814,7 @@ def train(argv: list[str] | None = None) -> int:
         optimisers.critic.load_state_dict(ck["critic_optim"])
         optimisers.shuffle.set_state(ck["shuffle"])
         rows, update, elapsed_before = ck["rows"], ck["update"], ck["elapsed_s"]
+        checks, best = ck.get("selection", []), ck.get("best")
         command = ck.get("command", "(first command not recorded)") + " && " + command_line(argv)
     elif checkpoint_path.exists():
         print(f"error: {out} already holds a run (use --resume, or another --out)", file=sys.stderr)
@@ -840,10 +908,20 @@ def train(argv: list[str] | None = None) -> int:
                                 f"ATT {np.mean([r.metrics['att_s'] for r in results]):.1f}s "
                                 f"elapsed {elapsed / 60:.1f}min")
             write_csv(out / CSV_FILE, rows)
+            if args.select_every and (len(rows) % args.select_every == 0 or update == n_updates):
+                check = {"episode": len(rows), **selection_check(args, actor, env, command, out)}
+                checks.append(check)
+                if best is None or check["score_att_s"] < best["score_att_s"]:
+                    best = {"episode": len(rows), "score_att_s": check["score_att_s"],
+                            "actor": {k: v.clone() for k, v in actor.state_dict().items()}}
+                write_selection(out / SELECTION_FILE, checks)
+                for key, value in check.items():
+                    if key != "episode":
+                        writer.add_scalar(f"selection/{key}", value, len(rows))
             ck = {"args": fixed_args, "actor": actor.state_dict(), "critic": critic.state_dict(),
                   "actor_optim": optimisers.actor.state_dict(), "critic_optim": optimisers.critic.state_dict(),
                   "shuffle": optimisers.shuffle.get_state(), "rows": rows, "update": update,
-                  "elapsed_s": elapsed, "command": command}
+                  "elapsed_s": elapsed, "command": command, "selection": checks, "best": best}
             torch.save(ck, out / (CHECKPOINT_FILE + ".tmp"))
             os.replace(out / (CHECKPOINT_FILE + ".tmp"), checkpoint_path)
     bar.close()
@@ -853,9 +931,18 @@ def train(argv: list[str] | None = None) -> int:
     plot_learning_curve(rows, out / CURVE_FILE,
                         f"{args.algo} {args.scope} {args.turning} {args.action_set}, seed {args.seed}, "
                         f"{len(rows)} episodes of {args.duration} s, {train_wall_s / 60:.1f} min")
-    export_actor(actor, out, manifest_for(args, env, command))
     evaluation = {"train_wall_s": round(train_wall_s, 1), "train_episodes": len(rows),
                   "train_seeds": [rows[0]["seed"], rows[-1]["seed"]]}
+    if best is not None:      # --select-every: the best check's actor, not the last
+        actor.load_state_dict(best["actor"])
+        evaluation["selection"] = {
+            "seeds": list(range(SELECT_SEED_BASE, SELECT_SEED_BASE + (args.select_seeds or 5))),
+            "scenarios": list(args.select_scenario_names),
+            "every_episodes": args.select_every, "checks": len(checks), "episode": best["episode"],
+            "score_att_s": round(best["score_att_s"], 3), "file": SELECTION_FILE}
+        print(f"selection: the actor of episode {best['episode']} (mean ATT {best['score_att_s']:.1f} s on the "
+              f"selection seeds, best of {len(checks)} checks)")
+    export_actor(actor, out, manifest_for(args, env, command))
     print(f"trained {len(rows)} episodes in {train_wall_s / 60:.1f} min; policy in {out}")
     if args.eval_seeds:
         evaluation.update(final_evaluation(args, out))
