@@ -39,8 +39,9 @@ from sim_node.timing import NODE_CONTROLLERS
 from trainer.evaluate import EpisodeSpec, run_episode
 
 REPOSITORY = Path(__file__).resolve().parent.parent
-RATIO_TARGET = 0.6
-P99_TARGET_MS = 5.0
+RATIO_TARGET = 0.8          # the speed issue's targets: lockstep at 0.8 of the offline core,
+P99_TARGET_MS = 2.0         # decision latency p99 <= 2 ms and never above 20 ms
+MAX_TARGET_MS = 20.0
 RECORDER_TARGET = 0.9
 
 
@@ -106,12 +107,13 @@ def main(argv: list[str] | None = None) -> int:
           f"offline and lockstep ROS alternating")
     print(f"{'run':<5} {'offline sim s/wall s':>21} {'ROS sim s/wall s':>17} {'ratio':>6} "
           f"{'latency median ms':>18} {'p99 ms':>7} {'max ms':>7} {'decisions':>9} {'missed':>6}")
-    ratios, p99s = [], []
+    ratios, p99s, maxes = [], [], []
     for k, report in enumerate(ros):
         base = (offline[k] + offline[k + 1]) / 2
         ratio = report["sim_s_per_wall_s"] / base
         ratios.append(ratio)
         p99s.append(report["decision_latency_p99_ms"])
+        maxes.append(report["decision_latency_max_ms"])
         print(f"{k:<5} {base:>21.0f} {report['sim_s_per_wall_s']:>17.0f} {ratio:>6.2f} "
               f"{report['decision_latency_median_ms']:>18.2f} {report['decision_latency_p99_ms']:>7.2f} "
               f"{report['decision_latency_max_ms']:>7.2f} {report['decision_latency_count']:>9} "
@@ -128,7 +130,8 @@ def main(argv: list[str] | None = None) -> int:
     ratio, p99 = statistics.median(ratios), statistics.median(p99s)
     print(f"median ratio {ratio:.2f} (target >= {RATIO_TARGET}: {'met' if ratio >= RATIO_TARGET else 'NOT met'}); "
           f"median p99 latency {p99:.2f} ms (target <= {P99_TARGET_MS:g} ms: "
-          f"{'met' if p99 <= P99_TARGET_MS else 'NOT met'}); metrics "
+          f"{'met' if p99 <= P99_TARGET_MS else 'NOT met'}); worst latency {max(maxes):.2f} ms (target <= "
+          f"{MAX_TARGET_MS:g} ms: {'met' if max(maxes) <= MAX_TARGET_MS else 'NOT met'}); metrics "
           f"{'identical to offline' if identical else 'DIFFER from offline'}")
     return 0 if identical else 1
 
