@@ -13,6 +13,12 @@ whole bringup run, start-up included), decisions and missed decisions, plan time
 latency, invariant violations, and the participant count against the Fast DDS profile's
 maxInitialPeersRange (a participant only announces itself to that many participant ids).
 
+Beside it, in the same run, the offline core (`trainer.evaluate.run_episode`) simulates the same
+grid, controller, scenario, seed and duration, once before bringup and once after (the median
+of the two); printed: the sim node's simulated s per wall s over the core's, against the speed
+issue's target of 0.5, and the decision latency p99 against its target of 5 ms (the targets are
+reported, not enforced). `--no-offline` skips the core's runs.
+
 Exit status 0 when bringup exits 0 with no missed decision and no invariant violation, else 1.
 """
 from __future__ import annotations
@@ -35,7 +41,10 @@ from sim_node.invariants import check_state_log    # noqa: E402
 from sim_node.network import load_network          # noqa: E402
 from sim_node.timing import NODE_CONTROLLERS        # noqa: E402
 from tsc_ros.rosenv import FASTDDS_PROFILE         # noqa: E402
-from trainer.evaluate import write_json          # noqa: E402
+from trainer.evaluate import EpisodeSpec, run_episode, write_json   # noqa: E402
+
+RATIO_TARGET = 0.5       # the speed issue's: lockstep through ROS at half the offline core's pace
+P99_TARGET_MS = 5.0
 
 
 def peers_range() -> int:
@@ -56,6 +65,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="passed to bringup (sim node on a CPU of its own)")
     ap.add_argument("--keep", default=None, metavar="DIR", help="keep the log, report and state log here")
     ap.add_argument("--json", default=None, metavar="PATH|-", help="also write the figures as JSON")
+    ap.add_argument("--offline", action=argparse.BooleanOptionalAction, default=True,
+                    help="run the offline core on the same grid before and after bringup (default on)")
     args = ap.parse_args(argv)
 
     cfg = load_config(args.config)
@@ -70,6 +81,14 @@ def main(argv: list[str] | None = None) -> int:
                     "--mode", "lockstep", "--plan-timeout", str(args.plan_timeout), "--metrics-period", "0",
                     "--handshake-timeout", "120", "--report", str(report_path), "--state-log", str(state_log),
                     "--pin" if args.pin else "--no-pin"]
+    spec = EpisodeSpec(str(cfg.path), args.controller, args.scenario, args.seed, args.duration)
+
+    def offline_speed() -> float:
+        began = time.perf_counter()
+        run_episode(spec)
+        return args.duration / (time.perf_counter() - began)
+
+    offline = [offline_speed()] if args.offline else []
     start = time.perf_counter()
     with open(log_path, "w") as log:
         try:
@@ -84,6 +103,8 @@ def main(argv: list[str] | None = None) -> int:
               f"({log_path}):\n{log_path.read_text()[-4000:]}", file=sys.stderr)
         return 1
     report = json.loads(report_path.read_text())
+    if args.offline:
+        offline.append(offline_speed())
     violations = check_state_log(state_log, network.layouts)
     started = "started sim_node and 25" in log_path.read_text() if n_signals == 25 else None
     figures = {
@@ -101,6 +122,10 @@ def main(argv: list[str] | None = None) -> int:
         "invariant_violations": len(violations), "completed": report["completed"],
         "att_s": report["att_s"], "work_dir": str(work),
     }
+    if offline:
+        core = sorted(offline)[len(offline) // 2] if len(offline) % 2 else sum(offline) / len(offline)
+        figures.update({"offline_sim_s_per_wall_s": core, "offline_runs": offline,
+                        "ratio_sim_node_to_offline": report["sim_s_per_wall_s"] / core})
     print(f"{cfg.name}: {n_signals} signals, {participants - 1} node processes and bringup: {participants} DDS participants (the profile "
           f"announces to {figures['max_initial_peers_range']} participant ids), {args.controller}, lockstep, "
           f"{args.duration} simulated s, pin {'on' if args.pin else 'off'}")
@@ -110,6 +135,14 @@ def main(argv: list[str] | None = None) -> int:
     print(f"decisions {report['decisions']}, missed {report['missed_decisions']}, plan timeouts "
           f"{report['plan_timeouts']}, decision latency median {report['decision_latency_median_ms']:.2f} ms, "
           f"p99 {report['decision_latency_p99_ms']:.2f} ms, max {report['decision_latency_max_ms']:.2f} ms")
+    p99 = report["decision_latency_p99_ms"]
+    if offline:
+        ratio = figures["ratio_sim_node_to_offline"]
+        print(f"offline core on the same grid: {figures['offline_sim_s_per_wall_s']:.1f} simulated s per wall s "
+              f"(before and after bringup: {', '.join(f'{v:.1f}' for v in offline)}); sim node / offline core "
+              f"{ratio:.2f} (target >= {RATIO_TARGET:g}: {'met' if ratio >= RATIO_TARGET else 'NOT met'})")
+    print(f"decision latency p99 {p99:.2f} ms (target <= {P99_TARGET_MS:g} ms: "
+          f"{'met' if p99 <= P99_TARGET_MS else 'NOT met'})")
     print(f"invariant violations: {len(violations)}")
     for line in violations[:20]:
         print(f"  {line}")
