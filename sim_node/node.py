@@ -27,7 +27,8 @@ Modes (parameter `mode`):
   next green of its intersection begins (after the ending phase's yellow and all-red); the
   executor rejects a later one as ``wrong_decision``.
 
-Handshake: before the first second, the node waits (both modes, at most `handshake_timeout_s`)
+Handshake: before the first second, the node waits (both modes, at most `handshake_timeout_s`,
+then `settle_s` more while the new DDS streams finish their start-up)
 until every /<id>/green_plan has a matched publisher and every /<id>/detectors publisher has
 matched as many subscriptions as the config says controllers read it (its own controller plus
 every intersection that lists it as a neighbour). In lockstep a handshake timeout is an error
@@ -115,6 +116,7 @@ class SimNodeSettings:
     rate: float
     plan_timeout_s: float
     handshake_timeout_s: float
+    settle_s: float
     metrics_period_s: int
     report: Path | None
 
@@ -185,7 +187,7 @@ class SimNode(Node):
                            fcd_output=p["fcd_output"] or None, begin=p["begin"] or None,
                            actuation=parse_actuation(p["actuation"], "parameter actuation"))
         return SimNodeSettings(spec=spec, mode=p["mode"], rate=p["rate"], plan_timeout_s=p["plan_timeout_s"],
-                               handshake_timeout_s=p["handshake_timeout_s"],
+                               handshake_timeout_s=p["handshake_timeout_s"], settle_s=p["settle_s"],
                                metrics_period_s=p["metrics_period_s"],
                                report=Path(p["report"]) if p["report"] else None)
 
@@ -351,6 +353,11 @@ class SimNode(Node):
                  + f"; waiting up to {settings.handshake_timeout_s:g} s for the controllers of {', '.join(self.ids)}")
         handshake_start = time.monotonic()
         missing = self.wait_for_controllers(executor)
+        if settings.settle_s > 0 and not missing:
+            # Matched is not settled: without this pause the first plan of a lockstep run took about
+            # 100 ms in 7 of 12 runs (no controller answered slower than 5 ms); after 0.15-0.5 s of
+            # spinning, none of 36 runs had a decision slower than 5.4 ms (README, "On ROS 2")
+            executor.spin_until_future_complete(self._never, timeout_sec=settings.settle_s)
         handshake_s = time.monotonic() - handshake_start
         if missing:
             text = "; ".join(missing)

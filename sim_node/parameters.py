@@ -106,6 +106,8 @@ SIM_PARAMETERS = (
           lo=0.0, lo_open=True, live=True),
     Param("handshake_timeout_s", 30.0, "wall s to wait for every controller before the first second",
           lo=0.0, lo_open=True),
+    Param("settle_s", 0.25, "wall s the node spins after the handshake before the first second, so the "
+                            "new DDS streams finish their start-up (0: none)", lo=0.0),
     Param("metrics_period_s", 10, "simulated s between /corridor/metrics messages (0: off)", lo=0, live=True),
     Param("report", "", "JSON report written at the end ('': none)"),
     Param("figures_period_s", 3600, "simulated s per row of the report's ros_per_period and per "
