@@ -310,3 +310,14 @@ def test_training_with_presence_records_the_zone_and_the_policy_runs_with_it(tmp
     assert action_set["actuation"] == ["gap_out", "skip", "presence"] and action_set["presence_m"] == 30.0
     policy = load_policy_for(load_network(load_config("corridor.yaml")), out)
     assert policy.actuation == ("gap_out", "skip", "presence")
+
+
+def test_an_offline_episode_refuses_a_policy_trained_with_other_actuation(tmp_path):
+    """The offline episode and the controller node share one check (tsc_ros.rl_controller.require_actuation)."""
+    from sim_node.episode import EpisodeSpec, prepare_episode
+    from tsc_ros.decision import episode_controllers
+    policy = str(_policy_with(tmp_path, ["gap_out", "skip"]))
+    spec = EpisodeSpec("corridor.yaml", "rl", "offpeak", 0, 60, policy=policy)
+    with pytest.raises(ValueError, match="trained with local actuation gap_out,skip, the signals run none$"):
+        episode_controllers(prepare_episode(spec))
+    assert len(episode_controllers(prepare_episode(replace(spec, actuation=("gap_out", "skip"))))) == 5

@@ -123,7 +123,7 @@ class CorridorEnv(ParallelEnv):
         self.speed_limit_mps = self.network.speed_limit_mps
         self.sim: Simulation | None = None
         self.frames = {}
-        self._memo_of, self._memo_features = None, {}
+        self._features: dict[str, np.ndarray] = {}    # this second's local features (see _observations)
         self._capacity = {i: np.array([lay.edge_length_m(e) / JAM_SPACING_M for e in lay.in_edges])
                           for i, lay in self.layouts.items()}
 
@@ -180,7 +180,7 @@ class CorridorEnv(ParallelEnv):
             seed=self.episode_seed, start=self.plans[self.episode_scenario].starts, approach_truth=self._truth,
             actuation=frozenset(ec.actuation)))
         self.agents = list(self.possible_agents)
-        self.frames = self.sim.observe()
+        self.frames, self._features = self.sim.observe(), {}
         self._last_decision_s = {a: 0.0 for a in self.agents}
         rewards = self._run_until_decision()
         self._pending_rewards = rewards     # rewards before the first decision count for no one
@@ -212,7 +212,7 @@ class CorridorEnv(ParallelEnv):
         first = True
         while not self.sim.done and (first and advance_first or not self._any_due()):
             first = False
-            self.frames = self.sim.advance()
+            self.frames, self._features = self.sim.advance(), {}
             now = self.sim.now_s
             truth = self.sim.approach_truth() if ec.reward == "approach" else None
             for agent in self.possible_agents:     # the frames themselves are built only at decisions
@@ -221,18 +221,11 @@ class CorridorEnv(ParallelEnv):
                 rewards[agent] += ec.gamma ** (now - 1.0 - self._last_decision_s[agent]) * r * ec.reward_scale
         return rewards
 
-    def _memo(self) -> dict[str, np.ndarray]:
-        """The local features of this second's frames, by intersection (observations and state
-        share them)."""
-        if self._memo_of is not self.frames:
-            self._memo_of, self._memo_features = self.frames, {}
-        return self._memo_features
-
     def _any_due(self) -> bool:
         return any(self.frames.decision_due(a) for a in self.possible_agents)
 
     def _observations(self) -> dict:
-        return {a: build_observation(self.spec, a, self.frames, self._memo()) for a in self.possible_agents}
+        return {a: build_observation(self.spec, a, self.frames, self._features) for a in self.possible_agents}
 
     def _infos(self) -> dict:
         now = self.sim.now_s
@@ -260,7 +253,7 @@ class CorridorEnv(ParallelEnv):
         return self.spec.state_dim + (extra if self.env_config.critic_state == "approach" else 0)
 
     def state(self) -> np.ndarray:
-        frames = global_state(self.spec, self.frames, self._memo())
+        frames = global_state(self.spec, self.frames, self._features)
         if self.env_config.critic_state == "frames":
             return frames
         truth = self.sim.approach_truth()

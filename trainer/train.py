@@ -68,6 +68,7 @@ import signal
 import subprocess
 import sys
 import time
+from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -599,10 +600,11 @@ CSV_COLUMNS = ("episode", "update", "seed", "return", "att_s", "awt_s", "ad_s", 
                "losses/clipfrac", "losses/explained_variance", "losses/explained_variance_fitted")
 
 
-def write_csv(path: Path, rows: list[dict]) -> None:
+def write_csv(path: Path, rows: list[dict], columns: tuple[str, ...] = CSV_COLUMNS) -> None:
+    """`rows` as CSV with `columns` (others ignored), floats to 6 significant digits, atomically."""
     tmp = path.with_suffix(".csv.tmp")
     with open(tmp, "w", newline="") as handle:
-        writer = csv.DictWriter(handle, fieldnames=CSV_COLUMNS, extrasaction="ignore")
+        writer = csv.DictWriter(handle, fieldnames=columns, extrasaction="ignore")
         writer.writeheader()
         for row in rows:
             writer.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in row.items()})
@@ -703,52 +705,44 @@ def manifest_for(args, env: CorridorEnv, command: str) -> dict:
     }
 
 
+def greedy_episodes(args, policy: Path, scenario: str, seeds: Iterable[int]) -> list[dict]:
+    """The exported artifact in `policy` run greedily by trainer.evaluate (the controllers' numpy
+    actor, the run's local actuation) on `seeds` of `scenario`: one metrics dict per seed."""
+    from sim_node.episode import EpisodeSpec
+    from trainer.evaluate import evaluate
+
+    actuation = parse_actuation(args.actuation, "--actuation")
+    return evaluate([EpisodeSpec(str(args.config_path), "rl", scenario, k, args.eval_duration, policy=str(policy),
+                                 actuation=actuation) for k in seeds], args.workers)
+
+
 def final_evaluation(args, out: Path) -> dict:
     """Greedy evaluation of the exported artifact with trainer.evaluate (seeds 0..K-1)."""
-    from sim_node.episode import EpisodeSpec
     from sim_node.metrics import summarize
-    from trainer.evaluate import evaluate
 
     result = {"seeds": list(range(args.eval_seeds)), "duration_s": args.eval_duration,
               "command": f"python -m trainer.evaluate {args.config} --controller rl --policy {out} "
                          f"--scenario SCENARIO --seeds {args.eval_seeds} --duration {args.eval_duration}"}
     for scenario in args.eval_scenarios:
-        specs = [EpisodeSpec(str(args.config_path), "rl", scenario, k, args.eval_duration, policy=str(out),
-                             actuation=parse_actuation(args.actuation, "--actuation"))
-                 for k in range(args.eval_seeds)]
-        summary = summarize("rl", scenario, evaluate(specs, args.workers))
+        summary = summarize("rl", scenario, greedy_episodes(args, out, scenario, range(args.eval_seeds)))
         result[scenario] = {k: summary[k] for k in summary if k not in ("per_seed", "controller")}
     return result
 
 
+def selection_seeds(args) -> list[int]:
+    return list(range(SELECT_SEED_BASE, SELECT_SEED_BASE + (args.select_seeds or 5)))
+
+
 def selection_check(args, actor: Actor, env: CorridorEnv, command: str, out: Path) -> dict:
     """The greedy policy of `actor` now, exported as the controllers load it (into
-    out/selection/) and run by trainer.evaluate on the selection seeds in each selection
-    scenario: {"<scenario>_att_s": mean ATT, ..., "score_att_s": their mean}."""
-    from sim_node.episode import EpisodeSpec
-    from trainer.evaluate import evaluate
-
+    out/selection/) and run on the selection seeds in each selection scenario:
+    {"<scenario>_att_s": mean ATT, ..., "score_att_s": their mean}."""
     candidate = out / "selection"
     export_actor(actor, candidate, manifest_for(args, env, command))
-    seeds = range(SELECT_SEED_BASE, SELECT_SEED_BASE + (args.select_seeds or 5))
-    actuation = parse_actuation(args.actuation, "--actuation")
-    row = {}
-    for scenario in args.select_scenario_names:
-        specs = [EpisodeSpec(str(args.config_path), "rl", scenario, k, args.eval_duration, policy=str(candidate),
-                             actuation=actuation) for k in seeds]
-        row[f"{scenario}_att_s"] = float(np.mean([r["att_s"] for r in evaluate(specs, args.workers)]))
-    row["score_att_s"] = float(np.mean(list(row.values())))
-    return row
-
-
-def write_selection(path: Path, checks: list[dict]) -> None:
-    tmp = path.with_suffix(".csv.tmp")
-    with open(tmp, "w", newline="") as handle:
-        writer = csv.DictWriter(handle, fieldnames=list(checks[0]))
-        writer.writeheader()
-        for row in checks:
-            writer.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in row.items()})
-    os.replace(tmp, path)
+    row = {f"{scenario}_att_s": float(np.mean([r["att_s"] for r in
+                                               greedy_episodes(args, candidate, scenario, selection_seeds(args))]))
+           for scenario in args.select_scenario_names}
+    return {**row, "score_att_s": float(np.mean(list(row.values())))}
 
 
 def train(argv: list[str] | None = None) -> int:
@@ -914,7 +908,7 @@ def train(argv: list[str] | None = None) -> int:
                 if best is None or check["score_att_s"] < best["score_att_s"]:
                     best = {"episode": len(rows), "score_att_s": check["score_att_s"],
                             "actor": {k: v.clone() for k, v in actor.state_dict().items()}}
-                write_selection(out / SELECTION_FILE, checks)
+                write_csv(out / SELECTION_FILE, checks, tuple(checks[0]))
                 for key, value in check.items():
                     if key != "episode":
                         writer.add_scalar(f"selection/{key}", value, len(rows))
@@ -936,7 +930,7 @@ def train(argv: list[str] | None = None) -> int:
     if best is not None:      # --select-every: the best check's actor, not the last
         actor.load_state_dict(best["actor"])
         evaluation["selection"] = {
-            "seeds": list(range(SELECT_SEED_BASE, SELECT_SEED_BASE + (args.select_seeds or 5))),
+            "seeds": selection_seeds(args),
             "scenarios": list(args.select_scenario_names),
             "every_episodes": args.select_every, "checks": len(checks), "episode": best["episode"],
             "score_att_s": round(best["score_att_s"], 3), "file": SELECTION_FILE}

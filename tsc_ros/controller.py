@@ -148,16 +148,12 @@ def _build(config: str, intersection: str, kind: str, scenario: str, policy_dir:
     if kind == "rl":
         if not policy_dir:
             raise ControllerNodeError("parameter policy is empty: controller rl needs the policy artifact directory")
-        from tsc_ros.rl_controller import load_policy_for   # numpy only; no torch
+        from tsc_ros.rl_controller import load_policy_for, require_actuation   # numpy only; no torch
         policy = load_policy_for(network, policy_dir)
         try:
-            signals = parse_actuation(actuation, "parameter actuation")
-        except ConfigError as error:
+            require_actuation(policy, parse_actuation(actuation, "parameter actuation"), "parameter actuation")
+        except ValueError as error:            # ConfigError included
             raise ControllerNodeError(str(error)) from None
-        if signals != policy.actuation:
-            raise ControllerNodeError(
-                f"policy {policy_dir}: trained with local actuation {','.join(policy.actuation) or 'none'}, "
-                f"the signals run {','.join(signals) or 'none'} (parameter actuation)")
     periods = time_of_day_plans(network, scenario, begin or None)     # to the day's end: no duration needed
     return network, layout, make_controller(kind, layout, periods[0].plan, policy, cfg.maxpressure, periods)
 

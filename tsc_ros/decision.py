@@ -54,12 +54,9 @@ def episode_controllers(episode) -> dict[str, Controller]:
         return {}
     policy = None
     if spec.controller == "rl":
-        from .rl_controller import load_policy_for   # numpy only; no torch
+        from .rl_controller import load_policy_for, require_actuation   # numpy only; no torch
         policy = load_policy_for(network, spec.policy)
-        if tuple(spec.actuation) != policy.actuation:     # what was trained is what runs
-            raise ValueError(f"policy {policy.directory}: trained with actuation "
-                             f"{','.join(policy.actuation) or 'none'}, the episode runs "
-                             f"{','.join(spec.actuation) or 'none'}")
+        require_actuation(policy, spec.actuation)
     return {i: make_controller(spec.controller, network.layouts[i], episode.plan, policy, network.config.maxpressure,
                                episode.periods) for i in network.layouts}
 

@@ -106,6 +106,16 @@ def load_policy_for(network: Network, policy_dir: str | Path | None = None) -> L
                         tuple(a for a in ACTUATIONS if a in trained))
 
 
+def require_actuation(policy: LoadedPolicy, signals: tuple[str, ...], where: str = "") -> None:
+    """What was trained is what runs: ValueError unless `signals`, the local actuation the
+    signals run, is the one `policy` was trained with (offline episodes and controller nodes
+    alike; `where` names the setting in the message)."""
+    if tuple(signals) != policy.actuation:
+        raise ValueError(f"policy {policy.directory}: trained with local actuation "
+                         f"{','.join(policy.actuation) or 'none'}, the signals run {','.join(signals) or 'none'}"
+                         + (f" ({where})" if where else ""))
+
+
 class RLController:
     """Answers one intersection's decisions with the policy's greedy Delta-t for the next green.
 
