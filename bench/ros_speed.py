@@ -1,6 +1,6 @@
 """Lockstep ROS speed against the offline core, and decision latency, in one run.
 
-    python bench/ros_speed.py [--controller fixed|maxpressure|rl] [--scenario peak]
+    python bench/ros_speed.py [--controller fixed|maxpressure|rl] [--policy DIR] [--scenario peak]
         [--duration S] [--seed S] [--repeats N] [--recorder]
 
 Offline: `trainer.evaluate.run_episode` in this process. ROS: `python -m tsc_ros.bringup ...
@@ -16,7 +16,10 @@ each ROS run is compared with the mean of the offline runs either side of it.
 writing every topic into an MCAP bag), and the recorder's cost is reported as the ratio of the
 recorded run's speed to the plain run's beside it (target >= 0.9: at most 10 % slower).
 
-Targets: ratio ROS / offline >= 0.6, p99 latency <= 5 ms. Exit status 1 if a ROS run's metrics
+`--controller rl` runs the shipped policy (or `--policy DIR`) with the local actuation it was
+trained with, on both sides.
+
+Targets (the speed issue's): ratio ROS / offline >= 0.8, p99 latency <= 2 ms, worst <= 20 ms. Exit status 1 if a ROS run's metrics
 differ from the offline ones (the lockstep promise), else 0; the targets are reported, not
 enforced, since they depend on the machine.
 """
@@ -74,7 +77,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python bench/ros_speed.py", description=__doc__.split("\n\n")[0])
     ap.add_argument("--config", default="corridor.yaml")
     ap.add_argument("--controller", default="fixed", choices=NODE_CONTROLLERS)
-    ap.add_argument("--policy", default=None, metavar="DIR")
+    ap.add_argument("--policy", default=None, metavar="DIR", help="rl: the policy (default: the shipped one)")
     ap.add_argument("--scenario", default="peak")
     ap.add_argument("--duration", type=int, default=900, metavar="S")
     ap.add_argument("--seed", type=int, default=0)
@@ -82,8 +85,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--recorder", action="store_true", help="also measure each ROS run with --record")
     args = ap.parse_args(argv)
     cfg = load_config(args.config)
-    load_network(cfg)              # build once, so neither side pays netconvert
-    spec = EpisodeSpec(str(cfg.path), args.controller, args.scenario, args.seed, args.duration, policy=args.policy)
+    network = load_network(cfg)    # build once, so neither side pays netconvert
+    actuation = ()
+    if args.controller == "rl":    # the shipped policy unless --policy; it runs with its training's actuation
+        from tsc_ros.rl_controller import DEFAULT_POLICY_DIR, load_policy_for
+        args.policy = args.policy or str(DEFAULT_POLICY_DIR)
+        actuation = load_policy_for(network, args.policy).actuation
+    spec = EpisodeSpec(str(cfg.path), args.controller, args.scenario, args.seed, args.duration, policy=args.policy,
+                       actuation=actuation)
     offline, ros, recorded, identical = [], [], [], True
     with tempfile.TemporaryDirectory(prefix="tsc-ros-speed-") as tmp:
         speed, reference = offline_speed(spec)

@@ -50,12 +50,19 @@ from .layout import IntersectionLayout, Step
 
 @dataclass(frozen=True)
 class Decision:
-    """A decision that fell due: the controller owes a plan for `next_phase_index`."""
+    """A decision that fell due: the controller owes a plan for `next_phase_index`.
+
+    `needed_by_s`: the second whose `tick()` takes the plan. Cyclic, that is when the intergreen
+    after the ending green is over (`stamp_s` + its length: nothing before reads the plan, and no
+    frame shows it); acyclic, `stamp_s` itself, since a plan that keeps the phase extends the
+    green at once. A plan submitted any time up to that tick runs exactly as one submitted at
+    `stamp_s` (the lockstep sim node waits only then)."""
 
     intersection: str
     decision_id: int
     next_phase_index: int
     stamp_s: float
+    needed_by_s: float
 
 
 @dataclass(frozen=True)
@@ -187,7 +194,12 @@ class SignalExecutor:
             if self._skip:
                 nxt = next(((p + j) % n for j in range(1, n) if calls[(p + j) % n]), nxt)
                 self.skips += (nxt - p - 1) % n
-            self._due = Decision(self.id, self.decision_id, nxt, now_s)
+            if self.acyclic:
+                needed_by = now_s
+            else:
+                intergreen = (self._transitions[p] if nxt == (p + 1) % n else self.layout.generic_transition(p))
+                needed_by = now_s + sum(step.duration_s for step in intergreen)
+            self._due = Decision(self.id, self.decision_id, nxt, now_s, needed_by)
             self._plan = None
             return self._due
         return None

@@ -13,10 +13,15 @@ DetectorFrame per intersection on /<id>/detectors (msgs_py.ros_codec); plans arr
 
 Modes (parameter `mode`):
 
-- ``lockstep``: after publishing the frames of second t, the node waits, for every intersection
-  whose frame has `decision_due`, until a plan naming that decision arrives (at most
-  `plan_timeout_s` of wall-clock time; then the executor falls back to the previous green and the
-  decision counts as missed). The first plan naming the decision that the executor takes is its
+- ``lockstep``: a decision due at second t is awaited until a plan naming it arrives, but the
+  node blocks for it only when the plan is needed: before the tick that takes it
+  (`sim_node.executor.Decision.needed_by_s`: the end of the ending phase's intergreen, t itself
+  for an acyclic controller). Until then it goes on simulating and publishing, taking plans as
+  they come between seconds, so a controller's answer overlaps the yellow and all-red instead of
+  stopping the simulation. What runs is the same, since nothing reads a plan before that tick,
+  and controllers answer from the frames of second t (tsc_ros.controller keeps the neighbour
+  frame of the due frame's second). The block lasts at most `plan_timeout_s` of wall-clock time;
+  then the executor falls back to the previous green and the decision counts as missed. The first plan naming the decision that the executor takes is its
   answer; one it rejects (NaN green, wrong phase, ...) is counted and the wait goes on, so a
   rogue or broken publisher cannot cost a decision the real controller answers. Once the wait is
   over, later plans for it are refused (kind ``duplicate`` after an answer, ``late`` after a
@@ -152,7 +157,9 @@ class SimNode(Node):
 
         self.sim: Simulation | None = None
         self._finished = False
-        self._awaiting: dict[str, int] = {}       # lockstep: intersection -> decision id waited for
+        self._awaiting: dict[str, int] = {}       # lockstep: intersection -> decision id awaited
+        self._needed_by: dict[str, float] = {}    # lockstep: intersection -> when its plan is needed
+        self._blocking: set[str] = set()          # lockstep: awaited ones the node blocks on now
         self._closed: dict[str, tuple[int, bool]] = {}   # lockstep: last decision whose wait is
                                                          # over, and whether a plan answered it
         self._due_sent: dict[tuple[str, int], tuple[float, float]] = {}   # (id, decision) ->
@@ -236,8 +243,10 @@ class SimNode(Node):
         if awaited:
             del self._awaiting[ident]
             self._closed[ident] = (plan.decision_id, True)
-            if not self._awaiting:
-                self._answered.set_result(True)
+            if ident in self._blocking:
+                self._blocking.discard(ident)
+                if not self._blocking:
+                    self._answered.set_result(True)
         if ident not in self.episode.options.acyclic:
             phase = self.layouts[ident].phases[plan.phase_index]
             if not phase.min_green_s <= plan.green_s <= phase.max_green_s:
@@ -421,25 +430,35 @@ class SimNode(Node):
         return np.asarray([v for v, h in zip(self._latencies_s, self._latency_periods) if h == k]) * 1e3
 
     def _await_plans(self, executor, frames: dict[str, DetectorFrame]) -> None:
+        """Lockstep, before the tick of the current second: note the decisions that fell due in
+        `frames`, take the plans that came in, and block (at most plan_timeout_s) for those the
+        tick needs."""
+        sim = self.sim
         for ident, frame in frames.items():
             if frame.decision_due:
                 self._awaiting[ident] = frame.decision_id
+                self._needed_by[ident] = sim.executors[ident].due.needed_by_s
         if not self._awaiting:
             return
-        self._answered = Future()       # completed by _on_plan when the last awaited plan is in
+        executor.spin_until_future_complete(self._never, timeout_sec=0.0)
+        self._blocking = {i for i in self._awaiting if self._needed_by[i] <= sim.now_s}
+        if not self._blocking:
+            return
+        self._answered = Future()       # completed by _on_plan when the last blocking plan is in
         deadline = time.monotonic() + self.settings.plan_timeout_s
-        while self._awaiting:
+        while self._blocking:
             remaining = deadline - time.monotonic()
             if remaining <= 0:
                 break
             executor.spin_until_future_complete(self._answered, timeout_sec=remaining)
-        for ident, decision_id in self._awaiting.items():
+        for ident in sorted(self._blocking):
+            decision_id = self._awaiting.pop(ident)
             self.plan_timeouts += 1
             self._closed[ident] = (decision_id, False)
             self.get_logger().warning(
                 f"{ident}: no plan for decision {decision_id} within {self.settings.plan_timeout_s:g} s "
                 "(the previous green runs: a missed decision)")
-        self._awaiting.clear()
+        self._blocking = set()
 
     def _pace(self, executor, next_tick: float, tick: float) -> float:
         """Realtime: process plans until the wall time of the next second; returns the one after.

@@ -102,7 +102,7 @@ SIM_PARAMETERS = (
     Param("turning_noise", 0.0, "turning-ratio randomization delta", lo=0.0, hi=1.0),
     Param("mode", "lockstep", "lockstep: wait for every due plan; realtime: keep the rate", choices=MODES),
     Param("rate", 1.0, "realtime: simulated s per wall s", lo=0.0, lo_open=True, live=True),
-    Param("plan_timeout_s", 2.0, "lockstep: wall s to wait for a due plan before it counts as missed",
+    Param("plan_timeout_s", 2.0, "lockstep: wall s to block for a plan once the next tick needs it, before it counts as missed",
           lo=0.0, lo_open=True, live=True),
     Param("handshake_timeout_s", 30.0, "wall s to wait for every controller before the first second",
           lo=0.0, lo_open=True),

@@ -115,6 +115,23 @@ def test_a_neighbour_frame_2_s_apart_still_counts(node):
     assert set(neighbours) == {"int2", "int4"}
 
 
+def test_the_neighbour_frame_of_the_due_second_is_used_when_later_ones_are_in(node):
+    """The lockstep sim node simulates on through the intergreen while a plan is owed, so a
+    neighbour's frames of later seconds may be in before the controller answers: it answers from
+    the frame of the due frame's second, as the offline run does; with none of that second, from
+    the latest."""
+    for t in (48.0, 49.0, 50.0, 51.0, 52.0):
+        node._on_neighbour_frame("int2", serialize_detector_frame(frame("int2", t)))
+    for t in (47.0, 49.0, 51.0):                   # int4 has no frame of second 50
+        node._on_neighbour_frame("int4", serialize_detector_frame(frame("int4", t)))
+    node._on_own_frame(serialize_detector_frame(frame("int3", 50.0, due=True, decision_id=12)))
+    [(own, neighbours)] = node.test_recorder.calls
+    assert own.stamp_s == 50.0
+    assert neighbours["int2"] == frame("int2", 50.0)
+    assert neighbours["int4"].stamp_s == 51.0
+    assert node.test_plans.ids(1) == [12]
+
+
 def test_each_decision_is_answered_once_and_frames_without_one_not_at_all(node):
     node._on_own_frame(serialize_detector_frame(frame("int3", 10.0)))
     due = serialize_detector_frame(frame("int3", 11.0, due=True, decision_id=3))

@@ -140,3 +140,42 @@ def test_checker_detects_a_shortened_yellow():
     k = next(i for i, (_, interval, _) in enumerate(executed) if interval == "yellow")
     tampered = executed[:k] + executed[k + 1:]        # one yellow second removed
     assert any("yellow of 2 s" in v for v in check_segments(layout, segments_from_seconds(tampered)))
+
+
+@pytest.mark.parametrize("acyclic, actuation", [(False, frozenset()), (False, frozenset({"gap_out", "skip"})),
+                                                (True, frozenset())])
+def test_a_plan_submitted_up_to_needed_by_runs_as_one_submitted_when_due(acyclic, actuation):
+    """What lets the lockstep sim node simulate on while a plan is owed: a plan submitted at any
+    second up to the decision's `needed_by_s` (before that second's tick) runs exactly like one
+    submitted when the decision fell due, and one second later it is too late (cyclic: a miss;
+    acyclic: the phase it would have kept has ended)."""
+    layout = three_phase_layout()
+    rng = random.Random(7 + acyclic + len(actuation))
+    calls = [tuple(rng.random() < 0.6 for _ in layout.phases) for _ in range(3000)]
+    greens = [rng.uniform(0, 70) for _ in range(500)]
+    phases = [rng.randrange(len(layout.phases)) for _ in range(500)]
+
+    def drive(delay):
+        """Run 3000 s, submitting each decision's plan `delay(decision)` seconds after it fell due."""
+        ex = SignalExecutor(layout, offset_s=7, acyclic=acyclic, actuation=actuation)
+        pending, executed, lead = {}, [], set()
+        for t in range(3000):
+            decision = ex.poll(float(t), calls[t] if actuation else None)
+            if decision is not None:
+                lead.add(decision.needed_by_s - decision.stamp_s)
+                k = decision.decision_id
+                phase = phases[k] if acyclic else decision.next_phase_index
+                pending.setdefault(t + delay(decision), []).append(
+                    GreenPlan("x1", decision.stamp_s, k, phase, greens[k]))
+            for p in pending.pop(t, []):
+                ex.submit(p)
+            executed.append((ex.phase_index, ex.interval, ex.tick()))
+        return executed, ex, lead
+
+    at_due, ex_due, lead = drive(lambda d: 0)
+    assert ex_due.decisions > 50 and ex_due.misses == 0
+    assert lead == ({0.0} if acyclic else {float(YELLOW + ALL_RED)})
+    at_needed, ex_needed, _ = drive(lambda d: int(d.needed_by_s - d.stamp_s))
+    assert at_needed == at_due and ex_needed.misses == 0 and ex_needed.clipped == ex_due.clipped
+    too_late, ex_late, _ = drive(lambda d: int(d.needed_by_s - d.stamp_s) + 1)
+    assert too_late != at_due and (acyclic or ex_late.misses > 0)

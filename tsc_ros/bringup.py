@@ -124,7 +124,7 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--restart", action=argparse.BooleanOptionalAction, default=True,
                     help="restart a controller that exits during the run (default: on)")
     ap.add_argument("--plan-timeout", type=float, default=param(SIM_PARAMETERS, "plan_timeout_s").default, metavar="S",
-                    help="lockstep: wall seconds to wait for a due plan before it counts as missed")
+                    help="lockstep: wall seconds to block for a plan once the next tick needs it, before it counts as missed")
     ap.add_argument("--handshake-timeout", type=float, default=60.0, metavar="S",
                     help="wall seconds the sim node waits for every controller before stepping")
     ap.add_argument("--metrics-period", type=int, default=param(SIM_PARAMETERS, "metrics_period_s").default, metavar="S",

@@ -24,8 +24,11 @@ the node therefore costs almost nothing.
 When its own frame has `decision_due`, the node answers that decision once. Neighbour frames of
 the same second may arrive just after the own frame (separate topics are not ordered), so it
 waits, at most `neighbour_wait_s` of wall time, until every neighbour whose topic has a publisher
-has a frame at least as recent as the own one; in lockstep they always arrive, which makes the
-answer identical to the offline one. Then:
+has a frame at least as recent as the own one. It answers from each neighbour's frame of the own
+frame's second when one of its last `RECENT_FRAMES` is (the lockstep sim node goes on simulating
+through the intergreen while a plan is owed, so later frames may already be in), else from its
+latest; in lockstep the frames of that second always arrive, which makes the answer identical
+to the offline one. Then:
 
 Stale rule: a neighbour frame whose `stamp_s` differs from the own frame's by more than
 `stale_after_s` (default 2 s) counts as absent, like a neighbour that never sent one; the
@@ -66,6 +69,7 @@ import signal
 import sys
 import threading
 import time
+from collections import deque
 from collections.abc import Mapping
 
 import rclpy
@@ -89,6 +93,7 @@ from sim_node.ros_teardown import close_node
 from sim_node.timing import NODE_CONTROLLERS, check_controller, parse_actuation, time_of_day_plans
 from tsc_ros.decision import Controller, make_controller, watched
 _DUE_MARK = b"true"
+RECENT_FRAMES = 16          # neighbour frames kept per watched intersection (see the docstring)
 _MATCH_POLL_S = 0.005
 _SPIN_SLICE_S = 1.0
 _WATCHDOG_PERIOD_S = 0.5
@@ -251,6 +256,8 @@ class ControllerNode(LifecycleNode):
         self._frame_subs: dict = {}
         self._plan_pub = None
         self._latest: dict[str, bytes] = {}
+        self._recent: dict[str, deque[bytes]] = {}      # watched: their last RECENT_FRAMES frames
+        self._given: dict[str, bytes | None] = {}        # watched: the frames of the decision answered
         self._decoded: dict[str, tuple[bytes, DetectorFrame | None]] = {}
         self._warned: set[str] = set()
         self._pending: DetectorFrame | None = None
@@ -347,6 +354,8 @@ class ControllerNode(LifecycleNode):
             self.destroy_subscription(subscription)
         self._frame_subs.clear()
         self._latest.clear()
+        self._recent.clear()
+        self._given.clear()
         self._decoded.clear()
         self.controller, self.layout, self.watched = None, None, ()
 
@@ -412,9 +421,9 @@ class ControllerNode(LifecycleNode):
             self._wait_timer = self._make_wait_timer()
 
     # -- frames in -----------------------------------------------------------------------
-    def _stamp_s(self, ident: str) -> float | None:
-        """Simulated time of the latest frame of `ident` from its header alone; None if none."""
-        raw = self._latest.get(ident)
+    @staticmethod
+    def _raw_stamp_s(raw: bytes | None) -> float | None:
+        """Simulated time of a serialized frame from its header alone; None if none or unreadable."""
         if raw is None:
             return None
         try:
@@ -422,9 +431,21 @@ class ControllerNode(LifecycleNode):
         except CdrError:
             return None
 
+    def _frame_at(self, ident: str, stamp_s: float) -> bytes | None:
+        """The frame of watched `ident` stamped `stamp_s` if one of its recent ones is, else its
+        latest (None if none)."""
+        for raw in reversed(self._recent.get(ident, ())):
+            stamp = self._raw_stamp_s(raw)
+            if stamp == stamp_s:
+                return raw
+            if stamp is not None and stamp < stamp_s:
+                break
+        return self._latest.get(ident)
+
     def frame(self, ident: str) -> DetectorFrame | None:
-        """The latest frame of `ident`, decoded once; None if none or malformed."""
-        raw = self._latest.get(ident)
+        """The own latest frame, or the frame of a watched intersection given to the decision
+        being answered, decoded once; None if none or malformed."""
+        raw = self._given.get(ident) if ident != self.ident else self._latest.get(ident)
         if raw is None:
             return None
         cached = self._decoded.get(ident)
@@ -474,6 +495,10 @@ class ControllerNode(LifecycleNode):
 
     def _on_neighbour_frame(self, ident: str, raw: bytes) -> None:
         self._latest[ident] = raw
+        recent = self._recent.get(ident)
+        if recent is None:
+            recent = self._recent[ident] = deque(maxlen=RECENT_FRAMES)
+        recent.append(raw)
         if self._pending is not None:
             self._try_answer()
 
@@ -498,8 +523,10 @@ class ControllerNode(LifecycleNode):
     def _try_answer(self, force: bool = False) -> None:
         frame = self._pending
         behind, fresh = [], []
+        self._given = {}
         for n in self.watched:
-            stamp_s = self._stamp_s(n)
+            raw = self._given[n] = self._frame_at(n, frame.stamp_s)
+            stamp_s = self._raw_stamp_s(raw)
             if stamp_s is None or stamp_s < frame.stamp_s:
                 behind.append(n)
             if stamp_s is not None and abs(stamp_s - frame.stamp_s) <= self.stale_after_s:
