@@ -127,6 +127,13 @@ def main(argv: list[str] | None = None) -> int:
               f"{report['decision_latency_median_ms']:>18.2f} {report['decision_latency_p99_ms']:>7.2f} "
               f"{report['decision_latency_max_ms']:>7.2f} {report['decision_latency_count']:>9} "
               f"{report['missed_decisions']:>6}")
+    print("where the sim node's wall time went (s):")
+    print(f"{'run':<5} {'simulate':>9} {'publish':>8} {'wait':>7} {'offline episode':>16}")
+    for k, report in enumerate(ros):
+        split = report["wall_split_s"]
+        base = (offline[k] + offline[k + 1]) / 2
+        print(f"{k:<5} {split['simulate']:>9.2f} {split['publish']:>8.2f} {split['wait']:>7.2f} "
+              f"{args.duration / base:>16.2f}")
     if recorded:
         print(f"{'run':<5} {'ROS sim s/wall s':>17} {'with --record':>14} {'ratio':>6}")
         overheads = []

@@ -64,7 +64,10 @@ arrival of the first plan naming that decision: median, p99, max in ms, and the 
 rejected_plans by kind, plan_timeouts, realtime_lag_s (realtime: wall seconds the schedule
 slipped because the machine could not keep the rate), and sim_s_per_wall_s (simulated seconds over the wall time
 from building the episode to closing SUMO, the same span `run_episode` covers; the handshake wait
-is excluded). Per simulated hour: `per_hour` (the trip metrics, sim_node.metrics); per
+is excluded), and wall_split_s, where that time went second by second: `wait` (lockstep: taking
+plans and blocking for the ones the next tick needs; realtime: pacing), `simulate` (the
+Simulation's advance: executors, SUMO's step, readings) and `publish` (building, serializing and
+publishing the clock and the frames). Per simulated hour: `per_hour` (the trip metrics, sim_node.metrics); per
 `figures_period_s` of simulated time (an hour unless set): `ros_per_period` (decisions and missed
 decisions that fell due by its end, decision latency median/p99 of the decisions due in it); at
 the end of each such period the node logs one line ``period K (HH:MM-HH:MM) done: ...`` with
@@ -170,6 +173,7 @@ class SimNode(Node):
         self.rejections: Counter[str] = Counter()
         self._logged_rejections: set[tuple[str, str]] = set()
         self.plan_timeouts = 0
+        self._split_s = [0.0, 0.0, 0.0]    # wall s of the run: waiting or pacing, simulating, publishing
         self.realtime_lag_s = 0.0
         self._behind_logged = False
         self._arrived = 0
@@ -385,14 +389,22 @@ class SimNode(Node):
             frames = sim.observe()
             self._publish(frames)
             next_tick = time.monotonic() + 1.0 / settings.rate
+            clock = time.perf_counter
+            split = self._split_s
             while not sim.done:
+                t0 = clock()
                 if lockstep:
                     self._await_plans(executor, frames)
                 else:      # rate and metrics_period_s are live: read at every second
                     next_tick = self._pace(executor, next_tick, 1.0 / self.settings.rate)
+                t1 = clock()
                 frames = sim.advance()
                 self._arrived += libsumo.simulation.getArrivedNumber()
+                t2 = clock()
                 self._publish(frames)
+                split[0] += t1 - t0
+                split[1] += t2 - t1
+                split[2] += clock() - t2
                 period = self.settings.metrics_period_s
                 if period and int(sim.now_s) % period == 0:
                     self._publish_metrics()
@@ -509,6 +521,7 @@ class SimNode(Node):
             "wall_s": wall_s,
             "handshake_s": handshake_s,
             "sim_s_per_wall_s": spec.duration_s / wall_s,
+            "wall_split_s": dict(zip(("wait", "simulate", "publish"), self._split_s)),
             "figures_period_s": self.params["figures_period_s"],
             "ros_per_period": [self._period_row(row) for row in self._periods],
         })

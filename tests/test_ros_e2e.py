@@ -17,7 +17,7 @@ SUMMARY_KEYS = {"scenario", "controller", "seeds", "per_seed", *METRIC_KEYS,
                 *(f"{k}_std" for k in METRIC_KEYS)}
 ROS_KEYS = {"mode", "missed_decisions", "decisions", "plan_timeouts", "rejected_plans",
             "decision_latency_count", "decision_latency_median_ms", "decision_latency_p99_ms",
-            "decision_latency_max_ms", "sim_s_per_wall_s", "wall_s", "handshake_s", "duration_s", "realtime_lag_s"}
+            "decision_latency_max_ms", "sim_s_per_wall_s", "wall_s", "handshake_s", "duration_s", "realtime_lag_s", "wall_split_s"}
 
 
 def echoed(text: str) -> list[dict]:
@@ -80,7 +80,10 @@ def test_bringup_lockstep_run_publishes_plans_and_reports_every_key(tmp_path, ro
     assert report["missed_decisions"] == 0
     assert report["plan_timeouts"] == 0
     assert report["rejected_plans"] == {}
-    assert report["decision_latency_count"] >= report["decisions"] - 5   # only the last second's go unanswered
+    assert report["decision_latency_count"] >= report["decisions"] - 5   # only plans owed at the end go untaken
+    split = report["wall_split_s"]
+    assert set(split) == {"wait", "simulate", "publish"} and min(split.values()) >= 0
+    assert split["simulate"] > 0 and split["publish"] > 0 and sum(split.values()) <= report["wall_s"]
     assert 0 < report["decision_latency_median_ms"] <= report["decision_latency_p99_ms"]
     assert report["sim_s_per_wall_s"] > 0
     out = bringup.stdout()
