@@ -12,9 +12,10 @@ N_INTERSECTIONS = 5
 
 def test_every_udp_socket_of_a_running_bringup_binds_loopback(tmp_path, ros_domain_id):
     report_path = tmp_path / "report.json"
-    # realtime at 25x for 150 s: six seconds of traffic to sample sockets from
+    # realtime at 25x for 300 s: twelve seconds of traffic to sample sockets from (with six, one
+    # controller's sockets went unsampled in about one run of four on a loaded machine)
     bringup = start_bringup(tmp_path, ros_domain_id, "--controller", "fixed", "--mode", "realtime",
-                            "--rate", "25", "--duration", "150", "--report", str(report_path))
+                            "--rate", "25", "--duration", "300", "--report", str(report_path))
     seen: dict[int, set] = {}
 
     def sample() -> bool:
