@@ -38,7 +38,7 @@ from pathlib import Path
 from sim_node.config import load_config
 from sim_node.metrics import METRIC_KEYS
 from sim_node.network import load_network
-from sim_node.timing import NODE_CONTROLLERS
+from sim_node.timing import NODE_CONTROLLERS, run_actuation
 from trainer.evaluate import EpisodeSpec, run_episode
 
 REPOSITORY = Path(__file__).resolve().parent.parent
@@ -90,7 +90,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.controller == "rl":    # the shipped policy unless --policy; it runs with its training's actuation
         from tsc_ros.rl_controller import DEFAULT_POLICY_DIR, load_policy_for
         args.policy = args.policy or str(DEFAULT_POLICY_DIR)
-        actuation = load_policy_for(network, args.policy).actuation
+        actuation = run_actuation("rl", None, load_policy_for(network, args.policy).actuation)
     spec = EpisodeSpec(str(cfg.path), args.controller, args.scenario, args.seed, args.duration, policy=args.policy,
                        actuation=actuation)
     offline, ros, recorded, identical = [], [], [], True

@@ -194,11 +194,7 @@ class SignalExecutor:
             if self._skip:
                 nxt = next(((p + j) % n for j in range(1, n) if calls[(p + j) % n]), nxt)
                 self.skips += (nxt - p - 1) % n
-            if self.acyclic:
-                needed_by = now_s
-            else:
-                intergreen = (self._transitions[p] if nxt == (p + 1) % n else self.layout.generic_transition(p))
-                needed_by = now_s + sum(step.duration_s for step in intergreen)
+            needed_by = now_s if self.acyclic else now_s + sum(s.duration_s for s in self._intergreen_after(p, nxt))
             self._due = Decision(self.id, self.decision_id, nxt, now_s, needed_by)
             self._plan = None
             return self._due
@@ -274,6 +270,13 @@ class SignalExecutor:
         self.phase_index, self.interval, self._step = phase_index, "green", -1
         self.remaining_s, self.elapsed_s = green, 0
 
+    def _intergreen_after(self, phase_index: int, next_phase_index: int) -> tuple[Step, ...]:
+        """The intergreen that runs from `phase_index`'s green towards `next_phase_index`: its own
+        (generic, acyclic) towards the successor, the generic one past it (a skip)."""
+        if next_phase_index != (phase_index + 1) % len(self.greens_s):
+            return self.layout.generic_transition(phase_index)
+        return self._transitions[phase_index]
+
     def _next_interval(self) -> None:
         if self.interval == "green":
             plan = self._plan
@@ -287,9 +290,8 @@ class SignalExecutor:
                     self.remaining_s = extra
                     return
                 # at gmax the phase must change: the decision is answered, the cycle goes on
-            self._intergreen = self._transitions[self.phase_index]
-            if self._due is not None and self._due.next_phase_index != (self.phase_index + 1) % len(self.greens_s):
-                self._intergreen = self.layout.generic_transition(self.phase_index)   # a skip
+            self._intergreen = (self._transitions[self.phase_index] if self._due is None else
+                                self._intergreen_after(self.phase_index, self._due.next_phase_index))
         steps = self._intergreen
         if self._step + 1 < len(steps):
             self._step += 1

@@ -161,7 +161,6 @@ class SimNode(Node):
         self.sim: Simulation | None = None
         self._finished = False
         self._awaiting: dict[str, int] = {}       # lockstep: intersection -> decision id awaited
-        self._needed_by: dict[str, float] = {}    # lockstep: intersection -> when its plan is needed
         self._blocking: set[str] = set()          # lockstep: awaited ones the node blocks on now
         self._closed: dict[str, tuple[int, bool]] = {}   # lockstep: last decision whose wait is
                                                          # over, and whether a plan answered it
@@ -449,11 +448,11 @@ class SimNode(Node):
         for ident, frame in frames.items():
             if frame.decision_due:
                 self._awaiting[ident] = frame.decision_id
-                self._needed_by[ident] = sim.executors[ident].due.needed_by_s
         if not self._awaiting:
             return
         executor.spin_until_future_complete(self._never, timeout_sec=0.0)
-        self._blocking = {i for i in self._awaiting if self._needed_by[i] <= sim.now_s}
+        # an awaited decision is its executor's owed one until the tick that takes the plan
+        self._blocking = {i for i in self._awaiting if sim.executors[i].due.needed_by_s <= sim.now_s}
         if not self._blocking:
             return
         self._answered = Future()       # completed by _on_plan when the last blocking plan is in

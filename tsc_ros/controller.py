@@ -255,7 +255,7 @@ class ControllerNode(LifecycleNode):
         self._shapes: dict = {}
         self._frame_subs: dict = {}
         self._plan_pub = None
-        self._latest: dict[str, bytes] = {}
+        self._latest: dict[str, bytes] = {}              # the own intersection's latest frame
         self._recent: dict[str, deque[bytes]] = {}      # watched: their last RECENT_FRAMES frames
         self._given: dict[str, bytes | None] = {}        # watched: the frames of the decision answered
         self._decoded: dict[str, tuple[bytes, DetectorFrame | None]] = {}
@@ -434,13 +434,16 @@ class ControllerNode(LifecycleNode):
     def _frame_at(self, ident: str, stamp_s: float) -> bytes | None:
         """The frame of watched `ident` stamped `stamp_s` if one of its recent ones is, else its
         latest (None if none)."""
-        for raw in reversed(self._recent.get(ident, ())):
+        recent = self._recent.get(ident)
+        if not recent:
+            return None
+        for raw in reversed(recent):
             stamp = self._raw_stamp_s(raw)
             if stamp == stamp_s:
                 return raw
             if stamp is not None and stamp < stamp_s:
                 break
-        return self._latest.get(ident)
+        return recent[-1]
 
     def frame(self, ident: str) -> DetectorFrame | None:
         """The own latest frame, or the frame of a watched intersection given to the decision
@@ -494,7 +497,6 @@ class ControllerNode(LifecycleNode):
         self._try_answer()
 
     def _on_neighbour_frame(self, ident: str, raw: bytes) -> None:
-        self._latest[ident] = raw
         recent = self._recent.get(ident)
         if recent is None:
             recent = self._recent[ident] = deque(maxlen=RECENT_FRAMES)
