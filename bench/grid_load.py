@@ -1,12 +1,13 @@
 """Load test: the 5 x 5 grid (params/grid5x5.yaml, 25 signals) in lockstep through ROS.
 
     python bench/grid_load.py [--duration 3600] [--controller fixed|maxpressure] [--no-pin]
-        [--plan-timeout S] [--json PATH|-]
+        [--plan-timeout S] [--controllers-per-process N] [--json PATH|-]
 
 Runs `python -m tsc_ros.bringup grid5x5.yaml --mode lockstep` as a subprocess: the sim node plus
 25 controller processes, 27 DDS participants on one loopback domain (bringup is one: it drives the
 controllers' lifecycle) (tsc_ros.rosenv; bringup
-picks an isolated domain). Then checks the sim node's state log with the invariant checker and
+picks an isolated domain). `--controllers-per-process N` is bringup's option: the 25 controller
+nodes in ceil(25 / N) processes, one DDS participant each. Then checks the sim node's state log with the invariant checker and
 prints: simulated seconds per wall second (the sim node's figure: simulated time over the wall
 time from building the episode to closing SUMO, handshake excluded; and end to end: over the
 whole bringup run, start-up included), decisions and missed decisions, plan timeouts, decision
@@ -63,6 +64,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--plan-timeout", type=float, default=2.0, metavar="S")
     ap.add_argument("--pin", action=argparse.BooleanOptionalAction, default=True,
                     help="passed to bringup (sim node on a CPU of its own)")
+    ap.add_argument("--controllers-per-process", type=int, default=1, metavar="N",
+                    help="passed to bringup (controller nodes per process; default 1)")
     ap.add_argument("--keep", default=None, metavar="DIR", help="keep the log, report and state log here")
     ap.add_argument("--json", default=None, metavar="PATH|-", help="also write the figures as JSON")
     ap.add_argument("--offline", action=argparse.BooleanOptionalAction, default=True,
@@ -72,7 +75,10 @@ def main(argv: list[str] | None = None) -> int:
     cfg = load_config(args.config)
     network = load_network(cfg)                 # build once, so no node pays netgenerate
     n_signals = len(network.layouts)
-    participants = n_signals + 2               # the controllers, the sim node and bringup (their lifecycle manager)
+    if args.controllers_per_process < 1:
+        ap.error(f"--controllers-per-process {args.controllers_per_process}: must be at least 1")
+    # the controller processes, the sim node and bringup (their lifecycle manager)
+    participants = -(-n_signals // args.controllers_per_process) + 2
     work = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="tsc-grid-load-"))
     work.mkdir(parents=True, exist_ok=True)
     report_path, state_log, log_path = work / "report.json", work / "state.log", work / "bringup.log"
@@ -80,7 +86,7 @@ def main(argv: list[str] | None = None) -> int:
                     "--scenario", args.scenario, "--seed", str(args.seed), "--duration", str(args.duration),
                     "--mode", "lockstep", "--plan-timeout", str(args.plan_timeout), "--metrics-period", "0",
                     "--handshake-timeout", "120", "--report", str(report_path), "--state-log", str(state_log),
-                    "--pin" if args.pin else "--no-pin"]
+                    "--pin" if args.pin else "--no-pin", "--controllers-per-process", str(args.controllers_per_process)]
     spec = EpisodeSpec(str(cfg.path), args.controller, args.scenario, args.seed, args.duration)
 
     def offline_speed() -> float:
@@ -111,6 +117,7 @@ def main(argv: list[str] | None = None) -> int:
         "config": str(cfg.path), "signals": n_signals, "processes": participants - 1,
         "dds_participants": participants, "max_initial_peers_range": peers_range(),
         "controller": args.controller, "duration_s": args.duration, "pin": args.pin,
+        "controllers_per_process": args.controllers_per_process,
         "sim_s_per_wall_s": report["sim_s_per_wall_s"], "sim_node_wall_s": report["wall_s"],
         "handshake_s": report["handshake_s"],
         "end_to_end_sim_s_per_wall_s": args.duration / wall_s, "bringup_wall_s": wall_s,
@@ -128,7 +135,8 @@ def main(argv: list[str] | None = None) -> int:
                         "ratio_sim_node_to_offline": report["sim_s_per_wall_s"] / core})
     print(f"{cfg.name}: {n_signals} signals, {participants - 1} node processes and bringup: {participants} DDS participants (the profile "
           f"announces to {figures['max_initial_peers_range']} participant ids), {args.controller}, lockstep, "
-          f"{args.duration} simulated s, pin {'on' if args.pin else 'off'}")
+          f"{args.duration} simulated s, pin {'on' if args.pin else 'off'}, "
+          f"{args.controllers_per_process} controller node(s) per process")
     print(f"simulated s per wall s: {report['sim_s_per_wall_s']:.1f} (sim node, handshake excluded; "
           f"{report['wall_s']:.1f} wall s), {args.duration / wall_s:.1f} end to end ({wall_s:.1f} wall s incl. "
           f"start-up and a {report['handshake_s']:.1f} s handshake)")

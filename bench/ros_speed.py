@@ -1,7 +1,7 @@
 """Lockstep ROS speed against the offline core, and decision latency, in one run.
 
     python bench/ros_speed.py [--controller fixed|maxpressure|rl] [--policy DIR] [--scenario peak]
-        [--duration S] [--seed S] [--repeats N] [--recorder]
+        [--duration S] [--seed S] [--repeats N] [--recorder] [--controllers-per-process N[,M...]]
 
 Offline: `trainer.evaluate.run_episode` in this process. ROS: `python -m tsc_ros.bringup ...
 --mode lockstep` as a subprocess (sim node + one controller process per intersection, loopback
@@ -15,6 +15,10 @@ each ROS run is compared with the mean of the offline runs either side of it.
 `--recorder`: each ROS run is followed by the same run with ``--record`` (tsc_ros.recorder
 writing every topic into an MCAP bag), and the recorder's cost is reported as the ratio of the
 recorded run's speed to the plain run's beside it (target >= 0.9: at most 10 % slower).
+
+`--controllers-per-process 1,5`: each repeat runs one ROS run per value (bringup's option of that
+name: the controller nodes of N intersections in one process), each between two offline runs,
+so the ratios of the values are measured side by side.
 
 `--controller rl` runs the shipped policy (or `--policy DIR`) with the local actuation it was
 trained with, on both sides.
@@ -54,12 +58,14 @@ def offline_speed(spec: EpisodeSpec) -> tuple[float, dict]:
     return spec.duration_s / (time.perf_counter() - start), metrics
 
 
-def ros_run(spec: EpisodeSpec, policy: str | None, out_dir: Path, k: int, record: bool = False) -> dict:
-    name = f"ros_{k}{'_rec' if record else ''}"
+def ros_run(spec: EpisodeSpec, policy: str | None, out_dir: Path, k: int, record: bool = False,
+            per_process: int = 1) -> dict:
+    name = f"ros_{k}_{per_process}{'_rec' if record else ''}"
     report = out_dir / f"{name}.json"
     argv = [sys.executable, "-m", "tsc_ros.bringup", spec.config, "--controller", spec.controller,
             "--scenario", spec.scenario, "--seed", str(spec.seed), "--duration", str(spec.duration_s),
-            "--mode", "lockstep", "--report", str(report), "--metrics-period", "0"]
+            "--mode", "lockstep", "--report", str(report), "--metrics-period", "0",
+            "--controllers-per-process", str(per_process)]
     if policy:
         argv += ["--policy", policy]
     if record:
@@ -83,7 +89,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--repeats", type=int, default=2, help="ROS runs (default 2)")
     ap.add_argument("--recorder", action="store_true", help="also measure each ROS run with --record")
+    ap.add_argument("--controllers-per-process", default="1", metavar="N[,M...]",
+                    help="bringup's option; several values: one ROS run of each per repeat (default 1)")
     args = ap.parse_args(argv)
+    try:
+        per_process = [int(v) for v in args.controllers_per_process.split(",")]
+    except ValueError:
+        ap.error(f"--controllers-per-process {args.controllers_per_process!r}: expected integers such as 1,5")
+    if min(per_process) < 1:
+        ap.error(f"--controllers-per-process {args.controllers_per_process!r}: each value must be at least 1")
     cfg = load_config(args.config)
     network = load_network(cfg)    # build once, so neither side pays netconvert
     actuation = ()
@@ -97,33 +111,35 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory(prefix="tsc-ros-speed-") as tmp:
         speed, reference = offline_speed(spec)
         offline.append(speed)
-        for k in range(args.repeats):
-            report = ros_run(spec, args.policy, Path(tmp), k)
+        for k in (k for _ in range(args.repeats) for k in per_process):
+            report = ros_run(spec, args.policy, Path(tmp), len(ros), per_process=k)
+            report["per_process"] = k
             ros.append(report)
             if args.recorder:
-                recorded.append(ros_run(spec, args.policy, Path(tmp), k, record=True))
+                recorded.append(ros_run(spec, args.policy, Path(tmp), len(ros) - 1, record=True, per_process=k))
                 if recorded[-1]["per_seed"][0] != report["per_seed"][0]:
                     identical = False
-                    print(f"ROS run {k} with --record: metrics differ from the run without")
+                    print(f"ROS run {len(ros) - 1} with --record: metrics differ from the run without")
             speed, metrics = offline_speed(spec)
             offline.append(speed)
             differs = {key: (reference[key], report["per_seed"][0][key]) for key in (*METRIC_KEYS, "decisions")
                        if reference[key] != report["per_seed"][0][key]}
             if differs or metrics != reference:
                 identical = False
-                print(f"ROS run {k}: metrics differ from offline: {differs}")
+                print(f"ROS run {len(ros) - 1}: metrics differ from offline: {differs}")
     print(f"{args.controller} on {args.scenario}, seed {args.seed}, {args.duration} simulated s; "
           f"offline and lockstep ROS alternating")
-    print(f"{'run':<5} {'offline sim s/wall s':>21} {'ROS sim s/wall s':>17} {'ratio':>6} "
+    print(f"{'run':<5} {'per proc':>8} {'offline sim s/wall s':>21} {'ROS sim s/wall s':>17} {'ratio':>6} "
           f"{'latency median ms':>18} {'p99 ms':>7} {'max ms':>7} {'decisions':>9} {'missed':>6}")
-    ratios, p99s, maxes = [], [], []
+    ratios, p99s, maxes = {}, {}, {}
     for k, report in enumerate(ros):
         base = (offline[k] + offline[k + 1]) / 2
         ratio = report["sim_s_per_wall_s"] / base
-        ratios.append(ratio)
-        p99s.append(report["decision_latency_p99_ms"])
-        maxes.append(report["decision_latency_max_ms"])
-        print(f"{k:<5} {base:>21.0f} {report['sim_s_per_wall_s']:>17.0f} {ratio:>6.2f} "
+        n = report["per_process"]
+        ratios.setdefault(n, []).append(ratio)
+        p99s.setdefault(n, []).append(report["decision_latency_p99_ms"])
+        maxes.setdefault(n, []).append(report["decision_latency_max_ms"])
+        print(f"{k:<5} {n:>8} {base:>21.0f} {report['sim_s_per_wall_s']:>17.0f} {ratio:>6.2f} "
               f"{report['decision_latency_median_ms']:>18.2f} {report['decision_latency_p99_ms']:>7.2f} "
               f"{report['decision_latency_max_ms']:>7.2f} {report['decision_latency_count']:>9} "
               f"{report['missed_decisions']:>6}")
@@ -143,12 +159,13 @@ def main(argv: list[str] | None = None) -> int:
         overhead = statistics.median(overheads)
         print(f"recorder: median ratio with/without --record {overhead:.2f} (target >= {RECORDER_TARGET}: "
               f"{'met' if overhead >= RECORDER_TARGET else 'NOT met'})")
-    ratio, p99 = statistics.median(ratios), statistics.median(p99s)
-    print(f"median ratio {ratio:.2f} (target >= {RATIO_TARGET}: {'met' if ratio >= RATIO_TARGET else 'NOT met'}); "
-          f"median p99 latency {p99:.2f} ms (target <= {P99_TARGET_MS:g} ms: "
-          f"{'met' if p99 <= P99_TARGET_MS else 'NOT met'}); worst latency {max(maxes):.2f} ms (target <= "
-          f"{MAX_TARGET_MS:g} ms: {'met' if max(maxes) <= MAX_TARGET_MS else 'NOT met'}); metrics "
-          f"{'identical to offline' if identical else 'DIFFER from offline'}")
+    for n in per_process:
+        ratio, p99, worst = statistics.median(ratios[n]), statistics.median(p99s[n]), max(maxes[n])
+        print(f"{n} controller(s) per process: median ratio {ratio:.2f} (target >= {RATIO_TARGET}: "
+              f"{'met' if ratio >= RATIO_TARGET else 'NOT met'}); median p99 latency {p99:.2f} ms (target <= "
+              f"{P99_TARGET_MS:g} ms: {'met' if p99 <= P99_TARGET_MS else 'NOT met'}); worst latency {worst:.2f} ms "
+              f"(target <= {MAX_TARGET_MS:g} ms: {'met' if worst <= MAX_TARGET_MS else 'NOT met'})")
+    print(f"metrics {'identical to offline' if identical else 'DIFFER from offline'}")
     return 0 if identical else 1
 
 

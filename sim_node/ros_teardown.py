@@ -18,10 +18,11 @@ import rclpy
 
 
 def close_node(executor, node, context=None) -> None:
-    """Shut `executor` down (it lets go of the node's entities), destroy `node`, shut the
-    context down; each of them may be None (not created yet)."""
+    """Shut `executor` down (it lets go of the node's entities), destroy `node` (a node or a
+    list of them), shut the context down; each of them may be None (not created yet)."""
     if executor is not None:
         executor.shutdown()
-    if node is not None:
-        node.destroy_node()
+    for one in node if isinstance(node, list) else [node]:
+        if one is not None:
+            one.destroy_node()
     rclpy.try_shutdown(context=context)

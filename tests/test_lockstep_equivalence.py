@@ -1,5 +1,5 @@
 """What was evaluated is what runs: a lockstep ROS run (bringup: sim node + one controller process
-per intersection) gives exactly the offline metrics (trainer.evaluate.run_episode) of the same
+per intersection, or several controller nodes per process) gives exactly the offline metrics (trainer.evaluate.run_episode) of the same
 controller, scenario, seed and duration, and executes exactly the same signal states.
 """
 import sys
@@ -20,13 +20,15 @@ SEED = 3
 # equivalence depends on the observation, inference and plan path being the same, not on how well
 # the weights were learnt (bringup passes --policy to every controller node).
 LOCKSTEP_CONTROLLERS = [
-    ("fixed", None, ""),
-    ("fixed", None, "gap_out,skip"),   # local actuation: the executor reads calls from the detectors
-    ("maxpressure", None, ""),
-    ("rl", "random", ""),
-    ("rl", "random-global", ""),     # a global-scope policy: each node listens to the whole corridor
-    ("rl", "scratch_noactuation", ""),   # from scratch without actuation: it masks clip aliases (action_set.masking)
-    ("rl", "scratch", "gap_out,skip,presence"),   # the default: trained with local actuation, stop-bar zones; bringup takes it from the manifest
+    ("fixed", None, "", 1),
+    ("fixed", None, "gap_out,skip", 1),   # local actuation: the executor reads calls from the detectors
+    ("maxpressure", None, "", 1),
+    ("rl", "random", "", 1),
+    ("rl", "random", "", 2),         # --controllers-per-process 2: processes of 2, 2 and 1 nodes
+    ("rl", "random-global", "", 1),     # a global-scope policy: each node listens to the whole corridor
+    ("rl", "scratch_noactuation", "", 1),   # from scratch without actuation: it masks clip aliases (action_set.masking)
+    ("rl", "scratch", "gap_out,skip,presence", 1),   # the default: trained with local actuation, stop-bar zones; bringup takes it from the manifest
+    ("rl", "scratch", "gap_out,skip,presence", 5),   # the same, every controller node in one process
 ]
 POLICIES = Path(__file__).resolve().parents[1] / "params" / "policies"
 
@@ -35,9 +37,11 @@ EXACT_KEYS = ("att_s", "awt_s", "ad_s", "throughput_vph", "completed", "unfinish
               "decisions", "missed_decisions", "clipped_plans", "seed")
 
 
-@pytest.mark.parametrize("controller,policy,actuation", LOCKSTEP_CONTROLLERS,
-                         ids=[(p or c) + (f"-{a}" if a else "") for c, p, a in LOCKSTEP_CONTROLLERS])
-def test_lockstep_ros_run_reproduces_the_offline_metrics_exactly(controller, policy, actuation, tmp_path, ros_domain_id):
+@pytest.mark.parametrize("controller,policy,actuation,per_process", LOCKSTEP_CONTROLLERS,
+                         ids=[(p or c) + (f"-{a}" if a else "") + (f"-{n}-per-process" if n > 1 else "")
+                              for c, p, a, n in LOCKSTEP_CONTROLLERS])
+def test_lockstep_ros_run_reproduces_the_offline_metrics_exactly(controller, policy, actuation, per_process, tmp_path,
+                                                                  ros_domain_id):
     offline_log, ros_log = tmp_path / "offline_states.log", tmp_path / "ros_states.log"
     if policy and policy.startswith("random"):
         policy = str(make_policy(tmp_path / "policy", seed=7, scope="global" if policy.endswith("global") else "neighbor"))
@@ -49,7 +53,7 @@ def test_lockstep_ros_run_reproduces_the_offline_metrics_exactly(controller, pol
     report_path = tmp_path / "report.json"
     options = ["--controller", controller, "--scenario", "offpeak", "--seed", str(SEED),
                "--duration", str(DURATION_S), "--mode", "lockstep", "--report", str(report_path),
-               "--state-log", str(ros_log)]
+               "--state-log", str(ros_log), "--controllers-per-process", str(per_process)]
     if policy:
         options += ["--policy", policy]
     if actuation and controller != "rl":     # rl: bringup runs the policy's own
@@ -66,3 +70,7 @@ def test_lockstep_ros_run_reproduces_the_offline_metrics_exactly(controller, pol
         assert offline["gap_outs"] > 0 and offline["skips"] > 0
     assert report["missed_decisions"] == 0 and report["rejected_plans"] == {}
     assert ros_log.read_text() == offline_log.read_text()   # the same signal states, second by second
+    out = bringup.stdout()
+    assert "every controller reached finalized (5)" in out, out
+    if per_process > 1:
+        assert f"in {-(-5 // per_process)} processes" in out, out

@@ -4,7 +4,7 @@
         [--mode lockstep|realtime] [--rate X] [--scenario peak|offpeak|day] [--begin HH:MM]
         [--seed S] [--duration S] [--report PATH] [--restart/--no-restart] [--pin/--no-pin] [--domain N]
         [--plan-timeout S] [--handshake-timeout S] [--metrics-period S] [--state-log PATH]
-        [--record RUN.mcap] [--fcd FCD.xml]
+        [--record RUN.mcap] [--fcd FCD.xml] [--controllers-per-process N]
 
 This module owns starting, watching and stopping the processes of a run. In order:
 
@@ -23,6 +23,11 @@ This module owns starting, watching and stopping the processes of a run. In orde
    (``--pin``, the default) the sim node gets the first one to itself and the controllers share
    the others: every frame it publishes wakes the controllers, and on a shared CPU those
    wake-ups preempt it (measured: lockstep about 1.5x faster pinned on a 2-CPU machine).
+   ``--controllers-per-process N`` runs the controller nodes of N intersections (in the
+   config's order) in one process (``tsc_ros.controller --namespaces``): each is still its own
+   node with its own parameters, lifecycle and topics, but a frame read by several of them
+   reaches their process once, which costs the sim node's publishing per process, not per
+   reader (docs/ros.md). The default, 1, is the field's shape: a process per intersection.
 4. Drives the controllers' lifecycle (they are managed nodes, started with autostart off):
    configure, then activate, each controller as soon as its lifecycle services answer
    (tsc_ros.lifecycle, the standard lifecycle_msgs services); the sim node's handshake waits for
@@ -33,8 +38,8 @@ This module owns starting, watching and stopping the processes of a run. In orde
    STOP_TIMEOUT_S. Prints which controllers reached finalized, the metrics table
    (sim_node.metrics.format_table) and the ROS figures. Ctrl-C or SIGTERM stops every child the
    same way.
-5. A controller that exits while the sim node runs is restarted (``--restart``, the default; at
-   most MAX_RESTARTS times per controller) and brought to active again. In lockstep the decisions it misses meanwhile fall
+5. A controller process that exits while the sim node runs is restarted (``--restart``, the default; at
+   most MAX_RESTARTS times per process) and its nodes brought to active again. In lockstep the decisions it misses meanwhile fall
    back to the previous green and count as missed. The run goes on and writes its report, and
    the exit status is still 1, with an error line naming the controller and its restarts
    (tests/faults/test_fault_processes.py). A sim node that dies ends the run: bringup stops the
@@ -125,6 +130,9 @@ def _parser() -> argparse.ArgumentParser:
                     help="restart a controller that exits during the run (default: on)")
     ap.add_argument("--plan-timeout", type=float, default=param(SIM_PARAMETERS, "plan_timeout_s").default, metavar="S",
                     help="lockstep: wall seconds to block for a plan once the next tick needs it, before it counts as missed")
+    ap.add_argument("--controllers-per-process", type=int, default=1, metavar="N",
+                    help="run the controller nodes of N intersections in one process (default 1: a process "
+                         "each, as on the field's controller computers; more cuts the wake-ups per frame)")
     ap.add_argument("--handshake-timeout", type=float, default=60.0, metavar="S",
                     help="wall seconds the sim node waits for every controller before stepping")
     ap.add_argument("--metrics-period", type=int, default=param(SIM_PARAMETERS, "metrics_period_s").default, metavar="S",
@@ -167,6 +175,8 @@ def validate(args: argparse.Namespace, say) -> RunPlan:
         value = getattr(args, option[2:].replace("-", "_"))
         if value is not None:         # the sim node's own range for the parameter the option sets
             param(SIM_PARAMETERS, name).check(value, option)
+    if args.controllers_per_process < 1:
+        raise BringupError(f"--controllers-per-process {args.controllers_per_process}: must be at least 1")
     _, args.duration = cfg.window(args.scenario, args.begin, args.duration or None)   # None or 0: the window's
     for name, value in (("--record", args.record), ("--fcd", args.fcd), ("--state-log", args.state_log)):
         if value is not None and not Path(value).resolve().parent.is_dir():
@@ -260,7 +270,13 @@ class Child:
     given_up: bool = False          # exited, restarts used up or off: left down
     cpus: set[int] | None = None    # CPU affinity (None: inherit)
     failures: list[str] = field(default_factory=list)
-    managed: ManagedNode | None = None   # a lifecycle node: driven to active, at the end to finalized
+    # the lifecycle nodes it runs (a controller process: one, or several with
+    # --controllers-per-process): driven to active, at the end to finalized
+    managed: list[ManagedNode] = field(default_factory=list)
+
+    def reached(self) -> bool:
+        """Every managed node of the child is at its goal."""
+        return all(node.reached for node in self.managed)
 
 
 class Bringup:
@@ -278,9 +294,9 @@ class Bringup:
         self.stop_signal: int | None = None
 
     def manage(self, child: Child, name: str) -> None:
-        """`child` runs the managed node `name`: bring it to active once it is up."""
-        child.managed = ManagedNode(self.node, name)
-        child.managed.bring_up()
+        """`child` runs the managed node `name` (among others): bring it to active once it is up."""
+        child.managed.append(ManagedNode(self.node, name))
+        child.managed[-1].bring_up()
 
     def pause(self) -> None:
         """One poll interval, spent answering the lifecycle services' responses."""
@@ -289,16 +305,17 @@ class Bringup:
             return
         self.executor.spin_once(timeout_sec=_POLL_S)
         for child in self.children:
-            managed = child.managed
-            if managed is None or child.popen.poll() is not None:
+            if child.popen.poll() is not None:
                 continue
-            was = managed.reached, managed.error
-            managed.step()
-            if managed.error is not None and was[1] is None:
-                child.failures.append(managed.error)
-                self.say(f"{child.name} {managed.error}")
-            elif managed.reached and not was[0]:
-                self.say(f"{child.name} {managed.state}")
+            for managed in child.managed:
+                was = managed.reached, managed.error
+                managed.step()
+                name = child.name if len(child.managed) == 1 else managed.name.lstrip("/")
+                if managed.error is not None and was[1] is None:
+                    child.failures.append(managed.error if len(child.managed) == 1 else f"{name} {managed.error}")
+                    self.say(f"{name} {managed.error}")
+                elif managed.reached and not was[0]:
+                    self.say(f"{name} {managed.state}")
 
     def say(self, text: str) -> None:
         with self._print_lock:
@@ -327,8 +344,8 @@ class Bringup:
                 self.say(f"cannot pin {child.name} to CPUs {sorted(child.cpus)}: {error}")
         child.reader = threading.Thread(target=self._pump, args=(child, child.popen.stdout), daemon=True)
         child.reader.start()
-        if child.managed is not None:
-            child.managed.restart()
+        for managed in child.managed:
+            managed.restart()
         if child not in self.children:
             self.children.append(child)
 
@@ -338,18 +355,19 @@ class Bringup:
         SHUTDOWN_ANSWER_S, SIGKILL to whatever still runs after STOP_TIMEOUT_S."""
         running = [c for c in self.children if c.popen.poll() is None]
         for child in running:
-            if child.managed is not None:
-                child.managed.shut_down()
+            if child.managed:
+                for managed in child.managed:
+                    managed.shut_down()
             else:
                 child.popen.send_signal(signal.SIGINT)
         asked = time.monotonic()
         deadline = asked + STOP_TIMEOUT_S
-        signalled = {id(c) for c in running if c.managed is None}
+        signalled = {id(c) for c in running if not c.managed}
         while any(c.popen.poll() is None for c in running) and time.monotonic() < deadline:
             self.pause()
             for child in running:
                 if (id(child) not in signalled and child.popen.poll() is None
-                        and time.monotonic() - asked > SHUTDOWN_ANSWER_S and not child.managed.reached):
+                        and time.monotonic() - asked > SHUTDOWN_ANSWER_S and not child.reached()):
                     self.say(f"{child.name} did not answer the shutdown transition within "
                              f"{SHUTDOWN_ANSWER_S:g} s: SIGINT")
                     child.popen.send_signal(signal.SIGINT)
@@ -360,7 +378,7 @@ class Bringup:
                 child.popen.kill()
                 child.popen.wait(timeout=STOP_TIMEOUT_S)
                 child.failures.append("killed at shutdown")
-            elif child.managed is not None and not child.managed.reached:
+            elif child.managed and not child.reached():
                 child.failures.append("did not reach finalized")
         for child in self.children:
             if child.reader is not None:
@@ -384,6 +402,24 @@ class Bringup:
                     child.given_up = True
                     self.say(f"{child.name} exited with status {code}; not restarting it")
             self.pause()
+
+
+def batched(items: tuple[str, ...], n: int) -> list[tuple[str, ...]]:
+    """`items` in consecutive groups of `n` (the last may be shorter)."""
+    return [items[k:k + n] for k in range(0, len(items), n)]
+
+
+def controller_children(ids: tuple[str, ...], per_process: int, python: str, params_file: Path) -> list[Child]:
+    """The controller processes: one per intersection (namespaced by the ROS arguments), or one
+    per `per_process` intersections in the config's order (tsc_ros.controller --namespaces)."""
+    if per_process == 1:
+        return [Child(f"{ros_name(i)}/controller", [python, "-m", "tsc_ros.controller", "--ros-args",
+                                                    "-r", f"__ns:=/{ros_name(i)}", "--params-file", str(params_file)])
+                for i in ids]
+    return [Child(f"controllers[{','.join(map(ros_name, group))}]",
+                  [python, "-m", "tsc_ros.controller", "--namespaces", ",".join(f"/{ros_name(i)}" for i in group),
+                   "--ros-args", "--params-file", str(params_file)])
+            for group in batched(ids, per_process)]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -423,9 +459,7 @@ def main(argv: list[str] | None = None) -> int:
     previous = {s: signal.signal(s, lambda signum, _: setattr(bringup, "stop_signal", signum))
                 for s in (signal.SIGINT, signal.SIGTERM)}
     python = sys.executable
-    controllers = [Child(f"{ros_name(i)}/controller", [python, "-m", "tsc_ros.controller", "--ros-args",
-                                                       "-r", f"__ns:=/{ros_name(i)}", "--params-file", str(params_file)])
-                   for i in plan.ids]
+    controllers = controller_children(plan.ids, args.controllers_per_process, python, params_file)
     sim = Child("sim_node", [python, "-m", "sim_node", "--ros-args", "--params-file", str(params_file)])
     recorder = (Child("recorder", [python, "-m", "tsc_ros.recorder", "--ros-args", "--params-file", str(params_file)])
                 if args.record else None)
@@ -440,11 +474,14 @@ def main(argv: list[str] | None = None) -> int:
             child.cpus = set(cpus[1:])
         bringup.say(f"sim_node on CPU {cpus[0]}, controllers on CPU {', '.join(map(str, cpus[1:]))}")
     try:
-        for ident, child in zip(plan.ids, controllers):
-            bringup.manage(child, f"/{ros_name(ident)}/controller")
+        for child, idents in zip(controllers, batched(plan.ids, args.controllers_per_process)):
+            for ident in idents:
+                bringup.manage(child, f"/{ros_name(ident)}/controller")
         for child in (*helpers, *controllers, sim):
             bringup.start(child)
-        bringup.say(f"started sim_node and {len(controllers)} {plan.controller} controllers "
+        bringup.say(f"started sim_node and {len(plan.ids)} {plan.controller} controllers "
+                    + (f"in {len(controllers)} processes " if len(controllers) != len(plan.ids) else "")
+                    + 
                     f"({args.mode}{f' at {args.rate:g}x' if args.mode == 'realtime' else ''})")
         bringup.watch(sim, controllers)
     finally:
@@ -452,9 +489,9 @@ def main(argv: list[str] | None = None) -> int:
         for s, handler in previous.items():
             signal.signal(s, handler)
         close_node(bringup.executor, manager, context)
-    finalized = [c.name for c in controllers if c.managed.reached and c.managed.goal == "finalized"]
-    if len(finalized) == len(controllers):
-        bringup.say(f"every controller reached finalized ({len(controllers)})")
+    finalized = [m.name for c in controllers for m in c.managed if m.reached and m.goal == "finalized"]
+    if len(finalized) == len(plan.ids):
+        bringup.say(f"every controller reached finalized ({len(finalized)})")
 
     if bringup.stop_signal is not None:
         bringup.say(f"stopped by signal {signal.Signals(bringup.stop_signal).name}")

@@ -1,4 +1,5 @@
-"""The ROS 2 controller node: one process per intersection, answering its decisions.
+"""The ROS 2 controller node: one per intersection, answering its decisions (a process each, or
+several in one process with --namespaces).
 
     python -m tsc_ros.controller --ros-args -r __ns:=/int3 -p intersection:=int3 \
         -p config:=corridor.yaml -p controller:=fixed|maxpressure|rl -p policy:=DIR \
@@ -103,8 +104,12 @@ SUCCESS, FAILURE = TransitionCallbackReturn.SUCCESS, TransitionCallbackReturn.FA
 
 
 USAGE = """usage: python -m tsc_ros.controller --ros-args -r __ns:=/<id> [-p NAME:=VALUE ...] [--params-file FILE]
+       python -m tsc_ros.controller --namespaces /<id>,/<id>,... --ros-args --params-file FILE
 
-The ROS 2 controller node of one intersection (namespace /<id>). Its parameters, diagnostics,
+The ROS 2 controller node of one intersection (namespace /<id>). With --namespaces, one process
+runs the controller nodes of several intersections on one executor (each node /<id>/controller
+with its own parameters from the file, lifecycle and topics, as if it ran alone); bringup's
+--controllers-per-process does this for simulation speed. Its parameters, diagnostics,
 lifecycle and exit statuses: docs/ros.md."""
 
 
@@ -587,11 +592,31 @@ class ControllerNode(LifecycleNode):
         self._plan_pub.publish(encode_green_plan(plan))
 
 
+def _namespaces(args: list[str]) -> list[str] | None:
+    """The --namespaces option before --ros-args: the namespaces of the nodes this process runs
+    (None: one node, namespaced by the ROS arguments). ControllerNodeError if malformed."""
+    own = args[:args.index("--ros-args")] if "--ros-args" in args else args
+    if not own:
+        return None
+    if own[0] != "--namespaces" or len(own) != 2:
+        raise ControllerNodeError(f"arguments {' '.join(own)!r}: expected --namespaces /<id>,/<id>,... "
+                                  "before --ros-args (or nothing)")
+    names = [n.strip() for n in own[1].split(",")]
+    if not all(n.startswith("/") and len(n) > 1 for n in names) or len(set(names)) != len(names):
+        raise ControllerNodeError(f"--namespaces {own[1]!r}: expected distinct namespaces such as /int1,/int2")
+    return names
+
+
 def main(argv: list[str] | None = None) -> int:
     args = sys.argv[1:] if argv is None else argv[1:]
     if {"-h", "--help"} & set(args[:args.index("--ros-args")] if "--ros-args" in args else args):
         print(USAGE)
         return 0
+    try:
+        namespaces = _namespaces(args)
+    except ControllerNodeError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
     from rclpy.experimental import EventsExecutor
     from rclpy.signals import SignalHandlerOptions
 
@@ -600,7 +625,7 @@ def main(argv: list[str] | None = None) -> int:
     # EventsExecutor logs it as a callback failure and, once in a while, the node then neither
     # spins nor exits (seen as a controller killed at shutdown after the bringup's grace).
     stop = threading.Event()
-    rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
+    rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)   # reads --ros-args only
 
     def request_stop(*_) -> None:
         stop.set()
@@ -609,34 +634,43 @@ def main(argv: list[str] | None = None) -> int:
 
     for signum in (signal.SIGINT, signal.SIGTERM):
         signal.signal(signum, request_stop)
-    node = executor = None
+    nodes: list[ControllerNode] = []
+    executor = None
     try:
         try:
-            node = ControllerNode()
+            for namespace in namespaces or [None]:
+                nodes.append(ControllerNode() if namespace is None else ControllerNode(namespace=namespace))
         except (ControllerNodeError, ConfigError, ValueError) as error:
             rclpy.logging.get_logger("controller").error(str(error))
             return 2
         executor = EventsExecutor()
-        executor.add_node(node)
-        if node.autostart:
-            if node.trigger_configure() != SUCCESS:
-                return 2                  # on_configure logged the one line saying why
-            node.trigger_activate()
+        for node in nodes:
+            executor.add_node(node)
+        for node in nodes:
+            if node.autostart:
+                if node.trigger_configure() != SUCCESS:
+                    return 2              # on_configure logged the one line saying why
+                node.trigger_activate()
         # Not executor.spin(): EventsExecutor.spin() of rclpy 7.1 (Jazzy) busy-waits and never
         # sees SIGINT/SIGTERM. Spinning on a future that never completes stays inside the
         # executor between messages (spin_once returns to Python after every one, about 1.6x
-        # the CPU per message) and returns at each slice, so a shutdown is noticed.
-        while rclpy.ok() and not stop.is_set() and not node.finished.done():
-            executor.spin_until_future_complete(node.finished, timeout_sec=_SPIN_SLICE_S)
+        # the CPU per message) and returns at each slice, so a shutdown is noticed. The process
+        # runs until every one of its nodes has finished.
+        while rclpy.ok() and not stop.is_set():
+            running = [node for node in nodes if not node.finished.done()]
+            if not running:
+                break
+            executor.spin_until_future_complete(running[0].finished, timeout_sec=_SPIN_SLICE_S)
         # however the run ended (a signal, the shutdown transition from a lifecycle manager, the
         # sim node gone), a teardown that hangs from here on prints every thread's traceback
         faulthandler.dump_traceback_later(TEARDOWN_REPORT_S, exit=False)
-        node.finalize()          # a signal or the sim node gone: the same transition to finalized
+        for node in nodes:
+            node.finalize()      # a signal or the sim node gone: the same transition to finalized
     except ExternalShutdownException:     # the context was shut down from elsewhere
         pass
     finally:
         # the hang report stays armed until the process is gone: a teardown that hangs says where
-        close_node(executor, node)
+        close_node(executor, nodes)
         # the status is decided: a signal from now on (a supervisor stopping what it thinks still
         # runs) must not turn it into death by that signal while the native teardown finishes at
         # interpreter exit, which can take seconds on a loaded machine (Python restores the

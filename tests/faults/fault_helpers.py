@@ -58,20 +58,28 @@ def wait_for_output(process: RosProcess, text: str, timeout_s: float) -> bool:
 # The processes of a bringup run
 # ---------------------------------------------------------------------------------------------
 
-def node_name(cmdline: str) -> str | None:
-    """`sim_node`, `<id>/controller` or None, from a command line bringup started."""
+def node_names(cmdline: str) -> list[str]:
+    """The nodes of a command line bringup started: ``[sim_node]``, ``[<id>/controller]``, those
+    of a process of several controllers (``--namespaces /<id>,...``), or [] for anything else."""
     if " -m sim_node" in cmdline:
-        return "sim_node"
+        return ["sim_node"]
     match = re.search(r" -m tsc_ros\.controller .*__ns:=/(\w+)", cmdline)
-    return f"{match.group(1)}/controller" if match else None
+    if match:
+        return [f"{match.group(1)}/controller"]
+    match = re.search(r" -m tsc_ros\.controller --namespaces (\S+)", cmdline)
+    return [f"{ns.strip('/')}/controller" for ns in match.group(1).split(",")] if match else []
+
+
+def node_name(cmdline: str) -> str | None:
+    """The nodes of a command line bringup started, comma-separated, or None (not a node)."""
+    return ",".join(node_names(cmdline)) or None
 
 
 def run_nodes(bringup_pid: int) -> dict[str, int]:
-    """The live nodes below a bringup process: node name -> pid."""
+    """The live nodes below a bringup process: node name -> pid (several nodes may share one)."""
     out = {}
     for pid in descendants(bringup_pid):
-        name = node_name(command_line(pid))
-        if name is not None:
+        for name in node_names(command_line(pid)):
             out[name] = pid
     return out
 

@@ -139,6 +139,24 @@ def test_bringup_refuses_an_option_out_of_the_sim_nodes_range(tmp_path, option, 
     assert_refused(result, seen, left, says)
 
 
+def test_bringup_refuses_no_controllers_per_process(tmp_path):
+    result, seen, left = run_watched([sys.executable, "-m", "tsc_ros.bringup", "corridor.yaml", "--controller", "fixed",
+                                      "--duration", "60", "--controllers-per-process", "0"], tmp_path)
+    assert_refused(result, seen, left, "--controllers-per-process 0: must be at least 1")
+
+
+@pytest.mark.parametrize("namespaces,says", [
+    ("int3", "--namespaces 'int3': expected distinct namespaces"),
+    ("/int3,/int3", "--namespaces '/int3,/int3': expected distinct namespaces"),
+])
+def test_a_controller_process_refuses_malformed_namespaces(tmp_path, namespaces, says):
+    result = subprocess.run([sys.executable, "-m", "tsc_ros.controller", "--namespaces", namespaces, "--ros-args",
+                             "-p", "config:=corridor.yaml"], capture_output=True, text=True, timeout=RUN_TIMEOUT_S,
+                            cwd=REPOSITORY_ROOT)
+    assert result.returncode == 2, (result.stdout, result.stderr)
+    assert [line for line in result.stderr.splitlines() if line.strip()] == [f"error: {says} such as /int1,/int2"]
+
+
 @pytest.mark.parametrize("option,value,says", [
     ("--volume-scale", "0", "--volume-scale=0.0: must be > 0"),
     ("--turning-noise", "1.5", "--turning-noise=1.5: must be >= 0, <= 1"),

@@ -33,10 +33,14 @@ IDS = ("int1", "int2", "int3", "int4", "int5")
 NODES = {"sim_node", *(f"{i}/controller" for i in IDS)}
 
 
-def test_killed_controller_falls_back_is_restarted_and_answers_again(tmp_path, ros_domain_id):
+def kill_a_controller_mid_run(tmp_path, ros_domain_id, victim: str, *options: str):
+    """A lockstep fixed-time run of 1200 s under bringup in which the process of the controller
+    node `victim` is killed mid-run; returns (bringup, exit status, its nodes' pids before the kill,
+    every pid seen, report path, state log)."""
     report_path, state_log = tmp_path / "report.json", tmp_path / "state.log"
     bringup = start_bringup(tmp_path, ros_domain_id, "--controller", "fixed", "--duration", "1200",
-                            "--report", str(report_path), "--state-log", str(state_log), "--metrics-period", "0")
+                            "--report", str(report_path), "--state-log", str(state_log), "--metrics-period", "0",
+                            *options)
     seen: set[int] = set()
     try:
         assert wait_for_output(bringup, "every controller is up", 50.0), bringup.describe()
@@ -44,11 +48,17 @@ def test_killed_controller_falls_back_is_restarted_and_answers_again(tmp_path, r
         nodes = wait_for_nodes(bringup.pid, NODES, 10.0)
         seen |= set(nodes.values())
         time.sleep(0.3)                                                # mid-run: decisions answered so far
-        kill(nodes["int3/controller"])
+        kill(nodes[victim])
         code = finish(bringup, 50.0)
         seen |= set(run_nodes(bringup.pid).values())
     finally:
         bringup.stop()
+    return bringup, code, nodes, seen, report_path, state_log
+
+
+def test_killed_controller_falls_back_is_restarted_and_answers_again(tmp_path, ros_domain_id):
+    bringup, code, _, seen, report_path, state_log = kill_a_controller_mid_run(tmp_path, ros_domain_id,
+                                                                               "int3/controller")
     out, err = bringup.stdout(), bringup.stderr()
 
     # bringup: restarted it, finished the run, says it failed
@@ -71,6 +81,32 @@ def test_killed_controller_falls_back_is_restarted_and_answers_again(tmp_path, r
     assert taken >= ids[-1] + 3, (taken, ids)                          # answered after the restart
     assert report["decision_latency_count"] >= report["decisions"] - len(ids) - 5
 
+    assert invariant_violations(state_log) == []
+    assert tsc_processes(seen) == []
+
+
+def test_a_killed_process_of_several_controllers_is_restarted_with_all_of_them(tmp_path, ros_domain_id):
+    # --controllers-per-process 3: int1-int3 in one process, int4 and int5 in another
+    bringup, code, nodes, seen, report_path, state_log = kill_a_controller_mid_run(
+        tmp_path, ros_domain_id, "int2/controller", "--controllers-per-process", "3")
+    assert nodes["int1/controller"] == nodes["int3/controller"] != nodes["int4/controller"], nodes
+    out, err = bringup.stdout(), bringup.stderr()
+
+    assert code == 1, bringup.describe()
+    assert "controllers[int1,int2,int3] exited with status -9; restarting it" in out, out
+    for ident in ("int1", "int2", "int3"):
+        assert out.count(f"fixed controller for {ident}") == 2, out     # started, restarted with the process
+    assert out.count("fixed controller for int4") == 1, out
+    errors = [line for line in err.splitlines() if line.startswith("error: ")]
+    assert errors == ["error: controllers[int1,int2,int3] exited with status -9 during the run (1 restarts)"], err
+    assert "every controller reached finalized (5)" in out, out
+
+    report = read_report(report_path)
+    missed = missed_decisions_logged(out)
+    assert set(missed) <= {"int1", "int2", "int3"} and missed, missed     # only the killed process's
+    assert report["missed_decisions"] == sum(map(len, missed.values())) >= 1, report
+    for ident in ("int1", "int2", "int3"):
+        assert greens_started(state_log, ident) >= max(missed.get(ident, [0])) + 3   # answered after the restart
     assert invariant_violations(state_log) == []
     assert tsc_processes(seen) == []
 
