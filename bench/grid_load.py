@@ -1,13 +1,14 @@
 """Load test: the 5 x 5 grid (params/grid5x5.yaml, 25 signals) in lockstep through ROS.
 
     python bench/grid_load.py [--duration 3600] [--controller fixed|maxpressure] [--no-pin]
-        [--plan-timeout S] [--controllers-per-process N] [--json PATH|-]
+        [--plan-timeout S] [--controllers-per-process N] [--frames every_second|decisions] [--json PATH|-]
 
 Runs `python -m tsc_ros.bringup grid5x5.yaml --mode lockstep` as a subprocess: the sim node plus
 25 controller processes, 27 DDS participants on one loopback domain (bringup is one: it drives the
 controllers' lifecycle) (tsc_ros.rosenv; bringup
 picks an isolated domain). `--controllers-per-process N` is bringup's option: the 25 controller
-nodes in ceil(25 / N) processes, one DDS participant each. Then checks the sim node's state log with the invariant checker and
+nodes in ceil(25 / N) processes, one DDS participant each; `--frames decisions` is bringup's too
+(frames only at the seconds a decision is due). Then checks the sim node's state log with the invariant checker and
 prints: simulated seconds per wall second (the sim node's figure: simulated time over the wall
 time from building the episode to closing SUMO, handshake excluded; and end to end: over the
 whole bringup run, start-up included), decisions and missed decisions, plan timeouts, decision
@@ -66,6 +67,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="passed to bringup (sim node on a CPU of its own)")
     ap.add_argument("--controllers-per-process", type=int, default=1, metavar="N",
                     help="passed to bringup (controller nodes per process; default 1)")
+    ap.add_argument("--frames", default="every_second", choices=("every_second", "decisions"),
+                    help="passed to bringup (default every_second)")
     ap.add_argument("--keep", default=None, metavar="DIR", help="keep the log, report and state log here")
     ap.add_argument("--json", default=None, metavar="PATH|-", help="also write the figures as JSON")
     ap.add_argument("--offline", action=argparse.BooleanOptionalAction, default=True,
@@ -86,7 +89,8 @@ def main(argv: list[str] | None = None) -> int:
                     "--scenario", args.scenario, "--seed", str(args.seed), "--duration", str(args.duration),
                     "--mode", "lockstep", "--plan-timeout", str(args.plan_timeout), "--metrics-period", "0",
                     "--handshake-timeout", "120", "--report", str(report_path), "--state-log", str(state_log),
-                    "--pin" if args.pin else "--no-pin", "--controllers-per-process", str(args.controllers_per_process)]
+                    "--pin" if args.pin else "--no-pin", "--controllers-per-process", str(args.controllers_per_process),
+                    "--frames", args.frames]
     spec = EpisodeSpec(str(cfg.path), args.controller, args.scenario, args.seed, args.duration)
 
     def offline_speed() -> float:
@@ -117,7 +121,8 @@ def main(argv: list[str] | None = None) -> int:
         "config": str(cfg.path), "signals": n_signals, "processes": participants - 1,
         "dds_participants": participants, "max_initial_peers_range": peers_range(),
         "controller": args.controller, "duration_s": args.duration, "pin": args.pin,
-        "controllers_per_process": args.controllers_per_process,
+        "controllers_per_process": args.controllers_per_process, "frames": args.frames,
+        "frames_published": report["frames_published"],
         "sim_s_per_wall_s": report["sim_s_per_wall_s"], "sim_node_wall_s": report["wall_s"],
         "handshake_s": report["handshake_s"],
         "end_to_end_sim_s_per_wall_s": args.duration / wall_s, "bringup_wall_s": wall_s,
@@ -136,7 +141,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{cfg.name}: {n_signals} signals, {participants - 1} node processes and bringup: {participants} DDS participants (the profile "
           f"announces to {figures['max_initial_peers_range']} participant ids), {args.controller}, lockstep, "
           f"{args.duration} simulated s, pin {'on' if args.pin else 'off'}, "
-          f"{args.controllers_per_process} controller node(s) per process")
+          f"{args.controllers_per_process} controller node(s) per process, frames {args.frames} "
+          f"({report['frames_published']} published)")
     print(f"simulated s per wall s: {report['sim_s_per_wall_s']:.1f} (sim node, handshake excluded; "
           f"{report['wall_s']:.1f} wall s), {args.duration / wall_s:.1f} end to end ({wall_s:.1f} wall s incl. "
           f"start-up and a {report['handshake_s']:.1f} s handshake)")

@@ -2,6 +2,7 @@
 
     python bench/ros_speed.py [--controller fixed|maxpressure|rl] [--policy DIR] [--scenario peak]
         [--duration S] [--seed S] [--repeats N] [--recorder] [--controllers-per-process N[,M...]]
+        [--frames every_second[,decisions]]
 
 Offline: `trainer.evaluate.run_episode` in this process. ROS: `python -m tsc_ros.bringup ...
 --mode lockstep` as a subprocess (sim node + one controller process per intersection, loopback
@@ -16,9 +17,10 @@ each ROS run is compared with the mean of the offline runs either side of it.
 writing every topic into an MCAP bag), and the recorder's cost is reported as the ratio of the
 recorded run's speed to the plain run's beside it (target >= 0.9: at most 10 % slower).
 
-`--controllers-per-process 1,5`: each repeat runs one ROS run per value (bringup's option of that
-name: the controller nodes of N intersections in one process), each between two offline runs,
-so the ratios of the values are measured side by side.
+`--controllers-per-process 1,5` and `--frames every_second,decisions` (bringup's options of those
+names: the controller nodes of N intersections in one process; frames every second or only at
+the seconds a decision is due): each repeat runs one ROS run per combination of the values, each
+between two offline runs, so their ratios are measured side by side.
 
 `--controller rl` runs the shipped policy (or `--policy DIR`) with the local actuation it was
 trained with, on both sides.
@@ -59,13 +61,13 @@ def offline_speed(spec: EpisodeSpec) -> tuple[float, dict]:
 
 
 def ros_run(spec: EpisodeSpec, policy: str | None, out_dir: Path, k: int, record: bool = False,
-            per_process: int = 1) -> dict:
-    name = f"ros_{k}_{per_process}{'_rec' if record else ''}"
+            per_process: int = 1, frames: str = "every_second") -> dict:
+    name = f"ros_{k}_{per_process}_{frames}{'_rec' if record else ''}"
     report = out_dir / f"{name}.json"
     argv = [sys.executable, "-m", "tsc_ros.bringup", spec.config, "--controller", spec.controller,
             "--scenario", spec.scenario, "--seed", str(spec.seed), "--duration", str(spec.duration_s),
             "--mode", "lockstep", "--report", str(report), "--metrics-period", "0",
-            "--controllers-per-process", str(per_process)]
+            "--controllers-per-process", str(per_process), "--frames", frames]
     if policy:
         argv += ["--policy", policy]
     if record:
@@ -91,7 +93,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--recorder", action="store_true", help="also measure each ROS run with --record")
     ap.add_argument("--controllers-per-process", default="1", metavar="N[,M...]",
                     help="bringup's option; several values: one ROS run of each per repeat (default 1)")
+    ap.add_argument("--frames", default="every_second", metavar="F[,G]",
+                    help="bringup's option (every_second, decisions); both: one ROS run of each per repeat")
     args = ap.parse_args(argv)
+    frame_modes = args.frames.split(",")
+    if not set(frame_modes) <= {"every_second", "decisions"}:
+        ap.error(f"--frames {args.frames!r}: expected every_second, decisions or both")
     try:
         per_process = [int(v) for v in args.controllers_per_process.split(",")]
     except ValueError:
@@ -111,12 +118,13 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory(prefix="tsc-ros-speed-") as tmp:
         speed, reference = offline_speed(spec)
         offline.append(speed)
-        for k in (k for _ in range(args.repeats) for k in per_process):
-            report = ros_run(spec, args.policy, Path(tmp), len(ros), per_process=k)
+        for k, frames in ((k, f) for _ in range(args.repeats) for k in per_process for f in frame_modes):
+            report = ros_run(spec, args.policy, Path(tmp), len(ros), per_process=k, frames=frames)
             report["per_process"] = k
             ros.append(report)
             if args.recorder:
-                recorded.append(ros_run(spec, args.policy, Path(tmp), len(ros) - 1, record=True, per_process=k))
+                recorded.append(ros_run(spec, args.policy, Path(tmp), len(ros) - 1, record=True, per_process=k,
+                                        frames=frames))
                 if recorded[-1]["per_seed"][0] != report["per_seed"][0]:
                     identical = False
                     print(f"ROS run {len(ros) - 1} with --record: metrics differ from the run without")
@@ -129,17 +137,17 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"ROS run {len(ros) - 1}: metrics differ from offline: {differs}")
     print(f"{args.controller} on {args.scenario}, seed {args.seed}, {args.duration} simulated s; "
           f"offline and lockstep ROS alternating")
-    print(f"{'run':<5} {'per proc':>8} {'offline sim s/wall s':>21} {'ROS sim s/wall s':>17} {'ratio':>6} "
+    print(f"{'run':<5} {'per proc':>8} {'frames':>12} {'offline sim s/wall s':>21} {'ROS sim s/wall s':>17} {'ratio':>6} "
           f"{'latency median ms':>18} {'p99 ms':>7} {'max ms':>7} {'decisions':>9} {'missed':>6}")
     ratios, p99s, maxes = {}, {}, {}
     for k, report in enumerate(ros):
         base = (offline[k] + offline[k + 1]) / 2
         ratio = report["sim_s_per_wall_s"] / base
-        n = report["per_process"]
+        n = report["per_process"], report["frames"]
         ratios.setdefault(n, []).append(ratio)
         p99s.setdefault(n, []).append(report["decision_latency_p99_ms"])
         maxes.setdefault(n, []).append(report["decision_latency_max_ms"])
-        print(f"{k:<5} {n:>8} {base:>21.0f} {report['sim_s_per_wall_s']:>17.0f} {ratio:>6.2f} "
+        print(f"{k:<5} {n[0]:>8} {n[1]:>12} {base:>21.0f} {report['sim_s_per_wall_s']:>17.0f} {ratio:>6.2f} "
               f"{report['decision_latency_median_ms']:>18.2f} {report['decision_latency_p99_ms']:>7.2f} "
               f"{report['decision_latency_max_ms']:>7.2f} {report['decision_latency_count']:>9} "
               f"{report['missed_decisions']:>6}")
@@ -159,9 +167,9 @@ def main(argv: list[str] | None = None) -> int:
         overhead = statistics.median(overheads)
         print(f"recorder: median ratio with/without --record {overhead:.2f} (target >= {RECORDER_TARGET}: "
               f"{'met' if overhead >= RECORDER_TARGET else 'NOT met'})")
-    for n in per_process:
+    for n in ((k, f) for k in per_process for f in frame_modes):
         ratio, p99, worst = statistics.median(ratios[n]), statistics.median(p99s[n]), max(maxes[n])
-        print(f"{n} controller(s) per process: median ratio {ratio:.2f} (target >= {RATIO_TARGET}: "
+        print(f"{n[0]} controller(s) per process, frames {n[1]}: median ratio {ratio:.2f} (target >= {RATIO_TARGET}: "
               f"{'met' if ratio >= RATIO_TARGET else 'NOT met'}); median p99 latency {p99:.2f} ms (target <= "
               f"{P99_TARGET_MS:g} ms: {'met' if p99 <= P99_TARGET_MS else 'NOT met'}); worst latency {worst:.2f} ms "
               f"(target <= {MAX_TARGET_MS:g} ms: {'met' if worst <= MAX_TARGET_MS else 'NOT met'})")

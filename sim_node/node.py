@@ -54,6 +54,12 @@ process owns; the node only reads them.
 
 Frames go out as the codec's serialized bytes (`serialize_detector_frame`, the content of
 `encode_detector_frame` without building rclpy messages), the frames nobody has to answer first.
+With ``frames: decisions`` (lockstep only) they go out only at the seconds at which some decision
+is due, every intersection's frame then: a controller reads its own frame and its neighbours'
+frames of its due second and nothing else (tsc_ros.controller), so the run stays identical to
+the offline one, which builds only those frames. /clock then goes out with them: the simulated
+time of the nodes moves from one due second to the next (nothing in them acts in between; their
+timers run on the steady clock). The report counts the frames published (`frames_published`).
 The node spins only while it waits (lockstep: for due plans; realtime: for the next tick), with
 rclpy's EventsExecutor.
 
@@ -95,13 +101,13 @@ from rclpy.node import Node
 from rclpy.task import Future
 from rosgraph_msgs.msg import Clock as ClockMsg
 
-from msgs_py.messages import DetectorFrame, MessageError
+from msgs_py.messages import MessageError
 from msgs_py.ros_codec import (CLOCK_QOS, CLOCK_TOPIC, DETECTOR_QOS, DIAGNOSTICS_QOS, DIAGNOSTICS_TOPIC, METRICS_QOS, METRICS_TOPIC,
                                PLAN_INBOX_QOS, decode_green_plan, encode_health,
                                detectors_topic, encode_corridor_metrics, serialize_detector_frame,
                                green_plan_topic, seconds_to_stamp)
 from sim_node.config import ConfigError, clock_text, load_config
-from sim_node.simulation import Simulation
+from sim_node.simulation import Frames, Simulation
 from sim_node.episode import Episode, EpisodeSpec, episode_metrics, prepare_episode, running_metrics
 from sim_node.metrics import summarize
 from sim_node.parameters import SIM_PARAMETERS
@@ -121,6 +127,7 @@ class SimNodeError(RuntimeError):
 class SimNodeSettings:
     spec: EpisodeSpec
     mode: str
+    frames: str
     rate: float
     plan_timeout_s: float
     handshake_timeout_s: float
@@ -173,6 +180,7 @@ class SimNode(Node):
         self._logged_rejections: set[tuple[str, str]] = set()
         self.plan_timeouts = 0
         self._split_s = [0.0, 0.0, 0.0]    # wall s of the run: waiting or pacing, simulating, publishing
+        self._frames_published = 0
         self.realtime_lag_s = 0.0
         self._behind_logged = False
         self._arrived = 0
@@ -196,7 +204,11 @@ class SimNode(Node):
                            turning_noise=p["turning_noise"], policy=policy, state_log=p["state_log"] or None,
                            fcd_output=p["fcd_output"] or None, begin=p["begin"] or None,
                            actuation=parse_actuation(p["actuation"], "parameter actuation"))
-        return SimNodeSettings(spec=spec, mode=p["mode"], rate=p["rate"], plan_timeout_s=p["plan_timeout_s"],
+        if p["frames"] == "decisions" and p["mode"] != "lockstep":
+            # a field detector reports every second; controllers' sim_timeout_s watches for that
+            raise SimNodeError(f"parameter frames={p['frames']!r}: only in lockstep mode (mode={p['mode']!r})")
+        return SimNodeSettings(spec=spec, mode=p["mode"], frames=p["frames"], rate=p["rate"],
+                               plan_timeout_s=p["plan_timeout_s"],
                                handshake_timeout_s=p["handshake_timeout_s"], settle_s=p["settle_s"],
                                metrics_period_s=p["metrics_period_s"],
                                report=Path(p["report"]) if p["report"] else None)
@@ -313,9 +325,12 @@ class SimNode(Node):
                                       "(further rejections of this kind here are counted, not logged)")
 
     # -- frames out ------------------------------------------------------------------------
-    def _publish(self, frames: dict[str, DetectorFrame]) -> None:
+    def _publish(self, frames: Frames) -> None:
+        if self.settings.frames == "decisions" and not any(frames.decision_due(i) for i in self.ids):
+            return       # nobody answers at this second: what a controller reads is a due second's
         now_s = self.sim.now_s
         self._clock_pub.publish(ClockMsg(clock=seconds_to_stamp(now_s)))
+        self._frames_published += len(frames)
         # frames nobody answers first: a controller that gets its due frame then finds its
         # neighbours' frames of the same second already there
         for ident in sorted(frames, key=lambda i: frames[i].decision_due):
@@ -440,14 +455,14 @@ class SimNode(Node):
     def _period_latencies_ms(self, k: int) -> np.ndarray:
         return np.asarray([v for v, h in zip(self._latencies_s, self._latency_periods) if h == k]) * 1e3
 
-    def _await_plans(self, executor, frames: dict[str, DetectorFrame]) -> None:
+    def _await_plans(self, executor, frames: Frames) -> None:
         """Lockstep, before the tick of the current second: note the decisions that fell due in
         `frames`, take the plans that came in, and block (at most plan_timeout_s) for those the
         tick needs."""
         sim = self.sim
-        for ident, frame in frames.items():
-            if frame.decision_due:
-                self._awaiting[ident] = frame.decision_id
+        for ident in self.ids:
+            if frames.decision_due(ident):      # no frame built to ask (none goes out unless needed)
+                self._awaiting[ident] = frames[ident].decision_id
         if not self._awaiting:
             return
         executor.spin_until_future_complete(self._never, timeout_sec=0.0)
@@ -521,6 +536,7 @@ class SimNode(Node):
             "handshake_s": handshake_s,
             "sim_s_per_wall_s": spec.duration_s / wall_s,
             "wall_split_s": dict(zip(("wait", "simulate", "publish"), self._split_s)),
+            "frames": self.settings.frames, "frames_published": self._frames_published,
             "figures_period_s": self.params["figures_period_s"],
             "ros_per_period": [self._period_row(row) for row in self._periods],
         })

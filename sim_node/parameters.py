@@ -85,6 +85,7 @@ def param(table: tuple[Param, ...], name: str) -> Param:
 
 
 MODES = ("lockstep", "realtime")
+FRAMES = ("every_second", "decisions")
 
 SIM_PARAMETERS = (
     Param("config", "corridor.yaml", "corridor YAML (a bare name resolves to the shipped params/)"),
@@ -102,6 +103,9 @@ SIM_PARAMETERS = (
     Param("turning_noise", 0.0, "turning-ratio randomization delta", lo=0.0, hi=1.0),
     Param("mode", "lockstep", "lockstep: wait for every due plan; realtime: keep the rate", choices=MODES),
     Param("rate", 1.0, "realtime: simulated s per wall s", lo=0.0, lo_open=True, live=True),
+    Param("frames", "every_second", "which seconds' detector frames go out: every_second, or decisions "
+          "(lockstep only: just the seconds at which a decision is due, with every intersection's frame and /clock)",
+          choices=FRAMES),
     Param("plan_timeout_s", 2.0, "lockstep: wall s to block for a plan once the next tick needs it, before it counts as missed",
           lo=0.0, lo_open=True, live=True),
     Param("handshake_timeout_s", 30.0, "wall s to wait for every controller before the first second",

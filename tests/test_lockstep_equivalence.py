@@ -19,16 +19,21 @@ SEED = 3
 # The controllers compared. "rl" runs an artifact with random weights made for the corridor:
 # equivalence depends on the observation, inference and plan path being the same, not on how well
 # the weights were learnt (bringup passes --policy to every controller node).
+# (controller, policy, actuation, --controllers-per-process, --frames)
 LOCKSTEP_CONTROLLERS = [
-    ("fixed", None, "", 1),
-    ("fixed", None, "gap_out,skip", 1),   # local actuation: the executor reads calls from the detectors
-    ("maxpressure", None, "", 1),
-    ("rl", "random", "", 1),
-    ("rl", "random", "", 2),         # --controllers-per-process 2: processes of 2, 2 and 1 nodes
-    ("rl", "random-global", "", 1),     # a global-scope policy: each node listens to the whole corridor
-    ("rl", "scratch_noactuation", "", 1),   # from scratch without actuation: it masks clip aliases (action_set.masking)
-    ("rl", "scratch", "gap_out,skip,presence", 1),   # the default: trained with local actuation, stop-bar zones; bringup takes it from the manifest
-    ("rl", "scratch", "gap_out,skip,presence", 5),   # the same, every controller node in one process
+    ("fixed", None, "", 1, "every_second"),
+    ("fixed", None, "gap_out,skip", 1, "every_second"),   # local actuation: the executor reads calls from the detectors
+    ("fixed", None, "gap_out,skip", 1, "decisions"),      # frames only at due seconds: the executor reads SUMO, not frames
+    ("maxpressure", None, "", 1, "every_second"),
+    ("maxpressure", None, "", 1, "decisions"),
+    ("rl", "random", "", 1, "every_second"),
+    ("rl", "random", "", 2, "every_second"),   # --controllers-per-process 2: processes of 2, 2 and 1 nodes
+    ("rl", "random", "", 1, "decisions"),
+    ("rl", "random-global", "", 1, "every_second"),   # a global-scope policy: each node listens to the whole corridor
+    ("rl", "random-global", "", 1, "decisions"),
+    ("rl", "scratch_noactuation", "", 1, "every_second"),   # from scratch without actuation: it masks clip aliases (action_set.masking)
+    ("rl", "scratch", "gap_out,skip,presence", 1, "every_second"),   # the default: trained with local actuation, stop-bar zones; bringup takes it from the manifest
+    ("rl", "scratch", "gap_out,skip,presence", 5, "decisions"),   # the same, every controller node in one process, due frames only
 ]
 POLICIES = Path(__file__).resolve().parents[1] / "params" / "policies"
 
@@ -37,11 +42,11 @@ EXACT_KEYS = ("att_s", "awt_s", "ad_s", "throughput_vph", "completed", "unfinish
               "decisions", "missed_decisions", "clipped_plans", "seed")
 
 
-@pytest.mark.parametrize("controller,policy,actuation,per_process", LOCKSTEP_CONTROLLERS,
+@pytest.mark.parametrize("controller,policy,actuation,per_process,frames", LOCKSTEP_CONTROLLERS,
                          ids=[(p or c) + (f"-{a}" if a else "") + (f"-{n}-per-process" if n > 1 else "")
-                              for c, p, a, n in LOCKSTEP_CONTROLLERS])
-def test_lockstep_ros_run_reproduces_the_offline_metrics_exactly(controller, policy, actuation, per_process, tmp_path,
-                                                                  ros_domain_id):
+                              + ("-due-frames" if f == "decisions" else "") for c, p, a, n, f in LOCKSTEP_CONTROLLERS])
+def test_lockstep_ros_run_reproduces_the_offline_metrics_exactly(controller, policy, actuation, per_process, frames,
+                                                                  tmp_path, ros_domain_id):
     offline_log, ros_log = tmp_path / "offline_states.log", tmp_path / "ros_states.log"
     if policy and policy.startswith("random"):
         policy = str(make_policy(tmp_path / "policy", seed=7, scope="global" if policy.endswith("global") else "neighbor"))
@@ -53,7 +58,8 @@ def test_lockstep_ros_run_reproduces_the_offline_metrics_exactly(controller, pol
     report_path = tmp_path / "report.json"
     options = ["--controller", controller, "--scenario", "offpeak", "--seed", str(SEED),
                "--duration", str(DURATION_S), "--mode", "lockstep", "--report", str(report_path),
-               "--state-log", str(ros_log), "--controllers-per-process", str(per_process)]
+               "--state-log", str(ros_log), "--controllers-per-process", str(per_process),
+               "--frames", frames]
     if policy:
         options += ["--policy", policy]
     if actuation and controller != "rl":     # rl: bringup runs the policy's own
@@ -74,3 +80,9 @@ def test_lockstep_ros_run_reproduces_the_offline_metrics_exactly(controller, pol
     assert "every controller reached finalized (5)" in out, out
     if per_process > 1:
         assert f"in {-(-5 // per_process)} processes" in out, out
+    every = 5 * (DURATION_S + 1)                  # five intersections, t = 0 .. DURATION_S
+    if frames == "every_second":
+        assert report["frames_published"] == every, report["frames_published"]
+    else:                                         # whole seconds' worth, at most one per decision
+        published = report["frames_published"]
+        assert published % 5 == 0 and 0 < published // 5 <= offline["decisions"] and published < every, published

@@ -115,6 +115,8 @@ def test_sim_node_parameters_dump_completely_and_rate_is_live(ros):
     ("sim_node", "rate:=0", "rate"),
     ("sim_node", "seed:=x", "seed"),
     ("sim_node", "actuation:=presence", "actuation"),          # presence needs gap_out
+    ("sim_node", "frames:=decisions -p mode:=realtime", "frames"),   # a field detector reports every second
+    ("sim_node", "frames:=some", "frames"),
     # a controller started by hand runs a policy only with the actuation it was trained with
     ("tsc_ros.controller", "intersection:=int3 -p controller:=rl -p policy:=params/policies/corridor_mappo_scratch",
      "actuation"),

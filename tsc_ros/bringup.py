@@ -4,7 +4,7 @@
         [--mode lockstep|realtime] [--rate X] [--scenario peak|offpeak|day] [--begin HH:MM]
         [--seed S] [--duration S] [--report PATH] [--restart/--no-restart] [--pin/--no-pin] [--domain N]
         [--plan-timeout S] [--handshake-timeout S] [--metrics-period S] [--state-log PATH]
-        [--record RUN.mcap] [--fcd FCD.xml] [--controllers-per-process N]
+        [--record RUN.mcap] [--fcd FCD.xml] [--controllers-per-process N] [--frames every_second|decisions]
 
 This module owns starting, watching and stopping the processes of a run. In order:
 
@@ -85,7 +85,7 @@ from sim_node.episode import EpisodeSpec, run_info
 from sim_node.layout import Network, write_network
 from sim_node.metrics import format_hours, format_table
 from sim_node.network import load_network
-from sim_node.parameters import MODES, SIM_PARAMETERS, param
+from sim_node.parameters import FRAMES, MODES, SIM_PARAMETERS, param
 from sim_node.ros_teardown import close_node
 from sim_node.timing import NODE_CONTROLLERS, run_actuation
 from tsc_ros.lifecycle import ManagedNode
@@ -115,6 +115,9 @@ def _parser() -> argparse.ArgumentParser:
                          "comma-separated "
                          "(default: none; for rl, what the policy was trained with)")
     ap.add_argument("--mode", choices=MODES, default=param(SIM_PARAMETERS, "mode").default)
+    ap.add_argument("--frames", choices=FRAMES, default=param(SIM_PARAMETERS, "frames").default,
+                    help="lockstep: decisions publishes detector frames only at the seconds a decision is due "
+                         "(what the controllers read; faster), every_second (default) all of them")
     ap.add_argument("--rate", type=float, default=1.0, metavar="X",
                     help="realtime: simulated seconds per wall second (default 1)")
     ap.add_argument("--scenario", default=None,
@@ -175,6 +178,8 @@ def validate(args: argparse.Namespace, say) -> RunPlan:
         value = getattr(args, option[2:].replace("-", "_"))
         if value is not None:         # the sim node's own range for the parameter the option sets
             param(SIM_PARAMETERS, name).check(value, option)
+    if args.frames == "decisions" and args.mode != "lockstep":
+        raise BringupError(f"--frames {args.frames}: only with --mode lockstep (realtime frames go out every second)")
     if args.controllers_per_process < 1:
         raise BringupError(f"--controllers-per-process {args.controllers_per_process}: must be at least 1")
     _, args.duration = cfg.window(args.scenario, args.begin, args.duration or None)   # None or 0: the window's
@@ -212,7 +217,8 @@ def node_parameters(plan: RunPlan, report: Path, network_file: Path) -> dict:
     sim = {"config": str(plan.config), "controller": plan.controller, "policy": str(plan.policy or ""),
            "actuation": ",".join(plan.actuation),
            "scenario": args.scenario, "begin": args.begin or "", "seed": args.seed, "duration": args.duration,
-           "mode": args.mode, "rate": float(args.rate), "plan_timeout_s": float(args.plan_timeout),
+           "mode": args.mode, "frames": args.frames, "rate": float(args.rate),
+           "plan_timeout_s": float(args.plan_timeout),
            "handshake_timeout_s": float(args.handshake_timeout), "metrics_period_s": args.metrics_period,
            "figures_period_s": args.figures_period, "report": str(report),
            "state_log": str(Path(args.state_log).resolve()) if args.state_log else "",

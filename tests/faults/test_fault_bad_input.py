@@ -139,10 +139,14 @@ def test_bringup_refuses_an_option_out_of_the_sim_nodes_range(tmp_path, option, 
     assert_refused(result, seen, left, says)
 
 
-def test_bringup_refuses_no_controllers_per_process(tmp_path):
+@pytest.mark.parametrize("options,says", [
+    (("--controllers-per-process", "0"), "--controllers-per-process 0: must be at least 1"),
+    (("--frames", "decisions", "--mode", "realtime"), "--frames decisions: only with --mode lockstep"),
+])
+def test_bringup_refuses_an_option_of_its_own_out_of_range(tmp_path, options, says):
     result, seen, left = run_watched([sys.executable, "-m", "tsc_ros.bringup", "corridor.yaml", "--controller", "fixed",
-                                      "--duration", "60", "--controllers-per-process", "0"], tmp_path)
-    assert_refused(result, seen, left, "--controllers-per-process 0: must be at least 1")
+                                      "--duration", "60", *options], tmp_path)
+    assert_refused(result, seen, left, says)
 
 
 @pytest.mark.parametrize("namespaces,says", [
