@@ -55,9 +55,11 @@ process owns; the node only reads them.
 Frames go out as the codec's serialized bytes (`serialize_detector_frame`, the content of
 `encode_detector_frame` without building rclpy messages), the frames nobody has to answer first.
 With ``frames: decisions`` (lockstep only) they go out only at the seconds at which some decision
-is due, every intersection's frame then: a controller reads its own frame and its neighbours'
-frames of its due second and nothing else (tsc_ros.controller), so the run stays identical to
-the offline one, which builds only those frames. /clock then goes out with them: the simulated
+is due, and only the frames the due intersections' controllers read: a controller reads its own
+frame and its neighbours' frames of its due second and nothing else (tsc_ros.controller), so the
+run stays identical to the offline one, which builds only those frames. Which topics each
+controller node (/<id>/controller) subscribes to is read from the ROS graph once the handshake is
+done; a due intersection whose controller the graph does not show gets every frame sent. /clock then goes out with them: the simulated
 time of the nodes moves from one due second to the next (nothing in them acts in between; their
 timers run on the steady clock). The report counts the frames published (`frames_published`).
 The node spins only while it waits (lockstep: for due plans; realtime: for the next tick), with
@@ -102,6 +104,7 @@ from rclpy.task import Future
 from rosgraph_msgs.msg import Clock as ClockMsg
 
 from msgs_py.messages import MessageError
+from msgs_py.names import ros_name
 from msgs_py.ros_codec import (CLOCK_QOS, CLOCK_TOPIC, DETECTOR_QOS, DIAGNOSTICS_QOS, DIAGNOSTICS_TOPIC, METRICS_QOS, METRICS_TOPIC,
                                PLAN_INBOX_QOS, decode_green_plan, encode_health,
                                detectors_topic, encode_corridor_metrics, serialize_detector_frame,
@@ -181,6 +184,9 @@ class SimNode(Node):
         self.plan_timeouts = 0
         self._split_s = [0.0, 0.0, 0.0]    # wall s of the run: waiting or pacing, simulating, publishing
         self._frames_published = 0
+        # frames: decisions: the intersections each one's controller reads (learnt from the graph
+        # after the handshake; None: not seen, so every frame goes out when it is due)
+        self._reads: dict[str, frozenset[str] | None] = {i: None for i in self.ids}
         self.realtime_lag_s = 0.0
         self._behind_logged = False
         self._arrived = 0
@@ -325,15 +331,35 @@ class SimNode(Node):
                                       "(further rejections of this kind here are counted, not logged)")
 
     # -- frames out ------------------------------------------------------------------------
+    def _controller_reads(self) -> dict[str, frozenset[str] | None]:
+        """For each intersection, the /<id>/detectors topics its controller node
+        (/<ros name>/controller) subscribes to, from the ROS graph; None when the graph shows no
+        such node on its own topic (then every frame goes out when it is due)."""
+        by_name = {ros_name(i): i for i in self.ids}
+        reads: dict[str, set[str]] = {i: set() for i in self.ids}
+        for topic_of in self.ids:
+            for info in self.get_subscriptions_info_by_topic(detectors_topic(topic_of)):
+                reader = by_name.get(info.node_namespace.strip("/")) if info.node_name == "controller" else None
+                if reader is not None:
+                    reads[reader].add(topic_of)
+        return {i: frozenset(r) if i in r else None for i, r in reads.items()}
+
     def _publish(self, frames: Frames) -> None:
-        if self.settings.frames == "decisions" and not any(frames.decision_due(i) for i in self.ids):
-            return       # nobody answers at this second: what a controller reads is a due second's
+        idents = self.ids
+        if self.settings.frames == "decisions":
+            due = [i for i in self.ids if frames.decision_due(i)]
+            if not due:
+                return   # nobody answers at this second: what a controller reads is a due second's
+            # the frames the due intersections' controllers read; whatever else they read is not
+            # read at this second by anyone
+            needed = set().union(*(self._reads[d] or self.ids for d in due))
+            idents = tuple(i for i in self.ids if i in needed)
         now_s = self.sim.now_s
         self._clock_pub.publish(ClockMsg(clock=seconds_to_stamp(now_s)))
-        self._frames_published += len(frames)
+        self._frames_published += len(idents)
         # frames nobody answers first: a controller that gets its due frame then finds its
         # neighbours' frames of the same second already there
-        for ident in sorted(frames, key=lambda i: frames[i].decision_due):
+        for ident in sorted(idents, key=lambda i: frames[i].decision_due):
             frame = frames[ident]
             data = serialize_detector_frame(frame)     # the bytes of encode_detector_frame, faster
             if frame.decision_due:
@@ -386,6 +412,12 @@ class SimNode(Node):
             # spinning, none of 36 runs had a decision slower than 5.4 ms (README, "On ROS 2")
             executor.spin_until_future_complete(self._never, timeout_sec=settings.settle_s)
         handshake_s = time.monotonic() - handshake_start
+        if settings.frames == "decisions":
+            self._reads = self._controller_reads()
+            unseen = [i for i, r in self._reads.items() if r is None]
+            if unseen:
+                log.warning(f"frames at decisions: no controller node seen in the graph for {', '.join(unseen)}; "
+                            "their decisions get every frame")
         if missing:
             text = "; ".join(missing)
             if settings.mode == "lockstep":

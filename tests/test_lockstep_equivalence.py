@@ -83,6 +83,7 @@ def test_lockstep_ros_run_reproduces_the_offline_metrics_exactly(controller, pol
     every = 5 * (DURATION_S + 1)                  # five intersections, t = 0 .. DURATION_S
     if frames == "every_second":
         assert report["frames_published"] == every, report["frames_published"]
-    else:                                         # whole seconds' worth, at most one per decision
+    else:       # at most what each due controller reads (itself and up to two neighbours), fewer than every second's
         published = report["frames_published"]
-        assert published % 5 == 0 and 0 < published // 5 <= offline["decisions"] and published < every, published
+        assert 0 < published <= 5 * offline["decisions"] and published < every, published
+        assert "no controller node seen" not in out, out
