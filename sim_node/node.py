@@ -57,9 +57,10 @@ Frames go out as the codec's serialized bytes (`serialize_detector_frame`, the c
 With ``frames: decisions`` (lockstep only) they go out only at the seconds at which some decision
 is due, and only the frames the due intersections' controllers read: a controller reads its own
 frame and its neighbours' frames of its due second and nothing else (tsc_ros.controller), so the
-run stays identical to the offline one, which builds only those frames. Which topics each
-controller node (/<id>/controller) subscribes to is read from the ROS graph once the handshake is
-done; a due intersection whose controller the graph does not show gets every frame sent. /clock then goes out with them: the simulated
+run stays identical to the offline one, which builds only those frames. What each controller
+reads is its config neighbours plus what the `reads` parameter adds (bringup sets it from the
+controllers it starts: an rl policy of global scope reads every intersection); the handshake
+waits for exactly those subscriptions, so a frame sent is a frame its readers get. /clock then goes out with them: the simulated
 time of the nodes moves from one due second to the next (nothing in them acts in between; their
 timers run on the steady clock). The report counts the frames published (`frames_published`).
 The node spins only while it waits (lockstep: for due plans; realtime: for the next tick), with
@@ -104,7 +105,6 @@ from rclpy.task import Future
 from rosgraph_msgs.msg import Clock as ClockMsg
 
 from msgs_py.messages import MessageError
-from msgs_py.names import ros_name
 from msgs_py.ros_codec import (CLOCK_QOS, CLOCK_TOPIC, DETECTOR_QOS, DIAGNOSTICS_QOS, DIAGNOSTICS_TOPIC, METRICS_QOS, METRICS_TOPIC,
                                PLAN_INBOX_QOS, decode_green_plan, encode_health,
                                detectors_topic, encode_corridor_metrics, serialize_detector_frame,
@@ -131,12 +131,29 @@ class SimNodeSettings:
     spec: EpisodeSpec
     mode: str
     frames: str
+    reads: dict[str, frozenset[str]]      # the `reads` parameter: intersection -> the others it reads
     rate: float
     plan_timeout_s: float
     handshake_timeout_s: float
     settle_s: float
     metrics_period_s: int
     report: Path | None
+
+
+def parse_reads(text: str, ids: tuple[str, ...]) -> dict[str, frozenset[str]]:
+    """The `reads` parameter, ``id=id,id;id=...``, as intersection -> the others it reads;
+    SimNodeError naming the parameter and the entry for anything else."""
+    reads: dict[str, frozenset[str]] = {}
+    for entry in filter(None, (e.strip() for e in text.split(";"))):
+        reader, sep, others = entry.partition("=")
+        names = [n.strip() for n in others.split(",") if n.strip()]
+        unknown = [n for n in (reader.strip(), *names) if n not in ids]
+        if not sep or unknown or reader.strip() in names or reader.strip() in reads:
+            raise SimNodeError(f"parameter reads: entry {entry!r}: expected id=id,id,... with distinct intersections "
+                               f"of the config ({', '.join(ids)}), each reader once"
+                               + (f"; unknown {', '.join(unknown)}" if unknown else ""))
+        reads[reader.strip()] = frozenset(names)
+    return reads
 
 
 class SimNode(Node):
@@ -184,9 +201,9 @@ class SimNode(Node):
         self.plan_timeouts = 0
         self._split_s = [0.0, 0.0, 0.0]    # wall s of the run: waiting or pacing, simulating, publishing
         self._frames_published = 0
-        # frames: decisions: the intersections each one's controller reads (learnt from the graph
-        # after the handshake; None: not seen, so every frame goes out when it is due)
-        self._reads: dict[str, frozenset[str] | None] = {i: None for i in self.ids}
+        # the other intersections each one's controller reads: its neighbours and what `reads` adds
+        self._reads = {i: frozenset(self.layouts[i].neighbours) | self.settings.reads.get(i, frozenset())
+                       for i in self.ids}
         self.realtime_lag_s = 0.0
         self._behind_logged = False
         self._arrived = 0
@@ -213,7 +230,8 @@ class SimNode(Node):
         if p["frames"] == "decisions" and p["mode"] != "lockstep":
             # a field detector reports every second; controllers' sim_timeout_s watches for that
             raise SimNodeError(f"parameter frames={p['frames']!r}: only in lockstep mode (mode={p['mode']!r})")
-        return SimNodeSettings(spec=spec, mode=p["mode"], frames=p["frames"], rate=p["rate"],
+        return SimNodeSettings(spec=spec, mode=p["mode"], frames=p["frames"], reads=parse_reads(p["reads"], cfg.ids),
+                               rate=p["rate"],
                                plan_timeout_s=p["plan_timeout_s"],
                                handshake_timeout_s=p["handshake_timeout_s"], settle_s=p["settle_s"],
                                metrics_period_s=p["metrics_period_s"],
@@ -331,19 +349,6 @@ class SimNode(Node):
                                       "(further rejections of this kind here are counted, not logged)")
 
     # -- frames out ------------------------------------------------------------------------
-    def _controller_reads(self) -> dict[str, frozenset[str] | None]:
-        """For each intersection, the /<id>/detectors topics its controller node
-        (/<ros name>/controller) subscribes to, from the ROS graph; None when the graph shows no
-        such node on its own topic (then every frame goes out when it is due)."""
-        by_name = {ros_name(i): i for i in self.ids}
-        reads: dict[str, set[str]] = {i: set() for i in self.ids}
-        for topic_of in self.ids:
-            for info in self.get_subscriptions_info_by_topic(detectors_topic(topic_of)):
-                reader = by_name.get(info.node_namespace.strip("/")) if info.node_name == "controller" else None
-                if reader is not None:
-                    reads[reader].add(topic_of)
-        return {i: frozenset(r) if i in r else None for i, r in reads.items()}
-
     def _publish(self, frames: Frames) -> None:
         idents = self.ids
         if self.settings.frames == "decisions":
@@ -352,7 +357,7 @@ class SimNode(Node):
                 return   # nobody answers at this second: what a controller reads is a due second's
             # the frames the due intersections' controllers read; whatever else they read is not
             # read at this second by anyone
-            needed = set().union(*(self._reads[d] or self.ids for d in due))
+            needed = set(due).union(*(self._reads[d] for d in due))
             idents = tuple(i for i in self.ids if i in needed)
         now_s = self.sim.now_s
         self._clock_pub.publish(ClockMsg(clock=seconds_to_stamp(now_s)))
@@ -375,8 +380,7 @@ class SimNode(Node):
         (bounded by handshake_timeout_s); returns what is still missing (empty: all there).
         Spins `executor` meanwhile, so /diagnostics says the node is waiting, and for whom."""
         recorder = int(self.params["recorder"])
-        readers = {i: recorder + 1 + sum(i in layout.neighbours for layout in self.layouts.values())
-                   for i in self.ids}
+        readers = {i: recorder + 1 + sum(i in self._reads[d] for d in self.ids) for i in self.ids}
         # the recorder subscribes to the sim node's topics once it hears every controller's plans
         # (tsc_ros.recorder), so its subscriptions here mean it misses nothing
         recorded = [(CLOCK_TOPIC, self._clock_pub), (DIAGNOSTICS_TOPIC, self._health_pub)]
@@ -412,12 +416,6 @@ class SimNode(Node):
             # spinning, none of 36 runs had a decision slower than 5.4 ms (README, "On ROS 2")
             executor.spin_until_future_complete(self._never, timeout_sec=settings.settle_s)
         handshake_s = time.monotonic() - handshake_start
-        if settings.frames == "decisions":
-            self._reads = self._controller_reads()
-            unseen = [i for i, r in self._reads.items() if r is None]
-            if unseen:
-                log.warning(f"frames at decisions: no controller node seen in the graph for {', '.join(unseen)}; "
-                            "their decisions get every frame")
         if missing:
             text = "; ".join(missing)
             if settings.mode == "lockstep":

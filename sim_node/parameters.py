@@ -106,6 +106,9 @@ SIM_PARAMETERS = (
     Param("frames", "every_second", "which seconds' detector frames go out: every_second, or decisions "
           "(lockstep only: just the seconds at which a decision is due, with every intersection's frame and /clock)",
           choices=FRAMES),
+    Param("reads", "", "the other intersections each controller reads, as id=id,id;id=...: every id gets "
+          "its config neighbours too ('': just those); the handshake waits for these subscriptions and "
+          "frames: decisions sends these frames; bringup sets it from the controllers it starts"),
     Param("plan_timeout_s", 2.0, "lockstep: wall s to block for a plan once the next tick needs it, before it counts as missed",
           lo=0.0, lo_open=True, live=True),
     Param("handshake_timeout_s", 30.0, "wall s to wait for every controller before the first second",

@@ -117,6 +117,8 @@ def test_sim_node_parameters_dump_completely_and_rate_is_live(ros):
     ("sim_node", "actuation:=presence", "actuation"),          # presence needs gap_out
     ("sim_node", "frames:=decisions -p mode:=realtime", "frames"),   # a field detector reports every second
     ("sim_node", "frames:=some", "frames"),
+    ("sim_node", "reads:=int1=int9", "reads"),                  # not an intersection of the corridor
+    ("sim_node", "reads:=int1", "reads"),
     # a controller started by hand runs a policy only with the actuation it was trained with
     ("tsc_ros.controller", "intersection:=int3 -p controller:=rl -p policy:=params/policies/corridor_mappo_scratch",
      "actuation"),

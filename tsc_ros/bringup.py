@@ -210,6 +210,21 @@ def validate(args: argparse.Namespace, say) -> RunPlan:
     return RunPlan(cfg.path, tuple(network.layouts), controller, policy, args, network, actuation)
 
 
+def controller_reads(plan: RunPlan) -> str:
+    """The sim node's `reads` parameter: the other intersections each controller node will read
+    (tsc_ros.decision.watched of the controller it builds; an rl policy of global scope reads
+    every intersection), as id=id,id;..."""
+    from tsc_ros.controller import build_controller
+    from tsc_ros.decision import watched
+    entries = []
+    for ident in plan.ids:
+        layout, controller = build_controller(str(plan.config), ident, plan.controller, plan.args.scenario,
+                                              str(plan.policy) if plan.policy else None, begin=plan.args.begin,
+                                              actuation=",".join(plan.actuation))
+        entries.append(f"{ident}={','.join(watched(layout, controller))}")
+    return ";".join(entries)
+
+
 def node_parameters(plan: RunPlan, report: Path, network_file: Path) -> dict:
     """The ros__parameters YAML content for every node of the run; the controllers read the
     network from `network_file` (sim_node.layout), not from SUMO."""
@@ -217,7 +232,7 @@ def node_parameters(plan: RunPlan, report: Path, network_file: Path) -> dict:
     sim = {"config": str(plan.config), "controller": plan.controller, "policy": str(plan.policy or ""),
            "actuation": ",".join(plan.actuation),
            "scenario": args.scenario, "begin": args.begin or "", "seed": args.seed, "duration": args.duration,
-           "mode": args.mode, "frames": args.frames, "rate": float(args.rate),
+           "mode": args.mode, "frames": args.frames, "reads": controller_reads(plan), "rate": float(args.rate),
            "plan_timeout_s": float(args.plan_timeout),
            "handshake_timeout_s": float(args.handshake_timeout), "metrics_period_s": args.metrics_period,
            "figures_period_s": args.figures_period, "report": str(report),
