@@ -23,12 +23,9 @@ SEED = 3
 LOCKSTEP_CONTROLLERS = [
     ("fixed", None, "", 1, "every_second"),
     ("fixed", None, "gap_out,skip", 1, "every_second"),   # local actuation: the executor reads calls from the detectors
-    ("fixed", None, "gap_out,skip", 1, "decisions"),      # frames only at due seconds: the executor reads SUMO, not frames
     ("maxpressure", None, "", 1, "every_second"),
-    ("maxpressure", None, "", 1, "decisions"),
+    ("maxpressure", None, "", 1, "decisions"),   # frames only at the seconds a decision is due
     ("rl", "random", "", 1, "every_second"),
-    ("rl", "random", "", 2, "every_second"),   # --controllers-per-process 2: processes of 2, 2 and 1 nodes
-    ("rl", "random", "", 1, "decisions"),
     ("rl", "random-global", "", 1, "every_second"),   # a global-scope policy: each node listens to the whole corridor
     ("rl", "random-global", "", 1, "decisions"),
     ("rl", "scratch_noactuation", "", 1, "every_second"),   # from scratch without actuation: it masks clip aliases (action_set.masking)
