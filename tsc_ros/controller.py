@@ -70,6 +70,7 @@ import signal
 import sys
 import threading
 import time
+from pathlib import Path
 from collections import deque
 from collections.abc import Mapping
 
@@ -164,8 +165,18 @@ def _build(config: str, intersection: str, kind: str, scenario: str, policy_dir:
             require_actuation(policy, parse_actuation(actuation, "parameter actuation"), "parameter actuation")
         except ValueError as error:            # ConfigError included
             raise ControllerNodeError(str(error)) from None
-    periods = time_of_day_plans(network, scenario, begin or None)     # to the day's end: no duration needed
+    # to the day's end: no duration needed. The same for every intersection of a run, and its flows
+    # take a quarter of a second on the 25-signal grid: computed once per process (several nodes,
+    # bringup's controller_reads)
+    key = (str(cfg.path), cfg.text_hash, cfg.config_hash, network_file,
+           Path(network_file).stat().st_mtime_ns if network_file else None, scenario, begin or None)
+    periods = _PLANS.get(key)
+    if periods is None:
+        periods = _PLANS[key] = time_of_day_plans(network, scenario, begin or None)
     return network, layout, make_controller(kind, layout, periods[0].plan, policy, cfg.maxpressure, periods)
+
+
+_PLANS: dict[tuple, tuple] = {}      # _build's time-of-day plans, by config, network and window
 
 
 class NeighbourFrames(Mapping):
