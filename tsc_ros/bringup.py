@@ -28,6 +28,10 @@ This module owns starting, watching and stopping the processes of a run. In orde
    node with its own parameters, lifecycle and topics, but a frame read by several of them
    reaches their process once, which costs the sim node's publishing per process, not per
    reader (docs/ros.md). The default, 1, is the field's shape: a process per intersection.
+   ``--frames decisions`` (lockstep only) has the sim node send frames only at the seconds a
+   decision is due, and only those the due controllers read; bringup gives it what each
+   controller reads (its `reads` parameter, from the controllers it builds here the way the
+   nodes do), which the handshake also waits for.
 4. Drives the controllers' lifecycle (they are managed nodes, started with autostart off):
    configure, then activate, each controller as soon as its lifecycle services answer
    (tsc_ros.lifecycle, the standard lifecycle_msgs services); the sim node's handshake waits for
