@@ -413,7 +413,7 @@ class SimNode(Node):
         if settings.settle_s > 0 and not missing:
             # Matched is not settled: without this pause the first plan of a lockstep run took about
             # 100 ms in 7 of 12 runs (no controller answered slower than 5 ms); after 0.15-0.5 s of
-            # spinning, none of 36 runs had a decision slower than 5.4 ms (README, "On ROS 2")
+            # spinning, none of 36 runs had a decision slower than 5.4 ms (docs/ros.md, "How the speed got here")
             executor.spin_until_future_complete(self._never, timeout_sec=settings.settle_s)
         handshake_s = time.monotonic() - handshake_start
         if missing:
