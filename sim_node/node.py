@@ -113,7 +113,7 @@ from sim_node.config import ConfigError, clock_text, load_config
 from sim_node.simulation import Frames, Simulation
 from sim_node.episode import Episode, EpisodeSpec, episode_metrics, prepare_episode, running_metrics
 from sim_node.metrics import summarize
-from sim_node.parameters import SIM_PARAMETERS
+from sim_node.parameters import SIM_PARAMETERS, parse_reads
 from sim_node.ros_params import add_live_callback, declare
 from sim_node.ros_teardown import close_node
 from sim_node.timing import parse_actuation
@@ -138,22 +138,6 @@ class SimNodeSettings:
     settle_s: float
     metrics_period_s: int
     report: Path | None
-
-
-def parse_reads(text: str, ids: tuple[str, ...]) -> dict[str, frozenset[str]]:
-    """The `reads` parameter, ``id=id,id;id=...``, as intersection -> the others it reads;
-    SimNodeError naming the parameter and the entry for anything else."""
-    reads: dict[str, frozenset[str]] = {}
-    for entry in filter(None, (e.strip() for e in text.split(";"))):
-        reader, sep, others = entry.partition("=")
-        names = [n.strip() for n in others.split(",") if n.strip()]
-        unknown = [n for n in (reader.strip(), *names) if n not in ids]
-        if not sep or unknown or reader.strip() in names or reader.strip() in reads:
-            raise SimNodeError(f"parameter reads: entry {entry!r}: expected id=id,id,... with distinct intersections "
-                               f"of the config ({', '.join(ids)}), each reader once"
-                               + (f"; unknown {', '.join(unknown)}" if unknown else ""))
-        reads[reader.strip()] = frozenset(names)
-    return reads
 
 
 class SimNode(Node):
@@ -349,10 +333,10 @@ class SimNode(Node):
                                       "(further rejections of this kind here are counted, not logged)")
 
     # -- frames out ------------------------------------------------------------------------
-    def _publish(self, frames: Frames) -> None:
+    def _publish(self, frames: Frames, due: list[str]) -> None:
+        """Clock and frames of the second of `frames`, in which the decisions of `due` fell due."""
         idents = self.ids
         if self.settings.frames == "decisions":
-            due = [i for i in self.ids if frames.decision_due(i)]
             if not due:
                 return   # nobody answers at this second: what a controller reads is a due second's
             # the frames the due intersections' controllers read; whatever else they read is not
@@ -364,7 +348,7 @@ class SimNode(Node):
         self._frames_published += len(idents)
         # frames nobody answers first: a controller that gets its due frame then finds its
         # neighbours' frames of the same second already there
-        for ident in sorted(idents, key=lambda i: frames[i].decision_due):
+        for ident in [*(i for i in idents if i not in due), *(i for i in idents if i in due)]:
             frame = frames[ident]
             data = serialize_detector_frame(frame)     # the bytes of encode_detector_frame, faster
             if frame.decision_due:
@@ -431,21 +415,23 @@ class SimNode(Node):
         with Simulation(episode.network, episode.demand, episode.options) as sim:
             self.sim = sim
             frames = sim.observe()
-            self._publish(frames)
+            due = [i for i in self.ids if frames.decision_due(i)]    # no frame built to ask
+            self._publish(frames, due)
             next_tick = time.monotonic() + 1.0 / settings.rate
             clock = time.perf_counter
             split = self._split_s
             while not sim.done:
                 t0 = clock()
                 if lockstep:
-                    self._await_plans(executor, frames)
+                    self._await_plans(executor, frames, due)
                 else:      # rate and metrics_period_s are live: read at every second
                     next_tick = self._pace(executor, next_tick, 1.0 / self.settings.rate)
                 t1 = clock()
                 frames = sim.advance()
+                due = [i for i in self.ids if frames.decision_due(i)]
                 self._arrived += libsumo.simulation.getArrivedNumber()
                 t2 = clock()
-                self._publish(frames)
+                self._publish(frames, due)
                 split[0] += t1 - t0
                 split[1] += t2 - t1
                 split[2] += clock() - t2
@@ -485,14 +471,13 @@ class SimNode(Node):
     def _period_latencies_ms(self, k: int) -> np.ndarray:
         return np.asarray([v for v, h in zip(self._latencies_s, self._latency_periods) if h == k]) * 1e3
 
-    def _await_plans(self, executor, frames: Frames) -> None:
+    def _await_plans(self, executor, frames: Frames, due: list[str]) -> None:
         """Lockstep, before the tick of the current second: note the decisions that fell due in
-        `frames`, take the plans that came in, and block (at most plan_timeout_s) for those the
-        tick needs."""
+        `frames` (those of `due`), take the plans that came in, and block (at most
+        plan_timeout_s) for those the tick needs."""
         sim = self.sim
-        for ident in self.ids:
-            if frames.decision_due(ident):      # no frame built to ask (none goes out unless needed)
-                self._awaiting[ident] = frames[ident].decision_id
+        for ident in due:
+            self._awaiting[ident] = frames[ident].decision_id
         if not self._awaiting:
             return
         executor.spin_until_future_complete(self._never, timeout_sec=0.0)

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from collections.abc import Iterable, Mapping
 from typing import Any
 
 from .timing import NODE_CONTROLLERS
@@ -123,3 +124,24 @@ SIM_PARAMETERS = (
     Param("fcd_output", "", "SUMO's floating car data, every vehicle every second ('': none)"),
     Param("recorder", False, "wait in the handshake for a recorder (tsc_ros.recorder) on every topic too"),
 )
+
+
+def format_reads(reads: Mapping[str, Iterable[str]]) -> str:
+    """The sim node's `reads` parameter for intersection -> the others its controller reads."""
+    return ";".join(f"{ident}={','.join(others)}" for ident, others in reads.items())
+
+
+def parse_reads(text: str, ids: tuple[str, ...]) -> dict[str, frozenset[str]]:
+    """The `reads` parameter, ``id=id,id;id=...`` (`format_reads`), as intersection -> the
+    others it reads; ParameterError naming the parameter and the entry for anything else."""
+    reads: dict[str, frozenset[str]] = {}
+    for entry in filter(None, (e.strip() for e in text.split(";"))):
+        reader, sep, others = (part.strip() for part in entry.partition("="))
+        names = [n.strip() for n in others.split(",") if n.strip()]
+        unknown = [n for n in (reader, *names) if n not in ids]
+        if not sep or unknown or reader in names or reader in reads:
+            raise ParameterError(f"parameter reads: entry {entry!r}: expected id=id,id,... with distinct "
+                                 f"intersections of the config ({', '.join(ids)}), each reader once"
+                                 + (f"; unknown {', '.join(unknown)}" if unknown else ""))
+        reads[reader] = frozenset(names)
+    return reads

@@ -89,7 +89,7 @@ from sim_node.episode import EpisodeSpec, run_info
 from sim_node.layout import Network, write_network
 from sim_node.metrics import format_hours, format_table
 from sim_node.network import load_network
-from sim_node.parameters import FRAMES, MODES, SIM_PARAMETERS, param
+from sim_node.parameters import FRAMES, MODES, SIM_PARAMETERS, format_reads, param
 from sim_node.ros_teardown import close_node
 from sim_node.timing import NODE_CONTROLLERS, run_actuation
 from tsc_ros.lifecycle import ManagedNode
@@ -220,13 +220,13 @@ def controller_reads(plan: RunPlan) -> str:
     every intersection), as id=id,id;..."""
     from tsc_ros.controller import build_controller
     from tsc_ros.decision import watched
-    entries = []
+    reads = {}
     for ident in plan.ids:
         layout, controller = build_controller(str(plan.config), ident, plan.controller, plan.args.scenario,
                                               str(plan.policy) if plan.policy else None, begin=plan.args.begin,
                                               actuation=",".join(plan.actuation))
-        entries.append(f"{ident}={','.join(watched(layout, controller))}")
-    return ";".join(entries)
+        reads[ident] = watched(layout, controller)
+    return format_reads(reads)
 
 
 def node_parameters(plan: RunPlan, report: Path, network_file: Path) -> dict:
@@ -434,16 +434,18 @@ def batched(items: tuple[str, ...], n: int) -> list[tuple[str, ...]]:
     return [items[k:k + n] for k in range(0, len(items), n)]
 
 
-def controller_children(ids: tuple[str, ...], per_process: int, python: str, params_file: Path) -> list[Child]:
-    """The controller processes: one per intersection (namespaced by the ROS arguments), or one
-    per `per_process` intersections in the config's order (tsc_ros.controller --namespaces)."""
+def controller_children(ids: tuple[str, ...], per_process: int, python: str,
+                        params_file: Path) -> list[tuple[Child, tuple[str, ...]]]:
+    """The controller processes with the intersections each runs: one per intersection
+    (namespaced by the ROS arguments), or one per `per_process` intersections in the config's
+    order (tsc_ros.controller --namespaces)."""
     if per_process == 1:
-        return [Child(f"{ros_name(i)}/controller", [python, "-m", "tsc_ros.controller", "--ros-args",
-                                                    "-r", f"__ns:=/{ros_name(i)}", "--params-file", str(params_file)])
-                for i in ids]
-    return [Child(f"controllers[{','.join(map(ros_name, group))}]",
-                  [python, "-m", "tsc_ros.controller", "--namespaces", ",".join(f"/{ros_name(i)}" for i in group),
-                   "--ros-args", "--params-file", str(params_file)])
+        return [(Child(f"{ros_name(i)}/controller", [python, "-m", "tsc_ros.controller", "--ros-args",
+                                                     "-r", f"__ns:=/{ros_name(i)}", "--params-file", str(params_file)]),
+                 (i,)) for i in ids]
+    return [(Child(f"controllers[{','.join(map(ros_name, group))}]",
+                   [python, "-m", "tsc_ros.controller", "--namespaces", ",".join(f"/{ros_name(i)}" for i in group),
+                    "--ros-args", "--params-file", str(params_file)]), group)
             for group in batched(ids, per_process)]
 
 
@@ -484,7 +486,8 @@ def main(argv: list[str] | None = None) -> int:
     previous = {s: signal.signal(s, lambda signum, _: setattr(bringup, "stop_signal", signum))
                 for s in (signal.SIGINT, signal.SIGTERM)}
     python = sys.executable
-    controllers = controller_children(plan.ids, args.controllers_per_process, python, params_file)
+    groups = controller_children(plan.ids, args.controllers_per_process, python, params_file)
+    controllers = [child for child, _ in groups]
     sim = Child("sim_node", [python, "-m", "sim_node", "--ros-args", "--params-file", str(params_file)])
     recorder = (Child("recorder", [python, "-m", "tsc_ros.recorder", "--ros-args", "--params-file", str(params_file)])
                 if args.record else None)
@@ -499,7 +502,7 @@ def main(argv: list[str] | None = None) -> int:
             child.cpus = set(cpus[1:])
         bringup.say(f"sim_node on CPU {cpus[0]}, controllers on CPU {', '.join(map(str, cpus[1:]))}")
     try:
-        for child, idents in zip(controllers, batched(plan.ids, args.controllers_per_process)):
+        for child, idents in groups:
             for ident in idents:
                 bringup.manage(child, f"/{ros_name(ident)}/controller")
         for child in (*helpers, *controllers, sim):
