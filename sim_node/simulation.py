@@ -256,6 +256,7 @@ class Simulation:
         self._last_state: dict[str, str] = {}
         self._decisions: dict[str, Decision] = {}
         self._counts_now: dict[str, list[int]] = {}     # this second's `_in_counts`, by intersection
+        self._readings_now: dict[str, Readings] = {}    # this second's `readings`, by intersection
         self._actuated = {i: _ActuatedView([float(g) for g in e.greens_s])
                           for i, e in self.executors.items()} if self.options.actuated else {}
         if not self.options.actuated:
@@ -314,7 +315,7 @@ class Simulation:
             self._apply_states()
         libsumo.simulationStep()
         self.now_s += 1.0
-        self._counts_now = {}
+        self._counts_now, self._readings_now = {}, {}
         self._teleported += libsumo.simulation.getStartingTeleportNumber()
         if not self.options.actuated:
             self._poll()
@@ -398,7 +399,11 @@ class Simulation:
     def readings(self, ident: str) -> "Readings":
         """What the incoming detectors of `ident` read at this second: a frame's counts, halting,
         speeds_mps and departures, without the frame (the training reward reads them every second;
-        a frame is built only when something reads it)."""
+        a frame is built only when something reads it). Read once per simulated second: the
+        training reward and a frame of the same second share the reading."""
+        cached = self._readings_now.get(ident)
+        if cached is not None:
+            return cached
         area = libsumo.lanearea
         number, halted, speed_of = area.getLastStepVehicleNumber, area.getLastStepHaltingNumber, area.getLastStepMeanSpeed
         singles = self._single_ids[ident]
@@ -418,8 +423,9 @@ class Simulation:
                 weight = sum(k for _, k in timed)
                 speeds.append(sum(x * k for x, k in timed) / weight if weight else 0.0)
         passed = libsumo.inductionloop.getLastIntervalVehicleNumber
-        return Readings(tuple(counts), tuple(halting), tuple(speeds),
-                        tuple([passed(loop) for loop in self._loop_ids[ident]]))
+        readings = self._readings_now[ident] = Readings(
+            tuple(counts), tuple(halting), tuple(speeds), tuple([passed(loop) for loop in self._loop_ids[ident]]))
+        return readings
 
     def _frame(self, ident: str) -> DetectorFrame:
         """The DetectorFrame of `ident` at this second, read from its detectors."""

@@ -128,3 +128,11 @@ def test_frames_are_built_when_read_and_belong_to_their_second(corridor):
             unread["int2"]
         with pytest.raises(RuntimeError, match="moved on"):
             unread.decision_due("int2")
+        # the detectors are read once a second: the training reward's readings and a frame of the
+        # same second share them, and the next second reads afresh
+        readings = sim.readings("int4")
+        assert sim.readings("int4") is readings
+        now = sim.observe()["int4"]
+        assert (now.counts, now.halting, now.speeds_mps, now.departures) == tuple(readings)
+        sim.advance()
+        assert sim.readings("int4") is not readings
