@@ -9,7 +9,8 @@ Offline: `trainer.evaluate.run_episode` in this process. ROS: `python -m tsc_ros
 DDS from tsc_ros.rosenv on an isolated domain), whose report gives the sim node's simulated
 seconds per wall second (wall time from building the episode to closing SUMO, the span
 run_episode covers; the wait for the controllers to come up is excluded) and the decision
-latency (a frame with a decision due published -> the plan's arrival at the sim node).
+latency (a frame with a decision due published -> the plan's arrival at the sim node), split into
+its stages from the nodes' timing logs (bringup --timing-log; sim_node.latency).
 Runs alternate (offline, ROS, offline, ROS, ..., offline) so that machine load hits both alike;
 each ROS run is compared with the mean of the offline runs either side of it.
 
@@ -41,7 +42,10 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
+
 from sim_node.config import load_config
+from sim_node.latency import STAGES, decision_stages
 from sim_node.metrics import METRIC_KEYS
 from sim_node.network import load_network
 from sim_node.timing import NODE_CONTROLLERS, run_actuation
@@ -72,13 +76,20 @@ def ros_run(spec: EpisodeSpec, policy: str | None, out_dir: Path, k: int, record
         argv += ["--policy", policy]
     if record:
         argv += ["--record", str(out_dir / f"{name}.mcap")]
+    else:            # where each decision's latency went (sim_node.latency)
+        timing = out_dir / f"{name}_timing"
+        timing.mkdir()
+        argv += ["--timing-log", str(timing)]
     log = out_dir / f"{name}.log"
     with open(log, "w") as out:
         code = subprocess.run(argv, cwd=REPOSITORY, stdout=out, stderr=subprocess.STDOUT,
                               timeout=60 + spec.duration_s, env=os.environ.copy()).returncode
     if code != 0:
         sys.exit(f"bringup failed with status {code}; its output:\n{log.read_text()}")
-    return json.loads(report.read_text())
+    result = json.loads(report.read_text())
+    if not record:
+        result["stages_ms"] = {stage: values.tolist() for stage, values in decision_stages(timing).items()}
+    return result
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -158,6 +169,13 @@ def main(argv: list[str] | None = None) -> int:
         base = (offline[k] + offline[k + 1]) / 2
         print(f"{k:<5} {split['simulate']:>9.2f} {split['publish']:>8.2f} {split['wait']:>7.2f} "
               f"{args.duration / base:>16.2f}")
+    print("where the decision latency went (ms, median / p99; sim_node.latency: deliver = frame out -> "
+          "controller callback, answer = the controller's work, take = plan out -> the sim node takes it):")
+    print(f"{'run':<5} " + " ".join(f"{stage:>15}" for stage in STAGES) + f" {'decisions':>9}")
+    for k, report in enumerate(ros):
+        stages = {stage: np.asarray(values) for stage, values in report["stages_ms"].items()}
+        print(f"{k:<5} " + " ".join(f"{np.median(v):>7.2f} / {np.percentile(v, 99):>5.2f}" if v.size else f"{'-':>15}"
+                                    for v in stages.values()) + f" {stages['total'].size:>9}")
     if recorded:
         print(f"{'run':<5} {'ROS sim s/wall s':>17} {'with --record':>14} {'ratio':>6}")
         overheads = []

@@ -112,6 +112,7 @@ from msgs_py.ros_codec import (CLOCK_QOS, CLOCK_TOPIC, DETECTOR_QOS, DIAGNOSTICS
 from sim_node.config import ConfigError, clock_text, load_config
 from sim_node.simulation import Frames, Simulation
 from sim_node.episode import Episode, EpisodeSpec, episode_metrics, prepare_episode, running_metrics
+from sim_node.latency import SIM_COLUMNS, log_line, open_timing_log
 from sim_node.metrics import summarize
 from sim_node.parameters import SIM_PARAMETERS, parse_reads
 from sim_node.ros_params import add_live_callback, declare
@@ -147,6 +148,12 @@ class SimNode(Node):
         super().__init__("sim_node", **node_options)
         self.params = declare(self, SIM_PARAMETERS)
         self.settings = self._read_settings()
+        self._timing = None      # sim_node.latency: a line per decision answered
+        if self.params["timing_log"]:
+            try:
+                self._timing = open_timing_log(self.params["timing_log"], SIM_COLUMNS)
+            except OSError as error:
+                raise SimNodeError(f"parameter timing_log={self.params['timing_log']!r}: {error.strerror}") from None
         add_live_callback(self, SIM_PARAMETERS, self._apply_parameters)
         prepare_start = time.perf_counter()
         self.episode: Episode = prepare_episode(self.settings.spec)
@@ -243,6 +250,8 @@ class SimNode(Node):
         sent = self._due_sent.pop((ident, plan.decision_id), None)
         if sent is not None:
             self._latencies_s.append(arrival - sent[0])
+            if self._timing is not None:
+                log_line(self._timing, ident, plan.decision_id, sent[0], arrival)
             self._latency_periods.append(int(sent[1] // self.params["figures_period_s"]))
         awaited = False
         if self.settings.mode == "lockstep":
@@ -564,6 +573,12 @@ class SimNode(Node):
             f"{report['sim_s_per_wall_s']:.0f} sim s per wall s"
             + (f"; report {self.settings.report}" if self.settings.report else ""))
         return report
+
+
+    def destroy_node(self) -> None:
+        if self._timing is not None:
+            self._timing.close()
+        super().destroy_node()
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -122,6 +122,8 @@ SIM_PARAMETERS = (
                                     "'period done' log line", lo=1),
     Param("state_log", "", "executed signal states, one line per change ('': none)"),
     Param("fcd_output", "", "SUMO's floating car data, every vehicle every second ('': none)"),
+    Param("timing_log", "", "one line per decision answered: intersection, decision id, when its due frame "
+                            "went out and when the plan was taken (sim_node.latency; '': none)"),
     Param("recorder", False, "wait in the handshake for a recorder (tsc_ros.recorder) on every topic too"),
 )
 

@@ -119,6 +119,8 @@ def test_sim_node_parameters_dump_completely_and_rate_is_live(ros):
     ("sim_node", "frames:=some", "frames"),
     ("sim_node", "reads:=int1=int9", "reads"),                  # not an intersection of the corridor
     ("sim_node", "reads:=int1", "reads"),
+    ("sim_node", "timing_log:=/nonexistent/sim_node.txt", "timing_log"),
+    ("tsc_ros.controller", "timing_log:=/nonexistent/controller_int3.txt", "timing_log"),
     # a controller started by hand runs a policy only with the actuation it was trained with
     ("tsc_ros.controller", "intersection:=int3 -p controller:=rl -p policy:=params/policies/corridor_mappo_scratch",
      "actuation"),

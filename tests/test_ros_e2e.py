@@ -6,11 +6,13 @@ import os
 import subprocess
 import sys
 
+import numpy as np
 import yaml
 
 from bringup_helpers import finish, read_report, start_bringup
 from rosproc import start_ros_process
 from sim_node.config import PARAMS_DIR
+from sim_node.latency import decision_stages
 from sim_node.metrics import METRIC_KEYS
 
 SUMMARY_KEYS = {"scenario", "controller", "seeds", "per_seed", *METRIC_KEYS,
@@ -53,8 +55,10 @@ def test_bringup_lockstep_run_publishes_plans_and_reports_every_key(tmp_path, ro
     try:
         assert wait_for_subscriber("/int3/green_plan", 20.0), echo.describe()
         report_path = tmp_path / "report.json"
+        timing = tmp_path / "timing"
+        timing.mkdir()
         bringup = start_bringup(tmp_path, ros_domain_id, "--controller", "fixed", "--mode", "lockstep",
-                                "--duration", "1800", "--report", str(report_path))
+                                "--duration", "1800", "--report", str(report_path), "--timing-log", str(timing))
         assert finish(bringup) == 0, bringup.describe()
         assert echo.wait(20.0) == 0, echo.describe()
     finally:
@@ -86,6 +90,13 @@ def test_bringup_lockstep_run_publishes_plans_and_reports_every_key(tmp_path, ro
     assert split["simulate"] > 0 and split["publish"] > 0 and sum(split.values()) <= report["wall_s"]
     assert 0 < report["decision_latency_median_ms"] <= report["decision_latency_p99_ms"]
     assert report["sim_s_per_wall_s"] > 0
+    # the timing logs split each decision's latency into its stages (sim_node.latency)
+    assert sorted(p.name for p in timing.iterdir()) == [*(f"controller_int{k}.txt" for k in range(1, 6)), "sim_node.txt"]
+    stages = decision_stages(timing)
+    assert stages["total"].size == report["decision_latency_count"]       # every plan taken was answered by a node
+    assert min(v.min() for v in stages.values()) >= 0
+    assert np.allclose(stages["deliver"] + stages["answer"] + stages["take"], stages["total"])
+    assert abs(np.median(stages["total"]) - report["decision_latency_median_ms"]) < 0.01   # logged to the microsecond
     out = bringup.stdout()
     for node in ("sim_node", *(f"int{k}/controller" for k in range(1, 6))):
         assert f"[{node}] " in out, f"no line prefixed with {node}:\n{out}"

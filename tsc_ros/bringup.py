@@ -5,6 +5,7 @@
         [--seed S] [--duration S] [--report PATH] [--restart/--no-restart] [--pin/--no-pin] [--domain N]
         [--plan-timeout S] [--handshake-timeout S] [--metrics-period S] [--state-log PATH]
         [--record RUN.mcap] [--fcd FCD.xml] [--controllers-per-process N] [--frames every_second|decisions]
+        [--timing-log DIR]
 
 This module owns starting, watching and stopping the processes of a run. In order:
 
@@ -147,6 +148,9 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--figures-period", type=int, default=3600, metavar="S",
                     help="simulated s per row of the report's ros_per_period (decisions, misses, latency; default 3600)")
     ap.add_argument("--state-log", default=None, metavar="PATH", help="executed signal states, one line per change")
+    ap.add_argument("--timing-log", default=None, metavar="DIR",
+                    help="per-decision timing logs of the sim node and every controller (DIR/sim_node.txt, "
+                         "DIR/controller_<id>.txt; where the decision latency goes: sim_node.latency)")
     ap.add_argument("--record", default=None, metavar="RUN.mcap", help="record every topic into this MCAP bag")
     ap.add_argument("--fcd", default=None, metavar="FCD.xml", help="SUMO floating car data of the run")
     ap.add_argument("--pin", action=argparse.BooleanOptionalAction, default=True,
@@ -190,6 +194,8 @@ def validate(args: argparse.Namespace, say) -> RunPlan:
     for name, value in (("--record", args.record), ("--fcd", args.fcd), ("--state-log", args.state_log)):
         if value is not None and not Path(value).resolve().parent.is_dir():
             raise BringupError(f"{name} {value}: directory {Path(value).resolve().parent} does not exist")
+    if args.timing_log is not None and not Path(args.timing_log).resolve().is_dir():
+        raise BringupError(f"--timing-log {args.timing_log}: not a directory")
     network = load_network(cfg)
     controller, policy = args.controller, Path(args.policy) if args.policy else None
     if controller is None:
@@ -229,6 +235,11 @@ def controller_reads(plan: RunPlan) -> str:
     return format_reads(reads)
 
 
+def timing_log_path(directory: str | None, name: str) -> str:
+    """The `timing_log` parameter of node `name` (sim_node, controller_<ROS name>) under --timing-log."""
+    return str(Path(directory).resolve() / f"{name}.txt") if directory else ""
+
+
 def node_parameters(plan: RunPlan, report: Path, network_file: Path) -> dict:
     """The ros__parameters YAML content for every node of the run; the controllers read the
     network from `network_file` (sim_node.layout), not from SUMO."""
@@ -241,7 +252,8 @@ def node_parameters(plan: RunPlan, report: Path, network_file: Path) -> dict:
            "handshake_timeout_s": float(args.handshake_timeout), "metrics_period_s": args.metrics_period,
            "figures_period_s": args.figures_period, "report": str(report),
            "state_log": str(Path(args.state_log).resolve()) if args.state_log else "",
-           "fcd_output": str(Path(args.fcd).resolve()) if args.fcd else "", "recorder": bool(args.record)}
+           "fcd_output": str(Path(args.fcd).resolve()) if args.fcd else "", "recorder": bool(args.record),
+           "timing_log": timing_log_path(args.timing_log, "sim_node")}
     params = {"/sim_node": {"ros__parameters": sim}}
     if args.record:
         params["/recorder"] = {"ros__parameters": {
@@ -258,7 +270,7 @@ def node_parameters(plan: RunPlan, report: Path, network_file: Path) -> dict:
             "intersection": ident, "config": str(plan.config), "network": str(network_file),
             "controller": plan.controller, "actuation": ",".join(plan.actuation),
             "policy": str(plan.policy or ""), "scenario": args.scenario, "begin": args.begin or "",
-            "use_sim_time": True,
+            "use_sim_time": True, "timing_log": timing_log_path(args.timing_log, "controller_" + ros_name(ident)),
             "sim_timeout_s": sim_timeout_s, "autostart": False}}
     return params
 

@@ -88,6 +88,7 @@ from msgs_py.ros_codec import (DETECTOR_QOS, DIAGNOSTICS_QOS, DIAGNOSTICS_TOPIC,
                                deserialize_detector_frame, detectors_topic,
                                encode_green_plan, green_plan_topic, stamp_to_seconds)
 from sim_node.config import ConfigError, load_config
+from sim_node.latency import CONTROLLER_COLUMNS, log_line, open_timing_log
 from sim_node.layout import IntersectionLayout, Network, cached_network, read_network
 from sim_node.parameters import Param, ParameterError
 from sim_node.ros_params import add_live_callback, declare
@@ -228,6 +229,8 @@ PARAMETERS = (
           lo=0.0, live=True),
     Param("sim_timeout_s", 10.0, "wall s without own frames after which the sim node counts as gone and "
                                  "the node exits 0 (0: never)", lo=0.0),
+    Param("timing_log", "", "one line per decision answered: intersection, decision id, when its due frame "
+                            "reached the node and when the plan went out (sim_node.latency; '': none)"),
     Param("autostart", True, "configure and activate at start-up, exit 2 if configure fails (false: stay "
                              "unconfigured until a lifecycle manager, bringup or `ros2 lifecycle set`, "
                              "drives the transitions)"),
@@ -259,6 +262,13 @@ class ControllerNode(LifecycleNode):
         self.plan_match_wait_s = self.params["plan_match_wait_s"]
         self.sim_timeout_s = self.params["sim_timeout_s"]
         self.autostart = self.params["autostart"]
+        self._timing = None       # sim_node.latency: a line per decision answered
+        self._received_at = 0.0   # perf_counter when the own due frame's callback began
+        if self.params["timing_log"]:
+            try:
+                self._timing = open_timing_log(self.params["timing_log"], CONTROLLER_COLUMNS)
+            except OSError as error:
+                raise ControllerNodeError(f"parameter timing_log={self.params['timing_log']!r}: {error.strerror}") from None
         self.finished = Future()         # done when finalized (or the sim node is gone)
         self.sim_gone = False
         self._last_own_at: float | None = None
@@ -349,6 +359,11 @@ class ControllerNode(LifecycleNode):
     def on_error(self, state: LifecycleState) -> TransitionCallbackReturn:
         self._release()
         return SUCCESS                       # back to unconfigured
+
+    def destroy_node(self) -> None:
+        if self._timing is not None:
+            self._timing.close()
+        super().destroy_node()
 
     def finalize(self) -> None:
         """The shutdown transition, from whatever primary state the node is in (SIGINT,
@@ -498,6 +513,7 @@ class ControllerNode(LifecycleNode):
         self._last_own_at = time.monotonic()
         if _DUE_MARK not in raw:
             return
+        self._received_at = time.perf_counter()
         frame = self.frame(self.ident)
         # one answer per decision: a repeat of the last answered one is dropped; any other id is
         # answered (the sim node takes only the plan of the decision it owes), so a forged frame
@@ -568,9 +584,11 @@ class ControllerNode(LifecycleNode):
             return
         self._last_failed = False
         if plan is not None:
-            self._publish(plan)
+            sent_at = self._publish(plan)
             self.answered += 1
             self._last_latency_ms = (time.monotonic() - self._pending_since) * 1e3
+            if self._timing is not None:
+                log_line(self._timing, self.ident, frame.decision_id, self._received_at, sent_at)
 
     def _publish_health(self) -> None:
         """One status: ERROR when the last decision failed or the sim node is gone, WARN when the
@@ -594,13 +612,18 @@ class ControllerNode(LifecycleNode):
                 ("stale_neighbours", ",".join(self._stale)),
                 ("last_decision_latency_ms", self._last_latency_ms), ("last_frame_age_s", age_s)))]))
 
-    def _publish(self, plan: GreenPlan) -> None:
+    def _publish(self, plan: GreenPlan) -> float:
+        """Send `plan`; returns perf_counter just before it went out (the sim node may take it
+        before `publish` returns here)."""
         if self._plan_pub.get_subscription_count() == 0:
             # a plan sent before the sim node's subscription matched would be lost
             deadline = time.monotonic() + self.plan_match_wait_s
             while self._plan_pub.get_subscription_count() == 0 and time.monotonic() < deadline:
                 time.sleep(_MATCH_POLL_S)
-        self._plan_pub.publish(encode_green_plan(plan))
+        msg = encode_green_plan(plan)
+        sent_at = time.perf_counter()
+        self._plan_pub.publish(msg)
+        return sent_at
 
 
 def _namespaces(args: list[str]) -> list[str] | None:

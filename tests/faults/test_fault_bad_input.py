@@ -142,6 +142,7 @@ def test_bringup_refuses_an_option_out_of_the_sim_nodes_range(tmp_path, option, 
 @pytest.mark.parametrize("options,says", [
     (("--controllers-per-process", "0"), "--controllers-per-process 0: must be at least 1"),
     (("--frames", "decisions", "--mode", "realtime"), "--frames decisions: only with --mode lockstep"),
+    (("--timing-log", "/nonexistent"), "--timing-log /nonexistent: not a directory"),
 ])
 def test_bringup_refuses_an_option_of_its_own_out_of_range(tmp_path, options, says):
     result, seen, left = run_watched([sys.executable, "-m", "tsc_ros.bringup", "corridor.yaml", "--controller", "fixed",
