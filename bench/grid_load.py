@@ -12,7 +12,7 @@ nodes in ceil(25 / N) processes, one DDS participant each; `--frames decisions` 
 prints: simulated seconds per wall second (the sim node's figure: simulated time over the wall
 time from building the episode to closing SUMO, handshake excluded; and end to end: over the
 whole bringup run, start-up included), decisions and missed decisions, plan timeouts, decision
-latency, invariant violations, and the participant count against the Fast DDS profile's
+latency and its stages (bringup --timing-log, sim_node.latency), invariant violations, and the participant count against the Fast DDS profile's
 maxInitialPeersRange (a participant only announces itself to that many participant ids).
 
 Beside it, in the same run, the offline core (`trainer.evaluate.run_episode`) simulates the same
@@ -35,11 +35,14 @@ import time
 import xml.etree.ElementTree as ElementTree
 from pathlib import Path
 
+import numpy as np
+
 REPOSITORY = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPOSITORY))
 
 from sim_node.config import load_config            # noqa: E402
 from sim_node.invariants import check_state_log    # noqa: E402
+from sim_node.latency import decision_stages        # noqa: E402
 from sim_node.network import load_network          # noqa: E402
 from sim_node.timing import NODE_CONTROLLERS        # noqa: E402
 from tsc_ros.rosenv import FASTDDS_PROFILE         # noqa: E402
@@ -85,12 +88,14 @@ def main(argv: list[str] | None = None) -> int:
     work = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="tsc-grid-load-"))
     work.mkdir(parents=True, exist_ok=True)
     report_path, state_log, log_path = work / "report.json", work / "state.log", work / "bringup.log"
+    timing = work / "timing"        # where each decision's latency went (sim_node.latency)
+    timing.mkdir(exist_ok=True)
     argv_bringup = [sys.executable, "-m", "tsc_ros.bringup", str(cfg.path), "--controller", args.controller,
                     "--scenario", args.scenario, "--seed", str(args.seed), "--duration", str(args.duration),
                     "--mode", "lockstep", "--plan-timeout", str(args.plan_timeout), "--metrics-period", "0",
                     "--handshake-timeout", "120", "--report", str(report_path), "--state-log", str(state_log),
                     "--pin" if args.pin else "--no-pin", "--controllers-per-process", str(args.controllers_per_process),
-                    "--frames", args.frames]
+                    "--frames", args.frames, "--timing-log", str(timing)]
     spec = EpisodeSpec(str(cfg.path), args.controller, args.scenario, args.seed, args.duration)
 
     def offline_speed() -> float:
@@ -149,6 +154,11 @@ def main(argv: list[str] | None = None) -> int:
     print(f"decisions {report['decisions']}, missed {report['missed_decisions']}, plan timeouts "
           f"{report['plan_timeouts']}, decision latency median {report['decision_latency_median_ms']:.2f} ms, "
           f"p99 {report['decision_latency_p99_ms']:.2f} ms, max {report['decision_latency_max_ms']:.2f} ms")
+    stages = decision_stages(timing)
+    figures["latency_stages_ms"] = {stage: {"median": float(np.median(v)), "p99": float(np.percentile(v, 99))}
+                                    for stage, v in stages.items() if v.size}
+    print("where the decision latency went (sim_node.latency), median / p99 ms: " + ", ".join(
+        f"{stage} {v['median']:.2f} / {v['p99']:.2f}" for stage, v in figures["latency_stages_ms"].items()))
     p99 = report["decision_latency_p99_ms"]
     if offline:
         ratio = figures["ratio_sim_node_to_offline"]
