@@ -18,7 +18,8 @@ decision keeps the green, as fixed time does); the trips printed for both must m
 training run's first episodes do (its random greens congest the corridor, so SUMO simulates more
 vehicles than the core). Runs alternate (rollout, core, rollout, core, ...) in this one
 process, so machine load hits both alike. Printed: agent decisions per wall second and
-simulated seconds per wall second (median over repeats), and the rollout / core ratio.
+simulated seconds per wall second (median over repeats), and the rollout / core ratio (the median
+of each repeat's rollout over the core run right after it) against the target of 0.85.
 
 With --backend: rollout throughput of trainer.train's rollout workers (`trainer.train.rollout_pool`,
 the pool a training run uses) per backend and worker count. Each measurement is one `map` of
@@ -48,6 +49,9 @@ from trainer.env import ACTION_MASKS, CRITIC_STATES, REWARDS, CorridorEnv, EnvCo
 from trainer.evaluate import EpisodeSpec, run_episode
 from trainer.mappo import PPOConfig, build_models
 from trainer.train import _worker_rollout, episode_seed, rollout_pool, run_rollout, set_keep_prior
+
+
+ROLLOUT_TARGET = 0.85     # the speed issue's: a rollout at 0.85 of the offline core or better
 
 
 def _pid_after(seconds: float) -> int:
@@ -166,12 +170,14 @@ def main() -> None:
         if same and trips[0] != trips[1]:
             raise SystemExit(f"--traffic same: the rollout moved {trips[0]} trips, the core {trips[1]}")
     r, d, c = (statistics.median(v) for v in (rollout_speed, rollout_decisions, core_speed))
+    paired = statistics.median(a / b for a, b in zip(rollout_speed, core_speed))
     print(f"\n{args.duration} s peak episodes, {args.repeats} repeats, {args.algo}/{args.scope}, reward {args.reward}, "
           f"critic state {args.critic_state}{' + time' if args.critic_time else ''}, mask {args.action_mask}, "
           f"actuation {args.actuation or 'none'}, traffic {args.traffic}, one process")
     print(f"training rollout : {r:8.0f} simulated s per wall s   {d:7.1f} agent decisions per wall s")
     print(f"bare core (fixed): {c:8.0f} simulated s per wall s")
-    print(f"rollout / core   : {r / c:8.2f}")
+    print(f"rollout / core   : {paired:8.2f}  (median of the paired repeats: "
+          f"{', '.join(f'{a / b:.2f}' for a, b in zip(rollout_speed, core_speed))}; target >= {ROLLOUT_TARGET})")
 
 
 if __name__ == "__main__":
