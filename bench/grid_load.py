@@ -35,14 +35,12 @@ import time
 import xml.etree.ElementTree as ElementTree
 from pathlib import Path
 
-import numpy as np
-
 REPOSITORY = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPOSITORY))
 
 from sim_node.config import load_config            # noqa: E402
 from sim_node.invariants import check_state_log    # noqa: E402
-from sim_node.latency import decision_stages        # noqa: E402
+from sim_node.latency import decision_stages, stage_summary   # noqa: E402
 from sim_node.network import load_network          # noqa: E402
 from sim_node.timing import NODE_CONTROLLERS        # noqa: E402
 from tsc_ros.rosenv import FASTDDS_PROFILE         # noqa: E402
@@ -154,11 +152,10 @@ def main(argv: list[str] | None = None) -> int:
     print(f"decisions {report['decisions']}, missed {report['missed_decisions']}, plan timeouts "
           f"{report['plan_timeouts']}, decision latency median {report['decision_latency_median_ms']:.2f} ms, "
           f"p99 {report['decision_latency_p99_ms']:.2f} ms, max {report['decision_latency_max_ms']:.2f} ms")
-    stages = decision_stages(timing)
-    figures["latency_stages_ms"] = {stage: {"median": float(np.median(v)), "p99": float(np.percentile(v, 99))}
-                                    for stage, v in stages.items() if v.size}
+    stages = stage_summary(decision_stages(timing))
+    figures["latency_stages_ms"] = {stage: {"median": median, "p99": p99} for stage, (median, p99) in stages.items()}
     print("where the decision latency went (sim_node.latency), median / p99 ms: " + ", ".join(
-        f"{stage} {v['median']:.2f} / {v['p99']:.2f}" for stage, v in figures["latency_stages_ms"].items()))
+        f"{stage} {median:.2f} / {p99:.2f}" for stage, (median, p99) in stages.items()))
     p99 = report["decision_latency_p99_ms"]
     if offline:
         ratio = figures["ratio_sim_node_to_offline"]

@@ -42,10 +42,8 @@ import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
-
 from sim_node.config import load_config
-from sim_node.latency import STAGES, decision_stages
+from sim_node.latency import STAGES, decision_stages, stage_summary
 from sim_node.metrics import METRIC_KEYS
 from sim_node.network import load_network
 from sim_node.timing import NODE_CONTROLLERS, run_actuation
@@ -88,7 +86,8 @@ def ros_run(spec: EpisodeSpec, policy: str | None, out_dir: Path, k: int, record
         sys.exit(f"bringup failed with status {code}; its output:\n{log.read_text()}")
     result = json.loads(report.read_text())
     if not record:
-        result["stages_ms"] = {stage: values.tolist() for stage, values in decision_stages(timing).items()}
+        stages = decision_stages(timing)
+        result["stages_ms"], result["staged_decisions"] = stage_summary(stages), stages["total"].size
     return result
 
 
@@ -173,9 +172,9 @@ def main(argv: list[str] | None = None) -> int:
           "controller callback, answer = the controller's work, take = plan out -> the sim node takes it):")
     print(f"{'run':<5} " + " ".join(f"{stage:>15}" for stage in STAGES) + f" {'decisions':>9}")
     for k, report in enumerate(ros):
-        stages = {stage: np.asarray(values) for stage, values in report["stages_ms"].items()}
-        print(f"{k:<5} " + " ".join(f"{np.median(v):>7.2f} / {np.percentile(v, 99):>5.2f}" if v.size else f"{'-':>15}"
-                                    for v in stages.values()) + f" {stages['total'].size:>9}")
+        stages = report["stages_ms"]
+        print(f"{k:<5} " + " ".join(f"{stages[s][0]:>7.2f} / {stages[s][1]:>5.2f}" if s in stages else f"{'-':>15}"
+                                    for s in STAGES) + f" {report['staged_decisions']:>9}")
     if recorded:
         print(f"{'run':<5} {'ROS sim s/wall s':>17} {'with --record':>14} {'ratio':>6}")
         overheads = []

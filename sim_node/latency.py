@@ -16,8 +16,8 @@ writes one line per decision it handles, so the latency splits into three stages
   seconds). The sim node records `sent_s` just before publishing the frame, so no stage is
   negative.
 
-Times are seconds of CLOCK_MONOTONIC (`time.perf_counter` on Linux), which every process of one
-machine shares; the split needs both logs from one machine. `bringup --timing-log DIR` sets
+Times are seconds of CLOCK_MONOTONIC (what `time.monotonic` and `time.perf_counter` read on
+Linux), which every process of one machine shares; the split needs both logs from one machine. `bringup --timing-log DIR` sets
 both (DIR/sim_node.txt, DIR/controller_<id>.txt); bench/ros_speed.py prints the stages. Imports neither
 ROS nor SUMO.
 """
@@ -34,9 +34,13 @@ STAGES = ("deliver", "answer", "take", "total")
 
 
 def open_timing_log(path: str | Path, columns: tuple[str, ...]) -> TextIO:
-    """A new timing log at `path` (its directory must exist), headed by its columns, written a
-    line at a time (a killed node leaves every decision it logged)."""
-    out = open(path, "w", buffering=1)
+    """A new timing log at `path`, the node's `timing_log` parameter (its directory must exist),
+    headed by its columns, written a line at a time (a killed node leaves every decision it
+    logged); ValueError naming the parameter if it cannot be created."""
+    try:
+        out = open(path, "w", buffering=1)
+    except OSError as error:
+        raise ValueError(f"parameter timing_log={str(path)!r}: {error.strerror}") from None
     out.write("# " + " ".join(columns) + " (CLOCK_MONOTONIC s)\n")
     return out
 
@@ -76,3 +80,8 @@ def decision_stages(directory: str | Path) -> dict[str, np.ndarray]:
                 rows.append((received - sent, published - received, taken - published, taken - sent))
     values = np.asarray(rows, dtype=float).reshape(-1, len(STAGES)) * 1e3
     return {stage: values[:, k] for k, stage in enumerate(STAGES)}
+
+
+def stage_summary(stages: dict[str, np.ndarray]) -> dict[str, tuple[float, float]]:
+    """Each stage of `decision_stages` with decisions in it: (median, p99) in ms."""
+    return {stage: (float(np.median(v)), float(np.percentile(v, 99))) for stage, v in stages.items() if v.size}

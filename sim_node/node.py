@@ -148,12 +148,8 @@ class SimNode(Node):
         super().__init__("sim_node", **node_options)
         self.params = declare(self, SIM_PARAMETERS)
         self.settings = self._read_settings()
-        self._timing = None      # sim_node.latency: a line per decision answered
-        if self.params["timing_log"]:
-            try:
-                self._timing = open_timing_log(self.params["timing_log"], SIM_COLUMNS)
-            except OSError as error:
-                raise SimNodeError(f"parameter timing_log={self.params['timing_log']!r}: {error.strerror}") from None
+        # sim_node.latency: a line per decision answered
+        self._timing = open_timing_log(self.params["timing_log"], SIM_COLUMNS) if self.params["timing_log"] else None
         add_live_callback(self, SIM_PARAMETERS, self._apply_parameters)
         prepare_start = time.perf_counter()
         self.episode: Episode = prepare_episode(self.settings.spec)

@@ -262,13 +262,9 @@ class ControllerNode(LifecycleNode):
         self.plan_match_wait_s = self.params["plan_match_wait_s"]
         self.sim_timeout_s = self.params["sim_timeout_s"]
         self.autostart = self.params["autostart"]
-        self._timing = None       # sim_node.latency: a line per decision answered
-        self._received_at = 0.0   # perf_counter when the own due frame's callback began
-        if self.params["timing_log"]:
-            try:
-                self._timing = open_timing_log(self.params["timing_log"], CONTROLLER_COLUMNS)
-            except OSError as error:
-                raise ControllerNodeError(f"parameter timing_log={self.params['timing_log']!r}: {error.strerror}") from None
+        # sim_node.latency: a line per decision answered
+        self._timing = (open_timing_log(self.params["timing_log"], CONTROLLER_COLUMNS)
+                        if self.params["timing_log"] else None)
         self.finished = Future()         # done when finalized (or the sim node is gone)
         self.sim_gone = False
         self._last_own_at: float | None = None
@@ -331,7 +327,7 @@ class ControllerNode(LifecycleNode):
         self.get_logger().info(f"active: answering the decisions of {self.ident} ({self._label()})")
         frame = self.frame(self.ident)      # a decision due right now is answered, not missed
         if frame is not None and frame.decision_due and frame.decision_id != self._answered_id:
-            self._take_due(frame)
+            self._take_due(frame, time.monotonic())
         return SUCCESS
 
     @_transition
@@ -513,18 +509,18 @@ class ControllerNode(LifecycleNode):
         self._last_own_at = time.monotonic()
         if _DUE_MARK not in raw:
             return
-        self._received_at = time.perf_counter()
         frame = self.frame(self.ident)
         # one answer per decision: a repeat of the last answered one is dropped; any other id is
         # answered (the sim node takes only the plan of the decision it owes), so a forged frame
         # with a far-ahead id costs one rejected plan, not the decisions that follow
         if frame is None or not frame.decision_due or frame.decision_id == self._answered_id or not self.active:
             return
-        self._take_due(frame)
+        self._take_due(frame, self._last_own_at)
 
-    def _take_due(self, frame: DetectorFrame) -> None:
+    def _take_due(self, frame: DetectorFrame, since: float) -> None:
+        """Answer `frame`'s decision, due since `since` (time.monotonic: when its frame came in)."""
         self._pending = frame
-        self._pending_since = time.monotonic()
+        self._pending_since = since
         self._pending_deadline = self._pending_since + self.neighbour_wait_s
         self._try_answer()
 
@@ -588,7 +584,7 @@ class ControllerNode(LifecycleNode):
             self.answered += 1
             self._last_latency_ms = (time.monotonic() - self._pending_since) * 1e3
             if self._timing is not None:
-                log_line(self._timing, self.ident, frame.decision_id, self._received_at, sent_at)
+                log_line(self._timing, self.ident, frame.decision_id, self._pending_since, sent_at)
 
     def _publish_health(self) -> None:
         """One status: ERROR when the last decision failed or the sim node is gone, WARN when the
@@ -613,7 +609,7 @@ class ControllerNode(LifecycleNode):
                 ("last_decision_latency_ms", self._last_latency_ms), ("last_frame_age_s", age_s)))]))
 
     def _publish(self, plan: GreenPlan) -> float:
-        """Send `plan`; returns perf_counter just before it went out (the sim node may take it
+        """Send `plan`; returns time.monotonic just before it went out (the sim node may take it
         before `publish` returns here)."""
         if self._plan_pub.get_subscription_count() == 0:
             # a plan sent before the sim node's subscription matched would be lost
@@ -621,7 +617,7 @@ class ControllerNode(LifecycleNode):
             while self._plan_pub.get_subscription_count() == 0 and time.monotonic() < deadline:
                 time.sleep(_MATCH_POLL_S)
         msg = encode_green_plan(plan)
-        sent_at = time.perf_counter()
+        sent_at = time.monotonic()
         self._plan_pub.publish(msg)
         return sent_at
 
