@@ -19,7 +19,8 @@ training run's first episodes do (its random greens congest the corridor, so SUM
 vehicles than the core). Runs alternate (rollout, core, rollout, core, ...) in this one
 process, so machine load hits both alike. Printed: agent decisions per wall second and
 simulated seconds per wall second (median over repeats), and the rollout / core ratio (the median
-of each repeat's rollout over the core run right after it) against the target of 0.85.
+of each repeat's rollout over the core run right after it) against the target of 0.85, in wall
+time and in this process's CPU time (which machine load from other processes does not inflate).
 
 With --backend: rollout throughput of trainer.train's rollout workers (`trainer.train.rollout_pool`,
 the pool a training run uses) per backend and worker count. Each measurement is one `map` of
@@ -152,32 +153,41 @@ def main() -> None:
         return
     if same:
         set_keep_prior(actor, list(env.deltas_s).index(0), 0.5)
-    rollout_speed, rollout_decisions, core_speed = [], [], []
+    # simulated s per wall s and per CPU s of this process, each run timed around its call
+    speed = {("rollout", "wall"): [], ("rollout", "CPU"): [], ("core", "wall"): [], ("core", "CPU"): []}
+    rollout_decisions = []
     for k in range(args.repeats):
         seed = episode_seed(0, k)
+        wall, cpu = time.perf_counter(), time.process_time()
         result = run_rollout(env, actor, critic, ppo.algo, k, seed, np.random.default_rng(k), greedy=same,
                              critic_time=args.critic_time)
-        rollout_speed.append(result.sim_s / result.wall_s)
-        rollout_decisions.append(result.decisions / result.wall_s)
-        started = time.perf_counter()
+        wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
+        speed["rollout", "wall"].append(result.sim_s / wall)
+        speed["rollout", "CPU"].append(result.sim_s / cpu)
+        rollout_decisions.append(result.decisions / wall)
+        wall, cpu = time.perf_counter(), time.process_time()
         core = run_episode(EpisodeSpec(str(env.cfg.path), "fixed", cfg.default_scenario, seed, args.duration,
                                        actuation=env_config.actuation))
-        core_speed.append(args.duration / (time.perf_counter() - started))
+        speed["core", "wall"].append(args.duration / (time.perf_counter() - wall))
+        speed["core", "CPU"].append(args.duration / (time.process_time() - cpu))
         trips = (result.metrics["completed"], core["completed"])
-        print(f"repeat {k}: rollout {rollout_speed[-1]:.0f} sim-s/s, {rollout_decisions[-1]:.1f} "
+        print(f"repeat {k}: rollout {speed['rollout', 'wall'][-1]:.0f} sim-s/s, {rollout_decisions[-1]:.1f} "
               f"decisions/s ({result.decisions} decisions, {trips[0]} trips); core (fixed) "
-              f"{core_speed[-1]:.0f} sim-s/s ({trips[1]} trips)")
+              f"{speed['core', 'wall'][-1]:.0f} sim-s/s ({trips[1]} trips)", flush=True)
         if same and trips[0] != trips[1]:
             raise SystemExit(f"--traffic same: the rollout moved {trips[0]} trips, the core {trips[1]}")
-    r, d, c = (statistics.median(v) for v in (rollout_speed, rollout_decisions, core_speed))
-    paired = statistics.median(a / b for a, b in zip(rollout_speed, core_speed))
     print(f"\n{args.duration} s peak episodes, {args.repeats} repeats, {args.algo}/{args.scope}, reward {args.reward}, "
           f"critic state {args.critic_state}{' + time' if args.critic_time else ''}, mask {args.action_mask}, "
           f"actuation {args.actuation or 'none'}, traffic {args.traffic}, one process")
-    print(f"training rollout : {r:8.0f} simulated s per wall s   {d:7.1f} agent decisions per wall s")
-    print(f"bare core (fixed): {c:8.0f} simulated s per wall s")
-    print(f"rollout / core   : {paired:8.2f}  (median of the paired repeats: "
-          f"{', '.join(f'{a / b:.2f}' for a, b in zip(rollout_speed, core_speed))}; target >= {ROLLOUT_TARGET})")
+    print(f"training rollout : {statistics.median(speed['rollout', 'wall']):8.0f} simulated s per wall s   "
+          f"{statistics.median(rollout_decisions):7.1f} agent decisions per wall s")
+    print(f"bare core (fixed): {statistics.median(speed['core', 'wall']):8.0f} simulated s per wall s")
+    # wall time counts what other processes take from this one on a shared machine; CPU time
+    # (the process's own, as bench/sim_speed.py's) does not, so the two ratios bracket the figure
+    for unit in ("wall", "CPU"):
+        pairs = [a / b for a, b in zip(speed["rollout", unit], speed["core", unit])]
+        print(f"rollout / core ({unit:>4}): {statistics.median(pairs):5.2f}  (median of the paired repeats: "
+              f"{', '.join(f'{x:.2f}' for x in pairs)}; target >= {ROLLOUT_TARGET})")
 
 
 if __name__ == "__main__":

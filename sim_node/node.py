@@ -436,10 +436,15 @@ class SimNode(Node):
                 due = [i for i in self.ids if frames.decision_due(i)]
                 self._arrived += libsumo.simulation.getArrivedNumber()
                 t2 = clock()
+                if lockstep and self._awaiting:
+                    # plans that came in while SUMO stepped (libsumo holds the GIL then: no callback
+                    # runs) are taken now, not after this second's frames have gone out
+                    executor.spin_until_future_complete(self._never, timeout_sec=0.0)
+                t3 = clock()
                 self._publish(frames, due)
-                split[0] += t1 - t0
+                split[0] += (t1 - t0) + (t3 - t2)
                 split[1] += t2 - t1
-                split[2] += clock() - t2
+                split[2] += clock() - t3
                 period = self.settings.metrics_period_s
                 if period and int(sim.now_s) % period == 0:
                     self._publish_metrics()

@@ -42,6 +42,14 @@ _EDGE_VARS = (libsumo.constants.LAST_STEP_VEHICLE_NUMBER,
               libsumo.constants.LAST_STEP_VEHICLE_HALTING_NUMBER,
               libsumo.constants.VAR_PENDING_VEHICLES)
 _ACTIVE: list["Simulation"] = []
+# The detector reads, as libsumo's SWIG functions themselves: libsumo.lanearea.getX(d) is a Python
+# staticmethod around each, a call frame per read, and the core reads about 150 detector values
+# per simulated second (a rollout's reward reads every intersection's every second)
+_swig = libsumo._libsumo
+_AREA_NUMBER = _swig.lanearea_getLastStepVehicleNumber
+_AREA_HALTING = _swig.lanearea_getLastStepHaltingNumber
+_AREA_SPEED = _swig.lanearea_getLastStepMeanSpeed
+_LOOP_PASSED = _swig.inductionloop_getLastIntervalVehicleNumber
 
 
 def _stretch(layout, lane: str, range_m: float) -> tuple[tuple[str, float, float], ...]:
@@ -374,7 +382,7 @@ class Simulation:
         once per simulated second (local actuation's calls and the frame share the reading)."""
         counts = self._counts_now.get(ident)
         if counts is None:
-            number = libsumo.lanearea.getLastStepVehicleNumber
+            number = _AREA_NUMBER
             singles = self._single_ids[ident]
             if singles is not None:
                 counts = [number(d) for d in singles]
@@ -386,13 +394,12 @@ class Simulation:
     def _hold(self, ident: str) -> bool:
         """Whether the current green of `ident` is held under presence gap-out: a vehicle in the
         presence zone of a lane its phase serves, or halting within detector range on one."""
-        area = libsumo.lanearea
         executor = self.executors[ident]
         zones, stretches = self._zone_ids[ident], self._lanearea_ids[ident][0]
         for i in executor.layout.served_in_lanes(executor.phase_index):
-            if any(area.getLastStepVehicleNumber(d) for d in zones[i]):
+            if any(_AREA_NUMBER(d) for d in zones[i]):
                 return True
-            if any(area.getLastStepHaltingNumber(d) for d in stretches[i]):
+            if any(_AREA_HALTING(d) for d in stretches[i]):
                 return True
         return False
 
@@ -404,14 +411,13 @@ class Simulation:
         cached = self._readings_now.get(ident)
         if cached is not None:
             return cached
-        area = libsumo.lanearea
-        number, halted, speed_of = area.getLastStepVehicleNumber, area.getLastStepHaltingNumber, area.getLastStepMeanSpeed
+        number, halted, speed_of = _AREA_NUMBER, _AREA_HALTING, _AREA_SPEED
         singles = self._single_ids[ident]
         if singles is not None:          # one detector per lane (the common case), read in bulk
             counts = self._in_counts(ident)
             halting = [halted(d) for d in singles]
-            speeds = [speed_of(d) if n else 0.0 for d, n in zip(singles, counts)]
-            speeds = [v if v >= 0.0 else 0.0 for v in speeds]     # SUMO: -1 empty, NaN on a sub-metre piece
+            # SUMO: -1 empty, NaN on a sub-metre piece (neither passes >= 0)
+            speeds = [(v if (v := speed_of(d)) >= 0.0 else 0.0) if n else 0.0 for d, n in zip(singles, counts)]
         else:
             counts, halting, speeds = [], [], []
             for dets in self._lanearea_ids[ident][0]:   # a stretch of lanes: sums, and the mean speed over its vehicles
@@ -422,14 +428,14 @@ class Simulation:
                 timed = [(x, k) for x, k in timed if x >= 0.0]
                 weight = sum(k for _, k in timed)
                 speeds.append(sum(x * k for x, k in timed) / weight if weight else 0.0)
-        passed = libsumo.inductionloop.getLastIntervalVehicleNumber
+        passed = _LOOP_PASSED
         readings = self._readings_now[ident] = Readings(
             tuple(counts), tuple(halting), tuple(speeds), tuple([passed(loop) for loop in self._loop_ids[ident]]))
         return readings
 
     def _frame(self, ident: str) -> DetectorFrame:
         """The DetectorFrame of `ident` at this second, read from its detectors."""
-        number = libsumo.lanearea.getLastStepVehicleNumber
+        number = _AREA_NUMBER
         executor = self.executors[ident]
         outs = self._lanearea_ids[ident][1]
         layout = executor.layout

@@ -245,3 +245,55 @@ def test_configure_checks_the_policy_and_shutdown_ends_in_finalized(node):
     assert node.state == "finalized" and node.finished.done() and node.controller is None
     node.finalize()                                 # once finalized, nothing more happens
     assert node.state == "finalized"
+
+
+def test_the_controller_nodes_of_one_process_share_one_clock_subscription():
+    """bringup --controllers-per-process: the nodes of a process on simulated time follow /clock
+    through one subscription (not one each), and each node's use_sim_time stays its own."""
+    from rosgraph_msgs.msg import Clock as ClockMsg
+    from builtin_interfaces.msg import Time as TimeMsg
+    from msgs_py.ros_codec import CLOCK_QOS
+    from tsc_ros.controller import share_sim_clock
+
+    context = rclpy.Context()
+    rclpy.init(context=context, args=["--ros-args", "-p", "use_sim_time:=true"])
+    nodes = [ControllerNode(namespace=f"/int{k}", context=context) for k in (1, 2, 3)]
+    wall = ControllerNode(namespace="/int4", context=context,
+                          parameter_overrides=[Parameter("use_sim_time", value=False)])
+    probe = rclpy.create_node("clock_probe", context=context,
+                              parameter_overrides=[Parameter("use_sim_time", value=False)])
+    clock_pub = probe.create_publisher(ClockMsg, "/clock", CLOCK_QOS)
+    executor = EventsExecutor(context=context)
+    try:
+        assert probe.count_subscribers("/clock") == 3
+        assert share_sim_clock([*nodes, wall]) is not None
+        assert probe.count_subscribers("/clock") == 1
+        for node in (*nodes, wall, probe):
+            executor.add_node(node)
+
+        def now_s(node) -> float:
+            return node.get_clock().now().nanoseconds / 1e9
+
+        def publish_until_seen(t_s: float, nodes_on_sim) -> None:
+            deadline = time.monotonic() + WAIT_S
+            while time.monotonic() < deadline:
+                clock_pub.publish(ClockMsg(clock=TimeMsg(sec=int(t_s))))
+                executor.spin_once(timeout_sec=0.05)
+                if all(now_s(n) == t_s for n in nodes_on_sim):
+                    return
+            raise AssertionError(f"clocks at {[now_s(n) for n in nodes_on_sim]}, /clock at {t_s}")
+
+        publish_until_seen(120.0, nodes)
+        assert abs(now_s(wall) - time.time()) < 60.0         # the wall-time node stays on wall time
+        # use_sim_time stays live per node: off, that node is on wall time; on, it follows /clock again
+        nodes[1].set_parameters([Parameter("use_sim_time", value=False)])
+        publish_until_seen(121.0, [nodes[0], nodes[2]])
+        assert abs(now_s(nodes[1]) - time.time()) < 60.0
+        nodes[1].set_parameters([Parameter("use_sim_time", value=True)])
+        publish_until_seen(122.0, nodes)
+        assert probe.count_subscribers("/clock") == 1
+    finally:
+        executor.shutdown()
+        for node in (*nodes, wall, probe):
+            node.destroy_node()
+        rclpy.try_shutdown(context=context)

@@ -190,8 +190,8 @@ class CorridorEnv(ParallelEnv):
         if self.sim is None or not self.agents:
             raise RuntimeError("step() called before reset() or after the episode ended")
         for agent in self.agents:
-            frame = self.frames[agent]
-            if frame.decision_due:
+            if self.frames.decision_due(agent):      # (the frame is built only when it is due)
+                frame = self.frames[agent]
                 if agent not in actions:
                     raise KeyError(f"agent {agent} has a decision due and no action")
                 delta = self.deltas_s[int(actions[agent])]
@@ -229,7 +229,7 @@ class CorridorEnv(ParallelEnv):
 
     def _infos(self) -> dict:
         now = self.sim.now_s
-        return {a: {"decision_due": bool(self.frames[a].decision_due), "sim_time_s": now,
+        return {a: {"decision_due": self.frames.decision_due(a), "sim_time_s": now,
                     "tau_s": now - self._last_decision_s[a], "agent_index": k}
                 for k, a in enumerate(self.possible_agents)}
 

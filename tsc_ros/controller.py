@@ -80,11 +80,13 @@ from rclpy.clock import Clock, ClockType
 from rclpy.executors import ExternalShutdownException
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from rclpy.task import Future
+from rclpy.time_source import CLOCK_TOPIC, TimeSource
+from rosgraph_msgs.msg import Clock as ClockMsg
 
 from msgs_py.messages import DetectorFrame, GreenPlan, MessageError
 from msgs_py.names import ros_name
 from msgs_py.ros_cdr import CdrError, read_header
-from msgs_py.ros_codec import (DETECTOR_QOS, DIAGNOSTICS_QOS, DIAGNOSTICS_TOPIC, PLAN_QOS, encode_health,
+from msgs_py.ros_codec import (CLOCK_QOS, DETECTOR_QOS, DIAGNOSTICS_QOS, DIAGNOSTICS_TOPIC, PLAN_QOS, encode_health,
                                deserialize_detector_frame, detectors_topic,
                                encode_green_plan, green_plan_topic, stamp_to_seconds)
 from sim_node.config import ConfigError, load_config
@@ -622,6 +624,35 @@ class ControllerNode(LifecycleNode):
         return sent_at
 
 
+def share_sim_clock(nodes: list) -> TimeSource | None:
+    """One /clock subscription for the controller nodes of a process instead of one per node.
+
+    Each rclpy node on simulated time (`use_sim_time`) subscribes /clock through a time source of
+    its own, so a process of N controller nodes ran N Python callbacks per simulated second; on
+    the 25-signal grid in one process that was twice as many callbacks as all the frames, and the
+    frames of due decisions queued behind them (docs/ros.md, "Where the latency goes"). Here every
+    node on simulated time gives its own subscription up and one time source, subscribed through
+    the first of them, sets all their clocks. A node's `use_sim_time` keeps its meaning and stays
+    live: set to false, that node's own time source turns its clock back to wall time; set to
+    true again, the shared time source is what feeds it. Returns the shared time source (None:
+    fewer than two nodes on simulated time, nothing changed).
+
+    rclpy has no public handle on a node's own time source; `Node._time_source` is the one its
+    constructor makes (rclpy Humble to Jazzy), and `TimeSource.detach_node` drops its /clock
+    subscription while its clock stays attached.
+    """
+    on_sim = [node for node in nodes if node._time_source.ros_time_is_active]
+    if len(on_sim) < 2:
+        return None
+    shared = TimeSource()
+    on_sim[0].create_subscription(ClockMsg, CLOCK_TOPIC, shared.clock_callback, CLOCK_QOS)
+    shared.ros_time_is_active = True     # no node attached: this subscribes nothing itself
+    for node in on_sim:
+        node._time_source.detach_node()
+        shared.attach_clock(node.get_clock())
+    return shared
+
+
 def _namespaces(args: list[str]) -> list[str] | None:
     """The --namespaces option before --ros-args: the namespaces of the nodes this process runs
     (None: one node, namespaced by the ROS arguments). ControllerNodeError if malformed."""
@@ -673,6 +704,7 @@ def main(argv: list[str] | None = None) -> int:
         except (ControllerNodeError, ConfigError, ValueError) as error:
             rclpy.logging.get_logger("controller").error(str(error))
             return 2
+        share_sim_clock(nodes)
         executor = EventsExecutor()
         for node in nodes:
             executor.add_node(node)

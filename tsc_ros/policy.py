@@ -179,6 +179,7 @@ class NumpyActor:
         if not self._layers:
             raise ValueError("actor weights hold no layers")
         self.n_actions = fan_in
+        self._one_hot = np.eye(self.n_agents)     # the agent-identity inputs, one row per agent
 
     def logits(self, obs: Any, agent_index: Any) -> np.ndarray:
         """Action logits. obs (obs_dim,) -> (n_actions,); obs (B, obs_dim) -> (B, n_actions).
@@ -201,7 +202,7 @@ class NumpyActor:
         if np.any(index < 0) or np.any(index >= self.n_agents):
             raise ValueError(f"agent_index {agent_index!r} outside 0..{self.n_agents - 1}")
         hidden = (obs - self.obs_mean[index]) / self.obs_std[index]
-        hidden = np.concatenate([hidden, np.eye(self.n_agents)[index]], axis=1)
+        hidden = np.concatenate([hidden, self._one_hot[index]], axis=1)
         for weight, bias in self._layers[:-1]:
             hidden = np.tanh(hidden @ weight.T + bias)
         weight, bias = self._layers[-1]
