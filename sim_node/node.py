@@ -64,7 +64,9 @@ waits for exactly those subscriptions, so a frame sent is a frame its readers ge
 time of the nodes moves from one due second to the next (nothing in them acts in between; their
 timers run on the steady clock). The report counts the frames published (`frames_published`).
 The node spins only while it waits (lockstep: for due plans; realtime: for the next tick), with
-rclpy's EventsExecutor.
+rclpy's EventsExecutor, and in lockstep once after each simulated second while plans are awaited:
+libsumo holds the GIL while SUMO steps, so no plan callback runs then, and a plan that came in
+meanwhile is taken before that second's frames go out rather than after.
 
 At the end the node writes the JSON report (`report` parameter): the keys of
 `sim_node.metrics.summarize` (scenario, controller, seeds, att_s, ..., per_seed) plus mode,
