@@ -89,17 +89,23 @@ def bare_run(network, demand, plan, seed: int, detectors: bool = False) -> float
     return _speed(demand.duration_s, start), vehicles
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+def scenario_bench(doc: str, duration_s: int):
+    """The options of a bench over one scenario's fixed-time plan (--config, --scenario,
+    --duration, --repeats), parsed, and what they name: (args, cfg, network, demand, plan)."""
+    ap = argparse.ArgumentParser(description=doc.split("\n\n")[0])
     ap.add_argument("--config", default="corridor.yaml")
     ap.add_argument("--scenario", default="peak")
-    ap.add_argument("--duration", type=int, default=1800)
+    ap.add_argument("--duration", type=int, default=duration_s)
     ap.add_argument("--repeats", type=int, default=3)
     args = ap.parse_args()
     cfg = load_config(args.config)
     network = load_network(cfg)
     demand = scenario_demand(cfg, network, args.scenario, duration_s=args.duration, seed=0)
-    plan = start_plan(network, args.scenario)
+    return args, cfg, network, demand, start_plan(network, args.scenario)
+
+
+def main() -> None:
+    args, cfg, network, demand, plan = scenario_bench(__doc__, 1800)
     core, bare, bare_det, vehicles = [], [], [], []
     for k in range(args.repeats):
         speed, n_core = core_run(network, demand, plan, seed=k)
