@@ -22,6 +22,7 @@ codec's decoders read. tests/test_ros_cdr.py checks both directions against rclp
 """
 from __future__ import annotations
 
+import itertools
 import struct
 from collections.abc import Sequence
 from typing import NamedTuple
@@ -31,6 +32,11 @@ _U32 = struct.Struct("<I")
 _STAMP = struct.Struct("<iI")
 _PAD = (b"", b"\x00\x00\x00", b"\x00\x00", b"\x00")   # by current length mod 4
 _NUL_PAD = tuple(b"\x00" * (1 + n) for n in range(4))     # a string's NUL and n bytes of padding
+
+
+# per length byte L of a string (its text's length + 1): L - 1, and the padding after the string
+_TEXT_LENGTH = bytes(max(b - 1, 0) for b in range(256))
+_PADDING_AFTER = bytes((-b) & 3 for b in range(256))
 
 
 class CdrError(ValueError):
@@ -131,6 +137,37 @@ def read_header(data: bytes) -> Header:
         raise CdrError(f"truncated or corrupt DiagnosticArray header: {error}") from None
 
 
+def _tail_strings(data: bytes, pos: int, n: int) -> list[str] | None:
+    """The 2n strings of n KeyValues that fill `data` from `pos` to its end, when they lie as
+    `write_diagnostic_array` writes them: zero padding, and every text non-empty and shorter than
+    255 bytes (so each length is one non-zero byte and three zeros). Read with bytes operations
+    that run in C, not string by string: splitting at the zero bytes leaves each length byte and
+    each text in turn, and the lengths and the total size are then checked against the texts.
+    None for anything else (rclpy's bytes, whose padding is not zeroed; an empty or long text;
+    anything malformed), which the caller reads string by string.
+
+    Bytes this accepts and the string-by-string reader refuses: zero runs placed otherwise with
+    the same total, giving the texts that are there; never other texts than the bytes hold."""
+    if n == 0:
+        return None
+    pos += (-pos) & 3
+    pieces = list(filter(None, data[pos:].split(b"\x00")))
+    if len(pieces) != 4 * n:
+        return None
+    lengths, texts = b"".join(pieces[0::2]), pieces[1::2]
+    try:
+        if len(lengths) != 2 * n or lengths.translate(_TEXT_LENGTH) != bytes(map(len, texts)):
+            return None
+    except ValueError:          # a text of 256 bytes or more
+        return None
+    if 8 * n + sum(lengths) + sum(lengths[:-1].translate(_PADDING_AFTER)) != len(data) - pos:
+        return None
+    try:
+        return b"\x00".join(texts).decode().split("\x00")
+    except UnicodeDecodeError:
+        return None
+
+
 def read_diagnostic_array(data: bytes) -> DiagnosticArrayView:
     """The DiagnosticArray in `data` (as `write_diagnostic_array` or rclpy serialized it)."""
     if data[:2] != _ENCAPSULATION_LE[:2]:
@@ -158,12 +195,19 @@ def read_diagnostic_array(data: bytes) -> DiagnosticArrayView:
         frame_id, pos = string(12)
         n_status, pos = count(pos)
         statuses = []
-        for _ in range(n_status):
+        for k in range(n_status):
             level = data[pos:pos + 1]
             name, pos = string(pos + 1)
             message, pos = string(pos)
             hardware_id, pos = string(pos)
             n_values, pos = count(pos)
+            strings = _tail_strings(data, pos, n_values) if k == n_status - 1 else None
+            if strings is not None:      # the last status's KeyValues run to the end
+                # KeyValues made as tuple.__new__ makes them (what KeyValue(k, v) does, in C)
+                pairs = zip(strings[0::2], strings[1::2])
+                statuses.append(Status(bytes(level), name, message, hardware_id,
+                                       list(map(tuple.__new__, itertools.repeat(KeyValue, n_values), pairs))))
+                break
             values = []
             append = values.append
             # the hot loop of a detector frame (60-odd pairs): inlined string reads

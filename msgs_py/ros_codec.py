@@ -53,6 +53,7 @@ from __future__ import annotations
 import functools
 import itertools
 import math
+import operator
 from collections.abc import Sequence
 
 from builtin_interfaces.msg import Time
@@ -345,6 +346,9 @@ def serialize_detector_frame(frame: DetectorFrame) -> bytes:
 _KNOWN_LAYOUTS: dict[tuple[str, ...], tuple[int, tuple[str, ...], tuple[str, ...]]] = {}
 
 
+_KEY, _VALUE = operator.itemgetter(0), operator.itemgetter(1)     # of a KeyValue view
+
+
 def deserialize_detector_frame(data: bytes) -> DetectorFrame:
     """``decode_detector_frame(deserialize_message(data, DiagnosticArray))`` without building
     the message: for the serialized bytes a raw subscription delivers. MessageError if malformed.
@@ -361,11 +365,11 @@ def deserialize_detector_frame(data: bytes) -> DetectorFrame:
     statuses = view.status
     if len(statuses) == 1 and statuses[0].name == DETECTORS_STATUS:
         pairs = statuses[0].values
-        keys = tuple(pair.key for pair in pairs)
+        keys = tuple(map(_KEY, pairs))
         layout = _KNOWN_LAYOUTS.get(keys)
         if layout is not None:
             try:
-                return _frame_by_position(view.header.frame_id, [pair.value for pair in pairs], layout)
+                return _frame_by_position(view.header.frame_id, list(map(_VALUE, pairs)), layout)
             except ValueError:
                 pass     # the full decoder says what is wrong
         frame = decode_detector_frame(view)

@@ -125,3 +125,46 @@ def test_a_frame_with_a_lane_less_reads_right_after_known_layouts(simulated_fram
                              "halting": good.halting[1:], "speeds_mps": good.speeds_mps[1:],
                              "departures": good.departures[1:]})
     assert deserialize_detector_frame(serialize_detector_frame(fewer)) == fewer
+
+
+def test_frames_are_read_in_bulk_and_bytes_that_are_not_canonical_string_by_string(simulated_frames, monkeypatch):
+    """The reader takes a frame's KeyValues in one pass of bytes operations (`_tail_strings`);
+    rclpy's bytes (unzeroed padding), texts empty or of 255 bytes and more, several statuses and
+    a stray padding byte go string by string, and every one reads as rclpy reads it."""
+    import random
+    from msgs_py import ros_cdr
+
+    taken = []
+    bulk = ros_cdr._tail_strings
+    monkeypatch.setattr(ros_cdr, "_tail_strings", lambda *a: taken.append(bulk(*a)) or taken[-1])
+    for frame in simulated_frames[:50]:
+        assert deserialize_detector_frame(serialize_detector_frame(frame)) == frame
+    assert len(taken) == 50 and all(strings is not None for strings in taken)
+
+    rng = random.Random(5)
+
+    def text() -> str:
+        n = rng.choice([0, 1, 2, 3, 4, 5, 7, 253, 254, 255, 256, 300])
+        return "".join(rng.choice("aé9-_/ ") for _ in range(n))[:n]
+
+    for _ in range(300):
+        msg = DiagnosticArray()
+        msg.header.stamp.sec, msg.header.frame_id = rng.randrange(10**6), text()
+        msg.status = [DiagnosticStatus(level=DiagnosticStatus.OK, name=text(), message=text(), hardware_id=text(),
+                                       values=[KeyValue(key=text(), value=text()) for _ in range(rng.randrange(6))])
+                      for _ in range(rng.randrange(1, 4))]
+        written = write_diagnostic_array(msg.header.stamp.sec, 0, msg.header.frame_id, [
+            (s.level[0], s.name, s.message, s.hardware_id, [(cdr_key(kv.key), kv.value) for kv in s.values])
+            for s in msg.status])
+        for data in (serialize_message(msg), written):
+            assert as_view_equal(read_diagnostic_array(data), msg)
+    assert any(strings is None for strings in taken[50:]) and any(strings is not None for strings in taken[50:])
+
+    # a padding byte that is not zero (rclpy leaves whatever its buffer held): the same KeyValues,
+    # read string by string
+    data = bytearray(write_diagnostic_array(7, 0, "int3", [(0, "n", "m", "h", [(cdr_key("ab"), "c"), (cdr_key("d"), "e")])]))
+    pad = data.index(b"ab\x00") + 3            # the key "ab" takes 4 + 3 bytes: one byte of padding
+    assert data[pad] == 0
+    data[pad] = 0x20
+    view = read_diagnostic_array(bytes(data))
+    assert taken[-1] is None and [tuple(kv) for kv in view.status[0].values] == [("ab", "c"), ("d", "e")]
