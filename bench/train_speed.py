@@ -20,7 +20,11 @@ vehicles than the core). Runs alternate (rollout, core, rollout, core, ...) in t
 process, so machine load hits both alike. Printed: agent decisions per wall second and
 simulated seconds per wall second (median over repeats), and the rollout / core ratio (the median
 of each repeat's rollout over the core run right after it) against the target of 0.85, in wall
-time and in this process's CPU time (which machine load from other processes does not inflate).
+time and in this process's CPU time (which machine load from other processes does not inflate);
+then the wall time each run spent outside SUMO's step (libsumo.simulationStep is timed by a
+wrapper) and, with `--traffic same`, the ratio with each pair's step time set to the pair's mean:
+SUMO does the same work in both runs of a pair, so this takes out the machine's speed changes
+between them and leaves what the rollout adds.
 
 With --backend: rollout throughput of trainer.train's rollout workers (`trainer.train.rollout_pool`,
 the pool a training run uses) per backend and worker count. Each measurement is one `map` of
@@ -40,6 +44,7 @@ import os
 import statistics
 import time
 
+import libsumo
 import numpy as np
 import torch
 
@@ -53,6 +58,23 @@ from trainer.train import _worker_rollout, episode_seed, rollout_pool, run_rollo
 
 
 ROLLOUT_TARGET = 0.85     # the speed issue's: a rollout at 0.85 of the offline core or better
+
+
+class StepClock:
+    """Wall time inside `libsumo.simulationStep`, SUMO's own work, measured by wrapping it (the
+    core calls it through the module, so every run of this process goes through the wrapper)."""
+
+    def __init__(self) -> None:
+        self.inside_s = 0.0
+        self._step = libsumo.simulationStep
+        libsumo.simulationStep = self._timed
+
+    def _timed(self, *args):
+        began = time.perf_counter()
+        try:
+            return self._step(*args)
+        finally:
+            self.inside_s += time.perf_counter() - began
 
 
 def _pid_after(seconds: float) -> int:
@@ -155,21 +177,26 @@ def main() -> None:
         set_keep_prior(actor, list(env.deltas_s).index(0), 0.5)
     # simulated s per wall s and per CPU s of this process, each run timed around its call
     speed = {("rollout", "wall"): [], ("rollout", "CPU"): [], ("core", "wall"): [], ("core", "CPU"): []}
+    split = {"rollout": [], "core": []}       # (wall s inside SUMO's step, outside it) per run
+    steps = StepClock()
     rollout_decisions = []
     for k in range(args.repeats):
         seed = episode_seed(0, k)
-        wall, cpu = time.perf_counter(), time.process_time()
+        wall, cpu, inside = time.perf_counter(), time.process_time(), steps.inside_s
         result = run_rollout(env, actor, critic, ppo.algo, k, seed, np.random.default_rng(k), greedy=same,
                              critic_time=args.critic_time)
-        wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
+        wall, cpu, inside = time.perf_counter() - wall, time.process_time() - cpu, steps.inside_s - inside
         speed["rollout", "wall"].append(result.sim_s / wall)
         speed["rollout", "CPU"].append(result.sim_s / cpu)
+        split["rollout"].append((inside, wall - inside))
         rollout_decisions.append(result.decisions / wall)
-        wall, cpu = time.perf_counter(), time.process_time()
+        wall, cpu, inside = time.perf_counter(), time.process_time(), steps.inside_s
         core = run_episode(EpisodeSpec(str(env.cfg.path), "fixed", cfg.default_scenario, seed, args.duration,
                                        actuation=env_config.actuation))
-        speed["core", "wall"].append(args.duration / (time.perf_counter() - wall))
+        wall, inside = time.perf_counter() - wall, steps.inside_s - inside
+        speed["core", "wall"].append(args.duration / wall)
         speed["core", "CPU"].append(args.duration / (time.process_time() - cpu))
+        split["core"].append((inside, wall - inside))
         trips = (result.metrics["completed"], core["completed"])
         print(f"repeat {k}: rollout {speed['rollout', 'wall'][-1]:.0f} sim-s/s, {rollout_decisions[-1]:.1f} "
               f"decisions/s ({result.decisions} decisions, {trips[0]} trips); core (fixed) "
@@ -188,6 +215,18 @@ def main() -> None:
         pairs = [a / b for a, b in zip(speed["rollout", unit], speed["core", unit])]
         print(f"rollout / core ({unit:>4}): {statistics.median(pairs):5.2f}  (median of the paired repeats: "
               f"{', '.join(f'{x:.2f}' for x in pairs)}; target >= {ROLLOUT_TARGET})")
+    # SUMO's step is the same work in both runs of a pair (--traffic same: the same trips), but the
+    # machine's speed moves it by tens of percent from run to run; the time outside it is what
+    # the rollout adds, and with the pair's step time shared the ratio loses that noise
+    per_hour = 3600.0 / args.duration
+    outside = {name: statistics.median(o for _, o in v) * per_hour for name, v in split.items()}
+    print(f"outside SUMO's step, wall s per simulated hour (median): rollout {outside['rollout']:.3f}, "
+          f"core {outside['core']:.3f}")
+    if same:
+        shared = [((ri + ci) / 2 + co) / ((ri + ci) / 2 + ro)
+                  for (ri, ro), (ci, co) in zip(split["rollout"], split["core"])]
+        print(f"rollout / core with each pair's SUMO step time shared: {statistics.median(shared):5.2f}  (paired: "
+              f"{', '.join(f'{x:.2f}' for x in shared)}; target >= {ROLLOUT_TARGET})")
 
 
 if __name__ == "__main__":
