@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from dataclasses import fields as dataclass_fields
 
 INTERVALS = ("green", "yellow", "all_red")
 
@@ -85,6 +86,21 @@ class DetectorFrame:
                 raise MessageError(f"DetectorFrame.{name} is not finite")
         if self.decision_id < 0:
             raise MessageError(f"DetectorFrame.decision_id={self.decision_id} is negative")
+
+    @classmethod
+    def unchecked(cls, **fields) -> "DetectorFrame":
+        """A frame of every field in `fields`, without `__post_init__`'s checks: for the
+        simulation core, whose readings meet them by construction (tests/test_simulation checks
+        every frame of a run against them). Anything from elsewhere (decoded bytes, a user's
+        frame, `dataclasses.replace`) goes through the constructor and is checked."""
+        if fields.keys() != _FRAME_FIELDS:
+            raise TypeError(f"DetectorFrame.unchecked needs exactly the fields {sorted(_FRAME_FIELDS)}")
+        frame = object.__new__(cls)
+        frame.__dict__.update(fields)
+        return frame
+
+
+_FRAME_FIELDS = frozenset(f.name for f in dataclass_fields(DetectorFrame))
 
 
 @dataclass(frozen=True)

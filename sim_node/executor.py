@@ -168,14 +168,25 @@ class SignalExecutor:
         return (self._presence and self.interval == "green" and self._due is None and self.remaining_s > 0
                 and self.elapsed_s >= self.layout.phases[self.phase_index].min_green_s)
 
+    @property
+    def needs_calls(self) -> bool:
+        """Whether `poll` at this second reads the phases' calls: under local actuation, in a
+        green with no decision owed, past its minimum (gap-out) or at its end (skip)."""
+        if not self.actuation or self.interval != "green" or self._due is not None:
+            return False
+        if self.remaining_s == 0:
+            return self._skip
+        return self._gap_out and self.elapsed_s >= self.layout.phases[self.phase_index].min_green_s
+
     def poll(self, now_s: float, calls: tuple[bool, ...] | None = None, hold: bool | None = None) -> Decision | None:
         """At time `now_s`: returns the decision that falls due now, if any (once). `calls`:
         per phase, whether a vehicle is in detector range on a lane it serves (needed, and
-        only read, with local actuation). `hold`: with `presence`, whether the current green
-        has a vehicle in its presence zone or halting in range (needed when `needs_hold`)."""
+        only read, with local actuation when `needs_calls`). `hold`: with `presence`, whether
+        the current green has a vehicle in its presence zone or halting in range (needed when
+        `needs_hold`)."""
         self.now_s = now_s
-        if self.actuation and calls is None:
-            raise ValueError(f"{self.id}: local actuation needs the phases' calls every second")
+        if calls is None and self.needs_calls:
+            raise ValueError(f"{self.id}: local actuation needs the phases' calls at this second")
         if self.interval != "green" or self._due is not None:
             return None
         p = self.phase_index

@@ -345,7 +345,8 @@ class Simulation:
 
     def _poll(self) -> None:
         for ident, executor in self.executors.items():
-            calls = executor.layout.phase_calls(self._in_counts(ident)) if executor.actuation else None
+            # the detectors are read for the calls only at the seconds the executor reads them
+            calls = executor.layout.phase_calls(self._in_counts(ident)) if executor.needs_calls else None
             hold = self._hold(ident) if executor.needs_hold else None
             decision = executor.poll(self.now_s, calls, hold)
             if decision is not None:
@@ -447,7 +448,7 @@ class Simulation:
         else:
             phase, interval, elapsed = executor.phase_index, executor.interval, float(executor.elapsed_s)
             next_phase, green_s = executor.next_phase_index, tuple([float(g) for g in executor.greens_s])
-        return DetectorFrame(
+        return DetectorFrame.unchecked(      # the checks of the constructor hold by construction
             intersection=ident, stamp_s=self.now_s, phase_index=phase,
             interval=interval, elapsed_s=elapsed, decision_due=self._due_now(ident),
             decision_id=executor.decision_id, next_phase_index=next_phase,

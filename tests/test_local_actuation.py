@@ -141,8 +141,14 @@ def test_actuation_is_refused_with_acyclic_control_unknown_names_and_missing_cal
     with pytest.raises(ValueError, match="unknown 'rest'"):
         SignalExecutor(three_phase_layout(), actuation={"rest"})
     ex = SignalExecutor(three_phase_layout(), actuation={"gap_out"})
+    t = 0
+    while not ex.needs_calls:       # before the minimum green no call is read, so none is needed
+        assert ex.poll(float(t)) is None
+        ex.tick()
+        t += 1
+    assert t == three_phase_layout().phases[0].min_green_s
     with pytest.raises(ValueError, match="calls"):
-        ex.poll(0.0)
+        ex.poll(float(t))
     assert parse_actuation("skip,gap_out", "--actuation") == ("gap_out", "skip")
     assert parse_actuation("none", "--actuation") == ()
     with pytest.raises(ConfigError, match="--actuation='gap'"):

@@ -136,3 +136,30 @@ def test_frames_are_built_when_read_and_belong_to_their_second(corridor):
         assert (now.counts, now.halting, now.speeds_mps, now.departures) == tuple(readings)
         sim.advance()
         assert sim.readings("int4") is not readings
+
+
+@pytest.mark.parametrize("options", [dict(actuation=frozenset({"gap_out", "skip", "presence"})), dict(actuated=True)],
+                         ids=["local-actuation", "sumo-actuated"])
+def test_every_frame_the_core_builds_passes_the_frame_checks(corridor, options):
+    """The core builds its frames without DetectorFrame's checks (DetectorFrame.unchecked, a
+    frame every intersection every second in a ROS run); every one of a congested run passes
+    them: the constructor gives the same frame."""
+    from msgs_py.messages import DetectorFrame
+
+    cfg, network = corridor
+    demand = scenario_demand(cfg, network, "peak", duration_s=400, seed=2)
+    plan = start_plan(network, "peak")
+    controllers = {i: make_controller("fixed", network.layouts[i], plan) for i in network.layouts}
+    built = 0
+    with Simulation(network, demand, SimulationOptions(seed=2, start=plan.starts, **options)) as sim:
+        frames = sim.observe()
+        while not sim.done:
+            for frame in frames.values():
+                assert DetectorFrame(**vars(frame)) == frame
+                built += 1
+            for p in answer_due(controllers, network.layouts, frames):
+                sim.submit(p)
+            frames = sim.advance()
+    assert built == 5 * 400
+    with pytest.raises(TypeError, match="exactly the fields"):
+        DetectorFrame.unchecked(intersection="int1")

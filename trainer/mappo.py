@@ -520,8 +520,9 @@ def sample_actions(policy: NumpyActor, obs_batch: np.ndarray, agent_index: np.nd
                    ) -> tuple[np.ndarray, np.ndarray]:
     """`act` on the numpy actor (a rollout's per-decision call: no torch): (action (B,) int64,
     log_prob (B,) float64). Sampling inverts the CDF at one uniform draw of `rng` per row;
-    `mask` and greedy ties as `act`."""
-    logits = np.atleast_2d(policy.logits(obs_batch, agent_index))
+    `mask` and greedy ties as `act`. `obs_batch` (B, obs_dim) and `agent_index` (B,) go to
+    `NumpyActor.forward` unchecked: the rollout's observation builder makes them."""
+    logits = policy.forward(obs_batch, agent_index)       # the rollout's own observations: no checks
     if mask is not None:
         logits = np.where(np.asarray(mask, dtype=bool), logits, MASKED_LOGIT)
     z = logits - logits.max(axis=-1, keepdims=True)

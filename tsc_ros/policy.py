@@ -201,13 +201,19 @@ class NumpyActor:
             raise ValueError(f"agent_index must be an integer, got {agent_index!r}")
         if np.any(index < 0) or np.any(index >= self.n_agents):
             raise ValueError(f"agent_index {agent_index!r} outside 0..{self.n_agents - 1}")
-        hidden = (obs - self.obs_mean[index]) / self.obs_std[index]
-        hidden = np.concatenate([hidden, self._one_hot[index]], axis=1)
+        out = self.forward(obs, index)
+        return out[0] if single else out
+
+    def forward(self, obs: np.ndarray, agent_index: np.ndarray) -> np.ndarray:
+        """`logits` of a batch without its checks: obs (B, obs_dim) finite, agent_index (B,) ints
+        in range, as the training rollout's own observation builder gives them (the same
+        arithmetic, so the same logits to the last bit)."""
+        hidden = (np.asarray(obs, dtype=np.float64) - self.obs_mean[agent_index]) / self.obs_std[agent_index]
+        hidden = np.concatenate([hidden, self._one_hot[agent_index]], axis=1)
         for weight, bias in self._layers[:-1]:
             hidden = np.tanh(hidden @ weight.T + bias)
         weight, bias = self._layers[-1]
-        out = hidden @ weight.T + bias
-        return out[0] if single else out
+        return hidden @ weight.T + bias
 
     def greedy_action(self, obs: Any, agent_index: int, mask: Any = None) -> int:
         """Index of the highest logit for one padded observation (ties: the lowest index),
