@@ -64,7 +64,8 @@ class DetectorFrame:
             value = getattr(self, name)
             if not 0 <= value < max(n_phases, 1):
                 raise MessageError(f"DetectorFrame.{name}={value} outside 0..{n_phases - 1}")
-        # validation runs for every frame of every second: builtins over whole tuples keep it cheap
+        # every decoded frame is checked (controllers: each one they read): builtins over whole
+        # tuples keep it cheap; the core builds its own with `unchecked`
         n_lanes = len(self.lane_ids)
         for name in ("counts", "halting", "speeds_mps", "departures"):
             if len(getattr(self, name)) != n_lanes:
