@@ -628,9 +628,9 @@ def share_sim_clock(nodes: list) -> TimeSource | None:
     """One /clock subscription for the controller nodes of a process instead of one per node.
 
     Each rclpy node on simulated time (`use_sim_time`) subscribes /clock through a time source of
-    its own, so a process of N controller nodes ran N Python callbacks per simulated second; on
-    the 25-signal grid in one process that was twice as many callbacks as all the frames, and the
-    frames of due decisions queued behind them (docs/ros.md, "Where the latency goes"). Here every
+    its own, so a process of N controller nodes ran N Python callbacks per clock message on top
+    of the frames' (25 on the grid in one process), and the frames of due decisions queued behind
+    them (docs/ros.md, "One /clock subscription per process"). Here every
     node on simulated time gives its own subscription up and one time source, subscribed through
     the first of them, sets all their clocks. A node's `use_sim_time` keeps its meaning and stays
     live: set to false, that node's own time source turns its clock back to wall time; set to
