@@ -18,7 +18,7 @@ maxInitialPeersRange (a participant only announces itself to that many participa
 Beside it, in the same run, the offline core (`trainer.evaluate.run_episode`) simulates the same
 grid, controller, scenario, seed and duration, once before bringup and once after (the median
 of the two); printed: the sim node's simulated s per wall s over the core's, against the speed
-issue's target of 0.5, and the decision latency p99 against its target of 5 ms (the targets are
+issue's target of 0.5 (also with the time inside SUMO's own step shared: bench/stepclock.py), and the decision latency p99 against its target of 5 ms (the targets are
 reported, not enforced). `--no-offline` skips the core's runs.
 
 Exit status 0 when bringup exits 0 with no missed decision and no invariant violation, else 1.
@@ -45,6 +45,8 @@ from sim_node.network import load_network          # noqa: E402
 from sim_node.timing import NODE_CONTROLLERS        # noqa: E402
 from tsc_ros.rosenv import FASTDDS_PROFILE         # noqa: E402
 from trainer.evaluate import EpisodeSpec, run_episode, write_json   # noqa: E402
+
+from stepclock import StepClock, shared_step_ratio    # noqa: E402  (bench/ is on sys.path)
 
 RATIO_TARGET = 0.5       # the speed issue's: lockstep through ROS at half the offline core's pace
 P99_TARGET_MS = 5.0
@@ -96,10 +98,15 @@ def main(argv: list[str] | None = None) -> int:
                     "--frames", args.frames, "--timing-log", str(timing)]
     spec = EpisodeSpec(str(cfg.path), args.controller, args.scenario, args.seed, args.duration)
 
+    steps = StepClock()
+    offline_split = []        # (wall s inside SUMO's step, wall s) per offline run
+
     def offline_speed() -> float:
-        began = time.perf_counter()
+        inside, began = steps.inside_s, time.perf_counter()
         run_episode(spec)
-        return args.duration / (time.perf_counter() - began)
+        wall = time.perf_counter() - began
+        offline_split.append((steps.inside_s - inside, wall))
+        return args.duration / wall
 
     offline = [offline_speed()] if args.offline else []
     start = time.perf_counter()
@@ -139,8 +146,11 @@ def main(argv: list[str] | None = None) -> int:
     }
     if offline:
         core = sorted(offline)[len(offline) // 2] if len(offline) % 2 else sum(offline) / len(offline)
+        reference = tuple(sum(v) / len(offline_split) for v in zip(*offline_split))
         figures.update({"offline_sim_s_per_wall_s": core, "offline_runs": offline,
-                        "ratio_sim_node_to_offline": report["sim_s_per_wall_s"] / core})
+                        "ratio_sim_node_to_offline": report["sim_s_per_wall_s"] / core,
+                        "ratio_with_sumo_step_shared": shared_step_ratio(
+                            (report["wall_split_s"]["sumo_step"], report["wall_s"]), reference)})
     print(f"{cfg.name}: {n_signals} signals, {participants - 1} node processes and bringup: {participants} DDS participants (the profile "
           f"announces to {figures['max_initial_peers_range']} participant ids), {args.controller}, lockstep, "
           f"{args.duration} simulated s, pin {'on' if args.pin else 'off'}, "
@@ -161,7 +171,8 @@ def main(argv: list[str] | None = None) -> int:
         ratio = figures["ratio_sim_node_to_offline"]
         print(f"offline core on the same grid: {figures['offline_sim_s_per_wall_s']:.1f} simulated s per wall s "
               f"(before and after bringup: {', '.join(f'{v:.1f}' for v in offline)}); sim node / offline core "
-              f"{ratio:.2f} (target >= {RATIO_TARGET:g}: {'met' if ratio >= RATIO_TARGET else 'NOT met'})")
+              f"{ratio:.2f} (target >= {RATIO_TARGET:g}: {'met' if ratio >= RATIO_TARGET else 'NOT met'}); with the "
+              f"SUMO step time shared with the offline runs' mean {figures['ratio_with_sumo_step_shared']:.2f}")
     print(f"decision latency p99 {p99:.2f} ms (target <= {P99_TARGET_MS:g} ms: "
           f"{'met' if p99 <= P99_TARGET_MS else 'NOT met'})")
     print(f"invariant violations: {len(violations)}")

@@ -12,7 +12,10 @@ run_episode covers; the wait for the controllers to come up is excluded) and the
 latency (a frame with a decision due published -> the plan's arrival at the sim node), split into
 its stages from the nodes' timing logs (bringup --timing-log; sim_node.latency).
 Runs alternate (offline, ROS, offline, ROS, ..., offline) so that machine load hits both alike;
-each ROS run is compared with the mean of the offline runs either side of it.
+each ROS run is compared with the mean of the offline runs either side of it, as measured and
+with the pair's time inside SUMO's own step shared (bench/stepclock.py: SUMO does the same work
+on both sides, and the machine's speed moves it by tens of percent from run to run; the sim
+node's report gives its step time, a wrapper the offline one's).
 
 `--recorder`: each ROS run is followed by the same run with ``--record`` (tsc_ros.recorder
 writing every topic into an MCAP bag), and the recorder's cost is reported as the ratio of the
@@ -49,6 +52,8 @@ from sim_node.network import load_network
 from sim_node.timing import NODE_CONTROLLERS, run_actuation
 from trainer.evaluate import EpisodeSpec, run_episode
 
+from stepclock import StepClock, shared_step_ratio    # bench/ is on sys.path
+
 REPOSITORY = Path(__file__).resolve().parent.parent
 RATIO_TARGET = 0.8          # the speed issue's targets: lockstep at 0.8 of the offline core,
 P99_TARGET_MS = 2.0         # decision latency p99 <= 2 ms and never above 20 ms
@@ -56,10 +61,12 @@ MAX_TARGET_MS = 20.0
 RECORDER_TARGET = 0.9
 
 
-def offline_speed(spec: EpisodeSpec) -> tuple[float, dict]:
-    start = time.perf_counter()
+def offline_speed(spec: EpisodeSpec, steps: StepClock) -> tuple[float, dict, tuple[float, float]]:
+    """(simulated s per wall s, the metrics, (wall s inside SUMO's step, wall s in all))."""
+    inside, start = steps.inside_s, time.perf_counter()
     metrics = run_episode(spec)
-    return spec.duration_s / (time.perf_counter() - start), metrics
+    wall = time.perf_counter() - start
+    return spec.duration_s / wall, metrics, (steps.inside_s - inside, wall)
 
 
 def ros_run(spec: EpisodeSpec, policy: str | None, out_dir: Path, k: int, record: bool = False,
@@ -125,9 +132,12 @@ def main(argv: list[str] | None = None) -> int:
     spec = EpisodeSpec(str(cfg.path), args.controller, args.scenario, args.seed, args.duration, policy=args.policy,
                        actuation=actuation)
     offline, ros, recorded, identical = [], [], [], True
+    offline_split = []        # (wall s inside SUMO's step, wall s) per offline run
+    steps = StepClock()
     with tempfile.TemporaryDirectory(prefix="tsc-ros-speed-") as tmp:
-        speed, reference = offline_speed(spec)
+        speed, reference, split = offline_speed(spec, steps)
         offline.append(speed)
+        offline_split.append(split)
         for k, frames in ((k, f) for _ in range(args.repeats) for k in per_process for f in frame_modes):
             report = ros_run(spec, args.policy, Path(tmp), len(ros), per_process=k, frames=frames)
             report["per_process"] = k
@@ -138,8 +148,9 @@ def main(argv: list[str] | None = None) -> int:
                 if recorded[-1]["per_seed"][0] != report["per_seed"][0]:
                     identical = False
                     print(f"ROS run {len(ros) - 1} with --record: metrics differ from the run without")
-            speed, metrics = offline_speed(spec)
+            speed, metrics, split = offline_speed(spec, steps)
             offline.append(speed)
+            offline_split.append(split)
             differs = {key: (reference[key], report["per_seed"][0][key]) for key in (*METRIC_KEYS, "decisions")
                        if reference[key] != report["per_seed"][0][key]}
             if differs or metrics != reference:
@@ -149,12 +160,16 @@ def main(argv: list[str] | None = None) -> int:
           f"offline and lockstep ROS alternating")
     print(f"{'run':<5} {'per proc':>8} {'frames':>12} {'offline sim s/wall s':>21} {'ROS sim s/wall s':>17} {'ratio':>6} "
           f"{'latency median ms':>18} {'p99 ms':>7} {'max ms':>7} {'decisions':>9} {'missed':>6}")
-    ratios, p99s, maxes = {}, {}, {}
+    ratios, shared, p99s, maxes = {}, {}, {}, {}
     for k, report in enumerate(ros):
         base = (offline[k] + offline[k + 1]) / 2
         ratio = report["sim_s_per_wall_s"] / base
         n = report["per_process"], report["frames"]
         ratios.setdefault(n, []).append(ratio)
+        around = [offline_split[k], offline_split[k + 1]]
+        reference = (sum(a for a, _ in around) / 2, sum(b for _, b in around) / 2)
+        shared.setdefault(n, []).append(shared_step_ratio((report["wall_split_s"]["sumo_step"], report["wall_s"]),
+                                                          reference))
         p99s.setdefault(n, []).append(report["decision_latency_p99_ms"])
         maxes.setdefault(n, []).append(report["decision_latency_max_ms"])
         print(f"{k:<5} {n[0]:>8} {n[1]:>12} {base:>21.0f} {report['sim_s_per_wall_s']:>17.0f} {ratio:>6.2f} "
@@ -162,12 +177,14 @@ def main(argv: list[str] | None = None) -> int:
               f"{report['decision_latency_max_ms']:>7.2f} {report['decision_latency_count']:>9} "
               f"{report['missed_decisions']:>6}")
     print("where the sim node's wall time went (s):")
-    print(f"{'run':<5} {'simulate':>9} {'publish':>8} {'wait':>7} {'offline episode':>16}")
+    print(f"{'run':<5} {'simulate':>9} {'(SUMO step)':>12} {'publish':>8} {'wait':>7} {'offline episode':>16} "
+          f"{'(SUMO step)':>12}")
     for k, report in enumerate(ros):
         split = report["wall_split_s"]
         base = (offline[k] + offline[k + 1]) / 2
-        print(f"{k:<5} {split['simulate']:>9.2f} {split['publish']:>8.2f} {split['wait']:>7.2f} "
-              f"{args.duration / base:>16.2f}")
+        print(f"{k:<5} {split['simulate']:>9.2f} {split['sumo_step']:>12.2f} {split['publish']:>8.2f} "
+              f"{split['wait']:>7.2f} {args.duration / base:>16.2f} "
+              f"{(offline_split[k][0] + offline_split[k + 1][0]) / 2:>12.2f}")
     print("where the decision latency went (ms, median / p99; sim_node.latency: deliver = frame out -> "
           "controller callback, answer = the controller's work, take = plan out -> the sim node takes it):")
     print(f"{'run':<5} " + " ".join(f"{stage:>15}" for stage in STAGES) + f" {'decisions':>9}")
@@ -186,8 +203,10 @@ def main(argv: list[str] | None = None) -> int:
               f"{'met' if overhead >= RECORDER_TARGET else 'NOT met'})")
     for n in ((k, f) for k in per_process for f in frame_modes):
         ratio, p99, worst = statistics.median(ratios[n]), statistics.median(p99s[n]), max(maxes[n])
+        same = statistics.median(shared[n])
         print(f"{n[0]} controller(s) per process, frames {n[1]}: median ratio {ratio:.2f} (target >= {RATIO_TARGET}: "
-              f"{'met' if ratio >= RATIO_TARGET else 'NOT met'}); median p99 latency {p99:.2f} ms (target <= "
+              f"{'met' if ratio >= RATIO_TARGET else 'NOT met'}; with each pair's SUMO step time shared "
+              f"{same:.2f}: {'met' if same >= RATIO_TARGET else 'NOT met'}); median p99 latency {p99:.2f} ms (target <= "
               f"{P99_TARGET_MS:g} ms: {'met' if p99 <= P99_TARGET_MS else 'NOT met'}); worst latency {worst:.2f} ms "
               f"(target <= {MAX_TARGET_MS:g} ms: {'met' if worst <= MAX_TARGET_MS else 'NOT met'})")
     print(f"metrics {'identical to offline' if identical else 'DIFFER from offline'}")

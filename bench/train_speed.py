@@ -44,7 +44,6 @@ import os
 import statistics
 import time
 
-import libsumo
 import numpy as np
 import torch
 
@@ -56,25 +55,10 @@ from trainer.evaluate import EpisodeSpec, run_episode
 from trainer.mappo import PPOConfig, build_models
 from trainer.train import _worker_rollout, episode_seed, rollout_pool, run_rollout, set_keep_prior
 
+from stepclock import StepClock, shared_step_ratio    # bench/ is on sys.path
+
 
 ROLLOUT_TARGET = 0.85     # the speed issue's: a rollout at 0.85 of the offline core or better
-
-
-class StepClock:
-    """Wall time inside `libsumo.simulationStep`, SUMO's own work, measured by wrapping it (the
-    core calls it through the module, so every run of this process goes through the wrapper)."""
-
-    def __init__(self) -> None:
-        self.inside_s = 0.0
-        self._step = libsumo.simulationStep
-        libsumo.simulationStep = self._timed
-
-    def _timed(self, *args):
-        began = time.perf_counter()
-        try:
-            return self._step(*args)
-        finally:
-            self.inside_s += time.perf_counter() - began
 
 
 def _pid_after(seconds: float) -> int:
@@ -223,7 +207,7 @@ def main() -> None:
     print(f"outside SUMO's step, wall s per simulated hour (median): rollout {outside['rollout']:.3f}, "
           f"core {outside['core']:.3f}")
     if same:
-        shared = [((ri + ci) / 2 + co) / ((ri + ci) / 2 + ro)
+        shared = [shared_step_ratio((ri, ri + ro), (ci, ci + co))
                   for (ri, ro), (ci, co) in zip(split["rollout"], split["core"])]
         print(f"rollout / core with each pair's SUMO step time shared: {statistics.median(shared):5.2f}  (paired: "
               f"{', '.join(f'{x:.2f}' for x in shared)}; target >= {ROLLOUT_TARGET})")

@@ -77,8 +77,8 @@ slipped because the machine could not keep the rate), and sim_s_per_wall_s (simu
 from building the episode to closing SUMO, the same span `run_episode` covers; the handshake wait
 is excluded), and wall_split_s, where that time went second by second: `wait` (lockstep: taking
 plans and blocking for the ones the next tick needs; realtime: pacing), `simulate` (the
-Simulation's advance: executors, SUMO's step, readings) and `publish` (building, serializing and
-publishing the clock and the frames). Per simulated hour: `per_hour` (the trip metrics, sim_node.metrics); per
+Simulation's advance: executors, SUMO's step, readings; `sumo_step`, part of it, is SUMO's step
+alone) and `publish` (building, serializing and publishing the clock and the frames). Per simulated hour: `per_hour` (the trip metrics, sim_node.metrics); per
 `figures_period_s` of simulated time (an hour unless set): `ros_per_period` (decisions and missed
 decisions that fell due by its end, decision latency median/p99 of the decisions due in it); at
 the end of each such period the node logs one line ``period K (HH:MM-HH:MM) done: ...`` with
@@ -562,7 +562,8 @@ class SimNode(Node):
             "wall_s": wall_s,
             "handshake_s": handshake_s,
             "sim_s_per_wall_s": spec.duration_s / wall_s,
-            "wall_split_s": dict(zip(("wait", "simulate", "publish"), self._split_s)),
+            "wall_split_s": {**dict(zip(("wait", "simulate", "publish"), self._split_s)),
+                             "sumo_step": self.sim.step_wall_s},
             "frames": self.settings.frames, "frames_published": self._frames_published,
             "figures_period_s": self.params["figures_period_s"],
             "ros_per_period": [self._period_row(row) for row in self._periods],

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import shutil
 import tempfile
+import time
 from xml.sax.saxutils import quoteattr
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
@@ -240,6 +241,7 @@ class Simulation:
         libsumo.start(self._sumo_command())
         _ACTIVE.append(self)
         self.now_s = 0.0
+        self.step_wall_s = 0.0       # wall s inside SUMO's own step (libsumo.simulationStep) so far
         self._lanearea_ids: dict[str, tuple[list[str], list[str]]] = {}
         for ident, layout in self.network.layouts.items():
             ins = [_stretch_ids(layout, lane) for lane in layout.in_lanes]
@@ -321,7 +323,9 @@ class Simulation:
             self._read_actuated()
         else:
             self._apply_states()
+        began = time.perf_counter()
         libsumo.simulationStep()
+        self.step_wall_s += time.perf_counter() - began
         self.now_s += 1.0
         self._counts_now, self._readings_now = {}, {}
         self._teleported += libsumo.simulation.getStartingTeleportNumber()

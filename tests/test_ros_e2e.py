@@ -86,8 +86,10 @@ def test_bringup_lockstep_run_publishes_plans_and_reports_every_key(tmp_path, ro
     assert report["rejected_plans"] == {}
     assert report["decision_latency_count"] >= report["decisions"] - 5   # only plans owed at the end go untaken
     split = report["wall_split_s"]
-    assert set(split) == {"wait", "simulate", "publish"} and min(split.values()) >= 0
-    assert split["simulate"] > 0 and split["publish"] > 0 and sum(split.values()) <= report["wall_s"]
+    assert set(split) == {"wait", "simulate", "publish", "sumo_step"} and min(split.values()) >= 0
+    assert split["simulate"] > 0 and split["publish"] > 0
+    assert split["wait"] + split["simulate"] + split["publish"] <= report["wall_s"]
+    assert 0 < split["sumo_step"] < split["simulate"]          # SUMO's step is part of simulating
     assert 0 < report["decision_latency_median_ms"] <= report["decision_latency_p99_ms"]
     assert report["sim_s_per_wall_s"] > 0
     # the timing logs split each decision's latency into its stages (sim_node.latency)
