@@ -107,18 +107,31 @@ def write_diagnostic_array(sec: int, nanosec: int, frame_id: str,
         out += _PAD[len(out) & 3]
         out += pack(len(pairs))
         # every key starts aligned and carries its own trailing padding; each value is followed
-        # by the padding that aligns the next key (the last one's is cut off below)
-        tail = 0
+        # by the padding that aligns the next key (the last one's is cut off below), so a
+        # value's bytes do not depend on where it stands and repeated values are encoded once
+        cached = _VALUE_CDR.get
+        parts = []
         for key, value in pairs:
-            data = value.encode()
-            tail = (-(len(data) + 1)) & 3
-            out += key
-            out += pack(len(data) + 1)
-            out += data
-            out += _NUL_PAD[tail]
-        if tail:
-            del out[-tail:]
+            parts.append(key)
+            parts.append(cached(value) or _value_cdr(value))
+        out += b"".join(parts)
+        if pairs:
+            tail = (-(len(pairs[-1][1].encode()) + 1)) & 3
+            if tail:
+                del out[-tail:]
     return bytes(out)
+
+
+_VALUE_CDR: dict[str, bytes] = {}     # value text -> its CDR string and the padding after it
+
+
+def _value_cdr(value: str) -> bytes:
+    data = value.encode()
+    encoded = _U32.pack(len(data) + 1) + data + _NUL_PAD[(-(len(data) + 1)) & 3]
+    if len(_VALUE_CDR) >= 4096:        # frames' values repeat (counts, phases, flags); speeds less
+        _VALUE_CDR.clear()
+    _VALUE_CDR[value] = encoded
+    return encoded
 
 
 def read_header(data: bytes) -> Header:
