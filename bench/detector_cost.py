@@ -130,13 +130,14 @@ class LanesModel:
                 speed += v_mps
         return n, halted, speed
 
+    def _vehicles(self, ident: str) -> int:
+        """Read every incoming stretch and outgoing piece of `ident`; the vehicles on them."""
+        return sum(self._piece(*piece)[0] for pieces in [*self.pieces[ident], self.out_pieces[ident]]
+                   for piece in pieces)
+
     def read(self, ident: str) -> int:
-        total = 0
-        for pieces in self.pieces[ident]:
-            for piece in pieces:
-                total += self._piece(*piece)[0]
         [self.departed[lane] for lane in self.layouts[ident].in_lanes]
-        return total + sum(self._piece(*piece)[0] for piece in self.out_pieces[ident])
+        return self._vehicles(ident)
 
 
 class LoopsLanesModel(LanesModel):
@@ -146,12 +147,8 @@ class LoopsLanesModel(LanesModel):
         pass
 
     def read(self, ident: str) -> int:
-        total = 0
-        for pieces in [*self.pieces[ident], self.out_pieces[ident]]:
-            for piece in pieces:
-                total += self._piece(*piece)[0]
         [libsumo.inductionloop.getLastIntervalVehicleNumber(f"stop:{lane}") for lane in self.layouts[ident].in_lanes]
-        return total
+        return self._vehicles(ident)
 
 
 def write_loops(network, path: Path) -> Path:

@@ -101,14 +101,13 @@ def main(argv: list[str] | None = None) -> int:
     steps = StepClock()
     offline_split = []        # (wall s inside SUMO's step, wall s) per offline run
 
-    def offline_speed() -> float:
+    def offline_run() -> None:
         inside, began = steps.inside_s, time.perf_counter()
         run_episode(spec)
-        wall = time.perf_counter() - began
-        offline_split.append((steps.inside_s - inside, wall))
-        return args.duration / wall
+        offline_split.append((steps.inside_s - inside, time.perf_counter() - began))
 
-    offline = [offline_speed()] if args.offline else []
+    if args.offline:
+        offline_run()
     start = time.perf_counter()
     with open(log_path, "w") as log:
         try:
@@ -124,7 +123,8 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     report = json.loads(report_path.read_text())
     if args.offline:
-        offline.append(offline_speed())
+        offline_run()
+    offline = [args.duration / wall for _, wall in offline_split]
     violations = check_state_log(state_log, network.layouts)
     started = "started sim_node and 25" in log_path.read_text() if n_signals == 25 else None
     figures = {

@@ -15,7 +15,7 @@ Runs alternate (offline, ROS, offline, ROS, ..., offline) so that machine load h
 each ROS run is compared with the mean of the offline runs either side of it, as measured and
 with the pair's time inside SUMO's own step shared (bench/stepclock.py: SUMO does the same work
 on both sides, and the machine's speed moves it by tens of percent from run to run; the sim
-node's report gives its step time, a wrapper the offline one's).
+node's report gives its step time, sim_node.simulation.process_step_wall_s the offline one's).
 
 `--recorder`: each ROS run is followed by the same run with ``--record`` (tsc_ros.recorder
 writing every topic into an MCAP bag), and the recorder's cost is reported as the ratio of the
@@ -61,12 +61,11 @@ MAX_TARGET_MS = 20.0
 RECORDER_TARGET = 0.9
 
 
-def offline_speed(spec: EpisodeSpec, steps: StepClock) -> tuple[float, dict, tuple[float, float]]:
-    """(simulated s per wall s, the metrics, (wall s inside SUMO's step, wall s in all))."""
+def offline_run(spec: EpisodeSpec, steps: StepClock) -> tuple[dict, tuple[float, float]]:
+    """(the metrics, (wall s inside SUMO's step, wall s in all))."""
     inside, start = steps.inside_s, time.perf_counter()
     metrics = run_episode(spec)
-    wall = time.perf_counter() - start
-    return spec.duration_s / wall, metrics, (steps.inside_s - inside, wall)
+    return metrics, (steps.inside_s - inside, time.perf_counter() - start)
 
 
 def ros_run(spec: EpisodeSpec, policy: str | None, out_dir: Path, k: int, record: bool = False,
@@ -131,13 +130,11 @@ def main(argv: list[str] | None = None) -> int:
         actuation = run_actuation("rl", None, load_policy_for(network, args.policy).actuation)
     spec = EpisodeSpec(str(cfg.path), args.controller, args.scenario, args.seed, args.duration, policy=args.policy,
                        actuation=actuation)
-    offline, ros, recorded, identical = [], [], [], True
-    offline_split = []        # (wall s inside SUMO's step, wall s) per offline run
+    offline, ros, recorded, identical = [], [], [], True     # offline: (step wall s, wall s) per run
     steps = StepClock()
     with tempfile.TemporaryDirectory(prefix="tsc-ros-speed-") as tmp:
-        speed, reference, split = offline_speed(spec, steps)
-        offline.append(speed)
-        offline_split.append(split)
+        reference, split = offline_run(spec, steps)
+        offline.append(split)
         for k, frames in ((k, f) for _ in range(args.repeats) for k in per_process for f in frame_modes):
             report = ros_run(spec, args.policy, Path(tmp), len(ros), per_process=k, frames=frames)
             report["per_process"] = k
@@ -148,9 +145,8 @@ def main(argv: list[str] | None = None) -> int:
                 if recorded[-1]["per_seed"][0] != report["per_seed"][0]:
                     identical = False
                     print(f"ROS run {len(ros) - 1} with --record: metrics differ from the run without")
-            speed, metrics, split = offline_speed(spec, steps)
-            offline.append(speed)
-            offline_split.append(split)
+            metrics, split = offline_run(spec, steps)
+            offline.append(split)
             differs = {key: (reference[key], report["per_seed"][0][key]) for key in (*METRIC_KEYS, "decisions")
                        if reference[key] != report["per_seed"][0][key]}
             if differs or metrics != reference:
@@ -160,19 +156,20 @@ def main(argv: list[str] | None = None) -> int:
           f"offline and lockstep ROS alternating")
     print(f"{'run':<5} {'per proc':>8} {'frames':>12} {'offline sim s/wall s':>21} {'ROS sim s/wall s':>17} {'ratio':>6} "
           f"{'latency median ms':>18} {'p99 ms':>7} {'max ms':>7} {'decisions':>9} {'missed':>6}")
+    # each ROS run against the two offline runs either side of it: their mean speed, and their
+    # mean (step wall s, wall s)
+    base = [(args.duration / a[1] + args.duration / b[1]) / 2 for a, b in zip(offline, offline[1:])]
+    around = [((a[0] + b[0]) / 2, (a[1] + b[1]) / 2) for a, b in zip(offline, offline[1:])]
     ratios, shared, p99s, maxes = {}, {}, {}, {}
     for k, report in enumerate(ros):
-        base = (offline[k] + offline[k + 1]) / 2
-        ratio = report["sim_s_per_wall_s"] / base
+        ratio = report["sim_s_per_wall_s"] / base[k]
         n = report["per_process"], report["frames"]
         ratios.setdefault(n, []).append(ratio)
-        around = [offline_split[k], offline_split[k + 1]]
-        reference = (sum(a for a, _ in around) / 2, sum(b for _, b in around) / 2)
         shared.setdefault(n, []).append(shared_step_ratio((report["wall_split_s"]["sumo_step"], report["wall_s"]),
-                                                          reference))
+                                                          around[k]))
         p99s.setdefault(n, []).append(report["decision_latency_p99_ms"])
         maxes.setdefault(n, []).append(report["decision_latency_max_ms"])
-        print(f"{k:<5} {n[0]:>8} {n[1]:>12} {base:>21.0f} {report['sim_s_per_wall_s']:>17.0f} {ratio:>6.2f} "
+        print(f"{k:<5} {n[0]:>8} {n[1]:>12} {base[k]:>21.0f} {report['sim_s_per_wall_s']:>17.0f} {ratio:>6.2f} "
               f"{report['decision_latency_median_ms']:>18.2f} {report['decision_latency_p99_ms']:>7.2f} "
               f"{report['decision_latency_max_ms']:>7.2f} {report['decision_latency_count']:>9} "
               f"{report['missed_decisions']:>6}")
@@ -181,10 +178,8 @@ def main(argv: list[str] | None = None) -> int:
           f"{'(SUMO step)':>12}")
     for k, report in enumerate(ros):
         split = report["wall_split_s"]
-        base = (offline[k] + offline[k + 1]) / 2
         print(f"{k:<5} {split['simulate']:>9.2f} {split['sumo_step']:>12.2f} {split['publish']:>8.2f} "
-              f"{split['wait']:>7.2f} {args.duration / base:>16.2f} "
-              f"{(offline_split[k][0] + offline_split[k + 1][0]) / 2:>12.2f}")
+              f"{split['wait']:>7.2f} {args.duration / base[k]:>16.2f} {around[k][0]:>12.2f}")
     print("where the decision latency went (ms, median / p99; sim_node.latency: deliver = frame out -> "
           "controller callback, answer = the controller's work, take = plan out -> the sim node takes it):")
     print(f"{'run':<5} " + " ".join(f"{stage:>15}" for stage in STAGES) + f" {'decisions':>9}")

@@ -2,32 +2,25 @@
 traffic: SUMO does the same work in both runs of a pair, but the machine's speed moves it by tens
 of percent from run to run, so the time outside it is what a way of running adds.
 
-`StepClock` wraps `libsumo.simulationStep` for the runs of this process (the core calls it
-through the module); a sim node's report gives its own (`wall_split_s.sumo_step`, from
-`Simulation.step_wall_s`). `shared_step_ratio` is a pair's speed ratio with the pair's step time
+The core times its step itself: `sim_node.simulation.process_step_wall_s()` for the runs of this
+process (`StepClock` takes differences of it), a sim node's report for its own
+(`wall_split_s.sumo_step`). `shared_step_ratio` is a pair's speed ratio with the pair's step time
 set to its mean.
 """
 from __future__ import annotations
 
-import time
-
-import libsumo
+from sim_node.simulation import process_step_wall_s
 
 
 class StepClock:
-    """Wall time inside `libsumo.simulationStep` in this process, summed (`inside_s`)."""
+    """Wall time inside SUMO's step in this process since this clock was made (`inside_s`)."""
 
     def __init__(self) -> None:
-        self.inside_s = 0.0
-        self._step = libsumo.simulationStep
-        libsumo.simulationStep = self._timed
+        self._start = process_step_wall_s()
 
-    def _timed(self, *args):
-        began = time.perf_counter()
-        try:
-            return self._step(*args)
-        finally:
-            self.inside_s += time.perf_counter() - began
+    @property
+    def inside_s(self) -> float:
+        return process_step_wall_s() - self._start
 
 
 def shared_step_ratio(candidate: tuple[float, float], reference: tuple[float, float]) -> float:

@@ -21,8 +21,8 @@ process, so machine load hits both alike. Printed: agent decisions per wall seco
 simulated seconds per wall second (median over repeats), and the rollout / core ratio (the median
 of each repeat's rollout over the core run right after it) against the target of 0.85, in wall
 time and in this process's CPU time (which machine load from other processes does not inflate);
-then the wall time each run spent outside SUMO's step (libsumo.simulationStep is timed by a
-wrapper) and, with `--traffic same`, the ratio with each pair's step time set to the pair's mean:
+then the wall time each run spent outside SUMO's step (the core times its step:
+sim_node.simulation.process_step_wall_s) and, with `--traffic same`, the ratio with each pair's step time set to the pair's mean:
 SUMO does the same work in both runs of a pair, so this takes out the machine's speed changes
 between them and leaves what the rollout adds.
 

@@ -16,8 +16,8 @@ writes one line per decision it handles, so the latency splits into three stages
   seconds). The sim node records `sent_s` just before publishing the frame, so no stage is
   negative.
 
-Times are seconds of CLOCK_MONOTONIC (what `time.monotonic` and `time.perf_counter` read on
-Linux), which every process of one machine shares; the split needs both logs from one machine. `bringup --timing-log DIR` sets
+Times are seconds of `time.monotonic` (CLOCK_MONOTONIC on Linux), which both nodes read and
+every process of one machine shares; the split needs both logs from one machine. `bringup --timing-log DIR` sets
 both (DIR/sim_node.txt, DIR/controller_<id>.txt); bench/ros_speed.py prints the stages. Imports neither
 ROS nor SUMO.
 """

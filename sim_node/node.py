@@ -181,7 +181,7 @@ class SimNode(Node):
         self._closed: dict[str, tuple[int, bool]] = {}   # lockstep: last decision whose wait is
                                                          # over, and whether a plan answered it
         self._due_sent: dict[tuple[str, int], tuple[float, float]] = {}   # (id, decision) ->
-                                                                          # (perf_counter at publish, stamp)
+                                                                          # (time.monotonic at publish, stamp)
         self._latencies_s: list[float] = []
         self._latency_periods: list[int] = []    # the figures period of each latency's decision
         self._periods: list[dict] = []           # ros_per_period, one per figures period done
@@ -234,7 +234,7 @@ class SimNode(Node):
 
     # -- plans in --------------------------------------------------------------------------
     def _on_plan(self, ident: str, msg: DiagnosticArray) -> None:
-        arrival = time.perf_counter()
+        arrival = time.monotonic()
         if self._finished or self.sim is None:
             return
         try:
@@ -359,7 +359,7 @@ class SimNode(Node):
             frame = frames[ident]
             data = serialize_detector_frame(frame)     # the bytes of encode_detector_frame, faster
             if frame.decision_due:
-                self._due_sent[(ident, frame.decision_id)] = (time.perf_counter(), frame.stamp_s)
+                self._due_sent[(ident, frame.decision_id)] = (time.monotonic(), frame.stamp_s)
             self._detector_pubs[ident].publish(data)
 
     def _publish_metrics(self) -> None:

@@ -43,6 +43,14 @@ _EDGE_VARS = (libsumo.constants.LAST_STEP_VEHICLE_NUMBER,
               libsumo.constants.LAST_STEP_VEHICLE_HALTING_NUMBER,
               libsumo.constants.VAR_PENDING_VEHICLES)
 _ACTIVE: list["Simulation"] = []
+_STEP_WALL_S = [0.0]      # wall s inside SUMO's step, every Simulation of this process together
+
+
+def process_step_wall_s() -> float:
+    """Wall s spent inside SUMO's own step (libsumo.simulationStep) by every Simulation of this
+    process so far: the benches take differences of it around a run (`Simulation.step_wall_s` is
+    one simulation's)."""
+    return _STEP_WALL_S[0]
 # The detector reads, as libsumo's SWIG functions themselves: libsumo.lanearea.getX(d) is a Python
 # staticmethod around each, a call frame per read, and the core reads about 150 detector values
 # per simulated second (a rollout's reward reads every intersection's every second)
@@ -325,7 +333,9 @@ class Simulation:
             self._apply_states()
         began = time.perf_counter()
         libsumo.simulationStep()
-        self.step_wall_s += time.perf_counter() - began
+        took = time.perf_counter() - began
+        self.step_wall_s += took
+        _STEP_WALL_S[0] += took
         self.now_s += 1.0
         self._counts_now, self._readings_now = {}, {}
         self._teleported += libsumo.simulation.getStartingTeleportNumber()
