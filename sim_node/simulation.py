@@ -182,6 +182,10 @@ class Frames(Mapping[str, DetectorFrame]):
             frame = self._built[ident] = sim._frame(ident)
         return frame
 
+    def __contains__(self, ident) -> bool:
+        # every intersection has a frame at every second; Mapping's own would build it to know
+        return ident in self._sim.executors
+
     def __iter__(self) -> Iterator[str]:
         return iter(self._sim.ids)
 
@@ -400,7 +404,7 @@ class Simulation:
             number = _AREA_NUMBER
             singles = self._single_ids[ident]
             if singles is not None:
-                counts = [number(d) for d in singles]
+                counts = list(map(number, singles))
             else:
                 counts = [sum(number(d) for d in dets) for dets in self._lanearea_ids[ident][0]]
             self._counts_now[ident] = counts
@@ -430,7 +434,7 @@ class Simulation:
         singles = self._single_ids[ident]
         if singles is not None:          # one detector per lane (the common case), read in bulk
             counts = self._in_counts(ident)
-            halting = [halted(d) for d in singles]
+            halting = tuple(map(halted, singles))
             # SUMO: -1 empty, NaN on a sub-metre piece (neither passes >= 0)
             speeds = [(v if (v := speed_of(d)) >= 0.0 else 0.0) if n else 0.0 for d, n in zip(singles, counts)]
         else:
@@ -445,7 +449,7 @@ class Simulation:
                 speeds.append(sum(x * k for x, k in timed) / weight if weight else 0.0)
         passed = _LOOP_PASSED
         readings = self._readings_now[ident] = Readings(
-            tuple(counts), tuple(halting), tuple(speeds), tuple([passed(loop) for loop in self._loop_ids[ident]]))
+            tuple(counts), tuple(halting), tuple(speeds), tuple(map(passed, self._loop_ids[ident])))
         return readings
 
     def _frame(self, ident: str) -> DetectorFrame:

@@ -210,15 +210,16 @@ class CorridorEnv(ParallelEnv):
         ec = self.env_config
         rewards = {a: 0.0 for a in self.possible_agents}
         first = True
-        while not self.sim.done and (first and advance_first or not self._any_due()):
+        sim, weights, limit, last = self.sim, self.cfg.reward, self.speed_limit_mps, self._last_decision_s
+        gamma, scale, approach = ec.gamma, ec.reward_scale, ec.reward == "approach"
+        while not sim.done and (first and advance_first or not self._any_due()):
             first = False
-            self.frames, self._features = self.sim.advance(), {}
-            now = self.sim.now_s
-            truth = self.sim.approach_truth() if ec.reward == "approach" else None
+            self.frames, self._features = sim.advance(), {}
+            now = sim.now_s
+            truth = sim.approach_truth() if approach else None
             for agent in self.possible_agents:     # the frames themselves are built only at decisions
-                r = approach_reward(truth[agent], self.cfg.reward) if truth else \
-                    reward(self.sim.readings(agent), self.cfg.reward, self.speed_limit_mps)
-                rewards[agent] += ec.gamma ** (now - 1.0 - self._last_decision_s[agent]) * r * ec.reward_scale
+                r = approach_reward(truth[agent], weights) if truth else reward(sim.readings(agent), weights, limit)
+                rewards[agent] += gamma ** (now - 1.0 - last[agent]) * r * scale
         return rewards
 
     def _any_due(self) -> bool:

@@ -17,6 +17,7 @@ The critic's state is the concatenation of every intersection's local observatio
 """
 from __future__ import annotations
 
+import operator
 from dataclasses import dataclass
 from typing import Mapping
 
@@ -136,11 +137,15 @@ def build_observation(spec: ObservationSpec, ident: str, frames: Mapping[str, De
     for k in range(spec.max_slots):
         other = slots[k] if k < len(slots) else None
         if other is not None and other in frames:
-            parts.append(np.ones(1, dtype=np.float32))
+            parts.append(_PRESENT)
             parts.append(_features(spec, frames, other, memo))
         else:
             parts.append(np.zeros(1 + spec.local_dim, dtype=np.float32))
     return np.concatenate(parts)
+
+
+_PRESENT = np.ones(1, dtype=np.float32)     # a filled slot's presence flag (concatenate copies it)
+_PRESENT.flags.writeable = False
 
 
 def global_state(spec: ObservationSpec, frames: Mapping[str, DetectorFrame],
@@ -154,7 +159,7 @@ def reward_terms(frame: DetectorFrame, speed_limit_mps: float) -> tuple[float, f
     DetectorFrame or anything with its counts, halting, speeds_mps and departures (the training
     env passes `sim_node.simulation.Readings`, the same readings without the frame built)."""
     vehicles = float(sum(frame.counts))
-    mean_speed = (sum(c * v for c, v in zip(frame.counts, frame.speeds_mps)) / vehicles) if vehicles else speed_limit_mps
+    mean_speed = (sum(map(operator.mul, frame.counts, frame.speeds_mps)) / vehicles) if vehicles else speed_limit_mps
     return vehicles, float(sum(frame.halting)), mean_speed, float(sum(frame.departures))
 
 
