@@ -268,7 +268,7 @@ class RunWriter:
 
     def plan(self, plan) -> None:
         self.bag.write(self._codec.green_plan_topic(plan.intersection),
-                       serialize_message(self._codec.encode_green_plan(plan)), self._ns(plan.stamp_s))
+                       self._codec.serialize_green_plan(plan), self._ns(plan.stamp_s))
 
     def metrics(self, metrics) -> None:
         self.bag.write(self._codec.METRICS_TOPIC, serialize_message(self._codec.encode_corridor_metrics(metrics)),

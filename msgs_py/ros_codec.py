@@ -43,10 +43,12 @@ numbered 0..P-1, a lane lacking one of its four figures, or a status count other
 Decoding is one pass over the values: the sim node decodes every plan of every intersection, the
 controllers every frame of their neighbourhood.
 
-Fast path for detector frames: `serialize_detector_frame` and `deserialize_detector_frame` give
-the serialized bytes of `encode_detector_frame` and the frame of such bytes directly, through
-msgs_py.ros_cdr, without building rclpy message objects (the sim node publishes a frame per
-intersection per simulated second; the controllers read them from raw subscriptions).
+Fast path: `serialize_detector_frame` and `deserialize_detector_frame` give the serialized bytes
+of `encode_detector_frame` and the frame of such bytes directly, through msgs_py.ros_cdr, without
+building rclpy message objects (the sim node publishes a frame per intersection per simulated
+second; the controllers read them from raw subscriptions); `serialize_green_plan` and
+`deserialize_green_plan` do the same for plans (the controllers publish those bytes, the sim
+node's plan inbox reads whatever any publisher sent through the same decoder).
 """
 from __future__ import annotations
 
@@ -507,26 +509,50 @@ def _plan_summary(plan: GreenPlan) -> str:
     return summary
 
 
+def _plan_texts(plan: GreenPlan) -> list[str]:
+    """The value texts of a GreenPlan, in the order of `_PLAN_KEYS`."""
+    return [_float_text(plan.stamp_s, "stamp_s"), _int_text(plan.decision_id, "decision_id"),
+            _int_text(plan.phase_index, "phase"), _float_text(plan.green_s, "green_s"),
+            _float_text(plan.delta_s, "delta_s"), plan.controller]
+
+
+_PLAN_KEYS_CDR = tuple(map(cdr_key, _PLAN_KEYS))
+
+
 def encode_green_plan(plan: GreenPlan) -> DiagnosticArray:
     """A GreenPlan as a DiagnosticArray (layout in the module docstring).
 
     Values the executor will reject (NaN, negative, wrong phase) are encoded as they are: a rogue
     plan must reach the executor, whose job is to survive it.
     """
-    values = [
-        KeyValue(key="stamp_s", value=_float_text(plan.stamp_s, "stamp_s")),
-        KeyValue(key="decision_id", value=_int_text(plan.decision_id, "decision_id")),
-        KeyValue(key="phase", value=_int_text(plan.phase_index, "phase")),
-        KeyValue(key="green_s", value=_float_text(plan.green_s, "green_s")),
-        KeyValue(key="delta_s", value=_float_text(plan.delta_s, "delta_s")),
-        KeyValue(key="controller", value=plan.controller),
-    ]
+    values = [KeyValue(key=key, value=text) for key, text in zip(_PLAN_KEYS, _plan_texts(plan))]
     return _array(plan.intersection, float(plan.stamp_s), GREEN_PLAN_STATUS,
                   _plan_summary(plan), values)
 
 
+def serialize_green_plan(plan: GreenPlan) -> bytes:
+    """``serialize_message(encode_green_plan(plan))`` without building the message: the bytes
+    the controllers publish (msgs_py.ros_cdr; padding bytes may differ from rclpy's)."""
+    stamp = _header_stamp(float(plan.stamp_s))
+    return write_diagnostic_array(stamp.sec, stamp.nanosec, plan.intersection, [
+        (DiagnosticStatus.OK[0], GREEN_PLAN_STATUS, _plan_summary(plan), plan.intersection,
+         list(zip(_PLAN_KEYS_CDR, _plan_texts(plan))))])
+
+
+def deserialize_green_plan(data: bytes) -> GreenPlan:
+    """``decode_green_plan(deserialize_message(data, DiagnosticArray))`` without building the
+    message: for the serialized bytes of a raw subscription (the sim node's plan inbox), from
+    this codec or any other publisher. MessageError if malformed."""
+    try:
+        view = read_diagnostic_array(data)
+    except CdrError as error:
+        raise MessageError(f"green_plan: {error}") from None
+    return decode_green_plan(view)
+
+
 def decode_green_plan(msg: DiagnosticArray) -> GreenPlan:
-    """The GreenPlan `encode_green_plan` made `msg` from; MessageError if malformed."""
+    """The GreenPlan `encode_green_plan` made `msg` from (or a `ros_cdr` view of one); MessageError
+    if malformed."""
     what = f"green_plan of {msg.header.frame_id!r}"
     fixed = _fixed_values(_single_status(msg, GREEN_PLAN_STATUS), _PLAN_KEYS, what)
     return GreenPlan(

@@ -108,7 +108,7 @@ from rosgraph_msgs.msg import Clock as ClockMsg
 
 from msgs_py.messages import MessageError
 from msgs_py.ros_codec import (CLOCK_QOS, CLOCK_TOPIC, DETECTOR_QOS, DIAGNOSTICS_QOS, DIAGNOSTICS_TOPIC, METRICS_QOS, METRICS_TOPIC,
-                               PLAN_INBOX_QOS, decode_green_plan, encode_health,
+                               PLAN_INBOX_QOS, deserialize_green_plan, encode_health,
                                detectors_topic, encode_corridor_metrics, serialize_detector_frame,
                                green_plan_topic, seconds_to_stamp)
 from sim_node.config import ConfigError, clock_text, load_config
@@ -164,7 +164,7 @@ class SimNode(Node):
         self._detector_pubs = {i: self.create_publisher(DiagnosticArray, detectors_topic(i), DETECTOR_QOS)
                                for i in self.ids}
         self._plan_subs = {i: self.create_subscription(
-            DiagnosticArray, green_plan_topic(i), functools.partial(self._on_plan, i), PLAN_INBOX_QOS,
+            DiagnosticArray, green_plan_topic(i), functools.partial(self._on_plan, i), PLAN_INBOX_QOS, raw=True,
             event_callbacks=SubscriptionEventCallbacks(liveliness=functools.partial(self._on_liveliness, i)))
             for i in self.ids}
         # health: once per wall second, and at once when a controller's liveliness changes
@@ -233,12 +233,12 @@ class SimNode(Node):
         self.get_logger().info(", ".join(f"{k} = {v!r}" for k, v in changes.items()))
 
     # -- plans in --------------------------------------------------------------------------
-    def _on_plan(self, ident: str, msg: DiagnosticArray) -> None:
+    def _on_plan(self, ident: str, data: bytes) -> None:
         arrival = time.monotonic()
         if self._finished or self.sim is None:
             return
         try:
-            plan = decode_green_plan(msg)
+            plan = deserialize_green_plan(data)     # decode_green_plan's plan, without rclpy's message
         except MessageError as error:
             self._reject(ident, "malformed", str(error))
             return

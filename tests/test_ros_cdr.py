@@ -6,8 +6,9 @@ from rclpy.serialization import deserialize_message, serialize_message
 
 from msgs_py.messages import DetectorFrame, MessageError
 from msgs_py.ros_cdr import CdrError, cdr_key, read_diagnostic_array, read_header, write_diagnostic_array
-from msgs_py.ros_codec import (decode_detector_frame, deserialize_detector_frame, encode_detector_frame,
-                               encode_green_plan, serialize_detector_frame)
+from msgs_py.ros_codec import (decode_detector_frame, decode_green_plan, deserialize_detector_frame,
+                               deserialize_green_plan, encode_detector_frame, encode_green_plan,
+                               serialize_detector_frame, serialize_green_plan)
 from msgs_py.messages import GreenPlan
 from sim_node.config import load_config
 from sim_node.demand import scenario_demand
@@ -83,6 +84,45 @@ def test_reader_sees_what_rclpy_wrote_for_any_strings_and_statuses():
 def test_reader_reads_green_plans_as_rclpy_does():
     msg = encode_green_plan(GreenPlan("int3", 42.0, 7, 1, 23.5, -2.0, "fixed"))
     assert as_view_equal(read_diagnostic_array(serialize_message(msg)), msg)
+
+
+# plans as controllers send them, rogue ones too (the executor, not the codec, survives those)
+PLANS = [GreenPlan("int3", 42.0, 7, 1, 23.5, -2.0, "fixed"),
+         GreenPlan("int1", 3599.000000001, 123456, 0, 1e-9, -0.30000000000000004, "rl:corridor_mappo_scratch"),
+         GreenPlan("int5", 0.0, 0, 3, 60.0, 8.0, ""),
+         GreenPlan("", -3.0, -1, 7, -5.0, float("inf"), "x" * 300),
+         GreenPlan("ç-int", float("nan"), 2, 2, float("nan"), float("-inf"), "é")]
+
+
+def same_plan(a: GreenPlan, b: GreenPlan) -> bool:
+    return repr(a) == repr(b)      # NaN != NaN; their reprs are equal
+
+
+@pytest.mark.parametrize("plan", PLANS)
+def test_serialized_plans_are_the_codecs_message_and_read_back_from_either_side(plan):
+    data = serialize_green_plan(plan)
+    assert deserialize_message(data, DiagnosticArray) == encode_green_plan(plan)
+    rclpy_bytes = serialize_message(encode_green_plan(plan))
+    assert len(data) == len(rclpy_bytes)
+    for wire in (data, rclpy_bytes):
+        assert same_plan(deserialize_green_plan(wire), plan)
+        assert same_plan(deserialize_green_plan(wire), decode_green_plan(deserialize_message(wire, DiagnosticArray)))
+
+
+def test_a_malformed_plan_is_one_message_error_as_the_full_decoder_names_it():
+    data = serialize_green_plan(PLANS[0])
+    for cut in (3, 20, len(data) - 1):
+        with pytest.raises(MessageError, match="green_plan"):
+            deserialize_green_plan(data[:cut])
+    wrong = serialize_message(encode_detector_frame(DetectorFrame(
+        intersection="int3", stamp_s=1.0, phase_index=0, interval="green", elapsed_s=0.0, decision_due=False,
+        decision_id=0, next_phase_index=0, green_s=(10.0,), lane_ids=(), counts=(), halting=(), speeds_mps=(),
+        departures=(), out_lane_ids=(), out_counts=())))
+    with pytest.raises(MessageError) as fast:
+        deserialize_green_plan(wrong)
+    with pytest.raises(MessageError) as full:
+        decode_green_plan(deserialize_message(wrong, DiagnosticArray))
+    assert str(fast.value) == str(full.value)
 
 
 @pytest.mark.parametrize("cut", [3, 10, 20, 200, -1])

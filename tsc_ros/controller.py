@@ -88,7 +88,7 @@ from msgs_py.names import ros_name
 from msgs_py.ros_cdr import CdrError, read_header
 from msgs_py.ros_codec import (CLOCK_QOS, DETECTOR_QOS, DIAGNOSTICS_QOS, DIAGNOSTICS_TOPIC, PLAN_QOS, encode_health,
                                deserialize_detector_frame, detectors_topic,
-                               encode_green_plan, green_plan_topic, stamp_to_seconds)
+                               green_plan_topic, serialize_green_plan, stamp_to_seconds)
 from sim_node.config import ConfigError, load_config
 from sim_node.latency import CONTROLLER_COLUMNS, log_line, open_timing_log
 from sim_node.layout import IntersectionLayout, Network, cached_network, read_network
@@ -618,9 +618,9 @@ class ControllerNode(LifecycleNode):
             deadline = time.monotonic() + self.plan_match_wait_s
             while self._plan_pub.get_subscription_count() == 0 and time.monotonic() < deadline:
                 time.sleep(_MATCH_POLL_S)
-        msg = encode_green_plan(plan)
+        data = serialize_green_plan(plan)     # the bytes of encode_green_plan, faster
         sent_at = time.monotonic()
-        self._plan_pub.publish(msg)
+        self._plan_pub.publish(data)
         return sent_at
 
 

@@ -67,11 +67,8 @@ def recorded_frames(bag: Bag) -> dict[float, dict[str, DetectorFrame]]:
 
 
 def decode_plan(data: bytes) -> GreenPlan:
-    from diagnostic_msgs.msg import DiagnosticArray
-    from rclpy.serialization import deserialize_message
-
-    from msgs_py.ros_codec import decode_green_plan
-    return decode_green_plan(deserialize_message(data, DiagnosticArray))
+    from msgs_py.ros_codec import deserialize_green_plan
+    return deserialize_green_plan(data)
 
 
 def recorded_plans(bag: Bag) -> dict[tuple[str, int], GreenPlan]:
