@@ -150,17 +150,18 @@ def read_header(data: bytes) -> Header:
         raise CdrError(f"truncated or corrupt DiagnosticArray header: {error}") from None
 
 
-def _tail_strings(data: bytes, pos: int, n: int) -> list[str] | None:
-    """The 2n strings of n KeyValues that fill `data` from `pos` to its end, when they lie as
-    `write_diagnostic_array` writes them: zero padding, and every text non-empty and shorter than
-    255 bytes (so each length is one non-zero byte and three zeros). Read with bytes operations
-    that run in C, not string by string: splitting at the zero bytes leaves each length byte and
-    each text in turn, and the lengths and the total size are then checked against the texts.
-    None for anything else (rclpy's bytes, whose padding is not zeroed; an empty or long text;
-    anything malformed), which the caller reads string by string.
+def _tail_texts(data: bytes, pos: int, n: int) -> list[bytes] | None:
+    """The 2n texts (as bytes) of n KeyValues that fill `data` from `pos` to its end, when they
+    lie as `write_diagnostic_array` writes them: zero padding, and every text non-empty and
+    shorter than 255 bytes (so each length is one non-zero byte and three zeros). Read with bytes
+    operations that run in C, not string by string: splitting at the zero bytes leaves each
+    length byte and each text in turn, and the lengths and the total size are then checked
+    against the texts. None for anything else (rclpy's bytes, whose padding is not zeroed; an
+    empty or long text; anything malformed), which the caller reads string by string.
 
     Bytes this accepts and the string-by-string reader refuses: zero runs placed otherwise with
-    the same total, giving the texts that are there; never other texts than the bytes hold."""
+    the same total, giving the texts that are there; never other texts than the bytes hold. No
+    text it returns contains a zero byte."""
     if n == 0:
         return None
     pos += (-pos) & 3
@@ -175,9 +176,53 @@ def _tail_strings(data: bytes, pos: int, n: int) -> list[str] | None:
         return None
     if 8 * n + sum(lengths) + sum(lengths[:-1].translate(_PADDING_AFTER)) != len(data) - pos:
         return None
+    return texts
+
+
+def _tail_strings(data: bytes, pos: int, n: int) -> list[str] | None:
+    """`_tail_texts` decoded: the 2n strings, key, value, key, ... (None as there, or when a
+    text is not UTF-8)."""
+    texts = _tail_texts(data, pos, n)
+    if texts is None:
+        return None
     try:
         return b"\x00".join(texts).decode().split("\x00")
     except UnicodeDecodeError:
+        return None
+
+
+def read_single_status(data: bytes) -> tuple[str, str, bytes, list[str]] | None:
+    """For the bytes of a DiagnosticArray of exactly one status whose KeyValues lie as
+    `write_diagnostic_array` writes them (`_tail_texts`): (header.frame_id, the status's name,
+    its keys' UTF-8 bytes joined by zero bytes, its value texts), without decoding the keys (a
+    caller that knows the key sequence compares the bytes). None for anything else, which
+    `read_diagnostic_array` reads (or refuses, saying why)."""
+    if data[:2] != _ENCAPSULATION_LE[:2]:
+        return None
+    unpack = _U32.unpack_from
+    end = len(data)
+    try:
+        pos = 12
+        texts = []
+        for k in range(4):               # frame_id; then, after the status count, name, message, hardware_id
+            pos += (-pos) & 3
+            (length,) = unpack(data, pos)
+            start, pos = pos + 4, pos + 4 + length
+            if length < 1 or pos > end or data[pos - 1] != 0:
+                return None
+            texts.append(data[start:pos - 1].decode())
+            if k == 0:
+                pos += (-pos) & 3
+                if unpack(data, pos)[0] != 1:
+                    return None
+                pos += 5                 # the count, then the status's level octet
+        pos += (-pos) & 3
+        (n,) = unpack(data, pos)
+        pairs = _tail_texts(data, pos + 4, n) if n <= end else None
+        if pairs is None:
+            return None
+        return texts[0], texts[1], b"\x00".join(pairs[0::2]), b"\x00".join(pairs[1::2]).decode().split("\x00")
+    except (struct.error, UnicodeDecodeError):
         return None
 
 

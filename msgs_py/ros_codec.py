@@ -65,7 +65,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, LivelinessPolicy, QoSProf
 
 from msgs_py.messages import CorridorMetrics, DetectorFrame, GreenPlan, MessageError
 from msgs_py.names import detectors_topic, green_plan_topic  # noqa: F401  (re-exported)
-from msgs_py.ros_cdr import CdrError, cdr_key, read_diagnostic_array, write_diagnostic_array
+from msgs_py.ros_cdr import CdrError, cdr_key, read_diagnostic_array, read_single_status, write_diagnostic_array
 
 # ---------------------------------------------------------------------------------------------
 # Topics and QoS
@@ -343,9 +343,10 @@ def serialize_detector_frame(frame: DetectorFrame) -> bytes:
         (DiagnosticStatus.OK[0], DETECTORS_STATUS, _detector_summary(frame), frame.intersection, pairs)])
 
 
-# key sequence -> (number of greens, lane ids, outgoing lane ids), for keys exactly as
+# a key sequence, as its UTF-8 bytes joined by zero bytes (`ros_cdr.read_single_status` gives
+# them so), -> (number of greens, lane ids, outgoing lane ids), for keys exactly as
 # `_detector_keys` lays them out; filled by `deserialize_detector_frame` as layouts are met
-_KNOWN_LAYOUTS: dict[tuple[str, ...], tuple[int, tuple[str, ...], tuple[str, ...]]] = {}
+_KNOWN_LAYOUTS: dict[bytes, tuple[int, tuple[str, ...], tuple[str, ...]]] = {}
 
 
 _KEY, _VALUE = operator.itemgetter(0), operator.itemgetter(1)     # of a KeyValue view
@@ -356,10 +357,19 @@ def deserialize_detector_frame(data: bytes) -> DetectorFrame:
     the message: for the serialized bytes a raw subscription delivers. MessageError if malformed.
 
     A frame whose keys are exactly those the encoder writes for its layout (every frame after
-    the first of an intersection) is read by position; anything else, and any value that does
-    not convert, goes through `decode_detector_frame`, which gives the same frame or names the
-    problem.
+    the first of an intersection) is read by position, and, in the bytes our writer lays out,
+    without decoding its keys (`ros_cdr.read_single_status`); anything else, and any value that
+    does not convert, goes through `decode_detector_frame`, which gives the same frame or names
+    the problem.
     """
+    single = read_single_status(data)
+    if single is not None and single[1] == DETECTORS_STATUS:
+        layout = _KNOWN_LAYOUTS.get(single[2])
+        if layout is not None:
+            try:
+                return _frame_by_position(single[0], single[3], layout)
+            except ValueError:
+                pass     # the full decoder says what is wrong
     try:
         view = read_diagnostic_array(data)
     except CdrError as error:
@@ -368,15 +378,17 @@ def deserialize_detector_frame(data: bytes) -> DetectorFrame:
     if len(statuses) == 1 and statuses[0].name == DETECTORS_STATUS:
         pairs = statuses[0].values
         keys = tuple(map(_KEY, pairs))
-        layout = _KNOWN_LAYOUTS.get(keys)
+        # a key with a zero byte in it would make the joined bytes ambiguous: never learnt
+        blob = "\x00".join(keys).encode() if not any("\x00" in key for key in keys) else None
+        layout = _KNOWN_LAYOUTS.get(blob)
         if layout is not None:
             try:
                 return _frame_by_position(view.header.frame_id, list(map(_VALUE, pairs)), layout)
             except ValueError:
-                pass     # the full decoder says what is wrong
+                pass
         frame = decode_detector_frame(view)
-        if len(_KNOWN_LAYOUTS) < 4096 and _frame_keys(frame)[0] == keys:
-            _KNOWN_LAYOUTS[keys] = (len(frame.green_s), frame.lane_ids, frame.out_lane_ids)
+        if blob is not None and len(_KNOWN_LAYOUTS) < 4096 and _frame_keys(frame)[0] == keys:
+            _KNOWN_LAYOUTS[blob] = (len(frame.green_s), frame.lane_ids, frame.out_lane_ids)
         return frame
     return decode_detector_frame(view)
 

@@ -5,7 +5,8 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rclpy.serialization import deserialize_message, serialize_message
 
 from msgs_py.messages import DetectorFrame, MessageError
-from msgs_py.ros_cdr import CdrError, cdr_key, read_diagnostic_array, read_header, write_diagnostic_array
+from msgs_py.ros_cdr import (CdrError, cdr_key, read_diagnostic_array, read_header, read_single_status,
+                              write_diagnostic_array)
 from msgs_py.ros_codec import (decode_detector_frame, decode_green_plan, deserialize_detector_frame,
                                deserialize_green_plan, encode_detector_frame, encode_green_plan,
                                serialize_detector_frame, serialize_green_plan)
@@ -168,17 +169,29 @@ def test_a_frame_with_a_lane_less_reads_right_after_known_layouts(simulated_fram
 
 
 def test_frames_are_read_in_bulk_and_bytes_that_are_not_canonical_string_by_string(simulated_frames, monkeypatch):
-    """The reader takes a frame's KeyValues in one pass of bytes operations (`_tail_strings`);
-    rclpy's bytes (unzeroed padding), texts empty or of 255 bytes and more, several statuses and
-    a stray padding byte go string by string, and every one reads as rclpy reads it."""
+    """The frame decoder takes our writer's frames in one pass of bytes operations, keys left
+    undecoded (`read_single_status`); the general reader takes KeyValues so too
+    (`_tail_strings`); rclpy's bytes (unzeroed padding), texts empty or of 255 bytes and more,
+    several statuses and a stray padding byte go string by string, and every one reads as rclpy
+    reads it."""
     import random
-    from msgs_py import ros_cdr
+    from msgs_py import ros_cdr, ros_codec
+
+    singles = []
+    single = ros_cdr.read_single_status
+    monkeypatch.setattr(ros_codec, "read_single_status", lambda data: singles.append(single(data)) or singles[-1])
+    for frame in simulated_frames[:50]:
+        deserialize_detector_frame(serialize_detector_frame(frame))    # the first of each layout learns it
+    for frame in simulated_frames[:50]:
+        assert deserialize_detector_frame(serialize_detector_frame(frame)) == frame
+    assert len(singles) == 100 and all(found is not None for found in singles)
 
     taken = []
     bulk = ros_cdr._tail_strings
     monkeypatch.setattr(ros_cdr, "_tail_strings", lambda *a: taken.append(bulk(*a)) or taken[-1])
     for frame in simulated_frames[:50]:
-        assert deserialize_detector_frame(serialize_detector_frame(frame)) == frame
+        assert read_diagnostic_array(serialize_detector_frame(frame)).status[0].values == \
+            [(kv.key, kv.value) for kv in encode_detector_frame(frame).status[0].values]
     assert len(taken) == 50 and all(strings is not None for strings in taken)
 
     rng = random.Random(5)
@@ -187,6 +200,7 @@ def test_frames_are_read_in_bulk_and_bytes_that_are_not_canonical_string_by_stri
         n = rng.choice([0, 1, 2, 3, 4, 5, 7, 253, 254, 255, 256, 300])
         return "".join(rng.choice("aé9-_/ ") for _ in range(n))[:n]
 
+    read_singly = []
     for _ in range(300):
         msg = DiagnosticArray()
         msg.header.stamp.sec, msg.header.frame_id = rng.randrange(10**6), text()
@@ -198,7 +212,14 @@ def test_frames_are_read_in_bulk_and_bytes_that_are_not_canonical_string_by_stri
             for s in msg.status])
         for data in (serialize_message(msg), written):
             assert as_view_equal(read_diagnostic_array(data), msg)
+            found = read_single_status(data)       # None, or exactly what the message holds
+            read_singly.append(found is not None)
+            if found is not None:
+                [status] = msg.status
+                assert found == (msg.header.frame_id, status.name, "\x00".join(kv.key for kv in status.values).encode(),
+                                 [kv.value for kv in status.values])
     assert any(strings is None for strings in taken[50:]) and any(strings is not None for strings in taken[50:])
+    assert any(read_singly) and not all(read_singly)
 
     # a padding byte that is not zero (rclpy leaves whatever its buffer held): the same KeyValues,
     # read string by string
