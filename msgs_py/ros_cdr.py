@@ -86,12 +86,12 @@ def cdr_key(text: str) -> bytes:
 
 
 def write_diagnostic_array(sec: int, nanosec: int, frame_id: str,
-                           statuses: Sequence[tuple[int, str, str, str, Sequence[tuple[bytes, str]]]]) -> bytes:
+                           statuses: Sequence[tuple[int, str, str, str, Sequence[bytes], Sequence[str]]]) -> bytes:
     """The serialized DiagnosticArray of header (sec, nanosec, frame_id) and `statuses`.
 
-    Each status is (level, name, message, hardware_id, pairs); each pair is (`cdr_key(key)`,
-    value as str). Keys come pre-encoded because they repeat from message to message and
-    callers cache them.
+    Each status is (level, name, message, hardware_id, keys, values): its KeyValues' keys, each
+    as `cdr_key(key)`, and their values as str, as many. Keys come pre-encoded because they
+    repeat from message to message and callers cache them.
     """
     out = bytearray(_ENCAPSULATION_LE)
     out += _STAMP.pack(sec, nanosec)
@@ -99,24 +99,27 @@ def write_diagnostic_array(sec: int, nanosec: int, frame_id: str,
     out += _PAD[len(out) & 3]
     out += _U32.pack(len(statuses))
     pack = _U32.pack
-    for level, name, message, hardware_id, pairs in statuses:
+    for level, name, message, hardware_id, keys, values in statuses:
+        if len(keys) != len(values):
+            raise ValueError(f"{len(keys)} keys for {len(values)} values")
         out.append(level)
         for text in (name, message, hardware_id):
             out += _PAD[len(out) & 3]
             out += cdr_string(text)
         out += _PAD[len(out) & 3]
-        out += pack(len(pairs))
+        out += pack(len(keys))
         # every key starts aligned and carries its own trailing padding; each value is followed
         # by the padding that aligns the next key (the last one's is cut off below), so a
-        # value's bytes do not depend on where it stands and repeated values are encoded once
-        cached = _VALUE_CDR.get
-        parts = []
-        for key, value in pairs:
-            parts.append(key)
-            parts.append(cached(value) or _value_cdr(value))
+        # value's bytes do not depend on where it stands and repeated values are encoded once.
+        # Keys and values are interleaved by slice assignment, not a loop of appends.
+        encoded = list(map(_VALUE_CDR.get, values))
+        if None in encoded:
+            encoded = [e if e is not None else _value_cdr(v) for e, v in zip(encoded, values)]
+        parts = [b""] * (2 * len(keys))
+        parts[0::2], parts[1::2] = keys, encoded
         out += b"".join(parts)
-        if pairs:
-            tail = (-(len(pairs[-1][1].encode()) + 1)) & 3
+        if values:
+            tail = (-(len(values[-1].encode()) + 1)) & 3
             if tail:
                 del out[-tail:]
     return bytes(out)

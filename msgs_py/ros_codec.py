@@ -287,16 +287,19 @@ def _detector_keys(intersection: str, n_greens: int, lane_ids: tuple[str, ...],
     return tuple(keys), tuple(cdr_key(key) for key in keys)
 
 
+_INT_TYPE, _FLOAT_TYPE = frozenset((int,)), frozenset((float,))
+
+
 def _int_texts(values: Sequence[int], name) -> list[str]:
     # the common case in one pass; anything else goes value by value for the precise error
     # (`name` is the key, or a function of the position giving it)
-    if all(type(value) is int for value in values):
+    if set(map(type, values)) <= _INT_TYPE:     # (in C: no Python frame per value)
         return list(map(str, values))
     return [_int_text(value, name(k) if callable(name) else name) for k, value in enumerate(values)]
 
 
 def _float_texts(values: Sequence[float], name) -> list[str]:
-    if all(type(value) is float for value in values):
+    if set(map(type, values)) <= _FLOAT_TYPE:
         return list(map(repr, values))
     return [_float_text(value, name(k) if callable(name) else name) for k, value in enumerate(values)]
 
@@ -338,9 +341,9 @@ def serialize_detector_frame(frame: DetectorFrame) -> bytes:
     node publishes these bytes. Padding bytes may differ from rclpy's (see ros_cdr).
     """
     stamp = _header_stamp(frame.stamp_s)
-    pairs = list(zip(_frame_keys(frame)[1], _detector_texts(frame)))
     return write_diagnostic_array(stamp.sec, stamp.nanosec, frame.intersection, [
-        (DiagnosticStatus.OK[0], DETECTORS_STATUS, _detector_summary(frame), frame.intersection, pairs)])
+        (DiagnosticStatus.OK[0], DETECTORS_STATUS, _detector_summary(frame), frame.intersection,
+         _frame_keys(frame)[1], _detector_texts(frame))])
 
 
 # a key sequence, as its UTF-8 bytes joined by zero bytes (`ros_cdr.read_single_status` gives
@@ -548,7 +551,7 @@ def serialize_green_plan(plan: GreenPlan) -> bytes:
     stamp = _header_stamp(float(plan.stamp_s))
     return write_diagnostic_array(stamp.sec, stamp.nanosec, plan.intersection, [
         (DiagnosticStatus.OK[0], GREEN_PLAN_STATUS, _plan_summary(plan), plan.intersection,
-         list(zip(_PLAN_KEYS_CDR, _plan_texts(plan))))])
+         _PLAN_KEYS_CDR, _plan_texts(plan))])
 
 
 def deserialize_green_plan(data: bytes) -> GreenPlan:

@@ -78,7 +78,7 @@ def test_reader_sees_what_rclpy_wrote_for_any_strings_and_statuses():
     assert (header.stamp.sec, header.stamp.nanosec, header.frame_id) == (7, 123456789, "ç-int")
     written = write_diagnostic_array(7, 123456789, "ç-int", [
         (status.level[0], status.name, status.message, status.hardware_id,
-         [(cdr_key(kv.key), kv.value) for kv in status.values]) for status in msg.status])
+         [cdr_key(kv.key) for kv in status.values], [kv.value for kv in status.values]) for status in msg.status])
     assert deserialize_message(written, DiagnosticArray) == msg
 
 
@@ -208,7 +208,7 @@ def test_frames_are_read_in_bulk_and_bytes_that_are_not_canonical_string_by_stri
                                        values=[KeyValue(key=text(), value=text()) for _ in range(rng.randrange(6))])
                       for _ in range(rng.randrange(1, 4))]
         written = write_diagnostic_array(msg.header.stamp.sec, 0, msg.header.frame_id, [
-            (s.level[0], s.name, s.message, s.hardware_id, [(cdr_key(kv.key), kv.value) for kv in s.values])
+            (s.level[0], s.name, s.message, s.hardware_id, [cdr_key(kv.key) for kv in s.values], [kv.value for kv in s.values])
             for s in msg.status])
         for data in (serialize_message(msg), written):
             assert as_view_equal(read_diagnostic_array(data), msg)
@@ -223,7 +223,7 @@ def test_frames_are_read_in_bulk_and_bytes_that_are_not_canonical_string_by_stri
 
     # a padding byte that is not zero (rclpy leaves whatever its buffer held): the same KeyValues,
     # read string by string
-    data = bytearray(write_diagnostic_array(7, 0, "int3", [(0, "n", "m", "h", [(cdr_key("ab"), "c"), (cdr_key("d"), "e")])]))
+    data = bytearray(write_diagnostic_array(7, 0, "int3", [(0, "n", "m", "h", [cdr_key("ab"), cdr_key("d")], ["c", "e"])]))
     pad = data.index(b"ab\x00") + 3            # the key "ab" takes 4 + 3 bytes: one byte of padding
     assert data[pad] == 0
     data[pad] = 0x20
