@@ -3,13 +3,16 @@
     python bench/sim_speed.py [--duration S] [--repeats N] [--scenario peak]
 
 Both runs use the same network, the same route file and the same SUMO options. The core runs
-the fixed-time controller through the executors with every detector subscribed and a
-DetectorFrame built whenever one is read (a due decision's); the bare loop only calls
-simulationStep while SUMO runs the same fixed-time plan (greens, intergreens, offsets) as its own
-static programs, so both move the same traffic, once without detectors and once with the core's
-detectors in the net (what SUMO itself spends on them). Runs alternate (core, bare, bare with
-detectors, core, ...) so machine load hits them alike; the ratios are core speed / bare speed
-(target >= 0.9) and core / bare with the same detectors.
+the fixed-time controller through the executors, a DetectorFrame built (its detectors read)
+whenever one is read (a due decision's); the bare loop only calls simulationStep while SUMO runs
+the same fixed-time plan (greens, intergreens, offsets) as its own static programs, so both move
+the same traffic, once without detectors and once with the core's detectors in the net (what
+SUMO itself spends on them). Runs alternate (core, bare, bare with detectors, core, ...) so
+machine load hits them alike; the ratios are core speed / bare speed (target >= 0.9) and core /
+bare with the same detectors. Each run is timed from start to close: the core's includes
+writing its route and detector files and reading the metrics from SUMO's tripinfo at close,
+the bare loop's route file is written before its timing starts; the CPU time each spent outside
+its stepping loop is printed too.
 """
 from __future__ import annotations
 
@@ -39,18 +42,21 @@ def _speed(duration_s: int, start: tuple[float, float]) -> tuple[float, float]:
     return duration_s / (wall - start[0]), duration_s / (cpu - start[1])
 
 
-def core_run(network, demand, plan, seed: int) -> float:
+def core_run(network, demand, plan, seed: int):
+    """(speeds, vehicles at the end, CPU s outside the stepping loop: start-up and close)."""
     controllers = {i: make_controller("fixed", network.layouts[i], plan) for i in network.layouts}
     start = _clock()
     sim = Simulation(network, demand, SimulationOptions(seed=seed, start=plan.starts))
     frames = sim.observe()
+    outside = time.process_time() - start[1]
     while not sim.done:
         for p in answer_due(controllers, network.layouts, frames):
             sim.submit(p)
         frames = sim.advance()
     vehicles = libsumo.vehicle.getIDCount()
-    sim.close()
-    return _speed(demand.duration_s, start), vehicles
+    closing = time.process_time()
+    sim.close()       # SUMO writes the tripinfo, the core reads the metrics from it
+    return _speed(demand.duration_s, start), vehicles, outside + time.process_time() - closing
 
 
 def static_programs(network, plan, path: Path) -> Path:
@@ -82,11 +88,13 @@ def bare_run(network, demand, plan, seed: int, detectors: bool = False) -> float
                    "--tripinfo-output.write-unfinished", "true", "--tripinfo-output.write-undeparted", "true",
                    "--no-step-log", "true", "--no-warnings", "true", "--duration-log.disable", "true",
                    "--collision.action", "warn"])
+    outside = time.process_time() - start[1]
     for _ in range(demand.duration_s):
         libsumo.simulationStep()
     vehicles = libsumo.vehicle.getIDCount()
+    closing = time.process_time()
     libsumo.close()
-    return _speed(demand.duration_s, start), vehicles
+    return _speed(demand.duration_s, start), vehicles, outside + time.process_time() - closing
 
 
 def scenario_bench(doc: str, duration_s: int):
@@ -107,13 +115,17 @@ def scenario_bench(doc: str, duration_s: int):
 def main() -> None:
     args, cfg, network, demand, plan = scenario_bench(__doc__, 1800)
     core, bare, bare_det, vehicles = [], [], [], []
+    outside = {"core": [], "bare": [], "bare with detectors": []}
     for k in range(args.repeats):
-        speed, n_core = core_run(network, demand, plan, seed=k)
+        speed, n_core, cpu = core_run(network, demand, plan, seed=k)
         core.append(speed)
-        speed, n_bare = bare_run(network, demand, plan, seed=k)
+        outside["core"].append(cpu)
+        speed, n_bare, cpu = bare_run(network, demand, plan, seed=k)
         bare.append(speed)
-        speed, n_det = bare_run(network, demand, plan, seed=k, detectors=True)
+        outside["bare"].append(cpu)
+        speed, n_det, cpu = bare_run(network, demand, plan, seed=k, detectors=True)
         bare_det.append(speed)
+        outside["bare with detectors"].append(cpu)
         vehicles.append((n_core, n_bare, n_det))
     print(f"scenario {args.scenario}, {args.duration} simulated s, {args.repeats} alternating repeats")
     for k, unit in ((0, "wall"), (1, "CPU")):
@@ -130,6 +142,8 @@ def main() -> None:
               f"{statistics.median([x / y for x, y in zip(c, b)]):.3f}  (target >= 0.9)")
         print(f"ratio core/bare with detectors ({unit}), median of the paired runs: "
               f"{statistics.median([x / y for x, y in zip(c, d)]):.3f}")
+    print("CPU s outside the stepping loop per run (start-up, close; the core's close reads the tripinfo "
+          "metrics), median: " + ", ".join(f"{name} {statistics.median(v):.3f}" for name, v in outside.items()))
     print(f"vehicles in the network at the end (core, bare, bare with detectors) per repeat: {vehicles}")
 
 
