@@ -23,6 +23,8 @@ import statistics
 import time
 from collections.abc import Mapping
 
+import numpy as np
+
 from msgs_py.ros_codec import deserialize_detector_frame, serialize_detector_frame, serialize_green_plan
 from sim_node.config import load_config
 from sim_node.episode import EpisodeSpec, prepare_episode
@@ -92,10 +94,6 @@ def timed_us(controllers: dict, cases: list, evict: bytearray | None) -> list[fl
     return out
 
 
-def p99(values: list[float]) -> float:
-    return sorted(values)[min(len(values) - 1, int(0.99 * len(values)))]
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--config", default="corridor.yaml")
@@ -118,8 +116,8 @@ def main() -> None:
             warm += w
             cold += c
             ratios.append(statistics.median(c) / statistics.median(w))
-        print(f"{kind:<12} {len(cases):>9} {statistics.median(warm):12.1f} {p99(warm):9.1f} "
-              f"{statistics.median(cold):12.1f} {p99(cold):9.1f} {statistics.median(ratios):12.2f}")
+        print(f"{kind:<12} {len(cases):>9} {statistics.median(warm):12.1f} {np.percentile(warm, 99):9.1f} "
+              f"{statistics.median(cold):12.1f} {np.percentile(cold, 99):9.1f} {statistics.median(ratios):12.2f}")
 
 
 if __name__ == "__main__":

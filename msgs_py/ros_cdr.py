@@ -137,6 +137,27 @@ def _value_cdr(value: str) -> bytes:
     return encoded
 
 
+def _string(data: bytes, pos: int) -> tuple[str, int]:
+    """The CDR string at `pos` (aligned first) and the position after it; CdrError if it is not
+    one. struct.error / UnicodeDecodeError for bytes cut short or not UTF-8 (the readers turn
+    them into CdrError)."""
+    pos += (-pos) & 3                  # aligned from the buffer start: 4 is a multiple of 4
+    (length,) = _U32.unpack_from(data, pos)
+    start, stop = pos + 4, pos + 4 + length
+    if length < 1 or stop > len(data) or data[stop - 1] != 0:
+        raise CdrError(f"bad string at byte {pos}")
+    return data[start:stop - 1].decode(), stop
+
+
+def _count(data: bytes, pos: int) -> tuple[int, int]:
+    """The sequence length at `pos` (aligned first) and the position after it."""
+    pos += (-pos) & 3
+    (n,) = _U32.unpack_from(data, pos)
+    if n > len(data):
+        raise CdrError(f"bad sequence length {n} at byte {pos}")
+    return n, pos + 4
+
+
 def read_header(data: bytes) -> Header:
     """Only the header (stamp, frame_id) of the serialized DiagnosticArray `data`: a few
     microseconds, for deciding whether a message is worth reading in full."""
@@ -144,11 +165,7 @@ def read_header(data: bytes) -> Header:
         raise CdrError(f"not little-endian CDR (encapsulation {bytes(data[:4])!r})")
     try:
         sec, nanosec = _STAMP.unpack_from(data, 4)
-        (length,) = _U32.unpack_from(data, 12)
-        stop = 16 + length
-        if length < 1 or stop > len(data) or data[stop - 1] != 0:
-            raise CdrError("bad frame_id")
-        return Header(Stamp(sec, nanosec), data[16:stop - 1].decode())
+        return Header(Stamp(sec, nanosec), _string(data, 12)[0])
     except (struct.error, UnicodeDecodeError) as error:
         raise CdrError(f"truncated or corrupt DiagnosticArray header: {error}") from None
 
@@ -202,30 +219,20 @@ def read_single_status(data: bytes) -> tuple[str, str, bytes, list[str]] | None:
     `read_diagnostic_array` reads (or refuses, saying why)."""
     if data[:2] != _ENCAPSULATION_LE[:2]:
         return None
-    unpack = _U32.unpack_from
-    end = len(data)
     try:
-        pos = 12
-        texts = []
-        for k in range(4):               # frame_id; then, after the status count, name, message, hardware_id
-            pos += (-pos) & 3
-            (length,) = unpack(data, pos)
-            start, pos = pos + 4, pos + 4 + length
-            if length < 1 or pos > end or data[pos - 1] != 0:
-                return None
-            texts.append(data[start:pos - 1].decode())
-            if k == 0:
-                pos += (-pos) & 3
-                if unpack(data, pos)[0] != 1:
-                    return None
-                pos += 5                 # the count, then the status's level octet
-        pos += (-pos) & 3
-        (n,) = unpack(data, pos)
-        pairs = _tail_texts(data, pos + 4, n) if n <= end else None
+        frame_id, pos = _string(data, 12)
+        n_status, pos = _count(data, pos)
+        if n_status != 1:
+            return None
+        name, pos = _string(data, pos + 1)          # after the status's level octet
+        _, pos = _string(data, pos)                  # message
+        _, pos = _string(data, pos)                  # hardware_id
+        n, pos = _count(data, pos)
+        pairs = _tail_texts(data, pos, n)
         if pairs is None:
             return None
-        return texts[0], texts[1], b"\x00".join(pairs[0::2]), b"\x00".join(pairs[1::2]).decode().split("\x00")
-    except (struct.error, UnicodeDecodeError):
+        return frame_id, name, b"\x00".join(pairs[0::2]), b"\x00".join(pairs[1::2]).decode().split("\x00")
+    except (CdrError, struct.error, UnicodeDecodeError):
         return None
 
 
@@ -235,33 +242,17 @@ def read_diagnostic_array(data: bytes) -> DiagnosticArrayView:
         raise CdrError(f"not little-endian CDR (encapsulation {bytes(data[:4])!r})")
     unpack = _U32.unpack_from
     end = len(data)
-
-    def string(pos: int) -> tuple[str, int]:
-        pos += (-(pos - 4)) & 3
-        (length,) = unpack(data, pos)
-        start, stop = pos + 4, pos + 4 + length
-        if length < 1 or stop > end or data[stop - 1] != 0:
-            raise CdrError(f"bad string at byte {pos}")
-        return data[start:stop - 1].decode(), stop
-
-    def count(pos: int) -> tuple[int, int]:
-        pos += (-(pos - 4)) & 3
-        (n,) = unpack(data, pos)
-        if n > end:
-            raise CdrError(f"bad sequence length {n} at byte {pos}")
-        return n, pos + 4
-
     try:
         sec, nanosec = _STAMP.unpack_from(data, 4)
-        frame_id, pos = string(12)
-        n_status, pos = count(pos)
+        frame_id, pos = _string(data, 12)
+        n_status, pos = _count(data, pos)
         statuses = []
         for k in range(n_status):
             level = data[pos:pos + 1]
-            name, pos = string(pos + 1)
-            message, pos = string(pos)
-            hardware_id, pos = string(pos)
-            n_values, pos = count(pos)
+            name, pos = _string(data, pos + 1)
+            message, pos = _string(data, pos)
+            hardware_id, pos = _string(data, pos)
+            n_values, pos = _count(data, pos)
             strings = _tail_strings(data, pos, n_values) if k == n_status - 1 else None
             if strings is not None:      # the last status's KeyValues run to the end
                 # KeyValues made as tuple.__new__ makes them (what KeyValue(k, v) does, in C)

@@ -51,6 +51,8 @@ def process_step_wall_s() -> float:
     process so far: the benches take differences of it around a run (`Simulation.step_wall_s` is
     one simulation's)."""
     return _STEP_WALL_S[0]
+
+
 # The detector reads, as libsumo's SWIG functions themselves: libsumo.lanearea.getX(d) is a Python
 # staticmethod around each, a call frame per read, and the core reads about 150 detector values
 # per simulated second (a rollout's reward reads every intersection's every second)
