@@ -116,7 +116,7 @@ from sim_node.simulation import Frames, Simulation
 from sim_node.episode import Episode, EpisodeSpec, episode_metrics, prepare_episode, running_metrics
 from sim_node.latency import SIM_COLUMNS, log_line, open_timing_log
 from sim_node.metrics import summarize
-from sim_node.parameters import SIM_PARAMETERS, parse_reads
+from sim_node.parameters import SIM_PARAMETERS, parse_reads, reads_by_intersection
 from sim_node.ros_params import add_live_callback, declare
 from sim_node.ros_teardown import close_node
 from sim_node.timing import parse_actuation
@@ -190,9 +190,8 @@ class SimNode(Node):
         self.plan_timeouts = 0
         self._split_s = [0.0, 0.0, 0.0]    # wall s of the run: waiting or pacing, simulating, publishing
         self._frames_published = 0
-        # the other intersections each one's controller reads: its neighbours and what `reads` adds
-        self._reads = {i: frozenset(self.layouts[i].neighbours) | self.settings.reads.get(i, frozenset())
-                       for i in self.ids}
+        # the other intersections each one's controller reads (the `reads` parameter, else by kind)
+        self._reads = self._reads_of(self.settings.reads)
         self.realtime_lag_s = 0.0
         self._behind_logged = False
         self._arrived = 0
@@ -226,10 +225,19 @@ class SimNode(Node):
                                metrics_period_s=p["metrics_period_s"],
                                report=Path(p["report"]) if p["report"] else None)
 
+    def _reads_of(self, reads: dict[str, frozenset[str]]) -> dict[str, frozenset[str]]:
+        return reads_by_intersection(reads, {i: self.layouts[i].neighbours for i in self.ids},
+                                     self.settings.spec.controller)
+
     def _apply_parameters(self, changes) -> None:
-        """Live parameters: the next tick, wait or metrics message uses them."""
+        """Live parameters: the next tick, wait or metrics message uses them (`reads`: the
+        frames sent from the next due second on; the handshake is over by then)."""
+        settings = dict(changes)
+        if "reads" in changes:
+            settings["reads"] = parse_reads(changes["reads"], self.ids)    # ParameterError: refused
+            self._reads = self._reads_of(settings["reads"])
         self.params.update(changes)
-        self.settings = dataclasses.replace(self.settings, **changes)
+        self.settings = dataclasses.replace(self.settings, **settings)
         self.get_logger().info(", ".join(f"{k} = {v!r}" for k, v in changes.items()))
 
     # -- plans in --------------------------------------------------------------------------

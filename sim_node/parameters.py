@@ -14,7 +14,7 @@ from dataclasses import dataclass
 from collections.abc import Iterable, Mapping
 from typing import Any
 
-from .timing import NODE_CONTROLLERS
+from .timing import NEIGHBOUR_READERS, NODE_CONTROLLERS
 
 RESTART = "read at start-up; change it by restarting the node"
 
@@ -105,11 +105,13 @@ SIM_PARAMETERS = (
     Param("mode", "lockstep", "lockstep: wait for every due plan; realtime: keep the rate", choices=MODES),
     Param("rate", 1.0, "realtime: simulated s per wall s", lo=0.0, lo_open=True, live=True),
     Param("frames", "every_second", "which seconds' detector frames go out: every_second, or decisions "
-          "(lockstep only: just the seconds at which a decision is due, with every intersection's frame and /clock)",
+          "(lockstep only: just the seconds at which a decision is due, with /clock and the frames the due "
+          "intersections' controllers read)",
           choices=FRAMES),
-    Param("reads", "", "the other intersections each controller reads, as id=id,id;id=...: every id gets "
-          "its config neighbours too ('': just those); the handshake waits for these subscriptions and "
-          "frames: decisions sends these frames; bringup sets it from the controllers it starts"),
+    Param("reads", "", "the other intersections each controller reads, as id=id,id;id=... (id= for none); "
+          "an id not listed reads what a controller of the run's kind reads: its config neighbours for rl, "
+          "nothing for fixed and maxpressure; the handshake waits for these subscriptions and frames: "
+          "decisions sends these frames; bringup sets it from the controllers it starts", live=True),
     Param("plan_timeout_s", 2.0, "lockstep: wall s to block for a plan once the next tick needs it, before it counts as missed",
           lo=0.0, lo_open=True, live=True),
     Param("handshake_timeout_s", 30.0, "wall s to wait for every controller before the first second",
@@ -131,6 +133,15 @@ SIM_PARAMETERS = (
 def format_reads(reads: Mapping[str, Iterable[str]]) -> str:
     """The sim node's `reads` parameter for intersection -> the others its controller reads."""
     return ";".join(f"{ident}={','.join(others)}" for ident, others in reads.items())
+
+
+def reads_by_intersection(reads: Mapping[str, frozenset[str]], neighbours: Mapping[str, Iterable[str]],
+                          kind: str) -> dict[str, frozenset[str]]:
+    """The other intersections each one's controller reads: its entry of `reads` (the `reads`
+    parameter, parsed), else what a controller of kind `kind` reads (tsc_ros.decision.watched):
+    its `neighbours` for the kinds of NEIGHBOUR_READERS, nothing for the others."""
+    default = kind in NEIGHBOUR_READERS
+    return {i: reads[i] if i in reads else frozenset(n if default else ()) for i, n in neighbours.items()}
 
 
 def parse_reads(text: str, ids: tuple[str, ...]) -> dict[str, frozenset[str]]:

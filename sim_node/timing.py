@@ -36,6 +36,10 @@ from .layout import IntersectionLayout, Network
 CONTROLLERS = ("fixed", "maxpressure", "actuated", "rl")
 NODE_CONTROLLERS = ("fixed", "maxpressure", "rl")
 ACYCLIC_CONTROLLERS = frozenset({"maxpressure"})
+# the kinds whose decisions read the neighbours' frames (the paper's neighbour-level
+# observation); fixed time and MaxPressure decide from their own frame alone, so their nodes
+# subscribe to no other intersection and the sim node sends them no other frame
+NEIGHBOUR_READERS = frozenset({"rl"})
 # the kinds a cyclic executor runs, the ones local actuation (sim_node.executor) applies to
 CYCLIC_CONTROLLERS = tuple(k for k in NODE_CONTROLLERS if k not in ACYCLIC_CONTROLLERS)
 

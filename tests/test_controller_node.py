@@ -17,9 +17,14 @@ from msgs_py.ros_codec import (DETECTOR_QOS, PLAN_QOS, decode_green_plan, detect
                                serialize_detector_frame)
 from sim_node.config import load_config
 from sim_node.network import load_network
-from tsc_ros.controller import ControllerNode
+from sim_node.parameters import reads_by_intersection
+from sim_node.timing import NODE_CONTROLLERS
+from tsc_ros.controller import ControllerNode, build_controller
+from tsc_ros.decision import watched
+from tsc_ros.rl_controller import DEFAULT_POLICY_DIR
 
-LAYOUTS = load_network(load_config("corridor.yaml")).layouts
+NETWORK = load_network(load_config("corridor.yaml"))
+LAYOUTS = NETWORK.layouts
 
 
 def frame(ident: str, stamp_s: float, *, due: bool = False, decision_id: int = 1) -> DetectorFrame:
@@ -34,7 +39,8 @@ def frame(ident: str, stamp_s: float, *, due: bool = False, decision_id: int = 1
 
 
 class Recorder:
-    """Stands in for the controller object: records what it was given and answers."""
+    """Stands in for the controller object: records what it was given and answers. It reads
+    its neighbours (no `reads_neighbours` attribute: the default), as an rl controller does."""
 
     name = "recorder"
 
@@ -86,13 +92,55 @@ def node():
         assert controller.trigger_activate() == TransitionCallbackReturn.SUCCESS
         assert controller.state == "active"
         recorder = Recorder()
-        controller.controller = recorder
+        controller._install("recorder", NETWORK, controller.layout, recorder)   # subscribed to int2, int4
         controller.test_recorder, controller.test_plans = recorder, plans
         yield controller
     finally:
         plans.executor.shutdown()
         plans.node.destroy_node()
         controller.destroy_node()
+        rclpy.try_shutdown(context=context)
+
+
+@pytest.mark.parametrize("kind", NODE_CONTROLLERS)
+def test_each_controller_kind_reads_what_the_sim_node_assumes_by_default(kind):
+    """A node subscribes to the frames its controller reads (`watched`), and a sim node started
+    without `reads` sends and awaits exactly those: the neighbours' for rl (the shipped policy
+    sees its neighbours), none for fixed time and MaxPressure, which decide from their own."""
+    policy = str(DEFAULT_POLICY_DIR) if kind == "rl" else None
+    actuation = "gap_out,skip,presence" if kind == "rl" else ""
+    assumed = reads_by_intersection({}, {i: l.neighbours for i, l in LAYOUTS.items()}, kind)
+    for ident in LAYOUTS:
+        layout, controller = build_controller("corridor.yaml", ident, kind, "peak", policy, actuation=actuation)
+        assert set(watched(layout, controller)) == assumed[ident]
+        assert bool(assumed[ident]) == (kind == "rl")
+
+
+def test_a_fixed_time_node_subscribes_to_its_own_frame_alone_and_answers_at_once():
+    """Fixed time reads nothing of its neighbours: no subscription to their topics, and a due
+    decision answered on its own frame, without waiting for neighbour frames of that second
+    even though the neighbours' topics have a publisher."""
+    context = rclpy.Context()
+    rclpy.init(context=context, args=["--ros-args", "-r", "__ns:=/int3", "-p", "intersection:=int3",
+                                      "-p", "neighbour_wait_s:=5.0", "-p", f"plan_match_wait_s:={WAIT_S}"])
+    node = ControllerNode(context=context)
+    plans = Plans(context)
+    helper = rclpy.create_node("test_detectors_publisher", context=context)
+    try:
+        for n in ("int2", "int4"):
+            helper.create_publisher(DiagnosticArray, detectors_topic(n), DETECTOR_QOS)
+        assert node.trigger_configure() == TransitionCallbackReturn.SUCCESS
+        assert node.trigger_activate() == TransitionCallbackReturn.SUCCESS
+        assert node.controller.name == "fixed" and node.watched == ()
+        assert helper.count_subscribers(detectors_topic("int2")) == 0
+        assert helper.count_subscribers(detectors_topic("int3")) == 1
+        node._on_own_frame(serialize_detector_frame(frame("int3", 50.0, due=True, decision_id=4)))
+        assert node.answered == 1                   # at once: nothing awaited
+        assert plans.ids(1) == [4]
+    finally:
+        plans.executor.shutdown()
+        for n in (helper, plans.node, node):
+            n.destroy_node()
         rclpy.try_shutdown(context=context)
 
 

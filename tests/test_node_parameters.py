@@ -98,7 +98,7 @@ def test_controller_parameters_dump_completely_and_live_ones_take_effect(ros, tm
     assert result.reason.startswith(f"parameter policy={missing!r}: ") and "manifest.json" in result.reason
 
 
-def test_sim_node_parameters_dump_completely_and_rate_is_live(ros):
+def test_sim_node_parameters_dump_completely_and_rate_and_reads_are_live(ros):
     node, client, call = ros(SimNode, "-p", "duration:=60", "-p", "rate:=5")
     assert node.settings.rate == 5.0
     dumped = dump(client, call)
@@ -107,6 +107,13 @@ def test_sim_node_parameters_dump_completely_and_rate_is_live(ros):
     assert result.successful and node.settings.rate == 20.0
     [result] = call(client.set_parameters([Parameter("duration", value=10)])).results
     assert not result.successful and result.reason and node.settings.spec.duration_s == 60
+    # fixed time reads no neighbour: by default no other frame is sent for or awaited by a node
+    assert node._reads["int3"] == frozenset()
+    # a controller swapped live for one that reads its neighbours gets their frames at decisions
+    [result] = call(client.set_parameters([Parameter("reads", value="int3=int2,int4")])).results
+    assert result.successful and node._reads["int3"] == {"int2", "int4"} and node._reads["int2"] == frozenset()
+    [result] = call(client.set_parameters([Parameter("reads", value="int3=int9")])).results
+    assert not result.successful and "reads" in result.reason and node._reads["int3"] == {"int2", "int4"}
 
 
 @pytest.mark.parametrize("module,override,name", [

@@ -46,7 +46,7 @@ from msgs_py.messages import DetectorFrame, GreenPlan
 from sim_node.config import MaxPressureSpec
 from sim_node.executor import SignalStart
 from sim_node.layout import IntersectionLayout
-from sim_node.timing import ACYCLIC_CONTROLLERS
+from sim_node.timing import ACYCLIC_CONTROLLERS, NEIGHBOUR_READERS
 
 from .actions import ACTION_SETS, plan_from_action
 
@@ -75,6 +75,7 @@ class FixedTimeController:
     at each period's begin and then seeking its offset."""
 
     name = "fixed"
+    reads_neighbours = name in NEIGHBOUR_READERS     # its own frame alone
 
     def __init__(self, layout: IntersectionLayout, start: SignalStart,
                  periods: Sequence[tuple[float, SignalStart]] = ()):
@@ -129,6 +130,7 @@ class FixedTimeController:
 class MaxPressureController:
     name = "maxpressure"
     acyclic = name in ACYCLIC_CONTROLLERS
+    reads_neighbours = name in NEIGHBOUR_READERS     # its own frame alone
 
     def __init__(self, layout: IntersectionLayout, spec: MaxPressureSpec = MaxPressureSpec()):
         """`spec`: the config's `maxpressure` settings (checked when the config is read)."""
@@ -181,6 +183,7 @@ class DeltaRule:
     """A reference Delta-t rule over an action set (exp2 by default; trainer.diagnose describes each)."""
 
     acyclic = False
+    reads_neighbours = False       # its own frame alone
 
     def __init__(self, layout: IntersectionLayout, rule: str, base_s: float = 4.0, per_vehicle_s: float = 2.0,
                  action_set: str = "exp2", floor_s: float = 25.0, floor_queue: int = 3):

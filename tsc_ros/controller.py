@@ -13,16 +13,19 @@ frames at hand, in that order) minus stale ones, so a plan depends on nothing bu
 offline is what runs here. It never imports torch (the RL actor is numpy;
 tests/test_controller_imports.py checks it).
 
-Topics: subscribes /<id>/detectors of its own intersection, of each neighbour (the config's
-topology, or the `neighbours` parameter) and of every other intersection the controller reads
-(an RL policy of `global` scope reads the whole corridor), publishes GreenPlan on /<id>/green_plan
+Topics: subscribes /<id>/detectors of its own intersection and of the intersections its
+controller reads (`tsc_ros.decision.watched`): for rl each neighbour (the config's topology, or
+the `neighbours` parameter) and every other intersection the policy reads (one of `global`
+scope reads the whole corridor); fixed time and MaxPressure decide from their own frame alone and
+subscribe to nothing else. It publishes GreenPlan on /<id>/green_plan
 (msgs_py.ros_codec). Frames are taken as serialized bytes (raw subscriptions) and decoded only
 when needed: the own frame when it can carry a due decision (the codec writes the boolean as the
 text ``true``, so a frame whose bytes lack it cannot be due), a neighbour's frame when the
 controller reads it while answering (its header stamp alone decides freshness). Between decisions
 the node therefore costs almost nothing.
 
-When its own frame has `decision_due`, the node answers that decision once. Neighbour frames of
+When its own frame has `decision_due`, the node answers that decision once (at once, for a
+controller that reads no other intersection). Neighbour frames of
 the same second may arrive just after the own frame (separate topics are not ordered), so it
 waits, at most `neighbour_wait_s` of wall time, until every neighbour whose topic has a publisher
 has a frame at least as recent as the own one. It answers from each neighbour's frame of the own
@@ -185,8 +188,7 @@ _PLANS: dict[tuple, tuple] = {}      # _build's time-of-day plans, by config, ne
 class NeighbourFrames(Mapping):
     """The neighbour frames a controller sees: what `given_frames(layout, controller, frames)`
     gives for the fresh watched intersections (in `watched` order), each decoded only when the
-    controller reads it, so a controller that ignores its neighbours (fixed time, MaxPressure)
-    costs no decoding."""
+    controller reads it."""
 
     def __init__(self, node: "ControllerNode", idents: list[str]):
         self._node, self._idents = node, idents
@@ -222,7 +224,8 @@ PARAMETERS = (
     Param("scenario", "", "the scenario whose fixed-time plan every controller starts from ('': the config's first)"),
     Param("begin", "", "a scenario that follows the profile (day): the window's begin HH:MM, for the "
                        "time-of-day plans of fixed time ('': the scenario's)"),
-    Param("neighbours", [], "intersections whose frames the controller reads ([]: the config's topology)"),
+    Param("neighbours", [], "this intersection's neighbours, whose frames an rl controller reads ([]: the "
+                            "config's topology)"),
     Param("stale_after_s", 2.0, "a neighbour frame further than this from the own frame's stamp counts as "
                                 "absent (simulated s)", lo=0.0, live=True),
     Param("neighbour_wait_s", 0.5, "wall s to wait for neighbours' frames of the own frame's second",

@@ -20,8 +20,9 @@ from .baselines import FixedTimeController, MaxPressureController
 
 class Controller(Protocol):
     """`plan` answers a due decision from the intersection's frame and the frames of `watched`
-    intersections. A controller that reads intersections beyond the layout's neighbours names
-    them in a `reads` attribute (an RL policy of `global` scope: every other intersection)."""
+    intersections: the layout's neighbours, unless a `reads_neighbours` attribute says False
+    (fixed time, MaxPressure: their own frame alone), and any intersections named in a `reads`
+    attribute (an RL policy of `global` scope: every other intersection)."""
 
     name: str
 
@@ -62,9 +63,12 @@ def episode_controllers(episode) -> dict[str, Controller]:
 
 
 def watched(layout: IntersectionLayout, controller: Controller) -> tuple[str, ...]:
-    """The other intersections whose frames `controller` is given: the layout's neighbours, then
-    any more it reads. The ROS controller node subscribes to exactly these."""
-    return tuple(dict.fromkeys((*layout.neighbours, *getattr(controller, "reads", ()))))
+    """The other intersections whose frames `controller` is given: the layout's neighbours if
+    it reads them (`reads_neighbours`, default True), then any more it reads. The ROS controller
+    node subscribes to exactly these and waits for nothing else; the sim node, told them
+    (its `reads` parameter), sends nothing else at decisions."""
+    neighbours = layout.neighbours if getattr(controller, "reads_neighbours", True) else ()
+    return tuple(dict.fromkeys((*neighbours, *getattr(controller, "reads", ()))))
 
 
 def given_frames(layout: IntersectionLayout, controller: Controller,

@@ -21,7 +21,7 @@ from msgs_py.messages import DetectorFrame, GreenPlan
 from sim_node.config import PARAMS_DIR
 from sim_node.layout import IntersectionLayout, Network
 from sim_node.executor import ACTUATIONS
-from sim_node.timing import ACYCLIC_CONTROLLERS
+from sim_node.timing import ACYCLIC_CONTROLLERS, NEIGHBOUR_READERS
 
 from .actions import ACTION_SETS, frame_action_mask, plan_from_action
 from .observation import ObservationSpec, build_observation, observation_spec
@@ -128,6 +128,7 @@ class RLController:
 
     name = "rl"
     acyclic = name in ACYCLIC_CONTROLLERS
+    reads_neighbours = name in NEIGHBOUR_READERS
 
     def __init__(self, layout: IntersectionLayout, policy: LoadedPolicy):
         if not isinstance(policy, LoadedPolicy):
