@@ -40,7 +40,7 @@ sys.path.insert(0, str(REPOSITORY))
 
 from sim_node.config import load_config            # noqa: E402
 from sim_node.invariants import check_state_log    # noqa: E402
-from sim_node.latency import decision_stages, stage_summary   # noqa: E402
+from sim_node.latency import decision_stages, slowest_decision, stage_summary   # noqa: E402
 from sim_node.network import load_network          # noqa: E402
 from sim_node.timing import NODE_CONTROLLERS        # noqa: E402
 from tsc_ros.rosenv import FASTDDS_PROFILE         # noqa: E402
@@ -162,10 +162,13 @@ def main(argv: list[str] | None = None) -> int:
     print(f"decisions {report['decisions']}, missed {report['missed_decisions']}, plan timeouts "
           f"{report['plan_timeouts']}, decision latency median {report['decision_latency_median_ms']:.2f} ms, "
           f"p99 {report['decision_latency_p99_ms']:.2f} ms, max {report['decision_latency_max_ms']:.2f} ms")
-    stages = stage_summary(decision_stages(timing))
+    per_decision = decision_stages(timing)
+    stages = stage_summary(per_decision)
     figures["latency_stages_ms"] = {stage: {"median": median, "p99": p99} for stage, (median, p99) in stages.items()}
+    figures["slowest_decision_ms"] = slowest = slowest_decision(per_decision)
     print("where the decision latency went (sim_node.latency), median / p99 ms: " + ", ".join(
         f"{stage} {median:.2f} / {p99:.2f}" for stage, (median, p99) in stages.items()))
+    print("the slowest decision, by stage (ms): " + ", ".join(f"{stage} {v:.2f}" for stage, v in slowest.items()))
     p99 = report["decision_latency_p99_ms"]
     if offline:
         ratio = figures["ratio_sim_node_to_offline"]

@@ -46,7 +46,7 @@ import time
 from pathlib import Path
 
 from sim_node.config import load_config
-from sim_node.latency import STAGES, decision_stages, stage_summary
+from sim_node.latency import STAGES, decision_stages, slowest_decision, stage_summary
 from sim_node.metrics import METRIC_KEYS
 from sim_node.network import load_network
 from sim_node.timing import NODE_CONTROLLERS, run_actuation
@@ -94,6 +94,7 @@ def ros_run(spec: EpisodeSpec, policy: str | None, out_dir: Path, k: int, record
     if not record:
         stages = decision_stages(timing)
         result["stages_ms"], result["staged_decisions"] = stage_summary(stages), stages["total"].size
+        result["slowest_ms"] = slowest_decision(stages)
     return result
 
 
@@ -187,6 +188,11 @@ def main(argv: list[str] | None = None) -> int:
         stages = report["stages_ms"]
         print(f"{k:<5} " + " ".join(f"{stages[s][0]:>7.2f} / {stages[s][1]:>5.2f}" if s in stages else f"{'-':>15}"
                                     for s in STAGES) + f" {report['staged_decisions']:>9}")
+    print("the slowest decision of each run, by stage (ms):")
+    print(f"{'run':<5} " + " ".join(f"{stage:>9}" for stage in STAGES))
+    for k, report in enumerate(ros):
+        slowest = report["slowest_ms"]
+        print(f"{k:<5} " + " ".join(f"{slowest[s]:>9.2f}" if s in slowest else f"{'-':>9}" for s in STAGES))
     if recorded:
         print(f"{'run':<5} {'ROS sim s/wall s':>17} {'with --record':>14} {'ratio':>6}")
         overheads = []

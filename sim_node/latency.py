@@ -85,3 +85,12 @@ def decision_stages(directory: str | Path) -> dict[str, np.ndarray]:
 def stage_summary(stages: dict[str, np.ndarray]) -> dict[str, tuple[float, float]]:
     """Each stage of `decision_stages` with decisions in it: (median, p99) in ms."""
     return {stage: (float(np.median(v)), float(np.percentile(v, 99))) for stage, v in stages.items() if v.size}
+
+
+def slowest_decision(stages: dict[str, np.ndarray]) -> dict[str, float]:
+    """The stages of `decision_stages`'s slowest decision (the largest total), in ms: where an
+    outlier's time went. Empty when there is no decision."""
+    if not stages["total"].size:
+        return {}
+    k = int(np.argmax(stages["total"]))
+    return {stage: float(v[k]) for stage, v in stages.items()}

@@ -12,7 +12,7 @@ import yaml
 from bringup_helpers import finish, read_report, start_bringup
 from rosproc import start_ros_process
 from sim_node.config import PARAMS_DIR
-from sim_node.latency import decision_stages, stage_summary
+from sim_node.latency import decision_stages, slowest_decision, stage_summary
 from sim_node.metrics import METRIC_KEYS
 
 SUMMARY_KEYS = {"scenario", "controller", "seeds", "per_seed", *METRIC_KEYS,
@@ -101,6 +101,9 @@ def test_bringup_lockstep_run_publishes_plans_and_reports_every_key(tmp_path, ro
     median_ms, p99_ms = stage_summary(stages)["total"]
     assert abs(median_ms - report["decision_latency_median_ms"]) < 0.01     # logged to the microsecond
     assert abs(p99_ms - report["decision_latency_p99_ms"]) < 0.01
+    slowest = slowest_decision(stages)       # where an outlier's time went
+    assert abs(slowest["total"] - report["decision_latency_max_ms"]) < 0.01
+    assert abs(slowest["deliver"] + slowest["answer"] + slowest["take"] - slowest["total"]) < 1e-6
     out = bringup.stdout()
     for node in ("sim_node", *(f"int{k}/controller" for k in range(1, 6))):
         assert f"[{node}] " in out, f"no line prefixed with {node}:\n{out}"
