@@ -127,7 +127,8 @@ def main(argv: list[str] | None = None) -> int:
             plan_pubs[ident].publish(msg)
             sent[kind] = sent.get(kind, 0) + 1
 
-    # a controller also reads its neighbours' frames (the sim node's handshake counts on it)
+    # an rl controller also reads its neighbours' frames (the sim node's handshake counts on it in an
+    # rl run; in a fixed-time one they are more subscriptions than it waits for, which it accepts)
     neighbours = {n for i in answer_ids for n in network.layouts[i].neighbours}
     for ident in sorted(set(plan_ids) | set(frame_ids) | neighbours):
         node.create_subscription(DiagnosticArray, detectors_topic(ident),
