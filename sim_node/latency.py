@@ -9,8 +9,8 @@ writes one line per decision it handles, so the latency splits into three stages
 
 - deliver: `sent_s` -> `received_s`, from the sim node's publish to the controller's callback
   for that frame (DDS, the controller process waking up, its executor);
-- answer: `received_s` -> `published_s`, the controller's own work (decoding, waiting for the
-  neighbours' frames of that second, the plan, encoding it), up to its publish call;
+- answer: `received_s` -> `published_s`, the controller's own work (decoding, for rl waiting for
+  the neighbours' frames of that second, the plan, encoding it), up to its publish call;
 - take: `published_s` -> `taken_s`, from that call (DDS, the sim node busy simulating) until the
   sim node's executor runs the plan's callback (lockstep takes plans between two simulated
   seconds). The sim node records `sent_s` just before publishing the frame, so no stage is

@@ -56,10 +56,12 @@ Frames go out as the codec's serialized bytes (`serialize_detector_frame`, the c
 `encode_detector_frame` without building rclpy messages), the frames nobody has to answer first.
 With ``frames: decisions`` (lockstep only) they go out only at the seconds at which some decision
 is due, and only the frames the due intersections' controllers read: a controller reads its own
-frame and its neighbours' frames of its due second and nothing else (tsc_ros.controller), so the
-run stays identical to the offline one, which builds only those frames. What each controller
-reads is its config neighbours plus what the `reads` parameter adds (bringup sets it from the
-controllers it starts: an rl policy of global scope reads every intersection); the handshake
+frame of its due second and, for rl, its neighbours' frames of that second, and nothing else
+(tsc_ros.controller), so the run stays identical to the offline one, which builds only those
+frames. What each controller reads is what the `reads` parameter says, and for an intersection
+it does not list what the run's controller kind reads (sim_node.parameters.reads_by_intersection:
+fixed time and MaxPressure their own frame alone; bringup sets it from the controllers it
+starts: an rl policy of global scope reads every intersection); the handshake
 waits for exactly those subscriptions, so a frame sent is a frame its readers get. /clock then goes out with them: the simulated
 time of the nodes moves from one due second to the next (nothing in them acts in between; their
 timers run on the steady clock). The report counts the frames published (`frames_published`).

@@ -9,7 +9,7 @@ environment and the ROS sim node all drive it through the same three calls:
     frames = sim.advance()                 # one second on; frames at the new second
 
 `frames` is a `Frames` mapping: a frame is built when it is first read (most seconds nobody
-reads most of them: offline, only a due decision's frame and its neighbours' are), and
+reads most of them: offline, only a due decision's frame and, for rl, its neighbours' are), and
 `frames.decision_due(id)` answers without building one. Frames belong to their second: reading
 one that was not built before the simulation moved on is an error, never a newer frame.
 

@@ -256,7 +256,8 @@ def _transition(callback):
 
 
 class ControllerNode(LifecycleNode):
-    """Answers the decisions of one intersection from its own and its neighbours' frames."""
+    """Answers the decisions of one intersection from its own frame and the frames of the
+    intersections its controller reads (an rl policy: its neighbours')."""
 
     def __init__(self, **node_options):
         super().__init__("controller", **node_options)
