@@ -121,6 +121,7 @@ from sim_node.metrics import summarize
 from sim_node.parameters import SIM_PARAMETERS, parse_reads, reads_by_intersection
 from sim_node.ros_params import add_live_callback, declare
 from sim_node.ros_teardown import close_node
+from sim_node.threads import EVENT_THREAD_PREFIX, move_threads, other_cpus
 from sim_node.timing import parse_actuation
 
 _HANDSHAKE_POLL_S = 0.02
@@ -201,6 +202,27 @@ class SimNode(Node):
         # returns to Python after each); these futures say when to come back
         self._answered = Future()
         self._never = Future()
+        if self.params["move_dds_timer"]:
+            self._move_dds_timer()
+
+    def _move_dds_timer(self) -> None:
+        """The DDS timer thread off the node's CPUs (sim_node.threads); the node's participant,
+        and with it the thread, exists once the node does. Logged, never fatal: it is about speed."""
+        log, cpus = self.get_logger(), other_cpus()
+        if not cpus:
+            log.info("move_dds_timer: the node runs on every CPU; the DDS timer thread stays with it")
+            return
+        try:
+            moved = move_threads(EVENT_THREAD_PREFIX, cpus)
+        except OSError as error:
+            log.warning(f"move_dds_timer: cannot move the DDS timer thread to CPU "
+                        f"{', '.join(map(str, sorted(cpus)))}: {error}")
+            return
+        if moved:
+            log.info(f"DDS timer thread on CPU {', '.join(map(str, sorted(cpus)))}")
+        else:
+            log.warning(f"move_dds_timer: no thread named {EVENT_THREAD_PREFIX}* in this process (another "
+                        "middleware?): nothing moved")
 
     # -- parameters ----------------------------------------------------------------------
     def _read_settings(self) -> SimNodeSettings:

@@ -127,6 +127,9 @@ SIM_PARAMETERS = (
     Param("timing_log", "", "one line per decision answered: intersection, decision id, when its due frame "
                             "went out and when the plan was taken (sim_node.latency; '': none)"),
     Param("recorder", False, "wait in the handshake for a recorder (tsc_ros.recorder) on every topic too"),
+    Param("move_dds_timer", False, "move the DDS middleware's timer thread off the CPUs the node is pinned to, "
+          "onto the machine's others (sim_node.threads: there its wake-ups do not preempt the simulation); "
+          "bringup sets it when it pins the node to a CPU of its own"),
 )
 
 

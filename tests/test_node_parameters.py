@@ -2,8 +2,11 @@
 services: every parameter listed answers get (what `ros2 param dump` does), a live parameter
 takes effect, a restart-only one is refused with a reason, integers are taken for floats, and a
 bad value at start-up exits 2 with one line naming the parameter."""
+import os
 import subprocess
 import sys
+import threading
+from pathlib import Path
 
 import pytest
 import rclpy
@@ -16,6 +19,7 @@ from rclpy.parameter_client import AsyncParameterClient
 from rosproc import REPOSITORY_ROOT
 from sim_node.parameters import SIM_PARAMETERS
 from sim_node.node import SimNode
+from sim_node.threads import EVENT_THREAD_PREFIX
 from tsc_ros.controller import PARAMETERS as CONTROLLER_PARAMETERS
 from tsc_ros.controller import ControllerNode
 from tsc_ros.rl_controller import DEFAULT_POLICY_DIR
@@ -116,6 +120,35 @@ def test_sim_node_parameters_dump_completely_and_rate_and_reads_are_live(ros):
     assert not result.successful and "reads" in result.reason and node._reads["int3"] == {"int2", "int4"}
 
 
+def test_a_pinned_sim_node_moves_its_dds_timer_thread_to_the_other_cpus(ros):
+    """move_dds_timer: a sim node pinned to one CPU (as bringup pins it) moves its Fast DDS timer
+    thread (dds.ev.*) to the machine's other CPUs, and no other thread."""
+    allowed = os.sched_getaffinity(0)
+    own = min(allowed)
+
+    def affinities() -> dict[int, tuple[str, set[int]]]:
+        tasks = Path("/proc/self/task")
+        return {int(t.name): ((t / "comm").read_text().strip(), os.sched_getaffinity(int(t.name)))
+                for t in tasks.iterdir()}
+
+    before = affinities()
+    os.sched_setaffinity(0, {own})          # this thread builds the node: pinned, as bringup pins it
+    try:
+        ros(SimNode, "-p", "duration:=60", "-p", "move_dds_timer:=true")
+        after = affinities()
+        timers = {tid for tid, (name, _) in after.items() if name.startswith(EVENT_THREAD_PREFIX)}
+        assert timers
+        # on one CPU there is nowhere else to go
+        assert all(after[tid][1] == (allowed - {own} or allowed) for tid in timers)
+        others = {tid for tid in after if tid not in timers and tid in before and tid != threading.get_native_id()}
+        assert all(after[tid][1] == before[tid][1] for tid in others)
+    finally:
+        os.sched_setaffinity(0, allowed)
+        for tid, (name, _) in affinities().items():       # the pytest process's threads as they were
+            if name.startswith(EVENT_THREAD_PREFIX):
+                os.sched_setaffinity(tid, allowed)
+
+
 @pytest.mark.parametrize("module,override,name", [
     ("tsc_ros.controller", "stale_after_s:=-1", "stale_after_s"),
     ("tsc_ros.controller", "controller:=3", "controller"),
@@ -127,6 +160,7 @@ def test_sim_node_parameters_dump_completely_and_rate_and_reads_are_live(ros):
     ("sim_node", "reads:=int1=int9", "reads"),                  # not an intersection of the corridor
     ("sim_node", "reads:=int1", "reads"),
     ("sim_node", "timing_log:=/nonexistent/sim_node.txt", "timing_log"),
+    ("sim_node", "move_dds_timer:=1", "move_dds_timer"),
     ("tsc_ros.controller", "timing_log:=/nonexistent/controller_int3.txt", "timing_log"),
     # a controller started by hand runs a policy only with the actuation it was trained with
     ("tsc_ros.controller", "intersection:=int3 -p controller:=rl -p policy:=params/policies/corridor_mappo_scratch",

@@ -23,7 +23,9 @@ This module owns starting, watching and stopping the processes of a run. In orde
    Each child's output lines are printed prefixed with its node name. With two or more CPUs
    (``--pin``, the default) the sim node gets the first one to itself and the controllers share
    the others: every frame it publishes wakes the controllers, and on a shared CPU those
-   wake-ups preempt it (measured: lockstep about 1.5x faster pinned on a 2-CPU machine).
+   wake-ups preempt it (measured: lockstep about 1.5x faster pinned on a 2-CPU machine). The
+   sim node's DDS timer thread, which each of its publishes wakes too, goes to the controllers'
+   CPUs (its `move_dds_timer` parameter, sim_node.threads).
    ``--controllers-per-process N`` runs the controller nodes of N intersections (in the
    config's order) in one process (``tsc_ros.controller --namespaces``): each is still its own
    node with its own parameters, lifecycle and topics, but a frame read by several of them
@@ -240,9 +242,10 @@ def timing_log_path(directory: str | None, name: str) -> str:
     return str(Path(directory).resolve() / f"{name}.txt") if directory else ""
 
 
-def node_parameters(plan: RunPlan, report: Path, network_file: Path) -> dict:
+def node_parameters(plan: RunPlan, report: Path, network_file: Path, pinned: bool = False) -> dict:
     """The ros__parameters YAML content for every node of the run; the controllers read the
-    network from `network_file` (sim_node.layout), not from SUMO."""
+    network from `network_file` (sim_node.layout), not from SUMO; `pinned`: the sim node gets a
+    CPU of its own, and moves its DDS timer thread off it (`move_dds_timer`)."""
     args = plan.args
     sim = {"config": str(plan.config), "controller": plan.controller, "policy": str(plan.policy or ""),
            "actuation": ",".join(plan.actuation),
@@ -253,7 +256,7 @@ def node_parameters(plan: RunPlan, report: Path, network_file: Path) -> dict:
            "figures_period_s": args.figures_period, "report": str(report),
            "state_log": str(Path(args.state_log).resolve()) if args.state_log else "",
            "fcd_output": str(Path(args.fcd).resolve()) if args.fcd else "", "recorder": bool(args.record),
-           "timing_log": timing_log_path(args.timing_log, "sim_node")}
+           "timing_log": timing_log_path(args.timing_log, "sim_node"), "move_dds_timer": pinned}
     params = {"/sim_node": {"ros__parameters": sim}}
     if args.record:
         params["/recorder"] = {"ros__parameters": {
@@ -482,7 +485,9 @@ def main(argv: list[str] | None = None) -> int:
         report.unlink()      # a stale report must not pass for this run's
     network_file = write_network(plan.network, run_dir / "network.json")
     params_file = run_dir / "params.yaml"
-    params_file.write_text(yaml.safe_dump(node_parameters(plan, report, network_file), sort_keys=False))
+    cpus = sorted(os.sched_getaffinity(0))
+    pinned = args.pin and len(cpus) >= 2
+    params_file.write_text(yaml.safe_dump(node_parameters(plan, report, network_file, pinned), sort_keys=False))
 
     # bringup itself is on the graph too: the lifecycle manager of the controllers
     apply_ros_environment(int(env["ROS_DOMAIN_ID"]))
@@ -504,15 +509,15 @@ def main(argv: list[str] | None = None) -> int:
     recorder = (Child("recorder", [python, "-m", "tsc_ros.recorder", "--ros-args", "--params-file", str(params_file)])
                 if args.record else None)
     helpers = [recorder] if recorder else []
-    cpus = sorted(os.sched_getaffinity(0))
-    if args.pin and len(cpus) >= 2:
+    if pinned:
         # Every frame the sim node publishes wakes the controllers that read it; sharing its CPU
         # with them, the sim node loses about as much time to their wake-ups as it spends
         # simulating. On a CPU of its own it only ever waits for a plan it asked for.
         sim.cpus = {cpus[0]}
         for child in (*controllers, *helpers):
             child.cpus = set(cpus[1:])
-        bringup.say(f"sim_node on CPU {cpus[0]}, controllers on CPU {', '.join(map(str, cpus[1:]))}")
+        bringup.say(f"sim_node on CPU {cpus[0]}, controllers and the sim node's DDS timer thread on CPU "
+                    f"{', '.join(map(str, cpus[1:]))}")
     try:
         for child, idents in groups:
             for ident in idents:
