@@ -4,8 +4,8 @@ Bringup pins the sim node to a CPU of its own (tsc_ros.bringup, `--pin`), and ev
 process starts inherits it, the middleware's among them. Fast DDS wakes its timer thread
 (``dds.ev.<participant>``) for every reliable sample the node publishes, once per matched reader,
 and on the node's own CPU each wake-up preempts the simulation. The sim node's `move_dds_timer`
-parameter moves that thread to the machine's other CPUs (bringup sets it when it pins the node:
-the controllers' CPUs); the threads that receive plans stay with the node, so a plan is still
+parameter moves that thread to the machine's other CPUs (bringup sets it when it pins the node;
+on a 2-CPU machine that is the controllers' CPU); the threads that receive plans stay with the node, so a plan is still
 taken on its CPU.
 docs/speed.md, "The sim node's DDS timer thread", has what it buys. Linux (/proc).
 """

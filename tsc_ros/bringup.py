@@ -24,8 +24,9 @@ This module owns starting, watching and stopping the processes of a run. In orde
    (``--pin``, the default) the sim node gets the first one to itself and the controllers share
    the others: every frame it publishes wakes the controllers, and on a shared CPU those
    wake-ups preempt it (measured: lockstep about 1.5x faster pinned on a 2-CPU machine). The
-   sim node's DDS timer thread, which each of its publishes wakes too, goes to the controllers'
-   CPUs (its `move_dds_timer` parameter, sim_node.threads).
+   sim node's DDS timer thread, which each of its publishes wakes too, leaves its CPU for the
+   machine's others (its `move_dds_timer` parameter, sim_node.threads; on a 2-CPU machine the
+   controllers' one).
    ``--controllers-per-process N`` runs the controller nodes of N intersections (in the
    config's order) in one process (``tsc_ros.controller --namespaces``): each is still its own
    node with its own parameters, lifecycle and topics, but a frame read by several of them
@@ -516,7 +517,7 @@ def main(argv: list[str] | None = None) -> int:
         sim.cpus = {cpus[0]}
         for child in (*controllers, *helpers):
             child.cpus = set(cpus[1:])
-        bringup.say(f"sim_node on CPU {cpus[0]}, controllers and the sim node's DDS timer thread on CPU "
+        bringup.say(f"sim_node on CPU {cpus[0]} (its DDS timer thread off it), controllers on CPU "
                     f"{', '.join(map(str, cpus[1:]))}")
     try:
         for child, idents in groups:
