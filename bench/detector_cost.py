@@ -1,6 +1,6 @@
 """What reading the detectors costs, per detector model and read pattern, against a bare loop.
 
-    python bench/detector_cost.py [--config corridor.yaml] [--duration 1200] [--repeats 3]
+    python bench/detector_cost.py [--config corridor.yaml] [--duration 1200] [--repeats 3] [--split]
 
 Every run is bench/sim_speed.py's bare loop (SUMO runs the fixed-time plan as its own static
 programs, so every run moves the same traffic) plus one way of reading what a frame carries
@@ -28,6 +28,16 @@ outgoing lane: vehicles within range) at the seconds a read pattern reads:
   - `every_second`: every intersection every second (a training rollout's reward, the ROS sim
     node's frames by default).
 
+With `--split`, what SUMO itself spends on each kind of the `sumo` model's detectors instead,
+nothing read: the bare loop plus only the lane-area detectors over the incoming stretches
+(`in:`), only those over the outgoing lanes (`out:`), only the stop-line loops (`stop:`), only
+the presence zones of local actuation `presence` (`zone:`, in the net when a run actuates with
+it, the shipped recipe's), the stretches with SUMO's jam detection off (`jamThreshold` and
+`timeThreshold` out of reach: whether that part of the detectors' work is what costs), and all
+of them (without the zones, with them, and with them and jam detection off). Printed per case: the stepping loop's CPU time over the
+bare loop's (median of the paired runs) and the ceiling it puts on the core / bare ratio, 1 /
+(1 + that): the core pays at least its detectors.
+
 Runs alternate (bare, then each model and pattern, per repeat) so machine load hits them alike.
 Printed: simulated s per CPU-s of this process (median over repeats) and each run's ratio to
 the bare run of its repeat (median of the paired ratios), against the speed issue's 0.9 for the
@@ -52,6 +62,13 @@ from sim_speed import scenario_bench, static_programs    # bench/ is on sys.path
 
 CORE_TARGET = 0.9
 MODELS = ("sumo", "lanes", "loops+lanes", "context")
+# --split: the `sumo` model's detectors by kind (the id prefixes of write_detectors), none read
+SPLIT = {"stretches (in:)": ("in:",), "outgoing (out:)": ("out:",), "stop-line loops (stop:)": ("stop:",),
+         "presence zones (zone:)": ("zone:",), "stretches, jam detection off": ("in:", "nojam"),
+         "all but the zones (fixed time's net)": ("in:", "out:", "stop:"),
+         "all (the shipped recipe's net)": ("in:", "out:", "stop:", "zone:"),
+         "all, jam detection off": ("in:", "out:", "stop:", "zone:", "nojam")}
+_NO_JAMS = ' jamThreshold="1e9" timeThreshold="1e9"/>'
 PATTERNS = ("decisions", "every_second")
 _CTX_VARS = (libsumo.constants.VAR_LANE_ID, libsumo.constants.VAR_LANEPOSITION,
              libsumo.constants.VAR_LENGTH, libsumo.constants.VAR_SPEED)
@@ -189,7 +206,22 @@ class ContextModel(LanesModel):
         return total
 
 
-def run(network, demand, plan, model: str | None, pattern: str | None, reads, seed: int) -> tuple[float, int]:
+def write_kinds(network, kinds: tuple[str, ...], path: Path) -> Path:
+    """The `sumo` model's detectors of the id prefixes in `kinds` (presence zones included), with
+    "nojam" in `kinds` their jam detection out of reach."""
+    cfg = network.config.detectors
+    rows = write_detectors(network, cfg.range_m, path, cfg.presence_m).read_text().splitlines()[1:-1]
+    kept = [r for r in rows if any(f'id="{k}' in r for k in kinds if k != "nojam")]
+    if "nojam" in kinds:
+        kept = [r.replace("/>", _NO_JAMS) for r in kept]
+    path.write_text("\n".join(["<additional>", *kept, "</additional>"]) + "\n")
+    return path
+
+
+def run(network, demand, plan, model: str | None, pattern: str | None, reads, seed: int,
+        kinds: tuple[str, ...] = ()) -> tuple[float, int]:
+    """(simulated s per CPU-s from SUMO's start to its close, vehicles read); `kinds`: the
+    bare loop plus those of the `sumo` model's detectors (write_kinds), nothing read."""
     work = Path(tempfile.mkdtemp(prefix="bench-detectors-"))
     routes = write_routes(network, demand, work / "routes.rou.xml")
     additional = [str(static_programs(network, plan, work / "programs.add.xml"))]
@@ -197,6 +229,8 @@ def run(network, demand, plan, model: str | None, pattern: str | None, reads, se
         additional.append(str(write_detectors(network, network.config.detectors.range_m, work / "detectors.add.xml")))
     elif model == "loops+lanes":
         additional.append(str(write_loops(network, work / "loops.add.xml")))
+    elif kinds:
+        additional.append(str(write_kinds(network, kinds, work / "kinds.add.xml")))
     began = time.process_time()
     libsumo.start([str(SUMO_BIN / "sumo"), "--net-file", str(network.net_file), "--route-files", str(routes),
                    "--additional-files", ",".join(additional), "--step-length", "1", "--begin", "0",
@@ -218,8 +252,33 @@ def run(network, demand, plan, model: str | None, pattern: str | None, reads, se
     return demand.duration_s / (time.process_time() - began), seen
 
 
+def split(args, cfg, network, demand, plan) -> None:
+    """--split: the `sumo` model's detectors by kind, each alone in the bare loop, nothing read."""
+    cases = {"bare": (), **SPLIT}
+    speed = {name: [] for name in cases}
+    for k in range(args.repeats):
+        for name, kinds in cases.items():
+            speed[name].append(run(network, demand, plan, None, None, {}, seed=k, kinds=kinds)[0])
+    counts = {name: len(write_kinds(network, kinds, Path(tempfile.mkdtemp()) / "k.add.xml").read_text().splitlines()) - 2
+              for name, kinds in SPLIT.items()}
+    print(f"{cfg.name}, scenario {args.scenario}, {args.duration} simulated s, {args.repeats} alternating repeats; "
+          f"SUMO's detectors by kind, nothing read")
+    print(f"{'detectors in the net':<38} {'how many':>8} {'sim-s per CPU-s':>15} {'CPU over bare':>14} "
+          f"{'ceiling on core / bare':>23}")
+    bare = speed["bare"]
+    print(f"{'none (the bare loop)':<38} {0:8d} {statistics.median(bare):15.0f}")
+    for name in SPLIT:
+        extra = statistics.median(b / a - 1.0 for a, b in zip(speed[name], bare))
+        print(f"{name:<38} {counts[name]:8d} {statistics.median(speed[name]):15.0f} {extra * 100:13.1f}% "
+              f"{1.0 / (1.0 + extra):23.3f}")
+    print(f"(the core's target: >= {CORE_TARGET} of the bare loop; the core runs fixed time's net)")
+
+
 def main() -> None:
-    args, cfg, network, demand, plan = scenario_bench(__doc__, 1200)
+    args, cfg, network, demand, plan = scenario_bench(__doc__, 1200, extra=[(("--split",), {"action": "store_true"})])
+    if args.split:
+        split(args, cfg, network, demand, plan)
+        return
     reads = due_reads(network, demand, plan)
     cases = [(None, None)] + [(m, p) for m in MODELS for p in PATTERNS]
     speed = {case: [] for case in cases}

@@ -97,14 +97,17 @@ def bare_run(network, demand, plan, seed: int, detectors: bool = False) -> float
     return _speed(demand.duration_s, start), vehicles, outside + time.process_time() - closing
 
 
-def scenario_bench(doc: str, duration_s: int):
+def scenario_bench(doc: str, duration_s: int, extra: tuple = ()):
     """The options of a bench over one scenario's fixed-time plan (--config, --scenario,
-    --duration, --repeats), parsed, and what they name: (args, cfg, network, demand, plan)."""
+    --duration, --repeats, and the bench's own `extra`: (names, keywords) of add_argument),
+    parsed, and what they name: (args, cfg, network, demand, plan)."""
     ap = argparse.ArgumentParser(description=doc.split("\n\n")[0])
     ap.add_argument("--config", default="corridor.yaml")
     ap.add_argument("--scenario", default="peak")
     ap.add_argument("--duration", type=int, default=duration_s)
     ap.add_argument("--repeats", type=int, default=3)
+    for names, keywords in extra:
+        ap.add_argument(*names, **keywords)
     args = ap.parse_args()
     cfg = load_config(args.config)
     network = load_network(cfg)

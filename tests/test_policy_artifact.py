@@ -101,6 +101,30 @@ def test_mixed_agent_batch_matches_per_agent_rows(artifact):
         np.testing.assert_allclose(batch[row], numpy_actor.logits(obs[row], int(agent)))
 
 
+def test_one_observation_gives_the_bits_of_a_batch_of_one(artifact):
+    """A single observation (a controller's decision) is checked in Python, not through the
+    batch path's numpy calls; its logits are those of the batch of one, bit for bit, and it is
+    refused as the batch path refuses."""
+    numpy_actor, _ = load_artifact(artifact[0])
+    rng = np.random.default_rng(2)
+    for agent in range(len(INTERSECTIONS)):
+        obs = random_observation(rng, agent)
+        batch = numpy_actor.logits(obs[None, :], np.array([agent]))[0]
+        assert numpy_actor.logits(obs, agent).tobytes() == batch.tobytes()
+        assert numpy_actor.logits(obs, np.int64(agent)).tobytes() == batch.tobytes()
+        assert numpy_actor.logits(list(obs), agent).tobytes() == batch.tobytes()
+    for bad in (-1, len(INTERSECTIONS)):
+        with pytest.raises(ValueError, match=f"agent_index {bad} outside 0..{len(INTERSECTIONS) - 1}"):
+            numpy_actor.logits(np.zeros(OBS_DIM), bad)
+    for bad in (True, 1.0):
+        with pytest.raises(ValueError, match="agent_index must be an integer"):
+            numpy_actor.logits(np.zeros(OBS_DIM), bad)
+    obs = np.zeros(OBS_DIM)
+    obs[3] = np.inf
+    with pytest.raises(ValueError, match="NaN or infinite"):
+        numpy_actor.logits(obs, 0)
+
+
 def test_round_trip_keeps_weights_and_manifest(artifact):
     directory, actor = artifact
     _, manifest = load_artifact(directory)

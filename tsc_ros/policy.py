@@ -188,6 +188,14 @@ class NumpyActor:
         a wrong length (pad first), an unknown agent index or a non-finite observation.
         """
         obs = np.asarray(obs, dtype=np.float64)
+        if obs.ndim == 1 and obs.shape[0] == self.obs_dim and _is_int(agent_index):
+            # one observation (a controller's decision): the same checks in Python, a handful of
+            # numpy calls fewer; the same arithmetic as a batch of one, so the same logits
+            if not 0 <= agent_index < self.n_agents:
+                raise ValueError(f"agent_index {agent_index!r} outside 0..{self.n_agents - 1}")
+            if not np.isfinite(obs).all():
+                raise ValueError("observation holds NaN or infinite values")
+            return self.forward(obs[None, :], np.array((agent_index,)))[0]
         single = obs.ndim == 1
         obs = np.atleast_2d(obs)
         if obs.ndim != 2 or obs.shape[1] != self.obs_dim:
