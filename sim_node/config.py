@@ -9,7 +9,8 @@ Two kinds of network share one schema (`network.kind`):
 - `generated`: an east-west arterial built by netconvert from the `intersections` list;
 - `sumo`: the user's own `.net.xml` plus route files (or a `.sumocfg` naming them and the
   simulated window); phases come from the net's TLS programs, and every traffic light of the net
-  is an intersection unless `intersections` lists some.
+  whose program has 2 or more green phases is an intersection unless `intersections` lists some
+  (the others run their own programs: `CorridorConfig.uncontrolled`).
 
 A route-file net needs no `demand:` block: its one scenario, `routes`, is the window
 `simulation.begin_s`..`end_s` (or the `.sumocfg`'s) of the user's own traffic.
@@ -243,6 +244,9 @@ class CorridorConfig:
     config_hash: str     # of what a trained policy depends on: network, phases, signal, detectors
     text_hash: str       # of the whole file
     signal_given: bool = True   # signal: set in the file (a user's net: instead of its programs' intergreens)
+    # a user's net without an `intersections` list: its traffic lights that are not intersections
+    # (programs with fewer than 2 green phases), in file order; SUMO runs their own programs
+    uncontrolled: tuple[str, ...] = ()
 
     @property
     def ids(self) -> tuple[str, ...]:
@@ -395,7 +399,7 @@ def load_config(path: str | Path) -> CorridorConfig:
     name = top.get("name", top.text, default=path.stem)
     signal = _read_signal(top.sub("signal"))
     network, window = _read_network(top.sub("network", required=True), path)
-    intersections = _read_intersections(top, network)
+    intersections, uncontrolled = _read_intersections(top, network)
     names: dict[str, str] = {}
     for spec in intersections:
         other = names.setdefault(ros_name(spec.id), spec.id)
@@ -424,7 +428,7 @@ def load_config(path: str | Path) -> CorridorConfig:
         structure.update(b"signal: configured intergreens")
     return CorridorConfig(path, name, network, intersections, signal, detectors, demand, fixed, sim,
                           reward, maxpressure, structure.hexdigest()[:16], hashlib.sha256(text.encode()).hexdigest()[:16],
-                          signal_given)
+                          signal_given, uncontrolled)
 
 
 def _read_reward(s: _Section) -> RewardSpec:
@@ -541,18 +545,64 @@ def _read_sumocfg(s: _Section, path: Path) -> tuple[Path, tuple[Path, ...], tupl
     return net_file, routes, (seconds("begin"), seconds("end"))
 
 
-def net_traffic_lights(net_file: Path) -> tuple[str, ...]:
-    """The ids of the road traffic lights a `.net.xml` (or `.net.xml.gz`) defines programs for, in
-    file order, read without SUMO."""
+CLEARANCE_MAX_S = 6     # a program step with greens, no yellow, that only ends movements of the
+                        # step before it and lasts at most this long is an intergreen, not a phase
+
+
+def program_state(state: str) -> str:
+    """A program step's signal state with SUMO's other letters as the executor reads them: `s`
+    (stop), `o` and `u` (off, red-yellow) as red, `O` (off, no signal) as green."""
+    return state.replace("s", "r").replace("o", "r").replace("O", "G").replace("u", "r")
+
+
+def green_links(state: str) -> set[int]:
+    """The link indices a signal state shows green (priority or not)."""
+    return {i for i, c in enumerate(state) if c in "Gg"}
+
+
+def program_green_steps(steps: list[tuple[str, float]]) -> list[int]:
+    """The indices of the green phases of a traffic-light program given as its steps' (state,
+    duration), states as `program_state` gives them. A step is an intergreen step when it shows
+    yellow, shows no green, or is a short clearance (no yellow, at most CLEARANCE_MAX_S, its greens
+    a strict subset of the step before: it only ends movements); every other step is a green
+    phase."""
+    n = len(steps)
+
+    def is_green(k: int) -> bool:
+        state, duration = steps[k]
+        if "y" in state.lower() or not green_links(state):
+            return False
+        return not (duration <= CLEARANCE_MAX_S and green_links(state) < green_links(steps[(k - 1) % n][0]))
+
+    return [k for k in range(n) if is_green(k)]
+
+
+def net_programs(net_file: Path) -> dict[str, list[tuple[str, float]]]:
+    """The road traffic lights a `.net.xml` (or `.net.xml.gz`) defines programs for, in file
+    order, each with the steps (state as `program_state` gives it, duration) of the program SUMO
+    runs, its last one; read without SUMO."""
     opener = gzip.open if net_file.suffix == ".gz" else open
-    ids: dict[str, None] = {}
+    programs: dict[str, list[tuple[str, float]]] = {}
     with opener(net_file, "rb") as handle:
         for _, elem in ET.iterparse(handle, events=("end",)):
             if elem.tag == "tlLogic" and elem.get("id") and not elem.get("type", "").startswith("rail"):
-                ids.setdefault(elem.get("id"), None)      # rail signals and crossings are no intersections
+                # rail signals and crossings are no intersections
+                programs[elem.get("id")] = [(program_state(p.get("state", "")), float(p.get("duration", 0)))
+                                            for p in elem.iter("phase")]
             if elem.tag not in ("phase", "param"):
                 elem.clear()
-    return tuple(ids)
+    return programs
+
+
+def uncontrolled_note(cfg: "CorridorConfig") -> str | None:
+    """The line the command-line tools print when the net has traffic lights that are not
+    intersections (`CorridorConfig.uncontrolled`), else None."""
+    if not cfg.uncontrolled:
+        return None
+    shown = ", ".join(cfg.uncontrolled[:12]) + (f", ... ({len(cfg.uncontrolled)} in all)"
+                                                if len(cfg.uncontrolled) > 12 else "")
+    return (f"{cfg.path.name}: {len(cfg.uncontrolled)} of the net's traffic lights run their own programs, "
+            f"uncontrolled (fewer than 2 green phases: no green to choose): {shown}")
 
 
 def _read_phase(s: _Section, default_gmin: int, default_gmax: int) -> PhaseSpec:
@@ -579,7 +629,9 @@ def _read_phase(s: _Section, default_gmin: int, default_gmax: int) -> PhaseSpec:
     return out
 
 
-def _read_intersections(top: _Section, network) -> tuple[IntersectionSpec, ...]:
+def _read_intersections(top: _Section, network) -> tuple[tuple[IntersectionSpec, ...], tuple[str, ...]]:
+    """The intersections, and the traffic lights of a user's net that are not among them when
+    the config lists none (`CorridorConfig.uncontrolled`)."""
     plans_section = top.sub("phase_plans")
     plans_raw = plans_section.raw
     plans_section.used.update(plans_raw)
@@ -591,10 +643,19 @@ def _read_intersections(top: _Section, network) -> tuple[IntersectionSpec, ...]:
     raw = top.raw.get("intersections")
     if raw is None and isinstance(network, GridNetwork):     # every junction of the grid
         raw = [{"id": f"{chr(ord('A') + c)}{r}"} for c in range(network.cols) for r in range(network.rows)]
-    if raw is None and isinstance(network, SumoNetwork):     # every traffic light of the net
-        raw = [{"id": ident} for ident in net_traffic_lights(network.net_file)]
-        if not raw:
+    uncontrolled: list[str] = []
+    if raw is None and isinstance(network, SumoNetwork):
+        # every traffic light of the net whose program has a green to choose: one with a single
+        # green phase (a signal at a crossing of one road, a guessed one at a bend) runs its own
+        programs = net_programs(network.net_file)
+        chosen = [ident for ident, steps in programs.items() if len(program_green_steps(steps)) >= 2]
+        raw, kept = [{"id": ident} for ident in chosen], set(chosen)
+        uncontrolled = [ident for ident in programs if ident not in kept]
+        if not programs:
             top.fail("network.net_file", str(network.net_file), "the net has no traffic light")
+        if not raw:
+            top.fail("network.net_file", str(network.net_file),
+                     f"none of the net's {len(programs)} traffic lights has a program with 2 or more green phases")
     if not isinstance(raw, list) or not raw:
         top.fail("intersections", raw, "must be a non-empty list")
     out, seen = [], set()
@@ -644,7 +705,7 @@ def _read_intersections(top: _Section, network) -> tuple[IntersectionSpec, ...]:
         xs = [i.x_m for i in out]
         if any(b - a < 50 for a, b in zip(xs, xs[1:])):
             top.fail("intersections[*].x_m", xs, "must increase from west to east, at least 50 m apart")
-    return tuple(out)
+    return tuple(out), tuple(uncontrolled)
 
 
 def _read_detectors(s: _Section) -> DetectorSpec:

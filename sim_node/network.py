@@ -21,8 +21,9 @@ from pathlib import Path
 import sumo
 import sumolib
 
-from .config import (APPROACHES, ConfigError, CorridorConfig, GeneratedNetwork, GridNetwork,
-                     IntersectionSpec, PhaseSpec, SumoNetwork)
+from .config import (APPROACHES, CLEARANCE_MAX_S, ConfigError, CorridorConfig, GeneratedNetwork,  # noqa: F401
+                     GridNetwork, IntersectionSpec, PhaseSpec, SumoNetwork, green_links, program_green_steps,
+                     program_state)
 from .layout import (IntersectionLayout, Link, Network, PhaseLayout, Step, cache_root, description_path,
                      standard_transition, write_network)
 
@@ -188,40 +189,23 @@ def _state_from_movements(links: tuple[Link, ...], phase: PhaseSpec) -> str:
     return "".join(state)
 
 
-CLEARANCE_MAX_S = 6     # a program step with greens, no yellow, that only ends movements of the
-                        # step before it and lasts at most this long is an intergreen, not a phase
-
-
-def _greens(state: str) -> set[int]:
-    return {i for i, c in enumerate(state) if c in "Gg"}
-
-
 def _program_phases(net, tls_id: str, spec: IntersectionSpec, cfg: CorridorConfig
                     ) -> tuple[list[tuple[str, PhaseSpec, tuple[Step, ...]]], int]:
     """The green phases of the net's own program, in order, each with the intergreen that
     follows it in the program (its yellow, all-red and clearance steps), and the SUMO time at
     which the first green phase starts (mod the cycle).
 
-    A step is an intergreen step when it shows yellow, shows no green, or is a short clearance
-    (no yellow, at most CLEARANCE_MAX_S, its greens a strict subset of the step before: it only
-    ends movements); every other step is a green phase. With `signal:` in the config, the
-    configured yellow and all-red replace the program's intergreens."""
+    Which steps are green phases is `sim_node.config.program_green_steps`'s rule, the one that
+    also picks the default intersections of a net. With `signal:` in the config, the configured
+    yellow and all-red replace the program's intergreens."""
     tls = net.getTLS(tls_id)
     programs = tls.getPrograms()
     if not programs:
         raise ConfigError(f"{cfg.path}: intersection {tls_id}: the net has no program for it")
     program = list(programs.values())[-1]      # SUMO runs the last program the net defines
-    steps = [(p.state.replace("s", "r").replace("o", "r").replace("O", "G").replace("u", "r"), p) for p in program.getPhases()]
+    steps = [(program_state(p.state), p) for p in program.getPhases()]
     n = len(steps)
-
-    def is_green(k: int) -> bool:
-        state, phase = steps[k]
-        if "y" in state.lower() or not _greens(state):
-            return False
-        before = _greens(steps[(k - 1) % n][0])
-        return not (phase.duration <= CLEARANCE_MAX_S and _greens(state) < before)
-
-    green_at = [k for k in range(n) if is_green(k)]
+    green_at = program_green_steps([(state, p.duration) for state, p in steps])
     if len(green_at) < 2:
         raise ConfigError(f"{cfg.path}: intersection {tls_id}: its program has {len(green_at)} green phases (need 2+)")
     if len(spec.phases) > len(green_at):
@@ -243,7 +227,7 @@ def _program_phases(net, tls_id: str, spec: IntersectionSpec, cfg: CorridorConfi
         else:
             nxt = green_at[(j + 1) % len(green_at)]
             between = [steps[i % n] for i in range(k + 1, nxt if nxt > k else nxt + n)]
-            transition = _merge(tuple(Step("yellow" if "y" in st.lower() or _greens(st) else "all_red", st,
+            transition = _merge(tuple(Step("yellow" if "y" in st.lower() or green_links(st) else "all_red", st,
                                            int(round(ph.duration))) for st, ph in between))
             if not transition or any(s.duration_s < 1 for s in transition):
                 raise ConfigError(f"{cfg.path}: intersection {tls_id}: green phase {j} of its program is "

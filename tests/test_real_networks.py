@@ -5,7 +5,9 @@ controller, and training.
 """
 from __future__ import annotations
 
+import itertools
 import json
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -17,7 +19,7 @@ from byo_nets import BEGIN_S, WINDOW_S, build_city, city_yaml
 from msgs_py.messages import DetectorFrame
 from msgs_py.names import green_plan_topic, ros_name
 from rosproc import start_ros_process
-from sim_node.config import ConfigError, MaxPressureSpec, load_config
+from sim_node.config import ConfigError, MaxPressureSpec, load_config, uncontrolled_note
 from sim_node.demand import scenario_demand
 from sim_node.invariants import check_state_log
 from sim_node.layout import IntersectionLayout, Link, PhaseLayout, standard_transition
@@ -213,6 +215,62 @@ def test_no_phase_with_waiting_vehicles_is_starved_past_max_wait():
     # a phase with nobody waiting is not forced
     mp = MaxPressureController(shared_lane_layout(), MaxPressureSpec(queue="halting", max_wait_s=120))
     assert mp.plan(frame_at(500.0, 1, (0, 40))).phase_index == 1
+
+
+def test_a_traffic_light_with_one_green_phase_runs_its_own_program(city, tmp_path):
+    """With no `intersections` list, the traffic lights whose programs have a single green phase
+    (nothing to choose) are not intersections: SUMO runs their programs, the tools say which,
+    and one listed by name is refused with its count."""
+    import libsumo
+    text = (city.parent / "city.net.xml").read_text()
+    start = text.index('<tlLogic id="202" type="static" programID="own"')
+    end = text.index("</tlLogic>", start)
+    links = len(re.search(r'state="([^"]+)"', text[start:end]).group(1))
+    text = text[:start] + ('<tlLogic id="202" type="static" programID="own" offset="0">\n'
+                           f'        <phase duration="40" state="{"G" * links}"/>\n'
+                           f'        <phase duration="3" state="{"y" * links}"/>\n'
+                           f'        <phase duration="2" state="{"r" * links}"/>\n    ') + text[end:]
+    (tmp_path / "one.net.xml").write_text(text)
+    config = tmp_path / "one.yaml"
+    config.write_text(f"network: {{kind: sumo, net_file: one.net.xml, route_files: [{city.parent / 'city.rou.xml'}]}}\n")
+    cfg = load_config(config)
+    assert cfg.ids == ("101",) and cfg.uncontrolled == ("202",)
+    assert uncontrolled_note(cfg) == ("one.yaml: 1 of the net's traffic lights run their own programs, uncontrolled "
+                                      "(fewer than 2 green phases: no green to choose): 202")
+    assert uncontrolled_note(load_config(city)) is None
+    network = load_network(cfg)
+    assert list(network.layouts) == ["101"]
+    states = []
+    with Simulation(network, scenario_demand(cfg, network, "routes", duration_s=120), SimulationOptions(seed=0)) as sim:
+        while not sim.done:
+            sim.advance()
+            states.append(libsumo.trafficlight.getRedYellowGreenState("202")[0])
+    runs = [(k, len(list(g))) for k, g in itertools.groupby(states)]
+    assert [k for k, _ in runs[:4]] == ["G", "y", "r", "G"] and [n for _, n in runs[1:3]] == [3, 2], runs
+    done = evaluate_cli(str(config), "--controller", "maxpressure", "--seeds", "1", "--duration", "300", cwd=tmp_path)
+    assert done.returncode == 0, done.stderr
+    assert f"note: {uncontrolled_note(cfg)}" in done.stderr.splitlines()
+    listed = tmp_path / "listed.yaml"
+    listed.write_text(config.read_text() + "intersections: [{id: '101'}, {id: '202'}]\n")
+    with pytest.raises(ConfigError, match=r"intersection 202: its program has 1 green phases \(need 2\+\)"):
+        load_network(load_config(listed))
+    assert load_config(listed).uncontrolled == ()
+    (tmp_path / "none.net.xml").write_text(_one_green_everywhere(text))
+    bare = tmp_path / "none.yaml"
+    bare.write_text(config.read_text().replace("one.net.xml", "none.net.xml"))
+    with pytest.raises(ConfigError, match=r"none.yaml: network.net_file = .*none.net.xml.*none of the net's 2 "
+                                          r"traffic lights has a program with 2 or more green phases"):
+        load_config(bare)
+
+
+def _one_green_everywhere(net_text: str) -> str:
+    """`net_text` with every traffic light's program a single green phase, its yellow and red."""
+    def program(match):
+        head, body = match.group(1), match.group(2)
+        links = len(re.search(r'state="([^"]+)"', body).group(1))
+        return (f'{head}\n        <phase duration="40" state="{"G" * links}"/>\n'
+                f'        <phase duration="3" state="{"y" * links}"/>\n    </tlLogic>')
+    return re.sub(r'(<tlLogic [^>]*>)(.*?)</tlLogic>', program, net_text, flags=re.S)
 
 
 def test_a_program_without_an_intergreen_between_two_greens_is_refused_with_its_name(city, tmp_path):

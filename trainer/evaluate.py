@@ -25,7 +25,7 @@ import sys
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
-from sim_node.config import ConfigError, load_config
+from sim_node.config import ConfigError, load_config, uncontrolled_note
 import libsumo
 
 from sim_node.demand import scenario_demand
@@ -125,6 +125,8 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     try:
         cfg = load_config(args.config)
+        if uncontrolled_note(cfg):
+            print(f"note: {uncontrolled_note(cfg)}", file=sys.stderr)
         args.scenario = cfg.scenario(args.scenario)
         if args.seeds < 1:
             raise ConfigError(f"--seeds = {args.seeds}: out of range")

@@ -75,7 +75,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from sim_node.config import ConfigError, load_config
+from sim_node.config import ConfigError, load_config, uncontrolled_note
 from sim_node.demand import scenario_demand
 from sim_node.network import load_network
 from sim_node.timing import parse_actuation
@@ -751,6 +751,8 @@ def train(argv: list[str] | None = None) -> int:
     out = Path(args.out)
     try:
         cfg = load_config(args.config)
+        if uncontrolled_note(cfg):
+            print(f"note: {uncontrolled_note(cfg)}", file=sys.stderr)
         network = load_network(cfg)            # build once here; workers find it cached
         args.train_scenario, args.eval_scenarios = cfg.default_scenario, tuple(cfg.demand.scenarios)
         window = cfg.simulation.window_s

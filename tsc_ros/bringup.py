@@ -88,7 +88,7 @@ from rclpy.executors import SingleThreadedExecutor
 from rclpy.signals import SignalHandlerOptions
 
 from msgs_py.names import green_plan_topic, ros_name
-from sim_node.config import ConfigError, load_config
+from sim_node.config import ConfigError, load_config, uncontrolled_note
 from sim_node.episode import EpisodeSpec, run_info
 from sim_node.layout import Network, write_network
 from sim_node.metrics import format_hours, format_table
@@ -180,6 +180,8 @@ class RunPlan:
 def validate(args: argparse.Namespace, say) -> RunPlan:
     """Everything checked before anything starts; raises ConfigError/BringupError."""
     cfg = load_config(args.config)
+    if uncontrolled_note(cfg):
+        say(uncontrolled_note(cfg))
     args.scenario = cfg.scenario(args.scenario)
     for ident in cfg.ids:      # every ROS name is valid before anything starts
         green_plan_topic(ident)
