@@ -23,7 +23,7 @@ import math
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, NamedTuple
 
 import yaml
 
@@ -80,6 +80,9 @@ class SumoNetwork:
     net_file: Path
     route_files: tuple[Path, ...] = ()
     sumocfg: Path | None = None          # where net_file, route_files and the window came from
+    # loaded before tsc-ros's own (vehicle types, stops, polygons the routes refer to); their
+    # traffic-light programs count as the net's (SUMO runs the last one loaded)
+    additional_files: tuple[Path, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -424,6 +427,8 @@ def load_config(path: str | Path) -> CorridorConfig:
     signal_given = bool(top.raw.get("signal"))
     if isinstance(network, SumoNetwork):
         structure.update(network.net_file.read_bytes())
+        if network.additional_files:       # their programs are the net's
+            structure.update(repr(additional_programs(network.additional_files)).encode())
     if not isinstance(network, GeneratedNetwork) and signal_given:
         structure.update(b"signal: configured intergreens")
     return CorridorConfig(path, name, network, intersections, signal, detectors, demand, fixed, sim,
@@ -486,12 +491,16 @@ def _read_network(s: _Section, cfg_path: Path) -> tuple[GeneratedNetwork | SumoN
             return tuple(existing(f"{key}[{i}]", v) for i, v in enumerate(value))
 
         sumocfg = s.get("sumocfg", existing, None)
-        net_file, route_files = None, ()
+        net_file, route_files, additional = None, (), ()
         if sumocfg is not None:
-            net_file, route_files, window = _read_sumocfg(s, sumocfg)
+            net_file, route_files, additional, window = _read_sumocfg(s, sumocfg)
         net_file = s.get("net_file", existing, ... if net_file is None else net_file)
         route_files = s.get("route_files", files, route_files)
-        out = SumoNetwork(net_file=net_file, route_files=route_files, sumocfg=sumocfg)
+        additional = s.get("additional_files", files, additional)
+        for k, path in enumerate(additional):
+            _check_additional(s, "additional_files" if "additional_files" in s.raw else "sumocfg", path)
+        out = SumoNetwork(net_file=net_file, route_files=route_files, sumocfg=sumocfg,
+                          additional_files=additional)
     elif kind == "grid":
         out = GridNetwork(rows=s.get("rows", s.number(1, 26, integer=True), 5),
                           cols=s.get("cols", s.number(1, 26, integer=True), 5),
@@ -505,9 +514,25 @@ def _read_network(s: _Section, cfg_path: Path) -> tuple[GeneratedNetwork | SumoN
     return out, window
 
 
-def _read_sumocfg(s: _Section, path: Path) -> tuple[Path, tuple[Path, ...], tuple[int | None, int | None]]:
-    """net-file, route-files and begin/end of a SUMO configuration file (paths relative to it).
-    Options of it that tsc-ros sets itself (step length, outputs, additional files) are not read."""
+def _check_additional(s: _Section, key: str, path: Path) -> None:
+    """An additional file tsc-ros can load beside its own: XML, and no WAUT (time-of-day switches
+    between programs, which would take the signals from the executor mid-run)."""
+    try:
+        for _, elem in ET.iterparse(path, events=("end",)):
+            if elem.tag.upper() == "WAUT":
+                s.fail(s.key(key), str(path), f"defines a WAUT ({elem.get('id')!r}), switches between "
+                       "traffic-light programs; tsc-ros runs the signals itself: remove it")
+            if elem.tag not in ("phase", "param"):
+                elem.clear()
+    except ET.ParseError as error:
+        s.fail(s.key(key), str(path), f"not an XML file SUMO can load: {error}")
+
+
+def _read_sumocfg(s: _Section, path: Path) -> tuple[Path, tuple[Path, ...], tuple[Path, ...],
+                                                    tuple[int | None, int | None]]:
+    """net-file, route-files, additional-files and begin/end of a SUMO configuration file
+    (paths relative to it). Options of it that tsc-ros sets itself (step length, outputs) are
+    not read."""
     key = s.key("sumocfg")
     try:
         root = ET.parse(path).getroot()
@@ -526,7 +551,8 @@ def _read_sumocfg(s: _Section, path: Path) -> tuple[Path, tuple[Path, ...], tupl
     resolve = lambda v: (Path(v) if Path(v).is_absolute() else path.parent / v).resolve()
     net_file = resolve(net)
     routes = tuple(resolve(v.strip()) for v in (option("route-files") or "").split(",") if v.strip())
-    for f in (net_file, *routes):
+    additional = tuple(resolve(v.strip()) for v in (option("additional-files") or "").split(",") if v.strip())
+    for f in (net_file, *routes, *additional):
         if not f.exists():
             s.fail(key, str(path), f"names {f.name}, which does not exist ({f})")
 
@@ -542,7 +568,7 @@ def _read_sumocfg(s: _Section, path: Path) -> tuple[Path, tuple[Path, ...], tupl
             s.fail(key, str(path), f"<{name} value={v!r}> must be a whole second")
         return int(value)
 
-    return net_file, routes, (seconds("begin"), seconds("end"))
+    return net_file, routes, additional, (seconds("begin"), seconds("end"))
 
 
 CLEARANCE_MAX_S = 6     # a program step with greens, no yellow, that only ends movements of the
@@ -577,20 +603,49 @@ def program_green_steps(steps: list[tuple[str, float]]) -> list[int]:
     return [k for k in range(n) if is_green(k)]
 
 
-def net_programs(net_file: Path) -> dict[str, list[tuple[str, float]]]:
-    """The road traffic lights a `.net.xml` (or `.net.xml.gz`) defines programs for, in file
-    order, each with the steps (state as `program_state` gives it, duration) of the program SUMO
-    runs, its last one; read without SUMO."""
-    opener = gzip.open if net_file.suffix == ".gz" else open
-    programs: dict[str, list[tuple[str, float]]] = {}
-    with opener(net_file, "rb") as handle:
+class TlProgram(NamedTuple):
+    """One `tlLogic` of a net or additional file, as written: its phases' (state, duration,
+    minDur, maxDur), the durations in seconds (None where not given)."""
+    id: str
+    program_id: str
+    offset: str
+    type: str
+    phases: tuple[tuple[str, float, float | None, float | None], ...]
+
+
+def tl_programs(path: Path) -> list[TlProgram]:
+    """The road traffic-light programs of a `.net.xml` (or `.gz`) or additional file, in file
+    order (rail signals and crossings are no intersections); read without SUMO."""
+    def seconds(value: str | None) -> float | None:
+        return None if value is None else float(value)
+
+    out = []
+    opener = gzip.open if path.suffix == ".gz" else open
+    with opener(path, "rb") as handle:
         for _, elem in ET.iterparse(handle, events=("end",)):
             if elem.tag == "tlLogic" and elem.get("id") and not elem.get("type", "").startswith("rail"):
-                # rail signals and crossings are no intersections
-                programs[elem.get("id")] = [(program_state(p.get("state", "")), float(p.get("duration", 0)))
-                                            for p in elem.iter("phase")]
+                out.append(TlProgram(elem.get("id"), elem.get("programID", "0"), elem.get("offset", "0"),
+                                     elem.get("type", "static"),
+                                     tuple((p.get("state", ""), float(p.get("duration", 0)),
+                                            seconds(p.get("minDur")), seconds(p.get("maxDur")))
+                                           for p in elem.iter("phase"))))
             if elem.tag not in ("phase", "param"):
                 elem.clear()
+    return out
+
+
+def additional_programs(additional_files: tuple[Path, ...]) -> list[TlProgram]:
+    """The traffic-light programs of a user's additional files, in the order SUMO loads them."""
+    return [program for path in additional_files for program in tl_programs(path)]
+
+
+def net_programs(net_file: Path, additional_files: tuple[Path, ...] = ()) -> dict[str, list[tuple[str, float]]]:
+    """The road traffic lights a net defines programs for, in file order, each with the steps
+    (state as `program_state` gives it, duration) of the program SUMO runs: the last one of the
+    net and then of `additional_files`, in the order SUMO loads them."""
+    programs: dict[str, list[tuple[str, float]]] = {}
+    for program in [*tl_programs(net_file), *additional_programs(additional_files)]:
+        programs[program.id] = [(program_state(state), duration) for state, duration, _, _ in program.phases]
     return programs
 
 
@@ -647,7 +702,7 @@ def _read_intersections(top: _Section, network) -> tuple[tuple[IntersectionSpec,
     if raw is None and isinstance(network, SumoNetwork):
         # every traffic light of the net whose program has a green to choose: one with a single
         # green phase (a signal at a crossing of one road, a guessed one at a bend) runs its own
-        programs = net_programs(network.net_file)
+        programs = net_programs(network.net_file, network.additional_files)
         chosen = [ident for ident, steps in programs.items() if len(program_green_steps(steps)) >= 2]
         raw, kept = [{"id": ident} for ident in chosen], set(chosen)
         uncontrolled = [ident for ident in programs if ident not in kept]

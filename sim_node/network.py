@@ -23,7 +23,7 @@ import sumolib
 
 from .config import (APPROACHES, CLEARANCE_MAX_S, ConfigError, CorridorConfig, GeneratedNetwork,  # noqa: F401
                      GridNetwork, IntersectionSpec, PhaseSpec, SumoNetwork, green_links, program_green_steps,
-                     program_state)
+                     program_state, tl_programs)
 from .layout import (IntersectionLayout, Link, Network, PhaseLayout, Step, cache_root, description_path,
                      standard_transition, write_network)
 
@@ -308,6 +308,25 @@ def _detector_stretch(net, lane_id: str, range_m: float, signalized: set[str],
     return tuple(pieces)
 
 
+def _add_programs(net, path: Path, tls_ids: set[str], cfg: CorridorConfig) -> None:
+    """The traffic-light programs of additional file `path` added to the net's, each after the
+    net's own (SUMO runs the last program loaded, and loads additional files after the net)."""
+    for program in tl_programs(path):
+        if program.id not in tls_ids:
+            raise ConfigError(f"{cfg.path}: network additional file {path}: program {program.program_id!r} "
+                              f"for traffic light {program.id!r}, which {net_file_name(cfg)} does not have")
+        tls = net.getTLS(program.id)
+        made = sumolib.net.TLSProgram(program.program_id, float(program.offset), program.type)
+        for state, duration, min_dur, max_dur in program.phases:
+            made.addPhase(state, duration, -1 if min_dur is None else min_dur, -1 if max_dur is None else max_dur)
+        tls.getPrograms().pop(program.program_id, None)     # a redefinition runs, and runs last
+        tls.addProgram(made)
+
+
+def net_file_name(cfg: CorridorConfig) -> str:
+    return Path(cfg.network.net_file).name
+
+
 def load_network(cfg: CorridorConfig) -> Network:
     """Build (or find in cache) the net and read one layout per configured intersection."""
     if isinstance(cfg.network, SumoNetwork):
@@ -318,6 +337,8 @@ def load_network(cfg: CorridorConfig) -> Network:
         net_file = build_generated_net(cfg)
     net = sumolib.net.readNet(str(net_file), withPrograms=True, withConnections=True)
     tls_ids = {t.getID() for t in net.getTrafficLights()}
+    for path in getattr(cfg.network, "additional_files", ()):
+        _add_programs(net, path, tls_ids, cfg)
     ids = set(cfg.ids)
     for spec in cfg.intersections:
         if spec.id not in tls_ids:

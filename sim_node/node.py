@@ -114,7 +114,7 @@ from msgs_py.ros_codec import (CLOCK_QOS, CLOCK_TOPIC, DETECTOR_QOS, DIAGNOSTICS
                                detectors_topic, encode_corridor_metrics, serialize_detector_frame,
                                green_plan_topic, seconds_to_stamp)
 from sim_node.config import ConfigError, clock_text, load_config
-from sim_node.simulation import Frames, Simulation
+from sim_node.simulation import Frames, Simulation, SumoRefused
 from sim_node.episode import Episode, EpisodeSpec, episode_metrics, prepare_episode, running_metrics
 from sim_node.latency import SIM_COLUMNS, log_line, open_timing_log
 from sim_node.metrics import summarize
@@ -637,6 +637,9 @@ def main(argv: list[str] | None = None) -> int:
         except SimNodeError as error:
             node.get_logger().error(str(error))
             code = 1
+        except SumoRefused as error:       # a user's files that SUMO refused mid-run
+            node.get_logger().error(str(error))
+            code = 2
     except (KeyboardInterrupt, ExternalShutdownException):
         code = 130
     finally:

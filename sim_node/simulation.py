@@ -32,7 +32,7 @@ import libsumo
 
 from msgs_py.messages import DetectorFrame, GreenPlan
 
-from .config import CorridorConfig
+from .config import ConfigError, CorridorConfig
 from .demand import Demand, write_routes
 from .executor import Decision, SignalExecutor, SignalStart  # noqa: F401  (SignalStart: re-exported)
 from .metrics import TripMetrics, read_tripinfo
@@ -98,6 +98,19 @@ def _zone_detectors(layout, lane: str, range_m: float, presence_m: float) -> lis
     metres of its stretch, ids as `_stretch_ids` with `zone:` for `in:`."""
     pieces = _zone(_stretch(layout, lane, range_m), presence_m)
     return [("zone:" + d[3:], piece) for d, piece in zip(_stretch_ids(layout, lane), pieces)]
+
+
+class SumoRefused(ConfigError):
+    """SUMO refused the files of a run, at its start or when it loaded more of them mid-run (a
+    route naming a vehicle type, stop or edge that no loaded file has): the config's path and
+    SUMO's own words, in one line."""
+
+
+def _close_quietly() -> None:
+    try:
+        libsumo.close()
+    except (libsumo.TraCIException, libsumo.FatalTraCIError):
+        pass
 
 
 @dataclass
@@ -231,7 +244,8 @@ class Simulation:
         routes = [str(f) for f in getattr(cfg.network, "route_files", ())]
         if cfg.demand.sources:
             routes = [str(write_routes(self.network, self.demand, self._workdir / "routes.rou.xml"))]
-        additional = [str(self._write_detectors())]
+        # the user's own first (vehicle types and stops their routes use, their programs), then ours
+        additional = [*(str(f) for f in getattr(cfg.network, "additional_files", ())), str(self._write_detectors())]
         if self.options.actuated:
             additional.append(str(self._write_actuated_programs()))
         begin = self.demand.begin_s
@@ -252,7 +266,12 @@ class Simulation:
     def _start_sumo(self) -> None:
         if _ACTIVE:
             raise RuntimeError("libsumo runs one simulation per process: close the other one first")
-        libsumo.start(self._sumo_command())
+        try:
+            libsumo.start(self._sumo_command())
+        except (libsumo.TraCIException, libsumo.FatalTraCIError) as error:
+            _close_quietly()
+            shutil.rmtree(self._workdir, ignore_errors=True)
+            raise SumoRefused(f"{self.cfg.path}: SUMO could not load the run: {error}") from None
         _ACTIVE.append(self)
         self.now_s = 0.0
         self.step_wall_s = 0.0       # wall s inside SUMO's own step (libsumo.simulationStep) so far
@@ -302,6 +321,17 @@ class Simulation:
             shutil.rmtree(self._workdir, ignore_errors=True)
         return self._metrics
 
+    def _abandon(self) -> None:
+        """Close after SUMO failed mid-run: no metrics (the tripinfo is cut short), the process
+        free for another simulation."""
+        self._closed = True
+        _close_quietly()
+        _ACTIVE.remove(self)
+        if self._state_log:
+            self._state_log.write(f"END {self.now_s:.0f}\n")
+            self._state_log.close()
+        shutil.rmtree(self._workdir, ignore_errors=True)
+
     def __enter__(self):
         return self
 
@@ -338,7 +368,12 @@ class Simulation:
         else:
             self._apply_states()
         began = time.perf_counter()
-        libsumo.simulationStep()
+        try:
+            libsumo.simulationStep()
+        except (libsumo.TraCIException, libsumo.FatalTraCIError) as error:
+            self._abandon()
+            raise SumoRefused(f"{self.cfg.path}: SUMO stopped the run at t = {self.now_s + 1:g} s "
+                              f"(simulated s from the window's begin): {error}") from None
         took = time.perf_counter() - began
         self.step_wall_s += took
         _STEP_WALL_S[0] += took

@@ -263,6 +263,118 @@ def test_a_traffic_light_with_one_green_phase_runs_its_own_program(city, tmp_pat
         load_config(bare)
 
 
+_CAR = '<vType id="car" length="5" minGap="2.5" accel="2.6" decel="4.5" sigma="0.5"/>'
+
+
+def _sumocfg(folder: Path, city: Path, routes: str, additional: str | None) -> Path:
+    """A three-line YAML over a .sumocfg in `folder` with the city's net, `routes` as its route
+    file and `additional` (if given) as its additional file."""
+    (folder / "r.rou.xml").write_text(routes)
+    extra = ""
+    if additional is not None:
+        (folder / "a.add.xml").write_text(additional)
+        extra = '<additional-files value="a.add.xml"/>'
+    (folder / "c.sumocfg").write_text(
+        f'<configuration><input><net-file value="{city.parent / "city.net.xml"}"/><route-files value="r.rou.xml"/>'
+        f'{extra}</input><time><begin value="{BEGIN_S}"/><end value="{BEGIN_S + WINDOW_S}"/></time></configuration>\n')
+    config = folder / "c.yaml"
+    config.write_text("network:\n  kind: sumo\n  sumocfg: c.sumocfg\n")
+    return config
+
+
+def test_a_sumocfgs_additional_files_are_loaded_and_their_programs_run(city, tmp_path):
+    """The .sumocfg's additional files are loaded before tsc-ros's own: the vehicle type the
+    routes use is found there, and a traffic-light program there is the one SUMO runs (the last
+    loaded), so the layouts take it and `fixed` runs it as plain SUMO does."""
+    routes = (city.parent / "city.rou.xml").read_text()
+    assert _CAR in routes
+    program = ('<tlLogic id="101" type="static" programID="alt" offset="7">'
+               '<phase duration="25" state="rrrGGGgrrrGGGg"/><phase duration="3" state="rrryyyyrrryyyy"/>'
+               '<phase duration="35" state="GGgrrrrGGgrrrr"/><phase duration="3" state="yyyrrrryyyrrrr"/></tlLogic>')
+    config = _sumocfg(tmp_path, city, routes.replace(_CAR, ""), f"<additional>{_CAR}{program}</additional>\n")
+    cfg = load_config(config)
+    assert cfg.network.additional_files == ((tmp_path / "a.add.xml").resolve(),)
+    assert cfg.config_hash != load_config(city).config_hash        # its programs are the net's
+    network = load_network(cfg)
+    assert [p.initial_green_s for p in network.layouts["101"].phases] == [25, 35]
+    assert [p.initial_green_s for p in load_network(load_config(city)).layouts["101"].phases] == [42, 42]
+    ours = run_episode(EpisodeSpec(str(config), "fixed", "", 0, 0))
+    trip = tmp_path / "plain-tripinfo.xml"
+    subprocess.run([str(SUMO_BIN / "sumo"), "-c", "c.sumocfg", "--seed", "0", "--time-to-teleport", "-1",
+                    "--tripinfo-output", str(trip), "--tripinfo-output.write-unfinished", "true",
+                    "--tripinfo-output.write-undeparted", "true", "--no-step-log", "true", "--no-warnings", "true"],
+                   cwd=tmp_path, check=True, capture_output=True)
+    plain = read_tripinfo(trip, WINDOW_S, 0)
+    assert ours["completed"] == plain.completed > 300
+    assert ours["ad_s"] == pytest.approx(plain.ad_s, rel=0.01)
+    assert ours["att_s"] == pytest.approx(plain.att_s, rel=0.01)
+    net_program = run_episode(EpisodeSpec(str(city), "fixed", "", 0, 0))
+    assert ours["att_s"] != net_program["att_s"]
+
+
+def test_files_sumo_refuses_end_the_run_in_one_line(city, tmp_path):
+    """What SUMO refuses in a user's files (a vehicle type no file defines, at the start or in a
+    flow it loads mid-run) ends the run with one line naming the config and SUMO's words; an
+    additional file that switches programs itself (a WAUT) or programs a traffic light the net
+    does not have is refused before anything runs."""
+    routes = (city.parent / "city.rou.xml").read_text()
+    first = tmp_path / "first"
+    first.mkdir()
+    config = _sumocfg(first, city, routes.replace(_CAR, ""), None)
+    done = evaluate_cli(str(config), "--controller", "fixed", "--seeds", "1", cwd=first)
+    assert done.returncode == 2 and "Traceback" not in done.stderr, done.stderr
+    assert done.stderr.strip().splitlines()[-1] == (f"error: {config}: SUMO could not load the run: "
+                                                    "The vehicle type 'car' for flow 'we' is not known."), done.stderr
+    late = tmp_path / "late"
+    late.mkdir()
+    config = _sumocfg(late, city, _with_late_lorry(routes), None)
+    done = evaluate_cli(str(config), "--controller", "fixed", "--seeds", "1", cwd=late)
+    assert done.returncode == 2 and "Traceback" not in done.stderr, done.stderr
+    last = done.stderr.strip().splitlines()[-1]
+    stopped = (rf"error: {re.escape(str(config))}: SUMO stopped the run at t = \d+ s \(simulated s from "
+               r"the window's begin\): The vehicle type 'lorry' for vehicle 'lorry' is not known\.")
+    assert re.fullmatch(stopped, last), last
+    trained = subprocess.run([sys.executable, "-m", "trainer.train", str(config), "--turning", "static",
+                              "--episodes", "1", "--workers", "1", "--eval-seeds", "1", "--out", str(late / "run")],
+                             capture_output=True, text=True, timeout=300, cwd=late)
+    assert trained.returncode == 2 and "Traceback" not in trained.stderr, trained.stderr[-2000:]
+    assert re.search(stopped + r" \(the checkpoint of the last finished update stays\)", trained.stderr), trained.stderr
+    waut = tmp_path / "waut"
+    waut.mkdir()
+    config = _sumocfg(waut, city, routes, '<additional><WAUT id="w" startProg="0" refTime="0">'
+                                          '<wautSwitch time="100" to="0"/></WAUT></additional>\n')
+    with pytest.raises(ConfigError, match=r"c.yaml: network.sumocfg = .*a.add.xml.*defines a WAUT \('w'\)"):
+        load_config(config)
+    stray = tmp_path / "stray"
+    stray.mkdir()
+    config = _sumocfg(stray, city, routes, '<additional><tlLogic id="999" type="static" programID="x" offset="0">'
+                                           '<phase duration="30" state="G"/></tlLogic></additional>\n')
+    with pytest.raises(ConfigError, match=r"program 'x' for traffic light '999', which city.net.xml does not have"):
+        load_network(load_config(config))
+
+
+def _with_late_lorry(routes: str) -> str:
+    """`routes` with a lorry of a type no file defines, 600 s into the window, after a car 500 s
+    in, at which SUMO's reader stops until the run gets within --route-steps (200 s) of it: SUMO
+    reads the lorry mid-run."""
+    route = '<route edges="w_101 101_202 202_split split_e"/>'
+    return routes.replace("</routes>", f'<vehicle id="car" type="car" depart="{BEGIN_S + 500}">{route}</vehicle>'
+                                       f'<vehicle id="lorry" type="lorry" depart="{BEGIN_S + 600}">{route}</vehicle>'
+                                       "\n</routes>")
+
+
+def test_a_run_sumo_stops_midway_ends_the_ros_stack_with_its_words(city, tmp_path, ros_domain_id):
+    config = _sumocfg(tmp_path, city, _with_late_lorry((city.parent / "city.rou.xml").read_text()), None)
+    bringup = start_ros_process(bringup_argv("--controller", "fixed", "--duration", str(WINDOW_S), config=str(config)),
+                                name="bringup", log_dir=tmp_path, domain_id=ros_domain_id)
+    assert finish(bringup) == 1, bringup.describe()
+    out = bringup.stdout() + bringup.stderr()
+    assert "Traceback" not in out, bringup.describe()
+    assert re.search(r"\[sim_node\] \[ERROR\] .*: SUMO stopped the run at t = \d+ s .*The vehicle type 'lorry' "
+                     r"for vehicle 'lorry' is not known\.", out), bringup.describe()
+    assert "error: sim_node exited with status 2" in out, bringup.describe()
+
+
 def _one_green_everywhere(net_text: str) -> str:
     """`net_text` with every traffic light's program a single green phase, its yellow and red."""
     def program(match):

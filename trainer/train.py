@@ -78,6 +78,7 @@ import torch
 from sim_node.config import ConfigError, load_config, uncontrolled_note
 from sim_node.demand import scenario_demand
 from sim_node.network import load_network
+from sim_node.simulation import SumoRefused
 from sim_node.timing import parse_actuation
 from trainer.cluster import ClusterError, add_backend_options, backend_options_error, ray_session
 from trainer.env import (ACTION_MASKS, CRITIC_STATES, REWARDS, TURNING_STRATEGIES, CorridorEnv, EnvConfig,
@@ -958,6 +959,9 @@ def main(argv: list[str] | None = None) -> int:
         return train(argv)
     except (PolicyArtifactError, PolicyMismatchError) as exc:
         print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except SumoRefused as exc:          # a user's route or additional file, found mid-run
+        print(f"error: {exc} (the checkpoint of the last finished update stays)", file=sys.stderr)
         return 2
 
 
