@@ -106,13 +106,14 @@ class IntersectionLayout:
 
     @property
     def n_links(self) -> int:
+        """Vehicle links; a state may have more signals after them (pedestrian crossings)."""
         return len(self.links)
 
     def yellow_state(self, phase_index: int) -> str:
         return "".join("y" if c in "Gg" else "r" for c in self.phases[phase_index].green_state)
 
     def all_red_state(self) -> str:
-        return "r" * self.n_links
+        return "r" * len(self.phases[0].green_state)
 
     @functools.cached_property
     def _served_in_lanes(self) -> tuple[tuple[int, ...], ...]:

@@ -165,7 +165,10 @@ def _links(net, tls_id: str) -> tuple[Link, ...]:
     n = max(by_index) + 1
     missing = [k for k in range(n) if k not in by_index]
     if missing:
-        raise ConfigError(f"traffic light {tls_id}: link indices {missing} are not connections")
+        raise ConfigError(f"traffic light {tls_id}: link indices {missing} are no vehicle connections, but "
+                          f"vehicle connections follow them (up to {n - 1}); tsc-ros needs the vehicle links "
+                          "first, the other signal heads (pedestrian crossings) after them, as netconvert "
+                          "numbers them")
     return tuple(by_index[k] for k in range(n))
 
 
@@ -363,11 +366,17 @@ def load_network(cfg: CorridorConfig) -> Network:
             phases, program_start = _program_phases(net, spec.id, spec, cfg)
         phase_layouts = []
         for k, (state, p, transition) in enumerate(phases):
-            if len(state) != len(links):
-                raise ConfigError(f"{cfg.path}: {spec.id} phase {k}: state {state!r} has {len(state)} links, net has {len(links)}")
-            served = tuple(i for i, c in enumerate(state) if c in "Gg")
+            # the vehicle links first, then any other signal head (a pedestrian crossing's), which
+            # shows what the program shows with the phase and is never a movement of its own
+            if len(state) < len(links) or len(state) != len(phases[0][0]):
+                raise ConfigError(f"{cfg.path}: {spec.id} phase {k}: state {state!r} has {len(state)} signals, "
+                                  f"the net has {len(links)} vehicle links at this traffic light")
+            served = tuple(i for i, c in enumerate(state[:len(links)]) if c in "Gg")
             if not served:
-                raise ConfigError(f"{cfg.path}: {spec.id} phase {k} ({p.name}) serves no movement of this junction")
+                only = " but pedestrian crossings (an exclusive pedestrian phase, not supported)" \
+                    if green_links(state) else ""
+                raise ConfigError(f"{cfg.path}: {spec.id} phase {k} ({p.name}) serves no vehicle movement of this "
+                                  f"junction{only}")
             phase_layouts.append(PhaseLayout(p.name or f"phase{k}", state, p.min_green_s, p.max_green_s,
                                              p.initial_green_s, served, transition))
         in_lanes = tuple(dict.fromkeys(l.in_lane for l in links))

@@ -9,8 +9,10 @@ approach split just before the stop line, and route files whose departures start
 from __future__ import annotations
 
 import subprocess
+import sys
 from pathlib import Path
 
+import sumo
 import sumolib
 
 from sim_node.network import SUMO_BIN
@@ -109,6 +111,32 @@ def _routes(folder: Path, main_vph: float, side_vph: float) -> None:
     _write(folder, "city.rou.xml", rows, "routes")
 
 
+def build_crossings(folder: Path) -> Path:
+    """A 2x2 grid of signalised junctions with sidewalks and pedestrian crossings, as netconvert
+    guesses them for a city net (each program's states carry the crossings' signal heads after
+    the vehicle links, and a pedestrian clearance step after each green), its vehicles and
+    pedestrians from randomTrips with fixed seeds, and a five-line YAML; returns the YAML."""
+    folder.mkdir(parents=True, exist_ok=True)
+    tools = Path(sumo.SUMO_HOME) / "tools"
+    done = subprocess.run([str(SUMO_BIN / "netgenerate"), "--grid", "--grid.number", "2", "--grid.length", "200",
+                           "--grid.attach-length", "150", "--default.lanenumber", "2", "--tls.guess", "true",
+                           "--sidewalks.guess", "true", "--crossings.guess", "true", "--walkingareas", "true",
+                           "--seed", "1", "--no-warnings", "true", "-o", "x.net.xml"],
+                          cwd=folder, capture_output=True, text=True)
+    if done.returncode:
+        raise RuntimeError(done.stderr)
+    for options in (["-r", "x.rou.xml", "--validate", "-p", "2", "--seed", "3", "--fringe-factor", "10"],
+                    ["-o", "x.ped.xml", "--pedestrians", "-p", "4", "--seed", "4", "--prefix", "p"]):
+        done = subprocess.run([sys.executable, str(tools / "randomTrips.py"), "-n", "x.net.xml", "-e", str(WINDOW_S),
+                               *options], cwd=folder, capture_output=True, text=True)
+        if done.returncode:
+            raise RuntimeError(done.stderr)
+    path = folder / "x.yaml"
+    path.write_text("network: {kind: sumo, net_file: x.net.xml, route_files: [x.rou.xml, x.ped.xml]}\n"
+                    f"simulation: {{begin_s: 0, end_s: {WINDOW_S}}}\n")
+    return path
+
+
 def city_yaml(folder: Path, extra: str = "") -> Path:
     """The shortest config for the net: three lines (plus `extra`)."""
     path = folder / "city.yaml"
@@ -117,8 +145,6 @@ def city_yaml(folder: Path, extra: str = "") -> Path:
 
 
 if __name__ == "__main__":      # python tests/byo_nets.py DIR: build the net and its 3-line YAML in DIR
-    import sys
-
     target = Path(sys.argv[1] if len(sys.argv) > 1 else "city")
     build_city(target)
     print(city_yaml(target))

@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 
 from bringup_helpers import bringup_argv, finish, read_report
-from byo_nets import BEGIN_S, WINDOW_S, build_city, city_yaml
+from byo_nets import BEGIN_S, WINDOW_S, build_city, build_crossings, city_yaml
 from msgs_py.messages import DetectorFrame
 from msgs_py.names import green_plan_topic, ros_name
 from rosproc import start_ros_process
@@ -37,6 +37,11 @@ def city(tmp_path_factory) -> Path:
     folder = tmp_path_factory.mktemp("city")
     build_city(folder)
     return city_yaml(folder)
+
+
+@pytest.fixture(scope="module")
+def crossings(tmp_path_factory) -> Path:
+    return build_crossings(tmp_path_factory.mktemp("crossings"))
 
 
 def evaluate_cli(*args: str, cwd: Path) -> subprocess.CompletedProcess:
@@ -110,6 +115,41 @@ def test_fixed_runs_the_nets_own_programs_as_plain_sumo_does(city):
     assert ours["completed"] == plain.completed > 300
     assert ours["ad_s"] == pytest.approx(plain.ad_s, rel=0.01)
     assert ours["att_s"] == pytest.approx(plain.att_s, rel=0.01)
+
+
+def test_pedestrian_crossings_signal_heads_show_what_the_program_shows(crossings, tmp_path):
+    """Signals with pedestrian crossings (netconvert numbers their signal heads after the vehicle
+    links): every state carries the heads, none is a movement; fixed runs the programs as plain
+    SUMO does with the pedestrians walking; MaxPressure keeps the invariants."""
+    network = load_network(load_config(crossings))
+    assert len(network.layouts) == 4
+    for layout in network.layouts.values():
+        signals = {len(p.green_state) for p in layout.phases}
+        assert len(signals) == 1 and signals.pop() > len(layout.links), layout.id
+        assert all(k < len(layout.links) for p in layout.phases for k in p.served_links)
+        assert len(layout.all_red_state()) == len(layout.phases[0].green_state)
+        # the pedestrian clearance after each green (the walk ends, vehicles go on) is an
+        # intergreen step, run whole
+        n = len(layout.links)
+        for p in layout.phases:
+            clearance = p.transition[0].state
+            assert clearance[:n] == p.green_state[:n] and set(clearance[n:]) == {"r"} != set(p.green_state[n:]), p
+    log = tmp_path / "fixed.log"
+    ours = run_episode(EpisodeSpec(str(crossings), "fixed", "", 0, 0, state_log=str(log)))
+    assert check_state_log(log, network.layouts) == []
+    trip = tmp_path / "plain-tripinfo.xml"
+    subprocess.run([str(SUMO_BIN / "sumo"), "-n", "x.net.xml", "-r", "x.rou.xml,x.ped.xml", "--begin", "0",
+                    "--end", str(WINDOW_S), "--seed", "0", "--time-to-teleport", "-1", "--tripinfo-output", str(trip),
+                    "--tripinfo-output.write-unfinished", "true", "--tripinfo-output.write-undeparted", "true",
+                    "--no-step-log", "true", "--no-warnings", "true"], cwd=crossings.parent, check=True,
+                   capture_output=True)
+    assert trip.read_text().count("<personinfo") > 100
+    plain = read_tripinfo(trip, WINDOW_S, 0)
+    assert ours["completed"] == plain.completed > 300
+    assert ours["att_s"] == pytest.approx(plain.att_s, rel=0.01)
+    log = tmp_path / "maxpressure.log"
+    m = run_episode(EpisodeSpec(str(crossings), "maxpressure", "", 0, 0, state_log=str(log)))
+    assert m["completed"] > 300 and check_state_log(log, network.layouts, network.layouts) == []
 
 
 @pytest.mark.parametrize("controller", ["fixed", "fixed+actuation", "maxpressure", "actuated"])
