@@ -256,13 +256,21 @@ def _merge(steps: tuple[Step, ...]) -> tuple[Step, ...]:
     return tuple(out)
 
 
-def _topology_neighbours(net, ids: set[str], tls_of_node: dict[str, str], me: str) -> tuple[str, ...]:
-    """Signalized junctions reachable from `me` (in either direction) without crossing another
-    signalized junction: walk edges through unsignalized nodes."""
+def _centre(nodes) -> tuple[float, float]:
+    """The mean position of a traffic light's junctions (its one junction's, as a rule)."""
+    coords = [node.getCoord()[:2] for node in nodes]
+    return (sum(c[0] for c in coords) / len(coords), sum(c[1] for c in coords) / len(coords))
+
+
+def _topology_neighbours(net, ids: set[str], tls_of_node: dict[str, str], tls_id: str) -> tuple[str, ...]:
+    """The other traffic lights reachable from `tls_id`'s junctions (every one of them: a traffic
+    light may control several, as netconvert's --tls.join makes) in either direction without
+    crossing another signalized junction: walk edges through unsignalized nodes and through the
+    traffic light's own junctions."""
     found: set[str] = set()
-    start = net.getNode(me)
+    mine = [node for node, tls in tls_of_node.items() if tls == tls_id]
     for forward in (True, False):
-        frontier, seen = [start], {me}
+        frontier, seen = [net.getNode(node) for node in mine], set(mine)
         while frontier:
             node = frontier.pop()
             edges = node.getOutgoing() if forward else node.getIncoming()
@@ -273,10 +281,10 @@ def _topology_neighbours(net, ids: set[str], tls_of_node: dict[str, str], me: st
                     continue
                 seen.add(nid)
                 tls = tls_of_node.get(nid)
-                if tls is not None and tls in ids and tls != me:
-                    found.add(tls)
-                elif tls is None:
+                if tls is None:
                     frontier.append(nxt)
+                elif tls in ids and tls != tls_id:
+                    found.add(tls)
     return tuple(sorted(found))
 
 
@@ -384,12 +392,12 @@ def load_network(cfg: CorridorConfig) -> Network:
         lengths = {lane: net.getLane(lane).getLength() for lane in (*in_lanes, *out_lanes)}
         taken = set(in_lanes)
         stretch = {lane: _detector_stretch(net, lane, cfg.detectors.range_m, signalized, taken) for lane in in_lanes}
-        junction = next(n for n, t in tls_of_node.items() if t == spec.id)
+        junctions = [net.getNode(n) for n, t in tls_of_node.items() if t == spec.id]
         neighbours = spec.neighbours if spec.neighbours is not None else \
-            _topology_neighbours(net, ids, tls_of_node, junction)
+            _topology_neighbours(net, ids, tls_of_node, spec.id)
         layouts[spec.id] = IntersectionLayout(spec.id, links, in_lanes, out_lanes, lengths,
                                               tuple(phase_layouts), tuple(neighbours),
-                                              tuple(net.getNode(junction).getCoord()[:2]), stretch,
+                                              _centre(junctions), stretch,
                                               program_start)
     successors = {}
     for edge in net.getEdges():

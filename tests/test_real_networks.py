@@ -152,6 +152,28 @@ def test_pedestrian_crossings_signal_heads_show_what_the_program_shows(crossings
     assert m["completed"] > 300 and check_state_log(log, network.layouts, network.layouts) == []
 
 
+def test_a_traffic_light_of_two_junctions_neighbours_the_others_not_itself(tmp_path):
+    """netconvert's --tls.join makes one traffic light of close junctions (here the two of each
+    column of a 4 x 2 grid with 25-m inner links): its neighbours are the other traffic lights
+    next to any of its junctions, never itself, and its position their centre."""
+    done = subprocess.run([str(SUMO_BIN / "netgenerate"), "--grid", "--grid.x-number", "4", "--grid.y-number", "2",
+                           "--grid.x-length", "250", "--grid.y-length", "25", "--grid.attach-length", "150",
+                           "--default.lanenumber", "2", "--tls.guess", "true", "--tls.join", "true", "--tls.join-dist", "40",
+                           "--no-warnings", "true",
+                           "-o", "j.net.xml"], cwd=tmp_path, capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    (tmp_path / "j.rou.xml").write_text("<routes/>\n")
+    config = tmp_path / "j.yaml"
+    config.write_text("network: {kind: sumo, net_file: j.net.xml, route_files: [j.rou.xml]}\n")
+    layouts = load_network(load_config(config)).layouts
+    columns = [f"joinedS_{c}0_{c}1" for c in "ABCD"]
+    assert list(layouts) == columns
+    assert {i: layouts[i].neighbours for i in columns} == {
+        columns[0]: (columns[1],), columns[1]: (columns[0], columns[2]),
+        columns[2]: (columns[1], columns[3]), columns[3]: (columns[2],)}
+    assert layouts[columns[0]].position_m == (150.0, 162.5)
+
+
 @pytest.mark.parametrize("controller", ["fixed", "fixed+actuation", "maxpressure", "actuated"])
 def test_every_baseline_keeps_the_invariants_on_the_programs_intergreens(city, controller, tmp_path):
     log = tmp_path / "states.log"
