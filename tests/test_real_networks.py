@@ -174,6 +174,29 @@ def test_a_traffic_light_of_two_junctions_neighbours_the_others_not_itself(tmp_p
     assert layouts[columns[0]].position_m == (150.0, 162.5)
 
 
+def test_a_city_of_signals_runs_in_at_most_32_controller_processes_by_default(tmp_path):
+    """A process per intersection (the field's shape) is bringup's default while that makes at
+    most MAX_CONTROLLER_PROCESSES processes (a controller process holds about 80 MB); a 6 x 6 grid
+    of 36 signals gets 2 nodes per process, said in one line; the option still sets it."""
+    from tsc_ros.bringup import MAX_CONTROLLER_PROCESSES, _parser, controller_children, validate
+    assert MAX_CONTROLLER_PROCESSES == 32
+    config = tmp_path / "grid6.yaml"
+    config.write_text((REPO / "params" / "grid5x5.yaml").read_text().replace("rows: 5", "rows: 6")
+                      .replace("cols: 5", "cols: 6"))
+    said: list[str] = []
+    args = _parser().parse_args([str(config), "--controller", "fixed"])
+    plan = validate(args, said.append)
+    assert len(plan.ids) == 36 and args.controllers_per_process == 2
+    assert said == ["36 intersections: 2 controller nodes per process, 18 processes (at most 32 by default; "
+                    "--controllers-per-process sets it)"]
+    assert len(controller_children(plan.ids, args.controllers_per_process, sys.executable, tmp_path / "p.yaml")) == 18
+    for argv, per in (([str(config), "--controllers-per-process", "1"], 1), (["corridor.yaml"], 1)):
+        said.clear()
+        args = _parser().parse_args([*argv, "--controller", "fixed"])
+        validate(args, said.append)
+        assert args.controllers_per_process == per and not said
+
+
 @pytest.mark.parametrize("controller", ["fixed", "fixed+actuation", "maxpressure", "actuated"])
 def test_every_baseline_keeps_the_invariants_on_the_programs_intergreens(city, controller, tmp_path):
     log = tmp_path / "states.log"

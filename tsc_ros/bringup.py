@@ -31,7 +31,10 @@ This module owns starting, watching and stopping the processes of a run. In orde
    config's order) in one process (``tsc_ros.controller --namespaces``): each is still its own
    node with its own parameters, lifecycle and topics, but a frame read by several of them
    reaches their process once, which costs the sim node's publishing per process, not per
-   reader (docs/ros.md). The default, 1, is the field's shape: a process per intersection.
+   reader (docs/ros.md). The default is the field's shape, a process per intersection, up to
+   MAX_CONTROLLER_PROCESSES processes: a net with more intersections (a city's) gets as few per
+   process as keep within it, and bringup says so (a controller process holds about 80 MB, so a
+   process each for 300 signals would want 24 GB).
    ``--frames decisions`` (lockstep only) has the sim node send frames only at the seconds a
    decision is due, and only those the due controllers read; bringup gives it what each
    controller reads (its `reads` parameter, from the controllers it builds here the way the
@@ -100,6 +103,7 @@ from tsc_ros.lifecycle import ManagedNode
 from tsc_ros.rl_controller import DEFAULT_POLICY_DIR as DEFAULT_POLICY
 from tsc_ros.rosenv import RosEnvironmentError, apply_ros_environment, ros_environment
 MAX_RESTARTS = 3
+MAX_CONTROLLER_PROCESSES = 32     # by default (--controllers-per-process unset): see the docstring
 # The shutdown transition asked, no answer yet: SIGINT (the node runs the same transition itself).
 SHUTDOWN_ANSWER_S = 10.0
 # Stop asked (transition or signal) to SIGKILL. A node that has not finished its teardown by
@@ -141,9 +145,10 @@ def _parser() -> argparse.ArgumentParser:
                     help="restart a controller that exits during the run (default: on)")
     ap.add_argument("--plan-timeout", type=float, default=param(SIM_PARAMETERS, "plan_timeout_s").default, metavar="S",
                     help="lockstep: wall seconds to block for a plan once the next tick needs it, before it counts as missed")
-    ap.add_argument("--controllers-per-process", type=int, default=1, metavar="N",
-                    help="run the controller nodes of N intersections in one process (default 1: a process "
-                         "each, as on the field's controller computers; more cuts the wake-ups per frame)")
+    ap.add_argument("--controllers-per-process", type=int, default=None, metavar="N",
+                    help="run the controller nodes of N intersections in one process (default: a process "
+                         "each, as on the field's controller computers, up to "
+                         f"{MAX_CONTROLLER_PROCESSES} processes; more cuts the wake-ups per frame)")
     ap.add_argument("--handshake-timeout", type=float, default=60.0, metavar="S",
                     help="wall seconds the sim node waits for every controller before stepping")
     ap.add_argument("--metrics-period", type=int, default=param(SIM_PARAMETERS, "metrics_period_s").default, metavar="S",
@@ -193,6 +198,12 @@ def validate(args: argparse.Namespace, say) -> RunPlan:
             param(SIM_PARAMETERS, name).check(value, option)
     if args.frames == "decisions" and args.mode != "lockstep":
         raise BringupError(f"--frames {args.frames}: only with --mode lockstep (realtime frames go out every second)")
+    if args.controllers_per_process is None:
+        args.controllers_per_process = -(-len(cfg.ids) // MAX_CONTROLLER_PROCESSES)
+        if args.controllers_per_process > 1:
+            say(f"{len(cfg.ids)} intersections: {args.controllers_per_process} controller nodes per process, "
+                f"{-(-len(cfg.ids) // args.controllers_per_process)} processes (at most {MAX_CONTROLLER_PROCESSES} "
+                "by default; --controllers-per-process sets it)")
     if args.controllers_per_process < 1:
         raise BringupError(f"--controllers-per-process {args.controllers_per_process}: must be at least 1")
     _, args.duration = cfg.window(args.scenario, args.begin, args.duration or None)   # None or 0: the window's
