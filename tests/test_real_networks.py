@@ -152,6 +152,36 @@ def test_pedestrian_crossings_signal_heads_show_what_the_program_shows(crossings
     assert m["completed"] > 300 and check_state_log(log, network.layouts, network.layouts) == []
 
 
+def test_the_time_space_diagram_of_a_grid_runs_along_the_road_it_is_given(crossings, tmp_path):
+    """A grid's intersections in the config's order are no road (A1 and B0 are not neighbours):
+    the time-space diagram is refused before any figure, saying how to name one; along a named
+    road (a north-south one here) it is drawn; a road through non-neighbours is refused."""
+    from tsc_ros.plot import _BOUND, arterial_of
+    bag, fcd = tmp_path / "run.mcap", tmp_path / "fcd.xml"
+    done = evaluate_cli(str(crossings), "--controller", "maxpressure", "--seeds", "1", "--duration", "300",
+                        "--record", str(bag), "--fcd", str(fcd), cwd=tmp_path)
+    assert done.returncode == 0, done.stderr
+
+    def plot_cli(out: str, *options: str) -> subprocess.CompletedProcess:
+        return subprocess.run([sys.executable, "-m", "tsc_ros.plot", str(bag), "--out", str(tmp_path / out),
+                               "--fcd", str(fcd), *options], capture_output=True, text=True, timeout=300)
+
+    refused = plot_cli("default")
+    assert refused.returncode == 2 and refused.stderr.strip() == (
+        "error: x.yaml: its intersections in the config's order: A1 and B0 are not neighbours, so not one road; "
+        "name the road's intersections in order with --arterial ID,ID,..."), refused.stderr
+    assert not list((tmp_path / "default").glob("*.png"))
+    drawn = plot_cli("road", "--arterial", "A0,A1")
+    assert drawn.returncode == 0, drawn.stderr
+    assert Path(drawn.stdout.split()[-1]).name == "time_space.png"
+    network = load_network(load_config(crossings))
+    assert arterial_of(network, "A0,A1") == ("A0", "A1")
+    (x0, y0), (x1, y1) = network.layouts["A0"].position_m, network.layouts["A1"].position_m
+    assert x0 == x1 and y1 > y0 and _BOUND["N"] == "northbound"     # A0 -> A1 runs north
+    bad = plot_cli("bad", "--arterial", "A0,B1")
+    assert bad.returncode == 2 and "A0 and B1 are not neighbours" in bad.stderr, bad.stderr
+
+
 def test_a_traffic_light_of_two_junctions_neighbours_the_others_not_itself(tmp_path):
     """netconvert's --tls.join makes one traffic light of close junctions (here the two of each
     column of a 4 x 2 grid with 25-m inner links): its neighbours are the other traffic lights

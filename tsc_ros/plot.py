@@ -1,7 +1,7 @@
 """Pictures of a run: signal timing, queues and the time-space diagram of the arterial.
 
-    python -m tsc_ros.plot RUN.mcap --out DIR [--fcd FCD.xml] [--window START:END] [--config YAML]
-    python -m tsc_ros.plot STATE_LOG --out DIR [--fcd FCD.xml] [--window START:END] --config YAML
+    python -m tsc_ros.plot RUN.mcap --out DIR [--fcd FCD.xml [--arterial ID,ID,...]] [--window START:END] [--config YAML]
+    python -m tsc_ros.plot STATE_LOG --out DIR [--fcd FCD.xml [--arterial ID,ID,...]] [--window START:END] --config YAML
     python -m tsc_ros.plot REPORT.json [REPORT.json ...] --out DIR
 
 From a bag (bringup or trainer.evaluate ``--record``), per intersection:
@@ -14,9 +14,12 @@ From a bag (bringup or trainer.evaluate ``--record``), per intersection:
 From a state log (``--state-log`` of bringup or the sim node): the timing diagrams, the decided
 green being the one the executor ran. With ``--fcd`` (SUMO's floating car data, ``--fcd`` of
 bringup or trainer.evaluate) and either source, ``time_space.png``: vehicle trajectories along the
-arterial over time, eastbound and westbound, with the signal each stop line shows to through
-traffic in that direction (green, yellow, red), where platoons riding a green wave draw unbroken
-diagonal bands. SUMO's sumolib reads the network and the floating car data.
+arterial over time, in both directions (eastbound and westbound on the corridor), with the signal
+each stop line shows to through traffic in that direction (green, yellow, red), where platoons
+riding a green wave draw unbroken diagonal bands. The arterial is ``--arterial``'s intersections,
+in order along one road (each next to the one before), or by default every intersection in the
+config's order, which must then be one road so (the corridor's, west to east); a grid or a city
+names its road. SUMO's sumolib reads the network and the floating car data.
 
 From a report JSON: ``metrics.png``, the headline metrics per seed. From reports of runs longer
 than an hour (a day, `trainer.evaluate --scenario day --json` or bringup's report), also
@@ -198,20 +201,52 @@ def _signal_state(layout, iv: Interval) -> str:
     return layout.yellow_state(iv.phase) if iv.kind == "yellow" else layout.all_red_state()
 
 
-def time_space_figure(network, timeline: RunTimeline, fcd: Path, window: tuple[float, float], out: Path) -> Path:
-    """Trajectories along the arterial and the through signal at each stop line, per direction."""
+_OPPOSITE = {"E": "W", "W": "E", "N": "S", "S": "N"}
+_BOUND = {"E": "eastbound", "W": "westbound", "N": "northbound", "S": "southbound"}
+
+
+def arterial_of(network, text: str | None) -> tuple[str, ...]:
+    """The intersections a time-space diagram runs along, in order: `text` (``--arterial``,
+    comma-separated ids) or, when None, every intersection in the config's order; PlotError
+    unless each is next to the one before (a neighbour), so that they are one road."""
+    layouts = network.layouts
+    if text is None:
+        ids, where = tuple(layouts), f"{network.config.path.name}: its intersections in the config's order:"
+    else:
+        ids, where = tuple(t.strip() for t in text.split(",") if t.strip()), f"--arterial {text!r}:"
+        unknown = [i for i in ids if i not in layouts]
+        if unknown:
+            raise PlotError(f"{where} {', '.join(unknown)} is no intersection of {network.config.path.name} "
+                            f"(it has {', '.join(layouts)})")
+        if len(ids) < 2 or len(set(ids)) != len(ids):
+            raise PlotError(f"{where} name two or more intersections along one road, each once")
+    for a, b in zip(ids, ids[1:]):
+        if b not in layouts[a].neighbours:
+            raise PlotError(f"{where} {a} and {b} are not neighbours, so not one road; name the road's "
+                            "intersections in order with --arterial ID,ID,...")
+    return ids
+
+
+def time_space_figure(network, timeline: RunTimeline, fcd: Path, window: tuple[float, float], out: Path,
+                      arterial: tuple[str, ...] | None = None) -> Path:
+    """Trajectories along the arterial (`arterial_of`'s intersections) and the through signal at
+    each stop line, per direction of travel."""
     import sumolib
 
     net = sumolib.net.readNet(str(network.net_file))
-    layouts = list(network.layouts.values())
+    layouts = [network.layouts[i] for i in (arterial or arterial_of(network, None))]
     (x0, y0), (x1, y1) = layouts[0].position_m, layouts[-1].position_m
-    length = math.hypot(x1 - x0, y1 - y0) or 1.0
-    ux, uy = (x1 - x0) / length, (y1 - y0) / length
+    length = math.hypot(x1 - x0, y1 - y0)
+    ux, uy = ((x1 - x0) / length, (y1 - y0) / length) if length else (1.0, 0.0)
 
     def along(x: float, y: float) -> float:
         return (x - x0) * ux + (y - y0) * uy
 
-    directions = {"eastbound": "W", "westbound": "E"}     # travel direction -> approach it comes from
+    # the way from the first intersection to the last, by its larger component (E on the corridor)
+    ahead = ("E" if ux > 0 else "W") if abs(ux) >= abs(uy) else ("N" if uy > 0 else "S")
+    # travel direction -> the approach it comes from
+    directions = {_BOUND[ahead]: _OPPOSITE[ahead], _BOUND[_OPPOSITE[ahead]]: ahead}
+    back = _BOUND[_OPPOSITE[ahead]]
     edges, stops = {}, {}
     for name, approach in directions.items():
         through = [l for lay in layouts for l in lay.links if l.approach == approach and l.turn == "T"]
@@ -260,7 +295,7 @@ def time_space_figure(network, timeline: RunTimeline, fcd: Path, window: tuple[f
         ax.set_ylabel("distance along the arterial (m)")
         ax.set_title(f"{name}: vehicle trajectories and the through signal at each stop line")
         ax.grid(alpha=0.3)
-        if name == "westbound":
+        if name == back:
             ax.invert_yaxis()     # travel goes up the page in both panels
     axes[-1].set_xlabel("simulated time (s)")
     axes[-1].set_xlim(lo, hi)
@@ -368,9 +403,11 @@ def _kind(path: Path) -> str:
 
 
 def plot(source: Path, out: Path, fcd: Path | None = None, window: str | None = None,
-         config: str | None = None) -> list[Path]:
+         config: str | None = None, arterial: str | None = None) -> list[Path]:
     """Every figure `source` gives, written into `out`; returns their paths."""
     kind = _kind(source)
+    if arterial is not None and fcd is None:
+        raise PlotError(f"--arterial {arterial!r}: names the road of the time-space diagram, which needs --fcd")
     out.mkdir(parents=True, exist_ok=True)
     if kind == "report":
         report = _read_report(source)
@@ -393,6 +430,7 @@ def plot(source: Path, out: Path, fcd: Path | None = None, window: str | None = 
         raise PlotError(f"--fcd {fcd}: the time-space diagram needs the network: give --config")
     if fcd is not None and not fcd.is_file():
         raise PlotError(f"--fcd {fcd}: no such file")
+    road = arterial_of(network, arterial) if fcd is not None else None     # refused before any figure
     paths = []
     for ident in sorted(timeline.intervals):
         layout = network.layouts.get(ident) if network else None
@@ -404,7 +442,7 @@ def plot(source: Path, out: Path, fcd: Path | None = None, window: str | None = 
                            if layout else {})
             paths.append(queue_figure(ident, timeline.queues[ident], approach_of, (lo, hi), out))
     if fcd is not None:
-        paths.append(time_space_figure(network, timeline, fcd, (lo, hi), out))
+        paths.append(time_space_figure(network, timeline, fcd, (lo, hi), out, road))
     return paths
 
 
@@ -416,6 +454,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--fcd", default=None, metavar="FCD.xml", help="SUMO floating car data: the time-space diagram")
     ap.add_argument("--window", default=None, metavar="START:END", help="simulated seconds to show")
     ap.add_argument("--config", default=None, help="corridor YAML (default: the bag's)")
+    ap.add_argument("--arterial", default=None, metavar="ID,ID,...",
+                    help="the time-space diagram's road: its intersections in order, each next to the one "
+                         "before (default: the config's, which must be one road)")
     args = ap.parse_args(argv)
     from msgs_py.bag import BagError
     from tsc_ros.replay import ReplayError
@@ -429,7 +470,7 @@ def main(argv: list[str] | None = None) -> int:
             paths = [hours_figure([(s, _read_report(s)) for s in sources], Path(args.out))]
         else:
             paths = plot(Path(args.source[0]), Path(args.out), Path(args.fcd) if args.fcd else None, args.window,
-                         args.config)
+                         args.config, args.arterial)
     except (PlotError, BagError, ReplayError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
