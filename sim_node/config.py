@@ -586,17 +586,20 @@ def green_links(state: str) -> set[int]:
     return {i for i, c in enumerate(state) if c in "Gg"}
 
 
-def program_green_steps(steps: list[tuple[str, float]]) -> list[int]:
+def program_green_steps(steps: list[tuple[str, float]], vehicle_links: set[int] | None = None) -> list[int]:
     """The indices of the green phases of a traffic-light program given as its steps' (state,
-    duration), states as `program_state` gives them. A step is an intergreen step when it shows
-    yellow, shows no green, or is a short clearance (no yellow, at most CLEARANCE_MAX_S, its greens
-    a strict subset of the step before: it only ends movements); every other step is a green
+    duration), states as `program_state` gives them, and the signal indices of its vehicle links
+    (None: every index). A step is an intergreen step when it shows yellow, gives no vehicle link
+    green (all red, or pedestrians only: an exclusive pedestrian phase is run whole, as part of
+    the intergreen), or is a short clearance (no yellow, at most CLEARANCE_MAX_S, its greens a
+    strict subset of the step before: it only ends movements); every other step is a green
     phase."""
     n = len(steps)
 
     def is_green(k: int) -> bool:
         state, duration = steps[k]
-        if "y" in state.lower() or not green_links(state):
+        greens = green_links(state)
+        if "y" in state.lower() or not (greens if vehicle_links is None else greens & vehicle_links):
             return False
         return not (duration <= CLEARANCE_MAX_S and green_links(state) < green_links(steps[(k - 1) % n][0]))
 
@@ -637,6 +640,23 @@ def tl_programs(path: Path) -> list[TlProgram]:
 def additional_programs(additional_files: tuple[Path, ...]) -> list[TlProgram]:
     """The traffic-light programs of a user's additional files, in the order SUMO loads them."""
     return [program for path in additional_files for program in tl_programs(path)]
+
+
+def net_vehicle_links(net_file: Path) -> dict[str, set[int]]:
+    """Per traffic light of a net, the signal indices of its vehicle links (connections between
+    two edges' lanes; a pedestrian crossing's comes from a walking area, an internal lane)."""
+    out: dict[str, set[int]] = {}
+    opener = gzip.open if net_file.suffix == ".gz" else open
+    with opener(net_file, "rb") as handle:
+        for _, elem in ET.iterparse(handle, events=("end",)):
+            if elem.tag == "connection" and elem.get("tl") and not elem.get("from", ":").startswith(":"):
+                try:
+                    out.setdefault(elem.get("tl"), set()).add(int(elem.get("linkIndex", "-1")))
+                except ValueError:
+                    pass        # SUMO refuses such a net itself, saying why
+            if elem.tag not in ("phase", "param"):
+                elem.clear()
+    return out
 
 
 def net_programs(net_file: Path, additional_files: tuple[Path, ...] = ()) -> dict[str, list[tuple[str, float]]]:
@@ -703,7 +723,9 @@ def _read_intersections(top: _Section, network) -> tuple[tuple[IntersectionSpec,
         # every traffic light of the net whose program has a green to choose: one with a single
         # green phase (a signal at a crossing of one road, a guessed one at a bend) runs its own
         programs = net_programs(network.net_file, network.additional_files)
-        chosen = [ident for ident, steps in programs.items() if len(program_green_steps(steps)) >= 2]
+        vehicle = net_vehicle_links(network.net_file)
+        chosen = [ident for ident, steps in programs.items()
+                  if len(program_green_steps(steps, vehicle.get(ident, set()))) >= 2]
         raw, kept = [{"id": ident} for ident in chosen], set(chosen)
         uncontrolled = [ident for ident in programs if ident not in kept]
         if not programs:

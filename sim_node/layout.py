@@ -88,6 +88,8 @@ class PhaseLayout:
 @dataclass(frozen=True)
 class IntersectionLayout:
     id: str
+    # the vehicle links, by signal index; a state may have other signal heads between and after
+    # them (pedestrian crossings, indices a user's net leaves unused), which are no movement
     links: tuple[Link, ...]
     in_lanes: tuple[str, ...]
     out_lanes: tuple[str, ...]
@@ -106,8 +108,16 @@ class IntersectionLayout:
 
     @property
     def n_links(self) -> int:
-        """Vehicle links; a state may have more signals after them (pedestrian crossings)."""
+        """Vehicle links; a state may have more signals (pedestrian crossings, unused indices)."""
         return len(self.links)
+
+    @functools.cached_property
+    def _link_at(self) -> dict[int, Link]:
+        return {link.index: link for link in self.links}
+
+    def link(self, index: int) -> Link:
+        """The vehicle link of signal index `index` (KeyError for another signal head)."""
+        return self._link_at[index]
 
     def yellow_state(self, phase_index: int) -> str:
         return "".join("y" if c in "Gg" else "r" for c in self.phases[phase_index].green_state)
@@ -118,7 +128,7 @@ class IntersectionLayout:
     @functools.cached_property
     def _served_in_lanes(self) -> tuple[tuple[int, ...], ...]:
         pos = {lane: k for k, lane in enumerate(self.in_lanes)}
-        return tuple(tuple(sorted({pos[self.links[k].in_lane] for k in phase.served_links}))
+        return tuple(tuple(sorted({pos[self.link(k).in_lane] for k in phase.served_links}))
                      for phase in self.phases)
 
     def served_in_lanes(self, phase_index: int) -> tuple[int, ...]:

@@ -162,14 +162,7 @@ def _links(net, tls_id: str) -> tuple[Link, ...]:
         by_index[index] = Link(index, in_lane.getID(), out_lane.getID(), in_lane.getEdge().getID(),
                                out_lane.getEdge().getID(), _approach_of(in_lane.getEdge()),
                                _TURN.get(conn.getDirection(), "T"))
-    n = max(by_index) + 1
-    missing = [k for k in range(n) if k not in by_index]
-    if missing:
-        raise ConfigError(f"traffic light {tls_id}: link indices {missing} are no vehicle connections, but "
-                          f"vehicle connections follow them (up to {n - 1}); tsc-ros needs the vehicle links "
-                          "first, the other signal heads (pedestrian crossings) after them, as netconvert "
-                          "numbers them")
-    return tuple(by_index[k] for k in range(n))
+    return tuple(by_index[k] for k in sorted(by_index))
 
 
 def _state_from_movements(links: tuple[Link, ...], phase: PhaseSpec) -> str:
@@ -208,7 +201,7 @@ def _program_phases(net, tls_id: str, spec: IntersectionSpec, cfg: CorridorConfi
     program = list(programs.values())[-1]      # SUMO runs the last program the net defines
     steps = [(program_state(p.state), p) for p in program.getPhases()]
     n = len(steps)
-    green_at = program_green_steps([(state, p.duration) for state, p in steps])
+    green_at = program_green_steps([(state, p.duration) for state, p in steps], {l.index for l in _links(net, tls_id)})
     if len(green_at) < 2:
         raise ConfigError(f"{cfg.path}: intersection {tls_id}: its program has {len(green_at)} green phases (need 2+)")
     if len(spec.phases) > len(green_at):
@@ -374,12 +367,13 @@ def load_network(cfg: CorridorConfig) -> Network:
             phases, program_start = _program_phases(net, spec.id, spec, cfg)
         phase_layouts = []
         for k, (state, p, transition) in enumerate(phases):
-            # the vehicle links first, then any other signal head (a pedestrian crossing's), which
-            # shows what the program shows with the phase and is never a movement of its own
-            if len(state) < len(links) or len(state) != len(phases[0][0]):
+            # a signal index without a vehicle link (a pedestrian crossing's head, one the net
+            # leaves unused) shows what the program shows with the phase, and is no movement
+            if len(state) <= links[-1].index or len(state) != len(phases[0][0]):
                 raise ConfigError(f"{cfg.path}: {spec.id} phase {k}: state {state!r} has {len(state)} signals, "
-                                  f"the net has {len(links)} vehicle links at this traffic light")
-            served = tuple(i for i, c in enumerate(state[:len(links)]) if c in "Gg")
+                                  f"the net's vehicle links at this traffic light run to index {links[-1].index}")
+            vehicle = {link.index for link in links}
+            served = tuple(i for i, c in enumerate(state) if c in "Gg" and i in vehicle)
             if not served:
                 only = " but pedestrian crossings (an exclusive pedestrian phase, not supported)" \
                     if green_links(state) else ""

@@ -190,7 +190,7 @@ def webster_plan(layouts: Mapping[str, IntersectionLayout], flows: Mapping[tuple
             # yields (g) to opposing traffic costs permissive_left_pcu, a right turn right_turn_pcu
             lane_flow: dict[str, float] = {}
             for k in phase.served_links:
-                link = layout.links[k]
+                link = layout.link(k)
                 pcu = ft.permissive_left_pcu if phase.green_state[k] == "g" else \
                     ft.right_turn_pcu if link.turn == "R" else 1.0
                 lane_flow[link.in_lane] = lane_flow.get(link.in_lane, 0.0) + pcu * flows.get((ident, k), 0.0)

@@ -152,6 +152,66 @@ def test_pedestrian_crossings_signal_heads_show_what_the_program_shows(crossings
     assert m["completed"] > 300 and check_state_log(log, network.layouts, network.layouts) == []
 
 
+def _plain_sumo_equals_fixed(config: Path, net: str, routes: str, folder: Path, begin_s: int = 0) -> None:
+    ours = run_episode(EpisodeSpec(str(config), "fixed", "", 0, 0))
+    trip = folder / "plain-tripinfo.xml"
+    subprocess.run([str(SUMO_BIN / "sumo"), "-n", net, "-r", routes, "--begin", str(begin_s),
+                    "--end", str(begin_s + WINDOW_S),
+                    "--seed", "0", "--time-to-teleport", "-1", "--tripinfo-output", str(trip),
+                    "--tripinfo-output.write-unfinished", "true", "--tripinfo-output.write-undeparted", "true",
+                    "--no-step-log", "true", "--no-warnings", "true"], cwd=folder, check=True, capture_output=True)
+    plain = read_tripinfo(trip, WINDOW_S, 0)
+    assert ours["completed"] == plain.completed > 300
+    assert ours["att_s"] == pytest.approx(plain.att_s, rel=0.01)
+
+
+def test_an_exclusive_pedestrian_phase_runs_whole_within_the_intergreen(crossings, tmp_path):
+    """A step that gives only pedestrians green (a Barnes dance) is no green phase to choose: it
+    is part of the intergreen after the vehicle phase before it, run whole every cycle, so
+    `fixed` still runs the program as plain SUMO does; the vehicle phases stay the two."""
+    text = (crossings.parent / "x.net.xml").read_text()
+    yellow = '<phase duration="3"  state="yyyyyrrrrryyyyyrrrrrrrrr"/>'
+    start = text.index('<tlLogic id="A0"')
+    at = text.index(yellow, start) + len(yellow)
+    text = text[:at] + (f'<phase duration="8" state="{"r" * 20}GGGG"/><phase duration="2" state="{"r" * 24}"/>'
+                        ) + text[at:]
+    folder = tmp_path
+    (folder / "x.net.xml").write_text(text)
+    for name in ("x.rou.xml", "x.ped.xml"):
+        (folder / name).write_text((crossings.parent / name).read_text())
+    config = folder / "x.yaml"
+    config.write_text(crossings.read_text())
+    layout = load_network(load_config(config)).layouts["A0"]
+    assert len(layout.phases) == 2
+    assert [(st.state[20:], st.duration_s) for st in layout.phases[0].transition][-2:] == [("GGGG", 8), ("rrrr", 2)]
+    _plain_sumo_equals_fixed(config, "x.net.xml", "x.rou.xml,x.ped.xml", folder)
+
+
+def test_signal_indices_the_net_leaves_unused_are_no_movement(city, tmp_path):
+    """Real nets leave signal indices without a connection among the vehicle links (Ingolstadt's
+    OSM net has such gaps): here 101's links from index 3 on move one up and index 3 shows red in
+    every step; the layout takes the gap, and `fixed` runs as plain SUMO does."""
+    text = (city.parent / "city.net.xml").read_text()
+
+    def shift(match):
+        index = int(match.group(1))
+        return f'tl="101" linkIndex="{index + 1 if index >= 3 else index}"'
+    text = re.sub(r'tl="101" linkIndex="(\d+)"', shift, text)
+    text = re.sub(r'<tlLogic id="101".*?</tlLogic>',      # each program of 101: index 3 red throughout
+                  lambda program: re.sub(r'state="([^"]+)"', lambda m: f'state="{m.group(1)[:3]}r{m.group(1)[3:]}"',
+                                         program.group(0)), text, flags=re.S)
+    (tmp_path / "gap.net.xml").write_text(text)
+    config = tmp_path / "gap.yaml"
+    config.write_text(f"network: {{kind: sumo, net_file: gap.net.xml, route_files: [{city.parent / 'city.rou.xml'}]}}\n"
+                      f"simulation: {{begin_s: {BEGIN_S}, end_s: {BEGIN_S + WINDOW_S}}}\n")
+    layout = load_network(load_config(config)).layouts["101"]
+    indices = [link.index for link in layout.links]
+    assert 3 not in indices and indices == sorted(indices) and max(indices) == len(indices)
+    assert all(3 not in p.served_links for p in layout.phases)
+    assert layout.link(4).in_lane == load_network(load_config(city)).layouts["101"].link(3).in_lane
+    _plain_sumo_equals_fixed(config, "gap.net.xml", str(city.parent / "city.rou.xml"), tmp_path, BEGIN_S)
+
+
 def test_the_time_space_diagram_of_a_grid_runs_along_the_road_it_is_given(crossings, tmp_path):
     """A grid's intersections in the config's order are no road (A1 and B0 are not neighbours):
     the time-space diagram is refused before any figure, saying how to name one; along a named

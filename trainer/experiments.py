@@ -363,7 +363,7 @@ def green_vs_demand(config: str, policy: Path, duration_s: int, seed: int) -> di
     layout = network.layouts[busiest]
     lane_flow: dict[str, float] = {}
     for k in layout.phases[0].served_links:
-        lane = layout.links[k].in_lane
+        lane = layout.link(k).in_lane
         lane_flow[lane] = lane_flow.get(lane, 0.0) + flows.get((busiest, k), 0.0)
     critical = max(lane_flow, key=lane_flow.get)
     lane_index = layout.in_lanes.index(critical)

@@ -143,8 +143,8 @@ class MaxPressureController:
             fan_out[link.in_lane] = fan_out.get(link.in_lane, 0) + 1
         # per phase: (incoming lane, outgoing lane, 1 / n(incoming lane)) of every served link,
         # and the incoming lanes it serves (where its waiting vehicles are)
-        self._links = [[(in_pos[layout.links[k].in_lane], out_pos[layout.links[k].out_lane],
-                         1.0 / fan_out[layout.links[k].in_lane]) for k in phase.served_links]
+        self._links = [[(in_pos[layout.link(k).in_lane], out_pos[layout.link(k).out_lane],
+                         1.0 / fan_out[layout.link(k).in_lane]) for k in phase.served_links]
                        for phase in layout.phases]
         self._served_lanes = [layout.served_in_lanes(k) for k in range(len(layout.phases))]
         self._green_ended_s = [0.0] * len(layout.phases)    # when each phase was last green
@@ -191,7 +191,7 @@ class DeltaRule:
         self.base_s, self.per_vehicle_s = base_s, per_vehicle_s
         self.floor_s, self.floor_queue = floor_s, floor_queue
         self.values = np.array(ACTION_SETS[action_set], dtype=float)
-        self.lanes = [sorted({layout.links[k].in_lane for k in p.served_links}) for p in layout.phases]
+        self.lanes = [sorted({layout.link(k).in_lane for k in p.served_links}) for p in layout.phases]
 
     def plan(self, frame: DetectorFrame, neighbours=None) -> GreenPlan:
         q = frame.next_phase_index
