@@ -201,7 +201,8 @@ def _program_phases(net, tls_id: str, spec: IntersectionSpec, cfg: CorridorConfi
     program = list(programs.values())[-1]      # SUMO runs the last program the net defines
     steps = [(program_state(p.state), p) for p in program.getPhases()]
     n = len(steps)
-    green_at = program_green_steps([(state, p.duration) for state, p in steps], {l.index for l in _links(net, tls_id)})
+    vehicle = {link.index for link in _links(net, tls_id)}
+    green_at = program_green_steps([(state, p.duration) for state, p in steps], vehicle)
     if len(green_at) < 2:
         raise ConfigError(f"{cfg.path}: intersection {tls_id}: its program has {len(green_at)} green phases (need 2+)")
     if len(spec.phases) > len(green_at):
@@ -223,8 +224,10 @@ def _program_phases(net, tls_id: str, spec: IntersectionSpec, cfg: CorridorConfi
         else:
             nxt = green_at[(j + 1) % len(green_at)]
             between = [steps[i % n] for i in range(k + 1, nxt if nxt > k else nxt + n)]
-            transition = _merge(tuple(Step("yellow" if "y" in st.lower() or green_links(st) else "all_red", st,
-                                           int(round(ph.duration))) for st, ph in between))
+            # a change interval while some vehicle link still shows yellow or green; all red for
+            # the vehicles otherwise (an exclusive pedestrian step too)
+            transition = _merge(tuple(Step("yellow" if "y" in st.lower() or green_links(st) & vehicle else "all_red",
+                                           st, int(round(ph.duration))) for st, ph in between))
             if not transition or any(s.duration_s < 1 for s in transition):
                 raise ConfigError(f"{cfg.path}: intersection {tls_id}: green phase {j} of its program is "
                                   f"followed by {'no intergreen' if not transition else 'a step shorter than 1 s'}; "

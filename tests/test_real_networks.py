@@ -183,8 +183,14 @@ def test_an_exclusive_pedestrian_phase_runs_whole_within_the_intergreen(crossing
     config.write_text(crossings.read_text())
     layout = load_network(load_config(config)).layouts["A0"]
     assert len(layout.phases) == 2
-    assert [(st.state[20:], st.duration_s) for st in layout.phases[0].transition][-2:] == [("GGGG", 8), ("rrrr", 2)]
+    assert [(st.interval, st.state[20:], st.duration_s) for st in layout.phases[0].transition][-2:] == [
+        ("all_red", "GGGG", 8), ("all_red", "rrrr", 2)]        # all red for the vehicles
     _plain_sumo_equals_fixed(config, "x.net.xml", "x.rou.xml,x.ped.xml", folder)
+    network = load_network(load_config(config))
+    for controller, acyclic in (("fixed", ()), ("maxpressure", network.layouts)):
+        log = folder / f"{controller}.log"
+        run_episode(EpisodeSpec(str(config), controller, "", 0, 0, state_log=str(log)))
+        assert check_state_log(log, network.layouts, acyclic) == [], controller
 
 
 def test_signal_indices_the_net_leaves_unused_are_no_movement(city, tmp_path):
