@@ -589,21 +589,35 @@ def green_links(state: str) -> set[int]:
 def program_green_steps(steps: list[tuple[str, float]], vehicle_links: set[int] | None = None) -> list[int]:
     """The indices of the green phases of a traffic-light program given as its steps' (state,
     duration), states as `program_state` gives them, and the signal indices of its vehicle links
-    (None: every index). A step is an intergreen step when it shows yellow, gives no vehicle link
-    green (all red, or pedestrians only: an exclusive pedestrian phase is run whole, as part of
-    the intergreen), or is a short clearance (no yellow, at most CLEARANCE_MAX_S, its greens a
-    strict subset of the step before: it only ends movements); every other step is a green
-    phase."""
+    (None: every index). A step is an intergreen step when it
+    - shows yellow;
+    - gives no vehicle link green (all red, or pedestrians only: an exclusive pedestrian phase is
+      run whole, as part of the intergreen);
+    - is a short clearance (no yellow, at most CLEARANCE_MAX_S, its greens a strict subset of the
+      step before: it only ends movements);
+    - or is a leading green (its greens a strict subset of the next step's, which is green and
+      lasts at least as long: it starts some of the next phase's movements early, as real
+      programs do before a main green or a protected turn), run whole at the end of the
+      intergreen before that phase;
+    every other step is a green phase."""
     n = len(steps)
+    greens = [green_links(state) for state, _ in steps]
 
     def is_green(k: int) -> bool:
         state, duration = steps[k]
-        greens = green_links(state)
-        if "y" in state.lower() or not (greens if vehicle_links is None else greens & vehicle_links):
+        if "y" in state.lower() or not (greens[k] if vehicle_links is None else greens[k] & vehicle_links):
             return False
-        return not (duration <= CLEARANCE_MAX_S and green_links(state) < green_links(steps[(k - 1) % n][0]))
+        return not (duration <= CLEARANCE_MAX_S and greens[k] < greens[(k - 1) % n])
 
-    return [k for k in range(n) if is_green(k)]
+    green = [is_green(k) for k in range(n)]
+    changed = True
+    while changed:          # a leading green before a leading green before a phase: each in turn
+        changed = False
+        for k in range(n):
+            after = (k + 1) % n
+            if green[k] and green[after] and greens[k] < greens[after] and steps[k][1] <= steps[after][1]:
+                green[k], changed = False, True
+    return [k for k in range(n) if green[k]]
 
 
 class TlProgram(NamedTuple):

@@ -193,6 +193,45 @@ def test_an_exclusive_pedestrian_phase_runs_whole_within_the_intergreen(crossing
         assert check_state_log(log, network.layouts, acyclic) == [], controller
 
 
+def _with_program_101(city: Path, folder: Path, phases: list[tuple[int, str]]) -> Path:
+    """A YAML over the city net with 101's program (SUMO runs its last) replaced by `phases`."""
+    text = (city.parent / "city.net.xml").read_text()
+    rows = "".join(f'<phase duration="{d}" state="{st}"/>' for d, st in phases)
+    text = re.sub(r'(<tlLogic id="101" type="static" programID="own" offset="17">).*?(</tlLogic>)',
+                  lambda m: m.group(1) + rows + m.group(2), text, flags=re.S)
+    (folder / "lead.net.xml").write_text(text)
+    config = folder / "lead.yaml"
+    config.write_text(f"network: {{kind: sumo, net_file: lead.net.xml, route_files: [{city.parent / 'city.rou.xml'}]}}\n"
+                      f"simulation: {{begin_s: {BEGIN_S}, end_s: {BEGIN_S + WINDOW_S}}}\n")
+    return config
+
+
+def test_a_leading_green_runs_whole_at_the_end_of_the_intergreen(city, tmp_path):
+    """Real programs start some movements of a phase early (a leading green, as in SUMO's own
+    Ingolstadt net): a green step that only adds movements to the next one, and lasts no longer,
+    is no phase of its own but the end of the intergreen before it, run whole; `fixed` runs the
+    program as plain SUMO does. The other way round (a long green, then a short one adding
+    movements) stays two phases without an intergreen between them: refused."""
+    lead, main, other = "rrrGGGrrrrrrrr", "rrrGGGgrrrGGGg", "GGgrrrrGGgrrrr"
+    config = _with_program_101(city, tmp_path, [(3, lead), (30, main), (3, "rrryyyyrrryyyy"), (2, "r" * 14),
+                                                (35, other), (3, "yyyrrrryyyrrrr"), (2, "r" * 14)])
+    layout = load_network(load_config(config)).layouts["101"]
+    assert [(p.green_state, p.initial_green_s) for p in layout.phases] == [(main, 30), (other, 35)]
+    assert [(st.state, st.duration_s) for st in layout.phases[1].transition] == [
+        ("yyyrrrryyyrrrr", 3), ("r" * 14, 2), (lead, 3)]
+    _plain_sumo_equals_fixed(config, "lead.net.xml", str(city.parent / "city.rou.xml"), tmp_path, BEGIN_S)
+    network = load_network(load_config(config))
+    log = tmp_path / "fixed.log"
+    run_episode(EpisodeSpec(str(config), "fixed", "", 1, 300, state_log=str(log)))
+    assert check_state_log(log, network.layouts) == []
+    lagging = tmp_path / "lagging"
+    lagging.mkdir()
+    config = _with_program_101(city, lagging, [(30, lead), (5, main), (3, "rrryyyyrrryyyy"), (2, "r" * 14),
+                                               (35, other), (3, "yyyrrrryyyrrrr"), (2, "r" * 14)])
+    with pytest.raises(ConfigError, match=r"intersection 101: green phase 0 of its program is followed by no intergreen"):
+        load_network(load_config(config))
+
+
 def test_signal_indices_the_net_leaves_unused_are_no_movement(city, tmp_path):
     """Real nets leave signal indices without a connection among the vehicle links (Ingolstadt's
     OSM net has such gaps): here 101's links from index 3 on move one up and index 3 shows red in
