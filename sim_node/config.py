@@ -630,25 +630,37 @@ class TlProgram(NamedTuple):
     phases: tuple[tuple[str, float, float | None, float | None], ...]
 
 
-def tl_programs(path: Path) -> list[TlProgram]:
-    """The road traffic-light programs of a `.net.xml` (or `.gz`) or additional file, in file
-    order (rail signals and crossings are no intersections); read without SUMO."""
+def _read_signals(path: Path) -> tuple[list[TlProgram], dict[str, set[int]]]:
+    """In one pass over a `.net.xml` (or `.gz`) or additional file: its road traffic-light
+    programs in file order (rail signals and crossings are no intersections), and per traffic
+    light the signal indices of its vehicle links (connections between two edges' lanes; a
+    pedestrian crossing's comes from a walking area, an internal lane). Read without SUMO."""
     def seconds(value: str | None) -> float | None:
         return None if value is None else float(value)
 
-    out = []
+    programs, vehicle = [], {}
     opener = gzip.open if path.suffix == ".gz" else open
     with opener(path, "rb") as handle:
         for _, elem in ET.iterparse(handle, events=("end",)):
             if elem.tag == "tlLogic" and elem.get("id") and not elem.get("type", "").startswith("rail"):
-                out.append(TlProgram(elem.get("id"), elem.get("programID", "0"), elem.get("offset", "0"),
-                                     elem.get("type", "static"),
-                                     tuple((p.get("state", ""), float(p.get("duration", 0)),
-                                            seconds(p.get("minDur")), seconds(p.get("maxDur")))
-                                           for p in elem.iter("phase"))))
+                programs.append(TlProgram(elem.get("id"), elem.get("programID", "0"), elem.get("offset", "0"),
+                                          elem.get("type", "static"),
+                                          tuple((p.get("state", ""), float(p.get("duration", 0)),
+                                                 seconds(p.get("minDur")), seconds(p.get("maxDur")))
+                                                for p in elem.iter("phase"))))
+            elif elem.tag == "connection" and elem.get("tl") and not elem.get("from", ":").startswith(":"):
+                try:
+                    vehicle.setdefault(elem.get("tl"), set()).add(int(elem.get("linkIndex", "-1")))
+                except ValueError:
+                    pass        # SUMO refuses such a net itself, saying why
             if elem.tag not in ("phase", "param"):
                 elem.clear()
-    return out
+    return programs, vehicle
+
+
+def tl_programs(path: Path) -> list[TlProgram]:
+    """The road traffic-light programs of a net or additional file, in file order."""
+    return _read_signals(path)[0]
 
 
 def additional_programs(additional_files: tuple[Path, ...]) -> list[TlProgram]:
@@ -656,31 +668,17 @@ def additional_programs(additional_files: tuple[Path, ...]) -> list[TlProgram]:
     return [program for path in additional_files for program in tl_programs(path)]
 
 
-def net_vehicle_links(net_file: Path) -> dict[str, set[int]]:
-    """Per traffic light of a net, the signal indices of its vehicle links (connections between
-    two edges' lanes; a pedestrian crossing's comes from a walking area, an internal lane)."""
-    out: dict[str, set[int]] = {}
-    opener = gzip.open if net_file.suffix == ".gz" else open
-    with opener(net_file, "rb") as handle:
-        for _, elem in ET.iterparse(handle, events=("end",)):
-            if elem.tag == "connection" and elem.get("tl") and not elem.get("from", ":").startswith(":"):
-                try:
-                    out.setdefault(elem.get("tl"), set()).add(int(elem.get("linkIndex", "-1")))
-                except ValueError:
-                    pass        # SUMO refuses such a net itself, saying why
-            if elem.tag not in ("phase", "param"):
-                elem.clear()
-    return out
-
-
-def net_programs(net_file: Path, additional_files: tuple[Path, ...] = ()) -> dict[str, list[tuple[str, float]]]:
+def net_signals(net_file: Path, additional_files: tuple[Path, ...] = ()
+                ) -> tuple[dict[str, list[tuple[str, float]]], dict[str, set[int]]]:
     """The road traffic lights a net defines programs for, in file order, each with the steps
     (state as `program_state` gives it, duration) of the program SUMO runs: the last one of the
-    net and then of `additional_files`, in the order SUMO loads them."""
+    net and then of `additional_files`, in the order SUMO loads them; and each one's vehicle
+    link indices (`_read_signals`)."""
+    in_net, vehicle = _read_signals(net_file)
     programs: dict[str, list[tuple[str, float]]] = {}
-    for program in [*tl_programs(net_file), *additional_programs(additional_files)]:
+    for program in [*in_net, *additional_programs(additional_files)]:
         programs[program.id] = [(program_state(state), duration) for state, duration, _, _ in program.phases]
-    return programs
+    return programs, vehicle
 
 
 def uncontrolled_note(cfg: "CorridorConfig") -> str | None:
@@ -736,8 +734,7 @@ def _read_intersections(top: _Section, network) -> tuple[tuple[IntersectionSpec,
     if raw is None and isinstance(network, SumoNetwork):
         # every traffic light of the net whose program has a green to choose: one with a single
         # green phase (a signal at a crossing of one road, a guessed one at a bend) runs its own
-        programs = net_programs(network.net_file, network.additional_files)
-        vehicle = net_vehicle_links(network.net_file)
+        programs, vehicle = net_signals(network.net_file, network.additional_files)
         chosen = [ident for ident, steps in programs.items()
                   if len(program_green_steps(steps, vehicle.get(ident, set()))) >= 2]
         raw, kept = [{"id": ident} for ident in chosen], set(chosen)
