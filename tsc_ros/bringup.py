@@ -46,7 +46,9 @@ This module owns starting, watching and stopping the processes of a run. In orde
    finishes (it writes the report), then requests the shutdown transition of every controller,
    which ends in finalized and the process's exit; one that does not answer within
    SHUTDOWN_ANSWER_S gets SIGINT (the same transition, from inside), and SIGKILL after
-   STOP_TIMEOUT_S. Prints which controllers reached finalized, the metrics table
+   STOP_TIMEOUT_S (a failure of the run, unless all its nodes had reached finalized: then it
+   hung tearing DDS down after its work, which bringup says and fails nothing for). Prints
+   which controllers reached finalized, the metrics table
    (sim_node.metrics.format_table) and the ROS figures. Ctrl-C or SIGTERM stops every child the
    same way.
 5. A controller process that exits while the sim node runs is restarted (``--restart``, the default; at
@@ -322,6 +324,9 @@ class Child:
     reader: threading.Thread | None = None
     restarts: int = 0
     given_up: bool = False          # exited, restarts used up or off: left down
+    # its nodes all reached finalized, but the process did not end and was killed: stuck in its
+    # DDS teardown (a hang report says where), after its work was done, so no failure of the run
+    killed_when_done: bool = False
     cpus: set[int] | None = None    # CPU affinity (None: inherit)
     failures: list[str] = field(default_factory=list)
     # the lifecycle nodes it runs (a controller process: one, or several with
@@ -428,10 +433,17 @@ class Bringup:
                     signalled.add(id(child))
         for child in running:
             if child.popen.poll() is None:
-                self.say(f"{child.name} did not stop within {STOP_TIMEOUT_S:g} s: killing it")
+                done = bool(child.managed) and child.reached()
+                self.say(f"{child.name} " + (f"reached finalized but its process did not end within {STOP_TIMEOUT_S:g} "
+                                             "s (stuck tearing its DDS entities down; its hang report is above): "
+                                             "killing it" if done else
+                                             f"did not stop within {STOP_TIMEOUT_S:g} s: killing it"))
                 child.popen.kill()
                 child.popen.wait(timeout=STOP_TIMEOUT_S)
-                child.failures.append("killed at shutdown")
+                if done:
+                    child.killed_when_done = True
+                else:
+                    child.failures.append("killed at shutdown")
             elif child.managed and not child.reached():
                 child.failures.append("did not reach finalized")
         for child in self.children:
@@ -567,7 +579,7 @@ def main(argv: list[str] | None = None) -> int:
         if child.popen.returncode != 0:
             failed.append(f"{child.name} exited with status {child.popen.returncode}")
     for child in controllers:
-        if child.popen.returncode != 0 and not child.given_up:
+        if child.popen.returncode != 0 and not child.given_up and not child.killed_when_done:
             child.failures.append(f"exited with status {child.popen.returncode} at shutdown")
         if child.failures:
             failed.append(f"{child.name} {'; '.join(dict.fromkeys(child.failures))}"

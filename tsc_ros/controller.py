@@ -69,6 +69,7 @@ from __future__ import annotations
 import dataclasses
 import faulthandler
 import functools
+import os
 import signal
 import sys
 import threading
@@ -747,4 +748,13 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    status = main()
+    # Every ROS entity of the process is gone by now (close_node: the executor, the nodes, the
+    # context, in that order) and the status is decided. What is left is the interpreter's
+    # finalization, where native objects' destructors run: with 23-25 controller processes
+    # stopping at once on a 2-CPU machine, one of them now and then never returned from there
+    # (its hang report showed no Python frame; bringup killed it after its grace and failed the
+    # run). So the process ends here, its output flushed.
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(status)

@@ -13,6 +13,8 @@ then checks the executed signal states with the invariant checker (zero violatio
 - The sim node killed mid-run under bringup: bringup stops the controllers and exits 1 with an
   error line naming the sim node; no report, no process left. The state log the sim node got
   to write before it died (no END line) holds no violation either.
+- A controller whose process hangs in its teardown after its node reached finalized: bringup
+  kills it after its grace, says so, and the run does not fail for it.
 - The sim node killed with the controllers started directly (no bringup to stop them): every
   controller notices that frames stopped (sim_timeout_s) and exits on its own with status 0;
   before the first frame (a slow handshake) none of them gives up. The cut state log holds no
@@ -20,6 +22,7 @@ then checks the executed signal states with the invariant checker (zero violatio
 """
 from __future__ import annotations
 
+import subprocess
 import sys
 import time
 
@@ -171,3 +174,37 @@ def test_controllers_exit_on_their_own_when_the_sim_node_dies(tmp_path, ros_doma
     assert not any(alive(c.pid) for c in controllers)
     violations, checked = cut_log_violations(tmp_path / "state.log")
     assert violations == [] and checked >= 20, (violations, checked)
+
+
+HANG_IN_TEARDOWN = '''
+import sys
+if "tsc_ros.controller" in sys.orig_argv and "__ns:=/int3" in sys.orig_argv:
+    import time
+    import sim_node.ros_teardown as teardown
+    real = teardown.close_node
+
+    def close_node(*args, **kwargs):      # what a DDS teardown stuck on a loaded machine looks like
+        time.sleep(120)
+        real(*args, **kwargs)
+    teardown.close_node = close_node
+'''
+
+
+def test_a_controller_stuck_in_its_teardown_after_finalized_fails_nothing(tmp_path, ros_domain_id):
+    """A controller whose nodes reached finalized but whose process then hangs tearing its DDS
+    entities down (seen with 25 processes stopping at once on 2 CPUs) has done its work: bringup
+    kills it after its grace and says so, and the run does not fail for it."""
+    hook = tmp_path / "hook"
+    hook.mkdir()
+    (hook / "sitecustomize.py").write_text(HANG_IN_TEARDOWN)
+    report = tmp_path / "report.json"
+    bringup = start_bringup(tmp_path, ros_domain_id, "--controller", "fixed", "--duration", "300",
+                            "--report", str(report), extra_env={"PYTHONPATH": str(hook)})
+    code = finish(bringup)
+    out = bringup.stdout() + bringup.stderr()
+    assert code == 0, bringup.describe()
+    assert "[bringup] int3/controller reached finalized but its process did not end within 20 s" in out, out[-3000:]
+    assert "error:" not in out and read_report(report)["missed_decisions"] == 0
+    left = subprocess.run(["pgrep", "-f", "tsc_ros.controller .*__ns:=/int3"], capture_output=True,
+                          text=True).stdout.split()       # the stuck process is gone
+    assert left == [], left
