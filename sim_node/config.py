@@ -497,7 +497,7 @@ def _read_network(s: _Section, cfg_path: Path) -> tuple[GeneratedNetwork | SumoN
         net_file = s.get("net_file", existing, ... if net_file is None else net_file)
         route_files = s.get("route_files", files, route_files)
         additional = s.get("additional_files", files, additional)
-        for k, path in enumerate(additional):
+        for path in additional:
             _check_additional(s, "additional_files" if "additional_files" in s.raw else "sumocfg", path)
         out = SumoNetwork(net_file=net_file, route_files=route_files, sumocfg=sumocfg,
                           additional_files=additional)
@@ -517,15 +517,20 @@ def _read_network(s: _Section, cfg_path: Path) -> tuple[GeneratedNetwork | SumoN
 def _check_additional(s: _Section, key: str, path: Path) -> None:
     """An additional file tsc-ros can load beside its own: XML, and no WAUT (time-of-day switches
     between programs, which would take the signals from the executor mid-run)."""
+    opener = gzip.open if path.suffix == ".gz" else open
+    waut = None
     try:
-        for _, elem in ET.iterparse(path, events=("end",)):
-            if elem.tag.upper() == "WAUT":
-                s.fail(s.key(key), str(path), f"defines a WAUT ({elem.get('id')!r}), switches between "
-                       "traffic-light programs; tsc-ros runs the signals itself: remove it")
-            if elem.tag not in ("phase", "param"):
-                elem.clear()
-    except ET.ParseError as error:
+        with opener(path, "rb") as handle:
+            for _, elem in ET.iterparse(handle, events=("end",)):
+                if elem.tag.upper() == "WAUT" and waut is None:
+                    waut = elem.get("id", "")
+                if elem.tag not in ("phase", "param"):
+                    elem.clear()
+    except (ET.ParseError, OSError, EOFError) as error:
         s.fail(s.key(key), str(path), f"not an XML file SUMO can load: {error}")
+    if waut is not None:
+        s.fail(s.key(key), str(path), f"defines a WAUT ({waut!r}), switches between traffic-light "
+               "programs; tsc-ros runs the signals itself: remove it")
 
 
 def _read_sumocfg(s: _Section, path: Path) -> tuple[Path, tuple[Path, ...], tuple[Path, ...],
