@@ -31,6 +31,7 @@ from msgs_py.names import ros_name
 
 PARAMS_DIR = Path(__file__).resolve().parent.parent / "params"
 APPROACHES = ("N", "E", "S", "W")
+OPPOSITE = {"N": "S", "S": "N", "E": "W", "W": "E"}     # the approach facing each
 TURNS = ("L", "T", "R")
 ROUTES_SCENARIO = "routes"      # the one scenario of a net whose traffic comes from route files
 
@@ -83,6 +84,8 @@ class SumoNetwork:
     # loaded before tsc-ros's own (vehicle types, stops, polygons the routes refer to); their
     # traffic-light programs count as the net's (SUMO runs the last one loaded)
     additional_files: tuple[Path, ...] = ()
+    # their traffic-light programs, in the order SUMO loads them, each with its file
+    additional_programs: tuple[tuple[Path, "TlProgram"], ...] = ()
 
 
 @dataclass(frozen=True)
@@ -427,8 +430,8 @@ def load_config(path: str | Path) -> CorridorConfig:
     signal_given = bool(top.raw.get("signal"))
     if isinstance(network, SumoNetwork):
         structure.update(network.net_file.read_bytes())
-        if network.additional_files:       # their programs are the net's
-            structure.update(repr(additional_programs(network.additional_files)).encode())
+        if network.additional_programs:       # their programs are the net's
+            structure.update(repr([program for _, program in network.additional_programs]).encode())
     if not isinstance(network, GeneratedNetwork) and signal_given:
         structure.update(b"signal: configured intergreens")
     return CorridorConfig(path, name, network, intersections, signal, detectors, demand, fixed, sim,
@@ -497,10 +500,18 @@ def _read_network(s: _Section, cfg_path: Path) -> tuple[GeneratedNetwork | SumoN
         net_file = s.get("net_file", existing, ... if net_file is None else net_file)
         route_files = s.get("route_files", files, route_files)
         additional = s.get("additional_files", files, additional)
+        key, added = s.key("additional_files" if "additional_files" in s.raw else "sumocfg"), []
         for path in additional:
-            _check_additional(s, "additional_files" if "additional_files" in s.raw else "sumocfg", path)
+            try:
+                programs, _, waut = _read_signals(path)
+            except (ET.ParseError, OSError, EOFError) as error:
+                s.fail(key, str(path), f"not an XML file SUMO can load: {error}")
+            if waut is not None:      # it would take the signals from the executor mid-run
+                s.fail(key, str(path), f"defines a WAUT ({waut!r}), switches between traffic-light programs; "
+                       "tsc-ros runs the signals itself: remove it")
+            added += [(path, program) for program in programs]
         out = SumoNetwork(net_file=net_file, route_files=route_files, sumocfg=sumocfg,
-                          additional_files=additional)
+                          additional_files=additional, additional_programs=tuple(added))
     elif kind == "grid":
         out = GridNetwork(rows=s.get("rows", s.number(1, 26, integer=True), 5),
                           cols=s.get("cols", s.number(1, 26, integer=True), 5),
@@ -512,25 +523,6 @@ def _read_network(s: _Section, cfg_path: Path) -> tuple[GeneratedNetwork | SumoN
         s.fail(s.key("kind"), kind, "must be 'generated', 'sumo' or 'grid'")
     s.done()
     return out, window
-
-
-def _check_additional(s: _Section, key: str, path: Path) -> None:
-    """An additional file tsc-ros can load beside its own: XML, and no WAUT (time-of-day switches
-    between programs, which would take the signals from the executor mid-run)."""
-    opener = gzip.open if path.suffix == ".gz" else open
-    waut = None
-    try:
-        with opener(path, "rb") as handle:
-            for _, elem in ET.iterparse(handle, events=("end",)):
-                if elem.tag.upper() == "WAUT" and waut is None:
-                    waut = elem.get("id", "")
-                if elem.tag not in ("phase", "param"):
-                    elem.clear()
-    except (ET.ParseError, OSError, EOFError) as error:
-        s.fail(s.key(key), str(path), f"not an XML file SUMO can load: {error}")
-    if waut is not None:
-        s.fail(s.key(key), str(path), f"defines a WAUT ({waut!r}), switches between traffic-light "
-               "programs; tsc-ros runs the signals itself: remove it")
 
 
 def _read_sumocfg(s: _Section, path: Path) -> tuple[Path, tuple[Path, ...], tuple[Path, ...],
@@ -635,15 +627,16 @@ class TlProgram(NamedTuple):
     phases: tuple[tuple[str, float, float | None, float | None], ...]
 
 
-def _read_signals(path: Path) -> tuple[list[TlProgram], dict[str, set[int]]]:
+def _read_signals(path: Path) -> tuple[list[TlProgram], dict[str, set[int]], str | None]:
     """In one pass over a `.net.xml` (or `.gz`) or additional file: its road traffic-light
-    programs in file order (rail signals and crossings are no intersections), and per traffic
-    light the signal indices of its vehicle links (connections between two edges' lanes; a
-    pedestrian crossing's comes from a walking area, an internal lane). Read without SUMO."""
+    programs in file order (rail signals and crossings are no intersections), per traffic light
+    the signal indices of its vehicle links (connections between two edges' lanes; a pedestrian
+    crossing's comes from a walking area, an internal lane), and the id of its first WAUT (a
+    switch between programs; None if none). Read without SUMO."""
     def seconds(value: str | None) -> float | None:
         return None if value is None else float(value)
 
-    programs, vehicle = [], {}
+    programs, vehicle, waut = [], {}, None
     opener = gzip.open if path.suffix == ".gz" else open
     with opener(path, "rb") as handle:
         for _, elem in ET.iterparse(handle, events=("end",)):
@@ -658,30 +651,21 @@ def _read_signals(path: Path) -> tuple[list[TlProgram], dict[str, set[int]]]:
                     vehicle.setdefault(elem.get("tl"), set()).add(int(elem.get("linkIndex", "-1")))
                 except ValueError:
                     pass        # SUMO refuses such a net itself, saying why
+            elif elem.tag.upper() == "WAUT" and waut is None:
+                waut = elem.get("id", "")
             if elem.tag not in ("phase", "param"):
                 elem.clear()
-    return programs, vehicle
+    return programs, vehicle, waut
 
 
-def tl_programs(path: Path) -> list[TlProgram]:
-    """The road traffic-light programs of a net or additional file, in file order."""
-    return _read_signals(path)[0]
-
-
-def additional_programs(additional_files: tuple[Path, ...]) -> list[TlProgram]:
-    """The traffic-light programs of a user's additional files, in the order SUMO loads them."""
-    return [program for path in additional_files for program in tl_programs(path)]
-
-
-def net_signals(net_file: Path, additional_files: tuple[Path, ...] = ()
-                ) -> tuple[dict[str, list[tuple[str, float]]], dict[str, set[int]]]:
-    """The road traffic lights a net defines programs for, in file order, each with the steps
-    (state as `program_state` gives it, duration) of the program SUMO runs: the last one of the
-    net and then of `additional_files`, in the order SUMO loads them; and each one's vehicle
-    link indices (`_read_signals`)."""
-    in_net, vehicle = _read_signals(net_file)
+def net_signals(network: SumoNetwork) -> tuple[dict[str, list[tuple[str, float]]], dict[str, set[int]]]:
+    """The road traffic lights a user's net defines programs for, in file order, each with the
+    steps (state as `program_state` gives it, duration) of the program SUMO runs: the last one
+    of the net and then of its additional files, in the order SUMO loads them; and each one's
+    vehicle link indices (`_read_signals`)."""
+    in_net, vehicle, _ = _read_signals(network.net_file)
     programs: dict[str, list[tuple[str, float]]] = {}
-    for program in [*in_net, *additional_programs(additional_files)]:
+    for program in [*in_net, *(program for _, program in network.additional_programs)]:
         programs[program.id] = [(program_state(state), duration) for state, duration, _, _ in program.phases]
     return programs, vehicle
 
@@ -739,7 +723,7 @@ def _read_intersections(top: _Section, network) -> tuple[tuple[IntersectionSpec,
     if raw is None and isinstance(network, SumoNetwork):
         # every traffic light of the net whose program has a green to choose: one with a single
         # green phase (a signal at a crossing of one road, a guessed one at a bend) runs its own
-        programs, vehicle = net_signals(network.net_file, network.additional_files)
+        programs, vehicle = net_signals(network)
         chosen = [ident for ident, steps in programs.items()
                   if len(program_green_steps(steps, vehicle.get(ident, set()))) >= 2]
         raw, kept = [{"id": ident} for ident in chosen], set(chosen)

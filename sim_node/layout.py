@@ -106,11 +106,6 @@ class IntersectionLayout:
     # phase 0 here, begins; the fixed-time baseline of a route-file net runs that program
     program_start_s: int = 0
 
-    @property
-    def n_links(self) -> int:
-        """Vehicle links; a state may have more signals (pedestrian crossings, unused indices)."""
-        return len(self.links)
-
     @functools.cached_property
     def _link_at(self) -> dict[int, Link]:
         return {link.index: link for link in self.links}

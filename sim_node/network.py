@@ -21,9 +21,8 @@ from pathlib import Path
 import sumo
 import sumolib
 
-from .config import (APPROACHES, CLEARANCE_MAX_S, ConfigError, CorridorConfig, GeneratedNetwork,  # noqa: F401
-                     GridNetwork, IntersectionSpec, PhaseSpec, SumoNetwork, green_links, program_green_steps,
-                     program_state, tl_programs)
+from .config import (APPROACHES, OPPOSITE, ConfigError, CorridorConfig, GeneratedNetwork, GridNetwork,
+                     IntersectionSpec, PhaseSpec, SumoNetwork, green_links, program_green_steps, program_state)
 from .layout import (IntersectionLayout, Link, Network, PhaseLayout, Step, cache_root, description_path,
                      standard_transition, write_network)
 
@@ -172,22 +171,22 @@ def _state_from_movements(links: tuple[Link, ...], phase: PhaseSpec) -> str:
     for token in phase.movements:
         approach, turn = token.split(".")
         served |= {l.index for l in links if l.approach == approach and turn in ("*", l.turn)}
-    opposite = {"N": "S", "S": "N", "E": "W", "W": "E"}
     through = {l.approach for l in links if l.index in served and l.turn == "T"}
     state = []
     for link in links:
         if link.index not in served:
             state.append("r")
-        elif link.turn == "L" and opposite[link.approach] in through:
+        elif link.turn == "L" and OPPOSITE[link.approach] in through:
             state.append("g")
         else:
             state.append("G")
     return "".join(state)
 
 
-def _program_phases(net, tls_id: str, spec: IntersectionSpec, cfg: CorridorConfig
+def _program_phases(net, tls_id: str, spec: IntersectionSpec, cfg: CorridorConfig, vehicle: set[int]
                     ) -> tuple[list[tuple[str, PhaseSpec, tuple[Step, ...]]], int]:
-    """The green phases of the net's own program, in order, each with the intergreen that
+    """The green phases of the net's own program (`vehicle`: the signal indices of its vehicle
+    links), in order, each with the intergreen that
     follows it in the program (its yellow, all-red and clearance steps), and the SUMO time at
     which the first green phase starts (mod the cycle).
 
@@ -201,7 +200,6 @@ def _program_phases(net, tls_id: str, spec: IntersectionSpec, cfg: CorridorConfi
     program = list(programs.values())[-1]      # SUMO runs the last program the net defines
     steps = [(program_state(p.state), p) for p in program.getPhases()]
     n = len(steps)
-    vehicle = {link.index for link in _links(net, tls_id)}
     green_at = program_green_steps([(state, p.duration) for state, p in steps], vehicle)
     if len(green_at) < 2:
         raise ConfigError(f"{cfg.path}: intersection {tls_id}: its program has {len(green_at)} green phases (need 2+)")
@@ -315,23 +313,20 @@ def _detector_stretch(net, lane_id: str, range_m: float, signalized: set[str],
     return tuple(pieces)
 
 
-def _add_programs(net, path: Path, tls_ids: set[str], cfg: CorridorConfig) -> None:
-    """The traffic-light programs of additional file `path` added to the net's, each after the
-    net's own (SUMO runs the last program loaded, and loads additional files after the net)."""
-    for program in tl_programs(path):
+def _add_programs(net, tls_ids: set[str], cfg: CorridorConfig) -> None:
+    """The traffic-light programs of the config's additional files added to the net's, each
+    after the net's own (SUMO runs the last program loaded, and loads additional files after
+    the net)."""
+    for path, program in cfg.network.additional_programs:
         if program.id not in tls_ids:
             raise ConfigError(f"{cfg.path}: network additional file {path}: program {program.program_id!r} "
-                              f"for traffic light {program.id!r}, which {net_file_name(cfg)} does not have")
+                              f"for traffic light {program.id!r}, which {cfg.network.net_file.name} does not have")
         tls = net.getTLS(program.id)
         made = sumolib.net.TLSProgram(program.program_id, float(program.offset), program.type)
         for state, duration, min_dur, max_dur in program.phases:
             made.addPhase(state, duration, -1 if min_dur is None else min_dur, -1 if max_dur is None else max_dur)
         tls.getPrograms().pop(program.program_id, None)     # a redefinition runs, and runs last
         tls.addProgram(made)
-
-
-def net_file_name(cfg: CorridorConfig) -> str:
-    return Path(cfg.network.net_file).name
 
 
 def load_network(cfg: CorridorConfig) -> Network:
@@ -344,8 +339,8 @@ def load_network(cfg: CorridorConfig) -> Network:
         net_file = build_generated_net(cfg)
     net = sumolib.net.readNet(str(net_file), withPrograms=True, withConnections=True)
     tls_ids = {t.getID() for t in net.getTrafficLights()}
-    for path in getattr(cfg.network, "additional_files", ()):
-        _add_programs(net, path, tls_ids, cfg)
+    if isinstance(cfg.network, SumoNetwork):
+        _add_programs(net, tls_ids, cfg)
     ids = set(cfg.ids)
     for spec in cfg.intersections:
         if spec.id not in tls_ids:
@@ -362,12 +357,13 @@ def load_network(cfg: CorridorConfig) -> Network:
     layouts = {}
     for spec in cfg.intersections:
         links = _links(net, spec.id)
+        vehicle = {link.index for link in links}
         if isinstance(cfg.network, GeneratedNetwork):
             phases = [(_state_from_movements(links, p), p) for p in spec.phases]
             phases = [(st, p, standard_transition(st, cfg.signal.yellow_s, cfg.signal.all_red_s)) for st, p in phases]
             program_start = 0
         else:
-            phases, program_start = _program_phases(net, spec.id, spec, cfg)
+            phases, program_start = _program_phases(net, spec.id, spec, cfg, vehicle)
         phase_layouts = []
         for k, (state, p, transition) in enumerate(phases):
             # a signal index without a vehicle link (a pedestrian crossing's head, one the net
@@ -375,13 +371,10 @@ def load_network(cfg: CorridorConfig) -> Network:
             if len(state) <= links[-1].index or len(state) != len(phases[0][0]):
                 raise ConfigError(f"{cfg.path}: {spec.id} phase {k}: state {state!r} has {len(state)} signals, "
                                   f"the net's vehicle links at this traffic light run to index {links[-1].index}")
-            vehicle = {link.index for link in links}
             served = tuple(i for i, c in enumerate(state) if c in "Gg" and i in vehicle)
-            if not served:
-                only = " but pedestrian crossings (an exclusive pedestrian phase, not supported)" \
-                    if green_links(state) else ""
+            if not served:      # a generated net's phase of no movement it has (program phases always serve one)
                 raise ConfigError(f"{cfg.path}: {spec.id} phase {k} ({p.name}) serves no vehicle movement of this "
-                                  f"junction{only}")
+                                  "junction")
             phase_layouts.append(PhaseLayout(p.name or f"phase{k}", state, p.min_green_s, p.max_green_s,
                                              p.initial_green_s, served, transition))
         in_lanes = tuple(dict.fromkeys(l.in_lane for l in links))

@@ -308,29 +308,23 @@ class Simulation:
     def close(self) -> TripMetrics:
         """End the run and return its metrics (idempotent)."""
         if not self._closed:
-            self._closed = True
-            try:
-                libsumo.close()
-            finally:
-                _ACTIVE.remove(self)
-                if self._state_log:
-                    self._state_log.write(f"END {self.now_s:.0f}\n")
-                    self._state_log.close()
+            self._release(libsumo.close)
             self._metrics = read_tripinfo(self._tripinfo, int(self.now_s), self._teleported,
                                           self.demand.begin_s, self.demand.clock_s)
             shutil.rmtree(self._workdir, ignore_errors=True)
         return self._metrics
 
-    def _abandon(self) -> None:
-        """Close after SUMO failed mid-run: no metrics (the tripinfo is cut short), the process
-        free for another simulation."""
+    def _release(self, close_sumo) -> None:
+        """SUMO closed by `close_sumo`, the process free for another simulation, the state log
+        ended: what `close` does, and what a run SUMO stopped mid-way gets (no metrics)."""
         self._closed = True
-        _close_quietly()
-        _ACTIVE.remove(self)
-        if self._state_log:
-            self._state_log.write(f"END {self.now_s:.0f}\n")
-            self._state_log.close()
-        shutil.rmtree(self._workdir, ignore_errors=True)
+        try:
+            close_sumo()
+        finally:
+            _ACTIVE.remove(self)
+            if self._state_log:
+                self._state_log.write(f"END {self.now_s:.0f}\n")
+                self._state_log.close()
 
     def __enter__(self):
         return self
@@ -371,7 +365,8 @@ class Simulation:
         try:
             libsumo.simulationStep()
         except (libsumo.TraCIException, libsumo.FatalTraCIError) as error:
-            self._abandon()
+            self._release(_close_quietly)
+            shutil.rmtree(self._workdir, ignore_errors=True)
             raise SumoRefused(f"{self.cfg.path}: SUMO stopped the run at t = {self.now_s + 1:g} s "
                               f"(simulated s from the window's begin): {error}") from None
         took = time.perf_counter() - began

@@ -104,17 +104,26 @@ def test_an_approach_ending_in_a_sub_metre_lane_sees_its_queue_upstream(city):
     assert most >= 3          # more queued vehicles than fit on the sub-metre lane itself
 
 
-def test_fixed_runs_the_nets_own_programs_as_plain_sumo_does(city):
-    ours = run_episode(EpisodeSpec(str(city), "fixed", "", 0, 0))
-    trip = city.parent / "plain-tripinfo.xml"
-    subprocess.run([str(SUMO_BIN / "sumo"), "-c", "city.sumocfg", "--seed", "0", "--time-to-teleport", "-1",
+def plain_sumo(folder: Path, *inputs: str) -> tuple:
+    """Plain SUMO in `folder` on `inputs` (``-c CFG``, or ``-n NET -r ROUTES --begin B --end E``)
+    with seed 0 and no teleports: (its trip metrics over WINDOW_S, its tripinfo file)."""
+    trip = folder / "plain-tripinfo.xml"
+    subprocess.run([str(SUMO_BIN / "sumo"), *inputs, "--seed", "0", "--time-to-teleport", "-1",
                     "--tripinfo-output", str(trip), "--tripinfo-output.write-unfinished", "true",
                     "--tripinfo-output.write-undeparted", "true", "--no-step-log", "true", "--no-warnings", "true"],
-                   cwd=city.parent, check=True, capture_output=True)
-    plain = read_tripinfo(trip, WINDOW_S, 0)
+                   cwd=folder, check=True, capture_output=True)
+    return read_tripinfo(trip, WINDOW_S, 0), trip
+
+
+def assert_same_run(ours: dict, plain) -> None:
+    """Our run's metrics and plain SUMO's: the same trips, the same times within 1 %."""
     assert ours["completed"] == plain.completed > 300
     assert ours["ad_s"] == pytest.approx(plain.ad_s, rel=0.01)
     assert ours["att_s"] == pytest.approx(plain.att_s, rel=0.01)
+
+
+def test_fixed_runs_the_nets_own_programs_as_plain_sumo_does(city):
+    assert_same_run(run_episode(EpisodeSpec(str(city), "fixed", "", 0, 0)), plain_sumo(city.parent, "-c", "city.sumocfg")[0])
 
 
 def test_pedestrian_crossings_signal_heads_show_what_the_program_shows(crossings, tmp_path):
@@ -137,32 +146,19 @@ def test_pedestrian_crossings_signal_heads_show_what_the_program_shows(crossings
     log = tmp_path / "fixed.log"
     ours = run_episode(EpisodeSpec(str(crossings), "fixed", "", 0, 0, state_log=str(log)))
     assert check_state_log(log, network.layouts) == []
-    trip = tmp_path / "plain-tripinfo.xml"
-    subprocess.run([str(SUMO_BIN / "sumo"), "-n", "x.net.xml", "-r", "x.rou.xml,x.ped.xml", "--begin", "0",
-                    "--end", str(WINDOW_S), "--seed", "0", "--time-to-teleport", "-1", "--tripinfo-output", str(trip),
-                    "--tripinfo-output.write-unfinished", "true", "--tripinfo-output.write-undeparted", "true",
-                    "--no-step-log", "true", "--no-warnings", "true"], cwd=crossings.parent, check=True,
-                   capture_output=True)
+    plain, trip = plain_sumo(crossings.parent, "-n", "x.net.xml", "-r", "x.rou.xml,x.ped.xml",
+                             "--begin", "0", "--end", str(WINDOW_S))
     assert trip.read_text().count("<personinfo") > 100
-    plain = read_tripinfo(trip, WINDOW_S, 0)
-    assert ours["completed"] == plain.completed > 300
-    assert ours["att_s"] == pytest.approx(plain.att_s, rel=0.01)
+    assert_same_run(ours, plain)
     log = tmp_path / "maxpressure.log"
     m = run_episode(EpisodeSpec(str(crossings), "maxpressure", "", 0, 0, state_log=str(log)))
     assert m["completed"] > 300 and check_state_log(log, network.layouts, network.layouts) == []
 
 
 def _plain_sumo_equals_fixed(config: Path, net: str, routes: str, folder: Path, begin_s: int = 0) -> None:
-    ours = run_episode(EpisodeSpec(str(config), "fixed", "", 0, 0))
-    trip = folder / "plain-tripinfo.xml"
-    subprocess.run([str(SUMO_BIN / "sumo"), "-n", net, "-r", routes, "--begin", str(begin_s),
-                    "--end", str(begin_s + WINDOW_S),
-                    "--seed", "0", "--time-to-teleport", "-1", "--tripinfo-output", str(trip),
-                    "--tripinfo-output.write-unfinished", "true", "--tripinfo-output.write-undeparted", "true",
-                    "--no-step-log", "true", "--no-warnings", "true"], cwd=folder, check=True, capture_output=True)
-    plain = read_tripinfo(trip, WINDOW_S, 0)
-    assert ours["completed"] == plain.completed > 300
-    assert ours["att_s"] == pytest.approx(plain.att_s, rel=0.01)
+    assert_same_run(run_episode(EpisodeSpec(str(config), "fixed", "", 0, 0)),
+                    plain_sumo(folder, "-n", net, "-r", routes, "--begin", str(begin_s),
+                               "--end", str(begin_s + WINDOW_S))[0])
 
 
 def test_an_exclusive_pedestrian_phase_runs_whole_within_the_intergreen(crossings, tmp_path):
@@ -519,15 +515,7 @@ def test_a_sumocfgs_additional_files_are_loaded_and_their_programs_run(city, tmp
     assert [p.initial_green_s for p in network.layouts["101"].phases] == [25, 35]
     assert [p.initial_green_s for p in load_network(load_config(city)).layouts["101"].phases] == [42, 42]
     ours = run_episode(EpisodeSpec(str(config), "fixed", "", 0, 0))
-    trip = tmp_path / "plain-tripinfo.xml"
-    subprocess.run([str(SUMO_BIN / "sumo"), "-c", "c.sumocfg", "--seed", "0", "--time-to-teleport", "-1",
-                    "--tripinfo-output", str(trip), "--tripinfo-output.write-unfinished", "true",
-                    "--tripinfo-output.write-undeparted", "true", "--no-step-log", "true", "--no-warnings", "true"],
-                   cwd=tmp_path, check=True, capture_output=True)
-    plain = read_tripinfo(trip, WINDOW_S, 0)
-    assert ours["completed"] == plain.completed > 300
-    assert ours["ad_s"] == pytest.approx(plain.ad_s, rel=0.01)
-    assert ours["att_s"] == pytest.approx(plain.att_s, rel=0.01)
+    assert_same_run(ours, plain_sumo(tmp_path, "-c", "c.sumocfg")[0])
     net_program = run_episode(EpisodeSpec(str(city), "fixed", "", 0, 0))
     assert ours["att_s"] != net_program["att_s"]
 

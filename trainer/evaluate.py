@@ -125,8 +125,8 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     try:
         cfg = load_config(args.config)
-        if uncontrolled_note(cfg):
-            print(f"note: {uncontrolled_note(cfg)}", file=sys.stderr)
+        if note := uncontrolled_note(cfg):
+            print(f"note: {note}", file=sys.stderr)
         args.scenario = cfg.scenario(args.scenario)
         if args.seeds < 1:
             raise ConfigError(f"--seeds = {args.seeds}: out of range")

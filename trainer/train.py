@@ -752,8 +752,8 @@ def train(argv: list[str] | None = None) -> int:
     out = Path(args.out)
     try:
         cfg = load_config(args.config)
-        if uncontrolled_note(cfg):
-            print(f"note: {uncontrolled_note(cfg)}", file=sys.stderr)
+        if note := uncontrolled_note(cfg):
+            print(f"note: {note}", file=sys.stderr)
         network = load_network(cfg)            # build once here; workers find it cached
         args.train_scenario, args.eval_scenarios = cfg.default_scenario, tuple(cfg.demand.scenarios)
         window = cfg.simulation.window_s

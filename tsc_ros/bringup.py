@@ -187,8 +187,8 @@ class RunPlan:
 def validate(args: argparse.Namespace, say) -> RunPlan:
     """Everything checked before anything starts; raises ConfigError/BringupError."""
     cfg = load_config(args.config)
-    if uncontrolled_note(cfg):
-        say(uncontrolled_note(cfg))
+    if note := uncontrolled_note(cfg):
+        say(note)
     args.scenario = cfg.scenario(args.scenario)
     for ident in cfg.ids:      # every ROS name is valid before anything starts
         green_plan_topic(ident)
@@ -434,10 +434,9 @@ class Bringup:
         for child in running:
             if child.popen.poll() is None:
                 done = bool(child.managed) and child.reached()
-                self.say(f"{child.name} " + (f"reached finalized but its process did not end within {STOP_TIMEOUT_S:g} "
-                                             "s (stuck tearing its DDS entities down; its hang report is above): "
-                                             "killing it" if done else
-                                             f"did not stop within {STOP_TIMEOUT_S:g} s: killing it"))
+                why = ("reached finalized but its process did not end" if done else "did not stop")
+                self.say(f"{child.name} {why} within {STOP_TIMEOUT_S:g} s: killing it"
+                         + (" (stuck tearing its DDS entities down; its hang report is above)" if done else ""))
                 child.popen.kill()
                 child.popen.wait(timeout=STOP_TIMEOUT_S)
                 if done:

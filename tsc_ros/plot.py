@@ -47,6 +47,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 from matplotlib.patches import Patch  # noqa: E402
 
+from sim_node.config import OPPOSITE  # noqa: E402
+
 COLORS = {"green": "#2ca02c", "yellow": "#f2c200", "all_red": "#d62728", "red": "#d62728"}
 LABELS = {"green": "green", "yellow": "yellow", "all_red": "all-red", "red": "red"}
 WINDOW_S = 600
@@ -201,7 +203,6 @@ def _signal_state(layout, iv: Interval) -> str:
     return layout.yellow_state(iv.phase) if iv.kind == "yellow" else layout.all_red_state()
 
 
-_OPPOSITE = {"E": "W", "W": "E", "N": "S", "S": "N"}
 _BOUND = {"E": "eastbound", "W": "westbound", "N": "northbound", "S": "southbound"}
 
 
@@ -245,8 +246,8 @@ def time_space_figure(network, timeline: RunTimeline, fcd: Path, window: tuple[f
     # the way from the first intersection to the last, by its larger component (E on the corridor)
     ahead = ("E" if ux > 0 else "W") if abs(ux) >= abs(uy) else ("N" if uy > 0 else "S")
     # travel direction -> the approach it comes from
-    directions = {_BOUND[ahead]: _OPPOSITE[ahead], _BOUND[_OPPOSITE[ahead]]: ahead}
-    back = _BOUND[_OPPOSITE[ahead]]
+    directions = {_BOUND[ahead]: OPPOSITE[ahead], _BOUND[OPPOSITE[ahead]]: ahead}
+    back = _BOUND[OPPOSITE[ahead]]
     edges, stops = {}, {}
     for name, approach in directions.items():
         through = [l for lay in layouts for l in lay.links if l.approach == approach and l.turn == "T"]
