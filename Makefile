@@ -4,7 +4,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo test venv bench clean
+.PHONY: demo test test-fast venv bench clean
 
 venv: $(STAMP)
 
@@ -23,13 +23,18 @@ demo: $(STAMP)
 	mkdir -p $(DEMO)
 	$(PY) -m tsc_ros.bringup corridor.yaml --mode lockstep --scenario peak --duration 3600 \
 		--record $(DEMO)/run.mcap --fcd $(DEMO)/fcd.xml --report $(DEMO)/report.json
-	$(PY) -m tsc_ros.plot $(DEMO)/run.mcap --out $(DEMO)/plots --fcd $(DEMO)/fcd.xml
+	$(PY) -m sim_node.plot $(DEMO)/run.mcap --out $(DEMO)/plots --fcd $(DEMO)/fcd.xml
 
+# The whole suite (CI runs this).
 test: $(STAMP)
 	$(PY) -m pytest -q tests
+
+# The unit and simulation tiers: no ROS process, nothing marked slow (tests/conftest.py: markers).
+test-fast: $(STAMP)
+	$(PY) -m pytest -q -m "not ros and not slow" tests
 
 bench: $(STAMP)
 	$(PY) bench/sim_speed.py
 
 clean:
-	rm -rf $(VENV) .cache $(DEMO)
+	rm -rf $(VENV) $(DEMO) build *.egg-info

@@ -26,12 +26,13 @@ from collections.abc import Mapping
 import numpy as np
 
 from msgs_py.ros_codec import deserialize_detector_frame, serialize_detector_frame, serialize_green_plan
-from sim_node.config import load_config
+from sim_node.config import load_config, resolve_policy_dir
 from sim_node.episode import EpisodeSpec, prepare_episode
 from sim_node.network import load_network
 from sim_node.simulation import Simulation
-from sim_node.timing import run_actuation
-from tsc_ros.decision import answer_due, episode_controllers, watched
+from tsc_ros.plans import run_actuation
+from sim_node.episode import episode_controllers
+from tsc_ros.decision import answer_due, watched
 from tsc_ros.rl_controller import load_policy_for
 
 
@@ -39,7 +40,7 @@ def decisions_of(config: str, kind: str, duration_s: int) -> tuple[dict, list]:
     """The controllers of an offline `kind` run and, per due decision, the intersection and the
     (intersection, serialized frame) pairs its node holds: its own first, then its watched ones
     in order."""
-    trained = load_policy_for(load_network(load_config(config))).actuation if kind == "rl" else ()
+    trained = load_policy_for(load_network(load_config(config)), resolve_policy_dir(None)).actuation if kind == "rl" else ()
     episode = prepare_episode(EpisodeSpec(config, kind, "peak", 0, duration_s,
                                           actuation=run_actuation(kind, None, trained)))
     controllers, layouts = episode_controllers(episode), episode.network.layouts

@@ -5,14 +5,14 @@
 
 Runs `python -m tsc_ros.bringup grid5x5.yaml --mode lockstep` as a subprocess: the sim node plus
 25 controller processes, 27 DDS participants on one loopback domain (bringup is one: it drives the
-controllers' lifecycle) (tsc_ros.rosenv; bringup
+controllers' lifecycle) (tsc_ros.ros_environment; bringup
 picks an isolated domain). `--controllers-per-process N` is bringup's option: the 25 controller
 nodes in ceil(25 / N) processes, one DDS participant each; `--frames decisions` is bringup's too
 (frames only at the seconds a decision is due). Then checks the sim node's state log with the invariant checker and
 prints: simulated seconds per wall second (the sim node's figure: simulated time over the wall
 time from building the episode to closing SUMO, handshake excluded; and end to end: over the
 whole bringup run, start-up included), decisions and missed decisions, plan timeouts, decision
-latency and its stages (bringup --timing-log, sim_node.latency), invariant violations, and the participant count against the Fast DDS profile's
+latency and its stages (bringup --timing-log, tsc_ros.latency), invariant violations, and the participant count against the Fast DDS profile's
 maxInitialPeersRange (a participant only announces itself to that many participant ids).
 
 Beside it, in the same run, the offline core (`trainer.evaluate.run_episode`) simulates the same
@@ -40,10 +40,10 @@ sys.path.insert(0, str(REPOSITORY))
 
 from sim_node.config import load_config            # noqa: E402
 from sim_node.invariants import check_state_log    # noqa: E402
-from sim_node.latency import decision_stages, slowest_decision, stage_summary   # noqa: E402
+from tsc_ros.latency import decision_stages, slowest_decision, stage_summary# noqa: E402
 from sim_node.network import load_network          # noqa: E402
-from sim_node.timing import NODE_CONTROLLERS        # noqa: E402
-from tsc_ros.rosenv import FASTDDS_PROFILE         # noqa: E402
+from tsc_ros.plans import NODE_CONTROLLERS# noqa: E402
+from tsc_ros.ros_environment import FASTDDS_PROFILE# noqa: E402
 from trainer.evaluate import EpisodeSpec, run_episode, write_json   # noqa: E402
 
 from stepclock import StepClock, shared_step_ratio    # noqa: E402  (bench/ is on sys.path)
@@ -88,7 +88,7 @@ def main(argv: list[str] | None = None) -> int:
     work = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="tsc-grid-load-"))
     work.mkdir(parents=True, exist_ok=True)
     report_path, state_log, log_path = work / "report.json", work / "state.log", work / "bringup.log"
-    timing = work / "timing"        # where each decision's latency went (sim_node.latency)
+    timing = work / "timing"        # where each decision's latency went (tsc_ros.latency)
     timing.mkdir(exist_ok=True)
     argv_bringup = [sys.executable, "-m", "tsc_ros.bringup", str(cfg.path), "--controller", args.controller,
                     "--scenario", args.scenario, "--seed", str(args.seed), "--duration", str(args.duration),
@@ -166,7 +166,7 @@ def main(argv: list[str] | None = None) -> int:
     stages = stage_summary(per_decision)
     figures["latency_stages_ms"] = {stage: {"median": median, "p99": p99} for stage, (median, p99) in stages.items()}
     figures["slowest_decision_ms"] = slowest = slowest_decision(per_decision)
-    print("where the decision latency went (sim_node.latency), median / p99 ms: " + ", ".join(
+    print("where the decision latency went (tsc_ros.latency), median / p99 ms: " + ", ".join(
         f"{stage} {median:.2f} / {p99:.2f}" for stage, (median, p99) in stages.items()))
     print("the slowest decision, by stage (ms): " + ", ".join(f"{stage} {v:.2f}" for stage, v in slowest.items()))
     p99 = report["decision_latency_p99_ms"]

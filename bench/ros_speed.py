@@ -6,18 +6,18 @@
 
 Offline: `trainer.evaluate.run_episode` in this process. ROS: `python -m tsc_ros.bringup ...
 --mode lockstep` as a subprocess (sim node + one controller process per intersection, loopback
-DDS from tsc_ros.rosenv on an isolated domain), whose report gives the sim node's simulated
+DDS from tsc_ros.ros_environment on an isolated domain), whose report gives the sim node's simulated
 seconds per wall second (wall time from building the episode to closing SUMO, the span
 run_episode covers; the wait for the controllers to come up is excluded) and the decision
 latency (a frame with a decision due published -> the plan's arrival at the sim node), split into
-its stages from the nodes' timing logs (bringup --timing-log; sim_node.latency).
+its stages from the nodes' timing logs (bringup --timing-log; tsc_ros.latency).
 Runs alternate (offline, ROS, offline, ROS, ..., offline) so that machine load hits both alike;
 each ROS run is compared with the mean of the offline runs either side of it, as measured and
 with the pair's time inside SUMO's own step shared (bench/stepclock.py: SUMO does the same work
 on both sides, and the machine's speed moves it by tens of percent from run to run; the sim
 node's report gives its step time, sim_node.simulation.process_step_wall_s the offline one's).
 
-`--recorder`: each ROS run is followed by the same run with ``--record`` (tsc_ros.recorder
+`--recorder`: each ROS run is followed by the same run with ``--record`` (sim_node.recorder
 writing every topic into an MCAP bag), and the recorder's cost is reported as the ratio of the
 recorded run's speed to the plain run's beside it (target >= 0.9: at most 10 % slower).
 
@@ -46,10 +46,10 @@ import time
 from pathlib import Path
 
 from sim_node.config import load_config
-from sim_node.latency import STAGES, decision_stages, slowest_decision, stage_summary
+from tsc_ros.latency import STAGES, decision_stages, slowest_decision, stage_summary
 from sim_node.metrics import METRIC_KEYS
 from sim_node.network import load_network
-from sim_node.timing import NODE_CONTROLLERS, run_actuation
+from tsc_ros.plans import NODE_CONTROLLERS, run_actuation
 from trainer.evaluate import EpisodeSpec, run_episode
 
 from stepclock import StepClock, shared_step_ratio    # bench/ is on sys.path
@@ -80,7 +80,7 @@ def ros_run(spec: EpisodeSpec, policy: str | None, out_dir: Path, k: int, record
         argv += ["--policy", policy]
     if record:
         argv += ["--record", str(out_dir / f"{name}.mcap")]
-    else:            # where each decision's latency went (sim_node.latency)
+    else:            # where each decision's latency went (tsc_ros.latency)
         timing = out_dir / f"{name}_timing"
         timing.mkdir()
         argv += ["--timing-log", str(timing)]
@@ -126,7 +126,8 @@ def main(argv: list[str] | None = None) -> int:
     network = load_network(cfg)    # build once, so neither side pays netconvert
     actuation = ()
     if args.controller == "rl":    # the shipped policy unless --policy; it runs with its training's actuation
-        from tsc_ros.rl_controller import DEFAULT_POLICY_DIR, load_policy_for
+        from sim_node.config import DEFAULT_POLICY_DIR
+        from tsc_ros.rl_controller import load_policy_for
         args.policy = args.policy or str(DEFAULT_POLICY_DIR)
         actuation = run_actuation("rl", None, load_policy_for(network, args.policy).actuation)
     spec = EpisodeSpec(str(cfg.path), args.controller, args.scenario, args.seed, args.duration, policy=args.policy,
@@ -181,7 +182,7 @@ def main(argv: list[str] | None = None) -> int:
         split = report["wall_split_s"]
         print(f"{k:<5} {split['simulate']:>9.2f} {split['sumo_step']:>12.2f} {split['publish']:>8.2f} "
               f"{split['wait']:>7.2f} {args.duration / base[k]:>16.2f} {around[k][0]:>12.2f}")
-    print("where the decision latency went (ms, median / p99; sim_node.latency: deliver = frame out -> "
+    print("where the decision latency went (ms, median / p99; tsc_ros.latency: deliver = frame out -> "
           "controller callback, answer = the controller's work, take = plan out -> the sim node takes it):")
     print(f"{'run':<5} " + " ".join(f"{stage:>15}" for stage in STAGES) + f" {'decisions':>9}")
     for k, report in enumerate(ros):

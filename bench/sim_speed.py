@@ -28,7 +28,7 @@ from sim_node.config import load_config
 from sim_node.demand import scenario_demand, write_routes
 from sim_node.network import SUMO_BIN, load_network
 from sim_node.simulation import Simulation, SimulationOptions, write_detectors
-from sim_node.timing import start_plan
+from sim_node.fixed_time import start_plan
 from tsc_ros.decision import answer_due, make_controller
 
 

@@ -7,7 +7,7 @@
 Each mode runs ``python -m tsc_ros.bringup CONFIG --scenario day --mode MODE`` (default: the
 whole 24-hour profile; realtime at ``--rate`` simulated s per wall s) with a state log and a
 report, as a subprocess (bringup puts every node on loopback DDS on an isolated domain,
-tsc_ros.rosenv). The sim node logs one line at the end of every ``--period`` of simulated time
+tsc_ros.ros_environment). The sim node logs one line at the end of every ``--period`` of simulated time
 (an hour by default, sim_node.node's ``figures_period_s``); at each such line the bench samples
 the resident memory (VmRSS, /proc) of bringup and of every process below it: the sim node, the
 controllers (and nothing else: no recorder). At the end it reads the report's
@@ -41,9 +41,9 @@ from pathlib import Path
 from sim_node.config import ConfigError, load_config
 from sim_node.invariants import check_state_log
 from sim_node.network import load_network
-from sim_node.timing import ACYCLIC_CONTROLLERS, NODE_CONTROLLERS
-from tsc_ros.bringup import descendants
-from tsc_ros.rosenv import ros_environment
+from tsc_ros.plans import ACYCLIC_CONTROLLERS, NODE_CONTROLLERS
+from sim_node.bringup import descendants
+from tsc_ros.ros_environment import ros_environment
 
 REPOSITORY = Path(__file__).resolve().parent.parent
 RSS_BOUND_MB = 20.0      # growth allowed after the first period, per process

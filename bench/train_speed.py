@@ -48,7 +48,7 @@ import numpy as np
 import torch
 
 from sim_node.config import load_config
-from sim_node.timing import parse_actuation
+from tsc_ros.plans import parse_actuation
 from trainer.cluster import BACKENDS, ray_session
 from trainer.env import ACTION_MASKS, CRITIC_STATES, REWARDS, CorridorEnv, EnvConfig
 from trainer.evaluate import EpisodeSpec, run_episode

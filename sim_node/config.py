@@ -28,16 +28,15 @@ from typing import Any, Callable, NamedTuple
 import yaml
 
 from msgs_py.names import ros_name
+from tsc_ros.baselines import MAXPRESSURE_QUEUES, MaxPressureSpec
+from tsc_ros.errors import ConfigError
 
 PARAMS_DIR = Path(__file__).resolve().parent.parent / "params"
+DEFAULT_POLICY_DIR = PARAMS_DIR / "policies" / "corridor_mappo_scratch"    # the shipped corridor policy
 APPROACHES = ("N", "E", "S", "W")
 OPPOSITE = {"N": "S", "S": "N", "E": "W", "W": "E"}     # the approach facing each
 TURNS = ("L", "T", "R")
 ROUTES_SCENARIO = "routes"      # the one scenario of a net whose traffic comes from route files
-
-
-class ConfigError(ValueError):
-    """A configuration that cannot be used, with the file, key and value that are wrong."""
 
 
 # --------------------------------------------------------------------------------------------
@@ -196,18 +195,6 @@ class FixedTimeSpec:
         PlanPeriodSpec("night", 0), PlanPeriodSpec("am_peak", 6 * 3600), PlanPeriodSpec("midday", 10 * 3600),
         PlanPeriodSpec("pm_peak", 15 * 3600), PlanPeriodSpec("evening", 19 * 3600),
         PlanPeriodSpec("late_evening", 22 * 3600))
-
-
-MAXPRESSURE_QUEUES = ("vehicles", "halting")
-
-
-@dataclass(frozen=True)
-class MaxPressureSpec:
-    """The MaxPressure baseline (tsc_ros.baselines.MaxPressureController)."""
-
-    queue: str = "vehicles"      # a lane's queue: vehicles within detector range, or only the halting ones
-    extension_s: int = 5         # keeping the phase extends its green by this much
-    max_wait_s: int = 120        # a phase with a halting vehicle red this long is served next
 
 
 @dataclass(frozen=True)
@@ -380,6 +367,11 @@ class _Section:
         if not isinstance(value, str) or not value.strip():
             self.fail(key, value, "must be a non-empty string")
         return value
+
+
+def resolve_policy_dir(path: str | Path | None) -> Path:
+    """The policy artifact `path` names (None: the shipped corridor policy)."""
+    return Path(path) if path else DEFAULT_POLICY_DIR
 
 
 def resolve_config_path(path: str | Path) -> Path:

@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from .config import ConfigError, CorridorConfig, ScenarioSpec
-from .layout import Network
+from .road_network import Network
 
 Movement = tuple[str, str, str]          # (intersection, approach, turn)
 TurningRatios = dict[Movement, float]

@@ -2,9 +2,8 @@
 
 The offline evaluator (`trainer.evaluate`) and the ROS sim node (`sim_node.node`) both build their
 run with `prepare_episode`, so the network, the demand, the start plan and the acyclic set of a
-lockstep ROS run are exactly those of the offline run with the same spec. The controllers are not
-part of it: they are built above this layer (`tsc_ros.decision.episode_controllers`) or run in
-their own processes.
+lockstep ROS run are exactly those of the offline run with the same spec. Its controllers come
+from its bundle (`episode_bundle`), the one the controller nodes of such a run read.
 """
 from __future__ import annotations
 
@@ -15,13 +14,17 @@ import libsumo
 
 from msgs_py.messages import CorridorMetrics
 
-from .config import load_config
+from tsc_ros.bundle import Bundle, build_controllers
+from tsc_ros.decision import Controller
+from tsc_ros.executor import check_actuation
+from tsc_ros.plans import ACYCLIC_CONTROLLERS, CONTROLLERS, CYCLIC_CONTROLLERS, FixedTimePlan, PlanPeriod, check_controller
+
+from .config import load_config, resolve_policy_dir
 from .demand import Demand, scenario_demand
-from .executor import check_actuation
-from .layout import Network
+from .fixed_time import time_of_day_plans
 from .network import load_network
+from .road_network import Network
 from .simulation import Simulation, SimulationOptions
-from .timing import ACYCLIC_CONTROLLERS, CONTROLLERS, CYCLIC_CONTROLLERS, FixedTimePlan, PlanPeriod, check_controller, time_of_day_plans
 
 
 @dataclass(frozen=True)
@@ -36,7 +39,7 @@ class EpisodeSpec:
     policy: str | None = None
     state_log: str | None = None
     fcd_output: str | None = None      # SUMO's floating car data (vehicle positions every second)
-    actuation: tuple[str, ...] = ()    # local actuation of cyclic signals (sim_node.executor.ACTUATIONS)
+    actuation: tuple[str, ...] = ()    # local actuation of cyclic signals (tsc_ros.executor.ACTUATIONS)
     begin: str | None = None           # a profile window's begin HH:MM (None: the scenario's)
 
 
@@ -77,6 +80,26 @@ def prepare_episode(spec: EpisodeSpec) -> Episode:
                                 state_log=Path(spec.state_log) if spec.state_log else None,
                                 fcd_output=Path(spec.fcd_output) if spec.fcd_output else None)
     return Episode(spec, network, demand, plan, options, periods)
+
+
+def episode_bundle(episode: Episode) -> Bundle:
+    """What the controllers of `episode` are built from: the bundle a controller node of the
+    same run reads (sim_node.bundle writes it)."""
+    spec = episode.spec
+    policy = resolve_policy_dir(spec.policy) if spec.controller == "rl" else None
+    cfg = episode.network.config
+    return Bundle(cfg.config_hash, dict(episode.network.layouts), cfg.detectors.range_m, cfg.detectors.presence_m,
+                  episode.periods, cfg.maxpressure, tuple(spec.actuation), policy,
+                  {"config": str(cfg.path), "scenario": spec.scenario, "begin": spec.begin or ""})
+
+
+def episode_controllers(episode: Episode) -> dict[str, Controller]:
+    """One controller per intersection for `episode` run offline, built from its bundle as the
+    controller nodes build theirs (none for SUMO's actuated reference, which runs inside SUMO)."""
+    if episode.actuated:
+        return {}
+    bundle = episode_bundle(episode)
+    return build_controllers(bundle, episode.spec.controller)
 
 
 def episode_metrics(sim: Simulation, episode: Episode) -> dict:

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterable, Mapping
 
-from .layout import IntersectionLayout
+from tsc_ros.layout import IntersectionLayout
 
 
 @dataclass(frozen=True)

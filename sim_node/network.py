@@ -1,9 +1,9 @@
 """The SUMO half of the road network: built from the config (netconvert, cached by content hash)
 or taken from the user's `.net.xml`, and read with sumolib (without starting SUMO) into the
-SUMO-free `sim_node.layout` types.
+SUMO-free `tsc_ros.layout` types (in a `sim_node.road_network.Network`).
 
 Every `load_network` also files the network's JSON description under the cache index of its
-config (`sim_node.layout.description_path`), where a controller process finds it without SUMO.
+config (`sim_node.road_network.description_path`), where a controller process finds it without SUMO.
 For a machine without SUMO, write the description to a file and give it to the controller as
 its `network` parameter:
 
@@ -23,8 +23,8 @@ import sumolib
 
 from .config import (APPROACHES, OPPOSITE, ConfigError, CorridorConfig, GeneratedNetwork, GridNetwork,
                      IntersectionSpec, PhaseSpec, SumoNetwork, green_links, program_green_steps, program_state)
-from .layout import (IntersectionLayout, Link, Network, PhaseLayout, Step, cache_root, description_path,
-                     standard_transition, write_network)
+from tsc_ros.layout import IntersectionLayout, Link, PhaseLayout, Step, standard_transition
+from .road_network import Network, cache_root, description_path, write_network
 
 SUMO_BIN = Path(sumo.SUMO_HOME) / "bin"
 

@@ -15,7 +15,7 @@ Modes (parameter `mode`):
 
 - ``lockstep``: a decision due at second t is awaited until a plan naming it arrives, but the
   node blocks for it only when the plan is needed: before the tick that takes it
-  (`sim_node.executor.Decision.needed_by_s`: the end of the ending phase's intergreen, t itself
+  (`tsc_ros.executor.Decision.needed_by_s`: the end of the ending phase's intergreen, t itself
   for an acyclic controller). Until then it goes on simulating and publishing, taking plans as
   they come between seconds, so a controller's answer overlaps the yellow and all-red instead of
   stopping the simulation. What runs is the same, since nothing reads a plan before that tick,
@@ -116,13 +116,13 @@ from msgs_py.ros_codec import (CLOCK_QOS, CLOCK_TOPIC, DETECTOR_QOS, DIAGNOSTICS
 from sim_node.config import ConfigError, clock_text, load_config
 from sim_node.simulation import Frames, Simulation, SumoRefused
 from sim_node.episode import Episode, EpisodeSpec, episode_metrics, prepare_episode, running_metrics
-from sim_node.latency import SIM_COLUMNS, log_line, open_timing_log
+from tsc_ros.latency import SIM_COLUMNS, log_line, open_timing_log
 from sim_node.metrics import summarize
 from sim_node.parameters import SIM_PARAMETERS, parse_reads, reads_by_intersection
-from sim_node.ros_params import add_live_callback, declare
-from sim_node.ros_teardown import close_node
+from tsc_ros.ros_params import add_live_callback, declare
+from tsc_ros.ros_teardown import close_node
 from sim_node.threads import EVENT_THREAD_PREFIX, move_threads, other_cpus
-from sim_node.timing import parse_actuation
+from tsc_ros.plans import parse_actuation
 
 _HANDSHAKE_POLL_S = 0.02
 HEALTH_PERIOD_S = 1.0      # wall s between /diagnostics messages
@@ -153,7 +153,7 @@ class SimNode(Node):
         super().__init__("sim_node", **node_options)
         self.params = declare(self, SIM_PARAMETERS)
         self.settings = self._read_settings()
-        # sim_node.latency: a line per decision answered
+        # tsc_ros.latency: a line per decision answered
         self._timing = open_timing_log(self.params["timing_log"], SIM_COLUMNS) if self.params["timing_log"] else None
         add_live_callback(self, SIM_PARAMETERS, self._apply_parameters)
         prepare_start = time.perf_counter()
@@ -405,7 +405,7 @@ class SimNode(Node):
         recorder = int(self.params["recorder"])
         readers = {i: recorder + 1 + sum(i in self._reads[d] for d in self.ids) for i in self.ids}
         # the recorder subscribes to the sim node's topics once it hears every controller's plans
-        # (tsc_ros.recorder), so its subscriptions here mean it misses nothing
+        # (sim_node.recorder), so its subscriptions here mean it misses nothing
         recorded = [(CLOCK_TOPIC, self._clock_pub), (DIAGNOSTICS_TOPIC, self._health_pub)]
         if self.settings.metrics_period_s:
             recorded.append((METRICS_TOPIC, self._metrics_pub))

@@ -34,9 +34,9 @@ from msgs_py.messages import DetectorFrame, GreenPlan
 
 from .config import ConfigError, CorridorConfig
 from .demand import Demand, write_routes
-from .executor import Decision, SignalExecutor, SignalStart  # noqa: F401  (SignalStart: re-exported)
+from tsc_ros.executor import Decision, SignalExecutor, SignalStart# noqa: F401  (SignalStart: re-exported)
 from .metrics import TripMetrics, read_tripinfo
-from .layout import Network
+from .road_network import Network
 from .network import SUMO_BIN
 
 _EDGE_VARS = (libsumo.constants.LAST_STEP_VEHICLE_NUMBER,
@@ -129,7 +129,7 @@ class SimulationOptions:
     start: dict[str, SignalStart] = field(default_factory=dict)  # missing: initial greens, offset 0
     acyclic: frozenset[str] = frozenset()     # intersections run in acyclic mode (MaxPressure)
     actuation: frozenset[str] = frozenset()   # local actuation of the cyclic executors
-                                              # (sim_node.executor.ACTUATIONS: gap_out, skip,
+                                              # (tsc_ros.executor.ACTUATIONS: gap_out, skip,
                                               # presence)
     actuated: bool = False                    # SUMO's own actuated controllers (reference)
     state_log: Path | None = None             # executed signal states, one line per change (flushed

@@ -13,7 +13,7 @@ import sys
 from pathlib import Path
 
 from rosproc import RosProcess, start_ros_process
-from tsc_ros.bringup import descendants  # noqa: F401  (the helpers' callers use it from here)
+from sim_node.bringup import descendants# noqa: F401  (the helpers' callers use it from here)
 
 BRINGUP_TIMEOUT_S = 60.0
 

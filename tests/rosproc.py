@@ -20,7 +20,7 @@ from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from tsc_ros.rosenv import ros_environment
+from tsc_ros.ros_environment import ros_environment
 
 REPOSITORY_ROOT = Path(__file__).resolve().parent.parent
 LOOPBACK_ADDRESS = "127.0.0.1"
@@ -197,3 +197,11 @@ def watch_udp_binds(processes: Iterable[RosProcess], until: Callable[[], bool], 
         if time.monotonic() >= deadline:
             return False
         time.sleep(interval_s)
+
+
+def write_bundle(folder: Path, config: str = "corridor.yaml", scenario: str | None = None, policy=None,
+                 actuation: str | None = None, begin: str | None = None) -> Path:
+    """`python -m sim_node.bundle CONFIG --out FOLDER/bundle ...`: the controllers' bundle."""
+    from sim_node.bundle import export_bundle
+    out, _ = export_bundle(config, Path(folder) / "bundle", scenario, begin, policy, actuation)
+    return out

@@ -1,7 +1,10 @@
 """The controller node runs without torch: importing it and building every kind of controller it
-serves never imports torch, even when torch is installed (as in the training venv)."""
+serves from a bundle never imports torch, even when torch is installed (as in the training venv)."""
 import subprocess
 import sys
+
+from rosproc import write_bundle
+from sim_node.config import DEFAULT_POLICY_DIR
 
 # Runs in a fresh interpreter: any attempt to import torch fails loudly, and at the end torch
 # must not be in sys.modules.
@@ -15,17 +18,19 @@ class NoTorch:
         return None
 
 sys.meta_path.insert(0, NoTorch())
-import tsc_ros.controller as controller
-import tsc_ros.rl_controller              # what controller:=rl imports (numpy actor)
-for kind in ("fixed", "maxpressure"):
-    layout, built = controller.build_controller("corridor.yaml", "int3", kind, "peak")
+import tsc_ros.controller
+from tsc_ros.bundle import build_controller, read_bundle
+bundle = read_bundle(sys.argv[1])
+for kind in ("fixed", "maxpressure", "rl"):
+    layout, built = build_controller(bundle, "int3", kind)
     assert built.name == kind, built
 assert "torch" not in sys.modules
 print("ok")
 """
 
 
-def test_controller_node_and_its_controllers_never_import_torch():
-    result = subprocess.run([sys.executable, "-c", PROBE], capture_output=True, text=True, timeout=60)
+def test_controller_node_and_its_controllers_never_import_torch(tmp_path):
+    bundle = write_bundle(tmp_path, policy=DEFAULT_POLICY_DIR)
+    result = subprocess.run([sys.executable, "-c", PROBE, str(bundle)], capture_output=True, text=True, timeout=60)
     assert result.returncode == 0, result.stderr
     assert result.stdout.strip() == "ok"

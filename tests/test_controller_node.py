@@ -18,10 +18,10 @@ from msgs_py.ros_codec import (DETECTOR_QOS, PLAN_QOS, decode_green_plan, detect
 from sim_node.config import load_config
 from sim_node.network import load_network
 from sim_node.parameters import reads_by_intersection
-from sim_node.timing import NODE_CONTROLLERS
-from tsc_ros.controller import ControllerNode, build_controller
+from tsc_ros.plans import NODE_CONTROLLERS
+from tsc_ros.bundle import build_controller, read_bundle
+from tsc_ros.controller import ControllerNode
 from tsc_ros.decision import watched
-from tsc_ros.rl_controller import DEFAULT_POLICY_DIR
 
 NETWORK = load_network(load_config("corridor.yaml"))
 LAYOUTS = NETWORK.layouts
@@ -79,9 +79,10 @@ class Plans:
 
 
 @pytest.fixture
-def node():
+def node(corridor_bundle):
     context = rclpy.Context()
     rclpy.init(context=context, args=["--ros-args", "-r", "__ns:=/int3", "-p", "intersection:=int3",
+                                      "-p", f"bundle:={corridor_bundle}",
                                       "-p", "stale_after_s:=2.0", "-p", "neighbour_wait_s:=0.2",
                                       "-p", f"plan_match_wait_s:={WAIT_S}"])
     controller = ControllerNode(context=context)
@@ -92,7 +93,7 @@ def node():
         assert controller.trigger_activate() == TransitionCallbackReturn.SUCCESS
         assert controller.state == "active"
         recorder = Recorder()
-        controller._install("recorder", NETWORK, controller.layout, recorder)   # subscribed to int2, int4
+        controller._install("recorder", read_bundle(corridor_bundle), controller.layout, recorder)   # subscribed to int2, int4
         controller.test_recorder, controller.test_plans = recorder, plans
         yield controller
     finally:
@@ -103,25 +104,24 @@ def node():
 
 
 @pytest.mark.parametrize("kind", NODE_CONTROLLERS)
-def test_each_controller_kind_reads_what_the_sim_node_assumes_by_default(kind):
+def test_each_controller_kind_reads_what_the_sim_node_assumes_by_default(kind, corridor_bundle):
     """A node subscribes to the frames its controller reads (`watched`), and a sim node started
     without `reads` sends and awaits exactly those: the neighbours' for rl (the shipped policy
     sees its neighbours), none for fixed time and MaxPressure, which decide from their own."""
-    policy = str(DEFAULT_POLICY_DIR) if kind == "rl" else None
-    actuation = "gap_out,skip,presence" if kind == "rl" else ""
     assumed = reads_by_intersection({}, {i: l.neighbours for i, l in LAYOUTS.items()}, kind)
     for ident in LAYOUTS:
-        layout, controller = build_controller("corridor.yaml", ident, kind, "peak", policy, actuation=actuation)
+        layout, controller = build_controller(read_bundle(corridor_bundle), ident, kind)
         assert set(watched(layout, controller)) == assumed[ident]
         assert bool(assumed[ident]) == (kind == "rl")
 
 
-def test_a_fixed_time_node_subscribes_to_its_own_frame_alone_and_answers_at_once():
+def test_a_fixed_time_node_subscribes_to_its_own_frame_alone_and_answers_at_once(corridor_bundle):
     """Fixed time reads nothing of its neighbours: no subscription to their topics, and a due
     decision answered on its own frame, without waiting for neighbour frames of that second
     even though the neighbours' topics have a publisher."""
     context = rclpy.Context()
     rclpy.init(context=context, args=["--ros-args", "-r", "__ns:=/int3", "-p", "intersection:=int3",
+                                      "-p", f"bundle:={corridor_bundle}",
                                       "-p", "neighbour_wait_s:=5.0", "-p", f"plan_match_wait_s:={WAIT_S}"])
     node = ControllerNode(context=context)
     plans = Plans(context)
@@ -295,7 +295,7 @@ def test_configure_checks_the_policy_and_shutdown_ends_in_finalized(node):
     assert node.state == "finalized"
 
 
-def test_the_controller_nodes_of_one_process_share_one_clock_subscription():
+def test_the_controller_nodes_of_one_process_share_one_clock_subscription(corridor_bundle):
     """bringup --controllers-per-process: the nodes of a process on simulated time follow /clock
     through one subscription (not one each), and each node's use_sim_time stays its own."""
     from rosgraph_msgs.msg import Clock as ClockMsg
@@ -304,7 +304,7 @@ def test_the_controller_nodes_of_one_process_share_one_clock_subscription():
     from tsc_ros.controller import share_sim_clock
 
     context = rclpy.Context()
-    rclpy.init(context=context, args=["--ros-args", "-p", "use_sim_time:=true"])
+    rclpy.init(context=context, args=["--ros-args", "-p", "use_sim_time:=true", "-p", f"bundle:={corridor_bundle}"])
     nodes = [ControllerNode(namespace=f"/int{k}", context=context) for k in (1, 2, 3)]
     wall = ControllerNode(namespace="/int4", context=context,
                           parameter_overrides=[Parameter("use_sim_time", value=False)])

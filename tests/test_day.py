@@ -18,10 +18,10 @@ from sim_node.episode import EpisodeSpec, prepare_episode
 from sim_node.invariants import check_state_log, read_state_log
 from sim_node.metrics import format_hours, summarize
 from sim_node.network import load_network
-from sim_node.timing import fixed_time_plan, time_of_day_plans
+from sim_node.fixed_time import fixed_time_plan, time_of_day_plans
 from trainer import evaluate
 from trainer.evaluate import run_episode
-from tsc_ros import bringup
+from sim_node import bringup
 
 REPOSITORY = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPOSITORY / "bench"))
@@ -180,7 +180,7 @@ def test_metrics_per_hour_add_up_to_the_totals(corridor, tmp_path, capsys):
     table = format_hours(report)
     assert "04:00" in table and "05:00 (600 s)" in table
     # the figure of ATT per hour, one line per report
-    from tsc_ros import plot
+    from sim_node import plot
     paths = []
     for name in ("a", "b"):
         paths.append(tmp_path / f"{name}.json")

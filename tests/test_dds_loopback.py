@@ -1,4 +1,4 @@
-"""DDS stays on loopback: the environment tsc_ros.rosenv builds, the shipped Fast DDS profile, and
+"""DDS stays on loopback: the environment tsc_ros.ros_environment builds, the shipped Fast DDS profile, and
 real processes that discover each other, exchange messages and bind every UDP socket to 127.0.0.1.
 """
 import os
@@ -19,8 +19,7 @@ from std_msgs.msg import String
 from msgs_py.messages import DetectorFrame
 from msgs_py.ros_codec import DETECTOR_QOS, MESSAGE_TYPE, detectors_topic, encode_detector_frame
 from rosproc import loopback_violations, start_ros_process, udp_binds, watch_udp_binds
-from tsc_ros.rosenv import (DOMAIN_ID_VARIABLE, FASTDDS_PROFILE, RosEnvironmentError,
-                            caller_domain_id, pick_domain_id, ros_environment)
+from tsc_ros.ros_environment import DOMAIN_ID_VARIABLE, FASTDDS_PROFILE, RosEnvironmentError, caller_domain_id, pick_domain_id, ros_environment
 
 PROFILE_NS = {"dds": "http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles"}
 

@@ -11,15 +11,13 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from msgs_py.ros_codec import DIAGNOSTICS_QOS, DIAGNOSTICS_TOPIC
 from rosproc import start_ros_process
 from sim_node.config import load_config
-from sim_node.layout import write_network
-from sim_node.network import load_network
 
 WAIT_S = 120.0     # a bound for a loaded machine, not a measured duration
 
 
-def test_every_node_reports_health_and_a_killed_controller_is_an_error(tmp_path, ros_domain_id):
+def test_every_node_reports_health_and_a_killed_controller_is_an_error(tmp_path, ros_domain_id, corridor_bundles):
     cfg = load_config("corridor.yaml")
-    network_file = write_network(load_network(cfg), tmp_path / "network.json")
+    bundle = corridor_bundles()
     context = rclpy.Context()
     rclpy.init(context=context)
     seen: list[tuple[float, DiagnosticStatus]] = []
@@ -39,7 +37,7 @@ def test_every_node_reports_health_and_a_killed_controller_is_an_error(tmp_path,
 
     controllers = {ident: start_ros_process(
         [sys.executable, "-m", "tsc_ros.controller", "--ros-args", "-r", f"__ns:=/{ident}",
-         "-p", f"config:={cfg.path}", "-p", f"network:={network_file}", "-p", "controller:=maxpressure",
+         "-p", f"bundle:={bundle}", "-p", "controller:=maxpressure",
          "-p", "use_sim_time:=true"], name=f"{ident}_controller", log_dir=tmp_path, domain_id=ros_domain_id)
         for ident in cfg.ids}
     sim = start_ros_process(

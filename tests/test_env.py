@@ -216,7 +216,7 @@ def test_volume_range_draws_each_episodes_volume_from_its_seed_and_scales_the_de
 
 def test_scenario_mix_runs_a_share_of_episodes_in_another_scenario_from_its_own_start_plan():
     from sim_node.demand import scenario_demand
-    from sim_node.timing import start_plan
+    from sim_node.fixed_time import start_plan
     env = make_env(duration_s=60, scenario_mix=(("offpeak", 0.25),))
     drawn = [env.scenario_of(seed) for seed in range(400)]
     assert drawn == [env.scenario_of(seed) for seed in range(400)]            # reproducible per seed

@@ -7,9 +7,9 @@ import random
 import pytest
 
 from msgs_py.messages import GreenPlan
-from sim_node.executor import SignalExecutor
+from tsc_ros.executor import SignalExecutor
 from sim_node.invariants import check_segments, segments_from_seconds
-from sim_node.layout import IntersectionLayout, Link, PhaseLayout, standard_transition
+from tsc_ros.layout import IntersectionLayout, Link, PhaseLayout, standard_transition
 
 YELLOW, ALL_RED = 3, 2
 

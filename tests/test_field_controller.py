@@ -1,7 +1,8 @@
 """The controller runs where SUMO and torch are not installed: a real sim node process and one
-controller process per intersection, the controllers started with sumo, sumolib, libsumo,
-traci and torch unimportable (tests/without_sumo.py), answer every decision of a lockstep run;
-and `python -X importtime -m tsc_ros.controller --help` imports none of them."""
+controller process per intersection, the controllers started from a bundle with sumo, sumolib,
+libsumo, traci and torch unimportable (tests/without_sumo.py), answer every decision of a
+lockstep run; and `python -X importtime -m tsc_ros.controller --help` imports none of them, nor
+the simulator's package."""
 import json
 import subprocess
 import sys
@@ -9,10 +10,8 @@ from pathlib import Path
 
 import pytest
 
-from rosproc import REPOSITORY_ROOT, start_ros_process
+from rosproc import REPOSITORY_ROOT, start_ros_process, write_bundle
 from sim_node.config import load_config
-from sim_node.layout import write_network
-from sim_node.network import load_network
 from without_sumo import BLOCKED, MARK
 
 WRAPPER = Path(__file__).with_name("without_sumo.py")
@@ -23,13 +22,12 @@ POLICY = REPOSITORY_ROOT / "params" / "policies" / "corridor_mappo_neighbor_rand
 def test_controllers_without_sumo_or_torch_answer_every_decision_of_a_real_sim_node(
         tmp_path, ros_domain_id, controller):
     cfg = load_config("corridor.yaml")
-    network_file = write_network(load_network(cfg), tmp_path / "network.json")
+    bundle = write_bundle(tmp_path, policy=POLICY if controller == "rl" else None)
     policy = str(POLICY) if controller == "rl" else "''"
     report = tmp_path / "report.json"
     controllers = [start_ros_process(
-        [sys.executable, str(WRAPPER), "tsc_ros.controller", "--ros-args", "-r", f"__ns:=/{ident}",
-         "-p", f"config:={cfg.path}", "-p", f"network:={network_file}", "-p", f"controller:={controller}",
-         "-p", f"policy:={policy}", "-p", "use_sim_time:=true"],
+        [sys.executable, str(WRAPPER), "tsc_ros.controller", "--bundle", str(bundle), "--intersection", ident,
+         "--controller", controller, "--ros-args", "-p", "use_sim_time:=true"],
         name=f"{ident}_controller", log_dir=tmp_path, domain_id=ros_domain_id) for ident in cfg.ids]
     sim = start_ros_process(
         [sys.executable, "-m", "sim_node", "--ros-args", "-p", f"config:={cfg.path}",
@@ -59,5 +57,5 @@ def test_controller_help_imports_no_simulator_or_torch():
     assert "--ros-args" in done.stdout
     imported = [line.rsplit("|", 1)[-1].strip() for line in done.stderr.splitlines()
                 if line.startswith("import time:") and "|" in line]
-    assert {"rclpy", "sim_node.layout", "tsc_ros.decision"} <= set(imported)     # the listing is real
-    assert [m for m in imported if m.split(".")[0] in BLOCKED] == []
+    assert {"rclpy", "tsc_ros.bundle", "tsc_ros.decision"} <= set(imported)     # the listing is real
+    assert [m for m in imported if m.split(".")[0] in (*BLOCKED, "sim_node", "trainer")] == []

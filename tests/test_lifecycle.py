@@ -24,10 +24,7 @@ from bringup_helpers import finish, read_report, start_bringup
 from msgs_py.bag import Bag
 from msgs_py.ros_codec import PLAN_QOS, decode_green_plan, green_plan_topic
 from rosproc import REPOSITORY_ROOT, start_ros_process
-from sim_node.config import load_config
-from sim_node.layout import write_network
-from sim_node.network import load_network
-from tsc_ros.replay import recorded_plans
+from sim_node.replay import recorded_plans
 
 WAIT_S = 60.0      # a bound for a loaded machine, not a measured duration
 POLICIES = REPOSITORY_ROOT / "params" / "policies"
@@ -71,12 +68,11 @@ class Probe:
         rclpy.try_shutdown(context=self.context)
 
 
-def test_a_controller_is_driven_through_its_lifecycle_over_the_standard_services(tmp_path, ros_domain_id):
-    cfg = load_config("corridor.yaml")
-    network_file = write_network(load_network(cfg), tmp_path / "network.json")
+def test_a_controller_is_driven_through_its_lifecycle_over_the_standard_services(tmp_path, ros_domain_id,
+                                                                                  corridor_bundles):
     controller = start_ros_process(
         [sys.executable, "-m", "tsc_ros.controller", "--ros-args", "-r", "__ns:=/int3",
-         "-p", f"config:={cfg.path}", "-p", f"network:={network_file}", "-p", "controller:=rl",
+         "-p", f"bundle:={corridor_bundles()}", "-p", "controller:=rl",
          "-p", f"policy:={tmp_path / 'missing'}", "-p", "autostart:=false"],
         name="controller", log_dir=tmp_path, domain_id=ros_domain_id)
     probe = Probe()

@@ -1,4 +1,4 @@
-"""Local actuation of cyclic signals (sim_node.executor: gap_out, skip): what it does, and that
+"""Local actuation of cyclic signals (tsc_ros.executor: gap_out, skip): what it does, and that
 the safety invariants hold under it whatever the calls and the plans."""
 from __future__ import annotations
 
@@ -8,13 +8,13 @@ from dataclasses import replace
 import pytest
 
 from msgs_py.messages import GreenPlan
-from sim_node.executor import SignalExecutor
+from tsc_ros.executor import SignalExecutor
 from sim_node.invariants import check_segments, segments_from_seconds
-from sim_node.layout import Step
+from tsc_ros.layout import Step
 from test_executor import three_phase_layout
 
 from sim_node.config import ConfigError
-from sim_node.timing import parse_actuation
+from tsc_ros.plans import parse_actuation
 
 
 def own_program_layout():
@@ -198,7 +198,7 @@ def test_evaluate_runs_a_policy_with_its_own_actuation_and_refuses_another(tmp_p
 
 
 def test_bringup_passes_the_policy_actuation_to_the_sim_node(tmp_path):
-    from tsc_ros.bringup import _parser, node_parameters, validate
+    from sim_node.bringup import _parser, node_parameters, validate
     parse_args = _parser().parse_args
     policy = str(_policy_with(tmp_path, ["gap_out", "skip"]))
     plan = validate(parse_args(["corridor.yaml", "--controller", "rl", "--policy", policy]), lambda _: None)
@@ -321,7 +321,7 @@ def test_training_with_presence_records_the_zone_and_the_policy_runs_with_it(tmp
 def test_an_offline_episode_refuses_a_policy_trained_with_other_actuation(tmp_path):
     """The offline episode and the controller node share one check (tsc_ros.rl_controller.require_actuation)."""
     from sim_node.episode import EpisodeSpec, prepare_episode
-    from tsc_ros.decision import episode_controllers
+    from sim_node.episode import episode_controllers
     policy = str(_policy_with(tmp_path, ["gap_out", "skip"]))
     spec = EpisodeSpec("corridor.yaml", "rl", "offpeak", 0, 60, policy=policy)
     with pytest.raises(ValueError, match="trained with local actuation gap_out,skip, the signals run none$"):

@@ -22,7 +22,7 @@ from sim_node.node import SimNode
 from sim_node.threads import EVENT_THREAD_PREFIX
 from tsc_ros.controller import PARAMETERS as CONTROLLER_PARAMETERS
 from tsc_ros.controller import ControllerNode
-from tsc_ros.rl_controller import DEFAULT_POLICY_DIR
+from sim_node.config import DEFAULT_POLICY_DIR
 
 
 @pytest.fixture
@@ -64,16 +64,17 @@ def dump(client, call) -> dict:
     return {n: parameter_value_to_python(v) for n, v in zip(names, values)}
 
 
-def test_controller_parameters_dump_completely_and_live_ones_take_effect(ros, tmp_path):
+def test_controller_parameters_dump_completely_and_live_ones_take_effect(ros, tmp_path, corridor_bundles):
+    bundle = corridor_bundles(actuation="gap_out,skip,presence")      # no policy; the shipped policy's actuation
     node, client, call = ros(ControllerNode, "-r", "__ns:=/int3", "-p", "sim_timeout_s:=3",
-                             "-p", "actuation:=gap_out,skip,presence")     # the default policy's
+                             "-p", f"bundle:={bundle}")
     assert node.trigger_configure() == TransitionCallbackReturn.SUCCESS    # builds the controller
     assert node.sim_timeout_s == 3.0 and isinstance(node.sim_timeout_s, float)   # an integer for a float
     dumped = dump(client, call)
     assert {p.name for p in CONTROLLER_PARAMETERS} | {"use_sim_time"} <= set(dumped)
     assert dumped["neighbours"] == [] and dumped["stale_after_s"] == 2.0 and dumped["controller"] == "fixed"
     assert dumped["sim_timeout_s"] == 3.0 and isinstance(dumped["sim_timeout_s"], float)   # a double, as declared
-    described = call(client.describe_parameters(["config", "stale_after_s"])).descriptors
+    described = call(client.describe_parameters(["bundle", "stale_after_s"])).descriptors
     assert described[0].read_only and described[0].description
     assert not described[1].read_only and described[1].floating_point_range[0].from_value == 0.0
 
@@ -83,7 +84,7 @@ def test_controller_parameters_dump_completely_and_live_ones_take_effect(ros, tm
     assert value.type == ParameterType.PARAMETER_DOUBLE and value.double_value == 5.0   # still a double
     [result] = call(client.set_parameters([Parameter("stale_after_s", value=-1.0)])).results
     assert not result.successful and "stale_after_s" in result.reason and node.stale_after_s == 5.0
-    for name, value in (("config", "other.yaml"), ("neighbours", ["int2"])):
+    for name, value in (("bundle", str(tmp_path)), ("neighbours", ["int2"])):
         [result] = call(client.set_parameters([Parameter(name, value=value)])).results
         assert not result.successful and result.reason, name
     assert node.layout.neighbours == ("int2", "int4")
@@ -162,9 +163,9 @@ def test_a_pinned_sim_node_moves_its_dds_timer_thread_to_the_other_cpus(ros):
     ("sim_node", "timing_log:=/nonexistent/sim_node.txt", "timing_log"),
     ("sim_node", "move_dds_timer:=1", "move_dds_timer"),
     ("tsc_ros.controller", "timing_log:=/nonexistent/controller_int3.txt", "timing_log"),
-    # a controller started by hand runs a policy only with the actuation it was trained with
-    ("tsc_ros.controller", "intersection:=int3 -p controller:=rl -p policy:=params/policies/corridor_mappo_scratch",
-     "actuation"),
+    # a controller runs from a bundle, and says so when it has none or a wrong one
+    ("tsc_ros.controller", "intersection:=int3 -p controller:=rl", "bundle"),
+    ("tsc_ros.controller", "intersection:=int3 -p bundle:=params", "bundle"),
 ])
 def test_a_bad_parameter_exits_2_with_one_line_naming_it(module, override, name):
     done = subprocess.run([sys.executable, "-m", module, "--ros-args", "-p", *override.split()],
@@ -174,14 +175,15 @@ def test_a_bad_parameter_exits_2_with_one_line_naming_it(module, override, name)
     assert len(lines) == 1 and f"parameter {name}" in lines[0] and "Traceback" not in lines[0], lines
 
 
-def test_a_controller_refuses_a_policy_trained_with_other_actuation_than_the_signals_run(ros):
-    node, client, call = ros(ControllerNode, "-r", "__ns:=/int3", "-p", "actuation:=none", "-p", "controller:=rl",
-                             "-p", f"policy:={DEFAULT_POLICY_DIR}")
+def test_a_controller_refuses_a_policy_trained_with_other_actuation_than_the_signals_run(ros, corridor_bundles):
+    node, client, call = ros(ControllerNode, "-r", "__ns:=/int3", "-p", f"bundle:={corridor_bundles()}",
+                             "-p", "controller:=rl", "-p", f"policy:={DEFAULT_POLICY_DIR}")
     assert node.trigger_configure() != TransitionCallbackReturn.SUCCESS        # trained with gap_out,skip,presence
 
 
-def test_a_policy_swap_is_refused_when_the_new_policy_was_trained_with_other_actuation(ros):
-    node, client, call = ros(ControllerNode, "-r", "__ns:=/int2", "-p", "actuation:=gap_out,skip,presence")
+def test_a_policy_swap_is_refused_when_the_new_policy_was_trained_with_other_actuation(ros, corridor_bundles):
+    node, client, call = ros(ControllerNode, "-r", "__ns:=/int2",
+                             "-p", f"bundle:={corridor_bundles(actuation='gap_out,skip,presence')}")
     assert node.trigger_configure() == TransitionCallbackReturn.SUCCESS
     [result] = call(client.set_parameters([Parameter("policy", value=str(DEFAULT_POLICY_DIR)),
                                            Parameter("controller", value="rl")])).results[-1:]

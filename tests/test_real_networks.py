@@ -19,10 +19,11 @@ from byo_nets import BEGIN_S, WINDOW_S, build_city, build_crossings, city_yaml
 from msgs_py.messages import DetectorFrame
 from msgs_py.names import green_plan_topic, ros_name
 from rosproc import start_ros_process
-from sim_node.config import ConfigError, MaxPressureSpec, load_config, uncontrolled_note
+from sim_node.config import ConfigError, load_config, uncontrolled_note
+from tsc_ros.baselines import MaxPressureSpec
 from sim_node.demand import scenario_demand
 from sim_node.invariants import check_state_log
-from sim_node.layout import IntersectionLayout, Link, PhaseLayout, standard_transition
+from tsc_ros.layout import IntersectionLayout, Link, PhaseLayout, standard_transition
 from sim_node.metrics import read_tripinfo
 from sim_node.network import SUMO_BIN, load_network
 from sim_node.simulation import Simulation, SimulationOptions
@@ -59,15 +60,16 @@ def test_three_lines_name_the_net_its_traffic_lights_window_and_ros_names(city):
     assert green_plan_topic("101") == "/tl_101/green_plan"
 
 
-def test_a_controller_in_the_namespace_of_a_ros_name_controls_its_traffic_light(city):
+def test_a_controller_in_the_namespace_of_a_ros_name_controls_its_traffic_light(city, tmp_path):
     """Started by hand as `-r __ns:=/tl_101` without an `intersection` parameter, a controller
-    node takes its namespace for the id; the ROS name is mapped back to the config's id."""
-    from tsc_ros.controller import ControllerNodeError, build_controller
-    load_network(load_config(city))          # files the description a controller reads
-    layout, _ = build_controller(str(city), "tl_101", "maxpressure", "")
+    node takes its namespace for the id; the ROS name is mapped back to the net's id."""
+    from rosproc import write_bundle
+    from tsc_ros.bundle import BundleError, build_controller, read_bundle
+    bundle = read_bundle(write_bundle(tmp_path, str(city)))
+    layout, _ = build_controller(bundle, "tl_101", "maxpressure")
     assert layout.id == "101"
-    with pytest.raises(ControllerNodeError, match="tl_999"):
-        build_controller(str(city), "tl_999", "maxpressure", "")
+    with pytest.raises(BundleError, match="tl_999"):
+        build_controller(bundle, "tl_999", "maxpressure")
 
 
 def test_the_programs_intergreens_are_kept_and_no_yellow_clearance_is_no_phase(city):
@@ -257,14 +259,14 @@ def test_the_time_space_diagram_of_a_grid_runs_along_the_road_it_is_given(crossi
     """A grid's intersections in the config's order are no road (A1 and B0 are not neighbours):
     the time-space diagram is refused before any figure, saying how to name one; along a named
     road (a north-south one here) it is drawn; a road through non-neighbours is refused."""
-    from tsc_ros.plot import _BOUND, arterial_of
+    from sim_node.plot import _BOUND, arterial_of
     bag, fcd = tmp_path / "run.mcap", tmp_path / "fcd.xml"
     done = evaluate_cli(str(crossings), "--controller", "maxpressure", "--seeds", "1", "--duration", "300",
                         "--record", str(bag), "--fcd", str(fcd), cwd=tmp_path)
     assert done.returncode == 0, done.stderr
 
     def plot_cli(out: str, *options: str) -> subprocess.CompletedProcess:
-        return subprocess.run([sys.executable, "-m", "tsc_ros.plot", str(bag), "--out", str(tmp_path / out),
+        return subprocess.run([sys.executable, "-m", "sim_node.plot", str(bag), "--out", str(tmp_path / out),
                                "--fcd", str(fcd), *options], capture_output=True, text=True, timeout=300)
 
     refused = plot_cli("default")
@@ -309,7 +311,7 @@ def test_a_city_of_signals_runs_in_at_most_32_controller_processes_by_default(tm
     """A process per intersection (the field's shape) is bringup's default while that makes at
     most MAX_CONTROLLER_PROCESSES processes (a controller process holds about 80 MB); a 6 x 6 grid
     of 36 signals gets 2 nodes per process, said in one line; the option still sets it."""
-    from tsc_ros.bringup import MAX_CONTROLLER_PROCESSES, _parser, controller_children, validate
+    from sim_node.bringup import MAX_CONTROLLER_PROCESSES, _parser, controller_children, validate
     assert MAX_CONTROLLER_PROCESSES == 32
     config = tmp_path / "grid6.yaml"
     config.write_text((REPO / "params" / "grid5x5.yaml").read_text().replace("rows: 5", "rows: 6")

@@ -20,9 +20,6 @@ from bringup_helpers import finish, start_bringup
 from msgs_py.bag import Bag, message_definition
 from msgs_py.ros_codec import PLAN_QOS
 from rosproc import start_ros_process
-from sim_node.config import load_config
-from sim_node.layout import write_network
-from sim_node.network import load_network
 from trainer.evaluate import main as evaluate_main
 
 DURATION = "240"
@@ -110,27 +107,26 @@ def test_a_ros_run_and_the_offline_run_hold_the_same_topics_schemas_and_messages
 
 def test_replay_checks_the_recording_controller_and_finds_a_different_one(bags):
     _, off_bag, *_ = bags
-    same = subprocess.run([sys.executable, "-m", "tsc_ros.replay", str(off_bag), "--check", "fixed"],
+    same = subprocess.run([sys.executable, "-m", "sim_node.replay", str(off_bag), "--check", "fixed"],
                           capture_output=True, text=True, timeout=120)
     assert same.returncode == 0, same
     assert same.stdout.strip().splitlines()[-1].endswith(" compared, 0 differences")
-    other = subprocess.run([sys.executable, "-m", "tsc_ros.replay", str(off_bag), "--check", "maxpressure"],
+    other = subprocess.run([sys.executable, "-m", "sim_node.replay", str(off_bag), "--check", "maxpressure"],
                            capture_output=True, text=True, timeout=120)
     assert other.returncode == 1, other
     assert "recorded phase" in other.stdout and not other.stdout.strip().endswith(" 0 differences")
 
 
-def test_replay_drives_a_controller_node_without_sumo(bags, tmp_path, ros_domain_id):
+def test_replay_drives_a_controller_node_without_sumo(bags, tmp_path, ros_domain_id, corridor_bundles):
     ros_bag, *_ = bags
-    network = write_network(load_network(load_config("corridor.yaml")), tmp_path / "network.json")
     # the controller imports no SUMO (tests/without_sumo.py hides it)
     controller = start_ros_process(
         [sys.executable, str(Path(__file__).parent / "without_sumo.py"), "tsc_ros.controller", "--ros-args",
-         "-r", "__ns:=/int3", "-p", "controller:=fixed", "-p", "scenario:=peak", "-p", "use_sim_time:=true",
-         "-p", f"network:={network}"],
+         "-r", "__ns:=/int3", "-p", "controller:=fixed", "-p", "use_sim_time:=true",
+         "-p", f"bundle:={corridor_bundles()}"],
         name="controller", log_dir=tmp_path, domain_id=ros_domain_id)
     try:
-        replay = start_ros_process([sys.executable, "-m", "tsc_ros.replay", str(ros_bag), "--compare",
+        replay = start_ros_process([sys.executable, "-m", "sim_node.replay", str(ros_bag), "--compare",
                                     "--rate", "0", "--wait", "30"],
                                    name="replay", log_dir=tmp_path, domain_id=ros_domain_id)
         code = replay.finish(120)
@@ -146,7 +142,7 @@ def test_replay_drives_a_controller_node_without_sumo(bags, tmp_path, ros_domain
 def test_plots_from_a_bag_a_state_log_and_a_report(bags, tmp_path):
     ros_bag, off_bag, fcd, state_log, report = bags
     out = tmp_path / "plots"
-    result = subprocess.run([sys.executable, "-m", "tsc_ros.plot", str(off_bag), "--out", str(out),
+    result = subprocess.run([sys.executable, "-m", "sim_node.plot", str(off_bag), "--out", str(out),
                              "--fcd", str(fcd), "--window", "0:240"], capture_output=True, text=True, timeout=300)
     assert result.returncode == 0, result
     written = [Path(line) for line in result.stdout.split()]
@@ -155,31 +151,31 @@ def test_plots_from_a_bag_a_state_log_and_a_report(bags, tmp_path):
                      "time_space.png"}
     for path in written:
         assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and path.stat().st_size > 10_000, path
-    result = subprocess.run([sys.executable, "-m", "tsc_ros.plot", str(state_log), "--out", str(tmp_path / "log"),
+    result = subprocess.run([sys.executable, "-m", "sim_node.plot", str(state_log), "--out", str(tmp_path / "log"),
                              "--config", "corridor.yaml"], capture_output=True, text=True, timeout=300)
     assert result.returncode == 0, result
     assert sorted(Path(p).name for p in result.stdout.split()) == [f"timing_int{k}.png" for k in range(1, 6)]
-    result = subprocess.run([sys.executable, "-m", "tsc_ros.plot", str(report), "--out", str(tmp_path / "rep")],
+    result = subprocess.run([sys.executable, "-m", "sim_node.plot", str(report), "--out", str(tmp_path / "rep")],
                             capture_output=True, text=True, timeout=300)
     assert result.returncode == 0 and result.stdout.split() == [str(tmp_path / "rep" / "metrics.png")], result
 
 
-@pytest.mark.parametrize("tool", ["tsc_ros.replay", "tsc_ros.plot", "msgs_py.bag"])
+@pytest.mark.parametrize("tool", ["sim_node.replay", "sim_node.plot", "msgs_py.bag"])
 def test_bad_input_gets_one_error_line_naming_the_file(tool, tmp_path):
     not_a_bag = tmp_path / "notes.txt"
     not_a_bag.write_text("hello\n")
     for path, why in ((tmp_path / "missing.mcap", "no such file"), (not_a_bag, "not an MCAP")):
-        argv = [sys.executable, "-m", tool, str(path)] + (["--out", str(tmp_path / "o")] if tool == "tsc_ros.plot" else [])
+        argv = [sys.executable, "-m", tool, str(path)] + (["--out", str(tmp_path / "o")] if tool == "sim_node.plot" else [])
         result = subprocess.run(argv, capture_output=True, text=True, timeout=60)
         assert result.returncode == 2, result
         lines = result.stderr.strip().splitlines()
         assert len(lines) == 1 and lines[0].startswith("error: ") and str(path) in lines[0], result.stderr
-        assert why in lines[0] or (tool == "tsc_ros.plot" and "neither an MCAP bag" in lines[0]), lines[0]
+        assert why in lines[0] or (tool == "sim_node.plot" and "neither an MCAP bag" in lines[0]), lines[0]
 
 
 def test_replay_names_an_unknown_topic(bags):
     _, off_bag, *_ = bags
-    result = subprocess.run([sys.executable, "-m", "tsc_ros.replay", str(off_bag), "--topics", "/int9/detectors"],
+    result = subprocess.run([sys.executable, "-m", "sim_node.replay", str(off_bag), "--topics", "/int9/detectors"],
                             capture_output=True, text=True, timeout=60)
     assert result.returncode == 2 and "'/int9/detectors'" in result.stderr and str(off_bag) in result.stderr, result
     assert "Traceback" not in result.stderr

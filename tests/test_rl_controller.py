@@ -14,10 +14,11 @@ import torch
 
 from sim_node.config import load_config
 from sim_node.network import load_network
-from sim_node.timing import start_plan
+from sim_node.fixed_time import start_plan
 from tsc_ros.decision import given_frames, make_controller
 from tsc_ros.policy import PolicyMismatchError
-from tsc_ros.rl_controller import DEFAULT_POLICY_DIR, RLController, load_policy_for, policy_expectations
+from sim_node.config import DEFAULT_POLICY_DIR, resolve_policy_dir
+from tsc_ros.rl_controller import RLController, load_policy_for, policy_expectations
 from trainer.env import CorridorEnv, EnvConfig
 from trainer.mappo import PPOConfig, build_models, export_actor
 from trainer.train import greedy_actions
@@ -127,7 +128,7 @@ def test_an_altered_action_set_is_refused(artifact, tmp_path):
 
 def test_the_shipped_policy_loads_by_default_for_the_shipped_corridor():
     network = load_network(load_config("corridor.yaml"))
-    policy = load_policy_for(network, None)
+    policy = load_policy_for(network, resolve_policy_dir(None))
     assert policy.directory == DEFAULT_POLICY_DIR
     assert policy.manifest["scope"] == "neighbor" and policy.manifest["algo"] == "mappo"
     assert policy.manifest["evaluation"]["peak"]["seeds"] == list(range(20))

@@ -12,7 +12,7 @@ import yaml
 from bringup_helpers import finish, read_report, start_bringup
 from rosproc import start_ros_process
 from sim_node.config import PARAMS_DIR
-from sim_node.latency import decision_stages, slowest_decision, stage_summary
+from tsc_ros.latency import decision_stages, slowest_decision, stage_summary
 from sim_node.metrics import METRIC_KEYS
 
 SUMMARY_KEYS = {"scenario", "controller", "seeds", "per_seed", *METRIC_KEYS,
@@ -92,7 +92,7 @@ def test_bringup_lockstep_run_publishes_plans_and_reports_every_key(tmp_path, ro
     assert 0 < split["sumo_step"] < split["simulate"]          # SUMO's step is part of simulating
     assert 0 < report["decision_latency_median_ms"] <= report["decision_latency_p99_ms"]
     assert report["sim_s_per_wall_s"] > 0
-    # the timing logs split each decision's latency into its stages (sim_node.latency)
+    # the timing logs split each decision's latency into its stages (tsc_ros.latency)
     assert sorted(p.name for p in timing.iterdir()) == [*(f"controller_int{k}.txt" for k in range(1, 6)), "sim_node.txt"]
     stages = decision_stages(timing)
     assert stages["total"].size == report["decision_latency_count"]       # every plan taken was answered by a node

@@ -13,7 +13,7 @@ from sim_node.demand import scenario_demand
 from sim_node.invariants import check_state_log
 from sim_node.network import load_network
 from sim_node.simulation import Simulation, SimulationOptions
-from sim_node.timing import start_plan
+from sim_node.fixed_time import start_plan
 from tsc_ros.decision import answer_due, make_controller
 from trainer.evaluate import EpisodeSpec, run_episode
 

@@ -1,12 +1,12 @@
 """Two computations checked against figures worked out by hand: Webster's fixed-time plan
-(sim_node.timing.webster_plan, what fixed_time_plan runs on a scenario's flows) on a two-signal
+(sim_node.fixed_time.webster_plan, what fixed_time_plan runs on a scenario's flows) on a two-signal
 example, and the corridor metrics of a small tripinfo file (sim_node.metrics.read_tripinfo)."""
 import pytest
 
 from sim_node.config import FixedTimeSpec
-from sim_node.layout import IntersectionLayout, Link, PhaseLayout, standard_transition
+from tsc_ros.layout import IntersectionLayout, Link, PhaseLayout, standard_transition
 from sim_node.metrics import read_tripinfo
-from sim_node.timing import webster_plan
+from sim_node.fixed_time import webster_plan
 
 
 def two_phase_signal(ident: str, x_m: float, max_green_0: int) -> IntersectionLayout:

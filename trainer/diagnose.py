@@ -32,7 +32,8 @@ import numpy as np
 
 from sim_node.simulation import Simulation
 from tsc_ros.baselines import RULES, DeltaRule
-from tsc_ros.decision import answer_due, episode_controllers
+from sim_node.episode import episode_controllers
+from tsc_ros.decision import answer_due
 from tsc_ros.observation import reward, reward_terms
 from sim_node.episode import EpisodeSpec, prepare_episode
 

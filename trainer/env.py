@@ -38,12 +38,12 @@ from pettingzoo import ParallelEnv
 
 from sim_node.config import CorridorConfig, load_config
 from sim_node.demand import scenario_demand
-from sim_node.layout import Network
+from sim_node.road_network import Network
 from sim_node.network import load_network
 from sim_node.simulation import Simulation, SimulationOptions
 from tsc_ros.actions import (DEFAULT_ACTION_SET, action_values, frame_action_aliases, frame_action_mask,
                              plan_from_action)
-from sim_node.timing import start_plan
+from sim_node.fixed_time import start_plan
 from tsc_ros.observation import JAM_SPACING_M, build_observation, global_state, observation_spec, reward
 
 TURNING_STRATEGIES = ("static", "randomized")
@@ -88,7 +88,7 @@ class EnvConfig:
     reward: str = "detector"          # REWARDS: the detector frame's, or the whole approach's
     critic_state: str = "frames"      # CRITIC_STATES: every frame, or frames + whole approaches
     action_mask: str = "none"         # ACTION_MASKS: "aliases" masks actions the clip makes equal
-    actuation: tuple[str, ...] = ()   # the signal's local actuation (sim_node.executor.ACTUATIONS)
+    actuation: tuple[str, ...] = ()   # the signal's local actuation (tsc_ros.executor.ACTUATIONS)
     scenario_mix: tuple[tuple[str, float], ...] = ()   # other scenarios and their shares of episodes
 
 

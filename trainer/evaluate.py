@@ -14,7 +14,7 @@ parallel worker processes (libsumo allows one simulation per process).
 `--record RUN.mcap` (one seed only) writes the run as a ROS 2 bag with the topics, message types,
 QoS metadata and bytes of a lockstep ROS run of the same spec, logged at simulated time
 (docs/recording.md); `--fcd FCD.xml` (one seed only) keeps SUMO's floating car data for the
-time-space diagram of `python -m tsc_ros.plot`.
+time-space diagram of `python -m sim_node.plot`.
 """
 from __future__ import annotations
 
@@ -25,17 +25,19 @@ import sys
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
-from sim_node.config import ConfigError, load_config, uncontrolled_note
+from sim_node.config import ConfigError, load_config, resolve_policy_dir, uncontrolled_note
 import libsumo
 
 from sim_node.demand import scenario_demand
 from sim_node.episode import EpisodeSpec, episode_metrics, prepare_episode, run_info, running_metrics
 from sim_node.metrics import format_hours, format_table, summarize
 from sim_node.network import load_network
-from sim_node.parameters import SIM_PARAMETERS, param
+from sim_node.parameters import SIM_PARAMETERS
+from tsc_ros.parameters import param
 from sim_node.simulation import Simulation
-from sim_node.timing import CONTROLLERS, run_actuation
-from tsc_ros.decision import answer_due, episode_controllers
+from tsc_ros.plans import CONTROLLERS, run_actuation
+from sim_node.episode import episode_controllers
+from tsc_ros.decision import answer_due
 
 METRICS_PERIOD_S = param(SIM_PARAMETERS, "metrics_period_s").default   # of a recorded run: the sim node's
 
@@ -151,7 +153,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.controller == "rl":
             # refuse a policy of another corridor (or a broken artifact) before any worker starts
             from tsc_ros.rl_controller import load_policy_for
-            trained = load_policy_for(network, args.policy).actuation
+            trained = load_policy_for(network, resolve_policy_dir(args.policy)).actuation
         actuation = run_actuation(args.controller, args.actuation, trained)
     except (ConfigError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)

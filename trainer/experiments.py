@@ -47,16 +47,18 @@ from pathlib import Path
 
 import numpy as np
 
-from sim_node.config import ConfigError, load_config
+from sim_node.config import ConfigError, load_config, resolve_policy_dir
 from sim_node.network import load_network
 from sim_node.simulation import Simulation
 from sim_node.episode import EpisodeSpec, prepare_episode
 from sim_node.metrics import summarize
-from sim_node.timing import CONTROLLERS, expected_link_flows
+from tsc_ros.plans import CONTROLLERS
+from sim_node.fixed_time import expected_link_flows
 from trainer.cluster import (ClusterError, add_backend_options, backend_options_error, check_address, ray_session,
                              require_path, run_tasks)
 from trainer.evaluate import evaluate
-from tsc_ros.decision import answer_due, episode_controllers
+from sim_node.episode import episode_controllers
+from tsc_ros.decision import answer_due
 
 PARTS = ("baselines", "table2", "table3", "table4", "generalisation", "figures")
 BASELINES = tuple(c for c in CONTROLLERS if c != "rl")     # fixed, maxpressure, actuated
@@ -162,7 +164,7 @@ def evaluate_cell(label: str, controller: str, scenario: str, specs: list[Episod
     if controller == "rl":
         from tsc_ros.rl_controller import load_policy_for
         network = load_network(load_config(specs[0].config))
-        trained = {s.policy: load_policy_for(network, s.policy).actuation for s in specs}
+        trained = {s.policy: load_policy_for(network, resolve_policy_dir(s.policy)).actuation for s in specs}
         specs = [replace(s, actuation=trained[s.policy]) for s in specs]
     result = summarize(controller, scenario, evaluate(specs, workers))
     result["label"] = label

@@ -79,7 +79,7 @@ from sim_node.config import ConfigError, load_config, uncontrolled_note
 from sim_node.demand import scenario_demand
 from sim_node.network import load_network
 from sim_node.simulation import SumoRefused
-from sim_node.timing import parse_actuation
+from tsc_ros.plans import parse_actuation
 from trainer.cluster import ClusterError, add_backend_options, backend_options_error, ray_session
 from trainer.env import (ACTION_MASKS, CRITIC_STATES, REWARDS, TURNING_STRATEGIES, CorridorEnv, EnvConfig,
                          valid_scenario_mix, valid_volume_range)

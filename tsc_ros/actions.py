@@ -7,7 +7,7 @@ to the signal executor, which applies it to whatever a controller sends.
 from __future__ import annotations
 
 from msgs_py.messages import DetectorFrame, GreenPlan
-from sim_node.executor import round_green
+from .executor import round_green
 
 ACTION_SETS: dict[str, tuple[int, ...]] = {
     "exp2": (0, 1, -1, 2, -2, 4, -4, 8, -8),            # {0, ±λ^0..±λ^3}, λ = 2 (default)

@@ -3,9 +3,9 @@
 Both answer decisions from `DetectorFrame`s alone, so the same objects run offline
 (`trainer.evaluate`) and inside the ROS controller node.
 
-Fixed time: the greens of the coordinated fixed-time plan (`sim_node.timing.fixed_time_plan`:
+Fixed time: the greens of the coordinated fixed-time plan (`sim_node.fixed_time.fixed_time_plan`:
 Webster's cycle and splits, a green wave), never adjusted. On a window of the profile it runs the
-time-of-day plans (`sim_node.timing.time_of_day_plans`): each decision takes the greens of the
+time-of-day plans (`sim_node.fixed_time.time_of_day_plans`): each decision takes the greens of the
 period in force at its stamp, and after a switch the controller seeks the new plan's offset the
 short way: at each decision for phase 0 (the arterial) it lengthens or shortens that green by the
 offset error, at most MAX_OFFSET_STEP of the cycle per cycle and within [gmin, gmax], until phase
@@ -43,12 +43,23 @@ from dataclasses import dataclass
 import numpy as np
 
 from msgs_py.messages import DetectorFrame, GreenPlan
-from sim_node.config import MaxPressureSpec
-from sim_node.executor import SignalStart
-from sim_node.layout import IntersectionLayout
-from sim_node.timing import ACYCLIC_CONTROLLERS, NEIGHBOUR_READERS
+from .executor import SignalStart
+from .layout import IntersectionLayout
+from .plans import ACYCLIC_CONTROLLERS, NEIGHBOUR_READERS
 
 from .actions import ACTION_SETS, plan_from_action
+
+MAXPRESSURE_QUEUES = ("vehicles", "halting")
+
+
+@dataclass(frozen=True)
+class MaxPressureSpec:
+    """The MaxPressure baseline's settings (MaxPressureController)."""
+
+    queue: str = "vehicles"      # a lane's queue: vehicles within detector range, or only the halting ones
+    extension_s: int = 5         # keeping the phase extends its green by this much
+    max_wait_s: int = 120        # a phase with a halting vehicle red this long is served next
+
 
 RULES = ("zero", "min", "max", "queue", "queue-floor")
 

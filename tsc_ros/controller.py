@@ -66,7 +66,6 @@ indefinitely.
 """
 from __future__ import annotations
 
-import dataclasses
 import faulthandler
 import functools
 import os
@@ -74,7 +73,6 @@ import signal
 import sys
 import threading
 import time
-from pathlib import Path
 from collections import deque
 from collections.abc import Mapping
 
@@ -93,14 +91,15 @@ from msgs_py.ros_cdr import CdrError, read_header
 from msgs_py.ros_codec import (CLOCK_QOS, DETECTOR_QOS, DIAGNOSTICS_QOS, DIAGNOSTICS_TOPIC, PLAN_QOS, encode_health,
                                deserialize_detector_frame, detectors_topic,
                                green_plan_topic, serialize_green_plan, stamp_to_seconds)
-from sim_node.config import ConfigError, load_config
-from sim_node.latency import CONTROLLER_COLUMNS, log_line, open_timing_log
-from sim_node.layout import IntersectionLayout, Network, cached_network, read_network
-from sim_node.parameters import Param, ParameterError
-from sim_node.ros_params import add_live_callback, declare
-from sim_node.ros_teardown import close_node
-from sim_node.timing import NODE_CONTROLLERS, check_controller, parse_actuation, time_of_day_plans
-from tsc_ros.decision import Controller, make_controller, watched
+from tsc_ros.bundle import Bundle, BundleError, build_controller, read_bundle
+from tsc_ros.decision import Controller, watched
+from tsc_ros.errors import ConfigError
+from tsc_ros.latency import CONTROLLER_COLUMNS, log_line, open_timing_log
+from tsc_ros.layout import IntersectionLayout
+from tsc_ros.parameters import Param, ParameterError
+from tsc_ros.plans import NODE_CONTROLLERS
+from tsc_ros.ros_params import add_live_callback, declare
+from tsc_ros.ros_teardown import close_node
 _DUE_MARK = b"true"
 RECENT_FRAMES = 16          # neighbour frames kept per watched intersection (see the docstring)
 _MATCH_POLL_S = 0.005
@@ -111,10 +110,14 @@ TEARDOWN_REPORT_S = 10.0    # stop requested and still running: dump every threa
 SUCCESS, FAILURE = TransitionCallbackReturn.SUCCESS, TransitionCallbackReturn.FAILURE
 
 
-USAGE = """usage: python -m tsc_ros.controller --ros-args -r __ns:=/<id> [-p NAME:=VALUE ...] [--params-file FILE]
+USAGE = """usage: python -m tsc_ros.controller --bundle DIR --intersection ID [--controller KIND] [--ros-args ...]
+       python -m tsc_ros.controller --ros-args -r __ns:=/<id> -p bundle:=DIR [-p NAME:=VALUE ...] [--params-file FILE]
        python -m tsc_ros.controller --namespaces /<id>,/<id>,... --ros-args --params-file FILE
 
-The ROS 2 controller node of one intersection (namespace /<id>). With --namespaces, one process
+The ROS 2 controller node of one intersection (namespace /<id>), built from a controller bundle
+(python -m sim_node.bundle CONFIG --out DIR). --bundle, --intersection and --controller set the
+parameters of those names (--intersection also the namespace, its ROS name, unless the ROS
+arguments give one). With --namespaces, one process
 runs the controller nodes of several intersections on one executor (each node /<id>/controller
 with its own parameters from the file, lifecycle and topics, as if it ran alone); bringup's
 --controllers-per-process does this for simulation speed. Its parameters, diagnostics,
@@ -123,67 +126,6 @@ lifecycle and exit statuses: docs/ros.md."""
 
 class ControllerNodeError(RuntimeError):
     """A parameter or config the controller node cannot start with (the message names it)."""
-
-
-def build_controller(config: str, intersection: str, kind: str, scenario: str,
-                     policy_dir: str | None = None, neighbours: tuple[str, ...] | None = None,
-                     network_file: str | None = None, begin: str | None = None,
-                     actuation: str = "") -> tuple[IntersectionLayout, Controller]:
-    """The layout (neighbours overridden when given) and the controller of one intersection,
-    built exactly as trainer.evaluate builds them."""
-    _, layout, controller = _build(config, intersection, kind, scenario, policy_dir, neighbours, network_file, begin,
-                                   actuation)
-    return layout, controller
-
-
-def _build(config: str, intersection: str, kind: str, scenario: str, policy_dir: str | None,
-           neighbours: tuple[str, ...] | None, network_file: str | None, begin: str | None = None,
-           actuation: str = "") -> tuple[Network, IntersectionLayout, Controller]:
-    """`actuation`: the local actuation the signals run ('' or 'none': none); an rl policy
-    trained with another is refused (what was trained is what runs)."""
-    cfg = load_config(config)
-    intersection = {ros_name(i): i for i in cfg.ids}.get(intersection, intersection) \
-        if intersection not in cfg.ids else intersection      # a namespace names it by its ROS name
-    if intersection not in cfg.ids:
-        raise ControllerNodeError(f"parameter intersection={intersection!r}: not in {cfg.path} "
-                                  f"(intersections: {', '.join(cfg.ids)})")
-    check_controller(kind, "parameter controller", NODE_CONTROLLERS)
-    try:
-        scenario = cfg.scenario(scenario or None, "parameter scenario")
-        cfg.window(scenario, begin or None, None, ("parameter begin", "parameter duration"))
-    except ConfigError as error:
-        raise ControllerNodeError(str(error)) from None
-    # the network description sim_node.network wrote: no SUMO, no net file here
-    network = read_network(network_file, cfg) if network_file else cached_network(cfg)
-    layout = network.layouts[intersection]
-    if neighbours is not None:
-        unknown = [n for n in neighbours if n not in cfg.ids or n == intersection]
-        if unknown:
-            raise ControllerNodeError(f"parameter neighbours={list(neighbours)!r}: {', '.join(unknown)} "
-                                      f"is not another intersection of {cfg.path}")
-        layout = dataclasses.replace(layout, neighbours=tuple(neighbours))
-    policy = None
-    if kind == "rl":
-        if not policy_dir:
-            raise ControllerNodeError("parameter policy is empty: controller rl needs the policy artifact directory")
-        from tsc_ros.rl_controller import load_policy_for, require_actuation   # numpy only; no torch
-        policy = load_policy_for(network, policy_dir)
-        try:
-            require_actuation(policy, parse_actuation(actuation, "parameter actuation"), "parameter actuation")
-        except ValueError as error:            # ConfigError included
-            raise ControllerNodeError(str(error)) from None
-    # to the day's end: no duration needed. The same for every intersection of a run, and its flows
-    # take a quarter of a second on the 25-signal grid: computed once per process (several nodes,
-    # bringup's controller_reads)
-    key = (str(cfg.path), cfg.text_hash, cfg.config_hash, network_file,
-           Path(network_file).stat().st_mtime_ns if network_file else None, scenario, begin or None)
-    periods = _PLANS.get(key)
-    if periods is None:
-        periods = _PLANS[key] = time_of_day_plans(network, scenario, begin or None)
-    return network, layout, make_controller(kind, layout, periods[0].plan, policy, cfg.maxpressure, periods)
-
-
-_PLANS: dict[tuple, tuple] = {}      # _build's time-of-day plans, by config, network and window
 
 
 class NeighbourFrames(Mapping):
@@ -213,20 +155,14 @@ class NeighbourFrames(Mapping):
 PARAMETERS = (
     Param("intersection", "", "the intersection id this node controls ('': the namespace, which is its "
                               "ROS name, msgs_py.names.ros_name)"),
-    Param("config", "corridor.yaml", "corridor YAML (a bare name resolves to the shipped params/)"),
-    Param("network", "", "network description JSON (python -m sim_node.network CONFIG --describe FILE; "
-                         "'': the one the last network build of this config on this machine filed)"),
+    Param("bundle", "", "the controller bundle's folder (python -m sim_node.bundle CONFIG --out DIR): the "
+                        "layouts, plans, MaxPressure settings and policy this node runs"),
     Param("controller", "fixed", "decision logic; a set loads the new controller and swaps it in between "
                                  "two decisions", choices=NODE_CONTROLLERS, live=True),
-    Param("policy", "", "policy artifact directory for controller rl; a set loads and checks it, then "
-                        "swaps it in between two decisions", live=True),
-    Param("actuation", "", "the local actuation the signals run, as the sim node's parameter ('': none; "
-                           "bringup sets both): an rl policy trained with another is refused"),
-    Param("scenario", "", "the scenario whose fixed-time plan every controller starts from ('': the config's first)"),
-    Param("begin", "", "a scenario that follows the profile (day): the window's begin HH:MM, for the "
-                       "time-of-day plans of fixed time ('': the scenario's)"),
+    Param("policy", "", "policy artifact directory for controller rl ('': the bundle's); a set loads and "
+                        "checks it, then swaps it in between two decisions", live=True),
     Param("neighbours", [], "this intersection's neighbours, whose frames an rl controller reads ([]: the "
-                            "config's topology)"),
+                            "bundle's topology)"),
     Param("stale_after_s", 2.0, "a neighbour frame further than this from the own frame's stamp counts as "
                                 "absent (simulated s)", lo=0.0, live=True),
     Param("neighbour_wait_s", 0.5, "wall s to wait for neighbours' frames of the own frame's second",
@@ -236,7 +172,7 @@ PARAMETERS = (
     Param("sim_timeout_s", 10.0, "wall s without own frames after which the sim node counts as gone and "
                                  "the node exits 0 (0: never)", lo=0.0),
     Param("timing_log", "", "one line per decision answered: intersection, decision id, when its due frame "
-                            "reached the node and when the plan went out (sim_node.latency; '': none)"),
+                            "reached the node and when the plan went out (tsc_ros.latency; '': none)"),
     Param("autostart", True, "configure and activate at start-up, exit 2 if configure fails (false: stay "
                              "unconfigured until a lifecycle manager, bringup or `ros2 lifecycle set`, "
                              "drives the transitions)"),
@@ -269,7 +205,7 @@ class ControllerNode(LifecycleNode):
         self.plan_match_wait_s = self.params["plan_match_wait_s"]
         self.sim_timeout_s = self.params["sim_timeout_s"]
         self.autostart = self.params["autostart"]
-        # sim_node.latency: a line per decision answered
+        # tsc_ros.latency: a line per decision answered
         self._timing = (open_timing_log(self.params["timing_log"], CONTROLLER_COLUMNS)
                         if self.params["timing_log"] else None)
         self.finished = Future()         # done when finalized (or the sim node is gone)
@@ -394,20 +330,25 @@ class ControllerNode(LifecycleNode):
         self.controller, self.layout, self.watched = None, None, ()
 
     # -- building and swapping the controller ----------------------------------------------
-    def _build(self, kind: str, policy: str) -> tuple[str, Network, IntersectionLayout, Controller]:
-        neighbours = tuple(self.params["neighbours"]) or None       # []: the config's topology
-        network, layout, controller = _build(self.params["config"], self.ident, kind, self.params["scenario"],
-                                             policy or None, neighbours, self.params["network"] or None,
-                                             self.params["begin"] or None, self.params["actuation"])
-        self.ident = layout.id        # the config's id, also when the namespace gave its ROS name
-        return kind, network, layout, controller
+    def _build(self, kind: str, policy: str) -> tuple[str, Bundle, IntersectionLayout, Controller]:
+        if not self.params["bundle"]:
+            raise ControllerNodeError("parameter bundle is empty: the node runs from a controller bundle "
+                                      "(python -m sim_node.bundle CONFIG --out DIR)")
+        try:
+            bundle = read_bundle(self.params["bundle"])
+        except BundleError as error:
+            raise ControllerNodeError(f"parameter bundle={self.params['bundle']!r}: {error}") from None
+        neighbours = tuple(self.params["neighbours"]) or None       # []: the bundle's topology
+        layout, controller = build_controller(bundle, self.ident, kind, policy or None, neighbours)
+        self.ident = layout.id        # the bundle's id, also when the namespace gave its ROS name
+        return kind, bundle, layout, controller
 
-    def _install(self, kind: str, network: Network, layout: IntersectionLayout, controller: Controller) -> None:
+    def _install(self, kind: str, bundle: Bundle, layout: IntersectionLayout, controller: Controller) -> None:
         """Use `controller` from the next decision on, subscribed to whatever it reads."""
         self.kind, self.layout, self.controller = kind, layout, controller
         self.watched = watched(layout, controller)     # the intersections listened to
         # what a frame of each intersection read here must look like
-        self._shapes = {i: (network.layouts[i].in_lanes, network.layouts[i].out_lanes, len(network.layouts[i].phases))
+        self._shapes = {i: (bundle.layouts[i].in_lanes, bundle.layouts[i].out_lanes, len(bundle.layouts[i].phases))
                         for i in (self.ident, *self.watched)}
         if self.ident not in self._frame_subs:
             self._frame_subs[self.ident] = self.create_subscription(
@@ -658,19 +599,34 @@ def share_sim_clock(nodes: list) -> TimeSource | None:
     return shared
 
 
-def _namespaces(args: list[str]) -> list[str] | None:
-    """The --namespaces option before --ros-args: the namespaces of the nodes this process runs
-    (None: one node, namespaced by the ROS arguments). ControllerNodeError if malformed."""
+OWN_OPTIONS = ("--namespaces", "--bundle", "--intersection", "--controller")
+
+
+def _own_options(args: list[str]) -> tuple[list[str] | None, list[str]]:
+    """The options before --ros-args: the namespaces of the nodes this process runs (None: one
+    node, namespaced by the ROS arguments) and the ROS arguments the others stand for.
+    ControllerNodeError if malformed."""
     own = args[:args.index("--ros-args")] if "--ros-args" in args else args
-    if not own:
-        return None
-    if own[0] != "--namespaces" or len(own) != 2:
-        raise ControllerNodeError(f"arguments {' '.join(own)!r}: expected --namespaces /<id>,/<id>,... "
-                                  "before --ros-args (or nothing)")
-    names = [n.strip() for n in own[1].split(",")]
-    if not all(n.startswith("/") and len(n) > 1 for n in names) or len(set(names)) != len(names):
-        raise ControllerNodeError(f"--namespaces {own[1]!r}: expected distinct namespaces such as /int1,/int2")
-    return names
+    given: dict[str, str] = {}
+    for k in range(0, len(own), 2):
+        if own[k] not in OWN_OPTIONS or k + 1 >= len(own) or own[k] in given:
+            raise ControllerNodeError(f"arguments {' '.join(own)!r}: expected {' VALUE, '.join(OWN_OPTIONS)} VALUE "
+                                      "(each at most once) before --ros-args")
+        given[own[k]] = own[k + 1]
+    names = None
+    if "--namespaces" in given:
+        names = [n.strip() for n in given["--namespaces"].split(",")]
+        if not all(n.startswith("/") and len(n) > 1 for n in names) or len(set(names)) != len(names):
+            raise ControllerNodeError(f"--namespaces {given['--namespaces']!r}: expected distinct namespaces "
+                                      "such as /int1,/int2")
+        if "--intersection" in given:
+            raise ControllerNodeError("--intersection names one node's intersection: not with --namespaces")
+    ros_args = [a for option in OWN_OPTIONS[1:] if option in given
+                for a in ("-p", f"{option[2:]}:={given[option]}")]
+    rest = args[len(own) + 1:] if "--ros-args" in args else []
+    if "--intersection" in given and not any(a.startswith("__ns:=") for a in rest):
+        ros_args += ["-r", f"__ns:=/{ros_name(given['--intersection'])}"]
+    return names, (["--ros-args", *ros_args] if ros_args else [])
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -679,10 +635,11 @@ def main(argv: list[str] | None = None) -> int:
         print(USAGE)
         return 0
     try:
-        namespaces = _namespaces(args)
+        namespaces, own_ros_args = _own_options(args)
     except ControllerNodeError as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
+    argv = [*(sys.argv if argv is None else argv), *own_ros_args]
     from rclpy.experimental import EventsExecutor
     from rclpy.signals import SignalHandlerOptions
 

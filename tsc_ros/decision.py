@@ -11,9 +11,9 @@ from __future__ import annotations
 from typing import Mapping, Protocol, Sequence
 
 from msgs_py.messages import DetectorFrame, GreenPlan
-from sim_node.config import MaxPressureSpec
-from sim_node.layout import IntersectionLayout
-from sim_node.timing import NODE_CONTROLLERS, FixedTimePlan, PlanPeriod, check_controller
+from .baselines import MaxPressureSpec
+from .layout import IntersectionLayout
+from .plans import NODE_CONTROLLERS, FixedTimePlan, PlanPeriod, check_controller
 
 from .baselines import FixedTimeController, MaxPressureController
 
@@ -36,7 +36,7 @@ def make_controller(kind: str, layout: IntersectionLayout, plan: FixedTimePlan, 
     """The controller of kind `kind` (one of NODE_CONTROLLERS) for `layout`; `policy` is the
     loaded policy for rl (tsc_ros.rl_controller.load_policy_for), `maxpressure` the config's
     settings of MaxPressure (default: MaxPressureSpec()), `periods` the time-of-day plans fixed
-    time runs (sim_node.timing.time_of_day_plans; empty: `plan` throughout)."""
+    time runs (sim_node.fixed_time.time_of_day_plans; empty: `plan` throughout)."""
     check_controller(kind, "controller", NODE_CONTROLLERS)
     if kind == "fixed":
         return FixedTimeController(layout, plan.starts[layout.id],
@@ -45,21 +45,6 @@ def make_controller(kind: str, layout: IntersectionLayout, plan: FixedTimePlan, 
         return MaxPressureController(layout, maxpressure or MaxPressureSpec())
     from .rl_controller import RLController   # numpy only; no torch
     return RLController(layout, policy)
-
-
-def episode_controllers(episode) -> dict[str, Controller]:
-    """One controller per intersection for a `sim_node.episode.Episode` run offline (none for
-    SUMO's actuated reference, which runs inside SUMO)."""
-    spec, network = episode.spec, episode.network
-    if episode.actuated:
-        return {}
-    policy = None
-    if spec.controller == "rl":
-        from .rl_controller import load_policy_for, require_actuation   # numpy only; no torch
-        policy = load_policy_for(network, spec.policy)
-        require_actuation(policy, spec.actuation)
-    return {i: make_controller(spec.controller, network.layouts[i], episode.plan, policy, network.config.maxpressure,
-                               episode.periods) for i in network.layouts}
 
 
 def watched(layout: IntersectionLayout, controller: Controller) -> tuple[str, ...]:

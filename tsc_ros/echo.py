@@ -9,7 +9,7 @@ wheels and never starts a ROS daemon.
 
 Which system it watches: the domain comes from ``--domain``, else from ``TSC_ROS_DOMAIN_ID``, else
 from ``ROS_DOMAIN_ID`` of the caller (bringup prints the domain it picked); the transport is
-always the loopback-only profile of tsc_ros.rosenv, so it hears only processes of this host.
+always the loopback-only profile of tsc_ros.ros_environment, so it hears only processes of this host.
 
 The message type comes from ``--type pkg/msg/Type``, else from the topic name (``/clock`` is
 rosgraph_msgs/msg/Clock; ``/<intersection>/detectors``, ``/<intersection>/green_plan`` and
@@ -33,7 +33,7 @@ from typing import Any
 import yaml
 
 from msgs_py.ros_codec import METRICS_TOPIC
-from tsc_ros.rosenv import RosEnvironmentError, apply_ros_environment, caller_domain_id
+from .ros_environment import RosEnvironmentError, apply_ros_environment, caller_domain_id
 
 CLOCK_TOPIC = "/clock"
 _GRAPH_POLL_S = 0.1

@@ -34,7 +34,7 @@ Artifact = a directory holding two files:
                                             (tsc_ros.actions.action_aliases); absent or "none":
                                             among all; actuation: the signal's local actuation
                                             the policy was trained with and must run with
-                                            (sim_node.executor.ACTUATIONS; absent: none);
+                                            (tsc_ros.executor.ACTUATIONS; absent: none);
                                             presence_m: with actuation `presence`, the
                                             config's detectors.presence_m it was trained with
     hidden_sizes       list[int]            widths of the hidden layers
@@ -64,7 +64,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from sim_node.executor import ACTUATIONS
+from .executor import ACTUATIONS
 
 FORMAT_VERSION = 1
 ACTOR_FILE = "actor.npz"

@@ -18,17 +18,13 @@ from pathlib import Path
 from typing import Mapping
 
 from msgs_py.messages import DetectorFrame, GreenPlan
-from sim_node.config import PARAMS_DIR
-from sim_node.layout import IntersectionLayout, Network
-from sim_node.executor import ACTUATIONS
-from sim_node.timing import ACYCLIC_CONTROLLERS, NEIGHBOUR_READERS
+from .layout import IntersectionLayout, SignalNetwork
+from .executor import ACTUATIONS
+from .plans import ACYCLIC_CONTROLLERS, NEIGHBOUR_READERS
 
 from .actions import ACTION_SETS, frame_action_mask, plan_from_action
 from .observation import ObservationSpec, build_observation, observation_spec
 from .policy import NumpyActor, PolicyMismatchError, load_artifact, pad_observation, read_manifest
-
-DEFAULT_POLICY_DIR = PARAMS_DIR / "policies" / "corridor_mappo_scratch"
-
 
 def observation_layout(spec: ObservationSpec) -> dict[str, list[dict]]:
     """Per intersection, the named segments of its observation vector in order.
@@ -49,10 +45,10 @@ def observation_layout(spec: ObservationSpec) -> dict[str, list[dict]]:
     return out
 
 
-def policy_expectations(network: Network, spec: ObservationSpec) -> dict:
+def policy_expectations(network: SignalNetwork, spec: ObservationSpec) -> dict:
     """The manifest values a policy must carry to control `network` with observation `spec`."""
     return {
-        "config_hash": network.config.config_hash,
+        "config_hash": network.config_hash,
         "intersections": list(spec.intersections),
         "neighbours": {i: list(spec.neighbours[i]) for i in spec.intersections},
         "scope": spec.scope,
@@ -79,17 +75,17 @@ class LoadedPolicy:
         return self.manifest["intersections"].index(ident)
 
 
-def load_policy_for(network: Network, policy_dir: str | Path | None = None) -> LoadedPolicy:
-    """Load the policy artifact in `policy_dir` (None: the shipped one) for `network`.
+def load_policy_for(network: SignalNetwork, policy_dir: str | Path) -> LoadedPolicy:
+    """Load the policy artifact in `policy_dir` for `network`.
 
     Refuses, with PolicyMismatchError naming the manifest key, an artifact trained for another
     corridor structure (config hash), other intersections or neighbours, or another
     observation layout; refuses an unknown or altered action set. File problems raise
     PolicyArtifactError naming the file.
     """
-    directory = Path(policy_dir) if policy_dir is not None else DEFAULT_POLICY_DIR
+    directory = Path(policy_dir)
     manifest = read_manifest(directory)
-    spec = observation_spec(network.layouts, manifest["scope"], network.config.detectors.range_m)
+    spec = observation_spec(network.layouts, manifest["scope"], network.detector_range_m)
     actor, manifest = load_artifact(directory, expect=policy_expectations(network, spec))
     name, values = manifest["action_set"]["name"], manifest["action_set"]["values_s"]
     if name not in ACTION_SETS:
@@ -98,7 +94,7 @@ def load_policy_for(network: Network, policy_dir: str | Path | None = None) -> L
         raise PolicyMismatchError(directory, "action_set", list(ACTION_SETS[name]), values)
     trained = set(manifest["action_set"].get("actuation", []))
     if "presence" in trained:     # its greens were learnt with this stop-bar presence zone
-        zone, here = manifest["action_set"].get("presence_m"), network.config.detectors.presence_m
+        zone, here = manifest["action_set"].get("presence_m"), network.presence_m
         if zone is None or float(zone) != float(here):
             raise PolicyMismatchError(directory, "action_set.presence_m", here, zone)
     return LoadedPolicy(directory, actor, manifest, spec, tuple(float(v) for v in values),

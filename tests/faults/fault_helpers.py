@@ -23,7 +23,8 @@ from msgs_py.messages import DetectorFrame
 from rosproc import REPOSITORY_ROOT, RosProcess, start_ros_process
 from sim_node.config import load_config
 from sim_node.invariants import check_state_log
-from sim_node.layout import IntersectionLayout, Network
+from tsc_ros.layout import IntersectionLayout
+from sim_node.road_network import Network
 from sim_node.network import load_network
 from tsc_ros.actions import ACTION_SETS
 from tsc_ros.observation import observation_spec

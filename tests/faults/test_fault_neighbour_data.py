@@ -104,12 +104,12 @@ def pick_seeds(reference: RLController, layouts):
 
 
 @pytest.fixture
-def setup(tmp_path, ros_domain_id):
+def setup(tmp_path, ros_domain_id, corridor_bundles):
     network = corridor_network()
     policy_dir = make_policy(tmp_path / "policy", seed=4)
     reference = RLController(network.layouts[IDENT], load_policy_for(network, policy_dir))
-    controller = start_controller(tmp_path, ros_domain_id, IDENT, "config:=corridor.yaml", "controller:=rl",
-                                  f"policy:={policy_dir}", "scenario:=peak", f"neighbour_wait_s:={WAIT_S}",
+    controller = start_controller(tmp_path, ros_domain_id, IDENT, f"bundle:={corridor_bundles()}", "controller:=rl",
+                                  f"policy:={policy_dir}", f"neighbour_wait_s:={WAIT_S}",
                                   f"stale_after_s:={STALE_S}")
     feed = Feed()
     try:

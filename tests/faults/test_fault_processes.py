@@ -141,10 +141,10 @@ def test_killed_sim_node_stops_bringup_with_an_error_naming_it(tmp_path, ros_dom
     assert violations == [] and checked >= 20, (violations, checked)
 
 
-def test_controllers_exit_on_their_own_when_the_sim_node_dies(tmp_path, ros_domain_id):
+def test_controllers_exit_on_their_own_when_the_sim_node_dies(tmp_path, ros_domain_id, corridor_bundles):
     sim_timeout_s = 3.0
-    controllers = [start_controller(tmp_path, ros_domain_id, i, "config:=corridor.yaml", "controller:=fixed",
-                                    "scenario:=peak", "use_sim_time:=true", f"sim_timeout_s:={sim_timeout_s}")
+    controllers = [start_controller(tmp_path, ros_domain_id, i, f"bundle:={corridor_bundles()}", "controller:=fixed",
+                                    "use_sim_time:=true", f"sim_timeout_s:={sim_timeout_s}")
                    for i in IDS]
     sim = None
     try:
@@ -180,7 +180,7 @@ HANG_IN_TEARDOWN = '''
 import sys
 if "tsc_ros.controller" in sys.orig_argv and "__ns:=/int3" in sys.orig_argv:
     import time
-    import sim_node.ros_teardown as teardown
+    import tsc_ros.ros_teardown as teardown
     real = teardown.close_node
 
     def close_node(*args, **kwargs):      # what a DDS teardown stuck on a loaded machine looks like

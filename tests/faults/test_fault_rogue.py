@@ -48,10 +48,11 @@ ALWAYS = {"wrong_topic", "wrong_decision", "malformed", "late"}
 EVERY_KIND = ALWAYS | {"non_finite", "out_of_order"}
 
 
-def test_a_rogue_controller_gets_every_bad_plan_rejected_and_only_clipped_greens_run(tmp_path, ros_domain_id):
+def test_a_rogue_controller_gets_every_bad_plan_rejected_and_only_clipped_greens_run(tmp_path, ros_domain_id,
+                                                                                   corridor_bundles):
     report_path, state_log = tmp_path / "report.json", tmp_path / "state.log"
-    others = [start_controller(tmp_path, ros_domain_id, i, "config:=corridor.yaml", "controller:=fixed",
-                               "scenario:=peak", "use_sim_time:=true") for i in ("int1", "int2", "int4", "int5")]
+    others = [start_controller(tmp_path, ros_domain_id, i, f"bundle:={corridor_bundles()}", "controller:=fixed",
+                               "use_sim_time:=true") for i in ("int1", "int2", "int4", "int5")]
     rogue = start_rogue(tmp_path, ros_domain_id, "--answer", "int3")
     sim = start_ros_process([sys.executable, "-m", "sim_node", "--ros-args", "-p", "config:=corridor.yaml",
                              "-p", "controller:=fixed", "-p", "duration:=900", "-p", "handshake_timeout_s:=40.0",

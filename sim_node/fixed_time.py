@@ -1,4 +1,4 @@
-"""The coordinated fixed-time signal plan every run starts from, and the controller kinds.
+"""The coordinated fixed-time signal plan every run starts from.
 
 `fixed_time_plan`: for a net whose traffic comes from route files, the net's own programs
 (`program_plan`: greens, intergreens and offsets as plain SUMO runs them); otherwise expected
@@ -18,86 +18,18 @@ executor, so the phase order, [gmin, gmax] and the intergreens hold across the s
 Every controller starts from this plan (`start_plan`), as a field controller takes over from the
 running plan; the fixed-time controller (tsc_ros.baselines) then keeps its greens. It lives here,
 below the controllers, because the simulation starts its signals from it too.
-
-Controller kinds (`CONTROLLERS`): the one list of what can run an intersection, which of them a
-ROS controller node answers (`NODE_CONTROLLERS`; SUMO's actuated reference runs inside SUMO) and
-which the executor runs acyclic (`ACYCLIC_CONTROLLERS`).
 """
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass
 
-from .config import ConfigError, CorridorConfig, FixedTimeSpec
+from tsc_ros.executor import SignalStart
+from tsc_ros.layout import IntersectionLayout
+from tsc_ros.plans import FixedTimePlan, PlanPeriod
+
+from .config import CorridorConfig, FixedTimeSpec
 from .demand import base_turning_ratios, enumerate_routes
-from .executor import ACTUATIONS, SignalStart, check_actuation
-from .layout import IntersectionLayout, Network
-
-CONTROLLERS = ("fixed", "maxpressure", "actuated", "rl")
-NODE_CONTROLLERS = ("fixed", "maxpressure", "rl")
-ACYCLIC_CONTROLLERS = frozenset({"maxpressure"})
-# the kinds whose decisions read the neighbours' frames (the paper's neighbour-level
-# observation); fixed time and MaxPressure decide from their own frame alone, so their nodes
-# subscribe to no other intersection and the sim node sends them no other frame
-NEIGHBOUR_READERS = frozenset({"rl"})
-# the kinds a cyclic executor runs, the ones local actuation (sim_node.executor) applies to
-CYCLIC_CONTROLLERS = tuple(k for k in NODE_CONTROLLERS if k not in ACYCLIC_CONTROLLERS)
-
-
-def parse_actuation(text: str, where: str) -> tuple[str, ...]:
-    """`gap_out,skip`-style text (or `none`/empty) as the local actuation's names, in
-    ACTUATIONS order; ConfigError naming `where` for anything else."""
-    names = [] if text.strip() in ("", "none") else [t.strip() for t in text.split(",")]
-    try:
-        chosen = check_actuation(names, f"{where}={text!r}")
-    except ValueError as exc:
-        raise ConfigError(str(exc)) from None
-    return tuple(a for a in ACTUATIONS if a in chosen)
-
-
-def run_actuation(controller: str, requested: str | None, trained: tuple[str, ...] = (),
-                  where: str = "--actuation") -> tuple[str, ...]:
-    """The local actuation a run of `controller` uses: `requested` (text, None: not given), which
-    for rl must be what the policy was `trained` with (its default), and which only the cyclic
-    controllers take. ConfigError naming `where` otherwise."""
-    actuation = None if requested is None else parse_actuation(requested, where)
-    if controller == "rl":
-        if actuation is not None and actuation != tuple(trained):
-            raise ConfigError(f"{where}={requested!r}: the policy was trained with actuation "
-                              f"{','.join(trained) or 'none'}, and runs only so")
-        actuation = tuple(trained)
-    actuation = actuation or ()
-    if actuation and controller not in CYCLIC_CONTROLLERS:
-        raise ConfigError(f"{where}={requested!r}: local actuation is for the cyclic controllers "
-                          f"({', '.join(CYCLIC_CONTROLLERS)}), not {controller}")
-    return actuation
-
-
-def check_controller(kind: str, where: str, allowed: tuple[str, ...] = CONTROLLERS) -> str:
-    """`kind` if it is one of `allowed`, else a ConfigError naming `where` (a parameter, an option)."""
-    if kind not in allowed:
-        raise ConfigError(f"{where}={kind!r}: expected one of {', '.join(allowed)}")
-    return kind
-
-
-@dataclass(frozen=True)
-class FixedTimePlan:
-    cycle_s: int
-    starts: dict[str, SignalStart]
-    critical_ratio: dict[str, float]      # Y per intersection
-
-
-@dataclass(frozen=True)
-class PlanPeriod:
-    """One time-of-day plan: `plan` runs from stamp `begin_s` (s after the window's begin) to
-    the next period's begin."""
-
-    name: str
-    begin_s: int
-    clock_s: int | None          # its begin as a time of day (None: a scenario that fixes its hour)
-    design_vph: float            # the entering volume its plan is designed for
-    plan: FixedTimePlan
-
+from .road_network import Network
 
 def expected_link_flows(network: Network, scenario: str, total_vph: float | None = None) -> dict[tuple[str, int], float]:
     """Expected veh/h on every (intersection, link index) for the scenario's configured ratios

@@ -1,8 +1,8 @@
 """Pictures of a run: signal timing, queues and the time-space diagram of the arterial.
 
-    python -m tsc_ros.plot RUN.mcap --out DIR [--fcd FCD.xml [--arterial ID,ID,...]] [--window START:END] [--config YAML]
-    python -m tsc_ros.plot STATE_LOG --out DIR [--fcd FCD.xml [--arterial ID,ID,...]] [--window START:END] --config YAML
-    python -m tsc_ros.plot REPORT.json [REPORT.json ...] --out DIR
+    python -m sim_node.plot RUN.mcap --out DIR [--fcd FCD.xml [--arterial ID,ID,...]] [--window START:END] [--config YAML]
+    python -m sim_node.plot STATE_LOG --out DIR [--fcd FCD.xml [--arterial ID,ID,...]] [--window START:END] --config YAML
+    python -m sim_node.plot REPORT.json [REPORT.json ...] --out DIR
 
 From a bag (bringup or trainer.evaluate ``--record``), per intersection:
 
@@ -90,7 +90,7 @@ def _intervals(seconds: list[tuple[float, int, str]]) -> list[Interval]:
 
 def timeline_from_bag(path: Path) -> RunTimeline:
     from msgs_py.bag import Bag
-    from tsc_ros.replay import recorded_frames, recorded_plans
+    from .replay import recorded_frames, recorded_plans
 
     bag = Bag(path)
     seconds = recorded_frames(bag)
@@ -448,7 +448,7 @@ def plot(source: Path, out: Path, fcd: Path | None = None, window: str | None = 
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m tsc_ros.plot", description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(prog="python -m sim_node.plot", description=__doc__.split("\n\n")[0])
     ap.add_argument("source", nargs="+", help="an MCAP bag, a state log or a JSON report of a run (several "
                                               "reports: their ATT per hour in one figure)")
     ap.add_argument("--out", required=True, metavar="DIR", help="directory for the PNG files")
@@ -460,7 +460,7 @@ def main(argv: list[str] | None = None) -> int:
                          "before (default: the config's, which must be one road)")
     args = ap.parse_args(argv)
     from msgs_py.bag import BagError
-    from tsc_ros.replay import ReplayError
+    from .replay import ReplayError
     try:
         if len(args.source) > 1:
             sources = [Path(s) for s in args.source]

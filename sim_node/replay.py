@@ -1,9 +1,9 @@
 """Replay a recorded run: publish its topics again, or check a controller against it.
 
-    python -m tsc_ros.replay RUN.mcap [--rate X] [--topics T ...] [--wait S] [--domain N]
-    python -m tsc_ros.replay RUN.mcap --compare [--rate X] [--wait S] [--plan-timeout S]
-    python -m tsc_ros.replay RUN.mcap --check fixed|maxpressure|rl [--policy DIR]
-        [--config corridor.yaml] [--scenario NAME] [--network FILE]
+    python -m sim_node.replay RUN.mcap [--rate X] [--topics T ...] [--wait S] [--domain N]
+    python -m sim_node.replay RUN.mcap --compare [--rate X] [--wait S] [--plan-timeout S]
+    python -m sim_node.replay RUN.mcap --check fixed|maxpressure|rl [--policy DIR]
+        [--bundle DIR | --config corridor.yaml [--scenario NAME] [--network FILE]]
 
 Play (the default): a ROS node publishes every recorded message (or those of ``--topics``) on its
 topic, as the serialized bytes the bag holds, with the QoS the recording says its publishers
@@ -22,9 +22,9 @@ plans the live controllers sent differ from the recorded ones: phase, green_s or
 bit-identical, a plan missing on either side.
 
 ``--check KIND``: the same comparison without ROS: the recorded frames are fed to a controller of
-that kind built in this process as the controller node builds it (tsc_ros.controller
-.build_controller: the config's network description, the start plan of ``--scenario``), each due
-frame with the frames of the intersections it watches of the same second.
+that kind built in this process as the controller node builds it (tsc_ros.bundle.build_controller:
+from ``--bundle``, or the bundle of the config's network description and ``--scenario``), each
+due frame with the frames of the intersections it watches of the same second.
 
 Config, scenario, controller and policy default to what the bag's ``tsc_ros`` metadata records.
 Exit status: 0 played, or no difference; 1 differences; 2 bad input (missing file, not an MCAP
@@ -40,6 +40,7 @@ from collections.abc import Iterable, Mapping
 
 from msgs_py.bag import Bag, BagError, replay_qos
 from msgs_py.messages import DetectorFrame, GreenPlan, MessageError
+from tsc_ros.bundle import Bundle
 
 _POLL_S = 0.01
 
@@ -114,16 +115,13 @@ def report(differences: list[str], compared: int, intersections: Iterable[str], 
 # --check: a controller in this process
 # ---------------------------------------------------------------------------------------------
 
-def check(bag: Bag, kind: str, config: str, scenario: str, policy: str | None, network_file: str | None,
-          begin: str | None = None, actuation: str = "") -> int:
+def check(bag: Bag, kind: str, bundle: Bundle, policy: str | None) -> int:
+    from tsc_ros.bundle import build_controller
     from tsc_ros.decision import given_frames
-    from tsc_ros.controller import build_controller
 
     seconds = recorded_frames(bag)
     ids = sorted({i for frames in seconds.values() for i in frames})
-    # `actuation`: the recorded signals' (an rl policy trained with another is refused)
-    built = {i: build_controller(config, i, kind, scenario, policy, network_file=network_file, begin=begin,
-                                 actuation=actuation) for i in ids}
+    built = {i: build_controller(bundle, i, kind, policy) for i in ids}
     produced: dict[tuple[str, int], GreenPlan] = {}
     for stamp in sorted(seconds):
         frames = seconds[stamp]
@@ -144,7 +142,7 @@ def check(bag: Bag, kind: str, config: str, scenario: str, policy: str | None, n
 
 def play(bag: Bag, topics: list[str], rate: float, wait_s: float, compare: bool, plan_timeout_s: float,
          domain: int | None) -> int:
-    from tsc_ros.rosenv import apply_ros_environment
+    from tsc_ros.ros_environment import apply_ros_environment
     apply_ros_environment(domain)
     import rclpy
     from diagnostic_msgs.msg import DiagnosticArray
@@ -153,7 +151,7 @@ def play(bag: Bag, topics: list[str], rate: float, wait_s: float, compare: bool,
     from rosgraph_msgs.msg import Clock
 
     from msgs_py.ros_codec import CLOCK_TOPIC, PLAN_INBOX_QOS, deserialize_detector_frame
-    from sim_node.ros_teardown import close_node
+    from tsc_ros.ros_teardown import close_node
 
     rclpy.init()
     node = rclpy.create_node("replay")
@@ -229,7 +227,7 @@ def play(bag: Bag, topics: list[str], rate: float, wait_s: float, compare: bool,
 
 
 def _parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="python -m tsc_ros.replay", description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(prog="python -m sim_node.replay", description=__doc__.split("\n\n")[0])
     ap.add_argument("bag", help="an MCAP bag recorded by bringup or trainer.evaluate --record")
     ap.add_argument("--rate", type=float, default=1.0, metavar="X",
                     help="recorded (simulated) seconds per wall second (default 1; 0: as fast as possible)")
@@ -244,6 +242,8 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--config", default=None, help="--check: corridor YAML (default: the bag's)")
     ap.add_argument("--scenario", default=None, help="--check: start plan scenario (default: the bag's)")
     ap.add_argument("--network", default=None, metavar="FILE", help="--check: network description")
+    ap.add_argument("--bundle", default=None, metavar="DIR", help="--check: the controller bundle (instead of "
+                                                                  "--config, --scenario and --network)")
     ap.add_argument("--domain", type=int, default=None, metavar="N", help="ROS domain id")
     return ap
 
@@ -255,20 +255,29 @@ def main(argv: list[str] | None = None) -> int:
         if args.rate < 0:
             raise ReplayError(f"--rate {args.rate:g}: must be >= 0")
         if args.check is not None:
-            from sim_node.config import ConfigError
-            from sim_node.timing import NODE_CONTROLLERS
-            from tsc_ros.controller import ControllerNodeError
+            from tsc_ros.bundle import read_bundle
+            from tsc_ros.plans import NODE_CONTROLLERS, parse_actuation
+
+            from .bundle import network_bundle
+            from .config import load_config
+            from .road_network import cached_network, read_network
             if args.check not in NODE_CONTROLLERS:
                 raise ReplayError(f"--check {args.check!r}: not one of {', '.join(NODE_CONTROLLERS)}")
             info = bag.run_info
-            config = args.config or info.get("config") or "corridor.yaml"
-            scenario = args.scenario or info.get("scenario") or "peak"
             policy = args.policy or (info.get("policy") if args.check == info.get("controller") else None) or None
             try:
-                return check(bag, args.check, config, scenario, policy, args.network,
-                             info.get("begin") if scenario == info.get("scenario") else None,
-                             info.get("actuation", ""))
-            except (ConfigError, ControllerNodeError, ValueError) as error:
+                if args.bundle:
+                    bundle = read_bundle(args.bundle)
+                else:
+                    cfg = load_config(args.config or info.get("config") or "corridor.yaml")
+                    scenario = cfg.scenario(args.scenario or info.get("scenario") or None, "--scenario")
+                    begin = info.get("begin") or None if scenario == info.get("scenario") else None
+                    # the recorded signals' actuation: an rl policy trained with another is refused
+                    actuation = parse_actuation(info.get("actuation", ""), "the bag's actuation")
+                    network = read_network(args.network, cfg) if args.network else cached_network(cfg)
+                    bundle = network_bundle(network, scenario, begin, None, actuation)
+                return check(bag, args.check, bundle, policy)
+            except ValueError as error:       # ConfigError included
                 raise ReplayError(str(error)) from None
         topics = bag.check_topics(args.topics) if args.topics else list(bag.topics)
         if args.compare:

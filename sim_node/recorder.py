@@ -1,6 +1,6 @@
 """The recorder: a ROS node that writes every topic of a run into an MCAP bag (msgs_py.bag).
 
-    python -m tsc_ros.recorder --ros-args -p config:=corridor.yaml -p output:=run.mcap \
+    python -m sim_node.recorder --ros-args -p config:=corridor.yaml -p output:=run.mcap \
         [-p metrics:=true] [-p use_sim_time:=true]
 
 Bringup starts it for ``--record RUN.mcap``. It subscribes to /clock, /<id>/detectors and
@@ -48,9 +48,9 @@ from msgs_py.bag import BagError, BagWriter
 from msgs_py.ros_cdr import CdrError, read_header
 from msgs_py.ros_codec import CLOCK_TOPIC, DIAGNOSTICS_TOPIC, run_topics
 from sim_node.config import ConfigError, load_config
-from sim_node.parameters import Param
-from sim_node.ros_params import declare
-from sim_node.ros_teardown import close_node
+from tsc_ros.parameters import Param
+from tsc_ros.ros_params import declare
+from tsc_ros.ros_teardown import close_node
 
 PARAMETERS = (
     Param("config", "corridor.yaml", "corridor YAML: which intersections' topics to record"),

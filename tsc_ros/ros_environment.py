@@ -88,7 +88,7 @@ def fastdds_profile_path() -> Path:
     """
     if not FASTDDS_PROFILE.is_file():
         raise RosEnvironmentError(
-            f"Fast DDS loopback profile {FASTDDS_PROFILE} not found: tsc_ros.rosenv expects the "
+            f"Fast DDS loopback profile {FASTDDS_PROFILE} not found: tsc_ros.ros_environment expects the "
             "repository layout (params/ next to tsc_ros/), e.g. an editable install")
     return FASTDDS_PROFILE
 
