@@ -32,7 +32,8 @@ from sim_node.network import load_network
 from sim_node.simulation import Simulation
 from tsc_ros.plans import run_actuation
 from sim_node.episode import episode_controllers
-from tsc_ros.decision import answer_due, watched
+from sim_node.closed_loop import run_closed_loop
+from tsc_ros.decision import watched
 from tsc_ros.rl_controller import load_policy_for
 
 
@@ -46,15 +47,15 @@ def decisions_of(config: str, kind: str, duration_s: int) -> tuple[dict, list]:
     controllers, layouts = episode_controllers(episode), episode.network.layouts
     cases = []
     with Simulation(episode.network, episode.demand, episode.options) as sim:
-        frames = sim.observe()
-        while not sim.done:
+        def observe(frames) -> None:
+            if sim.done:          # the run ends: nobody answers these
+                return
             for ident in layouts:
                 if frames.decision_due(ident):
                     reads = (ident, *watched(layouts[ident], controllers[ident]))
                     cases.append((ident, tuple((n, serialize_detector_frame(frames[n])) for n in reads)))
-            for plan in answer_due(controllers, layouts, frames):
-                sim.submit(plan)
-            frames = sim.advance()
+
+        run_closed_loop(sim, controllers, layouts, observe=observe)
     return controllers, cases
 
 

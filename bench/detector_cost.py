@@ -56,7 +56,8 @@ import libsumo
 from sim_node.demand import write_routes
 from sim_node.network import SUMO_BIN
 from sim_node.simulation import Simulation, SimulationOptions, _stretch, _stretch_ids, write_detectors
-from tsc_ros.decision import answer_due, make_controller
+from sim_node.closed_loop import run_closed_loop
+from tsc_ros.decision import make_controller
 
 from sim_speed import scenario_bench, static_programs    # bench/ is on sys.path
 
@@ -80,14 +81,12 @@ def due_reads(network, demand, plan) -> dict[int, list[str]]:
     controllers = {i: make_controller("fixed", network.layouts[i], plan) for i in network.layouts}
     reads: dict[int, list[str]] = {}
     with Simulation(network, demand, SimulationOptions(seed=0, start=plan.starts)) as sim:
-        frames = sim.observe()
-        while not sim.done:
+        def observe(frames) -> None:
             due = [i for i in network.layouts if frames.decision_due(i)]
             if due:
                 reads[int(sim.now_s)] = due
-            for p in answer_due(controllers, network.layouts, frames):
-                sim.submit(p)
-            frames = sim.advance()
+
+        run_closed_loop(sim, controllers, network.layouts, observe=observe)
     return reads
 
 

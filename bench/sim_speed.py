@@ -29,7 +29,8 @@ from sim_node.demand import scenario_demand, write_routes
 from sim_node.network import SUMO_BIN, load_network
 from sim_node.simulation import Simulation, SimulationOptions, write_detectors
 from sim_node.fixed_time import start_plan
-from tsc_ros.decision import answer_due, make_controller
+from sim_node.closed_loop import run_closed_loop
+from tsc_ros.decision import make_controller
 
 
 def _clock() -> tuple[float, float]:
@@ -47,12 +48,8 @@ def core_run(network, demand, plan, seed: int):
     controllers = {i: make_controller("fixed", network.layouts[i], plan) for i in network.layouts}
     start = _clock()
     sim = Simulation(network, demand, SimulationOptions(seed=seed, start=plan.starts))
-    frames = sim.observe()
     outside = time.process_time() - start[1]
-    while not sim.done:
-        for p in answer_due(controllers, network.layouts, frames):
-            sim.submit(p)
-        frames = sim.advance()
+    run_closed_loop(sim, controllers, network.layouts)
     vehicles = libsumo.vehicle.getIDCount()
     closing = time.process_time()
     sim.close()       # SUMO writes the tripinfo, the core reads the metrics from it

@@ -46,3 +46,26 @@ def corridor_bundle(corridor_bundles):
     """The corridor's bundle with the shipped policy (and the local actuation it was trained with)."""
     from sim_node.config import DEFAULT_POLICY_DIR
     return corridor_bundles(DEFAULT_POLICY_DIR)
+
+
+# ---------------------------------------------------------------------------------------------
+# Tiers: unit (no SUMO, no ROS), sim (SUMO, no ROS), ros (ROS nodes or processes); slow on top
+# ---------------------------------------------------------------------------------------------
+
+# Modules of the unit tier say so (pytestmark); a test is of the ros tier when it takes the
+# session's domain (every test starting ROS processes does) or its module uses rclpy itself.
+SLOW_MODULES = {"test_wheel_controller", "test_lockstep_equivalence", "test_fault_grid_load", "test_ray_backend",
+                "test_day", "test_experiments_smoke", "test_ppo_learns", "test_learning", "test_train_smoke"}
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        module = item.module
+        own_arguments = getattr(item, "_fixtureinfo", None)
+        own_arguments = own_arguments.argnames if own_arguments is not None else ()
+        if "ros_domain_id" in own_arguments or "rclpy" in vars(module):
+            item.add_marker(pytest.mark.ros)
+        elif item.get_closest_marker("unit") is None:
+            item.add_marker(pytest.mark.sim)
+        if module.__name__.rsplit(".", 1)[-1] in SLOW_MODULES:
+            item.add_marker(pytest.mark.slow)

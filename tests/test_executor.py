@@ -11,6 +11,8 @@ from tsc_ros.executor import SignalExecutor
 from sim_node.invariants import check_segments, segments_from_seconds
 from tsc_ros.layout import IntersectionLayout, Link, PhaseLayout, standard_transition
 
+pytestmark = pytest.mark.unit
+
 YELLOW, ALL_RED = 3, 2
 
 

@@ -6,6 +6,8 @@ from hypothesis import strategies as st
 
 from trainer.mappo import semi_mdp_gae
 
+pytestmark = pytest.mark.unit
+
 GAMMA, LAM = 0.99, 0.95
 
 

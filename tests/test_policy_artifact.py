@@ -14,6 +14,8 @@ from tsc_ros.policy import (ACTOR_FILE, MANIFEST_FILE, NumpyActor, PolicyArtifac
                             PolicyMismatchError, load_artifact, pad_observation, read_manifest,
                             save_artifact, write_evaluation)
 
+pytestmark = pytest.mark.unit
+
 REPO = Path(__file__).resolve().parents[1]
 INTERSECTIONS = ["int1", "int2", "int3"]
 # int2 has more detector lanes than its neighbours: the others are padded to its length.

@@ -14,6 +14,7 @@ from sim_node.invariants import check_state_log
 from sim_node.network import load_network
 from sim_node.simulation import Simulation, SimulationOptions
 from sim_node.fixed_time import start_plan
+from sim_node.closed_loop import run_closed_loop
 from tsc_ros.decision import answer_due, make_controller
 from trainer.evaluate import EpisodeSpec, run_episode
 
@@ -152,14 +153,15 @@ def test_every_frame_the_core_builds_passes_the_frame_checks(corridor, options):
     controllers = {i: make_controller("fixed", network.layouts[i], plan) for i in network.layouts}
     built = 0
     with Simulation(network, demand, SimulationOptions(seed=2, start=plan.starts, **options)) as sim:
-        frames = sim.observe()
-        while not sim.done:
+        def observe(frames) -> None:
+            nonlocal built
+            if sim.done:
+                return
             for frame in frames.values():
                 assert DetectorFrame(**vars(frame)) == frame
                 built += 1
-            for p in answer_due(controllers, network.layouts, frames):
-                sim.submit(p)
-            frames = sim.advance()
+
+        run_closed_loop(sim, controllers, network.layouts, observe=observe)
     assert built == 5 * 400
     with pytest.raises(TypeError, match="exactly the fields"):
         DetectorFrame.unchecked(intersection="int1")

@@ -8,6 +8,8 @@ from tsc_ros.layout import IntersectionLayout, Link, PhaseLayout, standard_trans
 from sim_node.metrics import read_tripinfo
 from sim_node.fixed_time import webster_plan
 
+pytestmark = pytest.mark.unit
+
 
 def two_phase_signal(ident: str, x_m: float, max_green_0: int) -> IntersectionLayout:
     """Phase 0: W through + right on one lane, E through, E permissive left (g) on its own lane;

@@ -33,7 +33,7 @@ import numpy as np
 from sim_node.simulation import Simulation
 from tsc_ros.baselines import RULES, DeltaRule
 from sim_node.episode import episode_controllers
-from tsc_ros.decision import answer_due
+from sim_node.closed_loop import run_closed_loop
 from tsc_ros.observation import reward, reward_terms
 from sim_node.episode import EpisodeSpec, prepare_episode
 
@@ -70,12 +70,12 @@ def diagnose(config: str, controller: str, policy: str | None, scenario: str, se
     total_reward = 0.0
     per_window = np.zeros(-(-duration_s // WINDOW_S))
     with Simulation(network, episode.demand, episode.options) as sim:
-        frames = sim.observe()
-        while not sim.done:
-            for plan in answer_due(controllers, network.layouts, frames):
-                sim.submit(plan)
-                deltas[plan.delta_s] += 1
-            frames = sim.advance()
+        start_s = sim.now_s
+
+        def observe(frames) -> None:
+            nonlocal total_reward, terms
+            if sim.now_s == start_s:        # the terms of each second the signals ran
+                return
             for ident, frame in frames.items():
                 if frame.decision_due:
                     greens[(ident, frame.phase_index)].append(frame.green_s[frame.phase_index])
@@ -84,6 +84,9 @@ def diagnose(config: str, controller: str, policy: str | None, scenario: str, se
                 r = reward(frame, cfg.reward, speed_limit)
                 total_reward += r
                 per_window[int(sim.now_s - 1) // WINDOW_S] += r
+
+        run_closed_loop(sim, controllers, network.layouts, observe=observe,
+                        on_plan=lambda plan, _: deltas.update((plan.delta_s,)))
         metrics = sim.close().as_dict()
     return {"metrics": metrics, "greens": {i: [float(np.mean(greens[(i, k)])) if greens[(i, k)] else float("nan")
                                                for k in range(len(lay.phases))] for i, lay in network.layouts.items()},

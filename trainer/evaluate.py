@@ -37,6 +37,7 @@ from tsc_ros.parameters import param
 from sim_node.simulation import Simulation
 from tsc_ros.plans import CONTROLLERS, run_actuation
 from sim_node.episode import episode_controllers
+from sim_node.closed_loop import run_closed_loop
 from tsc_ros.decision import answer_due
 
 METRICS_PERIOD_S = param(SIM_PARAMETERS, "metrics_period_s").default   # of a recorded run: the sim node's
@@ -56,26 +57,24 @@ def run_episode(spec: EpisodeSpec, record: str | None = None, metrics_period_s: 
         bag = RunWriter(record, tuple(network.layouts), metrics=metrics_period_s > 0, run_info=run_info(spec, "offline"))
     try:
         with Simulation(network, episode.demand, episode.options) as sim:
-            frames = sim.observe()
-            arrived = 0
-            if bag:
+            if bag is None:
+                run_closed_loop(sim, controllers, network.layouts)
+                return episode_metrics(sim, episode)
+            start_s, arrived = sim.now_s, 0
+
+            def record(frames) -> None:
+                nonlocal arrived
+                if sim.now_s > start_s:
+                    arrived += libsumo.simulation.getArrivedNumber()
                 bag.clock(sim.now_s)
                 bag.frames(frames)
-            while not sim.done:
-                for p in answer_due(controllers, network.layouts, frames):
-                    sim.submit(p)
-                    if bag:
-                        bag.plan(p)
-                frames = sim.advance()
-                if bag:
-                    arrived += libsumo.simulation.getArrivedNumber()
-                    bag.clock(sim.now_s)
-                    bag.frames(frames)
-                    if metrics_period_s and int(sim.now_s) % metrics_period_s == 0:
-                        bag.metrics(running_metrics(sim, arrived))
-            if bag:     # the ROS controllers answer the last second's decisions too
-                for p in answer_due(controllers, network.layouts, frames):
-                    bag.plan(p)
+                if metrics_period_s and sim.now_s > start_s and int(sim.now_s) % metrics_period_s == 0:
+                    bag.metrics(running_metrics(sim, arrived))
+
+            last = run_closed_loop(sim, controllers, network.layouts, observe=record,
+                                   on_plan=lambda plan, _: bag.plan(plan))
+            for plan in answer_due(controllers, network.layouts, last):   # the ROS controllers answer these too
+                bag.plan(plan)
             return episode_metrics(sim, episode)
     finally:
         if bag:

@@ -58,7 +58,7 @@ from trainer.cluster import (ClusterError, add_backend_options, backend_options_
                              require_path, run_tasks)
 from trainer.evaluate import evaluate
 from sim_node.episode import episode_controllers
-from tsc_ros.decision import answer_due
+from sim_node.closed_loop import run_closed_loop
 
 PARTS = ("baselines", "table2", "table3", "table4", "generalisation", "figures")
 BASELINES = tuple(c for c in CONTROLLERS if c != "rl")     # fixed, maxpressure, actuated
@@ -372,18 +372,18 @@ def green_vs_demand(config: str, policy: Path, duration_s: int, seed: int) -> di
     controllers = episode_controllers(episode)
     times, greens, counts = [], [], []
     with Simulation(network, episode.demand, episode.options) as sim:
-        frames = sim.observe()
-        while not sim.done:
-            for p in answer_due(controllers, network.layouts, frames):
-                sim.submit(p)
-                if p.intersection == busiest and p.phase_index == 0:
-                    times.append(frames[busiest].stamp_s)
-                    counts.append(frames[busiest].counts[lane_index])
-            frames = sim.advance()
+        def on_plan(plan, frames) -> None:
+            if plan.intersection == busiest and plan.phase_index == 0:
+                times.append(frames[busiest].stamp_s)
+                counts.append(frames[busiest].counts[lane_index])
+
+        def observe(_) -> None:       # the green phase 0 got, once it runs
             executor = sim.executors[busiest]
             if executor.phase_index == 0 and executor.interval == "green" and executor.elapsed_s == 1 and times \
                     and len(greens) < len(times):
                 greens.append(executor.greens_s[0])
+
+        run_closed_loop(sim, controllers, network.layouts, observe=observe, on_plan=on_plan)
     n = min(len(times), len(greens))
     p0 = layout.phases[0]
     return {"intersection": busiest, "critical_lane": critical, "time_s": times[:n], "green_s": greens[:n],

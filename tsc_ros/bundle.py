@@ -108,7 +108,7 @@ def _make(bundle: Bundle, kind: str, policy_dir: str | Path | None):
             raise BundleError("policy: controller rl needs a policy artifact, and the bundle holds none "
                               "(export it with --policy DIR, or give the node's policy parameter)")
         policy = load_policy_for(bundle, directory)
-        require_actuation(policy, bundle.actuation, "the bundle's actuation")
+        require_actuation(policy, bundle.actuation)
     return lambda layout: make_controller(kind, layout, bundle.plan, policy, bundle.maxpressure, bundle.periods)
 
 
