@@ -3,13 +3,16 @@
 One executor per intersection runs the interval sequence green -> intergreen of a fixed cyclic
 phase order, one simulated second at a time. Each phase's intergreen is its layout's
 `transition`: the configured yellow and all-red, or the steps of a user net's own program (its
-yellows, reds and short no-yellow clearance steps); in acyclic mode a change of phase runs the
-phase's `generic_transition` (yellow on all its movements, then all red, as long as its own). Controllers only advise: when the green of
-the current phase ends a decision falls due, and a `GreenPlan` for it may set the green of the
-next phase. Whatever arrives or fails to arrive:
+yellows, reds and short no-yellow clearance steps); in acyclic mode a change from phase p to q
+runs the layout's `transition_between(p, q)` (yellow, then red, on the movements that end, as
+long as p's own; a movement green in p and q stays green). Controllers only advise: when the
+green of the current phase ends a decision falls due, and a `GreenPlan` for it may set the green
+of the next phase. Whatever arrives or fails to arrive:
 
 - the phase order is the configured cycle (cyclic mode) or, in acyclic mode, every change of
-  phase passes through the full yellow and all-red;
+  phase passes through the full yellow and all-red of the movements that end; the phase an
+  intergreen leads to is fixed when it begins (a late acyclic plan may only set that phase's
+  green);
 - every green lies in [gmin, gmax] of its phase;
 - yellow and all-red (every step of the intergreen) always run their configured lengths.
 
@@ -25,9 +28,8 @@ phases have a *call*, a vehicle within detector range on a lane the phase serves
   do; without it, any vehicle within detector range holds the green.
 - `skip`: at a decision, the next phase is the first one after the current phase, in cycle order,
   that has a call; a phase with a waiting vehicle is thus never skipped, and with no call anywhere
-  the cycle goes on as configured. Leaving a phase towards any but its successor runs the
-  phase's `generic_transition` (yellow on all its movements, then all red). Two-phase signals
-  never skip.
+  the cycle goes on as configured. Leaving a phase towards any but its successor runs
+  `transition_between` the two. Two-phase signals never skip.
 
 A missing, late or invalid plan means the previous green of that phase (a *miss*). Plans are
 rejected, not repaired, when they name another intersection, another decision or phase, or a
@@ -115,13 +117,15 @@ class SignalExecutor:
         if len(greens) != len(phases):
             raise ValueError(f"{self.id}: {len(greens)} greens for {len(phases)} phases")
         self.greens_s = [self._clip(k, g) for k, g in enumerate(greens)]
-        # the intergreen run after each phase's green: its own, or the generic one when acyclic
+        # the intergreen run after each phase's green towards its successor: its own, or the
+        # one between the two when acyclic
         self._transitions: list[tuple[Step, ...]] = [
-            layout.generic_transition(k) if acyclic else p.transition for k, p in enumerate(phases)]
+            layout.intergreen(k, (k + 1) % len(phases), own_program=not acyclic) for k in range(len(phases))]
         self.phase_index = 0
         self.interval = "green"
         self._step = -1               # index into the running intergreen (-1: green)
         self._intergreen: tuple[Step, ...] = ()     # the intergreen running or next
+        self._target = 1 % len(phases)               # the phase the running intergreen leads to
         self.remaining_s = self.greens_s[0]
         self.elapsed_s = 0            # since the current phase's green began
         self.decision_id = 0
@@ -155,6 +159,7 @@ class SignalExecutor:
                 if position < length:
                     self.phase_index, self.interval, self._step = k, interval, step - 1
                     self._intergreen = self._transitions[k]
+                    self._target = (k + 1) % len(self.greens_s)
                     self.remaining_s = length - position
                     self.elapsed_s = into + position
                     return
@@ -236,6 +241,8 @@ class SignalExecutor:
         if self.acyclic:
             if not 0 <= plan.phase_index < len(self.greens_s):
                 return "bad_phase"
+            if self.interval != "green" and plan.phase_index != self._target:
+                return "out_of_order"       # the intergreen under way leads to another phase
         elif plan.phase_index != self._due.next_phase_index:
             return "out_of_order"
         try:
@@ -282,11 +289,8 @@ class SignalExecutor:
         self.remaining_s, self.elapsed_s = green, 0
 
     def _intergreen_after(self, phase_index: int, next_phase_index: int) -> tuple[Step, ...]:
-        """The intergreen that runs from `phase_index`'s green towards `next_phase_index`: its own
-        (generic, acyclic) towards the successor, the generic one past it (a skip)."""
-        if next_phase_index != (phase_index + 1) % len(self.greens_s):
-            return self.layout.generic_transition(phase_index)
-        return self._transitions[phase_index]
+        """The intergreen that runs from `phase_index`'s green towards `next_phase_index`."""
+        return self.layout.intergreen(phase_index, next_phase_index, own_program=not self.acyclic)
 
     def _next_interval(self) -> None:
         if self.interval == "green":
@@ -301,19 +305,20 @@ class SignalExecutor:
                     self.remaining_s = extra
                     return
                 # at gmax the phase must change: the decision is answered, the cycle goes on
-            self._intergreen = (self._transitions[self.phase_index] if self._due is None else
-                                self._intergreen_after(self.phase_index, self._due.next_phase_index))
+            p = self.phase_index
+            if self.acyclic and self._plan is not None:
+                self._target = self._plan.phase_index
+            elif self._due is not None:
+                self._target = self._due.next_phase_index     # the successor, or the phase a skip leads to
+            else:
+                self._target = (p + 1) % len(self.greens_s)
+            self._intergreen = self._intergreen_after(p, self._target)
         steps = self._intergreen
         if self._step + 1 < len(steps):
             self._step += 1
             self.interval, self.remaining_s = steps[self._step].interval, steps[self._step].duration_s
         else:
-            nxt = (self.phase_index + 1) % len(self.greens_s)
-            if self.acyclic and self._plan is not None:
-                nxt = self._plan.phase_index
-            elif self._due is not None:
-                nxt = self._due.next_phase_index      # the successor, or the phase a skip leads to
-            self._start_green(nxt)
+            self._start_green(self._target)
 
     # -- reporting -----------------------------------------------------------------------
     @property

@@ -5,11 +5,13 @@ interval, state string, start and end second), either from the state log the sim
 (`SimulationOptions.state_log`, one line per change) or built in memory by tests. Checked:
 
 - every segment's state string is the configured one for its phase and interval;
-- the order: green(p) -> each step of p's intergreen (its layout `transition`: yellow, all-red,
-  a net's own clearance steps; in acyclic mode its `generic_transition`) -> green(next), where
-  next = p + 1 (mod the number of phases) in cyclic mode and any phase in acyclic mode; with
-  local actuation's skip (`skipping`), next is any other phase, and the intergreen towards any
-  but p + 1 is p's `generic_transition`;
+- the order: green(p) -> each step of the intergreen from p to q (`IntersectionLayout.intergreen`,
+  the executor's own rule: p's `transition` towards p + 1 in cyclic mode, yellow, all-red or a
+  net's own clearance steps; else `transition_between(p, q)`) -> green(q), where q = p + 1 (mod
+  the number of phases) in cyclic mode and any other phase in acyclic mode (MaxPressure) and
+  with local actuation's skip (`skipping`);
+- outside a program's own cyclic transition, a movement green in both p and q keeps its green
+  between them (no green -> yellow -> green);
 - every complete green lasts within [gmin, gmax] of its phase;
 - every complete intergreen step lasts exactly its configured length (never shortened).
 
@@ -25,7 +27,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterable, Mapping
 
-from .layout import IntersectionLayout
+from .layout import IntersectionLayout, Step
 
 
 @dataclass(frozen=True)
@@ -75,15 +77,41 @@ def read_state_log(path: Path) -> tuple[dict[str, list[Segment]], int]:
     return out, end_s
 
 
+def _intergreen_seen(layout: IntersectionLayout, segments: list[Segment], k: int, acyclic: bool,
+                     skipping: bool) -> tuple[tuple[Step, ...], int | None]:
+    """The intergreen expected after the green of segments[k]'s phase p (or the one segments[k],
+    cut by the start of the run, is a step of) and the phase q it leads to (None: not known)."""
+    p, n = segments[k].phase_index, len(layout.phases)
+    own = not acyclic
+    if own and not skipping:
+        return layout.intergreen(p, (p + 1) % n, own_program=True), (p + 1) % n
+    ahead = next((s for s in segments[k + 1:] if s.interval == "green"), None)
+    if ahead is not None and ahead.phase_index != p and 0 <= ahead.phase_index < n:
+        return layout.intergreen(p, ahead.phase_index, own_program=own), ahead.phase_index
+    # cut by the end of the run (or leading nowhere valid): the change whose steps the segments match
+    first = k + (segments[k].interval == "green")
+    seen = []
+    for s in segments[first:]:
+        if s.interval == "green":
+            break
+        seen.append((s.interval, s.state))
+    for q in sorted((q for q in range(n) if q != p), key=lambda q: (q - p) % n):
+        steps = layout.intergreen(p, q, own_program=own)
+        shown = [(st.interval, st.state) for st in steps]
+        if any(shown[j:j + len(seen)] == seen for j in range(len(shown) - len(seen) + 1)):
+            return steps, None
+    return layout.intergreen(p, (p + 1) % n, own_program=own), None
+
+
 def check_segments(layout: IntersectionLayout, segments: list[Segment], *, acyclic: bool = False,
                    skipping: bool = False, end_s: int | None = None) -> list[str]:
     """Violations of the invariants, as readable sentences (empty: all hold)."""
     bad: list[str] = []
     n = len(layout.phases)
     end_s = end_s if end_s is not None else (segments[-1].end_s if segments else 0)
-    steps_of = [layout.generic_transition(p) if acyclic else layout.phases[p].transition for p in range(n)]
     step = -1                  # the intergreen step index of the segment (-1: green)
-    steps = ()
+    steps: tuple[Step, ...] = ()
+    target = None              # the phase the intergreen leads to
     for k, seg in enumerate(segments):
         where = f"{layout.id} t={seg.start_s}-{seg.end_s}s phase {seg.phase_index} {seg.interval}"
         if not 0 <= seg.phase_index < n:
@@ -91,15 +119,7 @@ def check_segments(layout: IntersectionLayout, segments: list[Segment], *, acycl
             step = None
             continue
         if seg.interval == "green" or k == 0 or step is None:
-            steps = steps_of[seg.phase_index]
-        if skipping and seg.interval == "green":
-            # the intergreen after this green: towards the next green shown, if it skips
-            ahead = next((s for s in segments[k + 1:] if s.interval == "green"), None)
-            if ahead is not None and ahead.phase_index not in (seg.phase_index, (seg.phase_index + 1) % n):
-                steps = layout.generic_transition(seg.phase_index)
-        elif skipping and (k == 0 or step is None) and not any(
-                (st.interval, st.state) == (seg.interval, seg.state) for st in steps):
-            steps = layout.generic_transition(seg.phase_index)     # cut by the start, within a skip
+            steps, target = _intergreen_seen(layout, segments, k, acyclic, skipping)
         if seg.interval == "green":
             step, want = -1, layout.phases[seg.phase_index].green_state
         else:
@@ -108,6 +128,14 @@ def check_segments(layout: IntersectionLayout, segments: list[Segment], *, acycl
             want = steps[step].state if 0 <= step < len(steps) else None
         if seg.state != want:
             bad.append(f"{where}: state {seg.state} is not the configured {want}")
+            own_change = not acyclic and target == (seg.phase_index + 1) % n
+            if seg.interval != "green" and target is not None and not own_change:
+                stopped = [i for i in layout.continuing_links(seg.phase_index, target) if seg.state[i] not in "Gg"]
+                if stopped:
+                    bad.append(f"{where}: signal link{'s' * (len(stopped) > 1)} {', '.join(map(str, stopped))} "
+                               f"green in phase {seg.phase_index} and in phase {target} after it show "
+                               f"{''.join(seg.state[i] for i in stopped)} between them (a movement green on "
+                               "both sides of a change keeps its green)")
         complete = k > 0 and seg.end_s < end_s
         length = seg.end_s - seg.start_s
         if complete:
@@ -131,8 +159,8 @@ def check_segments(layout: IntersectionLayout, segments: list[Segment], *, acycl
             elif nxt.interval != "green":
                 bad.append(f"{where}: followed by {nxt.interval} (expected green)")
                 step = None
-            elif skipping and nxt.phase_index == seg.phase_index:
-                bad.append(f"{where}: next green is the same phase {nxt.phase_index} (a skip leads to another)")
+            elif (acyclic or skipping) and nxt.phase_index == seg.phase_index:
+                bad.append(f"{where}: next green is the same phase {nxt.phase_index} (a change leads to another)")
             elif not acyclic and not skipping and nxt.phase_index != (seg.phase_index + 1) % n:
                 bad.append(f"{where}: next green is phase {nxt.phase_index}, the cycle says "
                            f"{(seg.phase_index + 1) % n}")

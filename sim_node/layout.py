@@ -50,7 +50,8 @@ INTERGREEN_INTERVALS = ("yellow", "all_red")
 @dataclass(frozen=True)
 class Step:
     """One step of an intergreen: `interval` is `yellow` (the change interval: some movement of
-    the ending phase still shows y or G) or `all_red` (no movement may go), for `duration_s`."""
+    the ending phase still shows y or G) or `all_red` (the red clearance: no movement that ends or
+    starts may go; one green on both sides of the change keeps its green), for `duration_s`."""
 
     interval: str
     state: str
@@ -135,14 +136,45 @@ class IntersectionLayout:
         `in_lanes` order) has a vehicle on a lane the phase serves: its *call*."""
         return tuple([any(counts[i] for i in lanes) for lanes in self._served_in_lanes])
 
-    def generic_transition(self, phase_index: int) -> tuple[Step, ...]:
-        """The intergreen after `phase_index` towards any phase (acyclic control): yellow on every
-        movement of the phase for as long as its own transition's change interval, then all red
-        for as long as its all-red. Equal to its own transition when that is the standard one."""
+    def transition_between(self, phase_index: int, next_phase_index: int) -> tuple[Step, ...]:
+        """The intergreen from `phase_index`'s green to `next_phase_index`'s when the program has
+        none of its own for that change (acyclic control, a skip): the movements that end show
+        yellow for as long as the phase's own change interval, then red for as long as its
+        all-red; a movement green in both phases keeps its green throughout, as SUMO's programs
+        and NEMA controllers keep a through or a left that runs on. It keeps the letter of the
+        phase it leaves (netconvert: GGgg -> yygg -> rrGG): a permissive g becomes protected only
+        once the movements it yields to have cleared, and a protected G runs on while nothing
+        that conflicts with it has started (those start with the next green, where it turns g).
+        Signal heads that are no vehicle link follow the same rule by their letters."""
         steps = self.phases[phase_index].transition
-        yellow = sum(s.duration_s for s in steps if s.interval == "yellow")
-        all_red = sum(s.duration_s for s in steps if s.interval == "all_red")
-        return standard_transition(self.phases[phase_index].green_state, yellow, all_red)
+        yellow_s = sum(s.duration_s for s in steps if s.interval == "yellow")
+        all_red_s = sum(s.duration_s for s in steps if s.interval == "all_red")
+        leaving = self.phases[phase_index].green_state
+        entering = self.phases[next_phase_index].green_state
+        kept = [a if a in "Gg" and b in "Gg" else None for a, b in zip(leaving, entering)]
+        out = []
+        if yellow_s > 0:
+            out.append(Step("yellow", "".join(k or ("y" if a in "Gg" else "r") for k, a in zip(kept, leaving)),
+                            int(yellow_s)))
+        if all_red_s > 0:
+            out.append(Step("all_red", "".join(k or "r" for k in kept), int(all_red_s)))
+        return tuple(out)
+
+    def intergreen(self, phase_index: int, next_phase_index: int, *, own_program: bool) -> tuple[Step, ...]:
+        """The intergreen the executor runs, and the invariant checker expects, from
+        `phase_index`'s green to `next_phase_index`'s: the phase's own `transition` towards its
+        successor when the program's cycle runs (`own_program`: cyclic control), else
+        `transition_between` (acyclic control, and a skip past the successor)."""
+        if own_program and next_phase_index == (phase_index + 1) % len(self.phases):
+            return self.phases[phase_index].transition
+        return self.transition_between(phase_index, next_phase_index)
+
+    def continuing_links(self, phase_index: int, next_phase_index: int) -> tuple[int, ...]:
+        """Signal indices green in both phases: they never show yellow or red between them
+        (outside a program's own cyclic transition)."""
+        return tuple(i for i, (a, b) in enumerate(zip(self.phases[phase_index].green_state,
+                                                      self.phases[next_phase_index].green_state))
+                     if a in "Gg" and b in "Gg")
 
     @property
     def in_edges(self) -> tuple[str, ...]:

@@ -297,6 +297,7 @@ class Simulation:
         if self._state_log:
             self._state_log.write("# t_s intersection phase_index interval green_s state\n")
         self._last_state: dict[str, str] = {}
+        self._last_logged: dict[str, tuple[int, str, str]] = {}
         self._decisions: dict[str, Decision] = {}
         self._counts_now: dict[str, list[int]] = {}     # this second's `_in_counts`, by intersection
         self._readings_now: dict[str, Readings] = {}    # this second's `readings`, by intersection
@@ -386,10 +387,14 @@ class Simulation:
             if state != self._last_state.get(ident):
                 libsumo.trafficlight.setRedYellowGreenState(ident, state)
                 self._last_state[ident] = state
+            # a change of interval is logged even when the state stays: an intergreen in which
+            # nothing ends shows the green it follows, yet runs its whole length
+            shown = (executor.phase_index, executor.interval, state)
+            if self._state_log and shown != self._last_logged.get(ident):
+                self._last_logged[ident] = shown
                 changed = True
-                if self._state_log:
-                    self._state_log.write(f"{self.now_s:.0f} {ident} {executor.phase_index} "
-                                          f"{executor.interval} {executor.greens_s[executor.phase_index]} {state}\n")
+                self._state_log.write(f"{self.now_s:.0f} {ident} {executor.phase_index} "
+                                      f"{executor.interval} {executor.greens_s[executor.phase_index]} {state}\n")
         if changed and self._state_log:
             self._state_log.flush()      # whole lines, once a second: a killed run leaves what ran
 

@@ -137,6 +137,32 @@ def build_crossings(folder: Path) -> Path:
     return path
 
 
+def build_left_turns(folder: Path) -> Path:
+    """Two signalised junctions on a road, each approach with a left-turn lane, as netconvert
+    programs them with protected lefts (`--tls.left-green.time`): a through phase with the lefts
+    permissive (g), then the lefts protected (G) while the opposing through ends, so the lefts are
+    green in two consecutive phases; 2 s of all red after each protected left. Vehicles from
+    randomTrips with a fixed seed, a five-line YAML; returns the YAML."""
+    folder.mkdir(parents=True, exist_ok=True)
+    tools = Path(sumo.SUMO_HOME) / "tools"
+    done = subprocess.run([str(SUMO_BIN / "netgenerate"), "--grid", "--grid.x-number", "2", "--grid.y-number", "1",
+                           "--grid.length", "250", "--grid.attach-length", "200", "--default.lanenumber", "2",
+                           "--tls.guess", "true", "--turn-lanes", "1", "--turn-lanes.length", "60",
+                           "--tls.left-green.time", "6", "--tls.allred.time", "2", "--seed", "1",
+                           "--no-warnings", "true", "-o", "l.net.xml"], cwd=folder, capture_output=True, text=True)
+    if done.returncode:
+        raise RuntimeError(done.stderr)
+    done = subprocess.run([sys.executable, str(tools / "randomTrips.py"), "-n", "l.net.xml", "-e", str(WINDOW_S),
+                           "-p", "1.5", "--seed", "3", "--fringe-factor", "10", "--validate", "-r", "l.rou.xml"],
+                          cwd=folder, capture_output=True, text=True)
+    if done.returncode:
+        raise RuntimeError(done.stderr)
+    path = folder / "l.yaml"
+    path.write_text("network: {kind: sumo, net_file: l.net.xml, route_files: [l.rou.xml]}\n"
+                    f"simulation: {{begin_s: 0, end_s: {WINDOW_S}}}\n")
+    return path
+
+
 def city_yaml(folder: Path, extra: str = "") -> Path:
     """The shortest config for the net: three lines (plus `extra`)."""
     path = folder / "city.yaml"
