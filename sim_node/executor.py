@@ -140,6 +140,11 @@ class SignalExecutor:
         self.now_s = 0.0
         self._skip_into_cycle(int(offset_s))
 
+    @property
+    def skipping(self) -> bool:
+        """Whether local actuation's skip runs here (a signal of two phases never skips)."""
+        return self._skip
+
     # -- setup ---------------------------------------------------------------------------
     def _clip(self, phase_index: int, green_s: int) -> int:
         p = self.layout.phases[phase_index]

@@ -17,7 +17,11 @@ interval, state string, start and end second), either from the state log the sim
 
 Segments cut by the start or the end of the run are checked for order and state only.
 
-    python -m sim_node.invariants STATE_LOG --config corridor.yaml [--acyclic int1,int2] [--skipping int1,...]
+    python -m sim_node.invariants STATE_LOG [--config CONFIG] [--acyclic ID,...] [--skipping ID,...]
+
+The state log's header names the run's config and the signals that ran acyclic or skipped
+(`sim_node.simulation.state_log_header`); the options override it (a log without a header:
+corridor.yaml, cyclic).
 """
 from __future__ import annotations
 
@@ -103,6 +107,19 @@ def _intergreen_seen(layout: IntersectionLayout, segments: list[Segment], k: int
     return layout.intergreen(p, (p + 1) % n, own_program=own), None
 
 
+def read_state_log_header(path: Path) -> dict[str, str]:
+    """The `# key: value` lines at the head of a state log (empty for a log without them)."""
+    header = {}
+    with open(path) as log:
+        for line in log:
+            if not line.startswith("#"):
+                break
+            key, colon, value = line[1:].strip().partition(":")
+            if colon:
+                header[key.strip()] = value.strip()
+    return header
+
+
 def check_segments(layout: IntersectionLayout, segments: list[Segment], *, acyclic: bool = False,
                    skipping: bool = False, end_s: int | None = None) -> list[str]:
     """Violations of the invariants, as readable sentences (empty: all hold)."""
@@ -181,20 +198,35 @@ def check_state_log(path: Path, layouts: Mapping[str, IntersectionLayout],
     return bad
 
 
+def _ids(text: str) -> list[str]:
+    return [i for i in text.split(",") if i]
+
+
 def main(argv=None) -> int:
     from .config import ConfigError, load_config
     from .network import load_network
     ap = argparse.ArgumentParser(prog="python -m sim_node.invariants", description="Check a state log.")
     ap.add_argument("state_log")
-    ap.add_argument("--config", default="corridor.yaml")
-    ap.add_argument("--acyclic", default="", help="comma-separated intersections run acyclic (MaxPressure)")
-    ap.add_argument("--skipping", default="", help="comma-separated intersections run with local actuation's skip")
+    ap.add_argument("--config", help="the run's config (default: the log's header, else corridor.yaml)")
+    ap.add_argument("--acyclic", help="comma-separated intersections run acyclic (MaxPressure); default: the log's header")
+    ap.add_argument("--skipping", help="comma-separated intersections run with local actuation's skip; "
+                                       "default: the log's header")
     args = ap.parse_args(argv)
+    path = Path(args.state_log)
     try:
-        cfg = load_config(args.config)
+        header = read_state_log_header(path)
+        if header.get("signals") == "sumo_actuated":
+            raise ValueError(f"{path}: signals = sumo_actuated: SUMO's own actuated programs ran, "
+                             "the log holds no executed states to check")
+        cfg = load_config(args.config or header.get("config") or "corridor.yaml")
+        logged_hash = header.get("config_hash")
+        if logged_hash is not None and logged_hash != cfg.config_hash:
+            raise ValueError(f"{path}: config_hash = {logged_hash}: the run was of another network than "
+                             f"{cfg.path} (config_hash {cfg.config_hash})")
         network = load_network(cfg)
-        bad = check_state_log(Path(args.state_log), network.layouts, [a for a in args.acyclic.split(",") if a],
-                              [a for a in args.skipping.split(",") if a])
+        acyclic = _ids(args.acyclic if args.acyclic is not None else header.get("acyclic", ""))
+        skipping = _ids(args.skipping if args.skipping is not None else header.get("skipping", ""))
+        bad = check_state_log(path, network.layouts, acyclic, skipping)
     except (ConfigError, ValueError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -139,6 +139,18 @@ class SimulationOptions:
     fcd_output: Path | None = None            # SUMO's floating car data (every vehicle every second)
 
 
+def state_log_header(cfg: CorridorConfig, executors: dict[str, SignalExecutor], actuated: bool) -> str:
+    """The state log's comment lines: what `python -m sim_node.invariants` needs to check it
+    without options (the config, and which signals ran acyclic or skipped), then the columns."""
+    acyclic = [i for i, e in executors.items() if e.acyclic]
+    skipping = [i for i, e in executors.items() if e.skipping]
+    rows = [("config", str(cfg.path)), ("config_hash", cfg.config_hash),
+            ("signals", "sumo_actuated" if actuated else "executor"),
+            ("acyclic", ",".join(acyclic)), ("skipping", ",".join(skipping))]
+    return "".join(f"# {key}: {value}".rstrip() + "\n" for key, value in rows) + \
+        "# t_s intersection phase_index interval green_s state\n"
+
+
 def write_detectors(network: Network, range_m: float, path: Path, presence_m: float | None = None) -> Path:
     """The detectors of every intersection as a SUMO additional file: lane-area detectors over
     each incoming lane's stretch (`_stretch`) and the first `range_m` metres of each outgoing
@@ -295,7 +307,7 @@ class Simulation:
                     libsumo.edge.subscribe(edge, _EDGE_VARS)
         self._state_log = open(self.options.state_log, "w") if self.options.state_log else None
         if self._state_log:
-            self._state_log.write("# t_s intersection phase_index interval green_s state\n")
+            self._state_log.write(state_log_header(self.cfg, self.executors, self.options.actuated))
         self._last_state: dict[str, str] = {}
         self._last_logged: dict[str, tuple[int, str, str]] = {}
         self._decisions: dict[str, Decision] = {}

@@ -87,19 +87,20 @@ class PolicyArtifactError(ValueError):
 class PolicyMismatchError(ValueError):
     """An artifact that is valid but was trained for something else than what the caller runs."""
 
-    def __init__(self, artifact: Path | str, key: str, expected: Any, found: Any) -> None:
+    def __init__(self, artifact: Path | str, key: str, expected: Any, found: Any, why: str | None = None) -> None:
         self.artifact = str(artifact)
         self.key = key
         self.expected = expected
         self.found = found
+        self.why = why
         super().__init__(
-            f"policy artifact {self.artifact}: manifest key {key!r} does not match: "
-            f"expected {expected!r}, found {found!r}")
+            f"policy artifact {self.artifact}: " + (why or f"manifest key {key!r} does not match: "
+                                                         f"expected {expected!r}, found {found!r}"))
 
     def __reduce__(self):
         # the default reduce re-calls __init__ with the message only, so the error could not
         # cross a process pool (trainer.evaluate's seed workers) and broke the pool instead
-        return (type(self), (self.artifact, self.key, self.expected, self.found))
+        return (type(self), (self.artifact, self.key, self.expected, self.found, self.why))
 
 
 # ---------------------------------------------------------------------------------------------

@@ -27,7 +27,8 @@ from .actions import ACTION_SETS, frame_action_mask, plan_from_action
 from .observation import ObservationSpec, build_observation, observation_spec
 from .policy import NumpyActor, PolicyMismatchError, load_artifact, pad_observation, read_manifest
 
-DEFAULT_POLICY_DIR = PARAMS_DIR / "policies" / "corridor_mappo_scratch"
+SHIPPED_POLICIES_DIR = PARAMS_DIR / "policies"
+DEFAULT_POLICY_DIR = SHIPPED_POLICIES_DIR / "corridor_mappo_scratch"
 
 
 def observation_layout(spec: ObservationSpec) -> dict[str, list[dict]]:
@@ -89,6 +90,16 @@ def load_policy_for(network: Network, policy_dir: str | Path | None = None) -> L
     """
     directory = Path(policy_dir) if policy_dir is not None else DEFAULT_POLICY_DIR
     manifest = read_manifest(directory)
+    cfg = network.config
+    if directory.resolve().parent == SHIPPED_POLICIES_DIR.resolve() and manifest.get("config_hash") != cfg.config_hash:
+        # what a brought net meets first when --policy is left out: say so, not just the hashes
+        raise PolicyMismatchError(
+            directory, "config_hash", cfg.config_hash, manifest.get("config_hash"),
+            f"a shipped policy, trained for another network (the shipped corridor, params/corridor.yaml), "
+            f"not for {cfg.path}; pass --policy DIR with a policy trained for this net "
+            f"(python -m trainer.train {cfg.path}{' --turning static' if cfg.route_demand else ''} --out DIR), "
+            f"or another --controller "
+            f"(manifest config_hash {manifest.get('config_hash')!r}, this network's {cfg.config_hash!r})")
     spec = observation_spec(network.layouts, manifest["scope"], network.config.detectors.range_m)
     actor, manifest = load_artifact(directory, expect=policy_expectations(network, spec))
     name, values = manifest["action_set"]["name"], manifest["action_set"]["values_s"]
