@@ -344,6 +344,39 @@ def test_every_baseline_keeps_the_invariants_on_the_programs_intergreens(city, c
         assert check_state_log(log, network.layouts, acyclic, skipping) == []
 
 
+def test_the_invariant_checker_reads_the_run_from_the_state_logs_header(city, tmp_path):
+    """`python -m sim_node.invariants STATE_LOG` on a brought net's MaxPressure run needs no
+    options: the log names its config and its acyclic signals; given, the options override it."""
+    log = tmp_path / "maxpressure.log"
+    run_episode(EpisodeSpec(str(city), "maxpressure", "", 0, 300, state_log=str(log)))
+    assert f"# config: {city.resolve()}" in log.read_text().splitlines()
+    assert "# acyclic: 101,202" in log.read_text().splitlines()
+
+    def check(*options):
+        return subprocess.run([sys.executable, "-m", "sim_node.invariants", str(log), *options], cwd=tmp_path,
+                              capture_output=True, text=True, timeout=120)
+    done = check()
+    assert done.returncode == 0 and done.stdout.strip() == "0 violations", done
+    cyclic = check("--acyclic", "")          # checked as cyclic: 202's own no-yellow intergreens expected
+    assert cyclic.returncode == 1 and "is not the configured GrrrrrrrGrrrrr" in cyclic.stdout, cyclic
+    other = check("--config", "corridor.yaml")
+    assert other.returncode == 2 and f"{log}: config_hash = {load_config(city).config_hash}: the run was of " \
+        "another network" in other.stderr, other
+
+
+def test_the_shipped_policy_on_a_brought_net_is_refused_saying_whose_it_is(city):
+    """Without --policy, rl means the shipped corridor's policy: on another net the message says
+    so and what to pass, for trainer.evaluate and for bringup's default controller."""
+    from tsc_ros.bringup import _parser, validate
+    says = ("a shipped policy, trained for another network (the shipped corridor, params/corridor.yaml), "
+            f"not for {city.resolve()}; pass --policy DIR with a policy trained for this net "
+            f"(python -m trainer.train {city.resolve()} --turning static --out DIR)")
+    done = evaluate_cli(str(city), "--controller", "rl", "--seeds", "1", "--duration", "60", cwd=city.parent)
+    assert done.returncode == 2 and says in done.stderr and "Traceback" not in done.stderr, done.stderr
+    with pytest.raises(ValueError, match=re.escape(says)):
+        validate(_parser().parse_args([str(city)]), lambda line: None)
+
+
 def test_maxpressure_beats_the_nets_own_fixed_programs(city):
     att = {c: sum(run_episode(EpisodeSpec(str(city), c, "", s, 0))["att_s"] for s in (0, 1)) / 2
            for c in ("fixed", "maxpressure")}
