@@ -89,16 +89,16 @@ def _intergreen_seen(layout: IntersectionLayout, segments: list[Segment], k: int
     own = not acyclic
     if own and not skipping:
         return layout.intergreen(p, (p + 1) % n, own_program=True), (p + 1) % n
-    ahead = next((s for s in segments[k + 1:] if s.interval == "green"), None)
+    # the intergreen's segments up to the next green (indices, not slices: a day's log is long)
+    j = k + (segments[k].interval == "green")
+    seen = []
+    while j < len(segments) and segments[j].interval != "green":
+        seen.append((segments[j].interval, segments[j].state))
+        j += 1
+    ahead = segments[j] if j < len(segments) else None
     if ahead is not None and ahead.phase_index != p and 0 <= ahead.phase_index < n:
         return layout.intergreen(p, ahead.phase_index, own_program=own), ahead.phase_index
     # cut by the end of the run (or leading nowhere valid): the change whose steps the segments match
-    first = k + (segments[k].interval == "green")
-    seen = []
-    for s in segments[first:]:
-        if s.interval == "green":
-            break
-        seen.append((s.interval, s.state))
     for q in sorted((q for q in range(n) if q != p), key=lambda q: (q - p) % n):
         steps = layout.intergreen(p, q, own_program=own)
         shown = [(st.interval, st.state) for st in steps]
