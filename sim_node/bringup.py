@@ -93,7 +93,7 @@ from rclpy.executors import SingleThreadedExecutor
 from rclpy.signals import SignalHandlerOptions
 
 from msgs_py.names import green_plan_topic, ros_name
-from sim_node.config import ConfigError, load_config, uncontrolled_note
+from sim_node.config import ConfigError, load_config, resolve_policy_dir, uncontrolled_note
 from sim_node.episode import EpisodeSpec, run_info
 from .road_network import Network
 from .bundle import network_bundle
@@ -236,7 +236,7 @@ def validate(args: argparse.Namespace, say) -> RunPlan:
         if not policy.is_dir():
             raise BringupError(f"--policy {policy}: not a directory")
         from tsc_ros.rl_controller import load_policy_for
-        trained = load_policy_for(network, str(policy)).actuation    # refuses a policy of another corridor
+        trained = load_policy_for(network, resolve_policy_dir(policy, cfg)).actuation    # refuses a policy of another net
         policy = policy.resolve()
     actuation = run_actuation(controller, args.actuation, trained)
     bundle = network_bundle(network, args.scenario, args.begin, None, actuation, policy)

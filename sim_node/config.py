@@ -32,7 +32,8 @@ from tsc_ros.baselines import MAXPRESSURE_QUEUES, MaxPressureSpec
 from tsc_ros.errors import ConfigError
 
 PARAMS_DIR = Path(__file__).resolve().parent.parent / "params"
-DEFAULT_POLICY_DIR = PARAMS_DIR / "policies" / "corridor_mappo_scratch"    # the shipped corridor policy
+SHIPPED_POLICIES_DIR = PARAMS_DIR / "policies"
+DEFAULT_POLICY_DIR = SHIPPED_POLICIES_DIR / "corridor_mappo_scratch"    # the shipped corridor policy
 APPROACHES = ("N", "E", "S", "W")
 OPPOSITE = {"N": "S", "S": "N", "E": "W", "W": "E"}     # the approach facing each
 TURNS = ("L", "T", "R")
@@ -369,9 +370,23 @@ class _Section:
         return value
 
 
-def resolve_policy_dir(path: str | Path | None) -> Path:
-    """The policy artifact `path` names (None: the shipped corridor policy)."""
-    return Path(path) if path else DEFAULT_POLICY_DIR
+def resolve_policy_dir(path: str | Path | None, cfg: "CorridorConfig | None" = None) -> Path:
+    """The policy artifact `path` names (None: the shipped corridor policy). With `cfg`, a
+    shipped policy of another network is refused saying whose it is and what to pass (what a
+    brought net meets first when --policy is left out), before the artifact is loaded."""
+    directory = Path(path) if path else DEFAULT_POLICY_DIR
+    if cfg is None or directory.resolve().parent != SHIPPED_POLICIES_DIR.resolve():
+        return directory
+    from tsc_ros.policy import PolicyMismatchError, read_manifest
+    trained_for = read_manifest(directory).get("config_hash")
+    if trained_for != cfg.config_hash:
+        raise PolicyMismatchError(
+            directory, "config_hash", cfg.config_hash, trained_for,
+            f"a shipped policy, trained for another network (the shipped corridor, params/corridor.yaml), "
+            f"not for {cfg.path}; pass --policy DIR with a policy trained for this net "
+            f"(python -m trainer.train {cfg.path}{' --turning static' if cfg.route_demand else ''} --out DIR), "
+            f"or another --controller (manifest config_hash {trained_for!r}, this network's {cfg.config_hash!r})")
+    return directory
 
 
 def resolve_config_path(path: str | Path) -> Path:

@@ -86,7 +86,7 @@ def episode_bundle(episode: Episode) -> Bundle:
     """What the controllers of `episode` are built from: the bundle a controller node of the
     same run reads (sim_node.bundle writes it)."""
     spec = episode.spec
-    policy = resolve_policy_dir(spec.policy) if spec.controller == "rl" else None
+    policy = resolve_policy_dir(spec.policy, episode.network.config) if spec.controller == "rl" else None
     cfg = episode.network.config
     return Bundle(cfg.config_hash, dict(episode.network.layouts), cfg.detectors.range_m, cfg.detectors.presence_m,
                   episode.periods, cfg.maxpressure, tuple(spec.actuation), policy,

@@ -5,17 +5,23 @@ interval, state string, start and end second), either from the state log the sim
 (`SimulationOptions.state_log`, one line per change) or built in memory by tests. Checked:
 
 - every segment's state string is the configured one for its phase and interval;
-- the order: green(p) -> each step of p's intergreen (its layout `transition`: yellow, all-red,
-  a net's own clearance steps; in acyclic mode its `generic_transition`) -> green(next), where
-  next = p + 1 (mod the number of phases) in cyclic mode and any phase in acyclic mode; with
-  local actuation's skip (`skipping`), next is any other phase, and the intergreen towards any
-  but p + 1 is p's `generic_transition`;
+- the order: green(p) -> each step of the intergreen from p to q (`IntersectionLayout.intergreen`,
+  the executor's own rule: p's `transition` towards p + 1 in cyclic mode, yellow, all-red or a
+  net's own clearance steps; else `transition_between(p, q)`) -> green(q), where q = p + 1 (mod
+  the number of phases) in cyclic mode and any other phase in acyclic mode (MaxPressure) and
+  with local actuation's skip (`skipping`);
+- outside a program's own cyclic transition, a movement green in both p and q keeps its green
+  between them (no green -> yellow -> green);
 - every complete green lasts within [gmin, gmax] of its phase;
 - every complete intergreen step lasts exactly its configured length (never shortened).
 
 Segments cut by the start or the end of the run are checked for order and state only.
 
-    python -m sim_node.invariants STATE_LOG --config corridor.yaml [--acyclic int1,int2] [--skipping int1,...]
+    python -m sim_node.invariants STATE_LOG [--config CONFIG] [--acyclic ID,...] [--skipping ID,...]
+
+The state log's header names the run's config and the signals that ran acyclic or skipped
+(`sim_node.simulation.state_log_header`); the options override it (a log without a header:
+corridor.yaml, cyclic).
 """
 from __future__ import annotations
 
@@ -25,7 +31,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterable, Mapping
 
-from tsc_ros.layout import IntersectionLayout
+from tsc_ros.layout import IntersectionLayout, Step
 
 
 @dataclass(frozen=True)
@@ -75,15 +81,54 @@ def read_state_log(path: Path) -> tuple[dict[str, list[Segment]], int]:
     return out, end_s
 
 
+def _intergreen_seen(layout: IntersectionLayout, segments: list[Segment], k: int, acyclic: bool,
+                     skipping: bool) -> tuple[tuple[Step, ...], int | None]:
+    """The intergreen expected after the green of segments[k]'s phase p (or the one segments[k],
+    cut by the start of the run, is a step of) and the phase q it leads to (None: not known)."""
+    p, n = segments[k].phase_index, len(layout.phases)
+    own = not acyclic
+    if own and not skipping:
+        return layout.intergreen(p, (p + 1) % n, own_program=True), (p + 1) % n
+    # the intergreen's segments up to the next green (indices, not slices: a day's log is long)
+    j = k + (segments[k].interval == "green")
+    seen = []
+    while j < len(segments) and segments[j].interval != "green":
+        seen.append((segments[j].interval, segments[j].state))
+        j += 1
+    ahead = segments[j] if j < len(segments) else None
+    if ahead is not None and ahead.phase_index != p and 0 <= ahead.phase_index < n:
+        return layout.intergreen(p, ahead.phase_index, own_program=own), ahead.phase_index
+    # cut by the end of the run (or leading nowhere valid): the change whose steps the segments match
+    for q in sorted((q for q in range(n) if q != p), key=lambda q: (q - p) % n):
+        steps = layout.intergreen(p, q, own_program=own)
+        shown = [(st.interval, st.state) for st in steps]
+        if any(shown[j:j + len(seen)] == seen for j in range(len(shown) - len(seen) + 1)):
+            return steps, None
+    return layout.intergreen(p, (p + 1) % n, own_program=own), None
+
+
+def read_state_log_header(path: Path) -> dict[str, str]:
+    """The `# key: value` lines at the head of a state log (empty for a log without them)."""
+    header = {}
+    with open(path) as log:
+        for line in log:
+            if not line.startswith("#"):
+                break
+            key, colon, value = line[1:].strip().partition(":")
+            if colon:
+                header[key.strip()] = value.strip()
+    return header
+
+
 def check_segments(layout: IntersectionLayout, segments: list[Segment], *, acyclic: bool = False,
                    skipping: bool = False, end_s: int | None = None) -> list[str]:
     """Violations of the invariants, as readable sentences (empty: all hold)."""
     bad: list[str] = []
     n = len(layout.phases)
     end_s = end_s if end_s is not None else (segments[-1].end_s if segments else 0)
-    steps_of = [layout.generic_transition(p) if acyclic else layout.phases[p].transition for p in range(n)]
     step = -1                  # the intergreen step index of the segment (-1: green)
-    steps = ()
+    steps: tuple[Step, ...] = ()
+    target = None              # the phase the intergreen leads to
     for k, seg in enumerate(segments):
         where = f"{layout.id} t={seg.start_s}-{seg.end_s}s phase {seg.phase_index} {seg.interval}"
         if not 0 <= seg.phase_index < n:
@@ -91,15 +136,7 @@ def check_segments(layout: IntersectionLayout, segments: list[Segment], *, acycl
             step = None
             continue
         if seg.interval == "green" or k == 0 or step is None:
-            steps = steps_of[seg.phase_index]
-        if skipping and seg.interval == "green":
-            # the intergreen after this green: towards the next green shown, if it skips
-            ahead = next((s for s in segments[k + 1:] if s.interval == "green"), None)
-            if ahead is not None and ahead.phase_index not in (seg.phase_index, (seg.phase_index + 1) % n):
-                steps = layout.generic_transition(seg.phase_index)
-        elif skipping and (k == 0 or step is None) and not any(
-                (st.interval, st.state) == (seg.interval, seg.state) for st in steps):
-            steps = layout.generic_transition(seg.phase_index)     # cut by the start, within a skip
+            steps, target = _intergreen_seen(layout, segments, k, acyclic, skipping)
         if seg.interval == "green":
             step, want = -1, layout.phases[seg.phase_index].green_state
         else:
@@ -108,6 +145,14 @@ def check_segments(layout: IntersectionLayout, segments: list[Segment], *, acycl
             want = steps[step].state if 0 <= step < len(steps) else None
         if seg.state != want:
             bad.append(f"{where}: state {seg.state} is not the configured {want}")
+            own_change = not acyclic and target == (seg.phase_index + 1) % n
+            if seg.interval != "green" and target is not None and not own_change:
+                stopped = [i for i in layout.continuing_links(seg.phase_index, target) if seg.state[i] not in "Gg"]
+                if stopped:
+                    bad.append(f"{where}: signal link{'s' * (len(stopped) > 1)} {', '.join(map(str, stopped))} "
+                               f"green in phase {seg.phase_index} and in phase {target} after it show "
+                               f"{''.join(seg.state[i] for i in stopped)} between them (a movement green on "
+                               "both sides of a change keeps its green)")
         complete = k > 0 and seg.end_s < end_s
         length = seg.end_s - seg.start_s
         if complete:
@@ -131,8 +176,8 @@ def check_segments(layout: IntersectionLayout, segments: list[Segment], *, acycl
             elif nxt.interval != "green":
                 bad.append(f"{where}: followed by {nxt.interval} (expected green)")
                 step = None
-            elif skipping and nxt.phase_index == seg.phase_index:
-                bad.append(f"{where}: next green is the same phase {nxt.phase_index} (a skip leads to another)")
+            elif (acyclic or skipping) and nxt.phase_index == seg.phase_index:
+                bad.append(f"{where}: next green is the same phase {nxt.phase_index} (a change leads to another)")
             elif not acyclic and not skipping and nxt.phase_index != (seg.phase_index + 1) % n:
                 bad.append(f"{where}: next green is phase {nxt.phase_index}, the cycle says "
                            f"{(seg.phase_index + 1) % n}")
@@ -153,20 +198,35 @@ def check_state_log(path: Path, layouts: Mapping[str, IntersectionLayout],
     return bad
 
 
+def _ids(text: str) -> list[str]:
+    return [i for i in text.split(",") if i]
+
+
 def main(argv=None) -> int:
     from .config import ConfigError, load_config
     from .network import load_network
     ap = argparse.ArgumentParser(prog="python -m sim_node.invariants", description="Check a state log.")
     ap.add_argument("state_log")
-    ap.add_argument("--config", default="corridor.yaml")
-    ap.add_argument("--acyclic", default="", help="comma-separated intersections run acyclic (MaxPressure)")
-    ap.add_argument("--skipping", default="", help="comma-separated intersections run with local actuation's skip")
+    ap.add_argument("--config", help="the run's config (default: the log's header, else corridor.yaml)")
+    ap.add_argument("--acyclic", help="comma-separated intersections run acyclic (MaxPressure); default: the log's header")
+    ap.add_argument("--skipping", help="comma-separated intersections run with local actuation's skip; "
+                                       "default: the log's header")
     args = ap.parse_args(argv)
+    path = Path(args.state_log)
     try:
-        cfg = load_config(args.config)
+        header = read_state_log_header(path)
+        if header.get("signals") == "sumo_actuated":
+            raise ValueError(f"{path}: signals = sumo_actuated: SUMO's own actuated programs ran, "
+                             "the log holds no executed states to check")
+        cfg = load_config(args.config or header.get("config") or "corridor.yaml")
+        logged_hash = header.get("config_hash")
+        if logged_hash is not None and logged_hash != cfg.config_hash:
+            raise ValueError(f"{path}: config_hash = {logged_hash}: the run was of another network than "
+                             f"{cfg.path} (config_hash {cfg.config_hash})")
         network = load_network(cfg)
-        bad = check_state_log(Path(args.state_log), network.layouts, [a for a in args.acyclic.split(",") if a],
-                              [a for a in args.skipping.split(",") if a])
+        acyclic = _ids(args.acyclic if args.acyclic is not None else header.get("acyclic", ""))
+        skipping = _ids(args.skipping if args.skipping is not None else header.get("skipping", ""))
+        bad = check_state_log(path, network.layouts, acyclic, skipping)
     except (ConfigError, ValueError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

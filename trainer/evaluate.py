@@ -152,7 +152,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.controller == "rl":
             # refuse a policy of another corridor (or a broken artifact) before any worker starts
             from tsc_ros.rl_controller import load_policy_for
-            trained = load_policy_for(network, resolve_policy_dir(args.policy)).actuation
+            trained = load_policy_for(network, resolve_policy_dir(args.policy, network.config)).actuation
         actuation = run_actuation(args.controller, args.actuation, trained)
     except (ConfigError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)

@@ -164,7 +164,8 @@ def evaluate_cell(label: str, controller: str, scenario: str, specs: list[Episod
     if controller == "rl":
         from tsc_ros.rl_controller import load_policy_for
         network = load_network(load_config(specs[0].config))
-        trained = {s.policy: load_policy_for(network, resolve_policy_dir(s.policy)).actuation for s in specs}
+        trained = {s.policy: load_policy_for(network, resolve_policy_dir(s.policy, network.config)).actuation
+                   for s in specs}
         specs = [replace(s, actuation=trained[s.policy]) for s in specs]
     result = summarize(controller, scenario, evaluate(specs, workers))
     result["label"] = label
