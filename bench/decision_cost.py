@@ -26,15 +26,15 @@ from collections.abc import Mapping
 import numpy as np
 
 from msgs_py.ros_codec import deserialize_detector_frame, serialize_detector_frame, serialize_green_plan
+from sim_node.closed_loop import run_closed_loop
 from sim_node.config import load_config, resolve_policy_dir
 from sim_node.episode import EpisodeSpec, prepare_episode
+from sim_node.episode import episode_controllers
 from sim_node.network import load_network
 from sim_node.simulation import Simulation
-from tsc_ros.plans import run_actuation
-from sim_node.episode import episode_controllers
-from sim_node.closed_loop import run_closed_loop
 from tsc_ros.decision import watched
-from tsc_ros.rl_controller import load_policy_for
+from tsc_ros.plans import run_actuation
+from tsc_ros.rl_decision import load_policy_for
 
 
 def decisions_of(config: str, kind: str, duration_s: int) -> tuple[dict, list]:

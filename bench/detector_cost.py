@@ -53,10 +53,10 @@ from pathlib import Path
 
 import libsumo
 
+from sim_node.closed_loop import run_closed_loop
 from sim_node.demand import write_routes
 from sim_node.network import SUMO_BIN
 from sim_node.simulation import Simulation, SimulationOptions, _stretch, _stretch_ids, write_detectors
-from sim_node.closed_loop import run_closed_loop
 from tsc_ros.decision import make_controller
 
 from sim_speed import scenario_bench, static_programs    # bench/ is on sys.path

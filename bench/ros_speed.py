@@ -46,11 +46,11 @@ import time
 from pathlib import Path
 
 from sim_node.config import load_config
-from tsc_ros.latency import STAGES, decision_stages, slowest_decision, stage_summary
 from sim_node.metrics import METRIC_KEYS
 from sim_node.network import load_network
-from tsc_ros.plans import NODE_CONTROLLERS, run_actuation
 from trainer.evaluate import EpisodeSpec, run_episode
+from tsc_ros.latency import STAGES, decision_stages, slowest_decision, stage_summary
+from tsc_ros.plans import NODE_CONTROLLERS, run_actuation
 
 from stepclock import StepClock, shared_step_ratio    # bench/ is on sys.path
 
@@ -127,7 +127,7 @@ def main(argv: list[str] | None = None) -> int:
     actuation = ()
     if args.controller == "rl":    # the shipped policy unless --policy; it runs with its training's actuation
         from sim_node.config import DEFAULT_POLICY_DIR
-        from tsc_ros.rl_controller import load_policy_for
+        from tsc_ros.rl_decision import load_policy_for
         args.policy = args.policy or str(DEFAULT_POLICY_DIR)
         actuation = run_actuation("rl", None, load_policy_for(network, args.policy).actuation)
     spec = EpisodeSpec(str(cfg.path), args.controller, args.scenario, args.seed, args.duration, policy=args.policy,

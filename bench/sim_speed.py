@@ -24,12 +24,12 @@ from pathlib import Path
 
 import libsumo
 
+from sim_node.closed_loop import run_closed_loop
 from sim_node.config import load_config
 from sim_node.demand import scenario_demand, write_routes
+from sim_node.fixed_time import start_plan
 from sim_node.network import SUMO_BIN, load_network
 from sim_node.simulation import Simulation, SimulationOptions, write_detectors
-from sim_node.fixed_time import start_plan
-from sim_node.closed_loop import run_closed_loop
 from tsc_ros.decision import make_controller
 
 

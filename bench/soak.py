@@ -38,11 +38,11 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from sim_node.bringup import descendants
 from sim_node.config import ConfigError, load_config
 from sim_node.invariants import check_state_log
 from sim_node.network import load_network
 from tsc_ros.plans import ACYCLIC_CONTROLLERS, NODE_CONTROLLERS
-from sim_node.bringup import descendants
 from tsc_ros.ros_environment import ros_environment
 
 REPOSITORY = Path(__file__).resolve().parent.parent

@@ -48,12 +48,12 @@ import numpy as np
 import torch
 
 from sim_node.config import load_config
-from tsc_ros.plans import parse_actuation
 from trainer.cluster import BACKENDS, ray_session
-from trainer.env import ACTION_MASKS, CRITIC_STATES, REWARDS, CorridorEnv, EnvConfig
+from trainer.env import ACTION_MASKS, CRITIC_STATES, REWARDS, NetworkEnv, EnvConfig
 from trainer.evaluate import EpisodeSpec, run_episode
 from trainer.mappo import PPOConfig, build_models
 from trainer.train import _worker_rollout, episode_seed, rollout_pool, run_rollout, set_keep_prior
+from tsc_ros.plans import parse_actuation
 
 from stepclock import StepClock, shared_step_ratio    # bench/ is on sys.path
 
@@ -150,7 +150,7 @@ def main() -> None:
                            turning="static" if same else "randomized", duration_s=args.duration, reward=args.reward,
                            critic_state=args.critic_state, action_mask=args.action_mask,
                            actuation=parse_actuation(args.actuation, "--actuation"))
-    env = CorridorEnv(env_config)
+    env = NetworkEnv(env_config)
     ppo = PPOConfig(algo=args.algo)
     actor, critic, _ = build_models(ppo, env.spec.obs_dim, env.state_dim + int(args.critic_time),
                                     len(env.possible_agents), len(env.deltas_s))

@@ -271,7 +271,7 @@ class RunWriter:
                        self._codec.serialize_green_plan(plan), self._ns(plan.stamp_s))
 
     def metrics(self, metrics) -> None:
-        self.bag.write(self._codec.METRICS_TOPIC, serialize_message(self._codec.encode_corridor_metrics(metrics)),
+        self.bag.write(self._codec.METRICS_TOPIC, serialize_message(self._codec.encode_network_metrics(metrics)),
                        self._ns(metrics.stamp_s))
 
     def close(self) -> None:

@@ -125,8 +125,8 @@ class GreenPlan:
 
 
 @dataclass(frozen=True)
-class CorridorMetrics:
-    """Running corridor-wide figures the sim node publishes (see sim_node.metrics)."""
+class NetworkMetrics:
+    """Running network-wide figures the sim node publishes (see sim_node.metrics)."""
 
     stamp_s: float
     values: dict[str, float] = field(default_factory=dict)

@@ -4,9 +4,9 @@ Every topic of the stack carries a stock ``diagnostic_msgs/msg/DiagnosticArray``
 install can ``ros2 topic echo`` it without our package, and a traffic engineer can read it:
 
 * ``header.stamp``: the simulated time of the message (builtin_interfaces/Time, rounded to the
-  nanosecond); ``header.frame_id``: the intersection id (``corridor`` for corridor metrics).
+  nanosecond); ``header.frame_id``: the intersection id (``network`` for the network's metrics).
 * exactly one ``DiagnosticStatus``: ``level`` OK, ``name`` says what the message is
-  (``detectors``, ``green_plan``, ``corridor_metrics``), ``message`` a one-line summary for
+  (``detectors``, ``green_plan``, ``network_metrics``), ``message`` a one-line summary for
   people, ``hardware_id`` the intersection id again.
 * ``values``: ``KeyValue`` pairs, a readable key next to each number. Floats are written with
   ``repr()`` so they read back bit for bit; integers in decimal; booleans ``true``/``false``.
@@ -33,7 +33,7 @@ Keys, in order:
 
     stamp_s, decision_id, phase, green_s, delta_s, controller
 
-``/corridor/metrics`` (CorridorMetrics), status ``corridor_metrics``::
+``/network/metrics`` (NetworkMetrics), status ``network_metrics``::
 
     stamp_s, then one key per metric name
 
@@ -63,7 +63,7 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rclpy.duration import Duration
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, LivelinessPolicy, QoSProfile, ReliabilityPolicy
 
-from msgs_py.messages import CorridorMetrics, DetectorFrame, GreenPlan, MessageError
+from msgs_py.messages import NetworkMetrics, DetectorFrame, GreenPlan, MessageError
 from msgs_py.names import detectors_topic, green_plan_topic  # noqa: F401  (re-exported)
 from msgs_py.ros_cdr import CdrError, cdr_key, read_diagnostic_array, read_single_status, write_diagnostic_array
 
@@ -75,8 +75,8 @@ MESSAGE_TYPE = DiagnosticArray
 """The ROS type of every topic named here but /clock."""
 MESSAGE_TYPE_NAME = "diagnostic_msgs/msg/DiagnosticArray"
 
-METRICS_TOPIC = "/corridor/metrics"
-CORRIDOR_FRAME_ID = "corridor"
+METRICS_TOPIC = "/network/metrics"
+NETWORK_FRAME_ID = "network"
 
 # Reliable, because the sim node and the controllers run in lockstep: a lost detector frame is a
 # decision request nobody answers and a lost plan is a missed decision (the executor falls back to
@@ -122,7 +122,7 @@ def run_topics(intersections: Sequence[str], metrics: bool = True,
                diagnostics: bool = False) -> list[tuple[str, str, QoSProfile]]:
     """Every topic of a run of `intersections`, as (topic, type name, the publisher's QoS), in
     the order a recorder registers them: /clock, then per intersection detectors and green_plan,
-    then /corridor/metrics (when `metrics`) and /diagnostics (when `diagnostics`)."""
+    then /network/metrics (when `metrics`) and /diagnostics (when `diagnostics`)."""
     topics = [(CLOCK_TOPIC, CLOCK_TYPE, CLOCK_QOS)]
     for ident in intersections:
         topics += [(detectors_topic(ident), MESSAGE_TYPE_NAME, DETECTOR_QOS),
@@ -582,26 +582,26 @@ def decode_green_plan(msg: DiagnosticArray) -> GreenPlan:
 
 
 # ---------------------------------------------------------------------------------------------
-# CorridorMetrics
+# NetworkMetrics
 # ---------------------------------------------------------------------------------------------
 
-METRICS_STATUS = "corridor_metrics"
+METRICS_STATUS = "network_metrics"
 
 
-def encode_corridor_metrics(metrics: CorridorMetrics) -> DiagnosticArray:
-    """CorridorMetrics as a DiagnosticArray: stamp_s, then one key per metric name."""
+def encode_network_metrics(metrics: NetworkMetrics) -> DiagnosticArray:
+    """NetworkMetrics as a DiagnosticArray: stamp_s, then one key per metric name."""
     values = [KeyValue(key="stamp_s", value=_float_text(metrics.stamp_s, "stamp_s"))]
     for name, value in metrics.values.items():
         if not name or name == "stamp_s":
-            raise MessageError(f"CorridorMetrics: metric name {name!r} is empty or reserved")
+            raise MessageError(f"NetworkMetrics: metric name {name!r} is empty or reserved")
         values.append(KeyValue(key=name, value=_float_text(value, name)))
-    summary = f"{len(metrics.values)} corridor figures at {metrics.stamp_s:g} s"
-    return _array(CORRIDOR_FRAME_ID, float(metrics.stamp_s), METRICS_STATUS, summary, values)
+    summary = f"{len(metrics.values)} network figures at {metrics.stamp_s:g} s"
+    return _array(NETWORK_FRAME_ID, float(metrics.stamp_s), METRICS_STATUS, summary, values)
 
 
-def decode_corridor_metrics(msg: DiagnosticArray) -> CorridorMetrics:
-    """The CorridorMetrics `encode_corridor_metrics` made `msg` from; MessageError if malformed."""
-    what = "corridor_metrics"
+def decode_network_metrics(msg: DiagnosticArray) -> NetworkMetrics:
+    """The NetworkMetrics `encode_network_metrics` made `msg` from; MessageError if malformed."""
+    what = "network_metrics"
     stamp_text: str | None = None
     figures: dict[str, float] = {}
     for pair in _single_status(msg, METRICS_STATUS):
@@ -618,7 +618,7 @@ def decode_corridor_metrics(msg: DiagnosticArray) -> CorridorMetrics:
             figures[key] = _parse_float(pair.value, key, what)
     if stamp_text is None:
         raise MessageError(f"{what}: missing key(s) stamp_s")
-    return CorridorMetrics(stamp_s=_parse_float(stamp_text, "stamp_s", what), values=figures)
+    return NetworkMetrics(stamp_s=_parse_float(stamp_text, "stamp_s", what), values=figures)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -94,19 +94,20 @@ from rclpy.signals import SignalHandlerOptions
 
 from msgs_py.names import green_plan_topic, ros_name
 from sim_node.config import ConfigError, load_config, resolve_policy_dir, uncontrolled_note
+from sim_node.config import DEFAULT_POLICY_DIR as DEFAULT_POLICY
 from sim_node.episode import EpisodeSpec, run_info
-from .road_network import Network
-from .bundle import network_bundle
 from sim_node.metrics import format_hours, format_table
 from sim_node.network import load_network
-from .parameters import FRAMES, MODES, SIM_PARAMETERS, format_reads
-from tsc_ros.parameters import param
-from tsc_ros.ros_teardown import close_node
-from tsc_ros.plans import NODE_CONTROLLERS, run_actuation
-from tsc_ros.lifecycle import ManagedNode
-from sim_node.config import DEFAULT_POLICY_DIR as DEFAULT_POLICY
 from tsc_ros.bundle import Bundle, build_controllers, write_bundle
+from tsc_ros.lifecycle import ManagedNode
+from tsc_ros.parameters import param
+from tsc_ros.plans import NODE_CONTROLLERS, run_actuation
 from tsc_ros.ros_environment import RosEnvironmentError, apply_ros_environment, ros_environment
+from tsc_ros.ros_teardown import close_node
+
+from .bundle import network_bundle
+from .parameters import FRAMES, MODES, SIM_PARAMETERS, format_reads
+from .road_network import Network
 MAX_RESTARTS = 3
 MAX_CONTROLLER_PROCESSES = 32     # by default (--controllers-per-process unset): see the docstring
 # The shutdown transition asked, no answer yet: SIGINT (the node runs the same transition itself).
@@ -157,7 +158,7 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--handshake-timeout", type=float, default=60.0, metavar="S",
                     help="wall seconds the sim node waits for every controller before stepping")
     ap.add_argument("--metrics-period", type=int, default=param(SIM_PARAMETERS, "metrics_period_s").default, metavar="S",
-                    help="simulated seconds between /corridor/metrics messages (0: off)")
+                    help="simulated seconds between /network/metrics messages (0: off)")
     ap.add_argument("--figures-period", type=int, default=3600, metavar="S",
                     help="simulated s per row of the report's ros_per_period (decisions, misses, latency; default 3600)")
     ap.add_argument("--state-log", default=None, metavar="PATH", help="executed signal states, one line per change")
@@ -235,7 +236,7 @@ def validate(args: argparse.Namespace, say) -> RunPlan:
             policy = DEFAULT_POLICY
         if not policy.is_dir():
             raise BringupError(f"--policy {policy}: not a directory")
-        from tsc_ros.rl_controller import load_policy_for
+        from tsc_ros.rl_decision import load_policy_for
         trained = load_policy_for(network, resolve_policy_dir(policy, cfg)).actuation    # refuses a policy of another net
         policy = policy.resolve()
     actuation = run_actuation(controller, args.actuation, trained)

@@ -19,7 +19,7 @@ from pathlib import Path
 
 from tsc_ros.bundle import Bundle, write_bundle
 from tsc_ros.plans import run_actuation
-from tsc_ros.rl_controller import load_policy_for
+from tsc_ros.rl_decision import load_policy_for
 
 from .config import load_config
 from .fixed_time import time_of_day_plans

@@ -10,7 +10,7 @@ Two kinds of network share one schema (`network.kind`):
 - `sumo`: the user's own `.net.xml` plus route files (or a `.sumocfg` naming them and the
   simulated window); phases come from the net's TLS programs, and every traffic light of the net
   whose program has 2 or more green phases is an intersection unless `intersections` lists some
-  (the others run their own programs: `CorridorConfig.uncontrolled`).
+  (the others run their own programs: `NetworkConfig.uncontrolled`).
 
 A route-file net needs no `demand:` block: its one scenario, `routes`, is the window
 `simulation.begin_s`..`end_s` (or the `.sumocfg`'s) of the user's own traffic.
@@ -223,7 +223,7 @@ class SimulationSpec:
 
 
 @dataclass(frozen=True)
-class CorridorConfig:
+class NetworkConfig:
     path: Path
     name: str
     network: GeneratedNetwork | SumoNetwork | GridNetwork
@@ -370,7 +370,7 @@ class _Section:
         return value
 
 
-def resolve_policy_dir(path: str | Path | None, cfg: "CorridorConfig | None" = None) -> Path:
+def resolve_policy_dir(path: str | Path | None, cfg: "NetworkConfig | None" = None) -> Path:
     """The policy artifact `path` names (None: the shipped corridor policy). With `cfg`, a
     shipped policy of another network is refused saying whose it is and what to pass (what a
     brought net meets first when --policy is left out), before the artifact is loaded."""
@@ -399,7 +399,7 @@ def resolve_config_path(path: str | Path) -> Path:
     raise ConfigError(f"{path}: no such file (nor in {PARAMS_DIR})")
 
 
-def load_config(path: str | Path) -> CorridorConfig:
+def load_config(path: str | Path) -> NetworkConfig:
     path = resolve_config_path(path)
     text = path.read_text()
     try:
@@ -441,7 +441,7 @@ def load_config(path: str | Path) -> CorridorConfig:
             structure.update(repr([program for _, program in network.additional_programs]).encode())
     if not isinstance(network, GeneratedNetwork) and signal_given:
         structure.update(b"signal: configured intergreens")
-    return CorridorConfig(path, name, network, intersections, signal, detectors, demand, fixed, sim,
+    return NetworkConfig(path, name, network, intersections, signal, detectors, demand, fixed, sim,
                           reward, maxpressure, structure.hexdigest()[:16], hashlib.sha256(text.encode()).hexdigest()[:16],
                           signal_given, uncontrolled)
 
@@ -677,9 +677,9 @@ def net_signals(network: SumoNetwork) -> tuple[dict[str, list[tuple[str, float]]
     return programs, vehicle
 
 
-def uncontrolled_note(cfg: "CorridorConfig") -> str | None:
+def uncontrolled_note(cfg: "NetworkConfig") -> str | None:
     """The line the command-line tools print when the net has traffic lights that are not
-    intersections (`CorridorConfig.uncontrolled`), else None."""
+    intersections (`NetworkConfig.uncontrolled`), else None."""
     if not cfg.uncontrolled:
         return None
     shown = ", ".join(cfg.uncontrolled[:12]) + (f", ... ({len(cfg.uncontrolled)} in all)"
@@ -714,7 +714,7 @@ def _read_phase(s: _Section, default_gmin: int, default_gmax: int) -> PhaseSpec:
 
 def _read_intersections(top: _Section, network) -> tuple[tuple[IntersectionSpec, ...], tuple[str, ...]]:
     """The intersections, and the traffic lights of a user's net that are not among them when
-    the config lists none (`CorridorConfig.uncontrolled`)."""
+    the config lists none (`NetworkConfig.uncontrolled`)."""
     plans_section = top.sub("phase_plans")
     plans_raw = plans_section.raw
     plans_section.used.update(plans_raw)

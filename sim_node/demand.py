@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .config import ConfigError, CorridorConfig, ScenarioSpec
+from .config import ConfigError, NetworkConfig, ScenarioSpec
 from .road_network import Network
 
 Movement = tuple[str, str, str]          # (intersection, approach, turn)
@@ -91,7 +91,7 @@ def window_rates(profile: tuple[float, ...], begin_s: int, duration_s: int) -> n
     return profile_rate_vph(profile, (starts + ends) / 2.0)
 
 
-def base_turning_ratios(cfg: CorridorConfig, network: Network) -> TurningRatios:
+def base_turning_ratios(cfg: NetworkConfig, network: Network) -> TurningRatios:
     """The configured ratio of every movement that exists, renormalised per approach over the
     turns the approach really has (a listed turn that does not exist is a config error)."""
     out: TurningRatios = {}
@@ -131,7 +131,7 @@ def randomize_turning_ratios(ratios: TurningRatios, delta: float, rng: np.random
     return {m: (v / totals[m[:2]] if totals[m[:2]] > 0 else ratios[m]) for m, v in scaled.items()}
 
 
-def scenario_demand(cfg: CorridorConfig, network: Network, scenario: str, *, duration_s: int | None = 3600,
+def scenario_demand(cfg: NetworkConfig, network: Network, scenario: str, *, duration_s: int | None = 3600,
                     volume_scale: float = 1.0, turning_noise: float = 0.0, seed: int = 0,
                     begin: str | int | None = None) -> Demand:
     """The demand of one episode: the scenario hour's entry flows (a window of the profile: its

@@ -12,8 +12,7 @@ from pathlib import Path
 
 import libsumo
 
-from msgs_py.messages import CorridorMetrics
-
+from msgs_py.messages import NetworkMetrics
 from tsc_ros.bundle import Bundle, build_controllers
 from tsc_ros.decision import Controller
 from tsc_ros.executor import check_actuation
@@ -117,12 +116,12 @@ def episode_metrics(sim: Simulation, episode: Episode) -> dict:
     return metrics
 
 
-def running_metrics(sim: Simulation, arrived: int) -> CorridorMetrics:
-    """The running corridor figures at `sim`'s current second (what /corridor/metrics carries):
+def running_metrics(sim: Simulation, arrived: int) -> NetworkMetrics:
+    """The running corridor figures at `sim`'s current second (what /network/metrics carries):
     `arrived` (vehicles arrived so far, summed by the caller from getArrivedNumber after each
     step), running, backlog (due to depart but not inserted), decisions and missed_decisions."""
     executors = sim.executors.values()
-    return CorridorMetrics(sim.now_s, {
+    return NetworkMetrics(sim.now_s, {
         "arrived": float(arrived), "running": float(libsumo.vehicle.getIDCount()),
         "backlog": float(len(libsumo.simulation.getPendingVehicles())),
         "decisions": float(sum(e.decisions for e in executors)),

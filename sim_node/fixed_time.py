@@ -27,14 +27,14 @@ from tsc_ros.executor import SignalStart
 from tsc_ros.layout import IntersectionLayout
 from tsc_ros.plans import FixedTimePlan, PlanPeriod
 
-from .config import CorridorConfig, FixedTimeSpec
+from .config import NetworkConfig, FixedTimeSpec
 from .demand import base_turning_ratios, enumerate_routes
 from .road_network import Network
 
 def expected_link_flows(network: Network, scenario: str, total_vph: float | None = None) -> dict[tuple[str, int], float]:
     """Expected veh/h on every (intersection, link index) for the scenario's configured ratios
     (`total_vph`: that entering volume instead of the scenario hour's)."""
-    cfg: CorridorConfig = network.config
+    cfg: NetworkConfig = network.config
     spec = cfg.demand.scenarios[scenario]
     total = total_vph if total_vph is not None else (
         cfg.demand.profile_vph[spec.hour] if cfg.demand.profile_vph and spec.hour is not None else 0.0)

@@ -34,6 +34,9 @@ from typing import Iterable, Mapping
 from tsc_ros.layout import IntersectionLayout, Step
 
 
+STATE_LOG_COLUMNS = "# t_s intersection phase_index interval green_s state"   # after the header's lines
+
+
 @dataclass(frozen=True)
 class Segment:
     phase_index: int

@@ -21,9 +21,10 @@ from pathlib import Path
 import sumo
 import sumolib
 
-from .config import (APPROACHES, OPPOSITE, ConfigError, CorridorConfig, GeneratedNetwork, GridNetwork,
-                     IntersectionSpec, PhaseSpec, SumoNetwork, green_links, program_green_steps, program_state)
 from tsc_ros.layout import IntersectionLayout, Link, PhaseLayout, Step, standard_transition
+
+from .config import (APPROACHES, OPPOSITE, ConfigError, NetworkConfig, GeneratedNetwork, GridNetwork,
+                     IntersectionSpec, PhaseSpec, SumoNetwork, green_links, program_green_steps, program_state)
 from .road_network import Network, cache_root, description_path, write_network
 
 SUMO_BIN = Path(sumo.SUMO_HOME) / "bin"
@@ -32,7 +33,7 @@ SUMO_BIN = Path(sumo.SUMO_HOME) / "bin"
 # --------------------------------------------------------------------------------------------
 # building a generated arterial
 # --------------------------------------------------------------------------------------------
-def _generated_xml(cfg: CorridorConfig) -> dict[str, str]:
+def _generated_xml(cfg: NetworkConfig) -> dict[str, str]:
     """Plain-XML netconvert inputs of the arterial: nodes, edges and lane connections."""
     net: GeneratedNetwork = cfg.network
     inters = cfg.intersections
@@ -84,7 +85,7 @@ def _generated_xml(cfg: CorridorConfig) -> dict[str, str]:
             "connections.con.xml": wrap("connections", conns)}
 
 
-def _run_cached(kind: str, inputs: dict[str, str], command: list[str], cfg: CorridorConfig) -> Path:
+def _run_cached(kind: str, inputs: dict[str, str], command: list[str], cfg: NetworkConfig) -> Path:
     """Run a SUMO network tool once per distinct input, in a cache folder named by its hash."""
     digest = hashlib.sha256(_sumo_version().encode() + " ".join(command).encode())
     for name in sorted(inputs):
@@ -112,7 +113,7 @@ def _run_cached(kind: str, inputs: dict[str, str], command: list[str], cfg: Corr
     return net_file
 
 
-def build_grid_net(cfg: CorridorConfig) -> Path:
+def build_grid_net(cfg: NetworkConfig) -> Path:
     g: GridNetwork = cfg.network
     command = [str(SUMO_BIN / "netgenerate"), "--grid", "--grid.x-number", str(g.cols),
                "--grid.y-number", str(g.rows), "--grid.length", str(g.spacing_m),
@@ -127,7 +128,7 @@ def _sumo_version() -> str:
     return sumo.__version__ if hasattr(sumo, "__version__") else "unknown"
 
 
-def build_generated_net(cfg: CorridorConfig) -> Path:
+def build_generated_net(cfg: NetworkConfig) -> Path:
     """netconvert the arterial, once per distinct input: the result is cached by content hash."""
     command = [str(SUMO_BIN / "netconvert"), "--node-files", "nodes.nod.xml",
                "--edge-files", "edges.edg.xml", "--connection-files", "connections.con.xml",
@@ -183,7 +184,7 @@ def _state_from_movements(links: tuple[Link, ...], phase: PhaseSpec) -> str:
     return "".join(state)
 
 
-def _program_phases(net, tls_id: str, spec: IntersectionSpec, cfg: CorridorConfig, vehicle: set[int]
+def _program_phases(net, tls_id: str, spec: IntersectionSpec, cfg: NetworkConfig, vehicle: set[int]
                     ) -> tuple[list[tuple[str, PhaseSpec, tuple[Step, ...]]], int]:
     """The green phases of the net's own program (`vehicle`: the signal indices of its vehicle
     links), in order, each with the intergreen that
@@ -313,7 +314,7 @@ def _detector_stretch(net, lane_id: str, range_m: float, signalized: set[str],
     return tuple(pieces)
 
 
-def _add_programs(net, tls_ids: set[str], cfg: CorridorConfig) -> None:
+def _add_programs(net, tls_ids: set[str], cfg: NetworkConfig) -> None:
     """The traffic-light programs of the config's additional files added to the net's, each
     after the net's own (SUMO runs the last program loaded, and loads additional files after
     the net)."""
@@ -329,7 +330,7 @@ def _add_programs(net, tls_ids: set[str], cfg: CorridorConfig) -> None:
         tls.addProgram(made)
 
 
-def load_network(cfg: CorridorConfig) -> Network:
+def load_network(cfg: NetworkConfig) -> Network:
     """Build (or find in cache) the net and read one layout per configured intersection."""
     if isinstance(cfg.network, SumoNetwork):
         net_file = cfg.network.net_file
@@ -403,7 +404,7 @@ def load_network(cfg: CorridorConfig) -> Network:
     return network
 
 
-def _sources(cfg: CorridorConfig, net) -> dict[str, str]:
+def _sources(cfg: NetworkConfig, net) -> dict[str, str]:
     """Entry point name -> the edge vehicles enter on."""
     if isinstance(cfg.network, GeneratedNetwork):
         first, last = cfg.intersections[0].id, cfg.intersections[-1].id

@@ -47,7 +47,7 @@ plan whose green lies outside [gmin, gmax] (cyclic intersections) is clipped by 
 (counted in the report's per-seed ``clipped_plans``) and logged once per intersection as
 ``plan clipped``.
 
-/corridor/metrics carries running counts every `metrics_period_s` simulated seconds (0: never):
+/network/metrics carries running counts every `metrics_period_s` simulated seconds (0: never):
 arrived (cumulative), running, backlog (vehicles due to depart but not yet inserted), decisions
 and missed_decisions so far. The counts are read from libsumo, which the Simulation in this
 process owns; the node only reads them.
@@ -111,18 +111,18 @@ from rosgraph_msgs.msg import Clock as ClockMsg
 from msgs_py.messages import MessageError
 from msgs_py.ros_codec import (CLOCK_QOS, CLOCK_TOPIC, DETECTOR_QOS, DIAGNOSTICS_QOS, DIAGNOSTICS_TOPIC, METRICS_QOS, METRICS_TOPIC,
                                PLAN_INBOX_QOS, deserialize_green_plan, encode_health,
-                               detectors_topic, encode_corridor_metrics, serialize_detector_frame,
+                               detectors_topic, encode_network_metrics, serialize_detector_frame,
                                green_plan_topic, seconds_to_stamp)
 from sim_node.config import ConfigError, clock_text, load_config
-from sim_node.simulation import Frames, Simulation, SumoRefused
 from sim_node.episode import Episode, EpisodeSpec, episode_metrics, prepare_episode, running_metrics
-from tsc_ros.latency import SIM_COLUMNS, log_line, open_timing_log
 from sim_node.metrics import summarize
 from sim_node.parameters import SIM_PARAMETERS, parse_reads, reads_by_intersection
+from sim_node.simulation import Frames, Simulation, SumoRefused
+from sim_node.threads import EVENT_THREAD_PREFIX, move_threads, other_cpus
+from tsc_ros.latency import SIM_COLUMNS, log_line, open_timing_log
+from tsc_ros.plans import parse_actuation
 from tsc_ros.ros_params import add_live_callback, declare
 from tsc_ros.ros_teardown import close_node
-from sim_node.threads import EVENT_THREAD_PREFIX, move_threads, other_cpus
-from tsc_ros.plans import parse_actuation
 
 _HANDSHAKE_POLL_S = 0.02
 HEALTH_PERIOD_S = 1.0      # wall s between /diagnostics messages
@@ -336,7 +336,7 @@ class SimNode(Node):
         text = (f"{self.settings.mode}, t = {self.sim.now_s:g} s, {missed} missed decisions" if self.sim else
                 f"handshake: waiting for the controllers ({'; '.join(self._waiting_for)})" if self._waiting_for else
                 f"{self.settings.mode}, not started")
-        statuses = [("OK", "sim_node", "corridor", text,
+        statuses = [("OK", "sim_node", "network", text,
                      (("mode", self.settings.mode), ("stamp_s", float(self.sim.now_s if self.sim else 0.0)),
                       ("missed_decisions", missed), ("plan_timeouts", self.plan_timeouts),
                       ("rejected_plans", sum(self.rejections.values())),
@@ -395,7 +395,7 @@ class SimNode(Node):
             self._detector_pubs[ident].publish(data)
 
     def _publish_metrics(self) -> None:
-        self._metrics_pub.publish(encode_corridor_metrics(running_metrics(self.sim, self._arrived)))
+        self._metrics_pub.publish(encode_network_metrics(running_metrics(self.sim, self._arrived)))
 
     # -- the run ---------------------------------------------------------------------------
     def wait_for_controllers(self, executor) -> list[str]:

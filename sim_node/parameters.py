@@ -40,7 +40,7 @@ SIM_PARAMETERS = (
           lo=0.0, lo_open=True),
     Param("settle_s", 0.25, "wall s the node spins after the handshake before the first second, so the "
                             "new DDS streams finish their start-up (0: none)", lo=0.0),
-    Param("metrics_period_s", 10, "simulated s between /corridor/metrics messages (0: off)", lo=0, live=True),
+    Param("metrics_period_s", 10, "simulated s between /network/metrics messages (0: off)", lo=0, live=True),
     Param("report", "", "JSON report written at the end ('': none)"),
     Param("figures_period_s", 3600, "simulated s per row of the report's ros_per_period and per "
                                     "'period done' log line", lo=1),

@@ -48,6 +48,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 from matplotlib.patches import Patch  # noqa: E402
 
 from sim_node.config import OPPOSITE  # noqa: E402
+from sim_node.invariants import STATE_LOG_COLUMNS  # noqa: E402
 
 COLORS = {"green": "#2ca02c", "yellow": "#f2c200", "all_red": "#d62728", "red": "#d62728"}
 LABELS = {"green": "green", "yellow": "yellow", "all_red": "all-red", "red": "red"}
@@ -393,12 +394,12 @@ def _window(text: str | None, end_s: float) -> tuple[float, float]:
 def _kind(path: Path) -> str:
     if not path.is_file():
         raise PlotError(f"{path}: no such file")
-    head = path.open("rb").read(64)
+    head = path.open("rb").read(4096)
     if head.startswith(b"\x89MCAP"):
         return "bag"
     if head.lstrip().startswith(b"{"):
         return "report"
-    if head.startswith(b"# t_s intersection"):
+    if head.startswith(b"# ") and STATE_LOG_COLUMNS.encode() in head:
         return "state_log"
     raise PlotError(f"{path}: neither an MCAP bag, a JSON report nor a state log")
 

@@ -4,7 +4,7 @@
         [-p metrics:=true] [-p use_sim_time:=true]
 
 Bringup starts it for ``--record RUN.mcap``. It subscribes to /clock, /<id>/detectors and
-/<id>/green_plan of every intersection of the config, /corridor/metrics (parameter `metrics`)
+/<id>/green_plan of every intersection of the config, /network/metrics (parameter `metrics`)
 and /diagnostics, takes each message as its serialized bytes (raw subscriptions: nothing is
 decoded or re-encoded) and writes it to the bag, logged at the simulated time it is about: the
 header stamp of a detector frame, plan or metrics message, the time a /clock message carries, and
@@ -55,7 +55,7 @@ from tsc_ros.ros_teardown import close_node
 PARAMETERS = (
     Param("config", "corridor.yaml", "corridor YAML: which intersections' topics to record"),
     Param("output", "", "the MCAP bag to write"),
-    Param("metrics", True, "record /corridor/metrics (the sim node publishes it when metrics_period_s > 0)"),
+    Param("metrics", True, "record /network/metrics (the sim node publishes it when metrics_period_s > 0)"),
     Param("run_info", "", "JSON object stored in the bag's metadata record tsc_ros (config, scenario, ...)"),
     Param("drain_s", 0.5, "at the end: wall s without a message after which the bag is closed",
           lo=0.0, lo_open=True),

@@ -16,7 +16,7 @@ from typing import Any
 
 from tsc_ros.layout import IntersectionLayout, layout_data, layout_from_data
 
-from .config import ConfigError, CorridorConfig
+from .config import ConfigError, NetworkConfig
 
 DESCRIPTION_FORMAT = 2
 
@@ -33,7 +33,7 @@ class Network:
     layouts: dict[str, IntersectionLayout]
     sources: dict[str, str]            # entry point name -> edge id where vehicles enter
     successors: dict[str, tuple[str, ...]]   # edge -> edges a vehicle may take next (no U-turns)
-    config: CorridorConfig
+    config: NetworkConfig
     # the reward's reference speed (tsc_ros.observation.reward): the configured arterial speed of a
     # generated corridor, otherwise the highest speed limit of a controlled incoming lane
     speed_limit_mps: float
@@ -89,13 +89,13 @@ def write_network(network: Network, path: str | Path) -> Path:
     return path
 
 
-def description_path(cfg: CorridorConfig) -> Path:
+def description_path(cfg: NetworkConfig) -> Path:
     """Where `sim_node.network.load_network` files the description of `cfg` (by the hashes of
     the config's text and of its structure, which covers a user's net file)."""
     return cache_root() / "layouts" / f"{cfg.text_hash}-{cfg.config_hash}.json"
 
 
-def cached_network(cfg: CorridorConfig) -> Network:
+def cached_network(cfg: NetworkConfig) -> Network:
     """The description of `cfg` that the last network build on this machine wrote."""
     path = description_path(cfg)
     if not path.exists():
@@ -105,7 +105,7 @@ def cached_network(cfg: CorridorConfig) -> Network:
     return read_network(path, cfg)
 
 
-def read_network(path: str | Path, cfg: CorridorConfig) -> Network:
+def read_network(path: str | Path, cfg: NetworkConfig) -> Network:
     """The network of `cfg` from the description at `path`; refuses one of another config or a
     malformed one with the file, the key and the value."""
     path = Path(path)

@@ -31,13 +31,14 @@ from typing import NamedTuple
 import libsumo
 
 from msgs_py.messages import DetectorFrame, GreenPlan
+from tsc_ros.executor import Decision, SignalExecutor, SignalStart
 
-from .config import ConfigError, CorridorConfig
+from .config import ConfigError, NetworkConfig
 from .demand import Demand, write_routes
-from tsc_ros.executor import Decision, SignalExecutor, SignalStart# noqa: F401  (SignalStart: re-exported)
+from .invariants import STATE_LOG_COLUMNS
 from .metrics import TripMetrics, read_tripinfo
-from .road_network import Network
 from .network import SUMO_BIN
+from .road_network import Network
 
 _EDGE_VARS = (libsumo.constants.LAST_STEP_VEHICLE_NUMBER,
               libsumo.constants.LAST_STEP_VEHICLE_HALTING_NUMBER,
@@ -139,7 +140,7 @@ class SimulationOptions:
     fcd_output: Path | None = None            # SUMO's floating car data (every vehicle every second)
 
 
-def state_log_header(cfg: CorridorConfig, executors: dict[str, SignalExecutor], actuated: bool) -> str:
+def state_log_header(cfg: NetworkConfig, executors: dict[str, SignalExecutor], actuated: bool) -> str:
     """The state log's comment lines: what `python -m sim_node.invariants` needs to check it
     without options (the config, and which signals ran acyclic or skipped), then the columns."""
     acyclic = [i for i, e in executors.items() if e.acyclic]
@@ -147,8 +148,7 @@ def state_log_header(cfg: CorridorConfig, executors: dict[str, SignalExecutor], 
     rows = [("config", str(cfg.path)), ("config_hash", cfg.config_hash),
             ("signals", "sumo_actuated" if actuated else "executor"),
             ("acyclic", ",".join(acyclic)), ("skipping", ",".join(skipping))]
-    return "".join(f"# {key}: {value}".rstrip() + "\n" for key, value in rows) + \
-        "# t_s intersection phase_index interval green_s state\n"
+    return "".join(f"# {key}: {value}".rstrip() + "\n" for key, value in rows) + STATE_LOG_COLUMNS + "\n"
 
 
 def write_detectors(network: Network, range_m: float, path: Path, presence_m: float | None = None) -> Path:
@@ -230,7 +230,7 @@ class Simulation:
     def __init__(self, network: Network, demand: Demand, options: SimulationOptions | None = None):
         self.network, self.demand = network, demand
         self.options = options or SimulationOptions()
-        cfg: CorridorConfig = network.config
+        cfg: NetworkConfig = network.config
         self.cfg = cfg
         self.duration_s = demand.duration_s
         # `now_s` and every stamp (frames, plans, the state log, /clock) count from the window's

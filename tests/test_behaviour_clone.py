@@ -5,15 +5,15 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from tsc_ros.baselines import DeltaRule
-from trainer.env import CorridorEnv, EnvConfig
+from trainer.env import NetworkEnv, EnvConfig
 from trainer.mappo import PPOConfig, build_models
 from trainer.train import teacher_rollout
+from tsc_ros.baselines import DeltaRule
 
 SHORT_S = 400
 
 
-def always(env: CorridorEnv, delta_s: float):
+def always(env: NetworkEnv, delta_s: float):
     """An actor whose greedy action is `delta_s` from every state."""
     actor, _, _ = build_models(PPOConfig(), env.spec.obs_dim, env.spec.state_dim, len(env.possible_agents),
                                len(env.deltas_s))
@@ -25,14 +25,14 @@ def always(env: CorridorEnv, delta_s: float):
     return actor
 
 
-def green_feature(env: CorridorEnv, obs: np.ndarray) -> np.ndarray:
+def green_feature(env: NetworkEnv, obs: np.ndarray) -> np.ndarray:
     """The previous greens (s) in observations of the local part (see tsc_ros.observation)."""
     p = env.spec.max_phases
     return obs[:, p + 1:2 * p + 1] * 60.0
 
 
 def test_teacher_labels_are_the_rule_and_a_student_drives_the_dagger_episode():
-    env = CorridorEnv(EnvConfig(duration_s=SHORT_S, turning="randomized"))
+    env = NetworkEnv(EnvConfig(duration_s=SHORT_S, turning="randomized"))
     try:
         t_obs, t_agent, t_label, _ = teacher_rollout(env, "queue", seed=5)
         s_obs, s_agent, s_label, _ = teacher_rollout(env, "queue", seed=5, student=always(env, 8.0))
@@ -54,7 +54,7 @@ def test_teacher_labels_are_the_rule_and_a_student_drives_the_dagger_episode():
 
 
 def test_a_teacher_label_is_what_the_rule_plans_for_that_frame():
-    env = CorridorEnv(EnvConfig(duration_s=SHORT_S, turning="static"))
+    env = NetworkEnv(EnvConfig(duration_s=SHORT_S, turning="static"))
     rules = {a: DeltaRule(env.layouts[a], "queue-floor") for a in env.possible_agents}
     seen = []
     try:
@@ -72,7 +72,7 @@ def test_a_teacher_label_is_what_the_rule_plans_for_that_frame():
 def test_training_rollouts_record_the_teachers_action_of_every_decision():
     from trainer.train import run_rollout, teacher_rules
 
-    env = CorridorEnv(EnvConfig(duration_s=SHORT_S, turning="randomized"))
+    env = NetworkEnv(EnvConfig(duration_s=SHORT_S, turning="randomized"))
     actor, critic, _ = build_models(PPOConfig(), env.spec.obs_dim, env.spec.state_dim, len(env.possible_agents),
                                     len(env.deltas_s))
     try:

@@ -18,11 +18,11 @@ import pytest
 from byo_nets import build_left_turns
 from msgs_py.messages import GreenPlan
 from sim_node.config import load_config
-from tsc_ros.executor import SignalExecutor
 from sim_node.invariants import Segment, check_segments, check_state_log, read_state_log, segments_from_seconds
-from tsc_ros.layout import IntersectionLayout, Link, PhaseLayout, Step, standard_transition
 from sim_node.network import load_network
 from trainer.evaluate import EpisodeSpec, run_episode
+from tsc_ros.executor import SignalExecutor
+from tsc_ros.layout import IntersectionLayout, Link, PhaseLayout, Step, standard_transition
 
 REPO = Path(__file__).resolve().parents[1]
 

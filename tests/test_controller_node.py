@@ -18,10 +18,10 @@ from msgs_py.ros_codec import (DETECTOR_QOS, PLAN_QOS, decode_green_plan, detect
 from sim_node.config import load_config
 from sim_node.network import load_network
 from sim_node.parameters import reads_by_intersection
-from tsc_ros.plans import NODE_CONTROLLERS
 from tsc_ros.bundle import build_controller, read_bundle
 from tsc_ros.controller import ControllerNode
 from tsc_ros.decision import watched
+from tsc_ros.plans import NODE_CONTROLLERS
 
 NETWORK = load_network(load_config("corridor.yaml"))
 LAYOUTS = NETWORK.layouts

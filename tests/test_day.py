@@ -12,16 +12,16 @@ import numpy as np
 import pytest
 import yaml
 
+from sim_node import bringup
 from sim_node.config import DAY_S, ConfigError, load_config
 from sim_node.demand import RATE_STEP_S, scenario_demand, window_rates, write_routes
 from sim_node.episode import EpisodeSpec, prepare_episode
+from sim_node.fixed_time import fixed_time_plan, time_of_day_plans
 from sim_node.invariants import check_state_log, read_state_log
 from sim_node.metrics import format_hours, summarize
 from sim_node.network import load_network
-from sim_node.fixed_time import fixed_time_plan, time_of_day_plans
 from trainer import evaluate
 from trainer.evaluate import run_episode
-from sim_node import bringup
 
 REPOSITORY = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPOSITORY / "bench"))

@@ -8,7 +8,7 @@ import torch
 from pettingzoo.test import parallel_api_test
 
 from sim_node.simulation import Simulation
-from trainer.env import CorridorEnv, EnvConfig
+from trainer.env import NetworkEnv, EnvConfig
 from trainer.mappo import PPOConfig, build_models, evaluate_values
 from trainer.train import run_rollout
 from tsc_ros.observation import reward
@@ -17,9 +17,9 @@ SHORT_S = 300
 GAMMA = 0.9          # strong per-second discount, so a wrong exponent shows in the sums
 
 
-def make_env(**overrides) -> CorridorEnv:
+def make_env(**overrides) -> NetworkEnv:
     settings = dict(duration_s=SHORT_S, turning="randomized")
-    return CorridorEnv(EnvConfig(**{**settings, **overrides}))
+    return NetworkEnv(EnvConfig(**{**settings, **overrides}))
 
 
 @pytest.fixture
@@ -44,7 +44,7 @@ def recorded(monkeypatch):
     return frames
 
 
-def hand_interval_reward(env: CorridorEnv, frames: dict, agent: str, start_s: float, end_s: float) -> float:
+def hand_interval_reward(env: NetworkEnv, frames: dict, agent: str, start_s: float, end_s: float) -> float:
     """sum over t in (start, end] of gamma**(t - 1 - start) * r_t * reward_scale."""
     ec = env.env_config
     return sum(ec.gamma ** (t - 1 - start_s) * ec.reward_scale *
@@ -78,7 +78,7 @@ def test_reward_of_a_frame_is_the_weighted_sum_of_its_detector_counts(recorded):
         env.close()
 
 
-def _drive(env: CorridorEnv, seed: int, act_when_not_due: bool):
+def _drive(env: NetworkEnv, seed: int, act_when_not_due: bool):
     """Run an episode; due agents cycle through the action set, others get +8 s (index 7) or
     nothing. Returns per-step records and the executors' rejection counts."""
     obs, infos = env.reset(seed=seed)

@@ -7,8 +7,8 @@ import random
 import pytest
 
 from msgs_py.messages import GreenPlan
-from tsc_ros.executor import SignalExecutor
 from sim_node.invariants import check_segments, segments_from_seconds
+from tsc_ros.executor import SignalExecutor
 from tsc_ros.layout import IntersectionLayout, Link, PhaseLayout, standard_transition
 
 pytestmark = pytest.mark.unit

@@ -8,8 +8,8 @@ from dataclasses import replace
 import pytest
 
 from msgs_py.messages import GreenPlan
-from tsc_ros.executor import SignalExecutor
 from sim_node.invariants import check_segments, segments_from_seconds
+from tsc_ros.executor import SignalExecutor
 from tsc_ros.layout import Step
 from test_executor import three_phase_layout
 
@@ -172,7 +172,7 @@ def test_a_policy_loads_with_its_actuation_and_a_bad_one_is_refused(tmp_path):
     from sim_node.config import load_config
     from sim_node.network import load_network
     from tsc_ros.policy import PolicyArtifactError
-    from tsc_ros.rl_controller import load_policy_for
+    from tsc_ros.rl_decision import load_policy_for
     network = load_network(load_config("corridor.yaml"))
     assert load_policy_for(network, _policy_with(tmp_path / "a", None)).actuation == ()
     assert load_policy_for(network, _policy_with(tmp_path / "b", ["skip", "gap_out"])).actuation == ("gap_out", "skip")
@@ -287,7 +287,7 @@ def test_a_policy_with_presence_carries_its_zone_and_runs_only_with_it(tmp_path)
     from sim_node.config import load_config
     from sim_node.network import load_network
     from tsc_ros.policy import PolicyArtifactError, PolicyMismatchError
-    from tsc_ros.rl_controller import load_policy_for
+    from tsc_ros.rl_decision import load_policy_for
     network = load_network(load_config("corridor.yaml"))
     directory = _policy_with(tmp_path / "a", ["gap_out", "skip", "presence"])
     with pytest.raises(PolicyArtifactError, match="presence_m"):          # a zone is required
@@ -308,7 +308,7 @@ def test_training_with_presence_records_the_zone_and_the_policy_runs_with_it(tmp
     from sim_node.config import load_config
     from sim_node.network import load_network
     from trainer.train import main
-    from tsc_ros.rl_controller import load_policy_for
+    from tsc_ros.rl_decision import load_policy_for
     out = tmp_path / "run"
     assert main(["corridor.yaml", "--out", str(out), "--duration", "120", "--workers", "1", "--episodes-per-update",
                  "1", "--eval-seeds", "0", "--episodes", "1", "--actuation", "presence,gap_out,skip"]) == 0
@@ -319,7 +319,7 @@ def test_training_with_presence_records_the_zone_and_the_policy_runs_with_it(tmp
 
 
 def test_an_offline_episode_refuses_a_policy_trained_with_other_actuation(tmp_path):
-    """The offline episode and the controller node share one check (tsc_ros.rl_controller.require_actuation)."""
+    """The offline episode and the controller node share one check (tsc_ros.rl_decision.require_actuation)."""
     from sim_node.episode import EpisodeSpec, prepare_episode
     from sim_node.episode import episode_controllers
     policy = str(_policy_with(tmp_path, ["gap_out", "skip"]))

@@ -17,12 +17,12 @@ from rclpy.parameter import Parameter, parameter_value_to_python
 from rclpy.parameter_client import AsyncParameterClient
 
 from rosproc import REPOSITORY_ROOT
-from sim_node.parameters import SIM_PARAMETERS
-from sim_node.node import SimNode
-from sim_node.threads import EVENT_THREAD_PREFIX
-from tsc_ros.controller import PARAMETERS as CONTROLLER_PARAMETERS
-from tsc_ros.controller import ControllerNode
 from sim_node.config import DEFAULT_POLICY_DIR
+from sim_node.node import SimNode
+from sim_node.parameters import SIM_PARAMETERS
+from sim_node.threads import EVENT_THREAD_PREFIX
+from tsc_ros.controller import ControllerNode
+from tsc_ros.controller import PARAMETERS as CONTROLLER_PARAMETERS
 
 
 @pytest.fixture

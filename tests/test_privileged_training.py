@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from trainer.env import CorridorEnv, EnvConfig, approach_reward
+from trainer.env import NetworkEnv, EnvConfig, approach_reward
 from trainer.mappo import (AgentTransitions, PPOConfig, act, build_models, merge_trajectories,
                            ppo_update)
 from trainer.train import run_rollout
@@ -38,7 +38,7 @@ def test_near_a_bound_the_smallest_adjustment_reaching_it_stands_for_the_others(
 # -- ground truth and the privileged reward ---------------------------------------------------
 
 def test_the_whole_approach_holds_at_least_what_its_detectors_see():
-    env = CorridorEnv(EnvConfig(duration_s=400, reward="approach", critic_state="approach"))
+    env = NetworkEnv(EnvConfig(duration_s=400, reward="approach", critic_state="approach"))
     try:
         env.reset(seed=11)
         checked = 0
@@ -70,8 +70,8 @@ def test_the_approach_reward_counts_the_entry_backlog_as_present_and_halting():
 
 
 def test_the_privileged_critic_state_appends_every_approach_per_jam_capacity():
-    env = CorridorEnv(EnvConfig(duration_s=120, critic_state="approach"))
-    plain = CorridorEnv(EnvConfig(duration_s=120))
+    env = NetworkEnv(EnvConfig(duration_s=120, critic_state="approach"))
+    plain = NetworkEnv(EnvConfig(duration_s=120))
     assert plain.state_dim == plain.spec.state_dim
     extra = sum(3 * len(lay.in_edges) for lay in env.layouts.values())
     assert env.state_dim == env.spec.state_dim + extra
@@ -93,7 +93,7 @@ def test_the_privileged_critic_state_appends_every_approach_per_jam_capacity():
 
 
 def test_without_privileged_signals_nothing_is_subscribed_and_truth_is_refused():
-    env = CorridorEnv(EnvConfig(duration_s=60))
+    env = NetworkEnv(EnvConfig(duration_s=60))
     try:
         env.reset(seed=0)
         with pytest.raises(RuntimeError, match="approach_truth"):
@@ -112,7 +112,7 @@ def _models(env, **ppo):
 
 
 def test_masked_rollouts_never_take_an_alias_and_the_update_keeps_their_log_probs():
-    env = CorridorEnv(EnvConfig(duration_s=400, action_mask="aliases", critic_state="approach",
+    env = NetworkEnv(EnvConfig(duration_s=400, action_mask="aliases", critic_state="approach",
                                 reward="approach"))
     cfg, actor, critic, optimisers = _models(env, update_epochs=1, num_minibatches=1)
     with torch.no_grad():                      # make -8 s the favourite everywhere
@@ -170,7 +170,7 @@ def test_greedy_torch_and_numpy_actors_pick_the_same_allowed_action():
 # -- the critic's own epochs ------------------------------------------------------------------
 
 def test_critic_epochs_give_the_critic_more_steps_than_the_actor():
-    env = CorridorEnv(EnvConfig(duration_s=200))
+    env = NetworkEnv(EnvConfig(duration_s=200))
     cfg, actor, critic, optimisers = _models(env, update_epochs=2, critic_epochs=7, num_minibatches=2)
     try:
         result = run_rollout(env, actor, critic, "mappo", 0, 7, np.random.default_rng(2),
@@ -190,7 +190,7 @@ def test_critic_epochs_give_the_critic_more_steps_than_the_actor():
 
 def _export(env, actor, directory, masking):
     from trainer.mappo import export_actor
-    from tsc_ros.rl_controller import policy_expectations
+    from tsc_ros.rl_decision import policy_expectations
     expect = policy_expectations(env.network, env.spec)
     manifest = {"config_hash": expect["config_hash"], "algo": "mappo", "intersections": expect["intersections"],
                 "neighbours": expect["neighbours"], "scope": env.spec.scope,
@@ -201,9 +201,9 @@ def _export(env, actor, directory, masking):
 
 
 def test_a_masking_policy_answers_as_the_masked_rollout_and_a_plain_one_as_before(tmp_path):
-    from tsc_ros.rl_controller import RLController, load_policy_for
+    from tsc_ros.rl_decision import RLController, load_policy_for
     from trainer.train import greedy_actions
-    env = CorridorEnv(EnvConfig(duration_s=300, action_mask="aliases"))
+    env = NetworkEnv(EnvConfig(duration_s=300, action_mask="aliases"))
     _, actor, _, _ = _models(env)
     with torch.no_grad():
         actor.layers[-1].bias[list(env.deltas_s).index(-8)] = 5.0
@@ -229,7 +229,7 @@ def test_a_masking_policy_answers_as_the_masked_rollout_and_a_plain_one_as_befor
 
 def test_an_unknown_masking_in_a_manifest_is_refused(tmp_path):
     from tsc_ros.policy import PolicyArtifactError
-    env = CorridorEnv(EnvConfig(duration_s=60))
+    env = NetworkEnv(EnvConfig(duration_s=60))
     _, actor, _, _ = _models(env)
     with pytest.raises(PolicyArtifactError, match="masking"):
         _export(env, actor, tmp_path / "bad", "sometimes")

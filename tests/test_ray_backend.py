@@ -27,7 +27,7 @@ from bringup_helpers import command_line, descendants  # noqa: E402
 
 from sim_node.config import load_config  # noqa: E402
 from trainer.cluster import ray_session  # noqa: E402
-from trainer.env import CorridorEnv, EnvConfig  # noqa: E402
+from trainer.env import NetworkEnv, EnvConfig  # noqa: E402
 from trainer.mappo import PPOConfig, build_models, merge_trajectories, ppo_update  # noqa: E402
 from trainer.train import _worker_rollout, rollout_pool  # noqa: E402
 
@@ -96,7 +96,7 @@ def ray_address():
 def env_and_models(seed: int = 3):
     env_config = EnvConfig(config=str(load_config("corridor.yaml").path), scenario="peak", scope="neighbor",
                            turning="randomized", duration_s=EPISODE_S, action_mask="aliases")
-    env = CorridorEnv(env_config)        # spaces only (no SUMO)
+    env = NetworkEnv(env_config)        # spaces only (no SUMO)
     ppo = PPOConfig(algo="mappo", hidden_sizes=(16, 16), seed=seed, update_epochs=2)
     models = build_models(ppo, env.spec.obs_dim, env.state_dim, len(env.possible_agents), len(env.deltas_s))
     return env_config, ppo, env, models
@@ -113,7 +113,7 @@ def assert_same_results(a: list, b: list) -> None:
                 np.testing.assert_array_equal(getattr(s, name), getattr(t, name), err_msg=name)
 
 
-def updated_weights(results: list, ppo: PPOConfig, env: CorridorEnv) -> tuple[dict, dict]:
+def updated_weights(results: list, ppo: PPOConfig, env: NetworkEnv) -> tuple[dict, dict]:
     actor, critic, optimisers = build_models(ppo, env.spec.obs_dim, env.state_dim, len(env.possible_agents),
                                              len(env.deltas_s))
     stats = ppo_update(actor, critic, optimisers, merge_trajectories(

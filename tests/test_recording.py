@@ -73,7 +73,7 @@ def test_a_bag_is_laid_out_as_rosbag2_writes_mcap(bags):
         assert detectors.count == int(DURATION) + 1                # seconds 0..DURATION
         assert bag.topics["/clock"].type == "rosgraph_msgs/msg/Clock"
         assert bag.topics["/clock"].count == int(DURATION) + 1
-        assert bag.topics["/corridor/metrics"].count == int(DURATION) // 10
+        assert bag.topics["/network/metrics"].count == int(DURATION) // 10
         plan = yaml.safe_load(bag.topics["/int3/green_plan"].offered_qos_profiles)[0]
         assert plan["reliability"] == "reliable" and plan["liveliness"] == "automatic"
         assert plan["liveliness_lease_duration"] == {"sec": 1, "nsec": 0}      # PLAN_QOS's lease

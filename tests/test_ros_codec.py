@@ -8,10 +8,10 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, ReliabilityPolicy
 from rclpy.serialization import deserialize_message, serialize_message
 
-from msgs_py.messages import CorridorMetrics, DetectorFrame, GreenPlan, MessageError
+from msgs_py.messages import NetworkMetrics, DetectorFrame, GreenPlan, MessageError
 from msgs_py.ros_codec import (DETECTOR_QOS, METRICS_QOS, METRICS_TOPIC, PLAN_QOS,
-                               decode_corridor_metrics, decode_detector_frame, decode_green_plan,
-                               detectors_topic, encode_corridor_metrics, encode_detector_frame,
+                               decode_network_metrics, decode_detector_frame, decode_green_plan,
+                               detectors_topic, encode_network_metrics, encode_detector_frame,
                                encode_green_plan, green_plan_topic, seconds_to_stamp,
                                stamp_to_seconds)
 
@@ -104,13 +104,13 @@ def test_green_plan_survives_cdr_serialization():
     assert decode_green_plan(deserialize_message(wire, DiagnosticArray)) == plan
 
 
-def test_corridor_metrics_round_trip_is_exact():
-    metrics = CorridorMetrics(stamp_s=1800.5, values={
+def test_network_metrics_round_trip_is_exact():
+    metrics = NetworkMetrics(stamp_s=1800.5, values={
         "att_s": 112.33333333333333, "awt_s": 41.0, "vehicles_completed": 812.0,
         "backlog_veh": 0.0})
-    assert decode_corridor_metrics(encode_corridor_metrics(metrics)) == metrics
-    assert decode_corridor_metrics(encode_corridor_metrics(CorridorMetrics(0.0))) == \
-        CorridorMetrics(0.0)
+    assert decode_network_metrics(encode_network_metrics(metrics)) == metrics
+    assert decode_network_metrics(encode_network_metrics(NetworkMetrics(0.0))) == \
+        NetworkMetrics(0.0)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -149,17 +149,17 @@ def test_detector_frame_reads_as_named_figures_per_lane():
         ("out/w_e_out_0/count", "2")]
 
 
-def test_corridor_metrics_read_as_named_figures():
-    msg = encode_corridor_metrics(CorridorMetrics(60.0, {"att_s": 80.5}))
-    assert msg.header.frame_id == "corridor"
-    assert msg.status[0].name == "corridor_metrics"
+def test_network_metrics_read_as_named_figures():
+    msg = encode_network_metrics(NetworkMetrics(60.0, {"att_s": 80.5}))
+    assert msg.header.frame_id == "network"
+    assert msg.status[0].name == "network_metrics"
     assert values_of(msg) == {"stamp_s": "60.0", "att_s": "80.5"}
 
 
 def test_topic_names_put_each_intersection_in_its_namespace():
     assert detectors_topic("int3") == "/int3/detectors"
     assert green_plan_topic("int3") == "/int3/green_plan"
-    assert METRICS_TOPIC == "/corridor/metrics"
+    assert METRICS_TOPIC == "/network/metrics"
 
 
 @pytest.mark.parametrize("ident, name", [("3int", "tl_3int"), ("25663423", "tl_25663423"),
@@ -302,13 +302,13 @@ def test_green_plan_non_number_is_named(key, bad):
         decode_green_plan(msg)
 
 
-def test_corridor_metrics_non_number_and_missing_stamp_are_refused():
-    msg = encode_corridor_metrics(CorridorMetrics(60.0, {"att_s": 80.5}))
+def test_network_metrics_non_number_and_missing_stamp_are_refused():
+    msg = encode_network_metrics(NetworkMetrics(60.0, {"att_s": 80.5}))
     with pytest.raises(MessageError, match="att_s='n/a' is not a number"):
-        decode_corridor_metrics(with_value(msg, "att_s", "n/a"))
-    msg = encode_corridor_metrics(CorridorMetrics(60.0, {"att_s": 80.5}))
+        decode_network_metrics(with_value(msg, "att_s", "n/a"))
+    msg = encode_network_metrics(NetworkMetrics(60.0, {"att_s": 80.5}))
     with pytest.raises(MessageError, match="missing key.*stamp_s"):
-        decode_corridor_metrics(without_key(msg, "stamp_s"))
+        decode_network_metrics(without_key(msg, "stamp_s"))
 
 
 def test_encoding_refuses_what_decoding_could_not_read_back():
@@ -317,6 +317,6 @@ def test_encoding_refuses_what_decoding_could_not_read_back():
     with pytest.raises(MessageError, match="decision_id=4.0 is not an integer"):
         encode_green_plan(green_plan(decision_id=4.0))
     with pytest.raises(MessageError, match="reserved"):
-        encode_corridor_metrics(CorridorMetrics(1.0, {"stamp_s": 2.0}))
+        encode_network_metrics(NetworkMetrics(1.0, {"stamp_s": 2.0}))
     with pytest.raises(MessageError, match="empty lane id"):
         encode_detector_frame(detector_frame(lane_ids=("", "b", "c", "d")))

@@ -12,8 +12,8 @@ import yaml
 from bringup_helpers import finish, read_report, start_bringup
 from rosproc import start_ros_process
 from sim_node.config import PARAMS_DIR
-from tsc_ros.latency import decision_stages, slowest_decision, stage_summary
 from sim_node.metrics import METRIC_KEYS
+from tsc_ros.latency import decision_stages, slowest_decision, stage_summary
 
 SUMMARY_KEYS = {"scenario", "controller", "seeds", "per_seed", *METRIC_KEYS,
                 *(f"{k}_std" for k in METRIC_KEYS)}

@@ -8,15 +8,15 @@ import sys
 import libsumo
 import pytest
 
+from sim_node.closed_loop import run_closed_loop
 from sim_node.config import load_config
 from sim_node.demand import scenario_demand
+from sim_node.fixed_time import start_plan
 from sim_node.invariants import check_state_log
 from sim_node.network import load_network
 from sim_node.simulation import Simulation, SimulationOptions
-from sim_node.fixed_time import start_plan
-from sim_node.closed_loop import run_closed_loop
-from tsc_ros.decision import answer_due, make_controller
 from trainer.evaluate import EpisodeSpec, run_episode
+from tsc_ros.decision import answer_due, make_controller
 
 
 @pytest.fixture(scope="module")

@@ -4,9 +4,9 @@ example, and the corridor metrics of a small tripinfo file (sim_node.metrics.rea
 import pytest
 
 from sim_node.config import FixedTimeSpec
-from tsc_ros.layout import IntersectionLayout, Link, PhaseLayout, standard_transition
-from sim_node.metrics import read_tripinfo
 from sim_node.fixed_time import webster_plan
+from sim_node.metrics import read_tripinfo
+from tsc_ros.layout import IntersectionLayout, Link, PhaseLayout, standard_transition
 
 pytestmark = pytest.mark.unit
 

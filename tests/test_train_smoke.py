@@ -18,7 +18,7 @@ from sim_node.config import load_config
 from sim_node.network import load_network
 from tsc_ros.observation import observation_spec
 from tsc_ros.policy import load_artifact
-from tsc_ros.rl_controller import policy_expectations
+from tsc_ros.rl_decision import policy_expectations
 
 REPO = Path(__file__).resolve().parents[1]
 SMOKE_S = 300

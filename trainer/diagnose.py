@@ -30,12 +30,12 @@ import sys
 
 import numpy as np
 
+from sim_node.closed_loop import run_closed_loop
+from sim_node.episode import EpisodeSpec, prepare_episode
+from sim_node.episode import episode_controllers
 from sim_node.simulation import Simulation
 from tsc_ros.baselines import RULES, DeltaRule
-from sim_node.episode import episode_controllers
-from sim_node.closed_loop import run_closed_loop
 from tsc_ros.observation import reward, reward_terms
-from sim_node.episode import EpisodeSpec, prepare_episode
 
 WINDOW_S = 600      # reward sums are also printed per window of this many simulated seconds
 

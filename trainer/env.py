@@ -36,14 +36,14 @@ import numpy as np
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
-from sim_node.config import CorridorConfig, load_config
+from sim_node.config import NetworkConfig, load_config
 from sim_node.demand import scenario_demand
-from sim_node.road_network import Network
+from sim_node.fixed_time import start_plan
 from sim_node.network import load_network
+from sim_node.road_network import Network
 from sim_node.simulation import Simulation, SimulationOptions
 from tsc_ros.actions import (DEFAULT_ACTION_SET, action_values, frame_action_aliases, frame_action_mask,
                              plan_from_action)
-from sim_node.fixed_time import start_plan
 from tsc_ros.observation import JAM_SPACING_M, build_observation, global_state, observation_spec, reward
 
 TURNING_STRATEGIES = ("static", "randomized")
@@ -92,10 +92,10 @@ class EnvConfig:
     scenario_mix: tuple[tuple[str, float], ...] = ()   # other scenarios and their shares of episodes
 
 
-class CorridorEnv(ParallelEnv):
+class NetworkEnv(ParallelEnv):
     metadata = {"name": "tsc_corridor_v0", "render_modes": []}
 
-    def __init__(self, env_config: EnvConfig | None = None, *, cfg: CorridorConfig | None = None,
+    def __init__(self, env_config: EnvConfig | None = None, *, cfg: NetworkConfig | None = None,
                  network: Network | None = None):
         self.env_config = ec = env_config or EnvConfig()
         if ec.turning not in TURNING_STRATEGIES:

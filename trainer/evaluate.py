@@ -47,7 +47,7 @@ def run_episode(spec: EpisodeSpec, record: str | None = None, metrics_period_s: 
     """One simulated episode; returns the metrics and control counters as a dict.
 
     `record`: write the run as an MCAP bag (msgs_py.bag.RunWriter): /clock, every frame and
-    plan, and /corridor/metrics every `metrics_period_s` simulated seconds (0: none), the topics
+    plan, and /network/metrics every `metrics_period_s` simulated seconds (0: none), the topics
     and bytes a lockstep ROS run of the same spec publishes."""
     episode = prepare_episode(spec)
     network, controllers = episode.network, episode_controllers(episode)
@@ -121,7 +121,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", default=None, metavar="PATH|-")
     ap.add_argument("--record", default=None, metavar="RUN.mcap", help="write the run as a ROS 2 bag (one seed)")
     ap.add_argument("--metrics-period", type=int, default=METRICS_PERIOD_S, metavar="S",
-                    help=f"with --record: simulated s between /corridor/metrics messages (default {METRICS_PERIOD_S}; 0: none)")
+                    help=f"with --record: simulated s between /network/metrics messages (default {METRICS_PERIOD_S}; 0: none)")
     ap.add_argument("--fcd", default=None, metavar="FCD.xml", help="SUMO floating car data of the run (one seed)")
     args = ap.parse_args(argv)
     try:
@@ -151,7 +151,7 @@ def main(argv: list[str] | None = None) -> int:
         trained = ()
         if args.controller == "rl":
             # refuse a policy of another corridor (or a broken artifact) before any worker starts
-            from tsc_ros.rl_controller import load_policy_for
+            from tsc_ros.rl_decision import load_policy_for
             trained = load_policy_for(network, resolve_policy_dir(args.policy, network.config)).actuation
         actuation = run_actuation(args.controller, args.actuation, trained)
     except (ConfigError, ValueError) as exc:

@@ -47,18 +47,18 @@ from pathlib import Path
 
 import numpy as np
 
+from sim_node.closed_loop import run_closed_loop
 from sim_node.config import ConfigError, load_config, resolve_policy_dir
+from sim_node.episode import EpisodeSpec, prepare_episode
+from sim_node.episode import episode_controllers
+from sim_node.fixed_time import expected_link_flows
+from sim_node.metrics import summarize
 from sim_node.network import load_network
 from sim_node.simulation import Simulation
-from sim_node.episode import EpisodeSpec, prepare_episode
-from sim_node.metrics import summarize
-from tsc_ros.plans import CONTROLLERS
-from sim_node.fixed_time import expected_link_flows
 from trainer.cluster import (ClusterError, add_backend_options, backend_options_error, check_address, ray_session,
                              require_path, run_tasks)
 from trainer.evaluate import evaluate
-from sim_node.episode import episode_controllers
-from sim_node.closed_loop import run_closed_loop
+from tsc_ros.plans import CONTROLLERS
 
 PARTS = ("baselines", "table2", "table3", "table4", "generalisation", "figures")
 BASELINES = tuple(c for c in CONTROLLERS if c != "rl")     # fixed, maxpressure, actuated
@@ -162,7 +162,7 @@ def evaluate_cell(label: str, controller: str, scenario: str, specs: list[Episod
     for path in {s.config for s in specs} | {s.policy for s in specs if s.policy}:
         require_path(path, "input")
     if controller == "rl":
-        from tsc_ros.rl_controller import load_policy_for
+        from tsc_ros.rl_decision import load_policy_for
         network = load_network(load_config(specs[0].config))
         trained = {s.policy: load_policy_for(network, resolve_policy_dir(s.policy, network.config)).actuation
                    for s in specs}
@@ -356,7 +356,7 @@ def claims_table(results: dict) -> list[str]:
 def green_vs_demand(config: str, policy: Path, duration_s: int, seed: int) -> dict:
     """One greedy RL peak episode: the busiest intersection's primary phase (phase 0) green at each
     of its decisions, and the vehicles on its critical lane at that moment."""
-    from tsc_ros.rl_controller import load_policy_for
+    from tsc_ros.rl_decision import load_policy_for
     network = load_network(load_config(config))
     trained = load_policy_for(network, str(policy)).actuation   # the signals run as the policy was trained
     episode = prepare_episode(EpisodeSpec(config, "rl", "peak", seed, duration_s, policy=str(policy),

@@ -79,17 +79,17 @@ from sim_node.config import ConfigError, load_config, uncontrolled_note
 from sim_node.demand import scenario_demand
 from sim_node.network import load_network
 from sim_node.simulation import SumoRefused
-from tsc_ros.plans import parse_actuation
 from trainer.cluster import ClusterError, add_backend_options, backend_options_error, ray_session
-from trainer.env import (ACTION_MASKS, CRITIC_STATES, REWARDS, TURNING_STRATEGIES, CorridorEnv, EnvConfig,
+from trainer.env import (ACTION_MASKS, CRITIC_STATES, REWARDS, TURNING_STRATEGIES, NetworkEnv, EnvConfig,
                          valid_scenario_mix, valid_volume_range)
 from trainer.mappo import (ALGOS, Actor, AgentTransitions, PPOConfig, act, build_models,
                            critic_input, evaluate_values, export_actor, merge_trajectories,
                            numpy_actor, ppo_update, sample_actions)
 from tsc_ros.actions import ACTION_SETS
 from tsc_ros.observation import SCOPES
+from tsc_ros.plans import parse_actuation
 from tsc_ros.policy import PolicyArtifactError, PolicyMismatchError, write_evaluation
-from tsc_ros.rl_controller import policy_expectations
+from tsc_ros.rl_decision import policy_expectations
 
 TRAIN_SEED_BASE = 1000
 DERIVED_ARGS = ("config_path", "train_scenario", "eval_scenarios", "select_scenario_names")   # set from the config, not options
@@ -134,7 +134,7 @@ class EpisodeResult:
     wall_s: float            # wall time of the rollout in the worker
 
 
-def decision_inputs(env: CorridorEnv, algo: str, obs: dict, agents: list[str], critic_time: bool = False
+def decision_inputs(env: NetworkEnv, algo: str, obs: dict, agents: list[str], critic_time: bool = False
                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
     """(observations (B, obs_dim), agent indices (B,), the MAPPO critic's state or None for
     IPPO) of `agents` at the current step. With `critic_time` the state ends with the elapsed
@@ -150,13 +150,13 @@ def decision_inputs(env: CorridorEnv, algo: str, obs: dict, agents: list[str], c
     return observations, index, state
 
 
-def decision_masks(env: CorridorEnv, agents: list[str]) -> np.ndarray | None:
+def decision_masks(env: NetworkEnv, agents: list[str]) -> np.ndarray | None:
     """(B, n_actions) allowed actions of `agents` at their due decisions, or None (no masking)."""
     masks = [env.action_mask(a) for a in agents]
     return None if masks and masks[0] is None else np.stack(masks)
 
 
-def teacher_label(env: CorridorEnv, rule, agent: str) -> int:
+def teacher_label(env: NetworkEnv, rule, agent: str) -> int:
     """The action index of `rule`'s plan for `agent`'s due decision; with action masking, the
     allowed action the executor runs identically (a masked label could never be learnt)."""
     index = list(env.deltas_s).index(rule.plan(env.frames[agent]).delta_s)
@@ -164,7 +164,7 @@ def teacher_label(env: CorridorEnv, rule, agent: str) -> int:
     return index if aliases is None else aliases[index]
 
 
-def greedy_actions(env: CorridorEnv, actor: Actor, obs: dict, infos: dict) -> dict[str, int]:
+def greedy_actions(env: NetworkEnv, actor: Actor, obs: dict, infos: dict) -> dict[str, int]:
     """The torch actor's greedy action of every agent whose decision is due."""
     due = [a for a in env.agents if infos[a]["decision_due"]]
     if not due:
@@ -174,7 +174,7 @@ def greedy_actions(env: CorridorEnv, actor: Actor, obs: dict, infos: dict) -> di
     return dict(zip(due, (int(x) for x in actions)))
 
 
-def run_rollout(env: CorridorEnv, actor: Actor, critic, algo: str, episode: int, seed: int,
+def run_rollout(env: NetworkEnv, actor: Actor, critic, algo: str, episode: int, seed: int,
                 rng: np.random.Generator | None, greedy: bool = False, critic_time: bool = False,
                 teacher: dict | None = None) -> EpisodeResult:
     """One episode with the given networks; each agent's decisions become one trajectory.
@@ -287,7 +287,7 @@ def center_rewards(trajectories: list[AgentTransitions], gamma: float) -> dict[i
 _WORKER: dict = {}
 
 
-def teacher_rules(env: CorridorEnv, rule: str) -> dict:
+def teacher_rules(env: NetworkEnv, rule: str) -> dict:
     """agent -> the reference Delta-t rule `rule` (tsc_ros.baselines.DeltaRule) of its layout."""
     from tsc_ros.baselines import DeltaRule
 
@@ -296,7 +296,7 @@ def teacher_rules(env: CorridorEnv, rule: str) -> dict:
 
 def _init_worker(env_config: EnvConfig, ppo: PPOConfig, critic_time: bool = False, rule: str = "queue") -> None:
     torch.set_num_threads(1)
-    env = CorridorEnv(env_config)
+    env = NetworkEnv(env_config)
     actor, critic, _ = build_models(ppo, env.spec.obs_dim, env.state_dim + int(critic_time),
                                     len(env.possible_agents), len(env.deltas_s))
     _WORKER.update(env=env, actor=actor, critic=critic, ppo=ppo, critic_time=critic_time,
@@ -336,7 +336,7 @@ def rollout_pool(backend: str, workers: int, init_args: tuple):
     return multiprocessing.get_context("spawn").Pool(workers, initializer=_init_worker, initargs=init_args)
 
 
-def teacher_rollout(env: CorridorEnv, rule: str, seed: int, volume_range: tuple[float, float] | None = None,
+def teacher_rollout(env: NetworkEnv, rule: str, seed: int, volume_range: tuple[float, float] | None = None,
                     student: Actor | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
     """One episode labelled by a reference Delta-t rule (tsc_ros.baselines.DeltaRule): every due
     agent's (observation, agent index, the rule's action index), and the episode's metrics.
@@ -689,7 +689,7 @@ def command_line(argv: list[str]) -> str:
     return "python -m trainer.train " + " ".join(shlex.quote(a) for a in argv)
 
 
-def manifest_for(args, env: CorridorEnv, command: str) -> dict:
+def manifest_for(args, env: NetworkEnv, command: str) -> dict:
     """`command`: how the policy was trained (a resumed run: the first command && the resume)."""
     expect = policy_expectations(env.network, env.spec)
     return {
@@ -734,7 +734,7 @@ def selection_seeds(args) -> list[int]:
     return list(range(SELECT_SEED_BASE, SELECT_SEED_BASE + (args.select_seeds or 5)))
 
 
-def selection_check(args, actor: Actor, env: CorridorEnv, command: str, out: Path) -> dict:
+def selection_check(args, actor: Actor, env: NetworkEnv, command: str, out: Path) -> dict:
     """The greedy policy of `actor` now, exported as the controllers load it (into
     out/selection/) and run on the selection seeds in each selection scenario:
     {"<scenario>_att_s": mean ATT, ..., "score_att_s": their mean}."""
@@ -782,7 +782,7 @@ def train(argv: list[str] | None = None) -> int:
     args.config_path = cfg.path
     torch.set_num_threads(1)
     env_config, ppo = configs_of(args)
-    env = CorridorEnv(env_config)        # the learner's copy: spaces, spec, manifest (no SUMO)
+    env = NetworkEnv(env_config)        # the learner's copy: spaces, spec, manifest (no SUMO)
     n_agents, obs_dim, state_dim = len(env.possible_agents), env.spec.obs_dim, env.state_dim
     actor, critic, optimisers = build_models(ppo, obs_dim, state_dim + int(args.critic_time), n_agents,
                                              len(env.deltas_s))

@@ -7,6 +7,7 @@ to the signal executor, which applies it to whatever a controller sends.
 from __future__ import annotations
 
 from msgs_py.messages import DetectorFrame, GreenPlan
+
 from .executor import round_green
 
 ACTION_SETS: dict[str, tuple[int, ...]] = {

@@ -43,11 +43,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from msgs_py.messages import DetectorFrame, GreenPlan
+
+from .actions import ACTION_SETS, plan_from_action
 from .executor import SignalStart
 from .layout import IntersectionLayout
 from .plans import ACYCLIC_CONTROLLERS, NEIGHBOUR_READERS
-
-from .actions import ACTION_SETS, plan_from_action
 
 MAXPRESSURE_QUEUES = ("vehicles", "halting")
 

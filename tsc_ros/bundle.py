@@ -102,7 +102,7 @@ def _make(bundle: Bundle, kind: str, policy_dir: str | Path | None):
     check_controller(kind, "controller", NODE_CONTROLLERS)
     policy = None
     if kind == "rl":
-        from .rl_controller import load_policy_for, require_actuation   # numpy only; no torch
+        from .rl_decision import load_policy_for, require_actuation   # numpy only; no torch
         directory = policy_dir or bundle.policy_dir
         if not directory:
             raise BundleError("policy: controller rl needs a policy artifact, and the bundle holds none "

@@ -3,7 +3,7 @@
 The offline evaluator, the RL environment's evaluation and the ROS controller node all build
 their controllers here and hand them the same frames, so a controller behaves identically on
 every path. The decision logic is here and in the controllers themselves (tsc_ros.baselines;
-tsc_ros.rl_controller, a trained policy as a controller); tsc_ros.controller is the ROS node
+tsc_ros.rl_decision, a trained policy as a controller); tsc_ros.controller is the ROS node
 that runs one of them at an intersection.
 """
 from __future__ import annotations
@@ -11,11 +11,11 @@ from __future__ import annotations
 from typing import Mapping, Protocol, Sequence
 
 from msgs_py.messages import DetectorFrame, GreenPlan
+
+from .baselines import FixedTimeController, MaxPressureController
 from .baselines import MaxPressureSpec
 from .layout import IntersectionLayout
 from .plans import NODE_CONTROLLERS, FixedTimePlan, PlanPeriod, check_controller
-
-from .baselines import FixedTimeController, MaxPressureController
 
 
 class Controller(Protocol):
@@ -34,7 +34,7 @@ def make_controller(kind: str, layout: IntersectionLayout, plan: FixedTimePlan, 
                     maxpressure: MaxPressureSpec | None = None,
                     periods: Sequence[PlanPeriod] = ()) -> Controller:
     """The controller of kind `kind` (one of NODE_CONTROLLERS) for `layout`; `policy` is the
-    loaded policy for rl (tsc_ros.rl_controller.load_policy_for), `maxpressure` the config's
+    loaded policy for rl (tsc_ros.rl_decision.load_policy_for), `maxpressure` the config's
     settings of MaxPressure (default: MaxPressureSpec()), `periods` the time-of-day plans fixed
     time runs (sim_node.fixed_time.time_of_day_plans; empty: `plan` throughout)."""
     check_controller(kind, "controller", NODE_CONTROLLERS)
@@ -43,7 +43,7 @@ def make_controller(kind: str, layout: IntersectionLayout, plan: FixedTimePlan, 
                                    [(p.begin_s, p.plan.starts[layout.id]) for p in periods])
     if kind == "maxpressure":
         return MaxPressureController(layout, maxpressure or MaxPressureSpec())
-    from .rl_controller import RLController   # numpy only; no torch
+    from .rl_decision import RLController   # numpy only; no torch
     return RLController(layout, policy)
 
 

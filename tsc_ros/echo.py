@@ -13,7 +13,7 @@ always the loopback-only profile of tsc_ros.ros_environment, so it hears only pr
 
 The message type comes from ``--type pkg/msg/Type``, else from the topic name (``/clock`` is
 rosgraph_msgs/msg/Clock; ``/<intersection>/detectors``, ``/<intersection>/green_plan`` and
-``/corridor/metrics`` are diagnostic_msgs/msg/DiagnosticArray), else from the ROS graph once a
+``/network/metrics`` are diagnostic_msgs/msg/DiagnosticArray), else from the ROS graph once a
 publisher of the topic has been discovered. The subscription is best effort, which matches
 publishers of either reliability, so a watcher never hides data behind a QoS mismatch.
 
@@ -33,6 +33,7 @@ from typing import Any
 import yaml
 
 from msgs_py.ros_codec import METRICS_TOPIC
+
 from .ros_environment import RosEnvironmentError, apply_ros_environment, caller_domain_id
 
 CLOCK_TOPIC = "/clock"

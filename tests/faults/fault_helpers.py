@@ -29,7 +29,7 @@ from sim_node.network import load_network
 from tsc_ros.actions import ACTION_SETS
 from tsc_ros.observation import observation_spec
 from tsc_ros.policy import FORMAT_VERSION, layer_shapes, save_artifact
-from tsc_ros.rl_controller import policy_expectations
+from tsc_ros.rl_decision import policy_expectations
 
 FAULTS_DIR = Path(__file__).resolve().parent
 ROGUE_SCRIPT = FAULTS_DIR / "rogue.py"

@@ -221,7 +221,7 @@ BAD_POLICIES = {
 def test_the_good_policy_loads(good_policy):
     # the refusals below are about what was changed, not about the artifact maker
     from sim_node.network import load_network
-    from tsc_ros.rl_controller import load_policy_for
+    from tsc_ros.rl_decision import load_policy_for
     load_policy_for(load_network(load_config("corridor.yaml")), good_policy)
 
 

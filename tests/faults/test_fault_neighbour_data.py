@@ -35,7 +35,7 @@ from rclpy.executors import SingleThreadedExecutor
 from fault_helpers import corridor_network, make_policy, start_controller, synthetic_frame, wait_until
 from msgs_py.ros_codec import (DETECTOR_QOS, PLAN_QOS, decode_green_plan, detectors_topic, green_plan_topic,
                                serialize_detector_frame)
-from tsc_ros.rl_controller import RLController, load_policy_for
+from tsc_ros.rl_decision import RLController, load_policy_for
 
 IDENT, NEIGHBOURS = "int3", ("int2", "int4")
 WAIT_S, STALE_S = 0.5, 2.0

@@ -18,12 +18,12 @@ from pathlib import Path
 from typing import Mapping
 
 from msgs_py.messages import DetectorFrame, GreenPlan
-from .layout import IntersectionLayout, SignalNetwork
-from .executor import ACTUATIONS
-from .plans import ACYCLIC_CONTROLLERS, NEIGHBOUR_READERS
 
 from .actions import ACTION_SETS, frame_action_mask, plan_from_action
+from .executor import ACTUATIONS
+from .layout import IntersectionLayout, SignalNetwork
 from .observation import ObservationSpec, build_observation, observation_spec
+from .plans import ACYCLIC_CONTROLLERS, NEIGHBOUR_READERS
 from .policy import NumpyActor, PolicyMismatchError, load_artifact, pad_observation, read_manifest
 
 def observation_layout(spec: ObservationSpec) -> dict[str, list[dict]]:
@@ -128,7 +128,7 @@ class RLController:
 
     def __init__(self, layout: IntersectionLayout, policy: LoadedPolicy):
         if not isinstance(policy, LoadedPolicy):
-            raise TypeError("RLController needs the policy from tsc_ros.rl_controller.load_policy_for")
+            raise TypeError("RLController needs the policy from tsc_ros.rl_decision.load_policy_for")
         if layout.id not in policy.spec.intersections:
             raise PolicyMismatchError(policy.directory, "intersections", layout.id,
                                       policy.manifest["intersections"])

@@ -12,21 +12,21 @@ import numpy as np
 import pytest
 import torch
 
-from sim_node.config import load_config
-from sim_node.network import load_network
-from sim_node.fixed_time import start_plan
-from tsc_ros.decision import given_frames, make_controller
-from tsc_ros.policy import PolicyMismatchError
 from sim_node.config import DEFAULT_POLICY_DIR, resolve_policy_dir
-from tsc_ros.rl_controller import RLController, load_policy_for, policy_expectations
-from trainer.env import CorridorEnv, EnvConfig
+from sim_node.config import load_config
+from sim_node.fixed_time import start_plan
+from sim_node.network import load_network
+from trainer.env import NetworkEnv, EnvConfig
 from trainer.mappo import PPOConfig, build_models, export_actor
 from trainer.train import greedy_actions
+from tsc_ros.decision import given_frames, make_controller
+from tsc_ros.policy import PolicyMismatchError
+from tsc_ros.rl_decision import RLController, load_policy_for, policy_expectations
 
 REPO = Path(__file__).resolve().parents[1]
 
 
-def manifest_for(env: CorridorEnv, scope: str) -> dict:
+def manifest_for(env: NetworkEnv, scope: str) -> dict:
     expect = policy_expectations(env.network, env.spec)
     return {"config_hash": expect["config_hash"], "algo": "mappo",
             "intersections": expect["intersections"], "neighbours": expect["neighbours"],
@@ -35,7 +35,7 @@ def manifest_for(env: CorridorEnv, scope: str) -> dict:
             "training_command": "test", "seed": 0, "git_revision": "test", "evaluation": {}}
 
 
-def untrained_but_opinionated_actor(env: CorridorEnv, seed: int):
+def untrained_but_opinionated_actor(env: NetworkEnv, seed: int):
     """A freshly built actor with larger weights and a non-trivial input normalisation, so its
     greedy actions vary with the observation (a near-uniform init would always pick one)."""
     actor, _, _ = build_models(PPOConfig(seed=seed), env.spec.obs_dim, env.spec.state_dim,
@@ -52,7 +52,7 @@ def untrained_but_opinionated_actor(env: CorridorEnv, seed: int):
 
 @pytest.fixture(scope="module")
 def artifact(tmp_path_factory):
-    env = CorridorEnv(EnvConfig(duration_s=400, turning="randomized", scope="neighbor"))
+    env = NetworkEnv(EnvConfig(duration_s=400, turning="randomized", scope="neighbor"))
     actor = untrained_but_opinionated_actor(env, seed=4)
     directory = export_actor(actor, tmp_path_factory.mktemp("rl") / "policy", manifest_for(env, "neighbor"))
     return env, actor, directory
@@ -135,11 +135,11 @@ def test_the_shipped_policy_loads_by_default_for_the_shipped_corridor():
     assert policy.actuation == ("gap_out", "skip", "presence") and policy.masking == "aliases"
 
 
-def test_rl_controller_module_runs_an_episode_without_importing_torch(artifact):
+def test_rl_decision_module_runs_an_episode_without_importing_torch(artifact):
     _, _, directory = artifact
     code = (
         "import sys\n"
-        "import tsc_ros.rl_controller\n"
+        "import tsc_ros.rl_decision\n"
         "from trainer.evaluate import EpisodeSpec, run_episode\n"
         f"m = run_episode(EpisodeSpec('corridor.yaml', 'rl', 'peak', 0, 120, policy={str(directory)!r}))\n"
         "assert m['decisions'] > 0, m\n"
