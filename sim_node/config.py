@@ -30,8 +30,8 @@ import yaml
 from msgs_py.names import ros_name
 from tsc_ros.baselines import MAXPRESSURE_QUEUES, MaxPressureSpec
 from tsc_ros.errors import ConfigError
+from tsc_ros.shipped import PARAMS_DIR
 
-PARAMS_DIR = Path(__file__).resolve().parent.parent / "params"
 SHIPPED_POLICIES_DIR = PARAMS_DIR / "policies"
 DEFAULT_POLICY_DIR = SHIPPED_POLICIES_DIR / "corridor_mappo_scratch"    # the shipped corridor policy
 APPROACHES = ("N", "E", "S", "W")

@@ -49,6 +49,23 @@ def test_the_fresh_virtualenv_holds_no_simulator_torch_or_source_tree(roadside_p
     assert found == "[]"
 
 
+def test_the_wheel_ships_the_configs_the_dds_profile_and_every_policy(roadside_python, tmp_path):
+    """A non-editable install finds what a checkout has in params/ (tsc_ros.shipped)."""
+    probe = ("import json, os\n"
+             "from tsc_ros.shipped import PARAMS_DIR\n"
+             "from tsc_ros.ros_environment import FASTDDS_PROFILE\n"
+             "print(json.dumps([str(PARAMS_DIR), FASTDDS_PROFILE.is_file(), sorted(os.listdir(PARAMS_DIR)),\n"
+             "  {p: sorted(os.listdir(PARAMS_DIR / 'policies' / p)) for p in os.listdir(PARAMS_DIR / 'policies')}]))\n")
+    done = subprocess.run([str(roadside_python), "-c", probe], cwd=tmp_path, capture_output=True, text=True,
+                          timeout=60)
+    assert done.returncode == 0, done.stderr
+    where, profile, files, policies = json.loads(done.stdout)
+    shipped = REPOSITORY_ROOT / "params"
+    assert where.endswith("share/tsc-ros/params") and str(REPOSITORY_ROOT) not in where and profile
+    assert files == sorted(p.name for p in shipped.iterdir())
+    assert policies == {p.name: ["actor.npz", "manifest.json"] for p in (shipped / "policies").iterdir()}
+
+
 @pytest.mark.parametrize("controller", ["maxpressure", "rl"])
 def test_controllers_from_the_wheel_and_a_bundle_reproduce_the_offline_run(roadside_python, controller, tmp_path,
                                                                            ros_domain_id):

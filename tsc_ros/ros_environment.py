@@ -6,8 +6,8 @@ variables.
 
 What `ros_environment()` sets:
 
-* ``FASTRTPS_DEFAULT_PROFILES_FILE``: ``params/fastdds_localhost.xml`` of this source tree (the
-  ``params/`` folder next to ``tsc_ros/``). The profile limits Fast DDS to shared memory plus
+* ``FASTRTPS_DEFAULT_PROFILES_FILE``: the shipped ``params/fastdds_localhost.xml``
+  (tsc_ros.shipped: the source tree's, or the installed distribution's). The profile limits Fast DDS to shared memory plus
   UDPv4 on 127.0.0.1, with unicast discovery to 127.0.0.1 and no multicast.
 * ``RMW_IMPLEMENTATION=rmw_fastrtps_cpp``: the profile is a Fast DDS profile.
 * ``ROS_DOMAIN_ID`` and ``TSC_ROS_DOMAIN_ID``: the domain (see `pick_domain_id`). The second one
@@ -37,8 +37,10 @@ import sys
 from collections.abc import Mapping
 from pathlib import Path
 
-FASTDDS_PROFILE = Path(__file__).resolve().parent.parent / "params" / "fastdds_localhost.xml"
-"""The loopback-only Fast DDS profile shipped in the repository's params/ folder."""
+from .shipped import PARAMS_DIR
+
+FASTDDS_PROFILE = PARAMS_DIR / "fastdds_localhost.xml"
+"""The loopback-only Fast DDS profile the project ships."""
 
 RMW_IMPLEMENTATION = "rmw_fastrtps_cpp"
 DISCOVERY_RANGE = "SYSTEM_DEFAULT"

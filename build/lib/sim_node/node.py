@@ -1,0 +1,651 @@
+"""The ROS 2 sim node: one `Simulation` on the ROS graph. The only module of sim_node/ that imports ROS.
+
+    python -m sim_node --ros-args -p config:=corridor.yaml -p controller:=fixed \
+        -p scenario:=peak -p seed:=0 -p duration:=3600 -p mode:=lockstep -p report:=run.json
+    (-p scenario:=day -p begin:=06:00 -p duration:=21600: a window of the 24-hour profile)
+
+The episode is built by `sim_node.episode.prepare_episode`, the same function the offline
+evaluator runs, so the start plan, the demand and the acyclic set (every intersection for a
+controller kind the executor runs acyclic, i.e. MaxPressure) are those of an offline run with the
+same controller, scenario and seed. Every simulated second the node publishes `rosgraph_msgs/Clock` on /clock and one
+DetectorFrame per intersection on /<id>/detectors (msgs_py.ros_codec); plans arriving on
+/<id>/green_plan are decoded and handed to `Simulation.submit`, whose executors decide what runs.
+
+Modes (parameter `mode`):
+
+- ``lockstep``: a decision due at second t is awaited until a plan naming it arrives, but the
+  node blocks for it only when the plan is needed: before the tick that takes it
+  (`tsc_ros.executor.Decision.needed_by_s`: the end of the ending phase's intergreen, t itself
+  for an acyclic controller). Until then it goes on simulating and publishing, taking plans as
+  they come between seconds, so a controller's answer overlaps the yellow and all-red instead of
+  stopping the simulation. What runs is the same, since nothing reads a plan before that tick,
+  and controllers answer from the frames of second t (tsc_ros.controller keeps the neighbour
+  frame of the due frame's second). The block lasts at most `plan_timeout_s` of wall-clock time;
+  then the executor falls back to the previous green and the decision counts as missed. The first plan naming the decision that the executor takes is its
+  answer; one it rejects (NaN green, wrong phase, ...) is counted and the wait goes on, so a
+  rogue or broken publisher cannot cost a decision the real controller answers. Once the wait is
+  over, later plans for it are refused (kind ``duplicate`` after an answer, ``late`` after a
+  timeout) and never reach the executor, so what runs does not depend on timing: a lockstep run
+  reproduces the offline metrics exactly.
+- ``realtime``: second t is published at wall time t0 + t / rate; the node processes plans while
+  it waits for the next tick and never waits for a plan. A plan counts if it arrives before the
+  next green of its intersection begins (after the ending phase's yellow and all-red); the
+  executor rejects a later one as ``wrong_decision``.
+
+Handshake: before the first second, the node waits (both modes, at most `handshake_timeout_s`,
+then `settle_s` more while the new DDS streams finish their start-up)
+until every /<id>/green_plan has a matched publisher and every /<id>/detectors publisher has
+matched as many subscriptions as the config says controllers read it (its own controller plus
+every intersection that lists it as a neighbour). In lockstep a handshake timeout is an error
+(exit 1, no report): a lockstep run without its controllers would be meaningless. In realtime
+the node warns and starts anyway.
+
+Rejected plans are counted by kind (the executor's kinds, plus ``malformed`` for a message the
+codec refuses, ``wrong_topic`` for a plan naming another intersection than its topic, and
+``late`` and ``duplicate`` in lockstep) and each kind is logged once per intersection. A taken
+plan whose green lies outside [gmin, gmax] (cyclic intersections) is clipped by the executor
+(counted in the report's per-seed ``clipped_plans``) and logged once per intersection as
+``plan clipped``.
+
+/network/metrics carries running counts every `metrics_period_s` simulated seconds (0: never):
+arrived (cumulative), running, backlog (vehicles due to depart but not yet inserted), decisions
+and missed_decisions so far. The counts are read from libsumo, which the Simulation in this
+process owns; the node only reads them.
+
+Frames go out as the codec's serialized bytes (`serialize_detector_frame`, the content of
+`encode_detector_frame` without building rclpy messages), the frames nobody has to answer first.
+With ``frames: decisions`` (lockstep only) they go out only at the seconds at which some decision
+is due, and only the frames the due intersections' controllers read: a controller reads its own
+frame of its due second and, for rl, its neighbours' frames of that second, and nothing else
+(tsc_ros.controller), so the run stays identical to the offline one, which builds only those
+frames. What each controller reads is what the `reads` parameter says, and for an intersection
+it does not list what the run's controller kind reads (sim_node.parameters.reads_by_intersection:
+fixed time and MaxPressure their own frame alone; bringup sets it from the controllers it
+starts: an rl policy of global scope reads every intersection); the handshake
+waits for exactly those subscriptions, so a frame sent is a frame its readers get. /clock then goes out with them: the simulated
+time of the nodes moves from one due second to the next (nothing in them acts in between; their
+timers run on the steady clock). The report counts the frames published (`frames_published`).
+The node spins only while it waits (lockstep: for due plans; realtime: for the next tick), with
+rclpy's EventsExecutor, and in lockstep once after each simulated second while plans are awaited:
+libsumo holds the GIL while SUMO steps, so no plan callback runs then, and a plan that came in
+meanwhile is taken before that second's frames go out rather than after.
+
+At the end the node writes the JSON report (`report` parameter): the keys of
+`sim_node.metrics.summarize` (scenario, controller, seeds, att_s, ..., per_seed) plus mode,
+missed_decisions, decision latency (wall time from publishing a frame with a decision due to the
+arrival of the first plan naming that decision: median, p99, max in ms, and the count),
+rejected_plans by kind, plan_timeouts, realtime_lag_s (realtime: wall seconds the schedule
+slipped because the machine could not keep the rate), and sim_s_per_wall_s (simulated seconds over the wall time
+from building the episode to closing SUMO, the same span `run_episode` covers; the handshake wait
+is excluded), and wall_split_s, where that time went second by second: `wait` (lockstep: taking
+plans and blocking for the ones the next tick needs; realtime: pacing), `simulate` (the
+Simulation's advance: executors, SUMO's step, readings; `sumo_step`, part of it, is SUMO's step
+alone) and `publish` (building, serializing and publishing the clock and the frames). Per simulated hour: `per_hour` (the trip metrics, sim_node.metrics); per
+`figures_period_s` of simulated time (an hour unless set): `ros_per_period` (decisions and missed
+decisions that fell due by its end, decision latency median/p99 of the decisions due in it); at
+the end of each such period the node logs one line ``period K (HH:MM-HH:MM) done: ...`` with
+them, which bench/soak.py reads to sample the processes' memory.
+"""
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+import sys
+import time
+from collections import Counter
+from dataclasses import dataclass
+from pathlib import Path
+
+import libsumo
+import numpy as np
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray
+from rclpy.clock import Clock, ClockType
+from rclpy.event_handler import SubscriptionEventCallbacks
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.task import Future
+from rosgraph_msgs.msg import Clock as ClockMsg
+
+from msgs_py.messages import MessageError
+from msgs_py.ros_codec import (CLOCK_QOS, CLOCK_TOPIC, DETECTOR_QOS, DIAGNOSTICS_QOS, DIAGNOSTICS_TOPIC, METRICS_QOS, METRICS_TOPIC,
+                               PLAN_INBOX_QOS, deserialize_green_plan, encode_health,
+                               detectors_topic, encode_network_metrics, serialize_detector_frame,
+                               green_plan_topic, seconds_to_stamp)
+from sim_node.config import ConfigError, clock_text, load_config
+from sim_node.episode import Episode, EpisodeSpec, episode_metrics, prepare_episode, running_metrics
+from sim_node.metrics import summarize
+from sim_node.parameters import SIM_PARAMETERS, parse_reads, reads_by_intersection
+from sim_node.simulation import Frames, Simulation, SumoRefused
+from sim_node.threads import EVENT_THREAD_PREFIX, move_threads, other_cpus
+from tsc_ros.latency import SIM_COLUMNS, log_line, open_timing_log
+from tsc_ros.plans import parse_actuation
+from tsc_ros.ros_params import add_live_callback, declare
+from tsc_ros.ros_teardown import close_node
+
+_HANDSHAKE_POLL_S = 0.02
+HEALTH_PERIOD_S = 1.0      # wall s between /diagnostics messages
+
+
+class SimNodeError(RuntimeError):
+    """A parameter or a start-up condition that stops the sim node (the message names it)."""
+
+
+@dataclass(frozen=True)
+class SimNodeSettings:
+    spec: EpisodeSpec
+    mode: str
+    frames: str
+    reads: dict[str, frozenset[str]]      # the `reads` parameter: intersection -> the others it reads
+    rate: float
+    plan_timeout_s: float
+    handshake_timeout_s: float
+    settle_s: float
+    metrics_period_s: int
+    report: Path | None
+
+
+class SimNode(Node):
+    """Owns the Simulation; publishes clock, detectors and metrics; takes plans."""
+
+    def __init__(self, **node_options):
+        super().__init__("sim_node", **node_options)
+        self.params = declare(self, SIM_PARAMETERS)
+        self.settings = self._read_settings()
+        # tsc_ros.latency: a line per decision answered
+        self._timing = open_timing_log(self.params["timing_log"], SIM_COLUMNS) if self.params["timing_log"] else None
+        add_live_callback(self, SIM_PARAMETERS, self._apply_parameters)
+        prepare_start = time.perf_counter()
+        self.episode: Episode = prepare_episode(self.settings.spec)
+        self._prepare_wall_s = time.perf_counter() - prepare_start
+        self.layouts = self.episode.network.layouts
+        self.ids = tuple(self.layouts)
+
+        self._clock_pub = self.create_publisher(ClockMsg, CLOCK_TOPIC, CLOCK_QOS)
+        self._metrics_pub = self.create_publisher(DiagnosticArray, METRICS_TOPIC, METRICS_QOS)
+        self._detector_pubs = {i: self.create_publisher(DiagnosticArray, detectors_topic(i), DETECTOR_QOS)
+                               for i in self.ids}
+        self._plan_subs = {i: self.create_subscription(
+            DiagnosticArray, green_plan_topic(i), functools.partial(self._on_plan, i), PLAN_INBOX_QOS, raw=True,
+            event_callbacks=SubscriptionEventCallbacks(liveliness=functools.partial(self._on_liveliness, i)))
+            for i in self.ids}
+        # health: once per wall second, and at once when a controller's liveliness changes
+        self._alive: dict[str, int | None] = {i: None for i in self.ids}   # None: never seen
+        self._missed_reported = {i: 0 for i in self.ids}
+        self._waiting_for: list[str] = []     # the handshake: what is not matched yet
+        self._health_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, DIAGNOSTICS_QOS)
+        self.create_timer(HEALTH_PERIOD_S, self._publish_health, clock=Clock(clock_type=ClockType.STEADY_TIME))
+
+        self.sim: Simulation | None = None
+        self._finished = False
+        self._awaiting: dict[str, int] = {}       # lockstep: intersection -> decision id awaited
+        self._blocking: set[str] = set()          # lockstep: awaited ones the node blocks on now
+        self._closed: dict[str, tuple[int, bool]] = {}   # lockstep: last decision whose wait is
+                                                         # over, and whether a plan answered it
+        self._due_sent: dict[tuple[str, int], tuple[float, float]] = {}   # (id, decision) ->
+                                                                          # (time.monotonic at publish, stamp)
+        self._latencies_s: list[float] = []
+        self._latency_periods: list[int] = []    # the figures period of each latency's decision
+        self._periods: list[dict] = []           # ros_per_period, one per figures period done
+        self.rejections: Counter[str] = Counter()
+        self._logged_rejections: set[tuple[str, str]] = set()
+        self.plan_timeouts = 0
+        self._split_s = [0.0, 0.0, 0.0]    # wall s of the run: waiting or pacing, simulating, publishing
+        self._frames_published = 0
+        # the other intersections each one's controller reads (the `reads` parameter, else by kind)
+        self._reads = self._reads_of(self.settings.reads)
+        self.realtime_lag_s = 0.0
+        self._behind_logged = False
+        self._arrived = 0
+        # spin_until_future_complete stays inside the executor between callbacks (spin_once
+        # returns to Python after each); these futures say when to come back
+        self._answered = Future()
+        self._never = Future()
+        if self.params["move_dds_timer"]:
+            self._move_dds_timer()
+
+    def _move_dds_timer(self) -> None:
+        """The DDS timer thread off the node's CPUs (sim_node.threads); the node's participant,
+        and with it the thread, exists once the node does. Logged, never fatal: it is about speed."""
+        log, cpus = self.get_logger(), other_cpus()
+        if not cpus:
+            log.info("move_dds_timer: the node runs on every CPU; the DDS timer thread stays with it")
+            return
+        try:
+            moved = move_threads(EVENT_THREAD_PREFIX, cpus)
+        except OSError as error:
+            log.warning(f"move_dds_timer: cannot move the DDS timer thread to CPU "
+                        f"{', '.join(map(str, sorted(cpus)))}: {error}")
+            return
+        if moved:
+            log.info(f"DDS timer thread on CPU {', '.join(map(str, sorted(cpus)))}")
+        else:
+            log.warning(f"move_dds_timer: no thread named {EVENT_THREAD_PREFIX}* in this process (another "
+                        "middleware?): nothing moved")
+
+    # -- parameters ----------------------------------------------------------------------
+    def _read_settings(self) -> SimNodeSettings:
+        p = self.params
+        policy = p["policy"] or None
+        if p["controller"] == "rl" and policy is None:
+            raise SimNodeError("parameter policy is empty: controller rl needs the policy artifact directory")
+        cfg = load_config(p["config"])      # '' scenario, '' begin and 0 duration: the config's own
+        scenario = cfg.scenario(p["scenario"] or None, "parameter scenario")
+        _, duration = cfg.window(scenario, p["begin"] or None, p["duration"] or None,
+                                 ("parameter begin", "parameter duration"))
+        spec = EpisodeSpec(config=p["config"], controller=p["controller"], scenario=scenario, seed=p["seed"],
+                           duration_s=duration, volume_scale=p["volume_scale"],
+                           turning_noise=p["turning_noise"], policy=policy, state_log=p["state_log"] or None,
+                           fcd_output=p["fcd_output"] or None, begin=p["begin"] or None,
+                           actuation=parse_actuation(p["actuation"], "parameter actuation"))
+        if p["frames"] == "decisions" and p["mode"] != "lockstep":
+            # a field detector reports every second; controllers' sim_timeout_s watches for that
+            raise SimNodeError(f"parameter frames={p['frames']!r}: only in lockstep mode (mode={p['mode']!r})")
+        return SimNodeSettings(spec=spec, mode=p["mode"], frames=p["frames"], reads=parse_reads(p["reads"], cfg.ids),
+                               rate=p["rate"],
+                               plan_timeout_s=p["plan_timeout_s"],
+                               handshake_timeout_s=p["handshake_timeout_s"], settle_s=p["settle_s"],
+                               metrics_period_s=p["metrics_period_s"],
+                               report=Path(p["report"]) if p["report"] else None)
+
+    def _reads_of(self, reads: dict[str, frozenset[str]]) -> dict[str, frozenset[str]]:
+        return reads_by_intersection(reads, {i: self.layouts[i].neighbours for i in self.ids},
+                                     self.settings.spec.controller)
+
+    def _apply_parameters(self, changes) -> None:
+        """Live parameters: the next tick, wait or metrics message uses them (`reads`: the
+        frames sent from the next due second on; the handshake is over by then)."""
+        settings = dict(changes)
+        if "reads" in changes:
+            settings["reads"] = parse_reads(changes["reads"], self.ids)    # ParameterError: refused
+            self._reads = self._reads_of(settings["reads"])
+        self.params.update(changes)
+        self.settings = dataclasses.replace(self.settings, **settings)
+        self.get_logger().info(", ".join(f"{k} = {v!r}" for k, v in changes.items()))
+
+    # -- plans in --------------------------------------------------------------------------
+    def _on_plan(self, ident: str, data: bytes) -> None:
+        arrival = time.monotonic()
+        if self._finished or self.sim is None:
+            return
+        try:
+            plan = deserialize_green_plan(data)     # decode_green_plan's plan, without rclpy's message
+        except MessageError as error:
+            self._reject(ident, "malformed", str(error))
+            return
+        if plan.intersection != ident:
+            self._reject(ident, "wrong_topic", f"plan names {plan.intersection!r} on {green_plan_topic(ident)}")
+            return
+        sent = self._due_sent.pop((ident, plan.decision_id), None)
+        if sent is not None:
+            self._latencies_s.append(arrival - sent[0])
+            if self._timing is not None:
+                log_line(self._timing, ident, plan.decision_id, sent[0], arrival)
+            self._latency_periods.append(int(sent[1] // self.params["figures_period_s"]))
+        awaited = False
+        if self.settings.mode == "lockstep":
+            # the first plan the executor takes for an awaited decision is the answer; nothing
+            # later may change what runs, or the run would depend on timing. A plan it rejects
+            # (NaN, wrong phase, ...) does not end the wait: a rogue or broken publisher must not
+            # cost a decision the real controller answers
+            awaited = self._awaiting.get(ident) == plan.decision_id
+            if not awaited:
+                closed_id, answered = self._closed.get(ident, (-1, False))
+                if plan.decision_id == closed_id and answered:
+                    self._reject(ident, "duplicate", f"decision {plan.decision_id} was answered already")
+                    return
+                if plan.decision_id <= closed_id:
+                    self._reject(ident, "late", f"decision {plan.decision_id} is no longer awaited")
+                    return
+        kind = self.sim.submit(plan)
+        if kind is not None:
+            self._reject(ident, kind, f"decision {plan.decision_id}, phase {plan.phase_index}, green {plan.green_s!r} s")
+            return
+        if awaited:
+            del self._awaiting[ident]
+            self._closed[ident] = (plan.decision_id, True)
+            if ident in self._blocking:
+                self._blocking.discard(ident)
+                if not self._blocking:
+                    self._answered.set_result(True)
+        if ident not in self.episode.options.acyclic:
+            phase = self.layouts[ident].phases[plan.phase_index]
+            if not phase.min_green_s <= plan.green_s <= phase.max_green_s:
+                self._note(ident, "clipped", f"decision {plan.decision_id}, phase {plan.phase_index}: green "
+                                             f"{plan.green_s!r} s outside [{phase.min_green_s}, {phase.max_green_s}] "
+                                             "is clipped into it")
+
+    def _on_liveliness(self, ident: str, event) -> None:
+        was, self._alive[ident] = self._alive[ident], event.alive_count
+        if event.alive_count == 0 and was:
+            self.get_logger().error(f"{ident}: the controller's plan publisher lost its liveliness "
+                                    f"({green_plan_topic(ident)}): no plans come from it")
+            self._publish_health()
+        elif event.alive_count > 0 and was == 0:
+            self.get_logger().info(f"{ident}: a plan publisher is alive again on {green_plan_topic(ident)}")
+            self._publish_health()
+
+    def _publish_health(self) -> None:
+        """/diagnostics: the sim node itself, then one status per intersection's controller as
+        seen from here (ERROR: its plan publisher is not alive; WARN: decisions missed since the
+        last report)."""
+        executors = self.sim.executors if self.sim is not None else {}
+        latency_ms = self._latencies_s[-1] * 1e3 if self._latencies_s else float("nan")
+        missed = sum(e.misses for e in executors.values())
+        text = (f"{self.settings.mode}, t = {self.sim.now_s:g} s, {missed} missed decisions" if self.sim else
+                f"handshake: waiting for the controllers ({'; '.join(self._waiting_for)})" if self._waiting_for else
+                f"{self.settings.mode}, not started")
+        statuses = [("OK", "sim_node", "network", text,
+                     (("mode", self.settings.mode), ("stamp_s", float(self.sim.now_s if self.sim else 0.0)),
+                      ("missed_decisions", missed), ("plan_timeouts", self.plan_timeouts),
+                      ("rejected_plans", sum(self.rejections.values())),
+                      ("last_decision_latency_ms", latency_ms), ("controller", self.settings.spec.controller)))]
+        for ident in self.ids:
+            executor = executors.get(ident)
+            misses = executor.misses if executor is not None else 0
+            alive = self._alive[ident]
+            if alive == 0:
+                level, text = "ERROR", "controller not alive: no plans come from it"
+            elif misses > self._missed_reported[ident]:
+                level, text = "WARN", f"{misses - self._missed_reported[ident]} decisions missed since the last report"
+            else:
+                level, text = "OK", "answering" if alive else "waiting for the controller"
+            self._missed_reported[ident] = misses
+            statuses.append((level, f"sim_node: {ident} controller", ident, text, (
+                ("alive", bool(alive)), ("decisions", executor.decisions if executor is not None else 0),
+                ("missed_decisions", misses))))
+        self._health_pub.publish(encode_health(self.get_clock().now().to_msg(), statuses))
+
+    def _note(self, ident: str, kind: str, detail: str) -> None:
+        """A taken plan that the executor changes (kind "clipped"): logged once per intersection."""
+        if (ident, kind) not in self._logged_rejections:
+            self._logged_rejections.add((ident, kind))
+            self.get_logger().warning(f"{ident}: plan {kind}: {detail} (further ones here are counted in "
+                                      "the report's clipped_plans, not logged)")
+
+    def _reject(self, ident: str, kind: str, detail: str) -> None:
+        self.rejections[kind] += 1
+        if (ident, kind) not in self._logged_rejections:
+            self._logged_rejections.add((ident, kind))
+            self.get_logger().warning(f"{ident}: plan rejected ({kind}): {detail} "
+                                      "(further rejections of this kind here are counted, not logged)")
+
+    # -- frames out ------------------------------------------------------------------------
+    def _publish(self, frames: Frames, due: list[str]) -> None:
+        """Clock and frames of the second of `frames`, in which the decisions of `due` fell due."""
+        idents = self.ids
+        if self.settings.frames == "decisions":
+            if not due:
+                return   # nobody answers at this second: what a controller reads is a due second's
+            # the frames the due intersections' controllers read; whatever else they read is not
+            # read at this second by anyone
+            needed = set(due).union(*(self._reads[d] for d in due))
+            idents = tuple(i for i in self.ids if i in needed)
+        now_s = self.sim.now_s
+        self._clock_pub.publish(ClockMsg(clock=seconds_to_stamp(now_s)))
+        self._frames_published += len(idents)
+        # frames nobody answers first: a controller that gets its due frame then finds its
+        # neighbours' frames of the same second already there
+        for ident in [*(i for i in idents if i not in due), *(i for i in idents if i in due)]:
+            frame = frames[ident]
+            data = serialize_detector_frame(frame)     # the bytes of encode_detector_frame, faster
+            if frame.decision_due:
+                self._due_sent[(ident, frame.decision_id)] = (time.monotonic(), frame.stamp_s)
+            self._detector_pubs[ident].publish(data)
+
+    def _publish_metrics(self) -> None:
+        self._metrics_pub.publish(encode_network_metrics(running_metrics(self.sim, self._arrived)))
+
+    # -- the run ---------------------------------------------------------------------------
+    def wait_for_controllers(self, executor) -> list[str]:
+        """Block until every controller's plan publisher and detector subscriptions have matched
+        (bounded by handshake_timeout_s); returns what is still missing (empty: all there).
+        Spins `executor` meanwhile, so /diagnostics says the node is waiting, and for whom."""
+        recorder = int(self.params["recorder"])
+        readers = {i: recorder + 1 + sum(i in self._reads[d] for d in self.ids) for i in self.ids}
+        # the recorder subscribes to the sim node's topics once it hears every controller's plans
+        # (sim_node.recorder), so its subscriptions here mean it misses nothing
+        recorded = [(CLOCK_TOPIC, self._clock_pub), (DIAGNOSTICS_TOPIC, self._health_pub)]
+        if self.settings.metrics_period_s:
+            recorded.append((METRICS_TOPIC, self._metrics_pub))
+        deadline = time.monotonic() + self.settings.handshake_timeout_s
+        while True:
+            missing = [f"{green_plan_topic(i)} has no publisher" for i in self.ids
+                       if self._plan_subs[i].get_publisher_count() < 1]
+            missing += [f"{detectors_topic(i)} has {self._detector_pubs[i].get_subscription_count()} of "
+                        f"{readers[i]} subscriptions" for i in self.ids
+                        if self._detector_pubs[i].get_subscription_count() < readers[i]]
+            missing += [f"{topic} has no recorder subscription" for topic, pub in recorded
+                        if recorder and pub.get_subscription_count() < 1]
+            self._waiting_for = missing
+            if not missing or time.monotonic() >= deadline:
+                return missing
+            executor.spin_until_future_complete(self._never, timeout_sec=_HANDSHAKE_POLL_S)
+
+    def run(self, executor) -> dict:
+        """Handshake, simulate the episode, write the report; returns the report."""
+        settings = self.settings
+        log = self.get_logger()
+        log.info(f"{settings.spec.controller} on {settings.spec.scenario}, seed {settings.spec.seed}, "
+                 f"{settings.spec.duration_s} s, {settings.mode}"
+                 + (f" at {settings.rate:g}x" if settings.mode == "realtime" else "")
+                 + f"; waiting up to {settings.handshake_timeout_s:g} s for the controllers of {', '.join(self.ids)}")
+        handshake_start = time.monotonic()
+        missing = self.wait_for_controllers(executor)
+        if settings.settle_s > 0 and not missing:
+            # Matched is not settled: without this pause the first plan of a lockstep run took about
+            # 100 ms in 7 of 12 runs (no controller answered slower than 5 ms); after 0.15-0.5 s of
+            # spinning, none of 36 runs had a decision slower than 5.4 ms (docs/ros.md, "How the speed got here")
+            executor.spin_until_future_complete(self._never, timeout_sec=settings.settle_s)
+        handshake_s = time.monotonic() - handshake_start
+        if missing:
+            text = "; ".join(missing)
+            if settings.mode == "lockstep":
+                raise SimNodeError(f"controllers not up after {settings.handshake_timeout_s:g} s: {text}")
+            log.warning(f"starting without every controller: {text}")
+        else:
+            log.info(f"every controller is up ({handshake_s:.2f} s); stepping")
+        # prepare_episode ran in __init__; its wall time counts like run_episode's does
+        wall_s = self._prepare_wall_s
+        start = time.perf_counter()
+        episode = self.episode
+        lockstep = settings.mode == "lockstep"
+        with Simulation(episode.network, episode.demand, episode.options) as sim:
+            self.sim = sim
+            frames = sim.observe()
+            due = [i for i in self.ids if frames.decision_due(i)]    # no frame built to ask
+            self._publish(frames, due)
+            next_tick = time.monotonic() + 1.0 / settings.rate
+            clock = time.perf_counter
+            split = self._split_s
+            while not sim.done:
+                t0 = clock()
+                if lockstep:
+                    self._await_plans(executor, frames, due)
+                else:      # rate and metrics_period_s are live: read at every second
+                    next_tick = self._pace(executor, next_tick, 1.0 / self.settings.rate)
+                t1 = clock()
+                frames = sim.advance()
+                due = [i for i in self.ids if frames.decision_due(i)]
+                self._arrived += libsumo.simulation.getArrivedNumber()
+                t2 = clock()
+                if lockstep and self._awaiting:
+                    # plans that came in while SUMO stepped (libsumo holds the GIL then: no callback
+                    # runs) are taken now, not after this second's frames have gone out
+                    executor.spin_until_future_complete(self._never, timeout_sec=0.0)
+                t3 = clock()
+                self._publish(frames, due)
+                split[0] += (t1 - t0) + (t3 - t2)
+                split[1] += t2 - t1
+                split[2] += clock() - t3
+                period = self.settings.metrics_period_s
+                if period and int(sim.now_s) % period == 0:
+                    self._publish_metrics()
+                if int(sim.now_s) % self.params["figures_period_s"] == 0 or sim.done:
+                    self._period_done(sim)
+            self._finished = True
+            per_seed = episode_metrics(sim, episode)
+        wall_s += time.perf_counter() - start
+        return self._write_report(per_seed, wall_s, handshake_s)
+
+    def _period_done(self, sim: Simulation) -> None:
+        """The ROS figures of the figures period that just ended (`ros_per_period`), logged. The
+        latencies of the last second's plans still in flight join it when they arrive (the report
+        is written after)."""
+        k, period = len(self._periods), self.params["figures_period_s"]
+        executors = sim.executors.values()
+        decisions, missed = sum(e.decisions for e in executors), sum(e.misses for e in executors)
+        before = self._periods[-1] if self._periods else {"decisions_total": 0, "missed_total": 0}
+        clock = sim.demand.clock_s
+        row = {"period": k, "begin_s": k * period, "end_s": int(sim.now_s),
+               "clock": None if clock is None else clock_text(clock + k * period),
+               "decisions": decisions - before["decisions_total"],
+               "missed_decisions": missed - before["missed_total"],
+               "decisions_total": decisions, "missed_total": missed}
+        self._periods.append(row)
+        lat = self._period_latencies_ms(k)
+        span = (f"{row['clock']}-{clock_text(clock + sim.now_s)}" if clock is not None
+                else f"t = {row['begin_s']}-{row['end_s']} s")
+        self.get_logger().info(
+            f"period {k} ({span}) done: {row['decisions']} decisions, {row['missed_decisions']} missed, "
+            f"decision latency p99 {np.percentile(lat, 99) if lat.size else float('nan'):.2f} ms, "
+            f"t = {sim.now_s:.0f} s")
+
+    def _period_latencies_ms(self, k: int) -> np.ndarray:
+        return np.asarray([v for v, h in zip(self._latencies_s, self._latency_periods) if h == k]) * 1e3
+
+    def _await_plans(self, executor, frames: Frames, due: list[str]) -> None:
+        """Lockstep, before the tick of the current second: note the decisions that fell due in
+        `frames` (those of `due`), take the plans that came in, and block (at most
+        plan_timeout_s) for those the tick needs."""
+        sim = self.sim
+        for ident in due:
+            self._awaiting[ident] = frames[ident].decision_id
+        if not self._awaiting:
+            return
+        executor.spin_until_future_complete(self._never, timeout_sec=0.0)
+        # an awaited decision is its executor's owed one until the tick that takes the plan
+        self._blocking = {i for i in self._awaiting if sim.executors[i].due.needed_by_s <= sim.now_s}
+        if not self._blocking:
+            return
+        self._answered = Future()       # completed by _on_plan when the last blocking plan is in
+        deadline = time.monotonic() + self.settings.plan_timeout_s
+        while self._blocking:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                break
+            executor.spin_until_future_complete(self._answered, timeout_sec=remaining)
+        for ident in sorted(self._blocking):
+            decision_id = self._awaiting.pop(ident)
+            self.plan_timeouts += 1
+            self._closed[ident] = (decision_id, False)
+            self.get_logger().warning(
+                f"{ident}: no plan for decision {decision_id} within {self.settings.plan_timeout_s:g} s "
+                "(the previous green runs: a missed decision)")
+        self._blocking = set()
+
+    def _pace(self, executor, next_tick: float, tick: float) -> float:
+        """Realtime: process plans until the wall time of the next second; returns the one after.
+
+        Behind schedule (the machine cannot keep the rate), the plans already in are still taken,
+        and the schedule restarts from now instead of rushing to catch up, which would squeeze
+        the controllers' time to answer.
+        """
+        executor.spin_until_future_complete(self._never, timeout_sec=0.0)
+        while (remaining := next_tick - time.monotonic()) > 0:
+            executor.spin_until_future_complete(self._never, timeout_sec=remaining)
+        if remaining < -tick:
+            self.realtime_lag_s += -remaining
+            if not self._behind_logged:
+                self._behind_logged = True
+                self.get_logger().warning(
+                    f"cannot keep {self.settings.rate:g}x: {-remaining:.2f} s behind the wall clock; "
+                    "going on from now (realtime_lag_s in the report sums such delays)")
+            return time.monotonic() + tick
+        return next_tick + tick
+
+    def _period_row(self, row: dict) -> dict:
+        lat = self._period_latencies_ms(row["period"])
+        out = {k: v for k, v in row.items() if not k.endswith("_total")}
+        out.update({"decision_latency_count": int(lat.size),
+                    "decision_latency_median_ms": float(np.median(lat)) if lat.size else None,
+                    "decision_latency_p99_ms": float(np.percentile(lat, 99)) if lat.size else None})
+        return out
+
+    def _write_report(self, per_seed: dict, wall_s: float, handshake_s: float) -> dict:
+        spec = self.settings.spec
+        report = summarize(spec.controller, spec.scenario, [per_seed])
+        if spec.actuation:         # as trainer.evaluate's JSON says it
+            report["actuation"] = list(spec.actuation)
+        latencies_ms = np.asarray(self._latencies_s) * 1e3
+        report.update({
+            "mode": self.settings.mode,
+            "duration_s": spec.duration_s,
+            "decisions": per_seed["decisions"],
+            "missed_decisions": per_seed["missed_decisions"],
+            "plan_timeouts": self.plan_timeouts,
+            "realtime_lag_s": self.realtime_lag_s,
+            "rejected_plans": dict(sorted(self.rejections.items())),
+            "decision_latency_count": int(latencies_ms.size),
+            "decision_latency_median_ms": float(np.median(latencies_ms)) if latencies_ms.size else None,
+            "decision_latency_p99_ms": float(np.percentile(latencies_ms, 99)) if latencies_ms.size else None,
+            "decision_latency_max_ms": float(latencies_ms.max()) if latencies_ms.size else None,
+            "wall_s": wall_s,
+            "handshake_s": handshake_s,
+            "sim_s_per_wall_s": spec.duration_s / wall_s,
+            "wall_split_s": {**dict(zip(("wait", "simulate", "publish"), self._split_s)),
+                             "sumo_step": self.sim.step_wall_s},
+            "frames": self.settings.frames, "frames_published": self._frames_published,
+            "figures_period_s": self.params["figures_period_s"],
+            "ros_per_period": [self._period_row(row) for row in self._periods],
+        })
+        if self.settings.report is not None:
+            self.settings.report.parent.mkdir(parents=True, exist_ok=True)
+            self.settings.report.write_text(json.dumps(report, indent=2) + "\n")
+        self.get_logger().info(
+            f"done: {per_seed['completed']} trips completed, ATT {report['att_s']:.1f} s, "
+            f"{report['missed_decisions']} missed of {report['decisions']} decisions, "
+            f"{report['sim_s_per_wall_s']:.0f} sim s per wall s"
+            + (f"; report {self.settings.report}" if self.settings.report else ""))
+        return report
+
+
+    def destroy_node(self) -> None:
+        if self._timing is not None:
+            self._timing.close()
+        super().destroy_node()
+
+
+def main(argv: list[str] | None = None) -> int:
+    from rclpy.experimental import EventsExecutor
+
+    rclpy.init(args=argv)
+    node = executor = None
+    code = 0
+    try:
+        try:
+            node = SimNode()
+        except (SimNodeError, ConfigError, ValueError) as error:
+            # bad parameters or config: one clear message, nothing simulated
+            rclpy.logging.get_logger("sim_node").error(str(error))
+            return 2
+        executor = EventsExecutor()
+        executor.add_node(node)
+        try:
+            node.run(executor)
+        except SimNodeError as error:
+            node.get_logger().error(str(error))
+            code = 1
+        except SumoRefused as error:       # a user's files that SUMO refused mid-run
+            node.get_logger().error(str(error))
+            code = 2
+    except (KeyboardInterrupt, ExternalShutdownException):
+        code = 130
+    finally:
+        close_node(executor, node)
+    return code
+
+
+if __name__ == "__main__":
+    sys.exit(main())

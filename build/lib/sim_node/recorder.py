@@ -1,0 +1,190 @@
+"""The recorder: a ROS node that writes every topic of a run into an MCAP bag (msgs_py.bag).
+
+    python -m sim_node.recorder --ros-args -p config:=corridor.yaml -p output:=run.mcap \
+        [-p metrics:=true] [-p use_sim_time:=true]
+
+Bringup starts it for ``--record RUN.mcap``. It subscribes to /clock, /<id>/detectors and
+/<id>/green_plan of every intersection of the config, /network/metrics (parameter `metrics`)
+and /diagnostics, takes each message as its serialized bytes (raw subscriptions: nothing is
+decoded or re-encoded) and writes it to the bag, logged at the simulated time it is about: the
+header stamp of a detector frame, plan or metrics message, the time a /clock message carries, and
+the latest /clock for /diagnostics (whose stamps are the publishers' own clocks). A topic's
+channel is registered with the QoS its publishers offer, as the ROS graph reports them (what
+``ros2 bag record`` stores); a topic that carried nothing is registered when the recording ends.
+
+Nothing may be lost at the start: the node first subscribes to the plan topics and /diagnostics,
+and only once every plan subscription has matched its controller's publisher does it subscribe to
+the sim node's topics. The sim node (parameter ``recorder``) waits in its handshake for those
+subscriptions, so its first second is published to a recorder that hears everything.
+
+The recorder runs at nice 10 (RECORDER_NICE): sharing a CPU with the controllers, it yields to
+them, so a lockstep run, which waits for their plans, is not slowed by the recording; its
+subscriptions are 5000 messages deep, room to catch up (bench/ros_speed.py --recorder measures
+the cost).
+
+On SIGINT or SIGTERM the node keeps reading until nothing has arrived for `drain_s` wall seconds
+(at most 10 drains), closes the bag (its summary and statistics are written then: a bag whose
+recorder was killed has none) and exits 0; a bag it cannot write is exit 2.
+"""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import struct
+import sys
+import threading
+import time
+
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.task import Future
+from rosgraph_msgs.msg import Clock
+
+from msgs_py.bag import BagError, BagWriter
+from msgs_py.ros_cdr import CdrError, read_header
+from msgs_py.ros_codec import CLOCK_TOPIC, DIAGNOSTICS_TOPIC, run_topics
+from sim_node.config import ConfigError, load_config
+from tsc_ros.parameters import Param
+from tsc_ros.ros_params import declare
+from tsc_ros.ros_teardown import close_node
+
+PARAMETERS = (
+    Param("config", "corridor.yaml", "corridor YAML: which intersections' topics to record"),
+    Param("output", "", "the MCAP bag to write"),
+    Param("metrics", True, "record /network/metrics (the sim node publishes it when metrics_period_s > 0)"),
+    Param("run_info", "", "JSON object stored in the bag's metadata record tsc_ros (config, scenario, ...)"),
+    Param("drain_s", 0.5, "at the end: wall s without a message after which the bag is closed",
+          lo=0.0, lo_open=True),
+)
+# deep enough that a recorder behind a lockstep run by seconds still gets every message
+RECORD_DEPTH = 5000
+RECORDER_NICE = 10
+_STAMP = struct.Struct("<iI")
+_POLL_S = 0.01
+_SPIN_SLICE_S = 0.2
+
+
+class RecorderError(RuntimeError):
+    """A parameter the recorder cannot start with (the message names it)."""
+
+
+def _stamp_ns(data: bytes, offset: int) -> int:
+    sec, nanosec = _STAMP.unpack_from(data, offset)
+    return sec * 1_000_000_000 + nanosec
+
+
+class RecorderNode(Node):
+    def __init__(self, **node_options):
+        super().__init__("recorder", **node_options)
+        self.params = declare(self, PARAMETERS)
+        if not self.params["output"]:
+            raise RecorderError("parameter output is empty: name the bag to write")
+        ids = load_config(self.params["config"]).ids
+        self.topics = {topic: (type_name, qos) for topic, type_name, qos in
+                       run_topics(ids, metrics=self.params["metrics"], diagnostics=True)}
+        self.bag = BagWriter(self.params["output"])
+        self.count = 0
+        self.last_message_at = time.monotonic()
+        self._clock_ns = 0
+        self._first_subs = [t for t in self.topics if t.endswith("/green_plan")]
+        self._subs = {}
+        for topic in (*self._first_subs, DIAGNOSTICS_TOPIC):
+            self._subscribe(topic)
+        self._rest_timer = self.create_timer(_POLL_S, self._subscribe_rest)
+
+    def _subscribe(self, topic: str) -> None:
+        type_name, qos = self.topics[topic]
+        reliability = (ReliabilityPolicy.BEST_EFFORT if qos.reliability == ReliabilityPolicy.BEST_EFFORT
+                       else ReliabilityPolicy.RELIABLE)
+        request = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=RECORD_DEPTH, reliability=reliability)
+        msg_type = Clock if topic == CLOCK_TOPIC else DiagnosticArray
+        self._subs[topic] = self.create_subscription(
+            msg_type, topic, lambda raw, topic=topic: self._on_message(topic, raw), request, raw=True)
+
+    def _subscribe_rest(self) -> None:
+        """Once every controller's plan publisher has matched: the sim node's topics."""
+        if any(self._subs[t].get_publisher_count() < 1 for t in self._first_subs):
+            return
+        self._rest_timer.cancel()
+        for topic in self.topics:
+            if topic not in self._subs:
+                self._subscribe(topic)
+        self.get_logger().info(f"recording {len(self.topics)} topics to {self.bag.path}")
+
+    def _register(self, topic: str) -> None:
+        type_name, _ = self.topics[topic]
+        offered = [info.qos_profile for info in self.get_publishers_info_by_topic(topic)]
+        self.bag.add_topic(topic, type_name, offered)
+
+    def _on_message(self, topic: str, data: bytes) -> None:
+        self.last_message_at = time.monotonic()
+        try:
+            if topic == CLOCK_TOPIC:
+                log_ns = self._clock_ns = max(self._clock_ns, _stamp_ns(data, 4))
+            elif topic == DIAGNOSTICS_TOPIC:
+                log_ns = self._clock_ns
+            else:
+                stamp = read_header(data).stamp
+                log_ns = stamp.sec * 1_000_000_000 + stamp.nanosec
+        except (CdrError, struct.error):
+            log_ns = self._clock_ns      # recorded as it came: a bag keeps what was on the wire
+        if topic not in self.bag.topics:
+            self._register(topic)
+        self.bag.write(topic, data, log_ns)
+        self.count += 1
+
+    def close(self) -> None:
+        for topic in self.topics:
+            if topic not in self.bag.topics:
+                self._register(topic)
+        self.bag.close(json.loads(self.params["run_info"]) if self.params["run_info"] else None)
+        self.get_logger().info(f"recorded {self.count} messages on {len(self.topics)} topics: {self.bag.path}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    from rclpy.experimental import EventsExecutor
+    from rclpy.signals import SignalHandlerOptions
+
+    # below the controllers: on a shared CPU a controller's answer (which a lockstep run waits
+    # for) goes first, and the recorder reads its deep queues while they idle. Set before any
+    # thread starts, so DDS's threads inherit it.
+    try:
+        os.nice(RECORDER_NICE)
+    except OSError:
+        pass
+    stop = threading.Event()
+    rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(signum, lambda *_: stop.set())
+    node = executor = None
+    never = Future()
+    try:
+        try:
+            node = RecorderNode()
+        except (RecorderError, ConfigError, BagError, ValueError) as error:
+            rclpy.logging.get_logger("recorder").error(str(error))
+            return 2
+        executor = EventsExecutor()
+        executor.add_node(node)
+        while rclpy.ok() and not stop.is_set():
+            executor.spin_until_future_complete(never, timeout_sec=_SPIN_SLICE_S)
+        # the run is over: read what is still on its way, then close the bag
+        drain_s = node.params["drain_s"]
+        for _ in range(10):
+            executor.spin_until_future_complete(never, timeout_sec=drain_s)
+            if time.monotonic() - node.last_message_at >= drain_s:
+                break
+        node.close()
+    except ExternalShutdownException:
+        pass
+    finally:
+        close_node(executor, node)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

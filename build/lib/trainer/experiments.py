@@ -1,0 +1,579 @@
+"""The paper's experiments on the corridor, with one command: tables, figures, seeds.
+
+    python -m trainer.experiments corridor.yaml --out docs/results [--seeds N] [--episodes N]
+        [--duration S] [--workers 2] [--recipe scratch|bc|plain] [--train-arg ARG ...]
+        [--only baselines,table2,table3,table4,generalisation,figures]
+        [--backend local|ray [--ray-address ADDR]]
+
+Every cell trains with the same recipe. `scratch` (default) is the shipped policy's, run ZP's in
+docs/training.md: MAPPO's (or IPPO's) PPO from scratch, no teacher and no cloning, with the
+critic's own learning rate, 15 epochs per update, half the actions kept at the start, the
+clipped-alias mask and the signals' local actuation (gap-out, skip, stop-bar presence) that the
+deployed policy runs with. It trains on the peak volume only, as the paper does. The shipped
+policy trained for 650 episodes; its training ATT levels off after about 160, and `--episodes`
+sets the budget of every cell. `bc` is the earlier run I's: a behaviour-cloning warm start from
+the queue rule (`--bc-episodes 8`) and, for MAPPO, the critic's view of the elapsed time
+(`--critic-time`; IPPO's critic sees only the actor's observation, so it has none). `plain` is
+trainer.train's defaults, which did not learn within a budget like this one (docs/training.md,
+run A). `--train-arg` appends to the recipe (the last value of a repeated flag wins).
+
+Cells (each training run has its own seed; evaluation seeds are 0..N-1, never trained on):
+- baselines: fixed, maxpressure, actuated at peak and off-peak;
+- table2 (overall comparison): MAPPO with local / neighbor / global observation x static /
+  randomized training;
+- table3 (CTDE vs non-CTDE): IPPO vs MAPPO, neighbour observation, randomized training;
+- table4 (action sets): exp2, exp3, linear-small, linear-large (MAPPO, neighbor, randomized);
+- generalisation: volume scale 0.5..1.1 and unseen turning-noise levels, for the randomized and
+  static neighbour policies against the baselines;
+- figures: learning curves, and the busiest intersection's primary-phase green against the
+  vehicle count on its critical lane over the peak hour (the paper's Figure 8).
+
+Resumable: a training cell whose `manifest.json` exists and an evaluation cell whose JSON exists
+are skipped, so an interrupted run continues where it stopped. `--backend ray` runs every cell
+still to do as a Ray task of `--workers` CPUs (a cell's evaluations after its training), as many
+at once as the cluster holds, then writes the README from the cells on disk like a local run
+(docs/cluster.md); the results are the same as on the local backend. Everything lands in `--out`,
+including `README.md` with the tables, the figures and the exact commands.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+from dataclasses import replace
+import json
+import shlex
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from sim_node.closed_loop import run_closed_loop
+from sim_node.config import ConfigError, load_config, resolve_policy_dir
+from sim_node.episode import EpisodeSpec, prepare_episode
+from sim_node.episode import episode_controllers
+from sim_node.fixed_time import expected_link_flows
+from sim_node.metrics import summarize
+from sim_node.network import load_network
+from sim_node.simulation import Simulation
+from trainer.cluster import (ClusterError, add_backend_options, backend_options_error, check_address, ray_session,
+                             require_path, run_tasks)
+from trainer.evaluate import evaluate
+from tsc_ros.plans import CONTROLLERS
+
+PARTS = ("baselines", "table2", "table3", "table4", "generalisation", "figures")
+BASELINES = tuple(c for c in CONTROLLERS if c != "rl")     # fixed, maxpressure, actuated
+SCENARIOS = ("peak", "offpeak")
+VOLUME_SCALES = (0.5, 0.7, 0.9, 1.0, 1.1)
+TURNING_NOISES = (0.1, 0.3, 0.5)
+RECIPES = {
+    "scratch": ("--gamma", "0.995", "--lr", "3e-4", "--critic-lr", "1e-3", "--update-epochs", "15",
+                "--init-keep-prob", "0.5", "--action-mask", "aliases", "--actuation", "gap_out,skip,presence"),
+    "bc": ("--gamma", "0.995", "--gae-lambda", "0.95", "--ent-coef", "0.001", "--lr", "2e-4",
+           "--episodes-per-update", "2", "--obs-norm", "warmup", "--init-keep-prob", "0",
+           "--bc-episodes", "8", "--critic-warmup-updates", "5"),
+    "plain": (),
+}
+METRICS = (("att_s", "ATT s"), ("awt_s", "AWT s"), ("ad_s", "AD s"), ("throughput_vph", "VC veh/h"))
+
+
+def training_cells() -> list[dict]:
+    """Every policy the tables need, each with its own training seed."""
+    cells = []
+    for scope in ("local", "neighbor", "global"):
+        for turning in ("static", "randomized"):
+            cells.append({"algo": "mappo", "scope": scope, "turning": turning, "action_set": "exp2"})
+    cells.append({"algo": "ippo", "scope": "neighbor", "turning": "randomized", "action_set": "exp2"})
+    for action_set in ("exp3", "linear-small", "linear-large"):
+        cells.append({"algo": "mappo", "scope": "neighbor", "turning": "randomized", "action_set": action_set})
+    for k, cell in enumerate(cells):
+        cell["seed"] = 100 + k
+        cell["name"] = f"{cell['algo']}_{cell['scope']}_{cell['turning']}_{cell['action_set']}"
+    return cells
+
+
+def recipe_args(recipe: str, algo: str) -> list[str]:
+    """trainer.train flags of a recipe for one algorithm (see the module docstring)."""
+    extra = ["--critic-time"] if recipe == "bc" and algo == "mappo" else []
+    return [*RECIPES[recipe], *extra]
+
+
+def cell(cells: list[dict], **match) -> dict:
+    return next(c for c in cells if all(c[k] == v for k, v in match.items()))
+
+
+# the generalisation table's columns: (volume scale, turning noise)
+GENERALISATION = [(v, 0.0) for v in VOLUME_SCALES] + [(1.0, n) for n in TURNING_NOISES]
+
+
+def part_policies(part: str, cells: list[dict]) -> list[dict]:
+    """The training cells a part of the set shows, in its table's order."""
+    if part == "table2":
+        return [cell(cells, algo="mappo", scope=sc, turning=t, action_set="exp2")
+                for t in ("static", "randomized") for sc in ("local", "neighbor", "global")]
+    if part == "table3":
+        return [cell(cells, algo=a, scope="neighbor", turning="randomized", action_set="exp2") for a in ("ippo", "mappo")]
+    if part == "table4":
+        return [cell(cells, algo="mappo", scope="neighbor", turning="randomized", action_set=a)
+                for a in ("exp2", "exp3", "linear-small", "linear-large")]
+    if part == "generalisation":
+        return [cell(cells, algo="mappo", scope="neighbor", turning=t, action_set="exp2") for t in ("randomized", "static")]
+    if part == "figures":
+        return [cell(cells, algo="mappo", scope="neighbor", turning="randomized", action_set="exp2")]
+    return []
+
+
+def generalisation_methods(cells: list[dict]) -> list[tuple[str, str, dict | None]]:
+    """(label, controller, training cell or None) of the generalisation table's rows."""
+    return [(c, c, None) for c in ("fixed", "maxpressure")] + \
+        [(c["name"], "rl", c) for c in part_policies("generalisation", cells)]
+
+
+def part_evaluations(part: str, cells: list[dict]) -> list[tuple[str, str, str, dict | None, float, float]]:
+    """The evaluation cells a part shows: (label, controller, scenario, training cell or None,
+    volume scale, turning noise)."""
+    if part == "baselines":
+        return [(c, c, s, None, 1.0, 0.0) for c in BASELINES for s in SCENARIOS]
+    if part in ("table2", "table3", "table4"):
+        return [(c["name"], "rl", s, c, 1.0, 0.0) for c in part_policies(part, cells) for s in SCENARIOS]
+    if part == "generalisation":
+        return [(label, controller, "peak", c, v, n) for label, controller, c in generalisation_methods(cells)
+                for v, n in GENERALISATION]
+    return []
+
+
+def needs_baselines(parts: set[str]) -> bool:
+    return bool(parts & {"baselines", "table2", "table3", "table4", "generalisation"})
+
+
+# -- the cells' work (a call here, or a Ray task with --backend ray) ----------------------------
+
+def train_cell(argv: list[str]) -> None:
+    """One training cell: trainer.train with `argv` (on this machine's worker processes), with
+    --resume when its run directory holds the checkpoint of an interrupted attempt."""
+    from trainer.train import CHECKPOINT_FILE, main as train_main
+
+    run = Path(argv[argv.index("--out") + 1])
+    if train_main(argv + (["--resume"] if (run / CHECKPOINT_FILE).exists() else [])) != 0:
+        raise RuntimeError(f"training failed: python -m trainer.train {' '.join(shlex.quote(a) for a in argv)}")
+
+
+def evaluate_cell(label: str, controller: str, scenario: str, specs: list[EpisodeSpec], workers: int) -> dict:
+    """One evaluation cell: every seed's episode (on `workers` processes), summarised."""
+    for path in {s.config for s in specs} | {s.policy for s in specs if s.policy}:
+        require_path(path, "input")
+    if controller == "rl":
+        from tsc_ros.rl_decision import load_policy_for
+        network = load_network(load_config(specs[0].config))
+        trained = {s.policy: load_policy_for(network, resolve_policy_dir(s.policy, network.config)).actuation
+                   for s in specs}
+        specs = [replace(s, actuation=trained[s.policy]) for s in specs]
+    result = summarize(controller, scenario, evaluate(specs, workers))
+    result["label"] = label
+    if specs[0].actuation:
+        result["actuation"] = list(specs[0].actuation)
+    return result
+
+
+class Runner:
+    def __init__(self, args):
+        self.args = args
+        self.out = Path(args.out)
+        self.config = str(load_config(args.config).path)
+        self.commands: list[str] = []
+        self.results: dict[tuple[str, str, float, float], dict] = {}   # (label, scenario, volume, noise)
+
+    # -- training ------------------------------------------------------------------------
+    def run_dir(self, c: dict) -> Path:
+        return self.out / "runs" / c["name"]
+
+    def train_argv(self, c: dict) -> list[str]:
+        """trainer.train's arguments of a training cell."""
+        run = self.run_dir(c)
+        return [self.args.config, "--algo", c["algo"], "--scope", c["scope"], "--turning", c["turning"],
+                "--action-set", c["action_set"], "--episodes", str(self.args.episodes), "--out", str(run),
+                "--seed", str(c["seed"]), "--duration", str(self.args.duration), "--workers",
+                str(self.args.workers), "--eval-seeds", "0", *recipe_args(self.args.recipe, c["algo"]),
+                *self.args.train_args]
+
+    def policy(self, c: dict) -> Path:
+        run = self.run_dir(c)
+        argv = self.train_argv(c)
+        self.commands.append("python -m trainer.train " + " ".join(shlex.quote(a) for a in argv))
+        if not (run / "manifest.json").exists():
+            train_cell(argv)
+        return run
+
+    # -- evaluation ----------------------------------------------------------------------
+    def eval_path(self, label: str, scenario: str, volume_scale: float, turning_noise: float) -> Path:
+        return self.out / "eval" / f"{label}_{scenario}_v{volume_scale:g}_n{turning_noise:g}.json"
+
+    def eval_specs(self, controller: str, scenario: str, policy: Path | None, volume_scale: float,
+                   turning_noise: float) -> list[EpisodeSpec]:
+        """Every evaluation seed's episode; an rl policy runs with the local actuation it was
+        trained with, read from its manifest when the episodes start (the policy may not exist
+        yet when a Ray run plans its cells)."""
+        return [EpisodeSpec(self.config, controller, scenario, k, self.args.duration, volume_scale, turning_noise,
+                            str(policy) if policy else None) for k in range(self.args.seeds)]
+
+    def store(self, path: Path, result: dict) -> None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(result, indent=2) + "\n")
+
+    def evaluated(self, label: str, controller: str, scenario: str, policy: Path | None = None,
+                  volume_scale: float = 1.0, turning_noise: float = 0.0) -> dict:
+        path = self.eval_path(label, scenario, volume_scale, turning_noise)
+        extra = "" if policy is None else f" --policy {policy}"
+        self.commands.append(f"python -m trainer.evaluate {self.args.config} --controller {controller}{extra} "
+                             f"--scenario {scenario} --seeds {self.args.seeds} --volume-scale {volume_scale:g} "
+                             f"--turning-noise {turning_noise:g} --duration {self.args.duration}")
+        if path.exists():
+            result = json.loads(path.read_text())
+        else:
+            result = evaluate_cell(label, controller, scenario,
+                                   self.eval_specs(controller, scenario, policy, volume_scale, turning_noise),
+                                   self.args.workers)
+            self.store(path, result)
+        self.results[(label, scenario, volume_scale, turning_noise)] = result
+        return result
+
+    # -- every cell at once (--backend ray) ------------------------------------------------
+    def compute_on_ray(self, parts: set[str]) -> None:
+        """Every training and evaluation cell of `parts` that is not on disk yet, each as a Ray
+        task of --workers CPUs, an evaluation of a policy after its training; the results land
+        where a local run puts them, so the pass that writes the README finds every cell done.
+        Starts Ray only when there is something to compute."""
+        cells = training_cells()
+        wanted = [p for p in PARTS if p in parts or (p == "baselines" and needs_baselines(parts))]
+        calls, training_index, evaluations = [], {}, {}
+        for c in (c for p in wanted for c in part_policies(p, cells)):
+            if c["name"] not in training_index and not (self.run_dir(c) / "manifest.json").exists():
+                training_index[c["name"]] = len(calls)
+                calls.append((train_cell, (self.train_argv(c),), []))
+        for label, controller, scenario, c, v, n in (e for p in wanted for e in part_evaluations(p, cells)):
+            path = self.eval_path(label, scenario, v, n)
+            if path in evaluations or path.exists():
+                continue
+            evaluations[path] = len(calls)
+            specs = self.eval_specs(controller, scenario, None if c is None else self.run_dir(c), v, n)
+            after = [training_index[c["name"]]] if c is not None and c["name"] in training_index else []
+            calls.append((evaluate_cell, (label, controller, scenario, specs, self.args.workers), after))
+        if not calls:
+            return
+        paths = {k: path for path, k in evaluations.items()}
+
+        def finished(k: int, result) -> None:
+            if k in paths:                    # an evaluation (a training cell wrote its own run directory)
+                self.store(paths[k], result)
+
+        with ray_session(self.args.ray_address):
+            run_tasks(calls, self.args.workers, finished)
+
+
+def table(rows: list[tuple[str, dict, dict]]) -> list[str]:
+    """Markdown: one row per method, peak and off-peak metrics as mean ± std."""
+    head = "| method | " + " | ".join(f"peak {n}" for _, n in METRICS) + " | " + \
+        " | ".join(f"off-peak {n}" for _, n in METRICS) + " |"
+    lines = [head, "|" + " --- |" * (1 + 2 * len(METRICS))]
+    for name, peak, off in rows:
+        cells = [f"{r[k]:.1f} ± {r[k + '_std']:.1f}" if k != "throughput_vph" else f"{r[k]:.0f} ± {r[k + '_std']:.0f}"
+                 for r in (peak, off) for k, _ in METRICS]
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return lines
+
+
+# The paper's claims, each as "method A has a lower metric than method B" in one condition:
+# (claim, scenario, metric, A, B, paper's A, paper's B, volume scale, turning noise). Cell labels
+# are training_cells() names; the paper's figures are its Tables 2-4 (Vissim, its own corridor).
+M = "mappo_{}_{}_exp2"
+CLAIMS = (
+    ("MAPPO (neighbour, randomized) beats MaxPressure at peak", "peak", "att_s",
+     M.format("neighbor", "randomized"), "maxpressure", 230.58, 265.79, 1.0, 0.0),
+    ("... and off-peak, a volume never trained on", "offpeak", "att_s",
+     M.format("neighbor", "randomized"), "maxpressure", 124.37, 126.57, 1.0, 0.0),
+    *[(f"randomized beats static training, {sc} observation, {scen}", scen, "att_s",
+       M.format(sc, "randomized"), M.format(sc, "static"), *paper, 1.0, 0.0)
+      for scen, pairs in (("peak", {"local": (242.96, 266.07), "neighbor": (230.58, 249.54),
+                                    "global": (256.39, 262.24)}),
+                          ("offpeak", {"local": (129.37, 132.20), "neighbor": (124.37, 130.27),
+                                       "global": (119.32, 135.71)}))
+      for sc, paper in pairs.items()],
+    ("randomization cuts off-peak waiting time (AWT) of the neighbour policy by over 10 %", "offpeak", "awt_s",
+     M.format("neighbor", "randomized"), M.format("neighbor", "static"), 44.09, 50.02, 1.0, 0.0),
+    ("static training falls behind MaxPressure off-peak (neighbour)", "offpeak", "att_s",
+     "maxpressure", M.format("neighbor", "static"), 126.57, 130.27, 1.0, 0.0),
+    *[(f"neighbour observation beats {other} at peak ({t})", "peak", "att_s",
+       M.format("neighbor", t), M.format(other, t), *paper, 1.0, 0.0)
+      for t, others in (("static", {"local": (249.54, 266.07), "global": (249.54, 262.24)}),
+                        ("randomized", {"local": (230.58, 242.96), "global": (230.58, 256.39)}))
+      for other, paper in others.items()],
+    ("global observation is best off-peak (randomized), ahead of neighbour", "offpeak", "att_s",
+     M.format("global", "randomized"), M.format("neighbor", "randomized"), 119.32, 124.37, 1.0, 0.0),
+    *[(f"MAPPO (centralised critic) beats IPPO, {scen}", scen, "att_s", M.format("neighbor", "randomized"),
+       "ippo_neighbor_randomized_exp2", *paper, 1.0, 0.0)
+      for scen, paper in (("peak", (230.58, 298.43)), ("offpeak", (124.37, 134.20)))],
+    *[(f"exponential {a} beats {b}, {scen}", scen, "att_s", f"mappo_neighbor_randomized_{a}",
+       f"mappo_neighbor_randomized_{b}", table[a], table[b], 1.0, 0.0)
+      for scen, table in (("peak", {"exp2": 230.58, "exp3": 234.36, "linear-small": 263.11, "linear-large": 283.56}),
+                          ("offpeak", {"exp2": 124.37, "exp3": 125.98, "linear-small": 158.10, "linear-large": 144.96}))
+      for a in ("exp2", "exp3") for b in ("linear-small", "linear-large")],
+    *[(f"MAPPO (neighbour, randomized) beats MaxPressure at peak volume x{v:g}", "peak", "att_s",
+       M.format("neighbor", "randomized"), "maxpressure", None, None, v, 0.0) for v in (0.7, 0.9)],
+    ("randomized beats static training under unseen turning noise delta=0.5 (neighbour)", "peak", "att_s",
+     M.format("neighbor", "randomized"), M.format("neighbor", "static"), None, None, 1.0, 0.5),
+)
+
+
+def paired(a: dict, b: dict, metric: str) -> tuple[float, float, int]:
+    """Mean and standard error of a - b over the seeds both were evaluated on."""
+    by_seed = {r["seed"]: float(r[metric]) for r in b["per_seed"]}
+    d = np.array([float(r[metric]) - by_seed[r["seed"]] for r in a["per_seed"] if r["seed"] in by_seed])
+    se = float(d.std(ddof=1) / np.sqrt(len(d))) if len(d) > 1 else float("inf")
+    return float(d.mean()), se, len(d)
+
+
+def claims_table(results: dict) -> list[str]:
+    """Which of the paper's claims hold here: each compares A and B on the same evaluation
+    seeds; a claim holds when A's metric is lower, clearly when the paired difference is more
+    than two standard errors from zero."""
+    lines = ["| claim | paper A vs B | ours A vs B (s) | paired A − B over seeds (s) | verdict |",
+             "| --- | --- | --- | --- | --- |"]
+    for text, scen, metric, a, b, pa, pb, v, n in CLAIMS:
+        ra, rb = results.get((a, scen, v, n)), results.get((b, scen, v, n))
+        if ra is None or rb is None:
+            continue
+        d, se, k = paired(ra, rb, metric)
+        if d < 0:
+            verdict = "holds" if -d > 2 * se else "holds, within noise"
+        else:
+            verdict = "does not hold" if d > 2 * se else "does not hold, within noise"
+        paper = f"{pa:.1f} vs {pb:.1f}" if pa is not None else "–"
+        name = metric.split("_")[0].upper()
+        lines.append(f"| {text} (A = {a}, B = {b}; {name}) | {paper} | {ra[metric]:.1f} vs {rb[metric]:.1f} | "
+                     f"{d:+.1f} ± {se:.1f} ({k} seeds) | {verdict} |")
+    return lines
+
+
+def green_vs_demand(config: str, policy: Path, duration_s: int, seed: int) -> dict:
+    """One greedy RL peak episode: the busiest intersection's primary phase (phase 0) green at each
+    of its decisions, and the vehicles on its critical lane at that moment."""
+    from tsc_ros.rl_decision import load_policy_for
+    network = load_network(load_config(config))
+    trained = load_policy_for(network, str(policy)).actuation   # the signals run as the policy was trained
+    episode = prepare_episode(EpisodeSpec(config, "rl", "peak", seed, duration_s, policy=str(policy),
+                                          actuation=trained))
+    flows = expected_link_flows(network, "peak")
+    busiest = max(network.layouts, key=lambda i: sum(v for (j, _), v in flows.items() if j == i))
+    layout = network.layouts[busiest]
+    lane_flow: dict[str, float] = {}
+    for k in layout.phases[0].served_links:
+        lane = layout.link(k).in_lane
+        lane_flow[lane] = lane_flow.get(lane, 0.0) + flows.get((busiest, k), 0.0)
+    critical = max(lane_flow, key=lane_flow.get)
+    lane_index = layout.in_lanes.index(critical)
+    controllers = episode_controllers(episode)
+    times, greens, counts = [], [], []
+    with Simulation(network, episode.demand, episode.options) as sim:
+        def on_plan(plan, frames) -> None:
+            if plan.intersection == busiest and plan.phase_index == 0:
+                times.append(frames[busiest].stamp_s)
+                counts.append(frames[busiest].counts[lane_index])
+
+        def observe(_) -> None:       # the green phase 0 got, once it runs
+            executor = sim.executors[busiest]
+            if executor.phase_index == 0 and executor.interval == "green" and executor.elapsed_s == 1 and times \
+                    and len(greens) < len(times):
+                greens.append(executor.greens_s[0])
+
+        run_closed_loop(sim, controllers, network.layouts, observe=observe, on_plan=on_plan)
+    n = min(len(times), len(greens))
+    p0 = layout.phases[0]
+    return {"intersection": busiest, "critical_lane": critical, "time_s": times[:n], "green_s": greens[:n],
+            "count": counts[:n], "fixed_green_s": episode.plan.starts[busiest].greens_s[0],
+            "min_green_s": p0.min_green_s, "max_green_s": p0.max_green_s, "seed": seed}
+
+
+def plot_figure8(data: dict, path: Path) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(9, 4))
+    t = np.asarray(data["time_s"]) / 60.0
+    ax2 = ax.twinx()
+    ax2.bar(t, data["count"], width=0.6, color="tab:green", alpha=0.4, label="vehicles on critical lane")
+    ax.axhspan(data["min_green_s"], data["max_green_s"], color="tab:blue", alpha=0.08, label="[gmin, gmax]")
+    ax.axhline(data["fixed_green_s"], color="k", ls="--", lw=1, label="fixed-time green")
+    ax.plot(t, data["green_s"], color="tab:blue", marker=".", label="RL green")
+    ax.set_xlabel("simulated minute of the peak hour")
+    ax.set_ylabel("primary-phase green (s)")
+    ax2.set_ylabel("vehicles within detector range")
+    ax.set_zorder(ax2.get_zorder() + 1)
+    ax.patch.set_visible(False)
+    ax.set_title(f"{data['intersection']} phase 0, critical lane {data['critical_lane']} (seed {data['seed']})")
+    handles = ax.get_legend_handles_labels()
+    handles2 = ax2.get_legend_handles_labels()
+    ax.legend(handles[0] + handles2[0], handles[1] + handles2[1], loc="upper right", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def plot_learning_curves(runs: dict[str, Path], path: Path) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(9, 5))
+    for name, run in runs.items():
+        csv_path = run / "training.csv"
+        if not csv_path.exists():
+            continue
+        with open(csv_path) as f:
+            rows = list(csv.DictReader(f))
+        att = np.array([float(r["att_s"]) for r in rows])
+        k = max(1, len(att) // 10)
+        smooth = np.convolve(att, np.ones(k) / k, mode="valid")
+        ax.plot(np.arange(len(smooth)) + k, smooth, label=name, lw=1)
+    ax.set_xlabel("training episode")
+    ax.set_ylabel(f"peak ATT of the training episode (s), moving mean")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def run(args) -> int:
+    r = Runner(args)
+    out = r.out
+    out.mkdir(parents=True, exist_ok=True)
+    parts = set(args.only.split(",")) if args.only else set(PARTS)
+    unknown = parts - set(PARTS)
+    if unknown:
+        print(f"error: --only {','.join(sorted(unknown))}: expected some of {','.join(PARTS)}", file=sys.stderr)
+        return 2
+    cells = training_cells()
+    doc = ["# Experiments on the corridor", "",
+           f"Produced by `python -m trainer.experiments {' '.join(shlex.quote(a) for a in args.argv)}`. "
+           f"Evaluation seeds 0..{args.seeds - 1}, {args.duration} simulated s per episode, mean ± std over "
+           f"seeds; every training run has its own seed (listed with its command below) and trains on the "
+           f"peak scenario only, for {args.episodes} episodes, with the `{args.recipe}` recipe "
+           f"(trainer.experiments' docstring; the commands below are complete).", ""]
+    if args.backend == "ray":
+        r.compute_on_ray(parts)
+    base = {}
+    if needs_baselines(parts):
+        for c in BASELINES:
+            base[c] = {s: r.evaluated(c, c, s) for s in SCENARIOS}
+        doc += ["## Baselines", ""] + table([(c, base[c]["peak"], base[c]["offpeak"]) for c in BASELINES]) + [""]
+    policies: dict[str, Path] = {}
+
+    def rl_row(c: dict) -> tuple[str, dict, dict]:
+        policies[c["name"]] = p = r.policy(c)
+        return (c["name"], *[r.evaluated(c["name"], "rl", s, p) for s in SCENARIOS])
+
+    if "table2" in parts:
+        rows = [rl_row(c) for c in part_policies("table2", cells)]
+        doc += ["## Overall comparison (the paper's Table 2)", ""] + \
+            table([(c, base[c]["peak"], base[c]["offpeak"]) for c in BASELINES] + rows) + [""]
+    if "table3" in parts:
+        rows = [rl_row(c) for c in part_policies("table3", cells)]
+        doc += ["## CTDE (MAPPO) vs non-CTDE (IPPO), neighbour observation, randomized (Table 3)", ""] + table(rows) + [""]
+    if "table4" in parts:
+        rows = [rl_row(c) for c in part_policies("table4", cells)]
+        doc += ["## Action sets, MAPPO neighbour randomized (Table 4)", ""] + table(rows) + [""]
+    if "generalisation" in parts:
+        methods = []
+        for label, controller, c in generalisation_methods(cells):
+            if c is not None:
+                policies[c["name"]] = r.policy(c)
+            methods.append((label, controller, None if c is None else policies[c["name"]]))
+        doc += ["## Generalisation: peak ATT s under unseen volume and turning noise", "",
+                "| method | " + " | ".join(f"volume ×{v:g}" for v in VOLUME_SCALES) + " | " +
+                " | ".join(f"noise δ={n:g}" for n in TURNING_NOISES) + " |",
+                "|" + " --- |" * (1 + len(VOLUME_SCALES) + len(TURNING_NOISES))]
+        for label, controller, p in methods:
+            vals = [r.evaluated(label, controller, "peak", p, volume_scale=v, turning_noise=n) for v, n in GENERALISATION]
+            doc.append(f"| {label} | " + " | ".join(f"{x['att_s']:.1f} ± {x['att_s_std']:.1f}" for x in vals) + " |")
+        doc.append("")
+    if "figures" in parts:
+        [c] = part_policies("figures", cells)
+        policies.setdefault(c["name"], r.policy(c))
+        plot_learning_curves(policies, out / "learning_curves.png")
+        data = green_vs_demand(r.config, policies[c["name"]], args.duration, seed=0)
+        (out / "figure8.json").write_text(json.dumps(data, indent=2) + "\n")
+        plot_figure8(data, out / "figure8.png")
+        doc += ["## Figures", "", "Learning curves (peak ATT of each training episode, moving mean):", "",
+                "![learning curves](learning_curves.png)", "",
+                f"Green of {data['intersection']}'s primary phase at each of its decisions against the vehicles "
+                f"on its critical lane {data['critical_lane']} (peak, seed 0, {c['name']}); dashed: the "
+                f"fixed-time green; shaded: [gmin, gmax] (the paper's Figure 8):", "", "![figure 8](figure8.png)", ""]
+    claims = claims_table(r.results)
+    if len(claims) > 2:
+        doc += ["## The paper's claims on this corridor", "",
+                "Each row compares method A with method B on the same evaluation seeds (the paper: its "
+                "Tables 2–4, Vissim, its own corridor, a single run each). The verdict is computed from "
+                "the per-seed results above: a claim holds when A's mean is lower, clearly so when the "
+                "paired difference is more than two standard errors from zero. Read it with two caveats: "
+                "each policy is one training run (one training seed), so the spread is over evaluation "
+                "seeds only and a difference between two policies also contains training-seed luck"
+                + ("; and every cell starts from the same behaviour-cloning warm start (the recipe above), "
+                   "which on this corridor accounts for most of a policy's performance (docs/training.md, "
+                   "runs I and J), so the cells differ less than policies trained from scratch would."
+                   if args.recipe == "bc" else ". The shipped recipe's three training seeds give an idea "
+                   "of that luck (docs/training.md)." if args.recipe == "scratch" else "."), ""] + claims + [""]
+    doc += ["## Commands", "", "```"] + list(dict.fromkeys(r.commands)) + ["```", ""]
+    (out / "README.md").write_text("\n".join(doc))
+    print(f"wrote {out / 'README.md'}")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    ap = argparse.ArgumentParser(prog="python -m trainer.experiments", description=__doc__.split("\n\n")[0])
+    ap.add_argument("config")
+    ap.add_argument("--out", default="docs/results")
+    ap.add_argument("--seeds", type=int, default=5, help="evaluation seeds per cell (default 5)")
+    ap.add_argument("--episodes", type=int, default=650,
+                    help="training episodes per policy (default 650, as the shipped policy)")
+    ap.add_argument("--duration", type=int, default=3600, help="simulated s per episode (default 3600)")
+    ap.add_argument("--workers", type=int, default=2,
+                    help="worker processes of each training and evaluation cell (default 2)")
+    add_backend_options(ap, "every cell still to do is a Ray task of --workers CPUs, as many at once as the "
+                            "cluster holds (local: one cell after another)")
+    ap.add_argument("--only", default="", help=f"comma-separated parts: {','.join(PARTS)}")
+    ap.add_argument("--recipe", choices=sorted(RECIPES), default="scratch",
+                    help="training recipe of every cell (default scratch: the shipped policy's, run ZP's, "
+                         "peak volume only)")
+    ap.add_argument("--train-arg", action="append", default=[], dest="train_args", metavar="ARG",
+                    help="extra argument passed to every trainer.train run (repeatable)")
+    args = ap.parse_args(argv)
+    args.argv = argv
+    if args.seeds < 1 or args.episodes < 1 or args.duration < 1:
+        print("error: --seeds, --episodes and --duration must be >= 1", file=sys.stderr)
+        return 2
+    if not 1 <= args.workers <= 4096:
+        print(f"error: --workers = {args.workers}: out of range", file=sys.stderr)
+        return 2
+    if backend_options_error(args):
+        print(f"error: {backend_options_error(args)}", file=sys.stderr)
+        return 2
+    try:
+        load_network(load_config(args.config))
+        if args.ray_address is not None:
+            check_address(args.ray_address)
+    except (ConfigError, ValueError, ClusterError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    try:
+        return run(args)
+    except ClusterError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    # the importable module's main: the cells' functions are then pickled as references to
+    # trainer.experiments (Ray would copy __main__'s)
+    from trainer.experiments import main as importable_main
+
+    sys.exit(importable_main())

@@ -1,0 +1,973 @@
+"""Training runs: rollout workers, the learner loop, logs, checkpoints and the exported policy.
+
+    python -m trainer.train corridor.yaml --algo mappo|ippo --scope local|neighbor|global \
+        --turning static|randomized --action-set exp2|exp3|linear-small|linear-large \
+        --episodes N --out DIR [--seed S] [--resume] [--duration S] [--workers 2]
+        [--backend local|ray [--ray-address ADDR]] [...]
+
+This module owns the plumbing around `trainer.mappo`: it runs episodes of `trainer.env` in
+worker processes (spawn context, one libsumo simulation per process; `--workers 1` runs them
+in the main process; `--backend ray`: Ray actors, on a cluster or a local Ray, trainer.cluster),
+turns each agent's event-
+driven steps into semi-MDP transitions, feeds them to the learner in the main process, and
+writes `DIR/`: `training.csv` (one row per episode), TensorBoard events (`DIR/tb/`),
+`checkpoint.pt` after every update (`--resume` continues exactly: same weights, optimiser state,
+shuffling and episode seeds as an uninterrupted run), `learning_curve.png`, and the policy
+artifact `actor.npz` + `manifest.json` (tsc_ros.policy), whose evaluation metrics come from a
+final greedy evaluation with `trainer.evaluate` on evaluation seeds 0..K-1.
+
+Transitions. For each agent, transition k is (observation and critic input at decision k,
+action, the env's rewards summed until decision k+1 (already discounted inside the interval),
+tau = infos tau_s at decision k+1, done = 0); the last one of an episode is cut by the time
+limit, its tau is the time from the last decision to the end and V of the final observation
+bootstraps it, except with `--critic-time`: a critic that knows the time left values the
+hour's end at 0, so that last transition is terminal (done = 1). GAE discounts with gamma**tau
+(`trainer.mappo.semi_mdp_gae`).
+
+Seeds. Training episode e of run seed S uses SUMO and turning-ratio seed 1000 + 10000 S + e
+(never the evaluation seeds 0..999), and its action sampling a numpy generator seeded from (S, e),
+so an episode's rollout depends only on the weights it is given, not on which worker runs it.
+Rollouts sample from the numpy actor the controllers run (`trainer.mappo.numpy_actor`); the
+update recomputes the log-probabilities with the torch actor (the same function in float32).
+Training uses the config's first scenario (the corridor's peak hour: the paper trains on the peak
+hour; a route-file net's `routes`), and with `--scenario-mix` others of the config for a share of
+the episodes; the final evaluation runs every scenario of the config.
+
+Checkpoint selection (`--select-every K [--select-seeds N] [--select-scenarios A,B]`, off by
+default): every K episodes and after the last update the greedy policy is exported as the
+controllers load it and evaluated on selection seeds 100..100+N-1 (never a report seed) in the
+selection scenarios; the actor of the lowest mean ATT over them is exported instead of the
+last one, `selection.csv` lists every check, and the manifest's `evaluation.selection` says
+which episode was kept. The checks and the best actor are in the checkpoint, so `--resume`
+continues them.
+
+Beyond the paper's plain MAPPO (docs/training.md says why each exists and what it changed):
+reward centering (`--reward-centering`, on by default), a keep-the-green prior for the untrained
+actor (`--init-keep-prob`), input normalisation from warm-up episodes (`--obs-norm warmup`), a
+behaviour-cloning warm start from a reference Delta-t rule (`--bc-episodes`, with
+`--critic-warmup-updates` to fit the critic before the actor moves, and `--bc-dagger` rounds in
+which the clone drives and the teacher labels), a behaviour-cloning anchor during PPO
+(`--bc-coef`), and a time-aware critic (`--critic-time`). What made MAPPO learn without any of
+the warm-start options: the critic's own learning rate and passes (`--critic-lr`,
+`--critic-epochs`, or more `--update-epochs`) and masking the actions the clip to [gmin, gmax]
+makes identical (`--action-mask aliases`). Privileged training signals, which the deployed actor
+never needs: `--reward approach` and `--critic-state approach` (trainer.env).
+"""
+from __future__ import annotations
+
+import argparse
+import contextlib
+import csv
+import dataclasses
+import json
+import math
+import multiprocessing
+import os
+import shlex
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Iterable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from sim_node.config import ConfigError, load_config, uncontrolled_note
+from sim_node.demand import scenario_demand
+from sim_node.network import load_network
+from sim_node.simulation import SumoRefused
+from trainer.cluster import ClusterError, add_backend_options, backend_options_error, ray_session
+from trainer.env import (ACTION_MASKS, CRITIC_STATES, REWARDS, TURNING_STRATEGIES, NetworkEnv, EnvConfig,
+                         valid_scenario_mix, valid_volume_range)
+from trainer.mappo import (ALGOS, Actor, AgentTransitions, PPOConfig, act, build_models,
+                           critic_input, evaluate_values, export_actor, merge_trajectories,
+                           numpy_actor, ppo_update, sample_actions)
+from tsc_ros.actions import ACTION_SETS
+from tsc_ros.observation import SCOPES
+from tsc_ros.plans import parse_actuation
+from tsc_ros.policy import PolicyArtifactError, PolicyMismatchError, write_evaluation
+from tsc_ros.rl_decision import policy_expectations
+
+TRAIN_SEED_BASE = 1000
+DERIVED_ARGS = ("config_path", "train_scenario", "eval_scenarios", "select_scenario_names")   # set from the config, not options
+CHECKPOINT_FILE = "checkpoint.pt"
+CSV_FILE = "training.csv"
+CURVE_FILE = "learning_curve.png"
+REPO = Path(__file__).resolve().parent.parent
+OBS_NORMS = ("none", "warmup")
+WARMUP_EPISODE = 9_000      # episode index of the --obs-norm warm-up episodes (seeds 10000+...)
+TEACHER_EPISODE = 8_000     # episode index of the --bc-episodes teacher episodes (seeds 9000+...)
+DAGGER_EPISODE = 7_000      # episode index of the --bc-dagger episodes (seeds 8000+...)
+# arguments that may differ between a run and its --resume (everything else must match)
+SELECT_SEED_BASE = 100       # selection seeds: above the report seeds 0..99 (--eval-seeds <= 100)
+SELECTION_FILE = "selection.csv"
+RESUMABLE = {"episodes", "resume", "workers", "eval_seeds", "eval_duration", "out", "backend", "ray_address"}
+
+
+def episode_seed(run_seed: int, episode: int) -> int:
+    """SUMO / turning-ratio seed of training episode `episode` (disjoint from eval seeds 0..999)."""
+    return TRAIN_SEED_BASE + 10_000 * int(run_seed) + int(episode)
+
+
+def sampling_seed(run_seed: int, episode: int) -> int:
+    return int(np.random.SeedSequence([int(run_seed), int(episode), 0x5A3]).generate_state(1)[0])
+
+
+# =============================================================================================
+# Rollout: one episode in one process (plumbing around the env; the algorithm is in mappo)
+# =============================================================================================
+
+@dataclass
+class EpisodeResult:
+    """What a worker sends back for one episode."""
+
+    episode: int
+    seed: int
+    trajectories: list[AgentTransitions]
+    metrics: dict            # tripinfo metrics of the episode (trainer.env.metrics)
+    episode_return: float    # sum over agents and transitions of the env's rewards
+    decisions: int           # agent decisions taken
+    sim_s: float             # simulated seconds
+    wall_s: float            # wall time of the rollout in the worker
+
+
+def decision_inputs(env: NetworkEnv, algo: str, obs: dict, agents: list[str], critic_time: bool = False
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """(observations (B, obs_dim), agent indices (B,), the MAPPO critic's state or None for
+    IPPO) of `agents` at the current step. With `critic_time` the state ends with the elapsed
+    fraction of the episode (the critic may see more than the actors: the return left depends
+    on the time left)."""
+    index = np.array([env.possible_agents.index(a) for a in agents], dtype=np.int64)
+    observations = np.stack([obs[a] for a in agents]).astype(np.float32)
+    state = None
+    if algo == "mappo":
+        state = env.state().astype(np.float32)
+        if critic_time:
+            state = np.append(state, np.float32(env.sim.now_s / env.env_config.duration_s))
+    return observations, index, state
+
+
+def decision_masks(env: NetworkEnv, agents: list[str]) -> np.ndarray | None:
+    """(B, n_actions) allowed actions of `agents` at their due decisions, or None (no masking)."""
+    masks = [env.action_mask(a) for a in agents]
+    return None if masks and masks[0] is None else np.stack(masks)
+
+
+def teacher_label(env: NetworkEnv, rule, agent: str) -> int:
+    """The action index of `rule`'s plan for `agent`'s due decision; with action masking, the
+    allowed action the executor runs identically (a masked label could never be learnt)."""
+    index = list(env.deltas_s).index(rule.plan(env.frames[agent]).delta_s)
+    aliases = env.action_aliases(agent)
+    return index if aliases is None else aliases[index]
+
+
+def greedy_actions(env: NetworkEnv, actor: Actor, obs: dict, infos: dict) -> dict[str, int]:
+    """The torch actor's greedy action of every agent whose decision is due."""
+    due = [a for a in env.agents if infos[a]["decision_due"]]
+    if not due:
+        return {}
+    observations, index, _ = decision_inputs(env, "ippo", obs, due)
+    actions, _ = act(actor, observations, index, greedy=True, generator=None, mask=decision_masks(env, due))
+    return dict(zip(due, (int(x) for x in actions)))
+
+
+def run_rollout(env: NetworkEnv, actor: Actor, critic, algo: str, episode: int, seed: int,
+                rng: np.random.Generator | None, greedy: bool = False, critic_time: bool = False,
+                teacher: dict | None = None) -> EpisodeResult:
+    """One episode with the given networks; each agent's decisions become one trajectory.
+    Actions are sampled from `rng` on the numpy actor the controllers run (`numpy_actor`); the
+    critic's values of every decision and of the episode's end are computed in one batch after
+    the episode (the same networks throughout, so the same values as per decision).
+    `teacher` (agent -> tsc_ros.baselines.DeltaRule): each decision also records the rule's
+    action for its state (the behaviour-cloning anchor of `--bc-coef`)."""
+    started = time.perf_counter()
+    policy = numpy_actor(actor)
+    obs, infos = env.reset(seed=seed)
+    agents = list(env.possible_agents)
+    rows = {a: {k: [] for k in ("obs", "state", "action", "log_prob", "critic_in", "reward", "duration",
+                                "teacher_action", "mask")} for a in agents}
+    open_reward: dict[str, float | None] = {a: None for a in agents}   # None: no open transition
+    total_return, decisions = 0.0, 0
+    while env.agents:
+        due = [a for a in env.agents if infos[a]["decision_due"]]
+        actions = {}
+        if due:
+            observations, index, state = decision_inputs(env, algo, obs, due, critic_time)
+            masks = decision_masks(env, due)
+            chosen, log_prob = sample_actions(policy, observations, index, greedy, rng, mask=masks)
+            inputs = critic_input(algo, observations, None if state is None else
+                                  np.tile(state, (len(due), 1)))
+            for k, a in enumerate(due):
+                r = rows[a]
+                r["obs"].append(observations[k])
+                if state is not None:
+                    r["state"].append(state)
+                r["action"].append(int(chosen[k]))
+                if teacher is not None:
+                    r["teacher_action"].append(teacher_label(env, teacher[a], a))
+                if masks is not None:
+                    r["mask"].append(masks[k])
+                r["log_prob"].append(float(log_prob[k]))
+                r["critic_in"].append(inputs[k])
+                open_reward[a] = 0.0
+                actions[a] = int(chosen[k])
+            decisions += len(due)
+        obs, rewards, _terms, truncs, infos = env.step(actions)
+        for a in agents:
+            if open_reward[a] is not None:
+                open_reward[a] += float(rewards[a])
+                if infos[a]["decision_due"] or truncs.get(a, False):
+                    rows[a]["reward"].append(open_reward[a])
+                    rows[a]["duration"].append(float(infos[a]["tau_s"]))
+                    total_return += open_reward[a]
+                    open_reward[a] = None
+    sim_s = float(env.sim.now_s)
+    # bootstrap: V of the observation after each agent's last transition (the episode's end)
+    end_obs, end_index, end_state = decision_inputs(env, algo, obs, agents, critic_time)
+    end_inputs = critic_input(algo, end_obs, None if end_state is None else
+                              np.tile(end_state, (len(agents), 1)))
+    counts = [len(rows[a]["critic_in"]) for a in agents]
+    all_values = evaluate_values(
+        critic, np.concatenate([np.stack(rows[a]["critic_in"]) for a, n in zip(agents, counts) if n] + [end_inputs]),
+        np.concatenate([np.full(n, k, dtype=np.int64) for k, n in enumerate(counts) if n] + [end_index]))
+    bounds = np.cumsum([0] + counts)
+    last_values = all_values[bounds[-1]:]
+    metrics = env.metrics()
+    trajectories = []
+    for k, a in enumerate(agents):
+        r = rows[a]
+        if not r["action"]:
+            continue
+        n = len(r["action"])
+        done = np.zeros(n)
+        if critic_time:
+            # the critic knows the time left: at the hour's end the return left is 0, so the last
+            # (partial) interval is terminal rather than bootstrapped from a state at time 1.0
+            # that no transition ever trained V on
+            done[-1] = 1.0
+        trajectories.append(AgentTransitions(
+            agent_index=k, obs=np.stack(r["obs"]), action=np.array(r["action"]),
+            log_prob=np.array(r["log_prob"]), value=all_values[bounds[k]:bounds[k + 1]],
+            reward=np.array(r["reward"]), duration=np.array(r["duration"]),
+            done=done, last_value=float(last_values[k]),
+            state=np.stack(r["state"]) if r["state"] else None,
+            teacher_action=np.array(r["teacher_action"]) if teacher is not None else None,
+            mask=np.stack(r["mask"]) if r["mask"] else None))
+    return EpisodeResult(episode, seed, trajectories, metrics, total_return, decisions, sim_s,
+                         time.perf_counter() - started)
+
+
+def center_rewards(trajectories: list[AgentTransitions], gamma: float) -> dict[int, float]:
+    """Reward centering for the semi-MDP: subtract from every second each agent's mean reward
+    per second in this batch, c = sum_k r_k / sum_k w_k, i.e. r_k - c * w_k with
+    w_k = sum_{i < tau_k} gamma**i = (1 - gamma**tau_k) / (1 - gamma).
+
+    Why: the action sets the length tau of the agent's own next interval, so with uncentred
+    (all negative) rewards a shorter interval looks better by its missing seconds of cost and
+    worse by gamma**tau times a large negative value; the two nearly cancel and the critic's
+    error decides, which drove the default run to minimum greens everywhere. An episode has a
+    fixed length, so a constant per second changes every policy's return by the same amount
+    from any state and time: the optimal policy is unchanged. Modifies the trajectories in
+    place; returns c per agent index (reward units per second, for the logs)."""
+    weights = {id(t): (1.0 - gamma ** t.duration) / (1.0 - gamma) if gamma < 1 else t.duration
+               for t in trajectories}
+    centres = {}
+    for agent in sorted({t.agent_index for t in trajectories}):
+        mine = [t for t in trajectories if t.agent_index == agent]
+        centres[agent] = float(sum(t.reward.sum() for t in mine) / sum(weights[id(t)].sum() for t in mine))
+        for t in mine:
+            t.reward = t.reward - centres[agent] * weights[id(t)]
+    return centres
+
+
+# -- worker processes -------------------------------------------------------------------------
+_WORKER: dict = {}
+
+
+def teacher_rules(env: NetworkEnv, rule: str) -> dict:
+    """agent -> the reference Delta-t rule `rule` (tsc_ros.baselines.DeltaRule) of its layout."""
+    from tsc_ros.baselines import DeltaRule
+
+    return {a: DeltaRule(env.layouts[a], rule, action_set=env.env_config.action_set) for a in env.possible_agents}
+
+
+def _init_worker(env_config: EnvConfig, ppo: PPOConfig, critic_time: bool = False, rule: str = "queue") -> None:
+    torch.set_num_threads(1)
+    env = NetworkEnv(env_config)
+    actor, critic, _ = build_models(ppo, env.spec.obs_dim, env.state_dim + int(critic_time),
+                                    len(env.possible_agents), len(env.deltas_s))
+    _WORKER.update(env=env, actor=actor, critic=critic, ppo=ppo, critic_time=critic_time,
+                   teacher=teacher_rules(env, rule) if ppo.bc_coef > 0 else None)
+
+
+class InProcessRollouts:
+    """`--workers 1`: the rollouts run in this process (no pool to start); same interface as the
+    pool's `map`, same worker state, so results are identical to a one-worker pool."""
+
+    def __init__(self, env_config: EnvConfig, ppo: PPOConfig, critic_time: bool = False,
+                 rule: str = "queue") -> None:
+        _init_worker(env_config, ppo, critic_time, rule)
+
+    def map(self, fn, tasks, chunksize: int = 1) -> list:
+        return [fn(task) for task in tasks]
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        _WORKER.pop("env").close()
+        _WORKER.clear()
+
+
+def rollout_pool(backend: str, workers: int, init_args: tuple):
+    """The run's rollout workers, one interface (`map(fn, tasks)` in task order, a context
+    manager) on either backend: local, a pool of spawned processes (`--workers 1`: this
+    process); ray, Ray actors (trainer.cluster, inside a trainer.cluster.ray_session). Every
+    worker holds the state `_init_worker(*init_args)` builds and runs the same task functions."""
+    if backend == "ray":
+        from trainer.cluster import RayRollouts
+
+        return RayRollouts(workers, _init_worker, init_args)
+    if workers == 1:
+        return InProcessRollouts(*init_args)
+    return multiprocessing.get_context("spawn").Pool(workers, initializer=_init_worker, initargs=init_args)
+
+
+def teacher_rollout(env: NetworkEnv, rule: str, seed: int, volume_range: tuple[float, float] | None = None,
+                    student: Actor | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
+    """One episode labelled by a reference Delta-t rule (tsc_ros.baselines.DeltaRule): every due
+    agent's (observation, agent index, the rule's action index), and the episode's metrics.
+    Without `student` the rule also acts; with one, the student's greedy action is taken and the
+    rule only labels the states the student leads to (DAgger: the clone learns to recover from
+    its own mistakes, which cloning the teacher's states alone never shows it).
+    `volume_range`: the episode's volume is drawn from it (default: as the training episodes)."""
+    rules = teacher_rules(env, rule)
+    obs, infos = env.reset(seed=seed, options={"volume_range": volume_range} if volume_range else None)
+    seen_obs, seen_agent, seen_action = [], [], []
+    while env.agents:
+        due = [a for a in env.agents if infos[a]["decision_due"]]
+        labels = {a: teacher_label(env, rules[a], a) for a in due}
+        for a in due:
+            seen_obs.append(obs[a])
+            seen_agent.append(env.possible_agents.index(a))
+            seen_action.append(labels[a])
+        actions = labels if student is None else greedy_actions(env, student, obs, infos)
+        obs, _, _, _, infos = env.step(actions)
+    return (np.stack(seen_obs).astype(np.float32), np.array(seen_agent), np.array(seen_action), env.metrics())
+
+
+def _worker_teacher(task: tuple):
+    episode, run_seed, rule, volume_range, actor_state = task
+    student = None
+    if actor_state is not None:
+        student = _WORKER["actor"]
+        student.load_state_dict(actor_state)
+    return teacher_rollout(_WORKER["env"], rule, episode_seed(run_seed, episode), volume_range, student)
+
+
+def behaviour_clone(actor: Actor, data: list, epochs: int, smoothing: float, seed: int) -> dict:
+    """Fit the actor to the teacher's actions: cross-entropy with label smoothing (so the
+    cloned policy still explores), Adam, minibatches of 256; returns the final loss/accuracy."""
+    obs = torch.as_tensor(np.concatenate([d[0] for d in data]))
+    agent = torch.as_tensor(np.concatenate([d[1] for d in data]), dtype=torch.int64)
+    action = torch.as_tensor(np.concatenate([d[2] for d in data]), dtype=torch.int64)
+    optimiser = torch.optim.Adam(actor.parameters(), lr=1e-3)
+    shuffle = torch.Generator().manual_seed(seed + 7)
+    for _ in range(epochs):
+        order = torch.randperm(len(obs), generator=shuffle)
+        for start in range(0, len(obs), 256):
+            mb = order[start:start + 256]
+            loss = torch.nn.functional.cross_entropy(actor(obs[mb], agent[mb]), action[mb],
+                                                     label_smoothing=smoothing)
+            optimiser.zero_grad()
+            loss.backward()
+            optimiser.step()
+    with torch.no_grad():
+        logits = actor(obs, agent)
+        accuracy = float((logits.argmax(-1) == action).float().mean())
+        loss = float(torch.nn.functional.cross_entropy(logits, action, label_smoothing=smoothing))
+    return {"bc/samples": len(obs), "bc/loss": loss, "bc/accuracy": accuracy}
+
+
+def _worker_rollout(task: tuple) -> EpisodeResult:
+    episode, run_seed, actor_state, critic_state = task
+    w = _WORKER
+    w["actor"].load_state_dict(actor_state)
+    w["critic"].load_state_dict(critic_state)
+    rng = np.random.default_rng(sampling_seed(run_seed, episode))
+    return run_rollout(w["env"], w["actor"], w["critic"], w["ppo"].algo, episode,
+                       episode_seed(run_seed, episode), rng, critic_time=w["critic_time"],
+                       teacher=w["teacher"])
+
+
+# =============================================================================================
+# Command line
+# =============================================================================================
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    ap = argparse.ArgumentParser(prog="python -m trainer.train", description=__doc__.split("\n\n")[0])
+    ap.add_argument("config", help="corridor YAML (a bare name resolves to the shipped params/)")
+    ap.add_argument("--algo", choices=ALGOS, default="mappo")
+    ap.add_argument("--scope", choices=SCOPES, default="neighbor")
+    ap.add_argument("--turning", choices=TURNING_STRATEGIES, default="randomized")
+    ap.add_argument("--action-set", choices=sorted(ACTION_SETS), default="exp2")
+    ap.add_argument("--episodes", type=int, required=True, help="training episodes in total")
+    ap.add_argument("--out", required=True, metavar="DIR", help="run directory (logs, checkpoint, policy)")
+    ap.add_argument("--seed", type=int, default=0, help="run seed (default 0)")
+    ap.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
+    ap.add_argument("--volume-range", type=float, nargs=2, default=None, metavar=("LO", "HI"),
+                    help="draw each training episode's volume scale from U(LO, HI) (demand randomization, "
+                         "an extension of the paper; default: the peak volume in every episode)")
+    ap.add_argument("--scenario-mix", default=None, metavar="SCENARIO=SHARE[,...]",
+                    help="run this share of the training episodes in other scenarios of the config, drawn "
+                         "per episode from its seed (e.g. offpeak=0.25; the rest: the config's first scenario, "
+                         "the paper's peak hour)")
+    ap.add_argument("--duration", type=int, default=None, metavar="S",
+                    help="episode length, simulated s (default: the config's window, simulation.end_s - begin_s, else 3600)")
+    ap.add_argument("--workers", type=int, default=2,
+                    help="rollout workers, one simulation each (default 2; with --backend local at most 2, "
+                         "1 runs the rollouts in this process)")
+    add_backend_options(ap, "the rollout workers are Ray actors, the learner stays in this process")
+    ap.add_argument("--episodes-per-update", type=int, default=None, metavar="K",
+                    help="episodes per PPO update (default: --workers)")
+    ap.add_argument("--lr", type=float, default=5e-4, help="Adam learning rate of the actor (and of the "
+                    "critic unless --critic-lr)")
+    ap.add_argument("--critic-lr", type=float, default=None, help="Adam learning rate of the critic (default: --lr)")
+    ap.add_argument("--critic-epochs", type=int, default=None, metavar="K",
+                    help="critic passes over each batch (default: --update-epochs)")
+    ap.add_argument("--reward", choices=REWARDS, default="detector",
+                    help="detector: the actor's own detector frames (the paper's); approach: travel time and "
+                         "waiting on the whole approaches, entry backlog included (privileged, training only)")
+    ap.add_argument("--action-mask", choices=ACTION_MASKS, default="none",
+                    help="aliases: mask every action that the clip to [gmin, gmax] makes identical to one of "
+                         "smaller |Delta-t| (at rollout, update and in the deployed actor; default none)")
+    ap.add_argument("--actuation", default="none", metavar="gap_out,skip",
+                    help="the signal's local actuation during training and in deployment (recorded in the "
+                         "manifest): gap_out ends a green past gmin when its lanes are empty and another "
+                         "phase has a call; skip passes over phases without a call; presence (with gap_out): only a "
+                         "vehicle in the stop-bar zone (detectors.presence_m) or halting in range holds a "
+                         "green (default none: the paper's)")
+    ap.add_argument("--critic-state", choices=CRITIC_STATES, default="frames",
+                    help="MAPPO critic input: every intersection's frame features, or those plus every "
+                         "approach's vehicles, halting and backlog end to end (privileged, training only)")
+    ap.add_argument("--ent-coef", type=float, default=0.01)
+    ap.add_argument("--update-epochs", type=int, default=5)
+    ap.add_argument("--minibatches", type=int, default=4)
+    ap.add_argument("--hidden", type=int, nargs="+", default=[64, 64])
+    ap.add_argument("--gamma", type=float, default=0.99, help="discount per simulated second")
+    ap.add_argument("--gae-lambda", type=float, default=0.95)
+    ap.add_argument("--reward-scale", type=float, default=0.01)
+    ap.add_argument("--init-keep-prob", type=float, default=0.5, metavar="P",
+                    help="initial probability of Delta-t = 0 (default 0.5; 0: the plain uniform init)")
+    ap.add_argument("--bc-episodes", type=int, default=0, metavar="N",
+                    help="warm-start the actor by cloning --bc-rule on N teacher episodes (default 0: off)")
+    ap.add_argument("--bc-rule", default="queue", choices=("queue", "queue-floor"),
+                    help="the teacher (tsc_ros.baselines.DeltaRule; default queue)")
+    ap.add_argument("--bc-smoothing", type=float, default=0.2, metavar="EPS",
+                    help="label smoothing of the behaviour-cloning fit (default 0.2: the clone still explores)")
+    ap.add_argument("--bc-volume-range", type=float, nargs=2, default=None, metavar=("LO", "HI"),
+                    help="draw each teacher episode's volume scale from U(LO, HI) (default: as the training "
+                         "episodes); PPO still trains on the training episodes only")
+    ap.add_argument("--bc-epochs", type=int, default=30)
+    ap.add_argument("--bc-coef", type=float, default=0.0, metavar="C",
+                    help="PPO's actor loss adds C x the cross-entropy towards --bc-rule's actions on the "
+                         "rollout's states (a behaviour-cloning anchor; default 0: plain PPO)")
+    ap.add_argument("--bc-dagger", type=int, default=0, metavar="R",
+                    help="after the clone, R DAgger rounds: --workers episodes driven by the clone's greedy "
+                         "actions and labelled by --bc-rule, then a refit on all labels (default 0)")
+    ap.add_argument("--critic-warmup-updates", type=int, default=0, metavar="K",
+                    help="first K updates train only the critic (actor learning rate 0)")
+    ap.add_argument("--critic-time", action="store_true",
+                    help="MAPPO: the critic also sees the elapsed fraction of the episode")
+    ap.add_argument("--reward-centering", choices=("on", "off"), default="on",
+                    help="subtract each agent's mean reward per second of the batch (default on)")
+    ap.add_argument("--obs-norm", choices=OBS_NORMS, default="none",
+                    help="warmup: per-agent feature mean/std from one initial episode per worker")
+    ap.add_argument("--eval-duration", type=int, default=None, metavar="S",
+                    help="simulated s of each final evaluation episode (default: as --duration's default, the config's window)")
+    ap.add_argument("--eval-seeds", type=int, default=5,
+                    help="final greedy evaluation seeds 0..K-1 per scenario (0: none)")
+    ap.add_argument("--select-every", type=int, default=None, metavar="K",
+                    help="every K training episodes (a multiple of --episodes-per-update) and at the end, "
+                         "evaluate the greedy policy on the selection seeds in every scenario of the config, and "
+                         "export the best (lowest mean ATT over the scenarios) instead of the last (default: off)")
+    ap.add_argument("--select-scenarios", default=None, metavar="A,B",
+                    help="with --select-every: the scenarios the checks run (default: every scenario of the "
+                         "config, as the final evaluation)")
+    ap.add_argument("--select-seeds", type=int, default=None, metavar="N",
+                    help=f"with --select-every: selection seeds {SELECT_SEED_BASE}..{SELECT_SEED_BASE}+N-1, never a "
+                         f"report seed (default 5)")
+    args = ap.parse_args(argv)
+    for name, ok in (("--episodes", args.episodes >= 1), ("--duration", args.duration is None or args.duration >= 60),
+                     ("--workers", 1 <= args.workers <= (2 if args.backend == "local" else 4096)),
+                     ("--episodes-per-update", args.episodes_per_update is None or args.episodes_per_update >= 1),
+                     ("--eval-seeds", 0 <= args.eval_seeds <= 100),
+                     ("--eval-duration", args.eval_duration is None or args.eval_duration >= 1),
+                     ("--init-keep-prob", args.init_keep_prob == 0 or 1 / 9 < args.init_keep_prob < 1),
+                     ("--reward-scale", args.reward_scale > 0),
+                     ("--critic-lr", args.critic_lr is None or args.critic_lr > 0),
+                     ("--critic-epochs", args.critic_epochs is None or 1 <= args.critic_epochs <= 1000),
+                     ("--bc-smoothing", 0 <= args.bc_smoothing < 1),
+                     ("--bc-dagger", 0 <= args.bc_dagger <= 100),
+                     ("--bc-coef", 0 <= args.bc_coef <= 100),
+                     ("--volume-range", valid_volume_range(args.volume_range)),
+                     ("--bc-volume-range", valid_volume_range(args.bc_volume_range)),
+                     ("--select-every", args.select_every is None or args.select_every >= 1),
+                     ("--select-seeds", args.select_seeds is None or 1 <= args.select_seeds <= 100)):
+        if not ok:
+            ap.error(f"{name} = {getattr(args, name[2:].replace('-', '_'))}: out of range")
+    if backend_options_error(args):
+        ap.error(backend_options_error(args))
+    if args.bc_dagger and not args.bc_episodes:
+        ap.error(f"--bc-dagger {args.bc_dagger} needs --bc-episodes (the clone the DAgger rounds refine)")
+    args.reward_centering = args.reward_centering == "on"
+    if args.critic_time and args.algo != "mappo":
+        ap.error("--critic-time needs --algo mappo (the IPPO critic sees the actor's observation)")
+    if args.critic_state != "frames" and args.algo != "mappo":
+        ap.error(f"--critic-state {args.critic_state} needs --algo mappo (the IPPO critic sees the actor's observation)")
+    if args.episodes_per_update is None:
+        args.episodes_per_update = args.workers
+    for name in ("select_seeds", "select_scenarios"):
+        if getattr(args, name) is not None and args.select_every is None:
+            ap.error(f"--{name.replace('_', '-')} needs --select-every (when to check)")
+    if args.select_every is not None and args.select_every % args.episodes_per_update:
+        ap.error(f"--select-every {args.select_every}: not a multiple of --episodes-per-update "
+                 f"{args.episodes_per_update} (checks run between updates)")
+    return args
+
+
+def git_revision() -> str:
+    try:
+        head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO, capture_output=True,
+                              text=True, timeout=10)
+        if head.returncode != 0:
+            return "unknown"
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=REPO,
+                               capture_output=True, text=True, timeout=10)
+        return head.stdout.strip() + ("+dirty" if dirty.stdout.strip() else "")
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def parse_scenario_mix(text: str | None) -> tuple[tuple[str, float], ...]:
+    """`offpeak=0.25,...` as ((scenario, share), ...); ValueError naming --scenario-mix otherwise."""
+    if not text:
+        return ()
+    mix = []
+    for part in text.split(","):
+        name, _, share = part.partition("=")
+        try:
+            value = float(share)
+        except ValueError:
+            value = float("nan")
+        if not name.strip() or not math.isfinite(value):
+            raise ValueError(f"--scenario-mix={text!r}: expected SCENARIO=SHARE[,...], found {part!r}")
+        mix.append((name.strip(), value))
+    mix = tuple(mix)
+    if not valid_scenario_mix(mix):
+        raise ValueError(f"--scenario-mix={text!r}: shares must be > 0 and sum to less than 1, "
+                         "each scenario named once")
+    return mix
+
+
+def configs_of(args) -> tuple[EnvConfig, PPOConfig]:
+    env_config = EnvConfig(config=str(args.config_path), scenario=args.train_scenario, scope=args.scope,
+                           action_set=args.action_set, turning=args.turning,
+                           volume_range=tuple(args.volume_range) if args.volume_range else None,
+                           duration_s=args.duration, gamma=args.gamma, reward_scale=args.reward_scale,
+                           reward=args.reward, critic_state=args.critic_state, action_mask=args.action_mask,
+                           actuation=parse_actuation(args.actuation, "--actuation"),
+                           scenario_mix=parse_scenario_mix(args.scenario_mix))
+    ppo = PPOConfig(algo=args.algo, gamma=args.gamma, gae_lambda=args.gae_lambda,
+                    ent_coef=args.ent_coef, lr_actor=args.lr,
+                    lr_critic=args.lr if args.critic_lr is None else args.critic_lr,
+                    update_epochs=args.update_epochs, critic_epochs=args.critic_epochs,
+                    num_minibatches=args.minibatches,
+                    hidden_sizes=tuple(args.hidden), seed=args.seed, bc_coef=args.bc_coef)
+    return env_config, ppo
+
+
+# =============================================================================================
+# Logs
+# =============================================================================================
+
+CSV_COLUMNS = ("episode", "update", "seed", "return", "att_s", "awt_s", "ad_s", "throughput_vph",
+               "unfinished", "backlog", "decisions", "sim_s", "rollout_wall_s", "elapsed_s", "volume_scale",
+               "scenario",
+               "losses/policy_loss", "losses/value_loss", "losses/entropy", "losses/approx_kl",
+               "losses/clipfrac", "losses/explained_variance", "losses/explained_variance_fitted")
+
+
+def write_csv(path: Path, rows: list[dict], columns: tuple[str, ...] = CSV_COLUMNS) -> None:
+    """`rows` as CSV with `columns` (others ignored), floats to 6 significant digits, atomically."""
+    tmp = path.with_suffix(".csv.tmp")
+    with open(tmp, "w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=columns, extrasaction="ignore")
+        writer.writeheader()
+        for row in rows:
+            writer.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in row.items()})
+    os.replace(tmp, path)
+
+
+def plot_learning_curve(rows: list[dict], path: Path, title: str) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    episodes = np.array([r["episode"] for r in rows])
+    fig, axes = plt.subplots(2, 1, figsize=(7, 6), sharex=True)
+    for ax, key, label in ((axes[0], "att_s", "ATT of the training episode (s)"),
+                           (axes[1], "return", "episode return (sum over agents)")):
+        values = np.array([r[key] for r in rows], dtype=float)
+        ax.plot(episodes, values, ".", alpha=0.4, label="episode")
+        window = max(1, min(10, len(values) // 5))
+        if len(values) >= window > 1:
+            smooth = np.convolve(values, np.ones(window) / window, mode="valid")
+            ax.plot(episodes[window - 1:], smooth, "-", label=f"mean of {window}")
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+        ax.legend(loc="best")
+    axes[1].set_xlabel("training episode (stochastic policy, peak, training seeds)")
+    axes[0].set_title(title, fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+# =============================================================================================
+# The run
+# =============================================================================================
+
+def set_keep_prior(actor: Actor, keep_index: int, keep_prob: float) -> None:
+    """Bias the actor's output so that the untrained policy keeps the previous green (Delta-t =
+    0) with probability `keep_prob` and picks each other adjustment with equal probability.
+
+    Why: with a uniform initial policy the greens random-walk to anywhere in [gmin, gmax]
+    within a few cycles, far from any sensible plan, and what the first updates learn is mostly
+    "shorten" (runs A-C of docs/training.md then collapsed to minimum greens). Starting near
+    the coordinated fixed-time plan (every controller's start plan) explores around it instead.
+    """
+    n = actor.n_actions
+    if not 0.0 < keep_prob < 1.0:
+        raise ValueError(f"keep probability {keep_prob} outside (0, 1)")
+    with torch.no_grad():
+        bias = actor.layers[-1].bias
+        bias.zero_()
+        bias[keep_index] = math.log(keep_prob * (n - 1) / (1.0 - keep_prob))
+
+
+def observation_statistics(obs: np.ndarray, agent_index: np.ndarray, n_agents: int, obs_dim: int
+                           ) -> tuple[np.ndarray, np.ndarray]:
+    """Per agent and feature mean/std of decision observations obs (N, obs_dim) with their
+    agent_index (N,); constant features (e.g. a lane an intersection does not have) get mean 0,
+    std 1 so they stay as they are."""
+    mean, std = np.zeros((n_agents, obs_dim)), np.ones((n_agents, obs_dim))
+    for k in range(n_agents):
+        data = obs[agent_index == k].astype(np.float64)
+        if not len(data):
+            continue
+        m, s = data.mean(0), data.std(0)
+        varying = s > 1e-3
+        mean[k, varying], std[k, varying] = m[varying], s[varying]
+    return mean, std
+
+
+def state_statistics(results: list[EpisodeResult], dim: int, use_obs: bool) -> tuple[np.ndarray, np.ndarray]:
+    data = np.concatenate([t.obs if use_obs else t.state for r in results for t in r.trajectories]
+                          ).astype(np.float64)
+    m, s = data.mean(0), data.std(0)
+    varying = s > 1e-3
+    mean, std = np.zeros(dim), np.ones(dim)
+    mean[varying], std[varying] = m[varying], s[varying]
+    return mean, std
+
+
+def command_line(argv: list[str]) -> str:
+    return "python -m trainer.train " + " ".join(shlex.quote(a) for a in argv)
+
+
+def manifest_for(args, env: NetworkEnv, command: str) -> dict:
+    """`command`: how the policy was trained (a resumed run: the first command && the resume)."""
+    expect = policy_expectations(env.network, env.spec)
+    return {
+        "config_hash": expect["config_hash"], "algo": args.algo,
+        "intersections": expect["intersections"], "neighbours": expect["neighbours"],
+        "scope": args.scope, "observation_layout": expect["observation_layout"],
+        "action_set": {"name": args.action_set, "values_s": [float(v) for v in env.deltas_s],
+                       "masking": args.action_mask,
+                       **({"actuation": list(env.env_config.actuation)} if env.env_config.actuation else {}),
+                       **({"presence_m": float(env.cfg.detectors.presence_m)}
+                          if "presence" in env.env_config.actuation else {})},
+        "training_command": command,
+        "seed": int(args.seed), "git_revision": git_revision(), "evaluation": {},
+    }
+
+
+def greedy_episodes(args, policy: Path, scenario: str, seeds: Iterable[int]) -> list[dict]:
+    """The exported artifact in `policy` run greedily by trainer.evaluate (the controllers' numpy
+    actor, the run's local actuation) on `seeds` of `scenario`: one metrics dict per seed."""
+    from sim_node.episode import EpisodeSpec
+    from trainer.evaluate import evaluate
+
+    actuation = parse_actuation(args.actuation, "--actuation")
+    return evaluate([EpisodeSpec(str(args.config_path), "rl", scenario, k, args.eval_duration, policy=str(policy),
+                                 actuation=actuation) for k in seeds], args.workers)
+
+
+def final_evaluation(args, out: Path) -> dict:
+    """Greedy evaluation of the exported artifact with trainer.evaluate (seeds 0..K-1)."""
+    from sim_node.metrics import summarize
+
+    result = {"seeds": list(range(args.eval_seeds)), "duration_s": args.eval_duration,
+              "command": f"python -m trainer.evaluate {args.config} --controller rl --policy {out} "
+                         f"--scenario SCENARIO --seeds {args.eval_seeds} --duration {args.eval_duration}"}
+    for scenario in args.eval_scenarios:
+        summary = summarize("rl", scenario, greedy_episodes(args, out, scenario, range(args.eval_seeds)))
+        result[scenario] = {k: summary[k] for k in summary if k not in ("per_seed", "controller")}
+    return result
+
+
+def selection_seeds(args) -> list[int]:
+    return list(range(SELECT_SEED_BASE, SELECT_SEED_BASE + (args.select_seeds or 5)))
+
+
+def selection_check(args, actor: Actor, env: NetworkEnv, command: str, out: Path) -> dict:
+    """The greedy policy of `actor` now, exported as the controllers load it (into
+    out/selection/) and run on the selection seeds in each selection scenario:
+    {"<scenario>_att_s": mean ATT, ..., "score_att_s": their mean}."""
+    candidate = out / "selection"
+    export_actor(actor, candidate, manifest_for(args, env, command))
+    row = {f"{scenario}_att_s": float(np.mean([r["att_s"] for r in
+                                               greedy_episodes(args, candidate, scenario, selection_seeds(args))]))
+           for scenario in args.select_scenario_names}
+    return {**row, "score_att_s": float(np.mean(list(row.values())))}
+
+
+def train(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    args = parse_args(argv)
+    out = Path(args.out)
+    try:
+        cfg = load_config(args.config)
+        if note := uncontrolled_note(cfg):
+            print(f"note: {note}", file=sys.stderr)
+        network = load_network(cfg)            # build once here; workers find it cached
+        args.train_scenario, args.eval_scenarios = cfg.default_scenario, tuple(cfg.demand.scenarios)
+        window = cfg.simulation.window_s
+        args.duration = window if args.duration is None else args.duration
+        args.eval_duration = window if args.eval_duration is None else args.eval_duration
+        parse_actuation(args.actuation, "--actuation")
+        args.select_scenario_names = args.eval_scenarios
+        if args.select_scenarios is not None:
+            args.select_scenario_names = tuple(n.strip() for n in args.select_scenarios.split(","))
+            unknown = [n for n in args.select_scenario_names if n not in cfg.demand.scenarios]
+            if unknown or not args.select_scenario_names:
+                raise ValueError(f"--select-scenarios={args.select_scenarios!r}: expected scenarios of {cfg.path} "
+                                 f"({', '.join(cfg.demand.scenarios)})")
+        noise = cfg.demand.randomization_delta if args.turning == "randomized" else 0.0
+        scenario_demand(cfg, network, args.train_scenario, duration_s=args.duration,
+                        turning_noise=noise)   # refuses what the demand cannot honour
+        for name, _ in parse_scenario_mix(args.scenario_mix):
+            if name == args.train_scenario or name not in cfg.demand.scenarios:
+                others = [n for n in cfg.demand.scenarios if n != args.train_scenario]
+                raise ValueError(f"--scenario-mix={args.scenario_mix!r}: {name!r} is not another scenario of "
+                                 f"{cfg.path} (training runs {args.train_scenario}; others: {', '.join(others) or 'none'})")
+            scenario_demand(cfg, network, name, duration_s=args.duration, turning_noise=noise)
+    except (ConfigError, ValueError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    args.config_path = cfg.path
+    torch.set_num_threads(1)
+    env_config, ppo = configs_of(args)
+    env = NetworkEnv(env_config)        # the learner's copy: spaces, spec, manifest (no SUMO)
+    n_agents, obs_dim, state_dim = len(env.possible_agents), env.spec.obs_dim, env.state_dim
+    actor, critic, optimisers = build_models(ppo, obs_dim, state_dim + int(args.critic_time), n_agents,
+                                             len(env.deltas_s))
+
+    if args.init_keep_prob > 0:
+        set_keep_prior(actor, list(env.deltas_s).index(0), args.init_keep_prob)
+    checkpoint_path = out / CHECKPOINT_FILE
+    command = command_line(argv)
+    rows: list[dict] = []
+    checks: list[dict] = []          # --select-every: every check, and the best actor so far
+    best: dict | None = None
+    update, elapsed_before = 0, 0.0
+    fixed_args = {k: v for k, v in vars(args).items() if k not in RESUMABLE and k not in DERIVED_ARGS}
+    if args.resume:
+        if not checkpoint_path.is_file():
+            print(f"error: --resume: no checkpoint at {checkpoint_path}", file=sys.stderr)
+            return 2
+        ck = torch.load(checkpoint_path, weights_only=False)
+        differing = {k: (ck["args"].get(k), v) for k, v in fixed_args.items() if ck["args"].get(k) != v}
+        if differing:
+            print(f"error: --resume with other settings than the checkpoint: {differing}", file=sys.stderr)
+            return 2
+        actor.load_state_dict(ck["actor"])
+        critic.load_state_dict(ck["critic"])
+        optimisers.actor.load_state_dict(ck["actor_optim"])
+        optimisers.critic.load_state_dict(ck["critic_optim"])
+        optimisers.shuffle.set_state(ck["shuffle"])
+        rows, update, elapsed_before = ck["rows"], ck["update"], ck["elapsed_s"]
+        checks, best = ck.get("selection", []), ck.get("best")
+        command = ck.get("command", "(first command not recorded)") + " && " + command_line(argv)
+    elif checkpoint_path.exists():
+        print(f"error: {out} already holds a run (use --resume, or another --out)", file=sys.stderr)
+        return 2
+    workers = contextlib.ExitStack()      # the rollout workers (and the Ray session they run in)
+    try:
+        if args.backend == "ray":
+            workers.enter_context(ray_session(args.ray_address))
+        pool = workers.enter_context(rollout_pool(args.backend, args.workers,
+                                                  (env_config, ppo, args.critic_time, args.bc_rule)))
+    except ClusterError as exc:
+        workers.close()
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    out.mkdir(parents=True, exist_ok=True)
+
+    from torch.utils.tensorboard import SummaryWriter
+    from tqdm import tqdm
+
+    writer = SummaryWriter(str(out / "tb"), purge_step=len(rows) if rows else None)
+    epu = args.episodes_per_update
+    n_updates = math.ceil(args.episodes / epu)
+    started = time.perf_counter()
+    bar = tqdm(total=n_updates * epu, initial=len(rows), unit="ep", dynamic_ncols=True,
+               desc=f"{args.algo}/{args.scope}/{args.turning}")
+    with workers:
+        if update == 0 and args.bc_episodes and not args.resume:
+            # warm start: clone the teacher rule on its own episodes, normalising with their states
+            bc_range = tuple(args.bc_volume_range) if args.bc_volume_range else None
+            teacher = pool.map(_worker_teacher, [(TEACHER_EPISODE + j, args.seed, args.bc_rule, bc_range, None)
+                                                 for j in range(args.bc_episodes)])
+            if args.obs_norm == "warmup":
+                actor.set_input_normalisation(*observation_statistics(
+                    np.concatenate([d[0] for d in teacher]), np.concatenate([d[1] for d in teacher]),
+                    n_agents, obs_dim))
+            bc_stats = behaviour_clone(actor, teacher, args.bc_epochs, args.bc_smoothing, args.seed)
+            bc_stats["bc/teacher_att_s"] = float(np.mean([d[3]["att_s"] for d in teacher]))
+            for round_ in range(args.bc_dagger):
+                # DAgger: the clone drives, the teacher labels, the clone is refitted on everything
+                student = pool.map(_worker_teacher, [
+                    (DAGGER_EPISODE + round_ * args.workers + j, args.seed, args.bc_rule, bc_range,
+                     actor.state_dict()) for j in range(args.workers)])
+                bc_stats[f"bc/dagger{round_ + 1}_student_att_s"] = float(np.mean([d[3]["att_s"] for d in student]))
+                teacher += student
+                bc_stats.update(behaviour_clone(actor, teacher, args.bc_epochs, args.bc_smoothing,
+                                                args.seed + round_ + 1))
+            print("behaviour cloning: " + ", ".join(f"{k} {v:.4g}" for k, v in bc_stats.items()), file=sys.stderr)
+            for key, value in bc_stats.items():
+                writer.add_scalar(key, value, 0)
+        if update == 0 and args.obs_norm == "warmup" and not args.resume:
+            # statistics from one episode per worker with the initial policy (not trained on)
+            warm = pool.map(_worker_rollout, [(WARMUP_EPISODE + j, args.seed, actor.state_dict(),
+                                               critic.state_dict()) for j in range(args.workers)])
+            if not args.bc_episodes:    # a cloned actor keeps the normalisation it was fitted with
+                actor.set_input_normalisation(*observation_statistics(
+                    np.concatenate([t.obs for r in warm for t in r.trajectories]),
+                    np.concatenate([np.full(len(t), t.agent_index) for r in warm for t in r.trajectories]),
+                    n_agents, obs_dim))
+            critic.set_input_normalisation(*state_statistics(warm, critic.input_dim, args.algo == "ippo"))
+        while update < n_updates:
+            episodes = range(update * epu, (update + 1) * epu)
+            for group in optimisers.actor.param_groups:     # --critic-warmup-updates: actor frozen
+                group["lr"] = 0.0 if update < args.critic_warmup_updates else args.lr
+            actor_state, critic_state = actor.state_dict(), critic.state_dict()
+            results = pool.map(_worker_rollout, [(e, args.seed, actor_state, critic_state) for e in episodes],
+                               chunksize=1)
+            trajectories = [t for r in results for t in r.trajectories]
+            centres = center_rewards(trajectories, ppo.gamma) if args.reward_centering else {}
+            batch = merge_trajectories(trajectories, ppo)
+            stats = ppo_update(actor, critic, optimisers, batch, ppo)
+            update += 1
+            elapsed = elapsed_before + time.perf_counter() - started
+            for r in results:
+                m = r.metrics
+                row = {"episode": r.episode, "update": update, "seed": r.seed, "return": r.episode_return,
+                       **{k: float(m[k]) for k in ("att_s", "awt_s", "ad_s", "throughput_vph")},
+                       "unfinished": m["unfinished"], "backlog": m["backlog"], "decisions": r.decisions,
+                       "volume_scale": float(m["volume_scale"]), "scenario": m["scenario"],
+                       "sim_s": r.sim_s, "rollout_wall_s": r.wall_s, "elapsed_s": elapsed, **stats}
+                rows.append(row)
+                for key in ("return", "att_s", "awt_s", "throughput_vph"):
+                    writer.add_scalar(f"charts/{key}", row[key], r.episode)
+                writer.add_scalar("charts/sim_s_per_wall_s", r.sim_s / r.wall_s, r.episode)
+                writer.add_scalar("charts/decisions_per_s", r.decisions / r.wall_s, r.episode)
+            for key, value in stats.items():
+                writer.add_scalar(key, value, update)
+            for agent, centre in centres.items():
+                writer.add_scalar(f"charts/reward_centre_per_s/{env.possible_agents[agent]}", centre, update)
+            bar.update(len(results))
+            bar.set_postfix_str(f"ep {rows[-1]['episode']} return {np.mean([r.episode_return for r in results]):.1f} "
+                                f"ATT {np.mean([r.metrics['att_s'] for r in results]):.1f}s "
+                                f"elapsed {elapsed / 60:.1f}min")
+            write_csv(out / CSV_FILE, rows)
+            if args.select_every and (len(rows) % args.select_every == 0 or update == n_updates):
+                check = {"episode": len(rows), **selection_check(args, actor, env, command, out)}
+                checks.append(check)
+                if best is None or check["score_att_s"] < best["score_att_s"]:
+                    best = {"episode": len(rows), "score_att_s": check["score_att_s"],
+                            "actor": {k: v.clone() for k, v in actor.state_dict().items()}}
+                write_csv(out / SELECTION_FILE, checks, tuple(checks[0]))
+                for key, value in check.items():
+                    if key != "episode":
+                        writer.add_scalar(f"selection/{key}", value, len(rows))
+            ck = {"args": fixed_args, "actor": actor.state_dict(), "critic": critic.state_dict(),
+                  "actor_optim": optimisers.actor.state_dict(), "critic_optim": optimisers.critic.state_dict(),
+                  "shuffle": optimisers.shuffle.get_state(), "rows": rows, "update": update,
+                  "elapsed_s": elapsed, "command": command, "selection": checks, "best": best}
+            torch.save(ck, out / (CHECKPOINT_FILE + ".tmp"))
+            os.replace(out / (CHECKPOINT_FILE + ".tmp"), checkpoint_path)
+    bar.close()
+    writer.close()
+    train_wall_s = elapsed_before + time.perf_counter() - started
+
+    plot_learning_curve(rows, out / CURVE_FILE,
+                        f"{args.algo} {args.scope} {args.turning} {args.action_set}, seed {args.seed}, "
+                        f"{len(rows)} episodes of {args.duration} s, {train_wall_s / 60:.1f} min")
+    evaluation = {"train_wall_s": round(train_wall_s, 1), "train_episodes": len(rows),
+                  "train_seeds": [rows[0]["seed"], rows[-1]["seed"]]}
+    if best is not None:      # --select-every: the best check's actor, not the last
+        actor.load_state_dict(best["actor"])
+        evaluation["selection"] = {
+            "seeds": selection_seeds(args),
+            "scenarios": list(args.select_scenario_names),
+            "every_episodes": args.select_every, "checks": len(checks), "episode": best["episode"],
+            "score_att_s": round(best["score_att_s"], 3), "file": SELECTION_FILE}
+        print(f"selection: the actor of episode {best['episode']} (mean ATT {best['score_att_s']:.1f} s on the "
+              f"selection seeds, best of {len(checks)} checks)")
+    export_actor(actor, out, manifest_for(args, env, command))
+    print(f"trained {len(rows)} episodes in {train_wall_s / 60:.1f} min; policy in {out}")
+    if args.eval_seeds:
+        evaluation.update(final_evaluation(args, out))
+        for scenario in args.eval_scenarios:
+            e = evaluation[scenario]
+            print(f"greedy rl {scenario:<8} ATT {e['att_s']:.1f} ± {e['att_s_std']:.1f} s "
+                  f"(seeds 0..{args.eval_seeds - 1}, {args.eval_duration} s)")
+    write_evaluation(out, evaluation)
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    # a SIGTERM unwinds like an exception, so the worker pool is terminated with the learner
+    # (the checkpoint of the last finished update stays; --resume continues from it)
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
+    try:
+        return train(argv)
+    except (PolicyArtifactError, PolicyMismatchError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except SumoRefused as exc:          # a user's route or additional file, found mid-run
+        print(f"error: {exc} (the checkpoint of the last finished update stays)", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    # the importable module's main: the functions the rollout workers run are then pickled as
+    # references to trainer.train (Ray would copy __main__'s, each with its own module state)
+    from trainer.train import main as importable_main
+
+    sys.exit(importable_main())
