@@ -29,7 +29,7 @@ import time
 from bringup_helpers import finish, read_report, start_bringup
 from fault_helpers import (alive, cut_log_violations, greens_started, invariant_violations, kill,
                            missed_decisions_logged, run_nodes, start_controller, tsc_processes, wait_for_nodes,
-                           wait_for_output)
+                           wait_for_output, wait_until)
 from rosproc import start_ros_process
 
 IDS = ("int1", "int2", "int3", "int4", "int5")
@@ -50,7 +50,8 @@ def kill_a_controller_mid_run(tmp_path, ros_domain_id, victim: str, *options: st
         assert wait_for_output(bringup, "fixed controller for int3", 10.0), bringup.describe()
         nodes = wait_for_nodes(bringup.pid, NODES, 10.0)
         seen |= set(nodes.values())
-        time.sleep(0.3)                                                # mid-run: decisions answered so far
+        victim_id = victim.split("/")[0]
+        assert wait_until(lambda: state_log.exists() and greens_started(state_log, victim_id) >= 2, 60.0), bringup.describe()   # mid-run
         kill(nodes[victim])
         code = finish(bringup, 50.0)
         seen |= set(run_nodes(bringup.pid).values())
@@ -121,7 +122,7 @@ def test_killed_sim_node_stops_bringup_with_an_error_naming_it(tmp_path, ros_dom
     try:
         assert wait_for_output(bringup, "every controller is up", 50.0), bringup.describe()
         nodes = wait_for_nodes(bringup.pid, NODES, 10.0)
-        time.sleep(1.0)
+        assert wait_until(lambda: state_log.exists() and greens_started(state_log, "int1") >= 2, 60.0), bringup.describe()   # running
         kill(nodes["sim_node"])
         code = finish(bringup, 90.0)
     finally:
@@ -148,7 +149,7 @@ def test_controllers_exit_on_their_own_when_the_sim_node_dies(tmp_path, ros_doma
                    for i in IDS]
     sim = None
     try:
-        # a handshake slower than sim_timeout_s: nobody gives up before the first frame
+        # what is tested: a handshake slower than sim_timeout_s, and nobody gives up before the first frame
         time.sleep(sim_timeout_s + 1.5)
         assert all(c.running() for c in controllers), "\n".join(c.describe() for c in controllers)
         sim = start_ros_process([sys.executable, "-m", "sim_node", "--ros-args", "-p", "config:=corridor.yaml",
@@ -156,7 +157,8 @@ def test_controllers_exit_on_their_own_when_the_sim_node_dies(tmp_path, ros_doma
                                  "-p", f"state_log:={tmp_path / 'state.log'}"],
                                 name="sim_node", log_dir=tmp_path, domain_id=ros_domain_id)
         assert wait_for_output(sim, "every controller is up", 45.0), sim.describe()
-        time.sleep(1.0)                                     # frames and plans flow
+        # frames and plans flow: decisions have been taken
+        assert wait_until(lambda: (tmp_path / "state.log").exists() and greens_started(tmp_path / "state.log", "int1") >= 2, 60.0), sim.describe()
         assert sim.running(), sim.describe()
         kill(sim.pid)
         killed_at = time.monotonic()
