@@ -19,7 +19,7 @@ This module owns starting, watching and stopping the processes of a run. In orde
    into a run directory (its path is printed; kept with the report in it when no ``--report``
    is given, removed at the end otherwise) and starts the sim node and one
    ``python -m tsc_ros.controller`` per intersection, all with `tsc_ros.ros_environment.ros_environment`
-   (loopback-only DDS; an isolated domain unless ``--domain`` or ``TSC_ROS_DOMAIN_ID`` says which).
+   (loopback-only DDS; the domain of ``--domain``, else ``TSC_ROS_DOMAIN_ID``, else an exported ``ROS_DOMAIN_ID``, else an isolated free one).
    Each child's output lines are printed prefixed with its node name. With two or more CPUs
    (``--pin``, the default) the sim node gets the first one to itself and the controllers share
    the others: every frame it publishes wakes the controllers, and on a shared CPU those
@@ -171,7 +171,7 @@ def _parser() -> argparse.ArgumentParser:
                     help="give the sim node a CPU of its own, the controllers the others (default: on "
                          "when this process may use two or more CPUs)")
     ap.add_argument("--domain", type=int, default=None, metavar="N",
-                    help="ROS domain id (default: TSC_ROS_DOMAIN_ID, else a free one derived from the pid)")
+                    help="ROS domain id (default: TSC_ROS_DOMAIN_ID, else an exported ROS_DOMAIN_ID, else a free one derived from the pid)")
     return ap
 
 

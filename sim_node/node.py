@@ -617,9 +617,19 @@ class SimNode(Node):
         super().destroy_node()
 
 
+USAGE = """usage: python -m sim_node --ros-args [-p NAME:=VALUE ...] [--params-file FILE]   (or tsc-sim)
+
+The ROS 2 sim node: one simulation of a config on /clock, the detector frames of every
+intersection, the plans taken from /<id>/green_plan. Its parameters: docs/ros.md."""
+
+
 def main(argv: list[str] | None = None) -> int:
     from rclpy.experimental import EventsExecutor
 
+    args = sys.argv[1:] if argv is None else argv[1:]
+    if {"-h", "--help"} & set(args[:args.index("--ros-args")] if "--ros-args" in args else args):
+        print(USAGE)
+        return 0
     rclpy.init(args=argv)
     node = executor = None
     code = 0

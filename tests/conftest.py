@@ -17,8 +17,9 @@ def ros_domain_id() -> int:
 
     In-process rclpy use then runs on the loopback Fast DDS profile, and subprocesses started
     with tsc_ros.ros_environment.ros_environment() inherit the same domain (via TSC_ROS_DOMAIN_ID).
+    Isolated: a ROS_DOMAIN_ID exported in the shell (other ROS work) is not joined.
     """
-    return apply_ros_environment()
+    return apply_ros_environment(isolated=True)
 
 
 # ---------------------------------------------------------------------------------------------

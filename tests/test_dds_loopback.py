@@ -85,9 +85,16 @@ def test_explicit_tsc_ros_domain_id_wins_over_ros_domain_id_and_pid():
     assert ros_environment(base={DOMAIN_ID_VARIABLE: "23"})["ROS_DOMAIN_ID"] == "23"
 
 
-def test_derived_domain_id_ignores_ros_domain_id_and_stays_in_1_to_101():
+def test_an_exported_ros_domain_id_is_honoured_unless_isolated():
+    assert pick_domain_id({"ROS_DOMAIN_ID": "91"}, pid=1234) == 91
+    assert ros_environment(base={"ROS_DOMAIN_ID": "91"})["ROS_DOMAIN_ID"] == "91"
+    with pytest.raises(RosEnvironmentError, match="ROS_DOMAIN_ID=150 outside 0..101"):
+        pick_domain_id({"ROS_DOMAIN_ID": "150"}, pid=1234)
+
+
+def test_an_isolated_derived_domain_id_ignores_ros_domain_id_and_stays_in_1_to_101():
     for pid in (0, 100, 101, 4_194_303):
-        assert 1 <= pick_domain_id({"ROS_DOMAIN_ID": "0"}, pid=pid) <= 101
+        assert 1 <= pick_domain_id({"ROS_DOMAIN_ID": "0"}, pid=pid, isolated=True) <= 101
 
 
 def test_derived_domain_id_moves_past_a_domain_in_use_on_this_host():

@@ -704,14 +704,19 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-if __name__ == "__main__":
+def run() -> None:
+    """The process: `main`, then its end without the interpreter's finalization (the console
+    script `tsc-controller` and `python -m tsc_ros.controller`).
+
+    Every ROS entity is gone once `main` returns (close_node: the executor, the nodes, the
+    context, in that order) and the status is decided; what is left is finalization, where
+    native destructors run, and with many controller processes stopping at once on a loaded
+    machine one of them can hang there. So the process ends here, its output flushed."""
     status = main()
-    # Every ROS entity of the process is gone by now (close_node: the executor, the nodes, the
-    # context, in that order) and the status is decided. What is left is the interpreter's
-    # finalization, where native objects' destructors run: with 23-25 controller processes
-    # stopping at once on a 2-CPU machine, one of them now and then never returned from there
-    # (its hang report showed no Python frame; bringup killed it after its grace and failed the
-    # run). So the process ends here, its output flushed.
     sys.stdout.flush()
     sys.stderr.flush()
     os._exit(status)
+
+
+if __name__ == "__main__":
+    run()

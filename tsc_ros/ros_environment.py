@@ -90,8 +90,8 @@ def fastdds_profile_path() -> Path:
     """
     if not FASTDDS_PROFILE.is_file():
         raise RosEnvironmentError(
-            f"Fast DDS loopback profile {FASTDDS_PROFILE} not found: tsc_ros.ros_environment expects the "
-            "repository layout (params/ next to tsc_ros/), e.g. an editable install")
+            f"Fast DDS loopback profile {FASTDDS_PROFILE} not found: the source tree's params/ or an "
+            "installed distribution's share/tsc-ros/params holds it (tsc_ros.shipped)")
     return FASTDDS_PROFILE
 
 
@@ -133,25 +133,26 @@ def _domain_in_use(domain_id: int, bound_ports: set[int]) -> bool:
     return any(first_port <= port < first_port + DOMAIN_PORT_SPAN for port in bound_ports)
 
 
-def pick_domain_id(environ: Mapping[str, str] | None = None, pid: int | None = None) -> int:
+def pick_domain_id(environ: Mapping[str, str] | None = None, pid: int | None = None, *,
+                   isolated: bool = False) -> int:
     """The domain id a new tsc-ros run should use.
 
-    An explicit ``TSC_ROS_DOMAIN_ID`` in `environ` (default ``os.environ``) wins, validated to
-    0..101 (set but empty counts as unset, as everywhere in this module). Otherwise the id is
-    derived from `pid` (default: this process): ``1 + pid % 101``, moved on (cyclically within
-    1..101) past domains that already have RTPS ports bound on this host, so concurrent runs
-    (other test sessions, a running bringup) do not hear each other.
-    A plain ``ROS_DOMAIN_ID`` the user exported is deliberately not honoured here: shells often
-    carry one for unrelated ROS work, and sharing it would mix that traffic into ours. Tools that
-    watch a running bringup use `caller_domain_id` instead.
+    An explicit ``TSC_ROS_DOMAIN_ID`` in `environ` (default ``os.environ``) wins, then the
+    ``ROS_DOMAIN_ID`` a user exported (as every ROS tool honours it, so `ros2 topic list` in the
+    same shell sees the run), each validated to 0..101 (set but empty counts as unset, as
+    everywhere in this module); `isolated` (the test suite) passes over ``ROS_DOMAIN_ID``. With
+    neither, the id is derived from `pid` (default: this process): ``1 + pid % 101``, moved on
+    (cyclically within 1..101) past domains that already have RTPS ports bound on this host, so
+    concurrent runs (other test sessions, a running bringup) do not hear each other.
 
     Two runs that pick at the same instant, before either has created a participant, can still
     pick the same domain; export TSC_ROS_DOMAIN_ID when that matters.
     """
     environ = os.environ if environ is None else environ
-    explicit = environ.get(DOMAIN_ID_VARIABLE, "")
-    if explicit != "":
-        return parse_domain_id(explicit, DOMAIN_ID_VARIABLE)
+    for variable in (DOMAIN_ID_VARIABLE,) if isolated else (DOMAIN_ID_VARIABLE, "ROS_DOMAIN_ID"):
+        explicit = environ.get(variable, "")
+        if explicit != "":
+            return parse_domain_id(explicit, variable)
     pid = os.getpid() if pid is None else pid
     span = PID_DOMAIN_MAX - PID_DOMAIN_MIN + 1
     start = pid % span
@@ -180,15 +181,16 @@ def caller_domain_id(environ: Mapping[str, str] | None = None) -> int | None:
 
 
 def ros_environment(domain_id: int | None = None,
-                    base: Mapping[str, str] | None = None) -> dict[str, str]:
+                    base: Mapping[str, str] | None = None, *, isolated: bool = False) -> dict[str, str]:
     """A copy of `base` (default ``os.environ``) set up for loopback-only ROS on `domain_id`.
 
-    `domain_id` None means `pick_domain_id(base)`. Pass the result as ``env=`` to a subprocess.
+    `domain_id` None means `pick_domain_id(base, isolated=isolated)`. Pass the result as ``env=``
+    to a subprocess.
     """
     base = os.environ if base is None else base
     profile = fastdds_profile_path()
     if domain_id is None:
-        domain_id = pick_domain_id(base)
+        domain_id = pick_domain_id(base, isolated=isolated)
     else:
         domain_id = _checked_domain_id(domain_id, "domain_id")
     environment = {key: value for key, value in base.items() if key not in _REMOVED_VARIABLES}
@@ -200,7 +202,7 @@ def ros_environment(domain_id: int | None = None,
     return environment
 
 
-def apply_ros_environment(domain_id: int | None = None) -> int:
+def apply_ros_environment(domain_id: int | None = None, *, isolated: bool = False) -> int:
     """Set up ``os.environ`` of this process for loopback-only ROS; returns the domain id.
 
     Must run before ``rclpy.init()``: rcl reads the domain and discovery range at init and Fast DDS
@@ -211,7 +213,7 @@ def apply_ros_environment(domain_id: int | None = None) -> int:
         raise RosEnvironmentError(
             "apply_ros_environment() called after rclpy.init(): the running context keeps the "
             "environment it was initialised with")
-    environment = ros_environment(domain_id)
+    environment = ros_environment(domain_id, isolated=isolated)
     for variable in _REMOVED_VARIABLES:
         os.environ.pop(variable, None)
     for variable in _SET_VARIABLES:
