@@ -224,6 +224,8 @@ class RewardSpec:
 class SimulationSpec:
     step_length_s: float = 1.0
     time_to_teleport_s: int = -1
+    # a vehicle standing still this long marks the run gridlocked (sim_node.simulation.GridlockWatch)
+    gridlock_s: int = 300
     seed: int = 0
     begin_s: int = 0                  # SUMO time of the window's start (route files: their clock)
     end_s: int | None = None          # None: begin_s + the run's duration (default 3600 s)
@@ -930,6 +932,7 @@ def _read_sim(s: _Section, window: tuple[int | None, int | None] = (None, None))
     out = SimulationSpec(
         step_length_s=s.get("step_length_s", s.number(1, 1), 1.0),
         time_to_teleport_s=s.get("time_to_teleport_s", s.number(-1, integer=True), -1),
+        gridlock_s=s.get("gridlock_s", s.number(10, 10 * 86400, integer=True), 300),
         seed=s.get("seed", s.number(0, 2**31 - 1, integer=True), 0),
         begin_s=begin, end_s=end)
     s.done()

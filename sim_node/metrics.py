@@ -17,6 +17,15 @@ delay to its times:
 
 `att_completed_s` etc. give SUMO's plain means over completed trips for comparison.
 
+Gridlock (`gridlock`, `gridlock_s`, `gridlock_lane`, `stuck_at_end`, from
+`sim_node.simulation.GridlockWatch`): whether some vehicle stood still (speed < 0.1 m/s, not at a
+stop of its route) for `simulation.gridlock_s` simulated seconds (default 300, SUMO's own default
+`--time-to-teleport`, the time after which SUMO declares a vehicle jammed), the second its
+standstill began, its lane, and how many vehicles stood that long at the end (0: it cleared). With teleporting off (the default) such a vehicle and everything behind it stay where
+they are, and a mean over the hour only grows slowly: so every per-seed record carries the flag,
+`summarize` counts the gridlocked seeds (`gridlocked_seeds`) and `format_table` prints the count
+and a line per gridlocked seed.
+
 `per_hour`: the same figures per simulated hour of the window (the last one shorter when the
 run is not whole hours), labelled with its time of day when the run has one: ATT, AWT and AD
 over the vehicles due to depart in that hour (by scheduled departure), VC from the vehicles that
@@ -53,6 +62,10 @@ class TripMetrics:
     ad_completed_s: float
     duration_s: int
     per_hour: tuple[dict, ...] = ()
+    gridlock: bool = False
+    gridlock_s: float | None = None      # when the first vehicle found standing began to stand
+    gridlock_lane: str | None = None     # where it stood
+    stuck_at_end: int = 0                # vehicles standing that long at the end (0: it cleared)
 
     def as_dict(self) -> dict:
         out = asdict(self)
@@ -148,18 +161,34 @@ def summarize(controller: str, scenario: str, per_seed: list[dict]) -> dict:
                 row[key] = mean
                 row[f"{key}_std"] = math.sqrt(sum((v - mean) ** 2 for v in values) / len(values))
             out["per_hour"].append(row)
+    out["gridlocked_seeds"] = sum(bool(r.get("gridlock")) for r in per_seed)
     out["per_seed"] = per_seed
     return out
 
 
+def gridlock_lines(report: dict) -> list[str]:
+    """One line per gridlocked seed of a `summarize` report: seed, the second and the lane."""
+    return [f"GRIDLOCK {report['controller']} {report['scenario']} seed {r['seed']}: a vehicle stood still from "
+            f"t = {r['gridlock_s']:.0f} s on lane {r['gridlock_lane']}; "
+            + (f"{r['stuck_at_end']} vehicles still standing at the end" if r.get("stuck_at_end")
+               else "cleared by the end")
+            for r in report.get("per_seed", ()) if r.get("gridlock")]
+
+
 def format_table(rows: list[dict]) -> str:
     """The metrics table of `summarize` reports, one row each."""
-    head = f"{'controller':<12} {'scenario':<9} {'ATT s':>14} {'AWT s':>14} {'AD s':>14} {'VC veh/h':>15} {'unfinished':>10} {'backlog':>8}"
+    """The metrics table of `summarize` reports, one row each; `gridlock` is gridlocked seeds of
+    seeds, and each gridlocked seed gets a line below the table."""
+    head = (f"{'controller':<12} {'scenario':<9} {'ATT s':>14} {'AWT s':>14} {'AD s':>14} {'VC veh/h':>15} "
+            f"{'unfinished':>10} {'backlog':>8} {'gridlock':>8}")
     lines = [head, "-" * len(head)]
     for r in rows:
         cell = lambda k, w, f=".1f": f"{r[k]:{f}} ± {r[k + '_std']:{f}}".rjust(w)
+        gridlocked = f"{r.get('gridlocked_seeds', 0)}/{len(r['seeds'])}"
         lines.append(f"{r['controller']:<12} {r['scenario']:<9} {cell('att_s', 14)} {cell('awt_s', 14)} "
-                     f"{cell('ad_s', 14)} {cell('throughput_vph', 15, '.0f')} {r['unfinished']:>10.1f} {r['backlog']:>8.1f}")
+                     f"{cell('ad_s', 14)} {cell('throughput_vph', 15, '.0f')} {r['unfinished']:>10.1f} {r['backlog']:>8.1f} "
+                     f"{gridlocked:>8}")
+    lines += [line for r in rows for line in gridlock_lines(r)]
     return "\n".join(lines)
 
 

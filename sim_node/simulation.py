@@ -19,6 +19,7 @@ runs the configured phases with the configured yellow and all-red).
 """
 from __future__ import annotations
 
+import dataclasses
 import shutil
 import tempfile
 import time
@@ -61,6 +62,46 @@ _AREA_NUMBER = _swig.lanearea_getLastStepVehicleNumber
 _AREA_HALTING = _swig.lanearea_getLastStepHaltingNumber
 _AREA_SPEED = _swig.lanearea_getLastStepMeanSpeed
 _LOOP_PASSED = _swig.inductionloop_getLastIntervalVehicleNumber
+_VEHICLE_IDS = _swig.vehicle_getIDList
+_VEHICLE_WAITING = _swig.vehicle_getWaitingTime
+
+
+class GridlockWatch:
+    """Whether some vehicle in the network has stood still for `after_s` simulated seconds:
+    SUMO's waiting time of a vehicle (seconds at speed < 0.1 m/s since it last moved faster,
+    not counting a stop of its route), the criterion SUMO's own `--time-to-teleport` jams a
+    vehicle by, only observed instead of teleporting it.
+
+    Per vehicle rather than network-wide (nothing arrives, nothing moves): a spillback that
+    locks one junction's approaches while the rest of the network flows is a gridlock too, and a
+    network-wide test never sees it while other vehicles keep arriving.
+
+    Cheap: a waiting time grows by at most one second per second, so when the longest waiting
+    time is W no vehicle can reach `after_s` before `after_s - W` more seconds; the vehicles are
+    read only then, about (duration / after_s) times a run when traffic flows, and only once
+    the first standstill is found (a gridlock does not resolve by itself with teleporting off)."""
+
+    def __init__(self, after_s: float):
+        self.after_s = float(after_s)
+        self.next_check_s = self.after_s
+        self.since_s: float | None = None     # the second the first vehicle found began standing
+        self.lane: str | None = None
+
+    def check(self, now_s: float) -> None:
+        if self.since_s is not None or now_s < self.next_check_s:
+            return
+        ids = _VEHICLE_IDS()
+        waits = list(map(_VEHICLE_WAITING, ids))
+        longest = max(waits, default=0.0)
+        if longest >= self.after_s:
+            self.since_s = now_s - longest
+            self.lane = libsumo.vehicle.getLaneID(ids[waits.index(longest)])
+        else:
+            self.next_check_s = now_s + max(1.0, self.after_s - longest)
+
+    def standing(self) -> int:
+        """Vehicles standing still for `after_s` or longer now (one read of every vehicle)."""
+        return sum(w >= self.after_s for w in map(_VEHICLE_WAITING, _VEHICLE_IDS()))
 
 
 def _stretch(layout, lane: str, range_m: float) -> tuple[tuple[str, float, float], ...]:
@@ -274,6 +315,7 @@ class Simulation:
             raise SumoRefused(f"{self.cfg.path}: SUMO could not load the run: {error}") from None
         _ACTIVE.append(self)
         self.now_s = 0.0
+        self.gridlock = GridlockWatch(self.cfg.simulation.gridlock_s)
         self.step_wall_s = 0.0       # wall s inside SUMO's own step (libsumo.simulationStep) so far
         self._lanearea_ids: dict[str, tuple[list[str], list[str]]] = {}
         for ident, layout in self.network.layouts.items():
@@ -308,9 +350,14 @@ class Simulation:
     def close(self) -> TripMetrics:
         """End the run and return its metrics (idempotent)."""
         if not self._closed:
+            # whether the gridlock cleared: read before SUMO closes, once (only if there was one)
+            standing = self.gridlock.standing() if self.gridlock.since_s is not None else 0
             self._release(libsumo.close)
-            self._metrics = read_tripinfo(self._tripinfo, int(self.now_s), self._teleported,
-                                          self.demand.begin_s, self.demand.clock_s)
+            self._metrics = dataclasses.replace(
+                read_tripinfo(self._tripinfo, int(self.now_s), self._teleported, self.demand.begin_s,
+                              self.demand.clock_s),
+                gridlock=self.gridlock.since_s is not None, gridlock_s=self.gridlock.since_s,
+                gridlock_lane=self.gridlock.lane, stuck_at_end=standing)
             shutil.rmtree(self._workdir, ignore_errors=True)
         return self._metrics
 
@@ -375,6 +422,7 @@ class Simulation:
         self.now_s += 1.0
         self._counts_now, self._readings_now = {}, {}
         self._teleported += libsumo.simulation.getStartingTeleportNumber()
+        self.gridlock.check(self.now_s)
         if not self.options.actuated:
             self._poll()
         return Frames(self)
