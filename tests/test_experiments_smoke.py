@@ -64,4 +64,14 @@ def test_recipes_flags():
 
     assert recipe_args("bc", "mappo")[-1] == "--critic-time" and "--critic-time" not in recipe_args("bc", "ippo")
     assert recipe_args("scratch", "mappo") == recipe_args("scratch", "ippo")
-    assert "--bc-episodes" not in recipe_args("scratch", "mappo") and recipe_args("plain", "mappo") == []
+    assert "--bc-episodes" not in recipe_args("scratch", "mappo")
+    from trainer.train import parse_args
+
+    def parsed(*flags: str) -> dict:
+        return vars(parse_args(["corridor.yaml", *flags]))
+
+    # trainer.train's defaults are the scratch recipe; plain keeps its former defaults reachable
+    assert parsed(*recipe_args("scratch", "mappo")) == parsed()
+    plain = parsed(*recipe_args("plain", "mappo"))
+    assert ((plain["gamma"], plain["lr"], plain["critic_lr"], plain["update_epochs"], plain["action_mask"],
+             plain["actuation"]) == (0.99, 5e-4, 5e-4, 5, "none", "none"))

@@ -18,8 +18,11 @@ from byo_nets import build_city, city_yaml
 from trainer.evaluate import main as evaluate
 from trainer.train import main as train
 
+# on the plain cyclic signal: with the default gap_out,skip,presence the learning margin on this net
+# is too thin for a test (docs/training.md, "A learning regression test")
 RECIPE = ["--algo", "mappo", "--scope", "neighbor", "--action-set", "exp2", "--gamma", "0.995", "--lr", "3e-4",
-          "--critic-lr", "1e-3", "--update-epochs", "15", "--init-keep-prob", "0.5", "--action-mask", "aliases"]
+          "--critic-lr", "1e-3", "--update-epochs", "15", "--init-keep-prob", "0.5", "--action-mask", "aliases",
+          "--actuation", "none"]
 
 
 def test_a_short_from_scratch_run_beats_the_policy_it_starts_from(tmp_path):

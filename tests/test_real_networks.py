@@ -379,14 +379,17 @@ def test_lockstep_ros_run_on_the_net_equals_the_offline_run(city, tmp_path, ros_
 
 def test_training_runs_end_to_end_and_the_policy_evaluates(city, tmp_path):
     out = tmp_path / "policy"
-    refused = subprocess.run([sys.executable, "-m", "trainer.train", str(city), "--episodes", "1", "--out", str(out)],
-                             capture_output=True, text=True, timeout=300)
+    refused = subprocess.run([sys.executable, "-m", "trainer.train", str(city), "--turning", "randomized",
+                              "--episodes", "1", "--out", str(out)], capture_output=True, text=True, timeout=300)
     assert refused.returncode == 2 and "--turning" in refused.stderr and "Traceback" not in refused.stderr
-    done = subprocess.run([sys.executable, "-m", "trainer.train", str(city), "--turning", "static", "--episodes", "2",
+    # no --turning: a route-file net trains static (its routes fix the turns)
+    done = subprocess.run([sys.executable, "-m", "trainer.train", str(city), "--episodes", "2",
                            "--workers", "1", "--episodes-per-update", "2", "--duration", "300", "--eval-seeds", "1",
                            "--eval-duration", "300", "--out", str(out)], capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr[-2000:]
     assert "greedy rl routes" in done.stdout
+    options = json.loads((out / "manifest.json").read_text())["training"]["options"]
+    assert options["turning"] == "static" and options["train_scenario"] == "routes"
     result = evaluate_cli(str(city), "--controller", "rl", "--policy", str(out), "--seeds", "1", "--duration", "300",
                           "--json", "-", cwd=city.parent)
     assert result.returncode == 0, result.stderr

@@ -132,7 +132,8 @@ def test_resume_continues_exactly_like_an_uninterrupted_run(tmp_path, capsys):
 
 
 @pytest.mark.parametrize("option", [["--bc-smoothing", "1.5"], ["--volume-range", "0", "1"], ["--bc-coef", "-1"],
-                                    ["--bc-volume-range", "0.9", "0.5"]])
+                                    ["--bc-volume-range", "0.9", "0.5"], ["--time-budget", "0"],
+                                    ["--time-budget", "-2"], ["--lr", "0"], ["--gamma", "1.5"]])
 def test_out_of_range_training_options_exit_2_naming_the_option(option, tmp_path):
     done = subprocess.run([sys.executable, "-m", "trainer.train", "corridor.yaml", "--episodes", "1",
                            "--out", str(tmp_path / "run"), *option], capture_output=True, text=True, timeout=60)
@@ -217,3 +218,62 @@ def test_select_every_must_fit_the_updates_and_seeds_need_it(tmp_path):
     done = train(tmp_path / "c", "--episodes", "2", "--select-every", "2", "--select-scenarios", "peak,rush", check=False)
     assert done.returncode == 2 and "--select-scenarios='peak,rush'" in done.stderr and "offpeak" in done.stderr
     assert not any((tmp_path / d).exists() for d in "abc")
+
+
+def test_the_defaults_are_the_shipped_policys_recipe():
+    """No option: run ZP's command as its manifest records it (params/policies/corridor_mappo_scratch)."""
+    from trainer.train import parse_args, resolve_for_config
+
+    def resolved(*argv: str) -> dict:
+        args = parse_args(list(argv))
+        resolve_for_config(args, load_config(args.config))
+        return vars(args)
+
+    manifest = json.loads((REPO / "params/policies/corridor_mappo_scratch/manifest.json").read_text())
+    first = manifest["training_command"].split(" && ")[0].split()[3:]        # after "python -m trainer.train"
+    # ZP's command but where it wrote and its final evaluation (it had none: run separately)
+    config, flags = first[0], first[1:]
+    for option in ("--out", "--eval-seeds"):
+        at = flags.index(option)
+        flags = flags[:at] + flags[at + 2:]
+    assert "--actuation" in flags and "--episodes" in flags
+    assert resolved(config, *flags) == resolved(config)
+    plain = resolved(config, "--gamma", "0.99", "--lr", "5e-4", "--critic-lr", "5e-4", "--update-epochs", "5",
+                     "--action-mask", "none", "--actuation", "none")
+    assert (plain["gamma"], plain["lr"], plain["critic_lr"], plain["update_epochs"]) == (0.99, 5e-4, 5e-4, 5)
+
+
+def test_a_time_budget_stops_training_and_exports_the_best_selection_check(tmp_path):
+    """--time-budget without --episodes: episodes until the budget is spent, the stop checked
+    between updates; the artifact is the best selection check's (one is made at the stop), and the
+    manifest records the budget, the reason, the episodes done and every resolved option."""
+    from trainer.train import parse_args
+
+    out = tmp_path / "budget"
+    done = train(out, "--time-budget", "0.05", "--duration", "120", "--eval-duration", "120", "--workers", "1",
+                 "--episodes-per-update", "1", "--eval-seeds", "0", "--select-seeds", "1", "--select-scenarios", "peak",
+                 "--hidden", "16", "16")
+    manifest = json.loads((out / "manifest.json").read_text())
+    stop = manifest["training"]["stop"]
+    rows = list(csv.DictReader(open(out / "training.csv")))
+    assert stop["reason"] == "time_budget" and stop["time_budget_min"] == 0.05
+    assert stop["episodes"] == len(rows) == stop["updates"] >= 1
+    assert stop["wall_s"] >= 0.05 * 60 and manifest["evaluation"]["train_episodes"] == len(rows)
+    assert "the time budget of 0.05 min was spent" in done.stdout
+    checks = list(csv.DictReader(open(out / "selection.csv")))
+    assert int(checks[-1]["episode"]) == len(rows)                  # the check at the stop
+    chosen = manifest["evaluation"]["selection"]
+    best = min(checks, key=lambda c: float(c["score_att_s"]))
+    assert chosen["episode"] == int(best["episode"]) and chosen["every_episodes"] == 50
+    cfg = load_config("corridor.yaml")
+    network = load_network(cfg)
+    actor, _ = load_artifact(out, expect=policy_expectations(network, observation_spec(network.layouts, "neighbor",
+                                                                                       cfg.detectors.range_m)))
+    assert actor.n_agents == 5
+    # every option as the run resolved it, the recipe's defaults included
+    options = manifest["training"]["options"]
+    assert set(options) >= set(vars(parse_args(["corridor.yaml"]))) - {"resume"}
+    assert (options["lr"], options["critic_lr"], options["update_epochs"], options["gamma"], options["action_mask"],
+            options["actuation"], options["turning"], options["episodes"], options["time_budget"]) == (
+        3e-4, 1e-3, 15, 0.995, "aliases", "gap_out,skip,presence", "randomized", None, 0.05)
+    assert manifest["action_set"]["actuation"] == ["gap_out", "skip", "presence"]

@@ -14,8 +14,8 @@ policy trained for 650 episodes; its training ATT levels off after about 160, an
 sets the budget of every cell. `bc` is the earlier run I's: a behaviour-cloning warm start from
 the queue rule (`--bc-episodes 8`) and, for MAPPO, the critic's view of the elapsed time
 (`--critic-time`; IPPO's critic sees only the actor's observation, so it has none). `plain` is
-trainer.train's defaults, which did not learn within a budget like this one (docs/training.md,
-run A). `--train-arg` appends to the recipe (the last value of a repeated flag wins).
+trainer.train's former defaults (the paper's plain learner settings), which did not learn within
+a budget like this one (docs/training.md, run A); trainer.train's defaults are now `scratch`. `--train-arg` appends to the recipe (the last value of a repeated flag wins).
 
 Cells (each training run has its own seed; evaluation seeds are 0..N-1, never trained on):
 - baselines: fixed, maxpressure, actuated at peak and off-peak;
@@ -63,13 +63,17 @@ BASELINES = tuple(c for c in CONTROLLERS if c != "rl")     # fixed, maxpressure,
 SCENARIOS = ("peak", "offpeak")
 VOLUME_SCALES = (0.5, 0.7, 0.9, 1.0, 1.1)
 TURNING_NOISES = (0.1, 0.3, 0.5)
+# trainer.train's defaults before they became the scratch recipe (docs/training.md, "Defaults")
+OLD_DEFAULTS = ("--gamma", "0.99", "--lr", "5e-4", "--critic-lr", "5e-4", "--update-epochs", "5",
+                "--action-mask", "none", "--actuation", "none")
 RECIPES = {
     "scratch": ("--gamma", "0.995", "--lr", "3e-4", "--critic-lr", "1e-3", "--update-epochs", "15",
                 "--init-keep-prob", "0.5", "--action-mask", "aliases", "--actuation", "gap_out,skip,presence"),
     "bc": ("--gamma", "0.995", "--gae-lambda", "0.95", "--ent-coef", "0.001", "--lr", "2e-4",
            "--episodes-per-update", "2", "--obs-norm", "warmup", "--init-keep-prob", "0",
-           "--bc-episodes", "8", "--critic-warmup-updates", "5"),
-    "plain": (),
+           "--bc-episodes", "8", "--critic-warmup-updates", "5",
+           "--critic-lr", "2e-4", "--update-epochs", "5", "--action-mask", "none", "--actuation", "none"),
+    "plain": OLD_DEFAULTS,
 }
 METRICS = (("att_s", "ATT s"), ("awt_s", "AWT s"), ("ad_s", "AD s"), ("throughput_vph", "VC veh/h"))
 

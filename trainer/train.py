@@ -1,16 +1,33 @@
 """Training runs: rollout workers, the learner loop, logs, checkpoints and the exported policy.
 
-    python -m trainer.train corridor.yaml --algo mappo|ippo --scope local|neighbor|global \
-        --turning static|randomized --action-set exp2|exp3|linear-small|linear-large \
-        --episodes N --out DIR [--seed S] [--resume] [--duration S] [--workers 2]
+    python -m trainer.train CONFIG [--episodes N | --time-budget MIN] [--out DIR] [--seed S] [--resume]
+        [--algo mappo|ippo] [--scope local|neighbor|global] [--turning static|randomized]
+        [--action-set exp2|exp3|linear-small|linear-large] [--duration S] [--workers 2]
         [--backend local|ray [--ray-address ADDR]] [...]
+
+The defaults are the shipped policy's recipe (run ZP of docs/training.md): MAPPO, neighbour
+observation, exp2, gamma 0.995, actor lr 3e-4, critic lr 1e-3, 15 epochs per update, the
+keep-the-green prior 0.5, the clipped-alias action mask, the signals' local actuation
+gap_out,skip,presence, 650 episodes of the config's window, into runs/<config name>. Turning
+Ratio Randomization where the config draws its own routes, static on a route-file net. The
+paper's plain learner is `--gamma 0.99 --lr 5e-4 --critic-lr 5e-4 --update-epochs 5
+--action-mask none --actuation none`. The manifest's `training.options` records every option as
+the run resolved it.
+
+`--time-budget MIN`: training stops at the first update that ends after MIN minutes of wall time
+(measured between updates, so no rollout is thrown away; a resumed run counts the time before),
+without `--episodes` however many episodes that is, and the exported actor is the best of the
+checkpoint selection's checks (below; on by default with a budget, every 50 episodes, and one at
+the stop). The manifest's `training.stop` says why and where the run stopped: reason
+(`episodes` or `time_budget`), episodes, updates, wall_s, time_budget_min.
 
 This module owns the plumbing around `trainer.mappo`: it runs episodes of `trainer.env` in
 worker processes (spawn context, one libsumo simulation per process; `--workers 1` runs them
 in the main process; `--backend ray`: Ray actors, on a cluster or a local Ray, trainer.cluster),
 turns each agent's event-
 driven steps into semi-MDP transitions, feeds them to the learner in the main process, and
-writes `DIR/`: `training.csv` (one row per episode), TensorBoard events (`DIR/tb/`),
+writes `DIR/`: `training.csv` (one row per episode; `gridlock_s`: the second a gridlock of the
+episode began, sim_node.metrics, empty if none), TensorBoard events (`DIR/tb/`),
 `checkpoint.pt` after every update (`--resume` continues exactly: same weights, optimiser state,
 shuffling and episode seeds as an uninterrupted run), `learning_curve.png`, and the policy
 artifact `actor.npz` + `manifest.json` (tsc_ros.policy), whose evaluation metrics come from a
@@ -104,7 +121,10 @@ DAGGER_EPISODE = 7_000      # episode index of the --bc-dagger episodes (seeds 8
 # arguments that may differ between a run and its --resume (everything else must match)
 SELECT_SEED_BASE = 100       # selection seeds: above the report seeds 0..99 (--eval-seeds <= 100)
 SELECTION_FILE = "selection.csv"
-RESUMABLE = {"episodes", "resume", "workers", "eval_seeds", "eval_duration", "out", "backend", "ray_address"}
+RESUMABLE = {"episodes", "time_budget", "resume", "workers", "eval_seeds", "eval_duration", "out", "backend",
+             "ray_address"}
+DEFAULT_EPISODES = 650       # the shipped policy's (run ZP)
+DEFAULT_SELECT_EVERY = 50    # with --time-budget (run ZS2's checks)
 
 
 def episode_seed(run_seed: int, episode: int) -> int:
@@ -412,10 +432,19 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     ap.add_argument("config", help="corridor YAML (a bare name resolves to the shipped params/)")
     ap.add_argument("--algo", choices=ALGOS, default="mappo")
     ap.add_argument("--scope", choices=SCOPES, default="neighbor")
-    ap.add_argument("--turning", choices=TURNING_STRATEGIES, default="randomized")
+    ap.add_argument("--turning", choices=TURNING_STRATEGIES, default=None,
+                    help="default: randomized where the config draws its own routes (the paper's Turning Ratio "
+                         "Randomization), static on a route-file net (its routes fix every vehicle's turns)")
     ap.add_argument("--action-set", choices=sorted(ACTION_SETS), default="exp2")
-    ap.add_argument("--episodes", type=int, required=True, help="training episodes in total")
-    ap.add_argument("--out", required=True, metavar="DIR", help="run directory (logs, checkpoint, policy)")
+    ap.add_argument("--episodes", type=int, default=None,
+                    help=f"training episodes in total (default {DEFAULT_EPISODES}, the shipped policy's; with "
+                         "--time-budget: until the budget is spent)")
+    ap.add_argument("--time-budget", type=float, default=None, metavar="MIN",
+                    help="stop at the first update that ends after MIN minutes of wall time (training only: the "
+                         "selection check at the stop and the final evaluation come on top), and export the best "
+                         f"selection check's actor (--select-every defaults to {DEFAULT_SELECT_EVERY} episodes)")
+    ap.add_argument("--out", default=None, metavar="DIR",
+                    help="run directory (logs, checkpoint, policy; default runs/<config name>)")
     ap.add_argument("--seed", type=int, default=0, help="run seed (default 0)")
     ap.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
     ap.add_argument("--volume-range", type=float, nargs=2, default=None, metavar=("LO", "HI"),
@@ -433,31 +462,31 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     add_backend_options(ap, "the rollout workers are Ray actors, the learner stays in this process")
     ap.add_argument("--episodes-per-update", type=int, default=None, metavar="K",
                     help="episodes per PPO update (default: --workers)")
-    ap.add_argument("--lr", type=float, default=5e-4, help="Adam learning rate of the actor (and of the "
-                    "critic unless --critic-lr)")
-    ap.add_argument("--critic-lr", type=float, default=None, help="Adam learning rate of the critic (default: --lr)")
+    ap.add_argument("--lr", type=float, default=3e-4, help="Adam learning rate of the actor (default 3e-4)")
+    ap.add_argument("--critic-lr", type=float, default=1e-3, help="Adam learning rate of the critic (default 1e-3)")
     ap.add_argument("--critic-epochs", type=int, default=None, metavar="K",
                     help="critic passes over each batch (default: --update-epochs)")
     ap.add_argument("--reward", choices=REWARDS, default="detector",
                     help="detector: the actor's own detector frames (the paper's); approach: travel time and "
                          "waiting on the whole approaches, entry backlog included (privileged, training only)")
-    ap.add_argument("--action-mask", choices=ACTION_MASKS, default="none",
+    ap.add_argument("--action-mask", choices=ACTION_MASKS, default="aliases",
                     help="aliases: mask every action that the clip to [gmin, gmax] makes identical to one of "
-                         "smaller |Delta-t| (at rollout, update and in the deployed actor; default none)")
-    ap.add_argument("--actuation", default="none", metavar="gap_out,skip",
+                         "smaller |Delta-t| (at rollout, update and in the deployed actor; default aliases; "
+                         "none: the paper's)")
+    ap.add_argument("--actuation", default="gap_out,skip,presence", metavar="gap_out,skip,presence",
                     help="the signal's local actuation during training and in deployment (recorded in the "
                          "manifest): gap_out ends a green past gmin when its lanes are empty and another "
                          "phase has a call; skip passes over phases without a call; presence (with gap_out): only a "
                          "vehicle in the stop-bar zone (detectors.presence_m) or halting in range holds a "
-                         "green (default none: the paper's)")
+                         "green (default gap_out,skip,presence; none: the paper's plain cyclic signal)")
     ap.add_argument("--critic-state", choices=CRITIC_STATES, default="frames",
                     help="MAPPO critic input: every intersection's frame features, or those plus every "
                          "approach's vehicles, halting and backlog end to end (privileged, training only)")
     ap.add_argument("--ent-coef", type=float, default=0.01)
-    ap.add_argument("--update-epochs", type=int, default=5)
+    ap.add_argument("--update-epochs", type=int, default=15)
     ap.add_argument("--minibatches", type=int, default=4)
     ap.add_argument("--hidden", type=int, nargs="+", default=[64, 64])
-    ap.add_argument("--gamma", type=float, default=0.99, help="discount per simulated second")
+    ap.add_argument("--gamma", type=float, default=0.995, help="discount per simulated second (default 0.995)")
     ap.add_argument("--gae-lambda", type=float, default=0.95)
     ap.add_argument("--reward-scale", type=float, default=0.01)
     ap.add_argument("--init-keep-prob", type=float, default=0.5, metavar="P",
@@ -501,14 +530,17 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                     help=f"with --select-every: selection seeds {SELECT_SEED_BASE}..{SELECT_SEED_BASE}+N-1, never a "
                          f"report seed (default 5)")
     args = ap.parse_args(argv)
-    for name, ok in (("--episodes", args.episodes >= 1), ("--duration", args.duration is None or args.duration >= 60),
+    for name, ok in (("--episodes", args.episodes is None or args.episodes >= 1),
+                     ("--time-budget", args.time_budget is None or 0 < args.time_budget < math.inf),
+                     ("--lr", args.lr > 0), ("--gamma", 0 < args.gamma <= 1), ("--update-epochs", args.update_epochs >= 1),
+                     ("--duration", args.duration is None or args.duration >= 60),
                      ("--workers", 1 <= args.workers <= (2 if args.backend == "local" else 4096)),
                      ("--episodes-per-update", args.episodes_per_update is None or args.episodes_per_update >= 1),
                      ("--eval-seeds", 0 <= args.eval_seeds <= 100),
                      ("--eval-duration", args.eval_duration is None or args.eval_duration >= 1),
                      ("--init-keep-prob", args.init_keep_prob == 0 or 1 / 9 < args.init_keep_prob < 1),
                      ("--reward-scale", args.reward_scale > 0),
-                     ("--critic-lr", args.critic_lr is None or args.critic_lr > 0),
+                     ("--critic-lr", args.critic_lr > 0),
                      ("--critic-epochs", args.critic_epochs is None or 1 <= args.critic_epochs <= 1000),
                      ("--bc-smoothing", 0 <= args.bc_smoothing < 1),
                      ("--bc-dagger", 0 <= args.bc_dagger <= 100),
@@ -530,6 +562,11 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         ap.error(f"--critic-state {args.critic_state} needs --algo mappo (the IPPO critic sees the actor's observation)")
     if args.episodes_per_update is None:
         args.episodes_per_update = args.workers
+    if args.episodes is None and args.time_budget is None:
+        args.episodes = DEFAULT_EPISODES
+    if args.time_budget is not None and args.select_every is None:
+        # a budget stops anywhere: the export is the best check's, never the last update's by chance
+        args.select_every = math.ceil(DEFAULT_SELECT_EVERY / args.episodes_per_update) * args.episodes_per_update
     for name in ("select_seeds", "select_scenarios"):
         if getattr(args, name) is not None and args.select_every is None:
             ap.error(f"--{name.replace('_', '-')} needs --select-every (when to check)")
@@ -583,7 +620,7 @@ def configs_of(args) -> tuple[EnvConfig, PPOConfig]:
                            scenario_mix=parse_scenario_mix(args.scenario_mix))
     ppo = PPOConfig(algo=args.algo, gamma=args.gamma, gae_lambda=args.gae_lambda,
                     ent_coef=args.ent_coef, lr_actor=args.lr,
-                    lr_critic=args.lr if args.critic_lr is None else args.critic_lr,
+                    lr_critic=args.critic_lr,
                     update_epochs=args.update_epochs, critic_epochs=args.critic_epochs,
                     num_minibatches=args.minibatches,
                     hidden_sizes=tuple(args.hidden), seed=args.seed, bc_coef=args.bc_coef)
@@ -595,7 +632,7 @@ def configs_of(args) -> tuple[EnvConfig, PPOConfig]:
 # =============================================================================================
 
 CSV_COLUMNS = ("episode", "update", "seed", "return", "att_s", "awt_s", "ad_s", "throughput_vph",
-               "unfinished", "backlog", "decisions", "sim_s", "rollout_wall_s", "elapsed_s", "volume_scale",
+               "unfinished", "backlog", "gridlock_s", "decisions", "sim_s", "rollout_wall_s", "elapsed_s", "volume_scale",
                "scenario",
                "losses/policy_loss", "losses/value_loss", "losses/entropy", "losses/approx_kl",
                "losses/clipfrac", "losses/explained_variance", "losses/explained_variance_fitted")
@@ -689,8 +726,22 @@ def command_line(argv: list[str]) -> str:
     return "python -m trainer.train " + " ".join(shlex.quote(a) for a in argv)
 
 
-def manifest_for(args, env: CorridorEnv, command: str) -> dict:
-    """`command`: how the policy was trained (a resumed run: the first command && the resume)."""
+def resolved_options(args) -> dict:
+    """Every option of the run as it was used (defaults and values derived from the config
+    included), JSON-ready: what the manifest's `training.options` records."""
+    def plain(value):
+        if isinstance(value, (tuple, list)):
+            return [plain(v) for v in value]
+        if isinstance(value, Path):
+            return str(value)
+        return value
+
+    return {k: plain(v) for k, v in sorted(vars(args).items()) if k != "resume"}
+
+
+def manifest_for(args, env: CorridorEnv, command: str, stopped: dict | None = None) -> dict:
+    """`command`: how the policy was trained (a resumed run: the first command && the resume);
+    `stopped`: why and where the run ended (the final export; a selection check has none)."""
     expect = policy_expectations(env.network, env.spec)
     return {
         "config_hash": expect["config_hash"], "algo": args.algo,
@@ -703,6 +754,7 @@ def manifest_for(args, env: CorridorEnv, command: str) -> dict:
                           if "presence" in env.env_config.actuation else {})},
         "training_command": command,
         "seed": int(args.seed), "git_revision": git_revision(), "evaluation": {},
+        "training": {"options": resolved_options(args), **({"stop": stopped} if stopped else {})},
     }
 
 
@@ -746,27 +798,39 @@ def selection_check(args, actor: Actor, env: CorridorEnv, command: str, out: Pat
     return {**row, "score_att_s": float(np.mean(list(row.values())))}
 
 
+def resolve_for_config(args, cfg) -> None:
+    """The options whose default depends on the config, set in `args`: --turning (randomized
+    where the config draws its routes, static where route files fix them), --out, the training,
+    evaluation and selection scenarios (a route-file net: `routes`) and the episode lengths (the
+    config's window); ValueError naming an option the config cannot honour."""
+    if args.turning is None:
+        args.turning = "static" if cfg.route_demand else "randomized"
+    if args.out is None:
+        args.out = str(Path("runs") / cfg.path.stem)
+    args.config_path = cfg.path
+    args.train_scenario, args.eval_scenarios = cfg.default_scenario, tuple(cfg.demand.scenarios)
+    window = cfg.simulation.window_s
+    args.duration = window if args.duration is None else args.duration
+    args.eval_duration = window if args.eval_duration is None else args.eval_duration
+    parse_actuation(args.actuation, "--actuation")
+    args.select_scenario_names = args.eval_scenarios
+    if args.select_scenarios is not None:
+        args.select_scenario_names = tuple(n.strip() for n in args.select_scenarios.split(","))
+        unknown = [n for n in args.select_scenario_names if n not in cfg.demand.scenarios]
+        if unknown or not args.select_scenario_names:
+            raise ValueError(f"--select-scenarios={args.select_scenarios!r}: expected scenarios of {cfg.path} "
+                             f"({', '.join(cfg.demand.scenarios)})")
+
+
 def train(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     args = parse_args(argv)
-    out = Path(args.out)
     try:
         cfg = load_config(args.config)
         if note := uncontrolled_note(cfg):
             print(f"note: {note}", file=sys.stderr)
         network = load_network(cfg)            # build once here; workers find it cached
-        args.train_scenario, args.eval_scenarios = cfg.default_scenario, tuple(cfg.demand.scenarios)
-        window = cfg.simulation.window_s
-        args.duration = window if args.duration is None else args.duration
-        args.eval_duration = window if args.eval_duration is None else args.eval_duration
-        parse_actuation(args.actuation, "--actuation")
-        args.select_scenario_names = args.eval_scenarios
-        if args.select_scenarios is not None:
-            args.select_scenario_names = tuple(n.strip() for n in args.select_scenarios.split(","))
-            unknown = [n for n in args.select_scenario_names if n not in cfg.demand.scenarios]
-            if unknown or not args.select_scenario_names:
-                raise ValueError(f"--select-scenarios={args.select_scenarios!r}: expected scenarios of {cfg.path} "
-                                 f"({', '.join(cfg.demand.scenarios)})")
+        resolve_for_config(args, cfg)
         noise = cfg.demand.randomization_delta if args.turning == "randomized" else 0.0
         scenario_demand(cfg, network, args.train_scenario, duration_s=args.duration,
                         turning_noise=noise)   # refuses what the demand cannot honour
@@ -779,7 +843,7 @@ def train(argv: list[str] | None = None) -> int:
     except (ConfigError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    args.config_path = cfg.path
+    out = Path(args.out)
     torch.set_num_threads(1)
     env_config, ppo = configs_of(args)
     env = CorridorEnv(env_config)        # the learner's copy: spaces, spec, manifest (no SUMO)
@@ -833,10 +897,20 @@ def train(argv: list[str] | None = None) -> int:
 
     writer = SummaryWriter(str(out / "tb"), purge_step=len(rows) if rows else None)
     epu = args.episodes_per_update
-    n_updates = math.ceil(args.episodes / epu)
+    n_updates = math.inf if args.episodes is None else math.ceil(args.episodes / epu)
     started = time.perf_counter()
-    bar = tqdm(total=n_updates * epu, initial=len(rows), unit="ep", dynamic_ncols=True,
-               desc=f"{args.algo}/{args.scope}/{args.turning}")
+    bar = tqdm(total=None if args.episodes is None else n_updates * epu, initial=len(rows), unit="ep",
+               dynamic_ncols=True, desc=f"{args.algo}/{args.scope}/{args.turning}")
+
+    def stop_reason() -> str | None:
+        """Why training ends after the update just finished (checked between updates only: an
+        update's episodes are always learnt from), or None to go on."""
+        if update >= n_updates:
+            return "episodes"
+        if args.time_budget is not None and elapsed_before + time.perf_counter() - started >= 60 * args.time_budget:
+            return "time_budget"
+        return None
+
     with workers:
         if update == 0 and args.bc_episodes and not args.resume:
             # warm start: clone the teacher rule on its own episodes, normalising with their states
@@ -871,7 +945,8 @@ def train(argv: list[str] | None = None) -> int:
                     np.concatenate([np.full(len(t), t.agent_index) for r in warm for t in r.trajectories]),
                     n_agents, obs_dim))
             critic.set_input_normalisation(*state_statistics(warm, critic.input_dim, args.algo == "ippo"))
-        while update < n_updates:
+        stop = stop_reason()      # a resumed run may have nothing left to do
+        while stop is None:
             episodes = range(update * epu, (update + 1) * epu)
             for group in optimisers.actor.param_groups:     # --critic-warmup-updates: actor frozen
                 group["lr"] = 0.0 if update < args.critic_warmup_updates else args.lr
@@ -889,6 +964,7 @@ def train(argv: list[str] | None = None) -> int:
                 row = {"episode": r.episode, "update": update, "seed": r.seed, "return": r.episode_return,
                        **{k: float(m[k]) for k in ("att_s", "awt_s", "ad_s", "throughput_vph")},
                        "unfinished": m["unfinished"], "backlog": m["backlog"], "decisions": r.decisions,
+                       "gridlock_s": "" if m["gridlock_s"] is None else m["gridlock_s"],
                        "volume_scale": float(m["volume_scale"]), "scenario": m["scenario"],
                        "sim_s": r.sim_s, "rollout_wall_s": r.wall_s, "elapsed_s": elapsed, **stats}
                 rows.append(row)
@@ -905,7 +981,8 @@ def train(argv: list[str] | None = None) -> int:
                                 f"ATT {np.mean([r.metrics['att_s'] for r in results]):.1f}s "
                                 f"elapsed {elapsed / 60:.1f}min")
             write_csv(out / CSV_FILE, rows)
-            if args.select_every and (len(rows) % args.select_every == 0 or update == n_updates):
+            stop = stop_reason()
+            if args.select_every and (len(rows) % args.select_every == 0 or stop is not None):
                 check = {"episode": len(rows), **selection_check(args, actor, env, command, out)}
                 checks.append(check)
                 if best is None or check["score_att_s"] < best["score_att_s"]:
@@ -930,6 +1007,8 @@ def train(argv: list[str] | None = None) -> int:
                         f"{len(rows)} episodes of {args.duration} s, {train_wall_s / 60:.1f} min")
     evaluation = {"train_wall_s": round(train_wall_s, 1), "train_episodes": len(rows),
                   "train_seeds": [rows[0]["seed"], rows[-1]["seed"]]}
+    stopped = {"reason": stop, "episodes": len(rows), "updates": update, "wall_s": round(train_wall_s, 1),
+               "time_budget_min": args.time_budget}
     if best is not None:      # --select-every: the best check's actor, not the last
         actor.load_state_dict(best["actor"])
         evaluation["selection"] = {
@@ -939,14 +1018,17 @@ def train(argv: list[str] | None = None) -> int:
             "score_att_s": round(best["score_att_s"], 3), "file": SELECTION_FILE}
         print(f"selection: the actor of episode {best['episode']} (mean ATT {best['score_att_s']:.1f} s on the "
               f"selection seeds, best of {len(checks)} checks)")
-    export_actor(actor, out, manifest_for(args, env, command))
-    print(f"trained {len(rows)} episodes in {train_wall_s / 60:.1f} min; policy in {out}")
+    export_actor(actor, out, manifest_for(args, env, command, stopped))
+    why = (f"the time budget of {args.time_budget:g} min was spent" if stop == "time_budget"
+           else f"{args.episodes} episodes")
+    print(f"trained {len(rows)} episodes in {train_wall_s / 60:.1f} min (stopped: {why}); policy in {out}")
     if args.eval_seeds:
         evaluation.update(final_evaluation(args, out))
         for scenario in args.eval_scenarios:
             e = evaluation[scenario]
+            gridlocked = f", GRIDLOCK on {e['gridlocked_seeds']} of {args.eval_seeds} seeds" if e["gridlocked_seeds"] else ""
             print(f"greedy rl {scenario:<8} ATT {e['att_s']:.1f} ± {e['att_s_std']:.1f} s "
-                  f"(seeds 0..{args.eval_seeds - 1}, {args.eval_duration} s)")
+                  f"(seeds 0..{args.eval_seeds - 1}, {args.eval_duration} s){gridlocked}")
     write_evaluation(out, evaluation)
     return 0
 

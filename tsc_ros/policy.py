@@ -11,8 +11,9 @@ Artifact = a directory holding two files:
   `layers.{i}.bias` with shape (out,), for i = 0 .. len(hidden_sizes). Layer 0 takes
   `obs_dim + n_agents` inputs (normalised observation, then the agent one-hot); the last layer
   gives one logit per action.
-- `manifest.json`: a JSON object with exactly the keys of `MANIFEST_KEYS` (types below). Unknown
-  or missing keys are refused, so a misspelt key cannot pass silently.
+- `manifest.json`: a JSON object with exactly the keys of `MANIFEST_KEYS` (types below), and
+  optionally those of `OPTIONAL_MANIFEST_KEYS`. Unknown or missing keys are refused, so a
+  misspelt key cannot pass silently.
 
     format_version     int                  FORMAT_VERSION
     config_hash        str                  hash of the corridor config the policy was trained on
@@ -43,6 +44,9 @@ Artifact = a directory holding two files:
     seed               int                  training seed
     git_revision       str                  commit of the training code
     evaluation         dict[str, Any]       evaluation metrics; may be {} at export time
+    training           dict[str, Any]       optional: trainer.train's resolved options (`options`,
+                                            every option's value as the run used it, defaults
+                                            included) and why and where it stopped (`stop`)
 
 Normalisation and padding: an intersection with fewer detector lanes than the widest one has a
 shorter observation; the caller pads it with zeros to `obs_dim` (`pad_observation`). The actor
@@ -78,6 +82,7 @@ MANIFEST_KEYS = (
     "observation_layout", "obs_dim", "normalisation", "action_set", "hidden_sizes", "activation",
     "training_command", "seed", "git_revision", "evaluation",
 )
+OPTIONAL_MANIFEST_KEYS = ("training",)
 
 
 class PolicyArtifactError(ValueError):
@@ -266,7 +271,7 @@ def validate_manifest(manifest: Any, source: Path | str) -> None:
     missing = [key for key in MANIFEST_KEYS if key not in manifest]
     if missing:
         raise PolicyArtifactError(f"{source}: manifest lacks keys {missing}")
-    unknown = sorted(set(manifest) - set(MANIFEST_KEYS))
+    unknown = sorted(set(manifest) - set(MANIFEST_KEYS) - set(OPTIONAL_MANIFEST_KEYS))
     if unknown:
         raise PolicyArtifactError(f"{source}: manifest has unknown keys {unknown}")
 
@@ -281,8 +286,9 @@ def validate_manifest(manifest: Any, source: Path | str) -> None:
             raise bad(key, f"must be one of {allowed}, found {manifest[key]!r}")
     if not _is_int(manifest["seed"]):
         raise bad("seed", f"must be an integer, found {manifest['seed']!r}")
-    if not isinstance(manifest["evaluation"], dict):
-        raise bad("evaluation", f"must be a JSON object, found {manifest['evaluation']!r}")
+    for key in ("evaluation", *(k for k in OPTIONAL_MANIFEST_KEYS if k in manifest)):
+        if not isinstance(manifest[key], dict):
+            raise bad(key, f"must be a JSON object, found {manifest[key]!r}")
 
     intersections = manifest["intersections"]
     if not _is_str_list(intersections) or not intersections:
@@ -436,7 +442,7 @@ def _to_json(value: Any, depth: int = 0) -> str:
 
 
 def _write_manifest(path: Path, manifest: dict) -> None:
-    ordered = {key: manifest[key] for key in MANIFEST_KEYS}
+    ordered = {key: manifest[key] for key in (*MANIFEST_KEYS, *OPTIONAL_MANIFEST_KEYS) if key in manifest}
     text = _to_json(ordered) + "\n"
     _write_atomically(path, lambda handle: handle.write(text.encode("utf-8")))
 
