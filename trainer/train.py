@@ -51,7 +51,7 @@ hour; a route-file net's `routes`), and with `--scenario-mix` others of the conf
 the episodes; the final evaluation runs every scenario of the config.
 
 Checkpoint selection (`--select-every K [--select-seeds N] [--select-scenarios A,B]`, off by
-default): every K episodes and after the last update the greedy policy is exported as the
+default, every 50 episodes with `--time-budget`): every K episodes and after the last update the greedy policy is exported as the
 controllers load it and evaluated on selection seeds 100..100+N-1 (never a report seed) in the
 selection scenarios; the actor of the lowest mean ATT over them is exported instead of the
 last one, `selection.csv` lists every check, and the manifest's `evaluation.selection` says
