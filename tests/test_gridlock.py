@@ -115,3 +115,23 @@ def test_the_aggregate_counts_gridlocked_seeds_and_the_table_names_each():
 def test_a_gridlock_time_out_of_range_is_refused_naming_the_key(city, value, says):
     with pytest.raises(ConfigError, match=rf"simulation.gridlock_s = .*{says}"):
         load_config(_yaml(city, "bad.yaml", "city.rou.xml", value))
+
+
+def test_a_lockstep_ros_run_reports_and_prints_the_same_gridlock(city, tmp_path, ros_domain_id):
+    """The sim node's report and bringup's table carry the flag from the same Simulation and
+    summarize: a lockstep ROS run of the blocked exit is the offline run, gridlock included."""
+    from bringup_helpers import bringup_argv, finish, read_report
+    from rosproc import start_ros_process
+    from trainer.evaluate import run_episode
+
+    config = str(city / "blocked.yaml")
+    offline = run_episode(EpisodeSpec(config, "fixed", "", 0, 0))
+    report = tmp_path / "report.json"
+    bringup = start_ros_process(bringup_argv("--controller", "fixed", "--report", str(report), config=config),
+                                name="bringup", log_dir=tmp_path, domain_id=ros_domain_id)
+    assert finish(bringup) == 0, bringup.describe()
+    ros = read_report(report)
+    assert ros["gridlocked_seeds"] == 1 and ros["per_seed"][0]["gridlock"] is True
+    assert {k: ros["per_seed"][0][k] for k in ("gridlock_s", "gridlock_lane", "stuck_at_end")} == \
+        {k: offline[k] for k in ("gridlock_s", "gridlock_lane", "stuck_at_end")}
+    assert f"GRIDLOCK fixed routes seed 0: a vehicle stood still from t = {offline['gridlock_s']:.0f} s" in bringup.stdout()
