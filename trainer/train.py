@@ -649,7 +649,7 @@ def write_csv(path: Path, rows: list[dict], columns: tuple[str, ...] = CSV_COLUM
     os.replace(tmp, path)
 
 
-def plot_learning_curve(rows: list[dict], path: Path, title: str) -> None:
+def plot_learning_curve(rows: list[dict], path: Path, title: str, scenario: str = "peak") -> None:
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -667,7 +667,7 @@ def plot_learning_curve(rows: list[dict], path: Path, title: str) -> None:
         ax.set_ylabel(label)
         ax.grid(alpha=0.3)
         ax.legend(loc="best")
-    axes[1].set_xlabel("training episode (stochastic policy, peak, training seeds)")
+    axes[1].set_xlabel(f"training episode (stochastic policy, {scenario}, training seeds)")
     axes[0].set_title(title, fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
@@ -1004,7 +1004,8 @@ def train(argv: list[str] | None = None) -> int:
 
     plot_learning_curve(rows, out / CURVE_FILE,
                         f"{args.algo} {args.scope} {args.turning} {args.action_set}, seed {args.seed}, "
-                        f"{len(rows)} episodes of {args.duration} s, {train_wall_s / 60:.1f} min")
+                        f"{len(rows)} episodes of {args.duration} s, {train_wall_s / 60:.1f} min",
+                        args.train_scenario + (f" + {args.scenario_mix}" if args.scenario_mix else ""))
     evaluation = {"train_wall_s": round(train_wall_s, 1), "train_episodes": len(rows),
                   "train_seeds": [rows[0]["seed"], rows[-1]["seed"]]}
     stopped = {"reason": stop, "episodes": len(rows), "updates": update, "wall_s": round(train_wall_s, 1),
