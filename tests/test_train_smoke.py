@@ -183,7 +183,8 @@ def test_select_every_exports_the_best_check_and_resumes_with_its_checks(tmp_pat
     done = train(straight, "--episodes", "6", *common)
     checks = list(csv.DictReader(open(straight / "selection.csv")))
     assert [int(c["episode"]) for c in checks] == [2, 4, 6]
-    assert {"peak_att_s", "offpeak_att_s", "score_att_s"} <= set(checks[0])
+    assert {"peak_att_s", "offpeak_att_s", "score_att_s", "peak_gridlocked_seeds", "offpeak_gridlocked_seeds"
+            } <= set(checks[0])
     scores = [float(c["score_att_s"]) for c in checks]
     for c in checks:
         assert float(c["score_att_s"]) == pytest.approx((float(c["peak_att_s"]) + float(c["offpeak_att_s"])) / 2,

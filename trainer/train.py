@@ -789,13 +789,16 @@ def selection_seeds(args) -> list[int]:
 def selection_check(args, actor: Actor, env: CorridorEnv, command: str, out: Path) -> dict:
     """The greedy policy of `actor` now, exported as the controllers load it (into
     out/selection/) and run on the selection seeds in each selection scenario:
-    {"<scenario>_att_s": mean ATT, ..., "score_att_s": their mean}."""
+    {"<scenario>_att_s": mean ATT, ..., "score_att_s": their mean, "<scenario>_gridlocked_seeds":
+    how many of its seeds gridlocked, ...}."""
     candidate = out / "selection"
     export_actor(actor, candidate, manifest_for(args, env, command))
-    row = {f"{scenario}_att_s": float(np.mean([r["att_s"] for r in
-                                               greedy_episodes(args, candidate, scenario, selection_seeds(args))]))
-           for scenario in args.select_scenario_names}
-    return {**row, "score_att_s": float(np.mean(list(row.values())))}
+    runs = {scenario: greedy_episodes(args, candidate, scenario, selection_seeds(args))
+            for scenario in args.select_scenario_names}
+    row = {f"{scenario}_att_s": float(np.mean([r["att_s"] for r in records])) for scenario, records in runs.items()}
+    return {**row, "score_att_s": float(np.mean(list(row.values()))),
+            **{f"{scenario}_gridlocked_seeds": sum(bool(r["gridlock"]) for r in records)
+               for scenario, records in runs.items()}}
 
 
 def resolve_for_config(args, cfg) -> None:
