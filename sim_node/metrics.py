@@ -21,8 +21,9 @@ Gridlock (`gridlock`, `gridlock_s`, `gridlock_lane`, `stuck_at_end`, from
 `sim_node.simulation.GridlockWatch`): whether some vehicle stood still (speed < 0.1 m/s, not at a
 stop of its route) for `simulation.gridlock_s` simulated seconds (default 300, SUMO's own default
 `--time-to-teleport`, the time after which SUMO declares a vehicle jammed), the second its
-standstill began, its lane, and how many vehicles stood that long at the end (0: it cleared). With teleporting off (the default) such a vehicle and everything behind it stay where
-they are, and a mean over the hour only grows slowly: so every per-seed record carries the flag,
+standstill began, its lane, and how many vehicles stood that long at the end (0: it cleared).
+With teleporting off (the default) such a vehicle and everything behind it stay where they are,
+and a mean over the hour only grows slowly: so every per-seed record carries the flag,
 `summarize` counts the gridlocked seeds (`gridlocked_seeds`) and `format_table` prints the count
 and a line per gridlocked seed.
 

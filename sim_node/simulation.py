@@ -78,8 +78,9 @@ class GridlockWatch:
 
     Cheap: a waiting time grows by at most one second per second, so when the longest waiting
     time is W no vehicle can reach `after_s` before `after_s - W` more seconds; the vehicles are
-    read only then, about (duration / after_s) times a run when traffic flows, and only once
-    the first standstill is found (a gridlock does not resolve by itself with teleporting off)."""
+    read only then, about (duration / after_s) times a run when traffic flows, and no more
+    once the first standstill is found (the run is marked; `standing()` at its end says whether
+    it cleared)."""
 
     def __init__(self, after_s: float):
         self.after_s = float(after_s)
