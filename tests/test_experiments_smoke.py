@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import json
 import subprocess
+from dataclasses import asdict
 import sys
 
 
@@ -65,10 +66,10 @@ def test_recipes_flags():
     assert recipe_args("bc", "mappo")[-1] == "--critic-time" and "--critic-time" not in recipe_args("bc", "ippo")
     assert recipe_args("scratch", "mappo") == recipe_args("scratch", "ippo")
     assert "--bc-episodes" not in recipe_args("scratch", "mappo")
-    from trainer.train import parse_args
+    from trainer.train_config import parse
 
     def parsed(*flags: str) -> dict:
-        return vars(parse_args(["corridor.yaml", *flags]))
+        return asdict(parse(["corridor.yaml", *flags]))
 
     # trainer.train's defaults are the scratch recipe; plain keeps its former defaults reachable
     assert parsed(*recipe_args("scratch", "mappo")) == parsed()

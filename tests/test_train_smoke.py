@@ -9,6 +9,7 @@ import os
 import shutil
 import subprocess
 import sys
+from dataclasses import asdict, fields
 from pathlib import Path
 
 import numpy as np
@@ -223,12 +224,11 @@ def test_select_every_must_fit_the_updates_and_seeds_need_it(tmp_path):
 
 def test_the_defaults_are_the_shipped_policys_recipe():
     """No option: run ZP's command as its manifest records it (params/policies/corridor_mappo_scratch)."""
-    from trainer.train import parse_args, resolve_for_config
+    from trainer.train_config import parse, resolve
 
     def resolved(*argv: str) -> dict:
-        args = parse_args(list(argv))
-        resolve_for_config(args, load_config(args.config))
-        return vars(args)
+        args = parse(list(argv))
+        return asdict(resolve(args, load_config(args.config)))
 
     manifest = json.loads((REPO / "params/policies/corridor_mappo_scratch/manifest.json").read_text())
     first = manifest["training_command"].split(" && ")[0].split()[3:]        # after "python -m trainer.train"
@@ -248,7 +248,7 @@ def test_a_time_budget_stops_training_and_exports_the_best_selection_check(tmp_p
     """--time-budget without --episodes: episodes until the budget is spent, the stop checked
     between updates; the artifact is the best selection check's (one is made at the stop), and the
     manifest records the budget, the reason, the episodes done and every resolved option."""
-    from trainer.train import parse_args
+    from trainer.train_config import TrainConfig
 
     out = tmp_path / "budget"
     done = train(out, "--time-budget", "0.05", "--duration", "120", "--eval-duration", "120", "--workers", "1",
@@ -273,7 +273,7 @@ def test_a_time_budget_stops_training_and_exports_the_best_selection_check(tmp_p
     assert actor.n_agents == 5
     # every option as the run resolved it, the recipe's defaults included
     options = manifest["training"]["options"]
-    assert set(options) >= set(vars(parse_args(["corridor.yaml"]))) - {"resume"}
+    assert set(options) == {f.name for f in fields(TrainConfig)} - {"resume"}
     assert (options["lr"], options["critic_lr"], options["update_epochs"], options["gamma"], options["action_mask"],
             options["actuation"], options["turning"], options["episodes"], options["time_budget"]) == (
         3e-4, 1e-3, 15, 0.995, "aliases", "gap_out,skip,presence", "randomized", None, 0.05)

@@ -72,7 +72,6 @@ never needs: `--reward approach` and `--critic-state approach` (trainer.env).
 """
 from __future__ import annotations
 
-import argparse
 import contextlib
 import csv
 import math
@@ -94,35 +93,25 @@ from sim_node.config import ConfigError, load_config, uncontrolled_note
 from sim_node.demand import scenario_demand
 from sim_node.network import load_network
 from sim_node.simulation import SumoRefused
-from trainer.cluster import ClusterError, add_backend_options, backend_options_error, ray_session
-from trainer.env import (ACTION_MASKS, CRITIC_STATES, REWARDS, TURNING_STRATEGIES, NetworkEnv, EnvConfig,
-                         valid_scenario_mix, valid_volume_range)
-from trainer.mappo import (ALGOS, Actor, AgentTransitions, PPOConfig, act, build_models,
+from trainer.cluster import ClusterError, ray_session
+from trainer.env import EnvConfig, NetworkEnv
+from trainer.train_config import TrainConfig, fixed_options, parse, parse_scenario_mix, resolve, resolved_options
+from trainer.mappo import (Actor, AgentTransitions, PPOConfig, act, build_models,
                            critic_input, evaluate_values, export_actor, merge_trajectories,
                            numpy_actor, ppo_update, sample_actions)
-from tsc_ros.actions import ACTION_SETS
-from tsc_ros.observation import SCOPES
 from tsc_ros.plans import parse_actuation
 from tsc_ros.policy import PolicyArtifactError, PolicyMismatchError, write_evaluation
 from tsc_ros.rl_decision import policy_expectations
 
 TRAIN_SEED_BASE = 1000
-DERIVED_ARGS = ("config_path", "train_scenario", "eval_scenarios", "select_scenario_names")   # set from the config, not options
 CHECKPOINT_FILE = "checkpoint.pt"
 CSV_FILE = "training.csv"
 CURVE_FILE = "learning_curve.png"
+SELECTION_FILE = "selection.csv"
 REPO = Path(__file__).resolve().parent.parent
-OBS_NORMS = ("none", "warmup")
 WARMUP_EPISODE = 9_000      # episode index of the --obs-norm warm-up episodes (seeds 10000+...)
 TEACHER_EPISODE = 8_000     # episode index of the --bc-episodes teacher episodes (seeds 9000+...)
 DAGGER_EPISODE = 7_000      # episode index of the --bc-dagger episodes (seeds 8000+...)
-# arguments that may differ between a run and its --resume (everything else must match)
-SELECT_SEED_BASE = 100       # selection seeds: above the report seeds 0..99 (--eval-seeds <= 100)
-SELECTION_FILE = "selection.csv"
-RESUMABLE = {"episodes", "time_budget", "resume", "workers", "eval_seeds", "eval_duration", "out", "backend",
-             "ray_address"}
-DEFAULT_EPISODES = 650       # the shipped policy's (run ZP)
-DEFAULT_SELECT_EVERY = 50    # with --time-budget (run ZS2's checks)
 
 
 def episode_seed(run_seed: int, episode: int) -> int:
@@ -425,155 +414,6 @@ def _worker_rollout(task: tuple) -> EpisodeResult:
 # Command line
 # =============================================================================================
 
-def parse_args(argv: list[str] | None) -> argparse.Namespace:
-    ap = argparse.ArgumentParser(prog="python -m trainer.train", description=__doc__.split("\n\n")[0])
-    ap.add_argument("config", help="corridor YAML (a bare name resolves to the shipped params/)")
-    ap.add_argument("--algo", choices=ALGOS, default="mappo")
-    ap.add_argument("--scope", choices=SCOPES, default="neighbor")
-    ap.add_argument("--turning", choices=TURNING_STRATEGIES, default=None,
-                    help="default: randomized where the config draws its own routes (the paper's Turning Ratio "
-                         "Randomization), static on a route-file net (its routes fix every vehicle's turns)")
-    ap.add_argument("--action-set", choices=sorted(ACTION_SETS), default="exp2")
-    ap.add_argument("--episodes", type=int, default=None,
-                    help=f"training episodes in total (default {DEFAULT_EPISODES}, the shipped policy's; with "
-                         "--time-budget: until the budget is spent)")
-    ap.add_argument("--time-budget", type=float, default=None, metavar="MIN",
-                    help="stop at the first update that ends after MIN minutes of wall time (training only: the "
-                         "selection check at the stop and the final evaluation come on top), and export the best "
-                         f"selection check's actor (--select-every defaults to {DEFAULT_SELECT_EVERY} episodes)")
-    ap.add_argument("--out", default=None, metavar="DIR",
-                    help="run directory (logs, checkpoint, policy; default runs/<config name>)")
-    ap.add_argument("--seed", type=int, default=0, help="run seed (default 0)")
-    ap.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
-    ap.add_argument("--volume-range", type=float, nargs=2, default=None, metavar=("LO", "HI"),
-                    help="draw each training episode's volume scale from U(LO, HI) (demand randomization, "
-                         "an extension of the paper; default: the peak volume in every episode)")
-    ap.add_argument("--scenario-mix", default=None, metavar="SCENARIO=SHARE[,...]",
-                    help="run this share of the training episodes in other scenarios of the config, drawn "
-                         "per episode from its seed (e.g. offpeak=0.25; the rest: the config's first scenario, "
-                         "the paper's peak hour)")
-    ap.add_argument("--duration", type=int, default=None, metavar="S",
-                    help="episode length, simulated s (default: the config's window, simulation.end_s - begin_s, else 3600)")
-    ap.add_argument("--workers", type=int, default=2,
-                    help="rollout workers, one simulation each (default 2; with --backend local at most 2, "
-                         "1 runs the rollouts in this process)")
-    add_backend_options(ap, "the rollout workers are Ray actors, the learner stays in this process")
-    ap.add_argument("--episodes-per-update", type=int, default=None, metavar="K",
-                    help="episodes per PPO update (default: --workers)")
-    ap.add_argument("--lr", type=float, default=3e-4, help="Adam learning rate of the actor (default 3e-4)")
-    ap.add_argument("--critic-lr", type=float, default=1e-3, help="Adam learning rate of the critic (default 1e-3)")
-    ap.add_argument("--critic-epochs", type=int, default=None, metavar="K",
-                    help="critic passes over each batch (default: --update-epochs)")
-    ap.add_argument("--reward", choices=REWARDS, default="detector",
-                    help="detector: the actor's own detector frames (the paper's); approach: travel time and "
-                         "waiting on the whole approaches, entry backlog included (privileged, training only)")
-    ap.add_argument("--action-mask", choices=ACTION_MASKS, default="aliases",
-                    help="aliases: mask every action that the clip to [gmin, gmax] makes identical to one of "
-                         "smaller |Delta-t| (at rollout, update and in the deployed actor; default aliases; "
-                         "none: the paper's)")
-    ap.add_argument("--actuation", default="gap_out,skip,presence", metavar="gap_out,skip,presence",
-                    help="the signal's local actuation during training and in deployment (recorded in the "
-                         "manifest): gap_out ends a green past gmin when its lanes are empty and another "
-                         "phase has a call; skip passes over phases without a call; presence (with gap_out): only a "
-                         "vehicle in the stop-bar zone (detectors.presence_m) or halting in range holds a "
-                         "green (default gap_out,skip,presence; none: the paper's plain cyclic signal)")
-    ap.add_argument("--critic-state", choices=CRITIC_STATES, default="frames",
-                    help="MAPPO critic input: every intersection's frame features, or those plus every "
-                         "approach's vehicles, halting and backlog end to end (privileged, training only)")
-    ap.add_argument("--ent-coef", type=float, default=0.01)
-    ap.add_argument("--update-epochs", type=int, default=15)
-    ap.add_argument("--minibatches", type=int, default=4)
-    ap.add_argument("--hidden", type=int, nargs="+", default=[64, 64])
-    ap.add_argument("--gamma", type=float, default=0.995, help="discount per simulated second (default 0.995)")
-    ap.add_argument("--gae-lambda", type=float, default=0.95)
-    ap.add_argument("--reward-scale", type=float, default=0.01)
-    ap.add_argument("--init-keep-prob", type=float, default=0.5, metavar="P",
-                    help="initial probability of Delta-t = 0 (default 0.5; 0: the plain uniform init)")
-    ap.add_argument("--bc-episodes", type=int, default=0, metavar="N",
-                    help="warm-start the actor by cloning --bc-rule on N teacher episodes (default 0: off)")
-    ap.add_argument("--bc-rule", default="queue", choices=("queue", "queue-floor"),
-                    help="the teacher (tsc_ros.baselines.DeltaRule; default queue)")
-    ap.add_argument("--bc-smoothing", type=float, default=0.2, metavar="EPS",
-                    help="label smoothing of the behaviour-cloning fit (default 0.2: the clone still explores)")
-    ap.add_argument("--bc-volume-range", type=float, nargs=2, default=None, metavar=("LO", "HI"),
-                    help="draw each teacher episode's volume scale from U(LO, HI) (default: as the training "
-                         "episodes); PPO still trains on the training episodes only")
-    ap.add_argument("--bc-epochs", type=int, default=30)
-    ap.add_argument("--bc-coef", type=float, default=0.0, metavar="C",
-                    help="PPO's actor loss adds C x the cross-entropy towards --bc-rule's actions on the "
-                         "rollout's states (a behaviour-cloning anchor; default 0: plain PPO)")
-    ap.add_argument("--bc-dagger", type=int, default=0, metavar="R",
-                    help="after the clone, R DAgger rounds: --workers episodes driven by the clone's greedy "
-                         "actions and labelled by --bc-rule, then a refit on all labels (default 0)")
-    ap.add_argument("--critic-warmup-updates", type=int, default=0, metavar="K",
-                    help="first K updates train only the critic (actor learning rate 0)")
-    ap.add_argument("--critic-time", action="store_true",
-                    help="MAPPO: the critic also sees the elapsed fraction of the episode")
-    ap.add_argument("--reward-centering", choices=("on", "off"), default="on",
-                    help="subtract each agent's mean reward per second of the batch (default on)")
-    ap.add_argument("--obs-norm", choices=OBS_NORMS, default="none",
-                    help="warmup: per-agent feature mean/std from one initial episode per worker")
-    ap.add_argument("--eval-duration", type=int, default=None, metavar="S",
-                    help="simulated s of each final evaluation episode (default: as --duration's default, the config's window)")
-    ap.add_argument("--eval-seeds", type=int, default=5,
-                    help="final greedy evaluation seeds 0..K-1 per scenario (0: none)")
-    ap.add_argument("--select-every", type=int, default=None, metavar="K",
-                    help="every K training episodes (a multiple of --episodes-per-update) and at the end, "
-                         "evaluate the greedy policy on the selection seeds in every scenario of the config, and "
-                         "export the best (lowest mean ATT over the scenarios) instead of the last (default: off)")
-    ap.add_argument("--select-scenarios", default=None, metavar="A,B",
-                    help="with --select-every: the scenarios the checks run (default: every scenario of the "
-                         "config, as the final evaluation)")
-    ap.add_argument("--select-seeds", type=int, default=None, metavar="N",
-                    help=f"with --select-every: selection seeds {SELECT_SEED_BASE}..{SELECT_SEED_BASE}+N-1, never a "
-                         f"report seed (default 5)")
-    args = ap.parse_args(argv)
-    for name, ok in (("--episodes", args.episodes is None or args.episodes >= 1),
-                     ("--time-budget", args.time_budget is None or 0 < args.time_budget < math.inf),
-                     ("--lr", args.lr > 0), ("--gamma", 0 < args.gamma <= 1), ("--update-epochs", args.update_epochs >= 1),
-                     ("--duration", args.duration is None or args.duration >= 60),
-                     ("--workers", 1 <= args.workers <= (2 if args.backend == "local" else 4096)),
-                     ("--episodes-per-update", args.episodes_per_update is None or args.episodes_per_update >= 1),
-                     ("--eval-seeds", 0 <= args.eval_seeds <= 100),
-                     ("--eval-duration", args.eval_duration is None or args.eval_duration >= 1),
-                     ("--init-keep-prob", args.init_keep_prob == 0 or 1 / 9 < args.init_keep_prob < 1),
-                     ("--reward-scale", args.reward_scale > 0),
-                     ("--critic-lr", args.critic_lr > 0),
-                     ("--critic-epochs", args.critic_epochs is None or 1 <= args.critic_epochs <= 1000),
-                     ("--bc-smoothing", 0 <= args.bc_smoothing < 1),
-                     ("--bc-dagger", 0 <= args.bc_dagger <= 100),
-                     ("--bc-coef", 0 <= args.bc_coef <= 100),
-                     ("--volume-range", valid_volume_range(args.volume_range)),
-                     ("--bc-volume-range", valid_volume_range(args.bc_volume_range)),
-                     ("--select-every", args.select_every is None or args.select_every >= 1),
-                     ("--select-seeds", args.select_seeds is None or 1 <= args.select_seeds <= 100)):
-        if not ok:
-            ap.error(f"{name} = {getattr(args, name[2:].replace('-', '_'))}: out of range")
-    if backend_options_error(args):
-        ap.error(backend_options_error(args))
-    if args.bc_dagger and not args.bc_episodes:
-        ap.error(f"--bc-dagger {args.bc_dagger} needs --bc-episodes (the clone the DAgger rounds refine)")
-    args.reward_centering = args.reward_centering == "on"
-    if args.critic_time and args.algo != "mappo":
-        ap.error("--critic-time needs --algo mappo (the IPPO critic sees the actor's observation)")
-    if args.critic_state != "frames" and args.algo != "mappo":
-        ap.error(f"--critic-state {args.critic_state} needs --algo mappo (the IPPO critic sees the actor's observation)")
-    if args.episodes_per_update is None:
-        args.episodes_per_update = args.workers
-    if args.episodes is None and args.time_budget is None:
-        args.episodes = DEFAULT_EPISODES
-    if args.time_budget is not None and args.select_every is None:
-        # a budget stops anywhere: the export is the best check's, never the last update's by chance
-        args.select_every = math.ceil(DEFAULT_SELECT_EVERY / args.episodes_per_update) * args.episodes_per_update
-    for name in ("select_seeds", "select_scenarios"):
-        if getattr(args, name) is not None and args.select_every is None:
-            ap.error(f"--{name.replace('_', '-')} needs --select-every (when to check)")
-    if args.select_every is not None and args.select_every % args.episodes_per_update:
-        ap.error(f"--select-every {args.select_every}: not a multiple of --episodes-per-update "
-                 f"{args.episodes_per_update} (checks run between updates)")
-    return args
-
-
 def git_revision() -> str:
     try:
         head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO, capture_output=True,
@@ -585,27 +425,6 @@ def git_revision() -> str:
         return head.stdout.strip() + ("+dirty" if dirty.stdout.strip() else "")
     except (OSError, subprocess.SubprocessError):
         return "unknown"
-
-
-def parse_scenario_mix(text: str | None) -> tuple[tuple[str, float], ...]:
-    """`offpeak=0.25,...` as ((scenario, share), ...); ValueError naming --scenario-mix otherwise."""
-    if not text:
-        return ()
-    mix = []
-    for part in text.split(","):
-        name, _, share = part.partition("=")
-        try:
-            value = float(share)
-        except ValueError:
-            value = float("nan")
-        if not name.strip() or not math.isfinite(value):
-            raise ValueError(f"--scenario-mix={text!r}: expected SCENARIO=SHARE[,...], found {part!r}")
-        mix.append((name.strip(), value))
-    mix = tuple(mix)
-    if not valid_scenario_mix(mix):
-        raise ValueError(f"--scenario-mix={text!r}: shares must be > 0 and sum to less than 1, "
-                         "each scenario named once")
-    return mix
 
 
 def configs_of(args) -> tuple[EnvConfig, PPOConfig]:
@@ -724,19 +543,6 @@ def command_line(argv: list[str]) -> str:
     return "python -m trainer.train " + " ".join(shlex.quote(a) for a in argv)
 
 
-def resolved_options(args) -> dict:
-    """Every option of the run as it was used (defaults and values derived from the config
-    included), JSON-ready: what the manifest's `training.options` records."""
-    def plain(value):
-        if isinstance(value, (tuple, list)):
-            return [plain(v) for v in value]
-        if isinstance(value, Path):
-            return str(value)
-        return value
-
-    return {k: plain(v) for k, v in sorted(vars(args).items()) if k != "resume"}
-
-
 def manifest_for(args, env: NetworkEnv, command: str, stopped: dict | None = None) -> dict:
     """`command`: how the policy was trained (a resumed run: the first command && the resume);
     `stopped`: why and where the run ended (the final export; a selection check has none)."""
@@ -780,10 +586,6 @@ def final_evaluation(args, out: Path) -> dict:
     return result
 
 
-def selection_seeds(args) -> list[int]:
-    return list(range(SELECT_SEED_BASE, SELECT_SEED_BASE + (args.select_seeds or 5)))
-
-
 def selection_check(args, actor: Actor, env: NetworkEnv, command: str, out: Path) -> dict:
     """The greedy policy of `actor` now, exported as the controllers load it (into
     out/selection/) and run on the selection seeds in each selection scenario:
@@ -791,7 +593,7 @@ def selection_check(args, actor: Actor, env: NetworkEnv, command: str, out: Path
     how many of its seeds gridlocked, ...}."""
     candidate = out / "selection"
     export_actor(actor, candidate, manifest_for(args, env, command))
-    runs = {scenario: greedy_episodes(args, candidate, scenario, selection_seeds(args))
+    runs = {scenario: greedy_episodes(args, candidate, scenario, args.selection_seeds())
             for scenario in args.select_scenario_names}
     row = {f"{scenario}_att_s": float(np.mean([r["att_s"] for r in records])) for scenario, records in runs.items()}
     return {**row, "score_att_s": float(np.mean(list(row.values()))),
@@ -799,228 +601,173 @@ def selection_check(args, actor: Actor, env: NetworkEnv, command: str, out: Path
                for scenario, records in runs.items()}}
 
 
-def resolve_for_config(args, cfg) -> None:
-    """The options whose default depends on the config, set in `args`: --turning (randomized
-    where the config draws its routes, static where route files fix them), --out, the training,
-    evaluation and selection scenarios (a route-file net: `routes`) and the episode lengths (the
-    config's window); ValueError naming an option the config cannot honour."""
-    if args.turning is None:
-        args.turning = "static" if cfg.route_demand else "randomized"
-    if args.out is None:
-        args.out = str(Path("runs") / cfg.path.stem)
-    args.config_path = cfg.path
-    args.train_scenario, args.eval_scenarios = cfg.default_scenario, tuple(cfg.demand.scenarios)
-    window = cfg.simulation.window_s
-    args.duration = window if args.duration is None else args.duration
-    args.eval_duration = window if args.eval_duration is None else args.eval_duration
-    parse_actuation(args.actuation, "--actuation")
-    args.select_scenario_names = args.eval_scenarios
-    if args.select_scenarios is not None:
-        args.select_scenario_names = tuple(n.strip() for n in args.select_scenarios.split(","))
-        unknown = [n for n in args.select_scenario_names if n not in cfg.demand.scenarios]
-        if unknown or not args.select_scenario_names:
-            raise ValueError(f"--select-scenarios={args.select_scenarios!r}: expected scenarios of {cfg.path} "
-                             f"({', '.join(cfg.demand.scenarios)})")
+class TrainingError(Exception):
+    """A run that cannot start or go on as asked (main prints it and exits 2)."""
 
 
-def train(argv: list[str] | None = None) -> int:
-    argv = list(sys.argv[1:] if argv is None else argv)
-    args = parse_args(argv)
-    try:
-        cfg = load_config(args.config)
-        if note := uncontrolled_note(cfg):
-            print(f"note: {note}", file=sys.stderr)
-        network = load_network(cfg)            # build once here; workers find it cached
-        resolve_for_config(args, cfg)
-        noise = cfg.demand.randomization_delta if args.turning == "randomized" else 0.0
-        scenario_demand(cfg, network, args.train_scenario, duration_s=args.duration,
-                        turning_noise=noise)   # refuses what the demand cannot honour
-        for name, _ in parse_scenario_mix(args.scenario_mix):
-            if name == args.train_scenario or name not in cfg.demand.scenarios:
-                others = [n for n in cfg.demand.scenarios if n != args.train_scenario]
-                raise ValueError(f"--scenario-mix={args.scenario_mix!r}: {name!r} is not another scenario of "
-                                 f"{cfg.path} (training runs {args.train_scenario}; others: {', '.join(others) or 'none'})")
-            scenario_demand(cfg, network, name, duration_s=args.duration, turning_noise=noise)
-    except (ConfigError, ValueError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+@dataclass
+class Progress:
+    """Where a run stands: what a checkpoint holds besides the weights and optimisers."""
+
+    command: str                       # how the policy was trained (a resumed run: first && resume)
+    rows: list[dict]                   # training.csv, one row per episode
+    checks: list[dict]                 # --select-every: every check so far
+    best: dict | None = None           # the best check's episode, score and actor
+    update: int = 0
+    elapsed_before_s: float = 0.0      # wall time of the run before this process started
+
+
+def check_against_network(args: TrainConfig) -> TrainConfig:
+    """The configuration resolved against its network (built once here: the workers find it
+    cached), with everything the demand cannot honour refused now, before any worker starts."""
+    cfg = load_config(args.config)
+    if note := uncontrolled_note(cfg):
+        print(f"note: {note}", file=sys.stderr)
+    network = load_network(cfg)
+    args = resolve(args, cfg)
+    noise = cfg.demand.randomization_delta if args.turning == "randomized" else 0.0
+    scenario_demand(cfg, network, args.train_scenario, duration_s=args.duration, turning_noise=noise)
+    for name, _ in parse_scenario_mix(args.scenario_mix):
+        if name == args.train_scenario or name not in cfg.demand.scenarios:
+            others = [n for n in cfg.demand.scenarios if n != args.train_scenario]
+            raise ValueError(f"--scenario-mix={args.scenario_mix!r}: {name!r} is not another scenario of "
+                             f"{cfg.path} (training runs {args.train_scenario}; others: {', '.join(others) or 'none'})")
+        scenario_demand(cfg, network, name, duration_s=args.duration, turning_noise=noise)
+    return args
+
+
+def start_or_resume(args: TrainConfig, models, argv: list[str]) -> Progress:
+    """A new run's progress, or a resumed one's with the models restored from the checkpoint
+    (which must have been made with the same fixed options)."""
+    actor, critic, optimisers = models
+    checkpoint_path = Path(args.out) / CHECKPOINT_FILE
+    if not args.resume:
+        if checkpoint_path.exists():
+            raise TrainingError(f"{args.out} already holds a run (use --resume, or another --out)")
+        return Progress(command_line(argv), [], [])
+    if not checkpoint_path.is_file():
+        raise TrainingError(f"--resume: no checkpoint at {checkpoint_path}")
+    ck = torch.load(checkpoint_path, weights_only=False)
+    differing = {k: (ck["config"].get(k), v) for k, v in fixed_options(args).items() if ck["config"].get(k) != v}
+    if differing:
+        raise TrainingError(f"--resume with other settings than the checkpoint: {differing}")
+    actor.load_state_dict(ck["actor"])
+    critic.load_state_dict(ck["critic"])
+    optimisers.actor.load_state_dict(ck["actor_optim"])
+    optimisers.critic.load_state_dict(ck["critic_optim"])
+    optimisers.shuffle.set_state(ck["shuffle"])
+    return Progress(ck.get("command", "(first command not recorded)") + " && " + command_line(argv),
+                    ck["rows"], ck.get("selection", []), ck.get("best"), ck["update"], ck["elapsed_s"])
+
+
+def save_checkpoint(args: TrainConfig, models, progress: Progress, elapsed_s: float) -> None:
+    """After every update, atomically: --resume continues exactly from here."""
+    actor, critic, optimisers = models
     out = Path(args.out)
-    torch.set_num_threads(1)
-    env_config, ppo = configs_of(args)
-    env = NetworkEnv(env_config)        # the learner's copy: spaces, spec, manifest (no SUMO)
-    n_agents, obs_dim, state_dim = len(env.possible_agents), env.spec.obs_dim, env.state_dim
-    actor, critic, optimisers = build_models(ppo, obs_dim, state_dim + int(args.critic_time), n_agents,
-                                             len(env.deltas_s))
+    ck = {"config": fixed_options(args), "actor": actor.state_dict(), "critic": critic.state_dict(),
+          "actor_optim": optimisers.actor.state_dict(), "critic_optim": optimisers.critic.state_dict(),
+          "shuffle": optimisers.shuffle.get_state(), "rows": progress.rows, "update": progress.update,
+          "elapsed_s": elapsed_s, "command": progress.command, "selection": progress.checks, "best": progress.best}
+    torch.save(ck, out / (CHECKPOINT_FILE + ".tmp"))
+    os.replace(out / (CHECKPOINT_FILE + ".tmp"), out / CHECKPOINT_FILE)
 
-    if args.init_keep_prob > 0:
-        set_keep_prior(actor, list(env.deltas_s).index(0), args.init_keep_prob)
-    checkpoint_path = out / CHECKPOINT_FILE
-    command = command_line(argv)
-    rows: list[dict] = []
-    checks: list[dict] = []          # --select-every: every check, and the best actor so far
-    best: dict | None = None
-    update, elapsed_before = 0, 0.0
-    fixed_args = {k: v for k, v in vars(args).items() if k not in RESUMABLE and k not in DERIVED_ARGS}
-    if args.resume:
-        if not checkpoint_path.is_file():
-            print(f"error: --resume: no checkpoint at {checkpoint_path}", file=sys.stderr)
-            return 2
-        ck = torch.load(checkpoint_path, weights_only=False)
-        differing = {k: (ck["args"].get(k), v) for k, v in fixed_args.items() if ck["args"].get(k) != v}
-        if differing:
-            print(f"error: --resume with other settings than the checkpoint: {differing}", file=sys.stderr)
-            return 2
-        actor.load_state_dict(ck["actor"])
-        critic.load_state_dict(ck["critic"])
-        optimisers.actor.load_state_dict(ck["actor_optim"])
-        optimisers.critic.load_state_dict(ck["critic_optim"])
-        optimisers.shuffle.set_state(ck["shuffle"])
-        rows, update, elapsed_before = ck["rows"], ck["update"], ck["elapsed_s"]
-        checks, best = ck.get("selection", []), ck.get("best")
-        command = ck.get("command", "(first command not recorded)") + " && " + command_line(argv)
-    elif checkpoint_path.exists():
-        print(f"error: {out} already holds a run (use --resume, or another --out)", file=sys.stderr)
-        return 2
-    workers = contextlib.ExitStack()      # the rollout workers (and the Ray session they run in)
-    try:
-        if args.backend == "ray":
-            workers.enter_context(ray_session(args.ray_address))
-        pool = workers.enter_context(rollout_pool(args.backend, args.workers,
-                                                  (env_config, ppo, args.critic_time, args.bc_rule)))
-    except ClusterError as exc:
-        workers.close()
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    out.mkdir(parents=True, exist_ok=True)
 
-    from torch.utils.tensorboard import SummaryWriter
-    from tqdm import tqdm
+def warm_start(args: TrainConfig, pool, actor: Actor, critic, n_agents: int, obs_dim: int, writer) -> None:
+    """Before the first update of a new run: --bc-episodes (clone the teacher rule on its own
+    episodes, then --bc-dagger rounds) and --obs-norm warmup (input statistics from one episode
+    per worker with the initial policy, not trained on)."""
+    if args.bc_episodes:
+        bc_range = tuple(args.bc_volume_range) if args.bc_volume_range else None
+        teacher = pool.map(_worker_teacher, [(TEACHER_EPISODE + j, args.seed, args.bc_rule, bc_range, None)
+                                             for j in range(args.bc_episodes)])
+        if args.obs_norm == "warmup":
+            actor.set_input_normalisation(*observation_statistics(
+                np.concatenate([d[0] for d in teacher]), np.concatenate([d[1] for d in teacher]),
+                n_agents, obs_dim))
+        bc_stats = behaviour_clone(actor, teacher, args.bc_epochs, args.bc_smoothing, args.seed)
+        bc_stats["bc/teacher_att_s"] = float(np.mean([d[3]["att_s"] for d in teacher]))
+        for round_ in range(args.bc_dagger):
+            # DAgger: the clone drives, the teacher labels, the clone is refitted on everything
+            student = pool.map(_worker_teacher, [
+                (DAGGER_EPISODE + round_ * args.workers + j, args.seed, args.bc_rule, bc_range,
+                 actor.state_dict()) for j in range(args.workers)])
+            bc_stats[f"bc/dagger{round_ + 1}_student_att_s"] = float(np.mean([d[3]["att_s"] for d in student]))
+            teacher += student
+            bc_stats.update(behaviour_clone(actor, teacher, args.bc_epochs, args.bc_smoothing, args.seed + round_ + 1))
+        print("behaviour cloning: " + ", ".join(f"{k} {v:.4g}" for k, v in bc_stats.items()), file=sys.stderr)
+        for key, value in bc_stats.items():
+            writer.add_scalar(key, value, 0)
+    if args.obs_norm == "warmup":
+        warm = pool.map(_worker_rollout, [(WARMUP_EPISODE + j, args.seed, actor.state_dict(), critic.state_dict())
+                                          for j in range(args.workers)])
+        if not args.bc_episodes:    # a cloned actor keeps the normalisation it was fitted with
+            actor.set_input_normalisation(*observation_statistics(
+                np.concatenate([t.obs for r in warm for t in r.trajectories]),
+                np.concatenate([np.full(len(t), t.agent_index) for r in warm for t in r.trajectories]),
+                n_agents, obs_dim))
+        critic.set_input_normalisation(*state_statistics(warm, critic.input_dim, args.algo == "ippo"))
 
-    writer = SummaryWriter(str(out / "tb"), purge_step=len(rows) if rows else None)
-    epu = args.episodes_per_update
-    n_updates = math.inf if args.episodes is None else math.ceil(args.episodes / epu)
-    started = time.perf_counter()
-    bar = tqdm(total=None if args.episodes is None else n_updates * epu, initial=len(rows), unit="ep",
-               dynamic_ncols=True, desc=f"{args.algo}/{args.scope}/{args.turning}")
 
-    def stop_reason() -> str | None:
-        """Why training ends after the update just finished (checked between updates only: an
-        update's episodes are always learnt from), or None to go on."""
-        if update >= n_updates:
-            return "episodes"
-        if args.time_budget is not None and elapsed_before + time.perf_counter() - started >= 60 * args.time_budget:
-            return "time_budget"
-        return None
+def log_update(writer, env: NetworkEnv, progress: Progress, results: list[EpisodeResult], stats: dict,
+               centres: dict, elapsed_s: float) -> None:
+    """training.csv rows and TensorBoard scalars of the update just made."""
+    for r in results:
+        m = r.metrics
+        row = {"episode": r.episode, "update": progress.update, "seed": r.seed, "return": r.episode_return,
+               **{k: float(m[k]) for k in ("att_s", "awt_s", "ad_s", "throughput_vph")},
+               "unfinished": m["unfinished"], "backlog": m["backlog"], "decisions": r.decisions,
+               "gridlock_s": "" if m["gridlock_s"] is None else m["gridlock_s"],
+               "volume_scale": float(m["volume_scale"]), "scenario": m["scenario"],
+               "sim_s": r.sim_s, "rollout_wall_s": r.wall_s, "elapsed_s": elapsed_s, **stats}
+        progress.rows.append(row)
+        for key in ("return", "att_s", "awt_s", "throughput_vph"):
+            writer.add_scalar(f"charts/{key}", row[key], r.episode)
+        writer.add_scalar("charts/sim_s_per_wall_s", r.sim_s / r.wall_s, r.episode)
+        writer.add_scalar("charts/decisions_per_s", r.decisions / r.wall_s, r.episode)
+    for key, value in stats.items():
+        writer.add_scalar(key, value, progress.update)
+    for agent, centre in centres.items():
+        writer.add_scalar(f"charts/reward_centre_per_s/{env.possible_agents[agent]}", centre, progress.update)
 
-    with workers:
-        if update == 0 and args.bc_episodes and not args.resume:
-            # warm start: clone the teacher rule on its own episodes, normalising with their states
-            bc_range = tuple(args.bc_volume_range) if args.bc_volume_range else None
-            teacher = pool.map(_worker_teacher, [(TEACHER_EPISODE + j, args.seed, args.bc_rule, bc_range, None)
-                                                 for j in range(args.bc_episodes)])
-            if args.obs_norm == "warmup":
-                actor.set_input_normalisation(*observation_statistics(
-                    np.concatenate([d[0] for d in teacher]), np.concatenate([d[1] for d in teacher]),
-                    n_agents, obs_dim))
-            bc_stats = behaviour_clone(actor, teacher, args.bc_epochs, args.bc_smoothing, args.seed)
-            bc_stats["bc/teacher_att_s"] = float(np.mean([d[3]["att_s"] for d in teacher]))
-            for round_ in range(args.bc_dagger):
-                # DAgger: the clone drives, the teacher labels, the clone is refitted on everything
-                student = pool.map(_worker_teacher, [
-                    (DAGGER_EPISODE + round_ * args.workers + j, args.seed, args.bc_rule, bc_range,
-                     actor.state_dict()) for j in range(args.workers)])
-                bc_stats[f"bc/dagger{round_ + 1}_student_att_s"] = float(np.mean([d[3]["att_s"] for d in student]))
-                teacher += student
-                bc_stats.update(behaviour_clone(actor, teacher, args.bc_epochs, args.bc_smoothing,
-                                                args.seed + round_ + 1))
-            print("behaviour cloning: " + ", ".join(f"{k} {v:.4g}" for k, v in bc_stats.items()), file=sys.stderr)
-            for key, value in bc_stats.items():
-                writer.add_scalar(key, value, 0)
-        if update == 0 and args.obs_norm == "warmup" and not args.resume:
-            # statistics from one episode per worker with the initial policy (not trained on)
-            warm = pool.map(_worker_rollout, [(WARMUP_EPISODE + j, args.seed, actor.state_dict(),
-                                               critic.state_dict()) for j in range(args.workers)])
-            if not args.bc_episodes:    # a cloned actor keeps the normalisation it was fitted with
-                actor.set_input_normalisation(*observation_statistics(
-                    np.concatenate([t.obs for r in warm for t in r.trajectories]),
-                    np.concatenate([np.full(len(t), t.agent_index) for r in warm for t in r.trajectories]),
-                    n_agents, obs_dim))
-            critic.set_input_normalisation(*state_statistics(warm, critic.input_dim, args.algo == "ippo"))
-        stop = stop_reason()      # a resumed run may have nothing left to do
-        while stop is None:
-            episodes = range(update * epu, (update + 1) * epu)
-            for group in optimisers.actor.param_groups:     # --critic-warmup-updates: actor frozen
-                group["lr"] = 0.0 if update < args.critic_warmup_updates else args.lr
-            actor_state, critic_state = actor.state_dict(), critic.state_dict()
-            results = pool.map(_worker_rollout, [(e, args.seed, actor_state, critic_state) for e in episodes],
-                               chunksize=1)
-            trajectories = [t for r in results for t in r.trajectories]
-            centres = center_rewards(trajectories, ppo.gamma) if args.reward_centering else {}
-            batch = merge_trajectories(trajectories, ppo)
-            stats = ppo_update(actor, critic, optimisers, batch, ppo)
-            update += 1
-            elapsed = elapsed_before + time.perf_counter() - started
-            for r in results:
-                m = r.metrics
-                row = {"episode": r.episode, "update": update, "seed": r.seed, "return": r.episode_return,
-                       **{k: float(m[k]) for k in ("att_s", "awt_s", "ad_s", "throughput_vph")},
-                       "unfinished": m["unfinished"], "backlog": m["backlog"], "decisions": r.decisions,
-                       "gridlock_s": "" if m["gridlock_s"] is None else m["gridlock_s"],
-                       "volume_scale": float(m["volume_scale"]), "scenario": m["scenario"],
-                       "sim_s": r.sim_s, "rollout_wall_s": r.wall_s, "elapsed_s": elapsed, **stats}
-                rows.append(row)
-                for key in ("return", "att_s", "awt_s", "throughput_vph"):
-                    writer.add_scalar(f"charts/{key}", row[key], r.episode)
-                writer.add_scalar("charts/sim_s_per_wall_s", r.sim_s / r.wall_s, r.episode)
-                writer.add_scalar("charts/decisions_per_s", r.decisions / r.wall_s, r.episode)
-            for key, value in stats.items():
-                writer.add_scalar(key, value, update)
-            for agent, centre in centres.items():
-                writer.add_scalar(f"charts/reward_centre_per_s/{env.possible_agents[agent]}", centre, update)
-            bar.update(len(results))
-            bar.set_postfix_str(f"ep {rows[-1]['episode']} return {np.mean([r.episode_return for r in results]):.1f} "
-                                f"ATT {np.mean([r.metrics['att_s'] for r in results]):.1f}s "
-                                f"elapsed {elapsed / 60:.1f}min")
-            write_csv(out / CSV_FILE, rows)
-            stop = stop_reason()
-            if args.select_every and (len(rows) % args.select_every == 0 or stop is not None):
-                check = {"episode": len(rows), **selection_check(args, actor, env, command, out)}
-                checks.append(check)
-                if best is None or check["score_att_s"] < best["score_att_s"]:
-                    best = {"episode": len(rows), "score_att_s": check["score_att_s"],
-                            "actor": {k: v.clone() for k, v in actor.state_dict().items()}}
-                write_csv(out / SELECTION_FILE, checks, tuple(checks[0]))
-                for key, value in check.items():
-                    if key != "episode":
-                        writer.add_scalar(f"selection/{key}", value, len(rows))
-            ck = {"args": fixed_args, "actor": actor.state_dict(), "critic": critic.state_dict(),
-                  "actor_optim": optimisers.actor.state_dict(), "critic_optim": optimisers.critic.state_dict(),
-                  "shuffle": optimisers.shuffle.get_state(), "rows": rows, "update": update,
-                  "elapsed_s": elapsed, "command": command, "selection": checks, "best": best}
-            torch.save(ck, out / (CHECKPOINT_FILE + ".tmp"))
-            os.replace(out / (CHECKPOINT_FILE + ".tmp"), checkpoint_path)
-    bar.close()
-    writer.close()
-    train_wall_s = elapsed_before + time.perf_counter() - started
 
+def select(args: TrainConfig, actor: Actor, env: NetworkEnv, progress: Progress, writer) -> None:
+    """A checkpoint-selection check of the actor now; keeps the best one's weights."""
+    out = Path(args.out)
+    episode = len(progress.rows)
+    check = {"episode": episode, **selection_check(args, actor, env, progress.command, out)}
+    progress.checks.append(check)
+    if progress.best is None or check["score_att_s"] < progress.best["score_att_s"]:
+        progress.best = {"episode": episode, "score_att_s": check["score_att_s"],
+                         "actor": {k: v.clone() for k, v in actor.state_dict().items()}}
+    write_csv(out / SELECTION_FILE, progress.checks, tuple(progress.checks[0]))
+    for key, value in check.items():
+        if key != "episode":
+            writer.add_scalar(f"selection/{key}", value, episode)
+
+
+def finish(args: TrainConfig, actor: Actor, env: NetworkEnv, progress: Progress, stop: str,
+           train_wall_s: float) -> None:
+    """The learning curve, the exported policy (the best selection check's actor if any, else the
+    last), and its final greedy evaluation in the manifest."""
+    out, rows = Path(args.out), progress.rows
     plot_learning_curve(rows, out / CURVE_FILE,
                         f"{args.algo} {args.scope} {args.turning} {args.action_set}, seed {args.seed}, "
                         f"{len(rows)} episodes of {args.duration} s, {train_wall_s / 60:.1f} min",
                         args.train_scenario + (f" + {args.scenario_mix}" if args.scenario_mix else ""))
     evaluation = {"train_wall_s": round(train_wall_s, 1), "train_episodes": len(rows),
                   "train_seeds": [rows[0]["seed"], rows[-1]["seed"]]}
-    stopped = {"reason": stop, "episodes": len(rows), "updates": update, "wall_s": round(train_wall_s, 1),
+    stopped = {"reason": stop, "episodes": len(rows), "updates": progress.update, "wall_s": round(train_wall_s, 1),
                "time_budget_min": args.time_budget}
+    best = progress.best
     if best is not None:      # --select-every: the best check's actor, not the last
         actor.load_state_dict(best["actor"])
         evaluation["selection"] = {
-            "seeds": selection_seeds(args),
-            "scenarios": list(args.select_scenario_names),
-            "every_episodes": args.select_every, "checks": len(checks), "episode": best["episode"],
+            "seeds": args.selection_seeds(), "scenarios": list(args.select_scenario_names),
+            "every_episodes": args.select_every, "checks": len(progress.checks), "episode": best["episode"],
             "score_att_s": round(best["score_att_s"], 3), "file": SELECTION_FILE}
         print(f"selection: the actor of episode {best['episode']} (mean ATT {best['score_att_s']:.1f} s on the "
-              f"selection seeds, best of {len(checks)} checks)")
-    export_actor(actor, out, manifest_for(args, env, command, stopped))
+              f"selection seeds, best of {len(progress.checks)} checks)")
+    export_actor(actor, out, manifest_for(args, env, progress.command, stopped))
     why = (f"the time budget of {args.time_budget:g} min was spent" if stop == "time_budget"
            else f"{args.episodes} episodes")
     print(f"trained {len(rows)} episodes in {train_wall_s / 60:.1f} min (stopped: {why}); policy in {out}")
@@ -1032,6 +779,92 @@ def train(argv: list[str] | None = None) -> int:
             print(f"greedy rl {scenario:<8} ATT {e['att_s']:.1f} ± {e['att_s_std']:.1f} s "
                   f"(seeds 0..{args.eval_seeds - 1}, {args.eval_duration} s){gridlocked}")
     write_evaluation(out, evaluation)
+
+
+def train(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    args = parse(argv)
+    try:
+        args = check_against_network(args)
+    except (ConfigError, ValueError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    out = Path(args.out)
+    torch.set_num_threads(1)
+    env_config, ppo = configs_of(args)
+    env = NetworkEnv(env_config)        # the learner's copy: spaces, spec, manifest (no SUMO)
+    n_agents, obs_dim, state_dim = len(env.possible_agents), env.spec.obs_dim, env.state_dim
+    models = build_models(ppo, obs_dim, state_dim + int(args.critic_time), n_agents, len(env.deltas_s))
+    actor, critic, optimisers = models
+    if args.init_keep_prob > 0:
+        set_keep_prior(actor, list(env.deltas_s).index(0), args.init_keep_prob)
+    progress = start_or_resume(args, models, argv)
+    workers = contextlib.ExitStack()      # the rollout workers (and the Ray session they run in)
+    try:
+        if args.backend == "ray":
+            workers.enter_context(ray_session(args.ray_address))
+        pool = workers.enter_context(rollout_pool(args.backend, args.workers,
+                                                  (env_config, ppo, args.critic_time, args.bc_rule)))
+    except ClusterError as exc:
+        workers.close()
+        raise TrainingError(str(exc)) from None
+    out.mkdir(parents=True, exist_ok=True)
+
+    from torch.utils.tensorboard import SummaryWriter
+    from tqdm import tqdm
+
+    writer = SummaryWriter(str(out / "tb"), purge_step=len(progress.rows) if progress.rows else None)
+    epu = args.episodes_per_update
+    n_updates = math.inf if args.episodes is None else math.ceil(args.episodes / epu)
+    started = time.perf_counter()
+    bar = tqdm(total=None if args.episodes is None else n_updates * epu, initial=len(progress.rows), unit="ep",
+               dynamic_ncols=True, desc=f"{args.algo}/{args.scope}/{args.turning}")
+
+    def elapsed_s() -> float:
+        return progress.elapsed_before_s + time.perf_counter() - started
+
+    def stop_reason() -> str | None:
+        """Why training ends after the update just finished (checked between updates only: an
+        update's episodes are always learnt from), or None to go on."""
+        if progress.update >= n_updates:
+            return "episodes"
+        if args.time_budget is not None and elapsed_s() >= 60 * args.time_budget:
+            return "time_budget"
+        return None
+
+    with workers:
+        if progress.update == 0 and not args.resume:
+            warm_start(args, pool, actor, critic, n_agents, obs_dim, writer)
+        stop = stop_reason()      # a resumed run may have nothing left to do
+        while stop is None:
+            # -- rollouts: epu episodes with the current weights, one per worker task
+            update = progress.update
+            for group in optimisers.actor.param_groups:     # --critic-warmup-updates: actor frozen
+                group["lr"] = 0.0 if update < args.critic_warmup_updates else args.lr
+            actor_state, critic_state = actor.state_dict(), critic.state_dict()
+            results = pool.map(_worker_rollout, [(e, args.seed, actor_state, critic_state)
+                                                 for e in range(update * epu, (update + 1) * epu)], chunksize=1)
+            # -- the PPO update on their semi-MDP transitions
+            trajectories = [t for r in results for t in r.trajectories]
+            centres = center_rewards(trajectories, ppo.gamma) if args.reward_centering else {}
+            stats = ppo_update(actor, critic, optimisers, merge_trajectories(trajectories, ppo), ppo)
+            progress.update += 1
+            # -- logs, selection, checkpoint
+            elapsed = elapsed_s()
+            log_update(writer, env, progress, results, stats, centres, elapsed)
+            bar.update(len(results))
+            bar.set_postfix_str(f"ep {progress.rows[-1]['episode']} "
+                                f"return {np.mean([r.episode_return for r in results]):.1f} "
+                                f"ATT {np.mean([r.metrics['att_s'] for r in results]):.1f}s "
+                                f"elapsed {elapsed / 60:.1f}min")
+            write_csv(out / CSV_FILE, progress.rows)
+            stop = stop_reason()
+            if args.select_every and (len(progress.rows) % args.select_every == 0 or stop is not None):
+                select(args, actor, env, progress, writer)
+            save_checkpoint(args, models, progress, elapsed)
+    bar.close()
+    writer.close()
+    finish(args, actor, env, progress, stop, elapsed_s())
     return 0
 
 
@@ -1041,6 +874,9 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
     try:
         return train(argv)
+    except TrainingError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     except (PolicyArtifactError, PolicyMismatchError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
