@@ -327,6 +327,11 @@ class SignalExecutor:
 
     # -- reporting -----------------------------------------------------------------------
     @property
+    def leads_to(self) -> int:
+        """The phase the running intergreen leads to (during a green: its default successor)."""
+        return self._target if self.interval != "green" else (self.phase_index + 1) % len(self.greens_s)
+
+    @property
     def next_phase_index(self) -> int:
         if self._due is not None:
             return self._due.next_phase_index
