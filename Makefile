@@ -11,7 +11,7 @@ venv: $(STAMP)
 $(STAMP): pyproject.toml constraints.txt
 	@command -v $(PYTHON) >/dev/null || { echo "error: $(PYTHON) not found (tsc-ros needs Python 3.11)"; exit 1; }
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install --quiet -c constraints.txt -e '.[sim,train,test,record,plot,cluster]'
+	$(PY) -m pip install --quiet -c constraints.txt -e '.[sim,train,test,record,plot,cluster,field]'
 	touch $(STAMP)
 
 # The corridor on ROS 2: sim node + one controller process per intersection, lockstep, one
