@@ -103,8 +103,8 @@ class VirtualAsc:
     # -- one second ------------------------------------------------------------------------
     def step(self) -> None:
         """After this second's commands: the backup timer, then the executor's due decision."""
-        self.since_set_s += 1
-        if not self.in_backup and self.since_set_s > self.backup_time_s:
+        self.since_set_s += 1          # seconds since the last control SET, this one included
+        if not self.in_backup and self.since_set_s - 1 > self.backup_time_s:
             self.in_backup = True
             self.backup_entries += 1
             for col in self.control:
