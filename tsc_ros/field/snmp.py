@@ -96,6 +96,8 @@ class SnmpClient:
         if self._target is None:
             self._target = await hlapi.UdpTransportTarget.create(self.address, timeout=self.timeout_s,
                                                                  retries=self.retries)
+            if self.address[0].startswith("127."):
+                self._target.set_local_address(("127.0.0.1", 0))    # loopback stays loopback, both ends
         self.figures.requests += 1
         future = asyncio.get_running_loop().create_future()
 
