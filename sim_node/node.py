@@ -1,91 +1,6 @@
-"""The ROS 2 sim node: one `Simulation` on the ROS graph. The only module of sim_node/ that imports ROS.
-
-    python -m sim_node --ros-args -p config:=corridor.yaml -p controller:=fixed \
-        -p scenario:=peak -p seed:=0 -p duration:=3600 -p mode:=lockstep -p report:=run.json
-    (-p scenario:=day -p begin:=06:00 -p duration:=21600: a window of the 24-hour profile)
-
-The episode is built by `sim_node.episode.prepare_episode`, the same function the offline
-evaluator runs, so the start plan, the demand and the acyclic set (every intersection for a
-controller kind the executor runs acyclic, i.e. MaxPressure) are those of an offline run with the
-same controller, scenario and seed. Every simulated second the node publishes `rosgraph_msgs/Clock` on /clock and one
-DetectorFrame per intersection on /<id>/detectors (msgs_py.ros_codec); plans arriving on
-/<id>/green_plan are decoded and handed to `Simulation.submit`, whose executors decide what runs.
-
-Modes (parameter `mode`):
-
-- ``lockstep``: a decision due at second t is awaited until a plan naming it arrives, but the
-  node blocks for it only when the plan is needed: before the tick that takes it
-  (`tsc_ros.executor.Decision.needed_by_s`: the end of the ending phase's intergreen, t itself
-  for an acyclic controller). Until then it goes on simulating and publishing, taking plans as
-  they come between seconds, so a controller's answer overlaps the yellow and all-red instead of
-  stopping the simulation. What runs is the same, since nothing reads a plan before that tick,
-  and controllers answer from the frames of second t (tsc_ros.controller keeps the neighbour
-  frame of the due frame's second). The block lasts at most `plan_timeout_s` of wall-clock time;
-  then the executor falls back to the previous green and the decision counts as missed. The first plan naming the decision that the executor takes is its
-  answer; one it rejects (NaN green, wrong phase, ...) is counted and the wait goes on, so a
-  rogue or broken publisher cannot cost a decision the real controller answers. Once the wait is
-  over, later plans for it are refused (kind ``duplicate`` after an answer, ``late`` after a
-  timeout) and never reach the executor, so what runs does not depend on timing: a lockstep run
-  reproduces the offline metrics exactly.
-- ``realtime``: second t is published at wall time t0 + t / rate; the node processes plans while
-  it waits for the next tick and never waits for a plan. A plan counts if it arrives before the
-  next green of its intersection begins (after the ending phase's yellow and all-red); the
-  executor rejects a later one as ``wrong_decision``.
-
-Handshake: before the first second, the node waits (both modes, at most `handshake_timeout_s`,
-then `settle_s` more while the new DDS streams finish their start-up)
-until every /<id>/green_plan has a matched publisher and every /<id>/detectors publisher has
-matched as many subscriptions as the config says controllers read it (its own controller plus
-every intersection that lists it as a neighbour). In lockstep a handshake timeout is an error
-(exit 1, no report): a lockstep run without its controllers would be meaningless. In realtime
-the node warns and starts anyway.
-
-Rejected plans are counted by kind (the executor's kinds, plus ``malformed`` for a message the
-codec refuses, ``wrong_topic`` for a plan naming another intersection than its topic, and
-``late`` and ``duplicate`` in lockstep) and each kind is logged once per intersection. A taken
-plan whose green lies outside [gmin, gmax] (cyclic intersections) is clipped by the executor
-(counted in the report's per-seed ``clipped_plans``) and logged once per intersection as
-``plan clipped``.
-
-/network/metrics carries running counts every `metrics_period_s` simulated seconds (0: never):
-arrived (cumulative), running, backlog (vehicles due to depart but not yet inserted), decisions
-and missed_decisions so far. The counts are read from libsumo, which the Simulation in this
-process owns; the node only reads them.
-
-Frames go out as the codec's serialized bytes (`serialize_detector_frame`, the content of
-`encode_detector_frame` without building rclpy messages), the frames nobody has to answer first.
-With ``frames: decisions`` (lockstep only) they go out only at the seconds at which some decision
-is due, and only the frames the due intersections' controllers read: a controller reads its own
-frame of its due second and, for rl, its neighbours' frames of that second, and nothing else
-(tsc_ros.controller), so the run stays identical to the offline one, which builds only those
-frames. What each controller reads is what the `reads` parameter says, and for an intersection
-it does not list what the run's controller kind reads (sim_node.parameters.reads_by_intersection:
-fixed time and MaxPressure their own frame alone; bringup sets it from the controllers it
-starts: an rl policy of global scope reads every intersection); the handshake
-waits for exactly those subscriptions, so a frame sent is a frame its readers get. /clock then goes out with them: the simulated
-time of the nodes moves from one due second to the next (nothing in them acts in between; their
-timers run on the steady clock). The report counts the frames published (`frames_published`).
-The node spins only while it waits (lockstep: for due plans; realtime: for the next tick), with
-rclpy's EventsExecutor, and in lockstep once after each simulated second while plans are awaited:
-libsumo holds the GIL while SUMO steps, so no plan callback runs then, and a plan that came in
-meanwhile is taken before that second's frames go out rather than after.
-
-At the end the node writes the JSON report (`report` parameter): the keys of
-`sim_node.metrics.summarize` (scenario, controller, seeds, att_s, ..., per_seed) plus mode,
-missed_decisions, decision latency (wall time from publishing a frame with a decision due to the
-arrival of the first plan naming that decision: median, p99, max in ms, and the count),
-rejected_plans by kind, plan_timeouts, realtime_lag_s (realtime: wall seconds the schedule
-slipped because the machine could not keep the rate), and sim_s_per_wall_s (simulated seconds over the wall time
-from building the episode to closing SUMO, the same span `run_episode` covers; the handshake wait
-is excluded), and wall_split_s, where that time went second by second: `wait` (lockstep: taking
-plans and blocking for the ones the next tick needs; realtime: pacing), `simulate` (the
-Simulation's advance: executors, SUMO's step, readings; `sumo_step`, part of it, is SUMO's step
-alone) and `publish` (building, serializing and publishing the clock and the frames). Per simulated hour: `per_hour` (the trip metrics, sim_node.metrics); per
-`figures_period_s` of simulated time (an hour unless set): `ros_per_period` (decisions and missed
-decisions that fell due by its end, decision latency median/p99 of the decisions due in it); at
-the end of each such period the node logs one line ``period K (HH:MM-HH:MM) done: ...`` with
-them, which bench/soak.py reads to sample the processes' memory.
-"""
+"""The ROS 2 sim node: one `Simulation` on the ROS graph, publishing /clock and every
+intersection's detector frames and taking the plans the controller nodes send (lockstep or
+realtime). How it runs, its handshake, QoS and report: docs/internals.md, "The sim node"."""
 from __future__ import annotations
 
 import dataclasses
@@ -434,9 +349,8 @@ class SimNode(Node):
         handshake_start = time.monotonic()
         missing = self.wait_for_controllers(executor)
         if settings.settle_s > 0 and not missing:
-            # Matched is not settled: without this pause the first plan of a lockstep run took about
-            # 100 ms in 7 of 12 runs (no controller answered slower than 5 ms); after 0.15-0.5 s of
-            # spinning, none of 36 runs had a decision slower than 5.4 ms (docs/ros.md, "How the speed got here")
+            # matched is not settled: the first plans are slow until the graph has been spun a
+            # moment (the measurements: docs/ros.md, "How the speed got here")
             executor.spin_until_future_complete(self._never, timeout_sec=settings.settle_s)
         handshake_s = time.monotonic() - handshake_start
         if missing:

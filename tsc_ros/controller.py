@@ -1,69 +1,7 @@
-"""The ROS 2 controller node: one per intersection, answering its decisions (a process each, or
-several in one process with --namespaces).
-
-    python -m tsc_ros.controller --ros-args -r __ns:=/int3 -p intersection:=int3 \
-        -p config:=corridor.yaml -p controller:=fixed|maxpressure|rl -p policy:=DIR \
-        -p scenario:=peak -p use_sim_time:=true   (-p scenario:=day -p begin:=06:00: a window of the profile)
-
-The node builds its controller with `tsc_ros.decision.make_controller` from the same start plan
-and time-of-day plans (`time_of_day_plans(network, scenario, begin)`) as the offline evaluator, and answers with the same call,
-`controller.plan(frame, neighbours)`, where `neighbours` holds what
-`tsc_ros.decision.given_frames(layout, controller, frames)` would (the watched intersections'
-frames at hand, in that order) minus stale ones, so a plan depends on nothing but detector frames: what was evaluated
-offline is what runs here. It never imports torch (the RL actor is numpy;
-tests/test_controller_imports.py checks it).
-
-Topics: subscribes /<id>/detectors of its own intersection and of the intersections its
-controller reads (`tsc_ros.decision.watched`): for rl each neighbour (the config's topology, or
-the `neighbours` parameter) and every other intersection the policy reads (one of `global`
-scope reads the whole corridor); fixed time and MaxPressure decide from their own frame alone and
-subscribe to nothing else. It publishes GreenPlan on /<id>/green_plan
-(msgs_py.ros_codec). Frames are taken as serialized bytes (raw subscriptions) and decoded only
-when needed: the own frame when it can carry a due decision (the codec writes the boolean as the
-text ``true``, so a frame whose bytes lack it cannot be due), a neighbour's frame when the
-controller reads it while answering (its header stamp alone decides freshness). Between decisions
-the node therefore costs almost nothing.
-
-When its own frame has `decision_due`, the node answers that decision once (at once, for a
-controller that reads no other intersection). Neighbour frames of
-the same second may arrive just after the own frame (separate topics are not ordered), so it
-waits, at most `neighbour_wait_s` of wall time, until every neighbour whose topic has a publisher
-has a frame at least as recent as the own one. It answers from each neighbour's frame of the own
-frame's second when one of its last `RECENT_FRAMES` is (the lockstep sim node goes on simulating
-through the intergreen while a plan is owed, so later frames may already be in), else from its
-latest; in lockstep the frames of that second always arrive, which makes the answer identical
-to the offline one. Then:
-
-Stale rule: a neighbour frame whose `stamp_s` differs from the own frame's by more than
-`stale_after_s` (default 2 s) counts as absent, like a neighbour that never sent one; the
-controller then sees no frame for it (the observation builder zero-fills that neighbour slot with
-presence 0). Malformed messages, and frames whose lanes or phases are not those of their
-intersection's layout (a frame of the wrong length), are logged (once per topic and kind) and
-ignored: a neighbour's counts as absent, an own frame is not answered. Missing data never stops
-the node.
-
-Lifecycle: the node is a managed node (rclpy.lifecycle, the standard lifecycle_msgs services,
-so `ros2 lifecycle get|set /<id>/controller` works). It starts unconfigured with its parameters
-declared; configure builds the controller (loads and checks the policy; a failure leaves the node
-unconfigured and logs why) and subscribes to the frames it reads; activate creates the plan
-publisher and answers from then on (a decision that is due at that moment included);
-deactivate removes the plan publisher, so the node stops answering and the sim node's signal
-executor keeps the previous green (a missed decision, logged and counted there); cleanup drops
-the controller and the subscriptions; shutdown, from any state, ends in finalized and the
-process exits 0. SIGINT and SIGTERM are the same shutdown transition. With `autostart` (the
-default) the node configures and activates itself at start-up and exits 2 if configure fails;
-bringup starts its controllers with autostart off and drives the transitions itself
-(tsc_ros.lifecycle). A live set of `policy` or `controller` in a configured node builds and
-checks the new controller first and swaps it in between two decisions, so a running
-intersection changes its policy without a restart and without a missed decision.
-
-The sim node gone: once frames have arrived, if no message arrives on the own /<id>/detectors
-for `sim_timeout_s` of wall time (default 10 s; 0: never), the node logs that the sim node is
-gone and exits with status 0. DDS alone would take the participant lease (20 s) to notice a
-killed sim node; in lockstep frames come at least every plan_timeout_s, in realtime every 1/rate
-s, so bringup sets the timeout above both. Before the first frame (the handshake) it waits
-indefinitely.
-"""
+"""The ROS 2 controller node: one per intersection (or several in one process with
+--namespaces), built from a controller bundle, answering each due decision of its intersection
+with a GreenPlan from its own frame and the frames its controller reads. Its topics, waiting and
+stale rules, lifecycle and the sim node's absence: docs/internals.md, "The controller node"."""
 from __future__ import annotations
 
 import faulthandler
@@ -643,10 +581,10 @@ def main(argv: list[str] | None = None) -> int:
     from rclpy.experimental import EventsExecutor
     from rclpy.signals import SignalHandlerOptions
 
-    # SIGINT / SIGTERM only set a flag that the spin loop checks between slices. With rclpy's own
-    # handlers a KeyboardInterrupt is raised inside whichever callback runs at that moment; the
-    # EventsExecutor logs it as a callback failure and, once in a while, the node then neither
-    # spins nor exits (seen as a controller killed at shutdown after the bringup's grace).
+    # SIGINT / SIGTERM only set a flag that the spin loop checks between slices: with rclpy's own
+    # handlers a KeyboardInterrupt is raised inside whichever callback runs at that moment, which
+    # the EventsExecutor logs as a callback failure and after which the node may neither spin nor
+    # exit.
     stop = threading.Event()
     rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)   # reads --ros-args only
 
