@@ -53,8 +53,9 @@ def corridor_bundle(corridor_bundles):
 # Tiers: unit (no SUMO, no ROS), sim (SUMO, no ROS), ros (ROS nodes or processes); slow on top
 # ---------------------------------------------------------------------------------------------
 
-# Modules of the unit tier say so (pytestmark); a test is of the ros tier when it takes the
-# session's domain (every test starting ROS processes does) or its module uses rclpy itself.
+# Modules of the unit tier say so (pytestmark); a test is of the ros tier when it or one of its
+# fixtures takes the session's domain (every test starting ROS processes does) or its module uses
+# rclpy itself.
 SLOW_MODULES = {"test_wheel_controller", "test_field_loop", "test_lockstep_equivalence", "test_fault_grid_load", "test_ray_backend",
                 "test_day", "test_experiments_smoke", "test_ppo_learns", "test_learning", "test_train_smoke"}
 
@@ -62,9 +63,12 @@ SLOW_MODULES = {"test_wheel_controller", "test_field_loop", "test_lockstep_equiv
 def pytest_collection_modifyitems(config, items):
     for item in items:
         module = item.module
-        own_arguments = getattr(item, "_fixtureinfo", None)
-        own_arguments = own_arguments.argnames if own_arguments is not None else ()
-        if "ros_domain_id" in own_arguments or "rclpy" in vars(module):
+        info = getattr(item, "_fixtureinfo", None)
+        takes_domain = info is not None and ("ros_domain_id" in info.argnames or any(
+            "ros_domain_id" in definition.argnames
+            for name, definitions in info.name2fixturedefs.items() if name != "ros_domain_id"
+            for definition in definitions))
+        if takes_domain or "rclpy" in vars(module):
             item.add_marker(pytest.mark.ros)
         elif item.get_closest_marker("unit") is None:
             item.add_marker(pytest.mark.sim)

@@ -412,6 +412,7 @@ def test_lockstep_ros_run_on_the_net_equals_the_offline_run(city, tmp_path, ros_
     assert ros == offline and offline["decisions"] > 10
 
 
+@pytest.mark.slow
 def test_training_runs_end_to_end_and_the_policy_evaluates(city, tmp_path):
     out = tmp_path / "policy"
     refused = subprocess.run([sys.executable, "-m", "trainer.train", str(city), "--turning", "randomized",
