@@ -112,7 +112,8 @@ class GreenPlan:
     [gmin, gmax] and ignores a plan that names another intersection, phase or decision.
     `delta_s` is the adjustment the controller chose (informative; 0 for controllers that set
     greens directly). Validation here is deliberately light: a rogue plan must reach the executor,
-    whose job is to survive it.
+    whose job is to survive it. `auth` is the plan's authentication tag (msgs_py.plan_auth; empty:
+    unsigned), which covers every other field; the offline path never sets it.
     """
 
     intersection: str
@@ -122,6 +123,7 @@ class GreenPlan:
     green_s: float
     delta_s: float = 0.0
     controller: str = ""
+    auth: str = ""
 
 
 @dataclass(frozen=True)

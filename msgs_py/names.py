@@ -36,3 +36,9 @@ def detectors_topic(intersection: str) -> str:
 def green_plan_topic(intersection: str) -> str:
     """``/<intersection>/green_plan``: the controller's GreenPlan for that intersection."""
     return f"{_namespace(intersection)}/green_plan"
+
+
+def plan_taken_topic(intersection: str) -> str:
+    """``/<intersection>/plan_taken``: the plans the sim node's signal executor took (the sim
+    node republishes each one's bytes), so a recording says what ran."""
+    return f"{_namespace(intersection)}/plan_taken"

@@ -31,7 +31,14 @@ Keys, in order:
 
 ``/<intersection>/green_plan`` (GreenPlan), status ``green_plan``::
 
-    stamp_s, decision_id, phase, green_s, delta_s, controller
+    stamp_s, decision_id, phase, green_s, delta_s, controller[, auth]
+
+(``auth``: the plan's authentication tag, msgs_py.plan_auth; a plan without it decodes, and fails
+authentication where the sim node requires it.)
+
+``/<intersection>/plan_taken``: the sim node republishes there, byte for byte, each plan its
+signal executor took (the first one per decision that passed authentication and the executor's
+checks): what ran, whatever else arrived on /<intersection>/green_plan.
 
 ``/network/metrics`` (NetworkMetrics), status ``network_metrics``::
 
@@ -64,7 +71,8 @@ from rclpy.duration import Duration
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, LivelinessPolicy, QoSProfile, ReliabilityPolicy
 
 from msgs_py.messages import NetworkMetrics, DetectorFrame, GreenPlan, MessageError
-from msgs_py.names import detectors_topic, green_plan_topic  # noqa: F401  (re-exported)
+from msgs_py.names import detectors_topic, green_plan_topic, plan_taken_topic  # noqa: F401  (re-exported)
+from msgs_py.plan_auth import AUTH_KEY
 from msgs_py.ros_cdr import CdrError, cdr_key, read_diagnostic_array, read_single_status, write_diagnostic_array
 
 # ---------------------------------------------------------------------------------------------
@@ -118,15 +126,25 @@ CLOCK_QOS = QoSProfile(depth=1, history=HistoryPolicy.KEEP_LAST, reliability=Rel
 
 
 
+# The plans the sim node took, republished: reliable like the plans, no liveliness lease (the
+# sim node's own liveness is /clock's business).
+PLAN_TAKEN_QOS = QoSProfile(
+    depth=10, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.VOLATILE)
+
+
 def run_topics(intersections: Sequence[str], metrics: bool = True,
-               diagnostics: bool = False) -> list[tuple[str, str, QoSProfile]]:
+               diagnostics: bool = False, taken: bool = False) -> list[tuple[str, str, QoSProfile]]:
     """Every topic of a run of `intersections`, as (topic, type name, the publisher's QoS), in
-    the order a recorder registers them: /clock, then per intersection detectors and green_plan,
-    then /network/metrics (when `metrics`) and /diagnostics (when `diagnostics`)."""
+    the order a recorder registers them: /clock, then per intersection detectors, green_plan and
+    (when `taken`: a ROS run's sim node publishes them) plan_taken, then /network/metrics (when
+    `metrics`) and /diagnostics (when `diagnostics`)."""
     topics = [(CLOCK_TOPIC, CLOCK_TYPE, CLOCK_QOS)]
     for ident in intersections:
         topics += [(detectors_topic(ident), MESSAGE_TYPE_NAME, DETECTOR_QOS),
                    (green_plan_topic(ident), MESSAGE_TYPE_NAME, PLAN_QOS)]
+        if taken:
+            topics.append((plan_taken_topic(ident), MESSAGE_TYPE_NAME, PLAN_TAKEN_QOS))
     if metrics:
         topics.append((METRICS_TOPIC, MESSAGE_TYPE_NAME, METRICS_QOS))
     if diagnostics:
@@ -230,16 +248,17 @@ def _single_status(msg: DiagnosticArray, status_name: str) -> Sequence[KeyValue]
     return status.values
 
 
-def _fixed_values(values: Sequence[KeyValue], keys: tuple[str, ...], what: str) -> dict[str, str]:
+def _fixed_values(values: Sequence[KeyValue], keys: tuple[str, ...], what: str,
+                  optional: tuple[str, ...] = ()) -> dict[str, str]:
     found: dict[str, str] = {}
     for pair in values:
         key = pair.key
-        if key not in keys:
+        if key not in keys and key not in optional:
             raise MessageError(f"{what}: unknown key {key!r}")
         if key in found:
             raise MessageError(f"{what}: key {key!r} appears twice")
         found[key] = pair.value
-    if len(found) != len(keys):
+    if len(found) - sum(key in found for key in optional) != len(keys):
         missing = [key for key in keys if key not in found]
         raise MessageError(f"{what}: missing key(s) {', '.join(missing)}")
     return found
@@ -524,14 +543,23 @@ def _plan_summary(plan: GreenPlan) -> str:
     return summary
 
 
+def _plan_keys(plan: GreenPlan) -> tuple[str, ...]:
+    return _SIGNED_PLAN_KEYS if plan.auth else _PLAN_KEYS
+
+
 def _plan_texts(plan: GreenPlan) -> list[str]:
-    """The value texts of a GreenPlan, in the order of `_PLAN_KEYS`."""
-    return [_float_text(plan.stamp_s, "stamp_s"), _int_text(plan.decision_id, "decision_id"),
-            _int_text(plan.phase_index, "phase"), _float_text(plan.green_s, "green_s"),
-            _float_text(plan.delta_s, "delta_s"), plan.controller]
+    """The value texts of a GreenPlan, in the order of `_plan_keys(plan)`."""
+    texts = [_float_text(plan.stamp_s, "stamp_s"), _int_text(plan.decision_id, "decision_id"),
+             _int_text(plan.phase_index, "phase"), _float_text(plan.green_s, "green_s"),
+             _float_text(plan.delta_s, "delta_s"), plan.controller]
+    if plan.auth:
+        texts.append(plan.auth)
+    return texts
 
 
-_PLAN_KEYS_CDR = tuple(map(cdr_key, _PLAN_KEYS))
+_SIGNED_PLAN_KEYS = (*_PLAN_KEYS, AUTH_KEY)
+_PLAN_KEYS_CDR = {_PLAN_KEYS: tuple(map(cdr_key, _PLAN_KEYS)),
+                  _SIGNED_PLAN_KEYS: tuple(map(cdr_key, _SIGNED_PLAN_KEYS))}
 
 
 def encode_green_plan(plan: GreenPlan) -> DiagnosticArray:
@@ -540,7 +568,7 @@ def encode_green_plan(plan: GreenPlan) -> DiagnosticArray:
     Values the executor will reject (NaN, negative, wrong phase) are encoded as they are: a rogue
     plan must reach the executor, whose job is to survive it.
     """
-    values = [KeyValue(key=key, value=text) for key, text in zip(_PLAN_KEYS, _plan_texts(plan))]
+    values = [KeyValue(key=key, value=text) for key, text in zip(_plan_keys(plan), _plan_texts(plan))]
     return _array(plan.intersection, float(plan.stamp_s), GREEN_PLAN_STATUS,
                   _plan_summary(plan), values)
 
@@ -551,7 +579,7 @@ def serialize_green_plan(plan: GreenPlan) -> bytes:
     stamp = _header_stamp(float(plan.stamp_s))
     return write_diagnostic_array(stamp.sec, stamp.nanosec, plan.intersection, [
         (DiagnosticStatus.OK[0], GREEN_PLAN_STATUS, _plan_summary(plan), plan.intersection,
-         _PLAN_KEYS_CDR, _plan_texts(plan))])
+         _PLAN_KEYS_CDR[_plan_keys(plan)], _plan_texts(plan))])
 
 
 def deserialize_green_plan(data: bytes) -> GreenPlan:
@@ -569,7 +597,7 @@ def decode_green_plan(msg: DiagnosticArray) -> GreenPlan:
     """The GreenPlan `encode_green_plan` made `msg` from (or a `ros_cdr` view of one); MessageError
     if malformed."""
     what = f"green_plan of {msg.header.frame_id!r}"
-    fixed = _fixed_values(_single_status(msg, GREEN_PLAN_STATUS), _PLAN_KEYS, what)
+    fixed = _fixed_values(_single_status(msg, GREEN_PLAN_STATUS), _PLAN_KEYS, what, optional=(AUTH_KEY,))
     return GreenPlan(
         intersection=msg.header.frame_id,
         stamp_s=_parse_float(fixed["stamp_s"], "stamp_s", what),
@@ -578,6 +606,7 @@ def decode_green_plan(msg: DiagnosticArray) -> GreenPlan:
         green_s=_parse_float(fixed["green_s"], "green_s", what),
         delta_s=_parse_float(fixed["delta_s"], "delta_s", what),
         controller=fixed["controller"],
+        auth=fixed.get(AUTH_KEY, ""),
     )
 
 

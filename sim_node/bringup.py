@@ -5,7 +5,7 @@
         [--seed S] [--duration S] [--report PATH] [--restart/--no-restart] [--pin/--no-pin] [--domain N]
         [--plan-timeout S] [--handshake-timeout S] [--metrics-period S] [--state-log PATH]
         [--record RUN.mcap] [--fcd FCD.xml] [--controllers-per-process N] [--frames every_second|decisions]
-        [--timing-log DIR]
+        [--timing-log DIR] [--plan-keys DIR]
 
 This module owns starting, watching and stopping the processes of a run. In order:
 
@@ -15,6 +15,10 @@ This module owns starting, watching and stopping the processes of a run. In orde
 2. Builds the network once (netconvert result cached), so the nodes find it ready, and writes
    the controllers' bundle (tsc_ros.bundle) into the run directory, so they read no
    SUMO net.
+   Plan keys: one fresh key per intersection into ``keys/`` of the run directory (0700, each
+   file 0600; msgs_py.plan_auth), unless ``--plan-keys DIR`` names existing ones (each file is
+   checked first); the sim node gets the directory (`plan_keys`), each controller its file
+   (`plan_key`), so every plan is signed and nothing else on the domain can answer a decision.
 3. Writes one ``ros__parameters`` YAML for every node (``/sim_node`` and ``/<id>/controller``)
    into a run directory (its path is printed; kept with the report in it when no ``--report``
    is given, removed at the end otherwise) and starts the sim node and one
@@ -93,6 +97,7 @@ from rclpy.executors import SingleThreadedExecutor
 from rclpy.signals import SignalHandlerOptions
 
 from msgs_py.names import green_plan_topic, ros_name
+from msgs_py.plan_auth import PlanKeyError, key_file_name, read_plan_key, write_plan_key
 from sim_node.config import ConfigError, load_config, resolve_policy_dir, uncontrolled_note
 from sim_node.config import DEFAULT_POLICY_DIR as DEFAULT_POLICY
 from sim_node.episode import EpisodeSpec, run_info
@@ -166,6 +171,9 @@ def _parser() -> argparse.ArgumentParser:
                     help="per-decision timing logs of the sim node and every controller (DIR/sim_node.txt, "
                          "DIR/controller_<id>.txt; where the decision latency goes: tsc_ros.latency)")
     ap.add_argument("--record", default=None, metavar="RUN.mcap", help="record every topic into this MCAP bag")
+    ap.add_argument("--plan-keys", default=None, metavar="DIR",
+                    help="the intersections' plan keys, DIR/<ROS name>.key (mode 0600; msgs_py.plan_auth); "
+                         "default: a fresh key per intersection in the run directory")
     ap.add_argument("--fcd", default=None, metavar="FCD.xml", help="SUMO floating car data of the run")
     ap.add_argument("--pin", action=argparse.BooleanOptionalAction, default=True,
                     help="give the sim node a CPU of its own, the controllers the others (default: on "
@@ -258,10 +266,12 @@ def timing_log_path(directory: str | None, name: str) -> str:
     return str(Path(directory).resolve() / f"{name}.txt") if directory else ""
 
 
-def node_parameters(plan: RunPlan, report: Path, bundle_dir: Path, pinned: bool = False) -> dict:
+def node_parameters(plan: RunPlan, report: Path, bundle_dir: Path, pinned: bool = False,
+                    keys_dir: Path | None = None) -> dict:
     """The ros__parameters YAML content for every node of the run; the controllers run from the
     bundle in `bundle_dir` (tsc_ros.bundle), not from the config; `pinned`: the sim node gets a
-    CPU of its own, and moves its DDS timer thread off it (`move_dds_timer`)."""
+    CPU of its own, and moves its DDS timer thread off it (`move_dds_timer`); `keys_dir`: the
+    plan keys (`plan_keys`), each controller signing with its own file of it."""
     args = plan.args
     sim = {"config": str(plan.config), "controller": plan.controller, "policy": str(plan.policy or ""),
            "actuation": ",".join(plan.actuation),
@@ -272,7 +282,8 @@ def node_parameters(plan: RunPlan, report: Path, bundle_dir: Path, pinned: bool 
            "figures_period_s": args.figures_period, "report": str(report),
            "state_log": str(Path(args.state_log).resolve()) if args.state_log else "",
            "fcd_output": str(Path(args.fcd).resolve()) if args.fcd else "", "recorder": bool(args.record),
-           "timing_log": timing_log_path(args.timing_log, "sim_node"), "move_dds_timer": pinned}
+           "timing_log": timing_log_path(args.timing_log, "sim_node"), "move_dds_timer": pinned,
+           "plan_keys": str(keys_dir) if keys_dir is not None else ""}
     params = {"/sim_node": {"ros__parameters": sim}}
     if args.record:
         params["/recorder"] = {"ros__parameters": {
@@ -288,8 +299,25 @@ def node_parameters(plan: RunPlan, report: Path, bundle_dir: Path, pinned: bool 
         params[f"/{ros_name(ident)}/controller"] = {"ros__parameters": {
             "intersection": ident, "bundle": str(bundle_dir), "controller": plan.controller,
             "use_sim_time": True, "timing_log": timing_log_path(args.timing_log, "controller_" + ros_name(ident)),
-            "sim_timeout_s": sim_timeout_s, "autostart": False}}
+            "sim_timeout_s": sim_timeout_s, "autostart": False,
+            "plan_key": str(keys_dir / key_file_name(ros_name(ident))) if keys_dir is not None else ""}}
     return params
+
+
+def plan_keys(plan: RunPlan, run_dir: Path) -> Path:
+    """The directory of the run's plan keys: --plan-keys, each intersection's file checked, else
+    one fresh key per intersection written into the run directory (0700, its files 0600)."""
+    given = plan.args.plan_keys
+    if given:
+        directory = Path(given).resolve()
+        for ident in plan.ids:
+            read_plan_key(directory / key_file_name(ros_name(ident)))     # PlanKeyError names the file
+        return directory
+    directory = run_dir / "keys"
+    directory.mkdir(mode=0o700)
+    for ident in plan.ids:
+        write_plan_key(directory / key_file_name(ros_name(ident)))
+    return directory
 
 
 def descendants(pid: int) -> list[int]:
@@ -507,10 +535,17 @@ def main(argv: list[str] | None = None) -> int:
     if report.exists():
         report.unlink()      # a stale report must not pass for this run's
     bundle_dir = write_bundle(plan.bundle, run_dir / "bundle")
+    try:
+        keys_dir = plan_keys(plan, run_dir)
+    except PlanKeyError as error:
+        shutil.rmtree(run_dir, ignore_errors=True)
+        print(f"error: --plan-keys: {error}", file=sys.stderr)
+        return 2
     params_file = run_dir / "params.yaml"
     cpus = sorted(os.sched_getaffinity(0))
     pinned = args.pin and len(cpus) >= 2
-    params_file.write_text(yaml.safe_dump(node_parameters(plan, report, bundle_dir, pinned), sort_keys=False))
+    params_file.write_text(yaml.safe_dump(node_parameters(plan, report, bundle_dir, pinned, keys_dir),
+                                          sort_keys=False))
 
     # bringup itself is on the graph too: the lifecycle manager of the controllers
     apply_ros_environment(int(env["ROS_DOMAIN_ID"]))

@@ -108,11 +108,13 @@ from rclpy.node import Node
 from rclpy.task import Future
 from rosgraph_msgs.msg import Clock as ClockMsg
 
-from msgs_py.messages import MessageError
+from msgs_py.messages import GreenPlan, MessageError
+from msgs_py.names import ros_name
+from msgs_py.plan_auth import PlanKeyError, PlanVerifier, key_file_name
 from msgs_py.ros_codec import (CLOCK_QOS, CLOCK_TOPIC, DETECTOR_QOS, DIAGNOSTICS_QOS, DIAGNOSTICS_TOPIC, METRICS_QOS, METRICS_TOPIC,
-                               PLAN_INBOX_QOS, deserialize_green_plan, encode_health,
+                               PLAN_INBOX_QOS, PLAN_TAKEN_QOS, deserialize_green_plan, encode_health,
                                detectors_topic, encode_network_metrics, serialize_detector_frame,
-                               green_plan_topic, seconds_to_stamp)
+                               green_plan_topic, plan_taken_topic, seconds_to_stamp)
 from sim_node.config import ConfigError, clock_text, load_config
 from sim_node.episode import Episode, EpisodeSpec, episode_metrics, prepare_episode, running_metrics
 from sim_node.metrics import summarize
@@ -166,6 +168,15 @@ class SimNode(Node):
         self._metrics_pub = self.create_publisher(DiagnosticArray, METRICS_TOPIC, METRICS_QOS)
         self._detector_pubs = {i: self.create_publisher(DiagnosticArray, detectors_topic(i), DETECTOR_QOS)
                                for i in self.ids}
+        self._verifier = self._plan_verifier()
+        # what the executors took, byte for byte: a recording then says what ran (docs/ros.md)
+        self._taken_pubs = {i: self.create_publisher(DiagnosticArray, plan_taken_topic(i), PLAN_TAKEN_QOS)
+                            for i in self.ids}
+        # unauthenticated plans per intersection, per controller label they claim, per reason: rclpy
+        # (Jazzy) gives a subscription callback no publisher GID, so the label is what there is
+        self._unauthenticated: dict[str, dict[str, Counter[str]]] = {i: {} for i in self.ids}
+        self._unauthenticated_new = Counter()          # since the last /diagnostics message
+        self._plan_publishers: dict[str, set[str]] = {i: set() for i in self.ids}
         self._plan_subs = {i: self.create_subscription(
             DiagnosticArray, green_plan_topic(i), functools.partial(self._on_plan, i), PLAN_INBOX_QOS, raw=True,
             event_callbacks=SubscriptionEventCallbacks(liveliness=functools.partial(self._on_liveliness, i)))
@@ -249,6 +260,23 @@ class SimNode(Node):
                                metrics_period_s=p["metrics_period_s"],
                                report=Path(p["report"]) if p["report"] else None)
 
+    def _plan_verifier(self) -> PlanVerifier | None:
+        """The plan keys of every intersection (parameter plan_keys), or None: not authenticated."""
+        directory = self.params["plan_keys"]
+        if not directory:
+            self.get_logger().warning(
+                "parameter plan_keys is empty: plans are NOT authenticated; any node on the ROS domain can "
+                "answer decisions (docs/ros.md, \"Plan authentication\")")
+            return None
+        files = {i: Path(directory) / key_file_name(ros_name(i)) for i in self.ids}
+        try:
+            verifier = PlanVerifier(files, self.params["key_rotation_window_s"])
+        except PlanKeyError as error:
+            raise SimNodeError(f"parameter plan_keys={directory!r}: {error}") from None
+        self.get_logger().info(f"plans authenticated with the keys of {directory} ("
+                               + ", ".join(f"{i} {k.key.key_id}" for i, k in verifier.files.items()) + ")")
+        return verifier
+
     def _reads_of(self, reads: dict[str, frozenset[str]]) -> dict[str, frozenset[str]]:
         return reads_by_intersection(reads, {i: self.layouts[i].neighbours for i in self.ids},
                                      self.settings.spec.controller)
@@ -274,6 +302,15 @@ class SimNode(Node):
         except MessageError as error:
             self._reject(ident, "malformed", str(error))
             return
+        if self._verifier is not None:
+            # before anything else reads the plan: an unauthenticated one must not end a wait,
+            # count as an answer's latency or reach the executor
+            reason, notes = self._verifier.verify(ident, plan)
+            for line in notes:
+                self.get_logger().warning(line)
+            if reason is not None:
+                self._unauthenticated_plan(ident, plan, reason)
+                return
         if plan.intersection != ident:
             self._reject(ident, "wrong_topic", f"plan names {plan.intersection!r} on {green_plan_topic(ident)}")
             return
@@ -302,6 +339,7 @@ class SimNode(Node):
         if kind is not None:
             self._reject(ident, kind, f"decision {plan.decision_id}, phase {plan.phase_index}, green {plan.green_s!r} s")
             return
+        self._taken_pubs[ident].publish(data)
         if awaited:
             del self._awaiting[ident]
             self._closed[ident] = (plan.decision_id, True)
@@ -315,6 +353,29 @@ class SimNode(Node):
                 self._note(ident, "clipped", f"decision {plan.decision_id}, phase {plan.phase_index}: green "
                                              f"{plan.green_s!r} s outside [{phase.min_green_s}, {phase.max_green_s}] "
                                              "is clipped into it")
+
+    def _unauthenticated_plan(self, ident: str, plan: GreenPlan, reason: str) -> None:
+        """Rejection kind ``unauthenticated``, counted per claimed label and reason; the first one
+        of a label goes to /diagnostics at once (WARN), not at the next periodic message."""
+        self.rejections["unauthenticated"] += 1
+        self._unauthenticated_new[ident] += 1
+        label = plan.controller or "(no label)"
+        by_label = self._unauthenticated[ident]
+        first = label not in by_label
+        counts = by_label.setdefault(label, Counter())
+        counts[reason] += 1
+        topic = green_plan_topic(ident)
+        # who could have sent it: the graph's publishers on the topic (no GID per message)
+        publishers = sorted(f"{info.node_namespace.rstrip('/')}/{info.node_name}"
+                            for info in self.get_publishers_info_by_topic(topic)) if counts[reason] == 1 else []
+        self._plan_publishers[ident].update(publishers)
+        if counts[reason] == 1:
+            self.get_logger().warning(
+                f"{ident}: plan rejected (unauthenticated, {reason}): decision {plan.decision_id} claimed by "
+                f"{label!r} on {topic}, whose publishers are {', '.join(publishers) or 'gone'} (further ones "
+                "of this label and reason are counted, not logged)")
+        if first:
+            self._publish_health()
 
     def _on_liveliness(self, ident: str, event) -> None:
         was, self._alive[ident] = self._alive[ident], event.alive_count
@@ -330,6 +391,9 @@ class SimNode(Node):
         """/diagnostics: the sim node itself, then one status per intersection's controller as
         seen from here (ERROR: its plan publisher is not alive; WARN: decisions missed since the
         last report)."""
+        if self._verifier is not None:
+            for line in self._verifier.reload():      # key rotation (msgs_py.plan_auth)
+                self.get_logger().warning(line)
         executors = self.sim.executors if self.sim is not None else {}
         latency_ms = self._latencies_s[-1] * 1e3 if self._latencies_s else float("nan")
         missed = sum(e.misses for e in executors.values())
@@ -340,13 +404,22 @@ class SimNode(Node):
                      (("mode", self.settings.mode), ("stamp_s", float(self.sim.now_s if self.sim else 0.0)),
                       ("missed_decisions", missed), ("plan_timeouts", self.plan_timeouts),
                       ("rejected_plans", sum(self.rejections.values())),
-                      ("last_decision_latency_ms", latency_ms), ("controller", self.settings.spec.controller)))]
+                      ("last_decision_latency_ms", latency_ms), ("controller", self.settings.spec.controller),
+                      ("plan_authentication", self._verifier is not None),
+                      ("unauthenticated_plans", self.rejections["unauthenticated"])))]
+        if self._verifier is None:      # said, not a WARN: a run of one's own on a private domain is fine
+            statuses[0] = (*statuses[0][:3], text + "; plans are not authenticated (plan_keys empty)", statuses[0][4])
         for ident in self.ids:
             executor = executors.get(ident)
             misses = executor.misses if executor is not None else 0
             alive = self._alive[ident]
+            fresh = self._unauthenticated_new.pop(ident, 0)
             if alive == 0:
                 level, text = "ERROR", "controller not alive: no plans come from it"
+            elif fresh:
+                labels = ", ".join(repr(label) for label in self._unauthenticated[ident])
+                level, text = "WARN", (f"{fresh} unauthenticated plans since the last report (claimed by {labels}): "
+                                       "someone else publishes on this intersection's plan topic")
             elif misses > self._missed_reported[ident]:
                 level, text = "WARN", f"{misses - self._missed_reported[ident]} decisions missed since the last report"
             else:
@@ -354,7 +427,8 @@ class SimNode(Node):
             self._missed_reported[ident] = misses
             statuses.append((level, f"sim_node: {ident} controller", ident, text, (
                 ("alive", bool(alive)), ("decisions", executor.decisions if executor is not None else 0),
-                ("missed_decisions", misses))))
+                ("missed_decisions", misses),
+                ("unauthenticated_plans", sum(sum(c.values()) for c in self._unauthenticated[ident].values())))))
         self._health_pub.publish(encode_health(self.get_clock().now().to_msg(), statuses))
 
     def _note(self, ident: str, kind: str, detail: str) -> None:
@@ -406,7 +480,8 @@ class SimNode(Node):
         readers = {i: recorder + 1 + sum(i in self._reads[d] for d in self.ids) for i in self.ids}
         # the recorder subscribes to the sim node's topics once it hears every controller's plans
         # (sim_node.recorder), so its subscriptions here mean it misses nothing
-        recorded = [(CLOCK_TOPIC, self._clock_pub), (DIAGNOSTICS_TOPIC, self._health_pub)]
+        recorded = [(CLOCK_TOPIC, self._clock_pub), (DIAGNOSTICS_TOPIC, self._health_pub),
+                    *((plan_taken_topic(i), self._taken_pubs[i]) for i in self.ids)]
         if self.settings.metrics_period_s:
             recorded.append((METRICS_TOPIC, self._metrics_pub))
         deadline = time.monotonic() + self.settings.handshake_timeout_s
@@ -586,7 +661,13 @@ class SimNode(Node):
             "missed_decisions": per_seed["missed_decisions"],
             "plan_timeouts": self.plan_timeouts,
             "realtime_lag_s": self.realtime_lag_s,
-            "rejected_plans": dict(sorted(self.rejections.items())),
+            "rejected_plans": dict(sorted((k, v) for k, v in self.rejections.items() if v)),
+            "plan_authentication": self._verifier is not None,
+            # per intersection: per claimed controller label, per reason; and the nodes that
+            # published on its plan topic when they came (no GID per message in rclpy Jazzy)
+            "unauthenticated_plans": {i: {"by_label": {label: dict(sorted(c.items())) for label, c in labels.items()},
+                                          "publishers": sorted(self._plan_publishers[i])}
+                                      for i, labels in self._unauthenticated.items() if labels},
             "decision_latency_count": int(latencies_ms.size),
             "decision_latency_median_ms": float(np.median(latencies_ms)) if latencies_ms.size else None,
             "decision_latency_p99_ms": float(np.percentile(latencies_ms, 99)) if latencies_ms.size else None,

@@ -48,6 +48,12 @@ SIM_PARAMETERS = (
     Param("fcd_output", "", "SUMO's floating car data, every vehicle every second ('': none)"),
     Param("timing_log", "", "one line per decision answered: intersection, decision id, when its due frame "
                             "went out and when the plan was taken (tsc_ros.latency; '': none)"),
+    Param("plan_keys", "", "directory of the intersections' plan key files, <ROS name>.key each (msgs_py.plan_auth, "
+          "mode 0600): every plan must be signed with its intersection's key, else it is rejected as "
+          "unauthenticated; the files are reread when they change ('': plans are not authenticated, and the "
+          "node says so; bringup always sets it)"),
+    Param("key_rotation_window_s", 60.0, "wall s a replaced plan key is still accepted next to its successor",
+          lo=0.0),
     Param("recorder", False, "wait in the handshake for a recorder (sim_node.recorder) on every topic too"),
     Param("move_dds_timer", False, "move the DDS middleware's timer thread off the CPUs the node is pinned to, "
           "onto the machine's others (sim_node.threads: there its wake-ups do not preempt the simulation); "

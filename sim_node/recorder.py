@@ -3,14 +3,19 @@
     python -m sim_node.recorder --ros-args -p config:=corridor.yaml -p output:=run.mcap \
         [-p metrics:=true] [-p use_sim_time:=true]
 
-Bringup starts it for ``--record RUN.mcap``. It subscribes to /clock, /<id>/detectors and
-/<id>/green_plan of every intersection of the config, /network/metrics (parameter `metrics`)
-and /diagnostics, takes each message as its serialized bytes (raw subscriptions: nothing is
+Bringup starts it for ``--record RUN.mcap``. It subscribes to /clock, /<id>/detectors,
+/<id>/green_plan and /<id>/plan_taken of every intersection of the config, /network/metrics
+(parameter `metrics`) and /diagnostics, takes each message as its serialized bytes (raw subscriptions: nothing is
 decoded or re-encoded) and writes it to the bag, logged at the simulated time it is about: the
 header stamp of a detector frame, plan or metrics message, the time a /clock message carries, and
 the latest /clock for /diagnostics (whose stamps are the publishers' own clocks). A topic's
 channel is registered with the QoS its publishers offer, as the ROS graph reports them (what
 ``ros2 bag record`` stores); a topic that carried nothing is registered when the recording ends.
+
+/<id>/green_plan holds whatever anyone published there, refused plans included (a rogue's, a
+replay, a late one); /<id>/plan_taken holds what the signal executor ran, as the sim node
+republished it (one plan per decision answered), which is what `sim_node.replay --check` and
+`--compare` compare.
 
 Nothing may be lost at the start: the node first subscribes to the plan topics and /diagnostics,
 and only once every plan subscription has matched its controller's publisher does it subscribe to
@@ -85,7 +90,7 @@ class RecorderNode(Node):
             raise RecorderError("parameter output is empty: name the bag to write")
         ids = load_config(self.params["config"]).ids
         self.topics = {topic: (type_name, qos) for topic, type_name, qos in
-                       run_topics(ids, metrics=self.params["metrics"], diagnostics=True)}
+                       run_topics(ids, metrics=self.params["metrics"], diagnostics=True, taken=True)}
         self.bag = BagWriter(self.params["output"])
         self.count = 0
         self.last_message_at = time.monotonic()

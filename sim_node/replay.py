@@ -21,6 +21,12 @@ after ``--wait``), and, after each frame with a decision due, wait for that cont
 plans the live controllers sent differ from the recorded ones: phase, green_s or delta_s not
 bit-identical, a plan missing on either side.
 
+What a plan is compared with: the plans that ran. A bag of a ROS run holds them on
+/<id>/plan_taken (the sim node republishes each plan its executor took), next to whatever anyone
+sent on /<id>/green_plan (a rogue's plans, refused ones); a bag without plan_taken (an offline
+run's, or one recorded before it existed) is read from /<id>/green_plan, the first plan per
+decision. With plan_taken, decisions no plan ran for (missed) are not compared.
+
 ``--check KIND``: the same comparison without ROS: the recorded frames are fed to a controller of
 that kind built in this process as the controller node builds it (tsc_ros.bundle.build_controller:
 from ``--bundle``, or the bundle of the config's network description and ``--scenario``), each
@@ -72,10 +78,20 @@ def decode_plan(data: bytes) -> GreenPlan:
     return deserialize_green_plan(data)
 
 
+def plan_source(bag: Bag) -> str:
+    """Which recorded plans say what ran: ``plan_taken`` (a ROS run's bag: the plans the sim node's
+    executors took, whatever else was published) or ``green_plan`` (a bag without them, an offline
+    run's: the plans its own controllers gave the executors, the first per decision)."""
+    return "plan_taken" if any(t.endswith("/plan_taken") and info.count for t, info in bag.topics.items()) \
+        else "green_plan"
+
+
 def recorded_plans(bag: Bag) -> dict[tuple[str, int], GreenPlan]:
-    """(intersection, decision id) -> the first recorded plan naming it."""
+    """(intersection, decision id) -> the recorded plan that ran for it (`plan_source`): the
+    executor's, else the first recorded plan naming it."""
     plans: dict[tuple[str, int], GreenPlan] = {}
-    for topic, _, data in bag.messages([t for t in bag.topics if t.endswith("/green_plan")]):
+    source = "/" + plan_source(bag)
+    for topic, _, data in bag.messages([t for t in bag.topics if t.endswith(source)]):
         try:
             plan = decode_plan(data)
         except MessageError as error:
@@ -133,7 +149,11 @@ def check(bag: Bag, kind: str, bundle: Bundle, policy: str | None) -> int:
                     produced.setdefault((ident, frame.decision_id), plan)
     recorded = recorded_plans(bag)
     compared = sum(1 for k in recorded if k[0] in built)
-    return report(plan_differences(recorded, produced, ids), compared, ids, f"check {kind} against {bag.path.name}")
+    if plan_source(bag) == "plan_taken":
+        # what ran is the reference: a decision nothing ran for (missed) has nothing to compare
+        produced = {k: v for k, v in produced.items() if k in recorded}
+    return report(plan_differences(recorded, produced, ids), compared, ids,
+                  f"check {kind} against the {plan_source(bag)} plans of {bag.path.name}")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -281,7 +301,7 @@ def main(argv: list[str] | None = None) -> int:
                 raise ReplayError(str(error)) from None
         topics = bag.check_topics(args.topics) if args.topics else list(bag.topics)
         if args.compare:
-            topics = [t for t in topics if not t.endswith("/green_plan")]
+            topics = [t for t in topics if not t.endswith(("/green_plan", "/plan_taken"))]
         return play(bag, topics, args.rate, args.wait, args.compare, args.plan_timeout, args.domain)
     except (BagError, ReplayError) as error:
         print(f"error: {error}", file=sys.stderr)

@@ -87,6 +87,7 @@ from rosgraph_msgs.msg import Clock as ClockMsg
 
 from msgs_py.messages import DetectorFrame, GreenPlan, MessageError
 from msgs_py.names import ros_name
+from msgs_py.plan_auth import KeyFile, PlanKeyError, sign_plan
 from msgs_py.ros_cdr import CdrError, read_header
 from msgs_py.ros_codec import (CLOCK_QOS, DETECTOR_QOS, DIAGNOSTICS_QOS, DIAGNOSTICS_TOPIC, PLAN_QOS, encode_health,
                                deserialize_detector_frame, detectors_topic,
@@ -171,6 +172,9 @@ PARAMETERS = (
           lo=0.0, live=True),
     Param("sim_timeout_s", 10.0, "wall s without own frames after which the sim node counts as gone and "
                                  "the node exits 0 (0: never)", lo=0.0),
+    Param("plan_key", "", "the intersection's plan key file (msgs_py.plan_auth: 64 hex digits, mode 0600): "
+                          "every plan is signed with it, and the file is reread when it changes (rotation); "
+                          "'': plans go out unsigned, which a sim node that authenticates refuses"),
     Param("timing_log", "", "one line per decision answered: intersection, decision id, when its due frame "
                             "reached the node and when the plan went out (tsc_ros.latency; '': none)"),
     Param("autostart", True, "configure and activate at start-up, exit 2 if configure fails (false: stay "
@@ -220,6 +224,8 @@ class ControllerNode(LifecycleNode):
         self._shapes: dict = {}
         self._frame_subs: dict = {}
         self._plan_pub = None
+        self._key: KeyFile | None = None          # configure reads it (parameter plan_key)
+        self._key_error = ""
         self._latest: dict[str, bytes] = {}              # the own intersection's latest frame
         self._recent: dict[str, deque[bytes]] = {}      # watched: their last RECENT_FRAMES frames
         self._given: dict[str, bytes | None] = {}        # watched: the frames of the decision answered
@@ -257,6 +263,8 @@ class ControllerNode(LifecycleNode):
     @_transition
     def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
         try:
+            # a key that cannot be used stops configure: unsigned plans would only be refused
+            self._key = KeyFile(self.params["plan_key"]) if self.params["plan_key"] else None
             self._install(*self._build(self.params["controller"], self.params["policy"]))
         except (ControllerNodeError, ConfigError, ValueError) as error:
             self.get_logger().error(str(error))
@@ -534,10 +542,26 @@ class ControllerNode(LifecycleNode):
             if self._timing is not None:
                 log_line(self._timing, self.ident, frame.decision_id, self._pending_since, sent_at)
 
+    def _reload_key(self) -> None:
+        """Rotation: a changed key file signs from the next plan on; an unusable one is refused
+        and the key in use stays (an error the operator sees, not unsigned plans)."""
+        if self._key is None:
+            return
+        try:
+            key = self._key.reload()
+        except PlanKeyError as error:
+            self._key_error = str(error)
+            self._warn_once(f"key {error}", f"{error}; still signing with key {self._key.key.key_id}")
+            return
+        self._key_error = ""
+        if key is not None:
+            self.get_logger().info(f"plan key {key.key_id} from {self._key.path}: signing with it from now on")
+
     def _publish_health(self) -> None:
         """One status: ERROR when the last decision failed or the sim node is gone, WARN when the
-        node is not active (it answers nothing) or a watched intersection was absent (stale or
-        silent) at the last decision, else OK."""
+        node is not active (it answers nothing), a watched intersection was absent (stale or
+        silent) at the last decision or a replaced key file was refused, else OK."""
+        self._reload_key()
         if self._last_failed or self.sim_gone:
             level = "ERROR"
             text = "the sim node is gone" if self.sim_gone else "the controller failed on the last decision"
@@ -545,6 +569,8 @@ class ControllerNode(LifecycleNode):
             level, text = "WARN", f"{self.state}: not answering decisions"
         elif self._stale:
             level, text = "WARN", f"absent at the last decision: {', '.join(self._stale)}"
+        elif self._key_error:
+            level, text = "WARN", self._key_error
         else:
             level, text = "OK", f"{self.answered} decisions answered"
         age_s = time.monotonic() - self._last_own_at if self._last_own_at is not None else float("nan")
@@ -554,6 +580,7 @@ class ControllerNode(LifecycleNode):
                 ("state", self.state), ("controller", self._label()), ("policy", policy),
                 ("answered_decisions", self.answered), ("missed_decisions", self.failed),
                 ("stale_neighbours", ",".join(self._stale)),
+                ("plan_key", self._key.key.key_id if self._key is not None else "none (unsigned)"),
                 ("last_decision_latency_ms", self._last_latency_ms), ("last_frame_age_s", age_s)))]))
 
     def _publish(self, plan: GreenPlan) -> float:
@@ -564,6 +591,8 @@ class ControllerNode(LifecycleNode):
             deadline = time.monotonic() + self.plan_match_wait_s
             while self._plan_pub.get_subscription_count() == 0 and time.monotonic() < deadline:
                 time.sleep(_MATCH_POLL_S)
+        if self._key is not None:
+            plan = sign_plan(plan, self._key.key)
         data = serialize_green_plan(plan)     # the bytes of encode_green_plan, faster
         sent_at = time.monotonic()
         self._plan_pub.publish(data)
