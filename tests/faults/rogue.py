@@ -16,11 +16,18 @@ bad kind above except the finite ones first, then the only plan that can be take
 green far out of range (-40 s for odd decision ids, 1e12 s for even ones), then both of those
 again. One publisher keeps its order, so what the sim node sees is deterministic.
 
+--takeover: for every decision a listed intersection's frame says is due, publish at once one
+well-formed plan a real controller could have sent (the due phase, its maximum green, label
+"rogue"): unsigned, or with --sign-with KEYFILE signed with that key (a wrong one). It also
+watches /diagnostics and reports when the sim node first said WARN about unauthenticated plans of
+that intersection after its first plan (`warn_after_s`, wall s).
+
 --frames: every --period seconds, publish on each listed /<id>/detectors a frame of the wrong
 length (two made-up lanes instead of the layout's) that claims a new decision is due, and bytes
 that are not a message.
 
-Prints "rogue ready" once its publishers exist, and at SIGINT one JSON line with what it sent.
+Prints "rogue ready" once its publishers exist, and at SIGINT one JSON line with what it sent
+(and, with --takeover, `warn_after_s`).
 Runs on the environment its parent gives it (tests start it with rosproc, loopback DDS).
 """
 from __future__ import annotations
@@ -29,14 +36,17 @@ import argparse
 import json
 import math
 import sys
+import time
 
 import rclpy
-from diagnostic_msgs.msg import DiagnosticArray
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 
 from msgs_py.messages import DetectorFrame, GreenPlan, MessageError
-from msgs_py.ros_codec import (DETECTOR_QOS, PLAN_QOS, deserialize_detector_frame, detectors_topic,
-                               encode_green_plan, green_plan_topic, serialize_detector_frame)
+from msgs_py.plan_auth import read_plan_key, sign_plan
+from msgs_py.ros_codec import (DETECTOR_QOS, DIAGNOSTICS_QOS, DIAGNOSTICS_TOPIC, PLAN_QOS, deserialize_detector_frame,
+                               detectors_topic, encode_green_plan, green_plan_topic, serialize_detector_frame,
+                               serialize_green_plan)
 from sim_node.config import load_config
 from sim_node.network import load_network
 
@@ -87,6 +97,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--config", default="corridor.yaml")
     ap.add_argument("--plans", default="", help="comma-separated intersections to send bad plans to")
     ap.add_argument("--answer", default="", help="comma-separated intersections to be the only controller of")
+    ap.add_argument("--takeover", default="", help="comma-separated intersections to answer with well-formed plans")
+    ap.add_argument("--sign-with", default=None, metavar="KEYFILE", help="--takeover: sign with this (wrong) key")
     ap.add_argument("--frames", default="", help="comma-separated intersections to send bad frames as")
     ap.add_argument("--period", type=float, default=0.2, help="seconds between bad frames")
     ap.add_argument("--burst", type=int, default=4, help="--plans: bad plans per decision")
@@ -94,7 +106,9 @@ def main(argv: list[str] | None = None) -> int:
     network = load_network(load_config(args.config))
     ids = list(network.layouts)
     answer_ids = [i for i in args.answer.split(",") if i]
-    plan_ids = [i for i in args.plans.split(",") if i] + answer_ids
+    takeover_ids = [i for i in args.takeover.split(",") if i]
+    wrong_key = read_plan_key(args.sign_with) if args.sign_with else None
+    plan_ids = [i for i in args.plans.split(",") if i] + answer_ids + takeover_ids
     frame_ids = [i for i in args.frames.split(",") if i]
     sent: dict[str, int] = {}
     rclpy.init()
@@ -116,6 +130,17 @@ def main(argv: list[str] | None = None) -> int:
         if ident not in plan_pubs or not frame.decision_due or frame.decision_id <= handled.get(ident, 0):
             return
         handled[ident] = frame.decision_id
+        if ident in takeover_ids:
+            phase = network.layouts[ident].phases[frame.next_phase_index]
+            plan = GreenPlan(intersection=ident, stamp_s=frame.stamp_s, decision_id=frame.decision_id,
+                             phase_index=frame.next_phase_index, green_s=float(phase.max_green_s), delta_s=0.0,
+                             controller="rogue")
+            if wrong_key is not None:
+                plan = sign_plan(plan, wrong_key)
+            plan_pubs[ident].publish(serialize_green_plan(plan))
+            watch.setdefault("first_plan_at", time.monotonic())
+            sent["takeover"] = sent.get("takeover", 0) + 1
+            return
         plan_pubs[ident].publish(GARBAGE)
         sent["garbage"] = sent.get("garbage", 0) + 1
         battery = bad_plans(frame, [i for i in ids if i != ident], answering=ident in answer_ids)
@@ -134,6 +159,19 @@ def main(argv: list[str] | None = None) -> int:
         node.create_subscription(DiagnosticArray, detectors_topic(ident),
                                  lambda raw, i=ident: on_frame(i, raw), DETECTOR_QOS, raw=True)
     counter = {"k": 0}
+    watch: dict[str, float] = {}
+
+    def on_health(msg: DiagnosticArray) -> None:
+        # the sim node's per-intersection status saying it refused plans it could not authenticate
+        if "first_plan_at" not in watch or "warned_at" in watch:
+            return
+        for status in msg.status:
+            if (status.name in {f"sim_node: {i} controller" for i in takeover_ids}
+                    and status.level == DiagnosticStatus.WARN and "unauthenticated" in status.message):
+                watch["warned_at"] = time.monotonic()
+
+    if takeover_ids:
+        node.create_subscription(DiagnosticArray, DIAGNOSTICS_TOPIC, on_health, DIAGNOSTICS_QOS)
 
     def send_frames() -> None:
         counter["k"] += 1
@@ -154,7 +192,10 @@ def main(argv: list[str] | None = None) -> int:
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
-        print(json.dumps({"sent": sent}), flush=True)
+        out = {"sent": sent}
+        if takeover_ids:
+            out["warn_after_s"] = (watch["warned_at"] - watch["first_plan_at"]) if "warned_at" in watch else None
+        print(json.dumps(out), flush=True)
         node.destroy_node()
         rclpy.try_shutdown()
     return 0
