@@ -88,11 +88,24 @@ def test_a_bag_is_laid_out_as_rosbag2_writes_mcap(bags):
     assert message_definition("rosgraph_msgs/msg/Clock").count(SEPARATOR) == 1
 
 
+def unsigned(messages: list) -> list:
+    """Messages without their plans' `auth` KeyValue: a ROS run's plans are signed (bringup's
+    keys, msgs_py.plan_auth), the offline run's are not, and the rest is the same."""
+    def strip(value):
+        if len(value) != 3:             # /clock: (sec, nanosec)
+            return value
+        frame_id, sec, statuses = value
+        return frame_id, sec, [(name, [kv for kv in values if kv[0] != "auth"]) for name, values in statuses]
+    return [(t, strip(value)) for t, value in messages]
+
+
 def test_a_ros_run_and_the_offline_run_hold_the_same_topics_schemas_and_messages(bags):
     ros_bag, off_bag, *_ = bags
     ros, off = Bag(ros_bag), Bag(off_bag)
-    # the ROS run has the nodes' health on top; everything else is the same, QoS included
-    assert set(ros.topics) == set(off.topics) | {"/diagnostics"}
+    # the ROS run has the nodes' health and the plans the executors took on top; everything else
+    # is the same, QoS included
+    taken = {name.replace("/green_plan", "/plan_taken") for name in off.topics if name.endswith("/green_plan")}
+    assert set(ros.topics) == set(off.topics) | {"/diagnostics"} | taken
     assert ros.topics["/diagnostics"].count > 0
     for name, topic in off.topics.items():
         other = ros.topics[name]
@@ -100,7 +113,10 @@ def test_a_ros_run_and_the_offline_run_hold_the_same_topics_schemas_and_messages
             (topic.type, topic.schema, topic.type_hash, topic.offered_qos_profiles, topic.count), name
     ros_messages, off_messages = decoded(ros_bag), decoded(off_bag)
     for name in off.topics:
-        assert ros_messages[name] == off_messages[name], name
+        assert unsigned(ros_messages[name]) == off_messages[name], name
+    for name in taken:      # lockstep, nothing else on the domain: every plan sent is one that ran
+        assert ros_messages[name] == ros_messages[name.replace("/plan_taken", "/green_plan")], name
+        assert all(value[2][0][1][-1][0] == "auth" for _, value in ros_messages[name]), name     # signed
     frame = off_messages["/int3/detectors"][5][1]
     assert frame[0] == "int3" and frame[2][0][0] == "detectors" and frame[2][0][1][0] == ("stamp_s", "5.0")
 

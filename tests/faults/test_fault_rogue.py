@@ -4,7 +4,8 @@ The rogue is tests/faults/rogue.py, a real ROS process. Two runs, both lockstep,
 with the invariant checker (zero violations):
 
 1. The rogue is int3's only controller (the sim node and the other four controllers started
-   directly). For every decision it sends, in this order, plans with NaN, +inf and -inf greens,
+   directly, without plan keys: the sim node authenticates nothing, so every bad plan reaches
+   the signal executor, whose survival of it is the point here). For every decision it sends, in this order, plans with NaN, +inf and -inf greens,
    the wrong phase, another and an unknown intersection, a future, a negative and a past
    decision id, a NaN stamp, a green that is not a number, bytes that are not a message, and
    only then a finite green far out of range (-40 s or 1e12 s, alternating), then more of those.
@@ -24,12 +25,15 @@ frames) with tests/faults/rogue.py publishing, next to the real nodes:
 - on /int2/detectors and /int3/detectors, frames of the wrong length claiming a decision is due,
   and bytes that are not a message.
 
-Proved: the run finishes with every node up (bringup exit 0, no restart); every bad plan was
-ignored or clipped, each kind of rejection counted in the report and logged exactly once per
-intersection by the sim node (which kinds a plan racing the real controller's gets depends on
-who is first; those that do not are checked); no decision was missed (a rejected rogue plan neither ends the
-wait for the real one nor takes its place); the controllers logged the wrong-length frames and
-answered nothing from them; and the invariant checker finds zero violations in the state log.
+Bringup authenticates plans (a key per intersection per run, msgs_py.plan_auth), so the rogue's
+plans, none signed, stop at the sim node's verification before any other check. Proved: the run
+finishes with every node up (bringup exit 0, no restart); every bad plan was rejected as
+``unauthenticated`` (reason ``unsigned``, under the rogue's label, the rogue among the topic's
+publishers in the report) or, for bytes that are not a plan, ``malformed``, each logged exactly
+once per intersection by the sim node and otherwise counted; no decision was missed (a rejected
+rogue plan neither ends the wait for the real one nor takes its place); the controllers logged
+the wrong-length frames and answered nothing from them; and the invariant checker finds zero
+violations in the state log.
 """
 from __future__ import annotations
 
@@ -43,9 +47,9 @@ from rosproc import start_ros_process
 from sim_node.invariants import read_state_log
 
 TARGETS = ("int2", "int3")
-# kinds the sim node must have rejected for each target, whatever the timing
-ALWAYS = {"wrong_topic", "wrong_decision", "malformed", "late"}
-EVERY_KIND = ALWAYS | {"non_finite", "out_of_order"}
+AUTHENTICATED = {"unauthenticated", "malformed"}    # what the rogue's plans get where plans are signed
+# kinds the sim node must have rejected when it authenticates nothing
+EVERY_KIND = {"wrong_topic", "wrong_decision", "malformed", "late", "non_finite", "out_of_order"}
 
 
 def test_a_rogue_controller_gets_every_bad_plan_rejected_and_only_clipped_greens_run(tmp_path, ros_domain_id,
@@ -118,21 +122,22 @@ def test_rogue_plans_and_frames_are_ignored_or_clipped_and_the_invariants_hold(t
 
     report = read_report(report_path)
     rejected = report["rejected_plans"]
-    assert ALWAYS <= set(rejected), rejected
+    assert set(rejected) == AUTHENTICATED, rejected
     logged = rejections_logged(out)
+    assert logged == {(ident, "malformed"): 1 for ident in TARGETS}, logged     # each kind logged once
     for ident in TARGETS:
-        for kind in ALWAYS:
-            assert logged.get((ident, kind)) == 1, (ident, kind, logged)    # each kind logged once
-    assert all(n == 1 for n in logged.values()), logged
-    assert {i for i, _ in logged} <= set(TARGETS), logged
-    assert sum(logged.values()) < sum(rejected.values())              # the rest were counted, not logged
+        assert out.count(f"{ident}: plan rejected (unauthenticated, unsigned)") == 1, out
+        refused = report["unauthenticated_plans"][ident]
+        assert set(refused["by_label"]) == {"rogue"} and set(refused["by_label"]["rogue"]) == {"unsigned"}, refused
+        assert "/rogue" in refused["publishers"], refused
+    assert set(report["unauthenticated_plans"]) == set(TARGETS), report["unauthenticated_plans"]
+    decodable = sum(n for kind, n in sent.items() if kind not in ("malformed", "garbage", "wrong_length_frame"))
+    # all but what was still in flight when the run ended
+    assert rejected["unauthenticated"] >= decodable - 2 * 30, (rejected, sent)
 
-    # nothing the rogue sent cost a decision, or let a green outside [gmin, gmax] run
+    # nothing the rogue sent cost a decision
     assert report["missed_decisions"] == 0, report
     assert report["plan_timeouts"] == 0, report
-    per_seed = report["per_seed"][0]
-    assert per_seed["clipped_plans"] + rejected.get("duplicate", 0) + rejected["late"] >= sent["huge"], \
-        (per_seed, rejected)
     assert invariant_violations(state_log) == []
 
     # the controllers saw the wrong-length frames, said so, and kept answering
