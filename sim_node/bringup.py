@@ -222,6 +222,12 @@ def validate(args: argparse.Namespace, say) -> RunPlan:
     if args.controllers_per_process < 1:
         raise BringupError(f"--controllers-per-process {args.controllers_per_process}: must be at least 1")
     _, args.duration = cfg.window(args.scenario, args.begin, args.duration or None)   # None or 0: the window's
+    if args.plan_keys:
+        for ident in cfg.ids:
+            try:
+                read_plan_key(Path(args.plan_keys) / key_file_name(ros_name(ident)))
+            except PlanKeyError as error:
+                raise BringupError(f"--plan-keys {args.plan_keys}: {error}") from None
     for name, value in (("--record", args.record), ("--fcd", args.fcd), ("--state-log", args.state_log)):
         if value is not None and not Path(value).resolve().parent.is_dir():
             raise BringupError(f"{name} {value}: directory {Path(value).resolve().parent} does not exist")
@@ -307,12 +313,8 @@ def node_parameters(plan: RunPlan, report: Path, bundle_dir: Path, pinned: bool 
 def plan_keys(plan: RunPlan, run_dir: Path) -> Path:
     """The directory of the run's plan keys: --plan-keys, each intersection's file checked, else
     one fresh key per intersection written into the run directory (0700, its files 0600)."""
-    given = plan.args.plan_keys
-    if given:
-        directory = Path(given).resolve()
-        for ident in plan.ids:
-            read_plan_key(directory / key_file_name(ros_name(ident)))     # PlanKeyError names the file
-        return directory
+    if plan.args.plan_keys:
+        return Path(plan.args.plan_keys).resolve()       # validate checked its files
     directory = run_dir / "keys"
     directory.mkdir(mode=0o700)
     for ident in plan.ids:
@@ -535,12 +537,7 @@ def main(argv: list[str] | None = None) -> int:
     if report.exists():
         report.unlink()      # a stale report must not pass for this run's
     bundle_dir = write_bundle(plan.bundle, run_dir / "bundle")
-    try:
-        keys_dir = plan_keys(plan, run_dir)
-    except PlanKeyError as error:
-        shutil.rmtree(run_dir, ignore_errors=True)
-        print(f"error: --plan-keys: {error}", file=sys.stderr)
-        return 2
+    keys_dir = plan_keys(plan, run_dir)
     params_file = run_dir / "params.yaml"
     cpus = sorted(os.sched_getaffinity(0))
     pinned = args.pin and len(cpus) >= 2

@@ -248,3 +248,44 @@ def test_evaluate_refuses_a_policy_made_for_something_else(tmp_path, good_policy
         assert text in lines[0], f"{text!r} not in {lines[0]!r}"
     assert result.stdout == ""                       # no metrics table: no episode ran
     assert seen == set(), f"started {seen} before refusing the policy"
+
+
+def test_bringup_refuses_plan_keys_others_may_read_naming_the_file_and_mode(tmp_path):
+    from msgs_py.plan_auth import write_plan_key
+    keys = tmp_path / "keys"
+    keys.mkdir()
+    for ident in load_config("corridor.yaml").ids:
+        write_plan_key(keys / f"{ident}.key")
+    os.chmod(keys / "int4.key", 0o640)
+    result, seen, left = run_watched([sys.executable, "-m", "tsc_ros.bringup", "corridor.yaml", "--controller", "fixed",
+                                      "--duration", "60", "--plan-keys", str(keys)], tmp_path)
+    assert_refused(result, seen, left, "--plan-keys", str(keys / "int4.key"), "mode 0640")
+    (keys / "int5.key").unlink()
+    os.chmod(keys / "int4.key", 0o600)
+    result, seen, left = run_watched([sys.executable, "-m", "tsc_ros.bringup", "corridor.yaml", "--controller", "fixed",
+                                      "--duration", "60", "--plan-keys", str(keys)], tmp_path)
+    assert_refused(result, seen, left, str(keys / "int5.key"), "no such file")
+
+
+def test_the_sim_node_and_a_controller_refuse_an_unusable_plan_key(tmp_path, ros_domain_id, corridor_bundles):
+    from msgs_py.plan_auth import write_plan_key
+    from rosproc import start_ros_process
+    keys = tmp_path / "keys"
+    keys.mkdir()
+    for ident in load_config("corridor.yaml").ids:
+        write_plan_key(keys / f"{ident}.key")
+    os.chmod(keys / "int2.key", 0o644)
+    sim = start_ros_process([sys.executable, "-m", "sim_node", "--ros-args", "-p", "config:=corridor.yaml",
+                             "-p", f"plan_keys:={keys}"], name="sim_node", log_dir=tmp_path, domain_id=ros_domain_id)
+    controller = start_ros_process([sys.executable, "-m", "tsc_ros.controller", "--ros-args", "-r", "__ns:=/int2",
+                                    "-p", f"bundle:={corridor_bundles()}", "-p", f"plan_key:={keys / 'int2.key'}"],
+                                   name="controller", log_dir=tmp_path, domain_id=ros_domain_id)
+    try:
+        assert sim.wait(RUN_TIMEOUT_S) == 2, sim.describe()
+        assert controller.wait(RUN_TIMEOUT_S) == 2, controller.describe()
+    finally:
+        sim.stop()
+        controller.stop()
+    for process in (sim, controller):
+        assert f"{keys / 'int2.key'} has mode 0644" in process.stderr(), process.describe()
+
