@@ -40,8 +40,16 @@ every intersection that lists it as a neighbour). In lockstep a handshake timeou
 (exit 1, no report): a lockstep run without its controllers would be meaningless. In realtime
 the node warns and starts anyway.
 
+Plan authentication (parameter ``plan_keys``, msgs_py.plan_auth; bringup always sets it): every
+plan is verified against its intersection's key before anything else reads it, and one that
+fails (unsigned, wrong key, changed, replayed) is rejected as ``unauthenticated``, counted per
+claimed controller label and reason (rclpy gives no publisher GID per message), logged once per
+label and reason with the topic's publishers, and turns the intersection's /diagnostics status
+WARN at once. Each plan the executor takes goes out again, byte for byte, on /<id>/plan_taken,
+so a recording says what ran.
+
 Rejected plans are counted by kind (the executor's kinds, plus ``malformed`` for a message the
-codec refuses, ``wrong_topic`` for a plan naming another intersection than its topic, and
+codec refuses, ``unauthenticated`` (above), ``wrong_topic`` for a plan naming another intersection than its topic, and
 ``late`` and ``duplicate`` in lockstep) and each kind is logged once per intersection. A taken
 plan whose green lies outside [gmin, gmax] (cyclic intersections) is clipped by the executor
 (counted in the report's per-seed ``clipped_plans``) and logged once per intersection as

@@ -18,7 +18,8 @@ controller reads (`tsc_ros.decision.watched`): for rl each neighbour (the config
 the `neighbours` parameter) and every other intersection the policy reads (one of `global`
 scope reads the whole corridor); fixed time and MaxPressure decide from their own frame alone and
 subscribe to nothing else. It publishes GreenPlan on /<id>/green_plan
-(msgs_py.ros_codec). Frames are taken as serialized bytes (raw subscriptions) and decoded only
+(msgs_py.ros_codec), each signed with the intersection's key when `plan_key` names its file
+(msgs_py.plan_auth; the file is reread when it changes, so keys rotate without a restart). Frames are taken as serialized bytes (raw subscriptions) and decoded only
 when needed: the own frame when it can carry a due decision (the codec writes the boolean as the
 text ``true``, so a frame whose bytes lack it cannot be due), a neighbour's frame when the
 controller reads it while answering (its header stamp alone decides freshness). Between decisions
