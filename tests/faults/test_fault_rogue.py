@@ -97,7 +97,7 @@ def test_rogue_plans_and_frames_are_ignored_or_clipped_and_the_invariants_hold(t
     # a generous plan timeout: a controller slowed by a loaded machine is not what this test is
     # about (it checks that the rogue's messages cost no decision)
     bringup = start_bringup(tmp_path, ros_domain_id, "--controller", "rl", "--policy", str(policy),
-                            "--duration", "3600", "--report", str(report_path), "--state-log", str(state_log),
+                            "--duration", "1800", "--report", str(report_path), "--state-log", str(state_log),
                             "--metrics-period", "0", "--plan-timeout", "10")
     rogue = None
     try:
