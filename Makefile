@@ -29,9 +29,10 @@ demo: $(STAMP)
 test: $(STAMP)
 	$(PY) -m pytest -q tests
 
-# The unit and simulation tiers: no ROS process, nothing marked slow (tests/conftest.py: markers).
+# The unit and simulation tiers: no ROS process, nothing marked slow (tests/conftest.py: markers),
+# on both cores.
 test-fast: $(STAMP)
-	$(PY) -m pytest -q -m "not ros and not slow" tests
+	$(PY) -m pytest -q -n 2 -m "not ros and not slow" tests
 
 bench: $(STAMP)
 	$(PY) bench/sim_speed.py
