@@ -87,7 +87,7 @@ def _train(net: BenchNet, yaml_path: Path, key: str, budget_min: float, workers:
 
 def _evaluate(net: BenchNet, yaml_path: Path, key: str, cell: str, options: tuple[str, ...], seeds: int,
               workers: int, out: Path, budget_min: float | None = None, policy: str | None = None) -> dict:
-    path = out / "cells" / net.name / f"{cell}-{_digest(key, cell, options, seeds, budget_min)}.json"
+    path = out / "cells" / net.name / f"{cell}-{_digest(key, cell, options, seeds, budget_min, policy)}.json"
     if path.is_file():
         return json.loads(path.read_text()) | {"cached": True}
     argv = [str(yaml_path), *options, "--seeds", str(seeds), "--workers", str(workers), "--json", str(path) + ".part"]

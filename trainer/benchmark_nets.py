@@ -37,7 +37,7 @@ WINDOW_S = 1800              # of the generated nets' trips
 TRIPS_SEED = 3
 LIGHT_FACTOR = 3.0           # the light load: a third of the near-saturated demand (period x 3)
 CALIBRATION_SEEDS = (200, 201)
-CALIBRATION_PERIODS = (2.0, 1.6, 1.3, 1.1, 0.9, 0.75, 0.6, 0.5, 0.4, 0.32)
+CALIBRATION_PERIODS = (2.0, 1.6, 1.3, 1.1, 0.9, 0.75, 0.6, 0.5, 0.4, 0.32, 0.25, 0.2, 0.16, 0.12)
 MAX_BACKLOG_SHARE = 0.02
 # the game's additional file of outputs (tlsstate.xml, netstate.xml) every training episode would write
 GAME_OUTPUTS = "input_additional.add.xml"
@@ -80,7 +80,7 @@ _LEFT_TURNS = ("--grid", "--grid.x-number", "2", "--grid.y-number", "1", "--grid
 _FRINGE = ("--fringe-factor", "10")
 
 # near-saturated periods from `python -m trainer.benchmark_nets --calibrate ...` (docs/benchmark.md)
-SATURATED_PERIOD_S = {"grid": 0.6, "spider": 0.6, "random": 0.6, "lefts-crossings": 0.75, "left-turns": 0.9}
+SATURATED_PERIOD_S = {"grid": 0.5, "spider": 0.9, "random": 2.0, "lefts-crossings": 0.75, "left-turns": 1.1}
 
 _GENERATED = {
     "grid": ("netgenerate 3x3 grid, 200-m blocks, 2 lanes, guessed static programs with yellow", _GRID, _FRINGE),
