@@ -56,7 +56,7 @@ def corridor_bundle(corridor_bundles):
 # Modules of the unit tier say so (pytestmark); a test is of the ros tier when it or one of its
 # fixtures takes the session's domain (every test starting ROS processes does) or its module uses
 # rclpy itself.
-SLOW_MODULES = {"test_wheel_controller", "test_field_loop", "test_lockstep_equivalence", "test_fault_grid_load", "test_ray_backend",
+SLOW_MODULES = {"test_wheel_controller", "test_field_loop", "test_benchmark", "test_lockstep_equivalence", "test_fault_grid_load", "test_ray_backend",
                 "test_day", "test_experiments_smoke", "test_ppo_learns", "test_learning", "test_train_smoke"}
 
 
