@@ -183,7 +183,7 @@ def test_select_every_exports_the_best_check_and_resumes_with_its_checks(tmp_pat
     straight = tmp_path / "straight"
     done = train(straight, "--episodes", "6", *common)
     checks = list(csv.DictReader(open(straight / "selection.csv")))
-    assert [int(c["episode"]) for c in checks] == [2, 4, 6]
+    assert [int(c["episode"]) for c in checks] == [0, 2, 4, 6]        # the untrained start, then every 2
     assert {"peak_att_s", "offpeak_att_s", "score_att_s", "peak_gridlocked_seeds", "offpeak_gridlocked_seeds"
             } <= set(checks[0])
     scores = [float(c["score_att_s"]) for c in checks]
@@ -192,7 +192,7 @@ def test_select_every_exports_the_best_check_and_resumes_with_its_checks(tmp_pat
                                                         rel=1e-5)
     manifest = json.loads((straight / "manifest.json").read_text())
     chosen = manifest["evaluation"]["selection"]
-    assert chosen["seeds"] == [100] and chosen["checks"] == 3 and chosen["every_episodes"] == 2
+    assert chosen["seeds"] == [100] and chosen["checks"] == 4 and chosen["every_episodes"] == 2
     assert chosen["scenarios"] == ["peak", "offpeak"]
     assert chosen["episode"] == int(checks[int(np.argmin(scores))]["episode"])
     assert f"episode {chosen['episode']}" in done.stdout

@@ -766,6 +766,10 @@ def train(argv: list[str] | None = None) -> int:
     with workers:
         if progress.update == 0 and not args.resume:
             warm_start(args, pool, actor, critic, n_agents, obs_dim, writer)
+        if args.select_every and not progress.checks:
+            # the untrained start is a candidate too: a run never exports worse than it began on the
+            # selection seeds, however short its budget
+            select(args, actor, env, progress, writer)
         stop = stop_reason()      # a resumed run may have nothing left to do
         while stop is None:
             # -- rollouts: epu episodes with the current weights, one per worker task

@@ -148,8 +148,8 @@ class TrainConfig:
                                        valid=lambda v: v is None or v >= 1)
     eval_seeds: int = option(5, "final greedy evaluation seeds 0..K-1 per scenario (0: none)",
                              valid=lambda v: 0 <= v <= 100)
-    select_every: int | None = option(None, "every K training episodes (a multiple of --episodes-per-update) and "
-                                            "at the end, evaluate the greedy policy on the selection seeds in every "
+    select_every: int | None = option(None, "before the first update, every K training episodes (a multiple of "
+                                            "--episodes-per-update) and at the end, evaluate the greedy policy on the selection seeds in every "
                                             "scenario of the config, and export the best (lowest mean ATT over the "
                                             "scenarios) instead of the last (default: off)", type=int, metavar="K",
                                       valid=lambda v: v is None or v >= 1)
