@@ -15,6 +15,7 @@ from pathlib import Path
 import libsumo
 import numpy as np
 import rclpy
+from rcl_interfaces.msg import SetParametersResult
 from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.clock import Clock, ClockType
 from rclpy.event_handler import SubscriptionEventCallbacks
@@ -63,11 +64,21 @@ class SimNodeSettings:
     report: Path | None
 
 
+def _refuse_sim_time(parameters) -> SetParametersResult:
+    if any(p.name == "use_sim_time" and p.value for p in parameters):
+        return SetParametersResult(successful=False, reason="use_sim_time stays false: the sim node publishes /clock")
+    return SetParametersResult(successful=True)
+
+
 class SimNode(Node):
     """Owns the Simulation; publishes clock, detectors and metrics; takes plans."""
 
     def __init__(self, **node_options):
         super().__init__("sim_node", **node_options)
+        # the node is the /clock source: on simulated time it would wait for itself
+        if self.get_parameter("use_sim_time").value:
+            raise SimNodeError("parameter use_sim_time=True: the sim node publishes /clock and runs on wall time")
+        self.add_on_set_parameters_callback(_refuse_sim_time)
         self.params = declare(self, SIM_PARAMETERS)
         self.settings = self._read_settings()
         # tsc_ros.latency: a line per decision answered

@@ -103,6 +103,13 @@ def test_controller_parameters_dump_completely_and_live_ones_take_effect(ros, tm
     assert result.reason.startswith(f"parameter policy={missing!r}: ") and "manifest.json" in result.reason
 
 
+def test_the_sim_node_stays_on_wall_time_as_the_clock_source(ros):
+    node, client, call = ros(SimNode, "-p", "duration:=60")
+    [result] = call(client.set_parameters([Parameter("use_sim_time", value=True)])).results
+    assert not result.successful and "publishes /clock" in result.reason
+    assert node.get_parameter("use_sim_time").value is False
+
+
 def test_sim_node_parameters_dump_completely_and_rate_and_reads_are_live(ros):
     node, client, call = ros(SimNode, "-p", "duration:=60", "-p", "rate:=5")
     assert node.settings.rate == 5.0
@@ -162,6 +169,7 @@ def test_a_pinned_sim_node_moves_its_dds_timer_thread_to_the_other_cpus(ros):
     ("sim_node", "reads:=int1", "reads"),
     ("sim_node", "timing_log:=/nonexistent/sim_node.txt", "timing_log"),
     ("sim_node", "move_dds_timer:=1", "move_dds_timer"),
+    ("sim_node", "use_sim_time:=true", "use_sim_time"),            # the /clock source itself
     ("tsc_ros.controller", "timing_log:=/nonexistent/controller_int3.txt", "timing_log"),
     # a controller runs from a bundle, and says so when it has none or a wrong one
     ("tsc_ros.controller", "intersection:=int3 -p controller:=rl", "bundle"),
