@@ -103,10 +103,11 @@ PLAN_QOS = QoSProfile(
     depth=10, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.RELIABLE,
     durability=DurabilityPolicy.VOLATILE, liveliness=LivelinessPolicy.AUTOMATIC,
     liveliness_lease_duration=Duration(seconds=PLAN_LIVELINESS_LEASE_S))
-# The sim node's own plan subscriptions keep the last 100: nothing authenticates a publisher on
-# /<id>/green_plan, so a burst of bad plans racing the real one must not push it out of the
-# queue before it is read (it would cost a decision, safely: the executor's fallback). Depth is
-# not part of QoS matching, so any reliable publisher (a controller, `ros2 topic pub`) matches.
+# The sim node's own plan subscriptions keep the last 100: a burst of plans it will refuse
+# (unsigned, malformed) racing the real one must not push it out of the queue before it is read
+# (it would cost a decision, safely: the executor's fallback). Depth is not part of QoS
+# matching; the 1-s liveliness lease is: a publisher must offer a lease of at most 1 s, which a
+# stock `ros2 topic pub` (an infinite lease, and no option to change it) does not.
 PLAN_INBOX_QOS = QoSProfile(
     depth=100, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.RELIABLE,
     durability=DurabilityPolicy.VOLATILE, liveliness=LivelinessPolicy.AUTOMATIC,
