@@ -1,62 +1,6 @@
 """The ROS wire form of msgs_py.messages: topics, QoS and encode/decode on standard types.
 
-Every topic of the stack carries a stock ``diagnostic_msgs/msg/DiagnosticArray``, so a plain Jazzy
-install can ``ros2 topic echo`` it without our package, and a traffic engineer can read it:
-
-* ``header.stamp``: the simulated time of the message (builtin_interfaces/Time, rounded to the
-  nanosecond); ``header.frame_id``: the intersection id (``network`` for the network's metrics).
-* exactly one ``DiagnosticStatus``: ``level`` OK, ``name`` says what the message is
-  (``detectors``, ``green_plan``, ``network_metrics``), ``message`` a one-line summary for
-  people, ``hardware_id`` the intersection id again.
-* ``values``: ``KeyValue`` pairs, a readable key next to each number. Floats are written with
-  ``repr()`` so they read back bit for bit; integers in decimal; booleans ``true``/``false``.
-  ``stamp_s`` carries the exact simulated time; decoding reads the values only (the header and
-  the summary are for people and tools).
-
-Keys, in order:
-
-``/<intersection>/detectors`` (DetectorFrame), status ``detectors``::
-
-    stamp_s, phase, interval, elapsed_s, decision_due, decision_id, next_phase,
-    green_s[0] .. green_s[P-1]     green the signal last ran (or will run) per phase, s
-    then per incoming lane, in lane order:
-    in/<lane id>/count             vehicles within detector range of the stop line
-    in/<lane id>/halting           of them stopped (speed < 0.1 m/s)
-    in/<lane id>/speed_mps         their mean speed, m/s
-    in/<lane id>/departures        vehicles that crossed the stop line in the last second
-    then per outgoing lane:
-    out/<lane id>/count            vehicles within detector range of the junction
-
-(``phase`` and ``next_phase`` are the dataclass's ``phase_index`` and ``next_phase_index``.)
-
-``/<intersection>/green_plan`` (GreenPlan), status ``green_plan``::
-
-    stamp_s, decision_id, phase, green_s, delta_s, controller[, auth]
-
-(``auth``: the plan's authentication tag, msgs_py.plan_auth; a plan without it decodes, and fails
-authentication where the sim node requires it.)
-
-``/<intersection>/plan_taken``: the sim node republishes there, byte for byte, each plan its
-signal executor took (the first one per decision that passed authentication and the executor's
-checks): what ran, whatever else arrived on /<intersection>/green_plan.
-
-``/network/metrics`` (NetworkMetrics), status ``network_metrics``::
-
-    stamp_s, then one key per metric name
-
-Decoding is strict: a missing, repeated or unknown key, a value that is not a number, greens not
-numbered 0..P-1, a lane lacking one of its four figures, or a status count other than one raise
-`MessageError`; so does anything the dataclasses themselves reject (lengths, negative counts).
-Decoding is one pass over the values: the sim node decodes every plan of every intersection, the
-controllers every frame of their neighbourhood.
-
-Fast path: `serialize_detector_frame` and `deserialize_detector_frame` give the serialized bytes
-of `encode_detector_frame` and the frame of such bytes directly, through msgs_py.ros_cdr, without
-building rclpy message objects (the sim node publishes a frame per intersection per simulated
-second; the controllers read them from raw subscriptions); `serialize_green_plan` and
-`deserialize_green_plan` do the same for plans (the controllers publish those bytes, the sim
-node's plan inbox reads whatever any publisher sent through the same decoder).
-"""
+Details: docs/internals.md, "Module notes", `msgs_py/ros_codec.py`."""
 from __future__ import annotations
 
 import functools

@@ -1,40 +1,6 @@
-"""Corridor metrics from SUMO's tripinfo output, fair to every controller.
+"""Network metrics from SUMO's tripinfo output, fair to every controller.
 
-SUMO writes one tripinfo per vehicle: `duration` (travel time), `waitingTime` (time at speed
-< 0.1 m/s), `timeLoss` (time lost against free flow) and `departDelay` (time spent waiting to
-enter). With `--tripinfo-output.write-unfinished` and `--tripinfo-output.write-undeparted` it also
-writes the vehicles still driving at the end (their times so far) and those never inserted.
-
-A controller must not look better by keeping vehicles out or stuck, so the headline figures
-average over **every vehicle due to depart before the end** and add each vehicle's insertion
-delay to its times:
-
-- `att_s` = mean(duration + departDelay)  (undeparted vehicles: time since their scheduled depart)
-- `awt_s` = mean(waitingTime + departDelay)
-- `ad_s`  = mean(timeLoss + departDelay)
-- `throughput_vph` = vehicles arrived per hour of simulated time (the paper's VC)
-- `completed`, `unfinished` (inserted, still driving), `backlog` (never inserted), `teleported`
-
-`att_completed_s` etc. give SUMO's plain means over completed trips for comparison.
-
-Gridlock (`gridlock`, `gridlock_s`, `gridlock_lane`, `stuck_at_end`, from
-`sim_node.simulation.GridlockWatch`): whether some vehicle stood still (speed < 0.1 m/s, not at a
-stop of its route) for `simulation.gridlock_s` simulated seconds (default 300, SUMO's own default
-`--time-to-teleport`, the time after which SUMO declares a vehicle jammed), the second its
-standstill began, its lane, and how many vehicles stood that long at the end (0: it cleared).
-With teleporting off (the default) such a vehicle and everything behind it stay where they are,
-and a mean over the hour only grows slowly: so every per-seed record carries the flag,
-`summarize` counts the gridlocked seeds (`gridlocked_seeds`) and `format_table` prints the count
-and a line per gridlocked seed.
-
-`per_hour`: the same figures per simulated hour of the window (the last one shorter when the
-run is not whole hours), labelled with its time of day when the run has one: ATT, AWT and AD
-over the vehicles due to depart in that hour (by scheduled departure), VC from the vehicles that
-arrived in it, `due` the vehicles due in it.
-
-`summarize` turns per-seed records into the mean ± std report every evaluation writes, and
-`format_table` prints such reports as the metrics table.
-"""
+Details: docs/internals.md, "Module notes", `sim_node/metrics.py`."""
 from __future__ import annotations
 
 import math

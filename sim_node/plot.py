@@ -1,36 +1,6 @@
 """Pictures of a run: signal timing, queues and the time-space diagram of the arterial.
 
-    python -m sim_node.plot RUN.mcap --out DIR [--fcd FCD.xml [--arterial ID,ID,...]] [--window START:END] [--config YAML]
-    python -m sim_node.plot STATE_LOG --out DIR [--fcd FCD.xml [--arterial ID,ID,...]] [--window START:END] --config YAML
-    python -m sim_node.plot REPORT.json [REPORT.json ...] --out DIR
-
-From a bag (bringup or trainer.evaluate ``--record``), per intersection:
-
-* ``timing_<id>.png``: the signal timing diagram, one row per phase, a bar for each green, yellow
-  and all-red interval as the detector frames report it, each green labelled with the green the
-  controller decided for it and its Δt (the plan's ``green_s`` and ``delta_s``);
-* ``queues_<id>.png``: vehicles halting within detector range, per approach, over time.
-
-From a state log (``--state-log`` of bringup or the sim node): the timing diagrams, the decided
-green being the one the executor ran. With ``--fcd`` (SUMO's floating car data, ``--fcd`` of
-bringup or trainer.evaluate) and either source, ``time_space.png``: vehicle trajectories along the
-arterial over time, in both directions (eastbound and westbound on the corridor), with the signal
-each stop line shows to through traffic in that direction (green, yellow, red), where platoons
-riding a green wave draw unbroken diagonal bands. The arterial is ``--arterial``'s intersections,
-in order along one road (each next to the one before), or by default every intersection in the
-config's order, which must then be one road so (the corridor's, west to east); a grid or a city
-names its road. SUMO's sumolib reads the network and the floating car data.
-
-From a report JSON: ``metrics.png``, the headline metrics per seed. From reports of runs longer
-than an hour (a day, `trainer.evaluate --scenario day --json` or bringup's report), also
-``att_per_hour.png``: ATT per simulated hour (mean over seeds, the band ± std), one line per
-report, e.g. one per controller; with several reports only this figure.
-
-``--window START:END`` limits the time axis (simulated s; default: the 600 s in the middle of the
-run, or all of a shorter one). The network comes from ``--config`` (default: the one the bag
-records). Prints the path of every PNG written. Exit status 0, or 2 for bad input (missing or
-unreadable file, bad window) with one ``error:`` line naming the file or value.
-"""
+Details: docs/internals.md, "Module notes", `sim_node/plot.py`."""
 from __future__ import annotations
 
 import argparse

@@ -1,36 +1,6 @@
 """The recorder: a ROS node that writes every topic of a run into an MCAP bag (msgs_py.bag).
 
-    python -m sim_node.recorder --ros-args -p config:=corridor.yaml -p output:=run.mcap \
-        [-p metrics:=true] [-p use_sim_time:=true]
-
-Bringup starts it for ``--record RUN.mcap``. It subscribes to /clock, /<id>/detectors,
-/<id>/green_plan and /<id>/plan_taken of every intersection of the config, /network/metrics
-(parameter `metrics`) and /diagnostics, takes each message as its serialized bytes (raw subscriptions: nothing is
-decoded or re-encoded) and writes it to the bag, logged at the simulated time it is about: the
-header stamp of a detector frame, plan or metrics message, the time a /clock message carries, and
-the latest /clock for /diagnostics (whose stamps are the publishers' own clocks). A topic's
-channel is registered with the QoS its publishers offer, as the ROS graph reports them (what
-``ros2 bag record`` stores); a topic that carried nothing is registered when the recording ends.
-
-/<id>/green_plan holds whatever anyone published there, refused plans included (a rogue's, a
-replay, a late one); /<id>/plan_taken holds what the signal executor ran, as the sim node
-republished it (one plan per decision answered), which is what `sim_node.replay --check` and
-`--compare` compare.
-
-Nothing may be lost at the start: the node first subscribes to the plan topics and /diagnostics,
-and only once every plan subscription has matched its controller's publisher does it subscribe to
-the sim node's topics. The sim node (parameter ``recorder``) waits in its handshake for those
-subscriptions, so its first second is published to a recorder that hears everything.
-
-The recorder runs at nice 10 (RECORDER_NICE): sharing a CPU with the controllers, it yields to
-them, so a lockstep run, which waits for their plans, is not slowed by the recording; its
-subscriptions are 5000 messages deep, room to catch up (bench/ros_speed.py --recorder measures
-the cost).
-
-On SIGINT or SIGTERM the node keeps reading until nothing has arrived for `drain_s` wall seconds
-(at most 10 drains), closes the bag (its summary and statistics are written then: a bag whose
-recorder was killed has none) and exits 0; a bag it cannot write is exit 2.
-"""
+Details: docs/internals.md, "Module notes", `sim_node/recorder.py`."""
 from __future__ import annotations
 
 import json

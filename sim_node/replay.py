@@ -1,41 +1,6 @@
 """Replay a recorded run: publish its topics again, or check a controller against it.
 
-    python -m sim_node.replay RUN.mcap [--rate X] [--topics T ...] [--wait S] [--domain N]
-    python -m sim_node.replay RUN.mcap --compare [--rate X] [--wait S] [--plan-timeout S]
-    python -m sim_node.replay RUN.mcap --check fixed|maxpressure|rl [--policy DIR]
-        [--bundle DIR | --config corridor.yaml [--scenario NAME] [--network FILE]]
-
-Play (the default): a ROS node publishes every recorded message (or those of ``--topics``) on its
-topic, as the serialized bytes the bag holds, with the QoS the recording says its publishers
-offered, at ``--rate`` times the recorded pace (the log times are simulated seconds; 0: as fast
-as possible). /clock comes from the bag, so nodes with ``use_sim_time`` follow the recording.
-Before the first message it waits, at most ``--wait`` wall seconds, until a /<id>/detectors
-topic it publishes has a subscriber and every subscription the graph shows on those topics has
-matched. No SUMO is involved: this is how a controller node is driven
-from a recording.
-
-``--compare``: play the frames and /clock (not the recorded plans), listen on /<id>/green_plan
-to the controller nodes that are running (every intersection whose plan topic has a publisher
-after ``--wait``), and, after each frame with a decision due, wait for that controller's plan
-(at most ``--plan-timeout`` wall s, like a lockstep sim node). At the end it reports where the
-plans the live controllers sent differ from the recorded ones: phase, green_s or delta_s not
-bit-identical, a plan missing on either side.
-
-What a plan is compared with: the plans that ran. A bag of a ROS run holds them on
-/<id>/plan_taken (the sim node republishes each plan its executor took), next to whatever anyone
-sent on /<id>/green_plan (a rogue's plans, refused ones); a bag without plan_taken (an offline
-run's, or one recorded before it existed) is read from /<id>/green_plan, the first plan per
-decision. With plan_taken, decisions no plan ran for (missed) are not compared.
-
-``--check KIND``: the same comparison without ROS: the recorded frames are fed to a controller of
-that kind built in this process as the controller node builds it (tsc_ros.bundle.build_controller:
-from ``--bundle``, or the bundle of the config's network description and ``--scenario``), each
-due frame with the frames of the intersections it watches of the same second.
-
-Config, scenario, controller and policy default to what the bag's ``tsc_ros`` metadata records.
-Exit status: 0 played, or no difference; 1 differences; 2 bad input (missing file, not an MCAP
-bag, unknown topic, bad option), with one ``error:`` line naming the file or value.
-"""
+Details: docs/internals.md, "Module notes", `sim_node/replay.py`."""
 from __future__ import annotations
 
 import argparse

@@ -1,32 +1,6 @@
-"""The multi-agent corridor environment (PettingZoo ParallelEnv) over the simulation core.
+"""The multi-agent environment of a network (PettingZoo ParallelEnv) over the simulation core.
 
-Decisions are events. One agent per intersection; an agent acts only when the green of its
-current phase ends (its `infos[agent]["decision_due"]` is True), choosing an index into the
-action set: the Delta-t added to the next phase's previous green. `step(actions)` applies the
-actions of the agents whose decision is due (the others' entries are ignored), then advances the
-simulation second by second until some decision is due again or the episode ends.
-
-Rewards accumulate between an agent's decisions, discounted inside the interval: an agent whose
-last decision was at t_k receives, for the second t, gamma**(t - t_k) * r_t * reward_scale,
-where r_t is `tsc_ros.observation.reward` of its own detector frame. Summing an agent's rewards
-from one decision to the next therefore gives the interval's discounted return, and
-`infos[agent]["tau_s"]` (on a due step) the interval's length in seconds: the semi-MDP
-transition that `trainer.mappo.semi_mdp_gae` discounts with gamma**tau.
-
-The episode is truncated (not terminated) at its duration. Observations come from
-`tsc_ros.observation.build_observation` with the scope asked for, `state()` is the critic's
-global state; both are the same functions the ROS controller node calls.
-
-Privileged training signals (centralised training, decentralised execution: the actor's
-observation never changes). `reward="approach"` replaces the detector reward by one computed
-from the whole approach: per second, minus (travel_time weight x vehicles + waiting_time weight x
-halting vehicles) on every incoming edge of the intersection, end to end, with the vehicles
-waiting to be inserted on an entry edge counted as present and halting. Summed over the
-intersections this is the network's travel time and waiting accrued per second, backlog
-included, so the return measures what ATT measures instead of what 100 m of detector can see.
-`critic_state="approach"` appends the same quantities per edge (divided by the edge's jam
-capacity) to the critic's state.
-"""
+Details: docs/internals.md, "Module notes", `trainer/env.py`."""
 from __future__ import annotations
 
 import functools

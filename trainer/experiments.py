@@ -1,40 +1,6 @@
 """The paper's experiments on the corridor, with one command: tables, figures, seeds.
 
-    python -m trainer.experiments corridor.yaml --out docs/results [--seeds N] [--episodes N]
-        [--duration S] [--workers 2] [--recipe scratch|bc|plain] [--train-arg ARG ...]
-        [--only baselines,table2,table3,table4,generalisation,figures]
-        [--backend local|ray [--ray-address ADDR]]
-
-Every cell trains with the same recipe. `scratch` (default) is the shipped policy's, run ZP's in
-docs/training.md: MAPPO's (or IPPO's) PPO from scratch, no teacher and no cloning, with the
-critic's own learning rate, 15 epochs per update, half the actions kept at the start, the
-clipped-alias mask and the signals' local actuation (gap-out, skip, stop-bar presence) that the
-deployed policy runs with. It trains on the peak volume only, as the paper does. The shipped
-policy trained for 650 episodes; its training ATT levels off after about 160, and `--episodes`
-sets the budget of every cell. `bc` is the earlier run I's: a behaviour-cloning warm start from
-the queue rule (`--bc-episodes 8`) and, for MAPPO, the critic's view of the elapsed time
-(`--critic-time`; IPPO's critic sees only the actor's observation, so it has none). `plain` is
-trainer.train's former defaults (the paper's plain learner settings), which did not learn within
-a budget like this one (docs/training.md, run A); trainer.train's defaults are now `scratch`. `--train-arg` appends to the recipe (the last value of a repeated flag wins).
-
-Cells (each training run has its own seed; evaluation seeds are 0..N-1, never trained on):
-- baselines: fixed, maxpressure, actuated at peak and off-peak;
-- table2 (overall comparison): MAPPO with local / neighbor / global observation x static /
-  randomized training;
-- table3 (CTDE vs non-CTDE): IPPO vs MAPPO, neighbour observation, randomized training;
-- table4 (action sets): exp2, exp3, linear-small, linear-large (MAPPO, neighbor, randomized);
-- generalisation: volume scale 0.5..1.1 and unseen turning-noise levels, for the randomized and
-  static neighbour policies against the baselines;
-- figures: learning curves, and the busiest intersection's primary-phase green against the
-  vehicle count on its critical lane over the peak hour (the paper's Figure 8).
-
-Resumable: a training cell whose `manifest.json` exists and an evaluation cell whose JSON exists
-are skipped, so an interrupted run continues where it stopped. `--backend ray` runs every cell
-still to do as a Ray task of `--workers` CPUs (a cell's evaluations after its training), as many
-at once as the cluster holds, then writes the README from the cells on disk like a local run
-(docs/cluster.md); the results are the same as on the local backend. Everything lands in `--out`,
-including `README.md` with the tables, the figures and the exact commands.
-"""
+Details: docs/internals.md, "Module notes", `trainer/experiments.py`."""
 from __future__ import annotations
 
 import argparse

@@ -1,44 +1,6 @@
 """The signal executor: the safety layer between any controller and the signal heads.
 
-One executor per intersection runs the interval sequence green -> intergreen of a fixed cyclic
-phase order, one simulated second at a time. Each phase's intergreen is its layout's
-`transition`: the configured yellow and all-red, or the steps of a user net's own program (its
-yellows, reds and short no-yellow clearance steps); in acyclic mode a change from phase p to q
-runs the layout's `transition_between(p, q)` (yellow, then red, on the movements that end, as
-long as p's own; a movement green in p and q stays green). Controllers only advise: when the
-green of the current phase ends a decision falls due, and a `GreenPlan` for it may set the green
-of the next phase. Whatever arrives or fails to arrive:
-
-- the phase order is the configured cycle (cyclic mode) or, in acyclic mode, every change of
-  phase passes through the full yellow and all-red of the movements that end; the phase an
-  intergreen leads to is fixed when it begins (a late acyclic plan may only set that phase's
-  green);
-- every green lies in [gmin, gmax] of its phase;
-- yellow and all-red (every step of the intergreen) always run their configured lengths.
-
-Local actuation (`actuation`, optional, cyclic mode only; what a field controller's own detector
-logic does under an adaptive system that sets its greens): each second `poll` is told which
-phases have a *call*, a vehicle within detector range on a lane the phase serves.
-
-- `gap_out`: a green that has run its gmin ends early when its own phase has no call and
-  another phase has one (the planned green is then a maximum; it stays the base Delta-t adjusts).
-- `presence` (with `gap_out`): the green's own phase holds it only while a vehicle is in the
-  stop-bar presence zone of a lane it serves (the last `detectors.presence_m` metres) or halts
-  within detector range on one, as a field controller's stop-bar detection and passage timing
-  do; without it, any vehicle within detector range holds the green.
-- `skip`: at a decision, the next phase is the first one after the current phase, in cycle order,
-  that has a call; a phase with a waiting vehicle is thus never skipped, and with no call anywhere
-  the cycle goes on as configured. Leaving a phase towards any but its successor runs
-  `transition_between` the two. Two-phase signals never skip.
-
-A missing, late or invalid plan means the previous green of that phase (a *miss*). Plans are
-rejected, not repaired, when they name another intersection, another decision or phase, or a
-non-finite green; a finite green outside [gmin, gmax] is clipped (counted as `clipped`).
-
-Timeline of one second t (see `sim_node.simulation`): `poll()` (a decision may fall due) ->
-detector frame -> controllers answer with `submit()` -> `tick()` returns the signal state for
-[t, t+1) -> SUMO steps.
-"""
+Details: docs/internals.md, "Module notes", `tsc_ros/executor.py`."""
 from __future__ import annotations
 
 import math

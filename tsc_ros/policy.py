@@ -1,60 +1,6 @@
 """The trained actor at inference time, and the artifact it is loaded from. numpy only.
 
-This module owns the policy artifact format and the decentralised actor's forward pass as the
-controller nodes (and offline evaluation) run it. It must never import torch: the controller
-nodes run without it. `trainer.mappo.export_actor` writes artifacts; everything else reads them.
-
-Artifact = a directory holding two files:
-
-- `actor.npz`: the actor MLP as plain float arrays, loadable with `np.load(allow_pickle=False)`.
-  Names follow the torch `Actor.state_dict()`: `layers.{i}.weight` with shape (out, in) and
-  `layers.{i}.bias` with shape (out,), for i = 0 .. len(hidden_sizes). Layer 0 takes
-  `obs_dim + n_agents` inputs (normalised observation, then the agent one-hot); the last layer
-  gives one logit per action.
-- `manifest.json`: a JSON object with exactly the keys of `MANIFEST_KEYS` (types below), and
-  optionally those of `OPTIONAL_MANIFEST_KEYS`. Unknown or missing keys are refused, so a
-  misspelt key cannot pass silently.
-
-    format_version     int                  FORMAT_VERSION
-    config_hash        str                  hash of the corridor config the policy was trained on
-    algo               str                  "mappo" | "ippo"
-    intersections      list[str]            ordered; the agent index is the position in this list
-    neighbours         dict[str, list[str]] every intersection -> its directly connected ones
-    scope              str                  "local" | "neighbor" | "global"
-    observation_layout dict[str, list[{"name": str, "size": int}]]
-                                            per intersection, the named segments of its
-                                            observation vector in order (before padding)
-    obs_dim            int                  common padded observation length (>= every layout sum)
-    normalisation      {"mean": list[list[float]], "std": list[list[float]]}
-                                            shape [n_agents][obs_dim] each; see NumpyActor
-    action_set         {"name": str, "values_s": list[float][, "masking": str]
-                        [, "actuation": list[str]][, "presence_m": float]}
-                                            action index k adjusts the next green by values_s[k] s;
-                                            masking "aliases": the actor chooses only among
-                                            actions the clip keeps distinct
-                                            (tsc_ros.actions.action_aliases); absent or "none":
-                                            among all; actuation: the signal's local actuation
-                                            the policy was trained with and must run with
-                                            (tsc_ros.executor.ACTUATIONS; absent: none);
-                                            presence_m: with actuation `presence`, the
-                                            config's detectors.presence_m it was trained with
-    hidden_sizes       list[int]            widths of the hidden layers
-    activation         str                  "tanh" (hidden layers; the output layer is linear)
-    training_command   str                  the command line that trained the policy
-    seed               int                  training seed
-    git_revision       str                  commit of the training code
-    evaluation         dict[str, Any]       evaluation metrics; may be {} at export time
-    training           dict[str, Any]       optional: trainer.train's resolved options (`options`,
-                                            every option's value as the run used it, defaults
-                                            included) and why and where it stopped (`stop`)
-
-Normalisation and padding: an intersection with fewer detector lanes than the widest one has a
-shorter observation; the caller pads it with zeros to `obs_dim` (`pad_observation`). The actor
-then normalises per agent and per feature, `(obs - mean[agent]) / std[agent]`, before the MLP
-(the torch Actor does the same with the same numbers, so exported and trained policies agree).
-A fixed scale is written as mean 0, std = scale. Padded positions must have mean 0 and std 1,
-which keeps the padding at exactly zero; the manifest check enforces it.
-"""
+Details: docs/internals.md, "Module notes", `tsc_ros/policy.py`."""
 from __future__ import annotations
 
 import json

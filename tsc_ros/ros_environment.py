@@ -1,35 +1,6 @@
 """The ROS 2 environment every tsc-ros process runs in: loopback-only DDS on an isolated domain.
 
-This module is the single place that decides which environment variables a ROS process of this
-project gets. Bringup, the test fixtures and command-line tools call it; nothing else sets these
-variables.
-
-What `ros_environment()` sets:
-
-* ``FASTRTPS_DEFAULT_PROFILES_FILE``: the shipped ``params/fastdds_localhost.xml``
-  (tsc_ros.shipped: the source tree's, or the installed distribution's). The profile limits Fast DDS to shared memory plus
-  UDPv4 on 127.0.0.1, with unicast discovery to 127.0.0.1 and no multicast.
-* ``RMW_IMPLEMENTATION=rmw_fastrtps_cpp``: the profile is a Fast DDS profile.
-* ``ROS_DOMAIN_ID`` and ``TSC_ROS_DOMAIN_ID``: the domain (see `pick_domain_id`). The second one
-  makes any child process that calls `apply_ros_environment()` itself land on its parent's domain
-  instead of deriving a new one from its own pid.
-* ``ROS_AUTOMATIC_DISCOVERY_RANGE=SYSTEM_DEFAULT``, deliberately not ``LOCALHOST``. With
-  ``LOCALHOST``, rmw_fastrtps_cpp 8.4 (Jazzy) appends its own shared-memory and UDPv4 transports to
-  the ones of the XML profile, and that UDPv4 transport has no interface allowlist: each process
-  then binds a send socket on 0.0.0.0 and one on every network interface, and sends every packet
-  twice. ``SUBNET`` (the Jazzy default) adds the discovery multicast group to the initial peers.
-  ``SYSTEM_DEFAULT`` is the only range with which rmw leaves the transports, locators and peers
-  of the profile alone, so the profile alone decides, and every UDP socket is bound to 127.0.0.1
-  (tests/test_dds_loopback.py checks exactly that).
-
-What it removes, because each would widen discovery beyond the profile: ``ROS_LOCALHOST_ONLY``
-(still honoured by Jazzy as LOCALHOST), ``ROS_STATIC_PEERS``, ``ROS_DISCOVERY_SERVER``,
-``ROS_SUPER_CLIENT``, ``FASTDDS_ENVIRONMENT_FILE``, ``FASTDDS_BUILTIN_TRANSPORTS``,
-``FASTDDS_DEFAULT_PROFILES_FILE`` (the Fast DDS 3 name of the profile variable) and
-``RMW_FASTRTPS_USE_QOS_FROM_XML`` (QoS are set in code, see msgs_py.ros_codec).
-
-Importing this module changes nothing; only `apply_ros_environment()` touches ``os.environ``.
-"""
+Details: docs/internals.md, "Module notes", `tsc_ros/ros_environment.py`."""
 from __future__ import annotations
 
 import os
