@@ -3,6 +3,7 @@ virtualenv that holds only the controller's runtime dependencies (rclpy, common 
 numpy), runs a controller from a bundle per intersection; a lockstep run against a real sim node
 gives exactly the offline metrics of the same controller, scenario and seed."""
 import json
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -25,8 +26,12 @@ def roadside_python(tmp_path_factory) -> Path:
     """The Python of a fresh virtualenv with the project's wheel (no dependencies of its own
     pulled in) and the controller's runtime dependencies at the pinned versions."""
     folder = tmp_path_factory.mktemp("roadside")
+    # built from a copy: setuptools leaves build/ and *.egg-info in the tree it builds
+    source = folder / "source"
+    shutil.copytree(REPOSITORY_ROOT, source, ignore=shutil.ignore_patterns(
+        ".venv", ".git", "build", "*.egg-info", "__pycache__", "runs", "demo-output"))
     subprocess.run([sys.executable, "-m", "pip", "wheel", "--quiet", "--no-deps", "--no-build-isolation",
-                    "--wheel-dir", str(folder / "wheels"), str(REPOSITORY_ROOT)],
+                    "--wheel-dir", str(folder / "wheels"), str(source)],
                    check=True, capture_output=True, timeout=INSTALL_TIMEOUT_S)
     [wheel] = (folder / "wheels").glob("tsc_ros-*.whl")
     subprocess.run([sys.executable, "-m", "venv", str(folder / "venv")], check=True, timeout=INSTALL_TIMEOUT_S)
