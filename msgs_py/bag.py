@@ -1,29 +1,6 @@
 """Runs as MCAP bags, laid out as rosbag2's MCAP storage plugin (Jazzy's default) writes them.
 
-A bag written here opens in ``ros2 bag info``/``ros2 bag play``, Foxglove and PlotJuggler:
-
-* the file header's profile is ``ros2``;
-* one schema per message type, named ``pkg/msg/Type``, encoding ``ros2msg``, whose text is the
-  type's ``.msg`` file followed by every type it depends on, each introduced by a line of 80
-  ``=`` and a line ``MSG: pkg/Type`` (dependencies in sorted order, depth first, each once: the
-  rule of rosbag2_storage_mcap's message definition cache);
-* one channel per topic, message encoding ``cdr``, with the channel metadata rosbag2 reads:
-  ``offered_qos_profiles`` (the YAML list of the publishers' QoS, policies as words, durations
-  as ``sec``/``nsec``) and ``topic_type_hash`` (``RIHS01_...``);
-* messages are the serialized CDR bytes that travel on the wire (msgs_py.ros_codec writes them;
-  this module never encodes content), ``log_time`` = ``publish_time`` in nanoseconds,
-  ``sequence`` 0; chunked, zstd-compressed, with message indexes and the statistics record
-  (``ros2 bag info`` takes the message counts from it);
-* a metadata record ``rosbag2`` with ``ROS_DISTRO``.
-
-Times: the tsc-ros recorders log every message at the simulated time it is about (its header
-stamp; /diagnostics at the latest /clock), so a bag of a ROS run and one of an offline run line up
-second by second.
-
-`BagWriter` writes, `Bag` reads back (topics, types, QoS, counts, messages); `BagError` is bad
-input (missing file, not an MCAP file, not a ROS 2 bag, unknown topic), with the file named.
-`python -m msgs_py.bag run.mcap` prints what ``ros2 bag info`` prints of it.
-"""
+Details: docs/internals.md, "Module notes", `msgs_py/bag.py`."""
 from __future__ import annotations
 
 import functools

@@ -1,25 +1,6 @@
 """The CDR wire bytes of diagnostic_msgs/msg/DiagnosticArray, without rclpy message objects.
 
-Why: rclpy turns every KeyValue into a Python object and back (encode, serialize, deserialize
-and decode of one 10-lane detector frame cost about 1.5 ms), and the sim node publishes one frame
-per intersection per simulated second while a lockstep run steps hundreds of seconds per wall
-second. This module writes the bytes rmw_fastrtps_cpp puts on the wire for a DiagnosticArray and
-reads them back into light views, at a fraction of that cost. It knows the ROS type only, not
-what the keys mean: msgs_py.ros_codec owns the content (`serialize_detector_frame`,
-`deserialize_detector_frame` there use this module).
-
-Format (XCDR1, little endian, what `rclpy.serialization.serialize_message` produces): a 4-byte
-encapsulation header 00 01 00 00; then header.stamp (int32 sec, uint32 nanosec), header.frame_id,
-a uint32 count of statuses and, per status, level (one octet), name, message, hardware_id and a
-uint32 count of KeyValues (key, value). A string is a uint32 length including its NUL terminator,
-the UTF-8 bytes and the NUL. Lengths and counts are aligned to 4 bytes from the end of the
-encapsulation header. Padding is written as zeros (Fast CDR leaves whatever was in its buffer,
-so compare messages by their deserialized content, never byte for byte).
-
-`read_diagnostic_array` returns views whose attributes are those of the ROS message
-(`header.stamp.sec`, `header.frame_id`, `status[i].values[j].key` ...), which is all the
-codec's decoders read. tests/test_ros_cdr.py checks both directions against rclpy.
-"""
+Details: docs/internals.md, "Module notes", `msgs_py/ros_cdr.py`."""
 from __future__ import annotations
 
 import itertools

@@ -1,28 +1,6 @@
 """The signal's safety invariants, checked on what was executed.
 
-Input is the executed signal sequence of each intersection as interval segments (phase index,
-interval, state string, start and end second), either from the state log the simulation writes
-(`SimulationOptions.state_log`, one line per change) or built in memory by tests. Checked:
-
-- every segment's state string is the configured one for its phase and interval;
-- the order: green(p) -> each step of the intergreen from p to q (`IntersectionLayout.intergreen`,
-  the executor's own rule: p's `transition` towards p + 1 in cyclic mode, yellow, all-red or a
-  net's own clearance steps; else `transition_between(p, q)`) -> green(q), where q = p + 1 (mod
-  the number of phases) in cyclic mode and any other phase in acyclic mode (MaxPressure) and
-  with local actuation's skip (`skipping`);
-- outside a program's own cyclic transition, a movement green in both p and q keeps its green
-  between them (no green -> yellow -> green);
-- every complete green lasts within [gmin, gmax] of its phase;
-- every complete intergreen step lasts exactly its configured length (never shortened).
-
-Segments cut by the start or the end of the run are checked for order and state only.
-
-    python -m sim_node.invariants STATE_LOG [--config CONFIG] [--acyclic ID,...] [--skipping ID,...]
-
-The state log's header names the run's config and the signals that ran acyclic or skipped
-(`sim_node.simulation.state_log_header`); the options override it (a log without a header:
-corridor.yaml, cyclic).
-"""
+Details: docs/internals.md, "Module notes", `sim_node/invariants.py`."""
 from __future__ import annotations
 
 import argparse

@@ -1,27 +1,6 @@
 """Ray as the distributed engine of training and experiments (the optional `cluster` extra).
 
-    python -m trainer.train ... --backend ray [--ray-address auto|HOST:PORT]
-    python -m trainer.experiments ... --backend ray [--ray-address auto|HOST:PORT]
-
-`ray_session(address)` is the Ray a run uses: with an address it joins that cluster (`auto`:
-the one `ray start` made on this machine; HOST:PORT: the head's GCS) and leaves it running at
-the end; without one it starts a local Ray with this machine's cores for the run and stops it
-when the run ends. A local Ray stays on this machine: every Ray process binds and talks to
-127.0.0.1 only, without the dashboard, usage statistics or the cloud probe with which Ray's
-dashboard process looks for a cloud provider (its HTTP requests go to a closed loopback port).
-The same applies when joining a cluster at a loopback address.
-
-`RayRollouts` are trainer.train's rollout workers as Ray actors: one SUMO each (libsumo runs
-one simulation per process), the same `map` as the local pool, results in task order. An
-actor whose process dies is restarted (its constructor builds the worker again) and the
-episode it was running is submitted again; a rollout depends only on its task (episode seed
-and weights), so the rerun returns what the first attempt would have. `run_tasks` runs
-functions as Ray tasks (trainer.experiments' cells).
-
-On a cluster every host needs the project and its Python environment at the same path, and
-the experiment set's run directory on a filesystem every host mounts at the same path (a cell
-writes or reads policies there); each host builds its own network cache: docs/cluster.md.
-"""
+Details: docs/internals.md, "Module notes", `trainer/cluster.py`."""
 from __future__ import annotations
 
 import contextlib

@@ -1,27 +1,6 @@
 """What a controller does with its greens, and what the training reward says about it.
 
-    python -m trainer.diagnose corridor.yaml --controller rl|fixed|rule:zero|rule:min|rule:max|rule:queue \
-        [--policy DIR] [--scenario peak] [--seed 0] [--duration 3600] [--floor S] [--floor-at ID=S ...]
-
-One episode (offline, like trainer.evaluate) that prints the trip metrics, the mean green each
-phase ran per intersection, the histogram of the Delta-t the controller chose, and the sums over
-the episode and all intersections of the per-second reward terms of `tsc_ros.observation.reward`
-(vehicles in range, halting, speed ratio, stop-line departures) and of the configured reward,
-also per 600-s window (when in the hour a policy gains or loses).
-
-This module owns these diagnostics; it runs the reference Delta-t rules (`tsc_ros.baselines.DeltaRule`,
-with the other reference controllers) to check that the training reward ranks policies as ATT does: `rule:zero` (keep every green), `rule:min` /
-`rule:max` (always the largest cut / extension, -8 s / +8 s in exp2, i.e. drift to the minimum /
-maximum greens), `rule:queue` (green = 4 s + 2 s per vehicle on the longest lane the next phase
-serves, reached with the action-set step nearest to it) and `rule:queue-floor`: the first phase
-(the arterial's main one in the shipped corridor) gets 4 s + 2 s per vehicle, and at least
-`floor_s` = 25 s while no other phase has more than `floor_queue` = 3 vehicles on its longest
-lane; every other phase gets 2 s per vehicle (its minimum without a queue). At low volume the
-arterial keeps long greens and the minor phases stay short; under load it behaves like
-`rule:queue`. `--floor S` sets `floor_s` of every intersection and `--floor-at ID=S` of one
-(rule:queue-floor only). The rules are diagnostics and, for `trainer.train --bc-episodes`, teachers to
-warm-start the actor; they are not controllers the project ships.
-"""
+Details: docs/internals.md, "Module notes", `trainer/diagnose.py`."""
 from __future__ import annotations
 
 import argparse

@@ -1,26 +1,6 @@
 """Watch one topic of a running tsc-ros system, printed the way ``ros2 topic echo`` prints it.
 
-    python -m tsc_ros.echo /int3/green_plan [--once] [--timeout S] [--domain N] [--type T]
-
-Each message is printed as YAML (``header:``, ``stamp:`` with ``sec``/``nanosec``, ``frame_id``,
-``status:`` with ``level``, ``name``, ``message``, ``hardware_id``, ``values:`` as
-``- key: ... value: ...``), followed by a line ``---``. Needs no ROS install beyond the Python
-wheels and never starts a ROS daemon.
-
-Which system it watches: the domain comes from ``--domain``, else from ``TSC_ROS_DOMAIN_ID``, else
-from ``ROS_DOMAIN_ID`` of the caller (bringup prints the domain it picked); the transport is
-always the loopback-only profile of tsc_ros.ros_environment, so it hears only processes of this host.
-
-The message type comes from ``--type pkg/msg/Type``, else from the topic name (``/clock`` is
-rosgraph_msgs/msg/Clock; ``/<intersection>/detectors``, ``/<intersection>/green_plan`` and
-``/network/metrics`` are diagnostic_msgs/msg/DiagnosticArray), else from the ROS graph once a
-publisher of the topic has been discovered. The subscription is best effort, which matches
-publishers of either reliability, so a watcher never hides data behind a QoS mismatch.
-
-Exit status: 0 once something was printed, or on Ctrl-C without --once or --timeout; 1 when
---once or --timeout was given and nothing arrived in time (or the type could not be found);
-2 for a usage error.
-"""
+Details: docs/internals.md, "Module notes", `tsc_ros/echo.py`."""
 from __future__ import annotations
 
 import argparse

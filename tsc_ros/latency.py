@@ -1,26 +1,6 @@
 """Where a decision's latency goes: per-decision timing logs of the sim node and the controllers.
 
-A decision's latency, as the sim node's report gives it, runs from publishing the frame with the
-decision due to taking the first plan naming it. With the `timing_log` parameter set, each node
-writes one line per decision it handles, so the latency splits into three stages:
-
-    sim node    (timing_log of sim_node.node):         intersection decision_id sent_s taken_s
-    controller  (timing_log of tsc_ros.controller):    intersection decision_id received_s published_s
-
-- deliver: `sent_s` -> `received_s`, from the sim node's publish to the controller's callback
-  for that frame (DDS, the controller process waking up, its executor);
-- answer: `received_s` -> `published_s`, the controller's own work (decoding, for rl waiting for
-  the neighbours' frames of that second, the plan, encoding it), up to its publish call;
-- take: `published_s` -> `taken_s`, from that call (DDS, the sim node busy simulating) until the
-  sim node's executor runs the plan's callback (lockstep takes plans between two simulated
-  seconds). The sim node records `sent_s` just before publishing the frame, so no stage is
-  negative.
-
-Times are seconds of `time.monotonic` (CLOCK_MONOTONIC on Linux), which both nodes read and
-every process of one machine shares; the split needs both logs from one machine. `bringup --timing-log DIR` sets
-both (DIR/sim_node.txt, DIR/controller_<id>.txt); bench/ros_speed.py prints the stages. Imports neither
-ROS nor SUMO.
-"""
+Details: docs/internals.md, "Module notes", `tsc_ros/latency.py`."""
 from __future__ import annotations
 
 from pathlib import Path
