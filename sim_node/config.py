@@ -462,7 +462,10 @@ def _read_maxpressure(s: _Section) -> MaxPressureSpec:
 
     out = MaxPressureSpec(queue=s.get("queue", queue, "vehicles"),
                           extension_s=s.get("extension_s", s.number(1, 60, integer=True), 5),
-                          max_wait_s=s.get("max_wait_s", s.number(10, 3600, integer=True), 120))
+                          max_wait_s=s.get("max_wait_s", s.number(10, 3600, integer=True), 120),
+                          exit_full_share=s.get("exit_full_share", s.number(0, 1), 0.9),
+                          jam_spacing_m=s.get("jam_spacing_m", s.number(3, 30), 7.5),
+                          green_per_lost_s=s.get("green_per_lost_s", s.number(0, 10), 0.0))
     s.done()
     return out
 

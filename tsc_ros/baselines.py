@@ -38,6 +38,7 @@ trainer.diagnose.
 from __future__ import annotations
 
 from collections.abc import Sequence
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -59,6 +60,13 @@ class MaxPressureSpec:
     queue: str = "vehicles"      # a lane's queue: vehicles within detector range, or only the halting ones
     extension_s: int = 5         # keeping the phase extends its green by this much
     max_wait_s: int = 120        # a phase with a halting vehicle red this long is served next
+    # an outgoing lane holding this share of what its detected stretch stores at jam spacing is
+    # full: the links into it get no pressure (their vehicles cannot leave); 0: never full
+    exit_full_share: float = 0.9
+    jam_spacing_m: float = 7.5   # length + gap of a queued car: metres of lane per stored vehicle
+    # a change gives the new phase at least this many times the change's lost time (its yellow
+    # and all-red) of green, at least its minimum green; 0: the minimum green alone
+    green_per_lost_s: float = 0.0
 
 
 RULES = ("zero", "min", "max", "queue", "queue-floor")
@@ -143,10 +151,18 @@ class MaxPressureController:
     acyclic = name in ACYCLIC_CONTROLLERS
     reads_neighbours = name in NEIGHBOUR_READERS     # its own frame alone
 
-    def __init__(self, layout: IntersectionLayout, spec: MaxPressureSpec = MaxPressureSpec()):
-        """`spec`: the config's `maxpressure` settings (checked when the config is read)."""
+    def __init__(self, layout: IntersectionLayout, spec: MaxPressureSpec = MaxPressureSpec(),
+                 detector_range_m: float = 50.0):
+        """`spec`: the config's `maxpressure` settings (checked when the config is read);
+        `detector_range_m`: how far from the junction the outgoing lanes' detectors reach (the
+        config's `detectors.range_m`, whose default is 50 m)."""
         self.layout, self.extension_s, self.max_wait_s = layout, int(spec.extension_s), float(spec.max_wait_s)
-        self.queue = spec.queue
+        self.queue, self.green_per_lost_s = spec.queue, float(spec.green_per_lost_s)
+        # vehicles at which each outgoing lane counts as full: its detected stretch (the lane's
+        # first detector_range_m metres, all of it when shorter) at jam spacing
+        self._exit_full = [math.inf if spec.exit_full_share <= 0 else
+                           spec.exit_full_share * min(detector_range_m, layout.lane_lengths_m.get(lane, detector_range_m))
+                           / spec.jam_spacing_m for lane in layout.out_lanes]
         in_pos = {lane: k for k, lane in enumerate(layout.in_lanes)}
         out_pos = {lane: k for k, lane in enumerate(layout.out_lanes)}
         fan_out: dict[str, int] = {}
@@ -162,9 +178,11 @@ class MaxPressureController:
 
     def pressures(self, frame: DetectorFrame) -> list[float]:
         """Per phase: sum over its served links of (queue on the incoming lane - vehicles on the
-        outgoing lane) / links fed by the incoming lane."""
-        c, o = (frame.counts if self.queue == "vehicles" else frame.halting), frame.out_counts
-        return [float(sum((c[i] - o[j]) * share for i, j, share in links)) for links in self._links]
+        outgoing lane) / links fed by the incoming lane, a link into a full outgoing lane
+        counting 0: green on it moves nobody (its vehicles would only block the junction), so
+        it must not win a phase its green (spillback)."""
+        c, o, full = (frame.counts if self.queue == "vehicles" else frame.halting), frame.out_counts, self._exit_full
+        return [float(sum((c[i] - o[j]) * share for i, j, share in links if o[j] < full[j])) for links in self._links]
 
     def starved(self, frame: DetectorFrame) -> list[int]:
         """Phases other than the current one with a halting vehicle, red for max_wait_s or more,
@@ -186,7 +204,9 @@ class MaxPressureController:
         if best == current:
             green = float(self.extension_s)
         else:
-            green = float(self.layout.phases[best].min_green_s)
+            # each change costs its intergreen of lost time: a green long enough to repay it
+            lost_s = sum(step.duration_s for step in self.layout.intergreen(current, best, own_program=False))
+            green = float(max(self.layout.phases[best].min_green_s, self.green_per_lost_s * lost_s))
         return GreenPlan(frame.intersection, frame.stamp_s, frame.decision_id, best, green, 0.0, self.name)
 
 

@@ -109,7 +109,8 @@ def _make(bundle: Bundle, kind: str, policy_dir: str | Path | None):
                               "(export it with --policy DIR, or give the node's policy parameter)")
         policy = load_policy_for(bundle, directory)
         require_actuation(policy, bundle.actuation)
-    return lambda layout: make_controller(kind, layout, bundle.plan, policy, bundle.maxpressure, bundle.periods)
+    return lambda layout: make_controller(kind, layout, bundle.plan, policy, bundle.maxpressure, bundle.periods,
+                                          bundle.detector_range_m)
 
 
 # --------------------------------------------------------------------------------------------

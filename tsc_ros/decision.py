@@ -32,17 +32,18 @@ class Controller(Protocol):
 
 def make_controller(kind: str, layout: IntersectionLayout, plan: FixedTimePlan, policy=None,
                     maxpressure: MaxPressureSpec | None = None,
-                    periods: Sequence[PlanPeriod] = ()) -> Controller:
+                    periods: Sequence[PlanPeriod] = (), detector_range_m: float = 50.0) -> Controller:
     """The controller of kind `kind` (one of NODE_CONTROLLERS) for `layout`; `policy` is the
     loaded policy for rl (tsc_ros.rl_decision.load_policy_for), `maxpressure` the config's
     settings of MaxPressure (default: MaxPressureSpec()), `periods` the time-of-day plans fixed
-    time runs (sim_node.fixed_time.time_of_day_plans; empty: `plan` throughout)."""
+    time runs (sim_node.fixed_time.time_of_day_plans; empty: `plan` throughout),
+    `detector_range_m` the detectors' range (MaxPressure: when an outgoing lane is full)."""
     check_controller(kind, "controller", NODE_CONTROLLERS)
     if kind == "fixed":
         return FixedTimeController(layout, plan.starts[layout.id],
                                    [(p.begin_s, p.plan.starts[layout.id]) for p in periods])
     if kind == "maxpressure":
-        return MaxPressureController(layout, maxpressure or MaxPressureSpec())
+        return MaxPressureController(layout, maxpressure or MaxPressureSpec(), detector_range_m)
     from .rl_decision import RLController   # numpy only; no torch
     return RLController(layout, policy)
 
