@@ -465,7 +465,7 @@ def _read_maxpressure(s: _Section) -> MaxPressureSpec:
                           max_wait_s=s.get("max_wait_s", s.number(10, 3600, integer=True), 120),
                           exit_full_share=s.get("exit_full_share", s.number(0, 1), 0.9),
                           jam_spacing_m=s.get("jam_spacing_m", s.number(3, 30), 7.5),
-                          green_per_lost_s=s.get("green_per_lost_s", s.number(0, 10), 0.0))
+                          discharge_headway_s=s.get("discharge_headway_s", s.number(0, 10), 2.0))
     s.done()
     return out
 

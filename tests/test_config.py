@@ -62,6 +62,9 @@ def test_presence_zone_defaults_within_the_detector_range_and_stays_out_of_the_c
     (lambda r: r["demand"].update(profile_vph=[1, 2, 3]), "demand.profile_vph", "[1, 2, 3]"),
     (lambda r: r["network"].update(kind="sumo", net_file="missing.net.xml"), "network.net_file", "missing.net.xml"),
     (lambda r: r["intersections"][0].update(neighbours=["int9"]), "int1.neighbours", "int9"),
+    (lambda r: r.update(maxpressure={"exit_full_share": 1.5}), "maxpressure.exit_full_share", "1.5"),
+    (lambda r: r.update(maxpressure={"jam_spacing_m": 0}), "maxpressure.jam_spacing_m", "0"),
+    (lambda r: r.update(maxpressure={"discharge_headway_s": "2s"}), "maxpressure.discharge_headway_s", "2s"),
 ])
 def test_bad_value_names_file_key_and_value(tmp_path, mutate, key, value):
     path = write(tmp_path, mutate)

@@ -64,9 +64,9 @@ class MaxPressureSpec:
     # full: the links into it get no pressure (their vehicles cannot leave); 0: never full
     exit_full_share: float = 0.9
     jam_spacing_m: float = 7.5   # length + gap of a queued car: metres of lane per stored vehicle
-    # a change gives the new phase at least this many times the change's lost time (its yellow
-    # and all-red) of green, at least its minimum green; 0: the minimum green alone
-    green_per_lost_s: float = 0.0
+    # a change gives the new phase the green its queue needs, this many seconds per vehicle of
+    # its longest queue (2 s: 1800 veh/h per lane), at least its minimum green; 0: the minimum green
+    discharge_headway_s: float = 2.0
 
 
 RULES = ("zero", "min", "max", "queue", "queue-floor")
@@ -157,7 +157,7 @@ class MaxPressureController:
         `detector_range_m`: how far from the junction the outgoing lanes' detectors reach (the
         config's `detectors.range_m`, whose default is 50 m)."""
         self.layout, self.extension_s, self.max_wait_s = layout, int(spec.extension_s), float(spec.max_wait_s)
-        self.queue, self.green_per_lost_s = spec.queue, float(spec.green_per_lost_s)
+        self.queue, self.headway_s = spec.queue, float(spec.discharge_headway_s)
         # vehicles at which each outgoing lane counts as full: its detected stretch (the lane's
         # first detector_range_m metres, all of it when shorter) at jam spacing
         self._exit_full = [math.inf if spec.exit_full_share <= 0 else
@@ -204,9 +204,12 @@ class MaxPressureController:
         if best == current:
             green = float(self.extension_s)
         else:
-            # each change costs its intergreen of lost time: a green long enough to repay it
-            lost_s = sum(step.duration_s for step in self.layout.intergreen(current, best, own_program=False))
-            green = float(max(self.layout.phases[best].min_green_s, self.green_per_lost_s * lost_s))
+            # a change costs its yellow and all-red: the new green discharges the queue it was
+            # changed for (the executor caps it at gmax), not a minimum green's share of it
+            # after which the served phase, its lanes refilling, loses the next decision again
+            queue = frame.counts if self.queue == "vehicles" else frame.halting
+            need_s = self.headway_s * max((queue[i] for i in self._served_lanes[best]), default=0)
+            green = float(max(self.layout.phases[best].min_green_s, need_s))
         return GreenPlan(frame.intersection, frame.stamp_s, frame.decision_id, best, green, 0.0, self.name)
 
 
