@@ -24,7 +24,18 @@ halting vehicles makes the running phase's pressure collapse as soon as its queu
 so MaxPressure flip-flops at minimum greens; counting every vehicle in range keeps a phase while
 its platoon arrives (docs/byo.md has the measurements on four networks).
 Keeping the phase extends its green by `extension_s`; changing it runs yellow and all-red and
-gives the new phase its minimum green, after which it decides again (acyclic mode).
+gives the new phase the green its longest queue needs, `discharge_headway_s` (2 s) a vehicle, at
+least its minimum green (the executor caps it at the maximum), after which it decides again
+(acyclic mode). A change costs its yellow and all-red: with only the minimum green, a phase that
+loses the next decision as soon as its lanes refill (a left-turn phase of two lanes against
+through phases of four, every lane's count capped by its detector's reach) is served a minimum
+green's few vehicles per change, its queue grows past the detectors, and on the corridor the
+arterial left at int3 spilled back over the whole link, its vehicles waiting to change lanes
+blocked the through lanes, and the arterial gridlocked (day scenario, 09:30).
+
+Spillback: a link whose outgoing lane is full (`exit_full_share` of the vehicles the lane's
+detected stretch, its first `detectors.range_m` metres, stores at `jam_spacing_m`) gets no
+pressure: its vehicles cannot leave, and green on it would only fill the junction.
 
 No starvation: a phase with a halting vehicle on one of its lanes whose green ended `max_wait_s`
 (default 120 s) or longer ago is served next, whatever the pressures (the longest-waiting such
