@@ -104,7 +104,11 @@ def episode_controllers(episode: Episode) -> dict[str, Controller]:
 def episode_metrics(sim: Simulation, episode: Episode) -> dict:
     """Close `sim` and return its trip metrics, control counters and seed as one dict (the
     per-seed record of the JSON output)."""
+    jammed = {} if sim.closed else sim.standstills()
     metrics = sim.close().as_dict()
+    if jammed:      # only a run that ends jammed says so: the records of the others are unchanged
+        metrics["standstill"] = sum(jammed.values())
+        metrics["standstill_at"] = jammed
     executors = sim.executors.values()
     metrics["decisions"] = sum(e.decisions for e in executors)
     metrics["missed_decisions"] = 0 if episode.actuated else sum(e.misses for e in executors)

@@ -44,6 +44,7 @@ _EDGE_VARS = (libsumo.constants.LAST_STEP_VEHICLE_NUMBER,
               libsumo.constants.LAST_STEP_VEHICLE_HALTING_NUMBER,
               libsumo.constants.VAR_PENDING_VEHICLES)
 _ACTIVE: list["Simulation"] = []
+STANDSTILL_S = 300.0      # standing this long at the end of a run: jammed (Simulation.standstills)
 _STEP_WALL_S = [0.0]      # wall s inside SUMO's step, every Simulation of this process together
 
 
@@ -317,6 +318,33 @@ class Simulation:
                           for i, e in self.executors.items()} if self.options.actuated else {}
         if not self.options.actuated:
             self._poll()
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    def standstills(self, min_s: float = STANDSTILL_S) -> dict[str, int]:
+        """Vehicles that have stood still (below 0.1 m/s, a planned stop not counted) for `min_s`
+        or longer at this second, by the junction they stand before (or in), marked
+        ` (unsignalised)` when no signal controls their way through it: with teleporting off a
+        jam that does not dissolve stays, and its junction says where it locked (a queue left by
+        a gap-out across an unsignalised junction's box, a junction blocked by both its
+        streams). Nonzero only for jams: a red does not hold a vehicle `min_s`."""
+        out: dict[str, int] = {}
+        for vehicle in libsumo.vehicle.getIDList():
+            if libsumo.vehicle.getWaitingTime(vehicle) < min_s:
+                continue
+            lane = libsumo.vehicle.getLaneID(vehicle)
+            if lane.startswith(":"):          # on a junction's internal lane ":<junction>_<k>_<m>"
+                junction, ahead_m = lane[1:].rsplit("_", 2)[0], 0.0
+            else:
+                junction = libsumo.edge.getToJunction(libsumo.lane.getEdgeID(lane))
+                ahead_m = libsumo.lane.getLength(lane) - libsumo.vehicle.getLanePosition(vehicle)
+            signals = libsumo.vehicle.getNextTLS(vehicle)
+            if not (signals and signals[0][2] <= ahead_m + 1.0):
+                junction += " (unsignalised)"
+            out[junction] = out.get(junction, 0) + 1
+        return dict(sorted(out.items(), key=lambda jn: (-jn[1], jn[0])))
 
     def close(self) -> TripMetrics:
         """End the run and return its metrics (idempotent)."""

@@ -34,7 +34,7 @@ from sim_node.metrics import format_hours, format_table, summarize
 from sim_node.network import load_network
 from sim_node.parameters import SIM_PARAMETERS
 from tsc_ros.parameters import param
-from sim_node.simulation import Simulation
+from sim_node.simulation import STANDSTILL_S, Simulation
 from tsc_ros.plans import CONTROLLERS, run_actuation
 from sim_node.episode import episode_controllers
 from sim_node.closed_loop import run_closed_loop
@@ -172,6 +172,12 @@ def main(argv: list[str] | None = None) -> int:
     except (ConfigError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    for record in per_seed:
+        if record.get("standstill"):
+            where = ", ".join(f"{n} before {j}" for j, n in list(record["standstill_at"].items())[:3])
+            print(f"note: seed {record['seed']}: {record['standstill']} vehicles had stood still for "
+                  f"{STANDSTILL_S:.0f} s or more at the end ({where}): a jam that does not dissolve "
+                  f"with teleporting off", file=sys.stderr)
     print(format_table([result]))
     if len(result.get("per_hour", ())) > 1:
         print()
