@@ -91,6 +91,8 @@ def test_a_change_gives_the_new_phase_the_green_its_queue_needs(junction):
     assert (plan.phase_index, plan.green_s) == (1, 28.0)          # 14 queued at 2 s each
     short = mp.plan(frame(layout, 0, {"s1_101_0": 3}))
     assert (short.phase_index, short.green_s) == (1, float(layout.phases[1].min_green_s))   # 6 s < gmin
+    long = mp.plan(frame(layout, 0, {"s1_101_0": 40}))
+    assert long.green_s == float(layout.phases[1].max_green_s) < 80.0    # asks no more than gmax
     kept = mp.plan(frame(layout, 1, SOUTH))
     assert (kept.phase_index, kept.green_s) == (1, 5.0)           # keeping it: one extension
     gmin = MaxPressureController(layout, MaxPressureSpec(discharge_headway_s=0), range_m)

@@ -25,7 +25,7 @@ so MaxPressure flip-flops at minimum greens; counting every vehicle in range kee
 its platoon arrives (docs/byo.md has the measurements on four networks).
 Keeping the phase extends its green by `extension_s`; changing it runs yellow and all-red and
 gives the new phase the green its longest queue needs, `discharge_headway_s` (2 s) a vehicle, at
-least its minimum green (the executor caps it at the maximum), after which it decides again
+least its minimum green and at most its maximum, after which it decides again
 (acyclic mode). A change costs its yellow and all-red: with only the minimum green, a phase that
 loses the next decision as soon as its lanes refill (a left-turn phase of two lanes against
 through phases of four, every lane's count capped by its detector's reach) is served a minimum
@@ -216,11 +216,12 @@ class MaxPressureController:
             green = float(self.extension_s)
         else:
             # a change costs its yellow and all-red: the new green discharges the queue it was
-            # changed for (the executor caps it at gmax), not a minimum green's share of it
-            # after which the served phase, its lanes refilling, loses the next decision again
+            # changed for, not a minimum green's share of it after which the served phase, its
+            # lanes refilling, loses the next decision again
             queue = frame.counts if self.queue == "vehicles" else frame.halting
             need_s = self.headway_s * max((queue[i] for i in self._served_lanes[best]), default=0)
-            green = float(max(self.layout.phases[best].min_green_s, need_s))
+            phase = self.layout.phases[best]
+            green = float(min(max(phase.min_green_s, need_s), phase.max_green_s))
         return GreenPlan(frame.intersection, frame.stamp_s, frame.decision_id, best, green, 0.0, self.name)
 
 
