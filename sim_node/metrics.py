@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import math
 import xml.etree.ElementTree as ET
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from .config import clock_text
@@ -33,6 +33,9 @@ class TripMetrics:
     gridlock_s: float | None = None      # when the first vehicle found standing began to stand
     gridlock_lane: str | None = None     # where it stood
     stuck_at_end: int = 0                # vehicles standing that long at the end (0: it cleared)
+    # those vehicles by the junction they stand before, ` (unsignalised)` where no signal
+    # controls their way through it: where the jam locked
+    stuck_at: dict[str, int] = field(default_factory=dict)
 
     def as_dict(self) -> dict:
         out = asdict(self)
@@ -133,12 +136,17 @@ def summarize(controller: str, scenario: str, per_seed: list[dict]) -> dict:
     return out
 
 
+def _where(stuck_at: dict[str, int]) -> str:
+    """` (n before junction, ...)`: the three junctions most vehicles stand before."""
+    return " (" + ", ".join(f"{n} before {j}" for j, n in list(stuck_at.items())[:3]) + ")" if stuck_at else ""
+
+
 def gridlock_lines(report: dict) -> list[str]:
     """One line per gridlocked seed of a `summarize` report: seed, the second and the lane."""
     return [f"GRIDLOCK {report['controller']} {report['scenario']} seed {r['seed']}: a vehicle stood still from "
             f"t = {r['gridlock_s']:.0f} s on lane {r['gridlock_lane']}; "
-            + (f"{r['stuck_at_end']} vehicles still standing at the end" if r.get("stuck_at_end")
-               else "cleared by the end")
+            + (f"{r['stuck_at_end']} vehicles still standing at the end" + _where(r.get("stuck_at", {}))
+               if r.get("stuck_at_end") else "cleared by the end")
             for r in report.get("per_seed", ()) if r.get("gridlock")]
 
 

@@ -80,8 +80,8 @@ class GridlockWatch:
     Cheap: a waiting time grows by at most one second per second, so when the longest waiting
     time is W no vehicle can reach `after_s` before `after_s - W` more seconds; the vehicles are
     read only then, about (duration / after_s) times a run when traffic flows, and no more
-    once the first standstill is found (the run is marked; `standing()` at its end says whether
-    it cleared)."""
+    once the first standstill is found (the run is marked; `Simulation.standstills` at its end
+    says whether it cleared, and where it did not)."""
 
     def __init__(self, after_s: float):
         self.after_s = float(after_s)
@@ -100,10 +100,6 @@ class GridlockWatch:
             self.lane = libsumo.vehicle.getLaneID(ids[waits.index(longest)])
         else:
             self.next_check_s = now_s + max(1.0, self.after_s - longest)
-
-    def standing(self) -> int:
-        """Vehicles standing still for `after_s` or longer now (one read of every vehicle)."""
-        return sum(w >= self.after_s for w in map(_VEHICLE_WAITING, _VEHICLE_IDS()))
 
 
 def _stretch(layout, lane: str, range_m: float) -> tuple[tuple[str, float, float], ...]:
@@ -361,17 +357,45 @@ class Simulation:
         if not self.options.actuated:
             self._poll()
 
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    def standstills(self, min_s: float) -> dict[str, int]:
+        """Vehicles that have stood still (below 0.1 m/s, a planned stop not counted) for `min_s`
+        or longer at this second, by the junction they stand before (or in), marked
+        ` (unsignalised)` when no signal controls their way through it: with teleporting off a
+        jam that does not dissolve stays, and its junction says where it locked (a queue left by
+        a gap-out across an unsignalised junction's box, a junction blocked by both its
+        streams). Nonzero only for jams: a red does not hold a vehicle `min_s`."""
+        out: dict[str, int] = {}
+        for vehicle in libsumo.vehicle.getIDList():
+            if libsumo.vehicle.getWaitingTime(vehicle) < min_s:
+                continue
+            lane = libsumo.vehicle.getLaneID(vehicle)
+            if lane.startswith(":"):          # on a junction's internal lane ":<junction>_<k>_<m>"
+                junction, ahead_m = lane[1:].rsplit("_", 2)[0], 0.0
+            else:
+                junction = libsumo.edge.getToJunction(libsumo.lane.getEdgeID(lane))
+                ahead_m = libsumo.lane.getLength(lane) - libsumo.vehicle.getLanePosition(vehicle)
+            signals = libsumo.vehicle.getNextTLS(vehicle)
+            if not (signals and signals[0][2] <= ahead_m + 1.0):
+                junction += " (unsignalised)"
+            out[junction] = out.get(junction, 0) + 1
+        return dict(sorted(out.items(), key=lambda jn: (-jn[1], jn[0])))
+
     def close(self) -> TripMetrics:
         """End the run and return its metrics (idempotent)."""
         if not self._closed:
-            # whether the gridlock cleared: read before SUMO closes, once (only if there was one)
-            standing = self.gridlock.standing() if self.gridlock.since_s is not None else 0
+            # whether the gridlock cleared, and where not: read before SUMO closes, once (only if
+            # there was one: no vehicle can stand that long at the end of a run without it)
+            standing = self.standstills(self.gridlock.after_s) if self.gridlock.since_s is not None else {}
             self._release(libsumo.close)
             self._metrics = dataclasses.replace(
                 read_tripinfo(self._tripinfo, int(self.now_s), self._teleported, self.demand.begin_s,
                               self.demand.clock_s),
                 gridlock=self.gridlock.since_s is not None, gridlock_s=self.gridlock.since_s,
-                gridlock_lane=self.gridlock.lane, stuck_at_end=standing)
+                gridlock_lane=self.gridlock.lane, stuck_at_end=sum(standing.values()), stuck_at=standing)
             shutil.rmtree(self._workdir, ignore_errors=True)
         return self._metrics
 

@@ -24,7 +24,18 @@ halting vehicles makes the running phase's pressure collapse as soon as its queu
 so MaxPressure flip-flops at minimum greens; counting every vehicle in range keeps a phase while
 its platoon arrives (docs/byo.md has the measurements on four networks).
 Keeping the phase extends its green by `extension_s`; changing it runs yellow and all-red and
-gives the new phase its minimum green, after which it decides again (acyclic mode).
+gives the new phase the green its longest queue needs, `discharge_headway_s` (2 s) a vehicle, at
+least its minimum green and at most its maximum, after which it decides again
+(acyclic mode). A change costs its yellow and all-red: with only the minimum green, a phase that
+loses the next decision as soon as its lanes refill (a left-turn phase of two lanes against
+through phases of four, every lane's count capped by its detector's reach) is served a minimum
+green's few vehicles per change, its queue grows past the detectors, and on the corridor the
+arterial left at int3 spilled back over the whole link, its vehicles waiting to change lanes
+blocked the through lanes, and the arterial gridlocked (day scenario, 09:30).
+
+Spillback: a link whose outgoing lane is full (`exit_full_share` of the vehicles the lane's
+detected stretch, its first `detectors.range_m` metres, stores at `jam_spacing_m`) gets no
+pressure: its vehicles cannot leave, and green on it would only fill the junction.
 
 No starvation: a phase with a halting vehicle on one of its lanes whose green ended `max_wait_s`
 (default 120 s) or longer ago is served next, whatever the pressures (the longest-waiting such
@@ -38,6 +49,7 @@ trainer.diagnose.
 from __future__ import annotations
 
 from collections.abc import Sequence
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -59,6 +71,13 @@ class MaxPressureSpec:
     queue: str = "vehicles"      # a lane's queue: vehicles within detector range, or only the halting ones
     extension_s: int = 5         # keeping the phase extends its green by this much
     max_wait_s: int = 120        # a phase with a halting vehicle red this long is served next
+    # an outgoing lane holding this share of what its detected stretch stores at jam spacing is
+    # full: the links into it get no pressure (their vehicles cannot leave); 0: never full
+    exit_full_share: float = 0.9
+    jam_spacing_m: float = 7.5   # length + gap of a queued car: metres of lane per stored vehicle
+    # a change gives the new phase the green its queue needs, this many seconds per vehicle of
+    # its longest queue (2 s: 1800 veh/h per lane), at least its minimum green; 0: the minimum green
+    discharge_headway_s: float = 2.0
 
 
 RULES = ("zero", "min", "max", "queue", "queue-floor")
@@ -143,10 +162,18 @@ class MaxPressureController:
     acyclic = name in ACYCLIC_CONTROLLERS
     reads_neighbours = name in NEIGHBOUR_READERS     # its own frame alone
 
-    def __init__(self, layout: IntersectionLayout, spec: MaxPressureSpec = MaxPressureSpec()):
-        """`spec`: the config's `maxpressure` settings (checked when the config is read)."""
+    def __init__(self, layout: IntersectionLayout, spec: MaxPressureSpec = MaxPressureSpec(),
+                 detector_range_m: float = 50.0):
+        """`spec`: the config's `maxpressure` settings (checked when the config is read);
+        `detector_range_m`: how far from the junction the outgoing lanes' detectors reach (the
+        config's `detectors.range_m`, whose default is 50 m)."""
         self.layout, self.extension_s, self.max_wait_s = layout, int(spec.extension_s), float(spec.max_wait_s)
-        self.queue = spec.queue
+        self.queue, self.headway_s = spec.queue, float(spec.discharge_headway_s)
+        # vehicles at which each outgoing lane counts as full: its detected stretch (the lane's
+        # first detector_range_m metres, all of it when shorter) at jam spacing
+        self._exit_full = [math.inf if spec.exit_full_share <= 0 else
+                           spec.exit_full_share * min(detector_range_m, layout.lane_lengths_m.get(lane, detector_range_m))
+                           / spec.jam_spacing_m for lane in layout.out_lanes]
         in_pos = {lane: k for k, lane in enumerate(layout.in_lanes)}
         out_pos = {lane: k for k, lane in enumerate(layout.out_lanes)}
         fan_out: dict[str, int] = {}
@@ -162,9 +189,11 @@ class MaxPressureController:
 
     def pressures(self, frame: DetectorFrame) -> list[float]:
         """Per phase: sum over its served links of (queue on the incoming lane - vehicles on the
-        outgoing lane) / links fed by the incoming lane."""
-        c, o = (frame.counts if self.queue == "vehicles" else frame.halting), frame.out_counts
-        return [float(sum((c[i] - o[j]) * share for i, j, share in links)) for links in self._links]
+        outgoing lane) / links fed by the incoming lane, a link into a full outgoing lane
+        counting 0: green on it moves nobody (its vehicles would only block the junction), so
+        it must not win a phase its green (spillback)."""
+        c, o, full = (frame.counts if self.queue == "vehicles" else frame.halting), frame.out_counts, self._exit_full
+        return [float(sum((c[i] - o[j]) * share for i, j, share in links if o[j] < full[j])) for links in self._links]
 
     def starved(self, frame: DetectorFrame) -> list[int]:
         """Phases other than the current one with a halting vehicle, red for max_wait_s or more,
@@ -186,7 +215,13 @@ class MaxPressureController:
         if best == current:
             green = float(self.extension_s)
         else:
-            green = float(self.layout.phases[best].min_green_s)
+            # a change costs its yellow and all-red: the new green discharges the queue it was
+            # changed for, not a minimum green's share of it after which the served phase, its
+            # lanes refilling, loses the next decision again
+            queue = frame.counts if self.queue == "vehicles" else frame.halting
+            need_s = self.headway_s * max((queue[i] for i in self._served_lanes[best]), default=0)
+            phase = self.layout.phases[best]
+            green = float(min(max(phase.min_green_s, need_s), phase.max_green_s))
         return GreenPlan(frame.intersection, frame.stamp_s, frame.decision_id, best, green, 0.0, self.name)
 
 
