@@ -5,7 +5,7 @@
         [--seed S] [--duration S] [--report PATH] [--restart/--no-restart] [--pin/--no-pin] [--domain N]
         [--plan-timeout S] [--handshake-timeout S] [--metrics-period S] [--state-log PATH]
         [--record RUN.mcap] [--fcd FCD.xml] [--controllers-per-process N] [--frames every_second|decisions]
-        [--timing-log DIR]
+        [--timing-log DIR] [--field ntcip [--backup-time S] [--snmp-timeout S]]
 
 This module owns starting, watching and stopping the processes of a run. In order:
 
@@ -64,6 +64,17 @@ This module owns starting, watching and stopping the processes of a run. In orde
    the run into an MCAP bag; the sim node waits for it in its handshake, and it is stopped last
    with the others, after it has read what was still in flight (docs/recording.md). ``--fcd``
    keeps SUMO's floating car data for sim_node.plot's time-space diagram.
+
+7. ``--field ntcip``: the NTCIP 1202 field path (docs/field.md). The sim node runs a virtual ASC
+   per intersection (sim_node.field.AscHost: SNMPv3 authPriv agents on 127.0.0.1, the signals
+   timed by them, not by the plans), and one field bridge process per intersection
+   (tsc_ros.field.bridge_node) commands its ASC from the controller's plans and publishes the
+   frames the controller reads. Bringup picks free loopback ports, makes fresh SNMP keys and
+   writes them into the field file ``field.yaml`` of the run directory (mode 600), which the
+   sim node and the bridges read. The report gets each bridge's figures (decisions, misses,
+   SNMP requests, failures, round-trip p50/p99) under ``field.bridges``, and bringup prints them;
+   a bridge that exits is restarted like a controller. In lockstep the metrics equal
+   ``python -m sim_node.field`` of the same controller, scenario and seed.
 
 Exit status: 0 when every node ran and stopped cleanly (every controller finalized), 1 when any
 node failed (even if restarted, or refused a transition), 2 for bad input, 128 + signal number
@@ -172,6 +183,12 @@ def _parser() -> argparse.ArgumentParser:
                          "when this process may use two or more CPUs)")
     ap.add_argument("--domain", type=int, default=None, metavar="N",
                     help="ROS domain id (default: TSC_ROS_DOMAIN_ID, else an exported ROS_DOMAIN_ID, else a free one derived from the pid)")
+    ap.add_argument("--field", choices=("ntcip",), default=None,
+                    help="ntcip: virtual ASCs in the sim node, a field bridge per intersection over SNMP (docs/field.md)")
+    ap.add_argument("--backup-time", type=int, default=5, metavar="S",
+                    help="--field: the ASCs' unitBackupTime, s without a command before they run their own plan")
+    ap.add_argument("--snmp-timeout", type=float, default=0.5, metavar="S",
+                    help="--field: wall s per SNMP request before the bridge reports the link failed (default 0.5)")
     return ap
 
 
@@ -239,6 +256,19 @@ def validate(args: argparse.Namespace, say) -> RunPlan:
         from tsc_ros.rl_decision import load_policy_for
         trained = load_policy_for(network, resolve_policy_dir(policy, cfg)).actuation    # refuses a policy of another net
         policy = policy.resolve()
+    if args.field:
+        # the ASC runs its own actuation; plans only say when and where to go
+        if args.actuation:
+            raise BringupError(f"--actuation {args.actuation}: not with --field {args.field} (the ASC actuates)")
+        if trained:
+            raise BringupError(f"--field {args.field}: the policy {policy} was trained with local actuation "
+                               f"({','.join(trained)}); the field path runs a policy trained without it")
+        if args.frames != "every_second":
+            raise BringupError(f"--frames {args.frames}: not with --field (the bridges read their ASC every second)")
+        if not 1 <= args.backup_time <= 65535:
+            raise BringupError(f"--backup-time {args.backup_time}: expected 1..65535 s")
+        if not 0.01 <= args.snmp_timeout <= 10.0:
+            raise BringupError(f"--snmp-timeout {args.snmp_timeout}: expected 0.01..10 s")
     actuation = run_actuation(controller, args.actuation, trained)
     bundle = network_bundle(network, args.scenario, args.begin, None, actuation, policy)
     return RunPlan(cfg.path, tuple(network.layouts), controller, policy, args, network, actuation, bundle)
@@ -289,7 +319,71 @@ def node_parameters(plan: RunPlan, report: Path, bundle_dir: Path, pinned: bool 
             "intersection": ident, "bundle": str(bundle_dir), "controller": plan.controller,
             "use_sim_time": True, "timing_log": timing_log_path(args.timing_log, "controller_" + ros_name(ident)),
             "sim_timeout_s": sim_timeout_s, "autostart": False}}
+    if args.field:
+        asc_file = bundle_dir.parent / FIELD_FILE
+        # realtime: a bridge's cycle (GET, plan, SET) has to fit in its second
+        plan_timeout_s = float(args.plan_timeout) if args.mode == "lockstep" else 0.5 / float(args.rate)
+        # lockstep: a request slowed by a loaded machine is resent rather than lost (the second's
+        # command would be missing, and the run no longer the offline one); realtime reports at once
+        retries = LOCKSTEP_SNMP_RETRIES if args.mode == "lockstep" else 0
+        sim.update({"field": args.field, "asc_file": str(asc_file), "backup_time_s": args.backup_time,
+                    "command_wait_s": plan_timeout_s + 2.0 * (retries + 1) * args.snmp_timeout + 1.0})
+        for ident in plan.ids:
+            params[f"/{ros_name(ident)}/field_bridge"] = {"ros__parameters": {
+                "intersection": ident, "bundle": str(bundle_dir), "controller": plan.controller,
+                "asc_file": str(asc_file), "backup_time_s": args.backup_time, "timeout_s": float(args.snmp_timeout),
+                "plan_timeout_s": plan_timeout_s, "retries": retries, "tick": "clock", "use_sim_time": True,
+                "handshake_timeout_s": float(args.handshake_timeout),
+                "report": str(bridge_report_path(bundle_dir.parent, ident))}}
     return params
+
+
+FIELD_FILE = "field.yaml"
+LOCKSTEP_SNMP_RETRIES = 2
+
+
+def bridge_report_path(run_dir: Path, ident: str) -> Path:
+    return run_dir / f"field_bridge_{ros_name(ident)}.json"
+
+
+def write_field_file(run_dir: Path, ids: tuple[str, ...]) -> Path:
+    """The run's field file: a free loopback port per virtual ASC and fresh SNMPv3 keys, which
+    live as long as the run directory (mode 600)."""
+    import secrets
+
+    from tsc_ros.field.snmp import SnmpCredentials
+    from tsc_ros.field.targets import AscTarget, write_targets
+
+    from .field import free_udp_ports
+    credentials = SnmpCredentials("tsc-field", secrets.token_hex(16), secrets.token_hex(16))
+    ports = free_udp_ports(len(ids))
+    return write_targets(run_dir / FIELD_FILE, credentials,
+                         {i: AscTarget("127.0.0.1", port) for i, port in zip(ids, ports)})
+
+
+def merge_bridge_reports(report: Path, run_dir: Path, ids: tuple[str, ...]) -> tuple[dict, list[str]]:
+    """The sim node's report with every bridge's figures under field.bridges, and the bridges'
+    decisions, misses and clipped plans as the run's (what sim_node.field reports); rewritten
+    in place. Returns it and the bridges whose figures are missing."""
+    result = json.loads(report.read_text())
+    bridges, missing = {}, []
+    for ident in ids:
+        path = bridge_report_path(run_dir, ident)
+        if path.is_file():
+            bridges.update(json.loads(path.read_text()))
+        else:
+            missing.append(ident)
+    field = result.setdefault("field", {})
+    field["bridges"] = bridges
+    if not missing:
+        [seed] = result["per_seed"]
+        seed["decisions"] = result["decisions"] = sum(b["decisions"] for b in bridges.values())
+        seed["missed_decisions"] = result["missed_decisions"] = sum(b["missed_decisions"] for b in bridges.values())
+        seed["clipped_plans"] = sum(b["clipped_plans"] for b in bridges.values())
+        seed["asc_ended_greens"] = sum(b["asc_ended_greens"] for b in bridges.values())
+        seed["backup_entries"] = {i: a["backup_entries"] for i, a in field.get("ascs", {}).items()}
+    report.write_text(json.dumps(result, indent=2) + "\n")
+    return result, missing
 
 
 def descendants(pid: int) -> list[int]:
@@ -508,6 +602,8 @@ def main(argv: list[str] | None = None) -> int:
         report.unlink()      # a stale report must not pass for this run's
     bundle_dir = write_bundle(plan.bundle, run_dir / "bundle")
     params_file = run_dir / "params.yaml"
+    if args.field:
+        write_field_file(run_dir, plan.ids)
     cpus = sorted(os.sched_getaffinity(0))
     pinned = args.pin and len(cpus) >= 2
     params_file.write_text(yaml.safe_dump(node_parameters(plan, report, bundle_dir, pinned), sort_keys=False))
@@ -532,12 +628,15 @@ def main(argv: list[str] | None = None) -> int:
     recorder = (Child("recorder", [python, "-m", "sim_node.recorder", "--ros-args", "--params-file", str(params_file)])
                 if args.record else None)
     helpers = [recorder] if recorder else []
+    bridges = [Child(f"{ros_name(i)}/field_bridge",
+                     [python, "-m", "tsc_ros.field.bridge_node", "--ros-args", "-r", f"__ns:=/{ros_name(i)}",
+                      "--params-file", str(params_file)]) for i in plan.ids] if args.field else []
     if pinned:
         # Every frame the sim node publishes wakes the controllers that read it; sharing its CPU
         # with them, the sim node loses about as much time to their wake-ups as it spends
         # simulating. On a CPU of its own it only ever waits for a plan it asked for.
         sim.cpus = {cpus[0]}
-        for child in (*controllers, *helpers):
+        for child in (*controllers, *helpers, *bridges):
             child.cpus = set(cpus[1:])
         bringup.say(f"sim_node on CPU {cpus[0]} (its DDS timer thread off it), controllers on CPU "
                     f"{', '.join(map(str, cpus[1:]))}")
@@ -545,13 +644,13 @@ def main(argv: list[str] | None = None) -> int:
         for child, idents in groups:
             for ident in idents:
                 bringup.manage(child, f"/{ros_name(ident)}/controller")
-        for child in (*helpers, *controllers, sim):
+        for child in (*helpers, *controllers, *bridges, sim):
             bringup.start(child)
         bringup.say(f"started sim_node and {len(plan.ids)} {plan.controller} controllers "
                     + (f"in {len(controllers)} processes " if len(controllers) != len(plan.ids) else "")
-                    + 
-                    f"({args.mode}{f' at {args.rate:g}x' if args.mode == 'realtime' else ''})")
-        bringup.watch(sim, controllers)
+                    + (f"and {len(bridges)} NTCIP field bridges (virtual ASCs in the sim node) " if bridges else "")
+                    + f"({args.mode}{f' at {args.rate:g}x' if args.mode == 'realtime' else ''})")
+        bringup.watch(sim, [*controllers, *bridges])
     finally:
         bringup.stop_all()
         for s, handler in previous.items():
@@ -572,6 +671,12 @@ def main(argv: list[str] | None = None) -> int:
                       f"(status {sim.popen.returncode}): the run did not finish")
     elif sim.popen.returncode != 0:
         failed.append(f"sim_node exited with status {sim.popen.returncode}")
+    for child in bridges:
+        if child.popen.returncode != 0 and not child.given_up:
+            child.failures.append(f"exited with status {child.popen.returncode} at shutdown")
+        if child.failures:
+            failed.append(f"{child.name} {'; '.join(dict.fromkeys(child.failures))}"
+                          + (f" ({child.restarts} restarts)" if child.restarts else ""))
     for child in helpers:
         if child.popen.returncode != 0:
             failed.append(f"{child.name} exited with status {child.popen.returncode}")
@@ -583,6 +688,10 @@ def main(argv: list[str] | None = None) -> int:
                           + (f" ({child.restarts} restarts)" if child.restarts else ""))
     if report.is_file() and sim.popen.returncode == 0:
         result = json.loads(report.read_text())
+        if args.field:
+            result, missing = merge_bridge_reports(report, run_dir, plan.ids)
+            failed += [f"{ros_name(i)}/field_bridge wrote no figures at {bridge_report_path(run_dir, i)}"
+                       for i in missing]
         print(format_table([result]))
         if len(result.get("per_hour", ())) > 1:
             hourly = result["figures_period_s"] == 3600
@@ -592,6 +701,13 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{result['mode']}: {result['missed_decisions']} missed of {result['decisions']} decisions, "
               f"rejected plans {result['rejected_plans'] or 'none'}, decision latency {latency}, "
               f"{result['sim_s_per_wall_s']:.0f} simulated s per wall s")
+        if args.field:
+            from .field import print_link
+            print_link({"transport": f"SNMPv3 authPriv, {args.field}",
+                        "link": {i: b for i, b in result["field"]["bridges"].items()}})
+            ascs = result["field"].get("ascs", {})
+            print(f"field: {sum(a['backup_entries'] for a in ascs.values())} ASC backup entries, "
+                  f"{result['field'].get('uncommanded_seconds', 0)} lockstep ASC seconds without their bridge's SET")
         print(f"report: {report}")
         if recorder is not None and recorder.popen.returncode == 0:
             print(f"recorded: {Path(args.record).resolve()}")

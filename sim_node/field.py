@@ -18,6 +18,7 @@ import json
 import secrets
 import socket
 import sys
+import threading
 import time
 from dataclasses import replace
 
@@ -88,6 +89,96 @@ def field_spec(spec: EpisodeSpec) -> EpisodeSpec:
     return spec
 
 
+def field_episode(episode):
+    """`episode` with every signal timed by its ASC: acyclic executors (the ASC picks each next
+    phase), each started at its minimum greens, no local actuation (the ASC's own)."""
+    layouts = episode.network.layouts
+    episode.options = replace(episode.options, acyclic=frozenset(layouts),
+                              start={i: asc_start(layouts[i]) for i in layouts}, actuation=frozenset())
+    return episode
+
+
+class AscHost:
+    """The virtual ASCs of a simulation as SNMP agents served from a thread of their own (its
+    asyncio loop), for a process whose main thread steps the simulation (the sim node). One
+    condition guards the ASCs: the agents hold it while they read or write objects, the
+    simulation while it senses, steps and advances; a control SET notifies it, so a lockstep
+    loop learns at once that a bridge has commanded its second."""
+
+    def __init__(self, sim: Simulation, ports: dict[str, int], credentials: SnmpCredentials, *,
+                 backup_time_s: int, log):
+        ids = tuple(sim.executors)
+        self.sim, self.log = sim, log
+        self.condition = threading.Condition()
+        self.ascs = {i: VirtualAsc(sim.executors[i], ntcip.default_mapping(sim.executors[i].layout),
+                                   backup_time_s=backup_time_s, log=log) for i in ids}
+        self.agents: dict[str, AscAgent] = {}
+        self._loop = asyncio.new_event_loop()
+        started = threading.Event()
+        failure: list[BaseException] = []
+
+        def serve() -> None:
+            asyncio.set_event_loop(self._loop)
+            try:
+                for i in ids:
+                    agent = AscAgent(self.ascs[i], ports[i], credentials)
+                    agent.lock, agent.notify = self.condition, self.condition.notify_all
+                    self.agents[i] = agent
+            except BaseException as error:      # a port taken: the caller says which
+                failure.append(error)
+            started.set()
+            if not failure:
+                self._loop.run_forever()
+            for agent in self.agents.values():
+                agent.close()
+            self._loop.close()
+
+        self._thread = threading.Thread(target=serve, name="asc-agents", daemon=True)
+        self._thread.start()
+        started.wait()
+        if failure:
+            self._thread.join()
+            raise RuntimeError(f"virtual ASCs: cannot serve on 127.0.0.1 ({', '.join(f'{i}:{ports[i]}' for i in ids)}): "
+                               f"{failure[0]}")
+
+    def configured(self) -> list[str]:
+        with self.condition:
+            return [i for i, a in self.ascs.items() if a.configured]
+
+    def sense(self) -> None:
+        with self.condition:
+            for asc in self.ascs.values():
+                sense(asc, self.sim)
+
+    def wait_commanded(self, idents, timeout_s: float) -> list[str]:
+        """Block at most `timeout_s` until every ASC of `idents` took a control SET at its
+        current second; returns those that did not."""
+        t = int(self.sim.now_s)
+
+        def pending():
+            return [i for i in idents if self.ascs[i].commanded_s != t]
+        with self.condition:
+            self.condition.wait_for(lambda: not pending(), timeout=max(0.0, timeout_s))
+            return pending()
+
+    def step_and_advance(self):
+        """The ASCs answer their executors, then the simulation advances one second."""
+        with self.condition:
+            for asc in self.ascs.values():
+                asc.step()
+            return self.sim.advance()
+
+    def mute(self, idents) -> None:
+        """The agents of `idents` drop every request (a link fault), the others answer."""
+        for i, agent in self.agents.items():
+            agent.mute = i in idents
+
+    def close(self) -> None:
+        if self._thread.is_alive():
+            self._loop.call_soon_threadsafe(self._loop.stop)
+            self._thread.join(timeout=10.0)
+
+
 def sense(asc: VirtualAsc, sim: Simulation) -> None:
     """The ASC's detectors at this second, from the simulation's."""
     layout = asc.layout
@@ -109,13 +200,9 @@ async def run_field(spec: EpisodeSpec, *, transport: str = "snmp", backup_time_s
         raise ValueError(f"transport={transport!r}: expected one of {', '.join(TRANSPORTS)}")
     log = log or (lambda line: print(line, file=sys.stderr, flush=True))
     spec = field_spec(spec)
-    episode = prepare_episode(spec)
+    episode = field_episode(prepare_episode(spec))
     layouts = episode.network.layouts
     ids = tuple(layouts)
-    # every signal is timed by its ASC: acyclic executors (the ASC picks each next phase), each
-    # started at its minimum greens
-    episode.options = replace(episode.options, acyclic=frozenset(ids),
-                              start={i: asc_start(layouts[i]) for i in ids}, actuation=frozenset())
     bundle = episode_bundle(episode)
     controllers = build_controllers(bundle, spec.controller)
     mappings = {i: ntcip.default_mapping(layouts[i]) for i in ids}
@@ -173,8 +260,6 @@ async def run_field(spec: EpisodeSpec, *, transport: str = "snmp", backup_time_s
                         continue
                     report(ident, None)
                     frames[ident] = bridges[ident].observe(reading)
-                if sim.done:
-                    break
                 reached = {i: controllers[i] for i in frames}
                 plans = {p.intersection: p for p in answer_due(reached, layouts, frames)}
                 for ident in frames:
@@ -186,6 +271,8 @@ async def run_field(spec: EpisodeSpec, *, transport: str = "snmp", backup_time_s
                         if not isinstance(outcome, FieldError):
                             raise outcome
                         report(ident, outcome)
+                if sim.done:
+                    break        # the last second is read, answered and commanded, as a ROS run does
                 for asc in ascs.values():
                     asc.step()
                 sim.advance()

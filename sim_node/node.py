@@ -114,11 +114,15 @@ from msgs_py.ros_codec import (CLOCK_QOS, CLOCK_TOPIC, DETECTOR_QOS, DIAGNOSTICS
                                detectors_topic, encode_network_metrics, serialize_detector_frame,
                                green_plan_topic, seconds_to_stamp)
 from sim_node.config import ConfigError, clock_text, load_config
+from sim_node.field import AscHost, field_episode
+from sim_node.virtual_asc import LOOPBACK
 from sim_node.episode import Episode, EpisodeSpec, episode_metrics, prepare_episode, running_metrics
 from sim_node.metrics import summarize
 from sim_node.parameters import SIM_PARAMETERS, parse_reads, reads_by_intersection
 from sim_node.simulation import Frames, Simulation, SumoRefused
 from sim_node.threads import EVENT_THREAD_PREFIX, move_threads, other_cpus
+from tsc_ros.field.bridge_node import FIELD_CLOCK_QOS
+from tsc_ros.field.targets import load_targets
 from tsc_ros.latency import SIM_COLUMNS, log_line, open_timing_log
 from tsc_ros.plans import parse_actuation
 from tsc_ros.ros_params import add_live_callback, declare
@@ -162,11 +166,17 @@ class SimNode(Node):
         self.layouts = self.episode.network.layouts
         self.ids = tuple(self.layouts)
 
-        self._clock_pub = self.create_publisher(ClockMsg, CLOCK_TOPIC, CLOCK_QOS)
+        self.field = self.params["field"]
+        self.host = None                # field: the virtual ASCs (sim_node.field.AscHost)
+        if self.field:
+            self._field_targets = self._read_field()
+        # field: the bridges act on each tick, so a lost one would cost a lockstep second its command
+        self._clock_pub = self.create_publisher(ClockMsg, CLOCK_TOPIC, FIELD_CLOCK_QOS if self.field else CLOCK_QOS)
         self._metrics_pub = self.create_publisher(DiagnosticArray, METRICS_TOPIC, METRICS_QOS)
-        self._detector_pubs = {i: self.create_publisher(DiagnosticArray, detectors_topic(i), DETECTOR_QOS)
-                               for i in self.ids}
-        self._plan_subs = {i: self.create_subscription(
+        # field: the bridges publish the frames and take the plans; the ASCs run the signals
+        self._detector_pubs = {} if self.field else {
+            i: self.create_publisher(DiagnosticArray, detectors_topic(i), DETECTOR_QOS) for i in self.ids}
+        self._plan_subs = {} if self.field else {i: self.create_subscription(
             DiagnosticArray, green_plan_topic(i), functools.partial(self._on_plan, i), PLAN_INBOX_QOS, raw=True,
             event_callbacks=SubscriptionEventCallbacks(liveliness=functools.partial(self._on_liveliness, i)))
             for i in self.ids}
@@ -249,6 +259,23 @@ class SimNode(Node):
                                metrics_period_s=p["metrics_period_s"],
                                report=Path(p["report"]) if p["report"] else None)
 
+    def _read_field(self):
+        """The field file's ASC ports and credentials, checked: every intersection's ASC on
+        127.0.0.1 (the virtual ASCs serve loopback only)."""
+        if not self.params["asc_file"]:
+            raise SimNodeError("parameter asc_file is empty: field ntcip needs the field file of the ASCs")
+        targets = load_targets(self.params["asc_file"])
+        where = f"field file {self.params['asc_file']}"
+        for ident in self.ids:
+            target = targets.target(ident, where)
+            if target.host != LOOPBACK:
+                raise SimNodeError(f"{where}: key ascs.{ident}.host: {target.host!r}: a virtual ASC serves "
+                                   f"{LOOPBACK} only")
+        unknown = sorted(set(self.params["muted_ascs"]) - set(self.ids))
+        if unknown:
+            raise SimNodeError(f"parameter muted_ascs: {', '.join(unknown)}: not intersections of the config")
+        return targets
+
     def _reads_of(self, reads: dict[str, frozenset[str]]) -> dict[str, frozenset[str]]:
         return reads_by_intersection(reads, {i: self.layouts[i].neighbours for i in self.ids},
                                      self.settings.spec.controller)
@@ -261,6 +288,9 @@ class SimNode(Node):
             settings["reads"] = parse_reads(changes["reads"], self.ids)    # ParameterError: refused
             self._reads = self._reads_of(settings["reads"])
         self.params.update(changes)
+        if "muted_ascs" in changes and self.host is not None:
+            self.host.mute(set(changes["muted_ascs"]))
+        settings = {k: v for k, v in settings.items() if k in SimNodeSettings.__dataclass_fields__}
         self.settings = dataclasses.replace(self.settings, **settings)
         self.get_logger().info(", ".join(f"{k} = {v!r}" for k, v in changes.items()))
 
@@ -341,6 +371,21 @@ class SimNode(Node):
                       ("missed_decisions", missed), ("plan_timeouts", self.plan_timeouts),
                       ("rejected_plans", sum(self.rejections.values())),
                       ("last_decision_latency_ms", latency_ms), ("controller", self.settings.spec.controller)))]
+        if self.field:
+            host = self.host
+            for ident in self.ids:
+                asc = host.ascs[ident] if host is not None else None
+                if asc is None:
+                    level, text = "OK", "virtual ASC not started"
+                elif asc.in_backup:
+                    level, text = "WARN", "virtual ASC in backupMode: its own plan (no bridge command)"
+                else:
+                    level, text = "OK", "virtual ASC under system control"
+                statuses.append((level, f"sim_node: {ident} virtual ASC", ident, text, (
+                    ("backup_entries", asc.backup_entries if asc else 0), ("sets", asc.sets if asc else 0),
+                    ("muted", ident in self.params["muted_ascs"]))))
+            self._health_pub.publish(encode_health(self.get_clock().now().to_msg(), statuses))
+            return
         for ident in self.ids:
             executor = executors.get(ident)
             misses = executor.misses if executor is not None else 0
@@ -425,6 +470,8 @@ class SimNode(Node):
 
     def run(self, executor) -> dict:
         """Handshake, simulate the episode, write the report; returns the report."""
+        if self.field:
+            return self.run_field(executor)
         settings = self.settings
         log = self.get_logger()
         log.info(f"{settings.spec.controller} on {settings.spec.scenario}, seed {settings.spec.seed}, "
@@ -488,6 +535,113 @@ class SimNode(Node):
             per_seed = episode_metrics(sim, episode)
         wall_s += time.perf_counter() - start
         return self._write_report(per_seed, wall_s, handshake_s)
+
+    def _spin_while(self, executor, busy, timeout_s: float) -> bool:
+        """Spin `executor` (parameter sets, /diagnostics) while `busy()` and `timeout_s` lasts;
+        returns whether it is still busy."""
+        deadline = time.monotonic() + timeout_s
+        while busy():
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                return True
+            executor.spin_until_future_complete(self._never, timeout_sec=min(_HANDSHAKE_POLL_S, remaining))
+        return False
+
+    def run_field(self, executor) -> dict:
+        """The field path: the ASCs time the signals and serve SNMP (sim_node.field.AscHost);
+        each second t they sense the simulation, /clock t goes out, the bridges GET, publish the
+        frames, take the plans and SET; in lockstep the node steps once every ASC took its SET of
+        t (at most command_wait_s), in realtime at the next tick. The loop of `run_field` offline,
+        spread over processes: a lockstep run gives its metrics."""
+        settings = self.settings
+        log = self.get_logger()
+        episode = field_episode(self.episode)
+        targets = self._field_targets
+        lockstep = settings.mode == "lockstep"
+        start = time.perf_counter()
+        with Simulation(episode.network, episode.demand, episode.options) as sim:
+            self.sim = sim
+            self.host = host = AscHost(sim, {i: targets.ascs[i].port for i in self.ids}, targets.credentials,
+                                       backup_time_s=self.params["backup_time_s"],
+                                       log=lambda line: log.warning(line))
+            try:
+                host.mute(set(self.params["muted_ascs"]))
+                log.info(f"field ntcip: {len(self.ids)} virtual ASCs on {LOOPBACK} "
+                         f"({', '.join(f'{i}:{targets.ascs[i].port}' for i in self.ids)}); {settings.mode}; "
+                         f"waiting up to {settings.handshake_timeout_s:g} s for every bridge to configure its ASC")
+                handshake_start = time.monotonic()
+                recorder = int(self.params["recorder"])
+
+                def missing() -> list[str]:
+                    configured = set(host.configured())
+                    gaps = [f"{i}: no bridge has configured its ASC" for i in self.ids if i not in configured]
+                    if recorder:
+                        gaps += [f"{topic} has no recorder subscription" for topic in (CLOCK_TOPIC, DIAGNOSTICS_TOPIC)
+                                 if self.count_subscribers(topic) < 2]
+                    self._waiting_for = gaps
+                    return gaps
+                self._spin_while(executor, missing, settings.handshake_timeout_s)
+                gaps = missing()
+                handshake_s = time.monotonic() - handshake_start
+                if gaps:
+                    if lockstep:
+                        raise SimNodeError(f"bridges not up after {settings.handshake_timeout_s:g} s: {'; '.join(gaps)}")
+                    log.warning(f"starting without every bridge: {'; '.join(gaps)}")
+                else:
+                    log.info(f"every bridge is up ({handshake_s:.2f} s); stepping")
+                if settings.settle_s > 0:
+                    self._spin_while(executor, lambda: True, settings.settle_s)
+                wall_s = self._prepare_wall_s + time.perf_counter() - start
+                start = time.perf_counter()
+                split = self._split_s
+                clock = time.perf_counter
+                next_tick = time.monotonic() + 1.0 / settings.rate
+                self.uncommanded = 0        # lockstep: ASC seconds stepped without their bridge's SET
+                while True:
+                    t0 = clock()
+                    host.sense()
+                    self._clock_pub.publish(ClockMsg(clock=seconds_to_stamp(sim.now_s)))
+                    t1 = clock()
+                    if lockstep:
+                        late: list[str] = []
+
+                        deadline = time.monotonic() + self.params["command_wait_s"]
+                        while True:
+                            # on the condition, not in the executor: rclpy's EventsExecutor spins
+                            # busy, and its hold on the GIL slowed the agents' answers tenfold
+                            late[:] = host.wait_commanded(self.ids, min(0.25, max(0.0, deadline - time.monotonic())))
+                            executor.spin_until_future_complete(self._never, timeout_sec=0.0)
+                            if not late or time.monotonic() >= deadline:
+                                break
+                        self.uncommanded += len(late)
+                    else:
+                        next_tick = self._pace(executor, next_tick, 1.0 / self.settings.rate)
+                    t2 = clock()
+                    if sim.done:
+                        break
+                    host.step_and_advance()
+                    self._arrived += libsumo.simulation.getArrivedNumber()
+                    t3 = clock()
+                    split[0] += t2 - t1
+                    split[1] += t3 - t2
+                    split[2] += t1 - t0
+                    period = self.settings.metrics_period_s
+                    if period and int(sim.now_s) % period == 0:
+                        self._publish_metrics()
+                    if int(sim.now_s) % self.params["figures_period_s"] == 0:
+                        self._period_done(sim)
+                self._period_done(sim)
+                self._finished = True
+                asc_figures = {i: {"backup_entries": a.backup_entries, "sets": a.sets, "in_backup": a.in_backup}
+                               for i, a in host.ascs.items()}
+            finally:
+                host.close()
+                self.host = None
+            per_seed = episode_metrics(sim, episode)
+        wall_s += time.perf_counter() - start
+        report = self._write_report(per_seed, wall_s, handshake_s, field={
+            "protocol": "ntcip", "ascs": asc_figures, "uncommanded_seconds": self.uncommanded})
+        return report
 
     def _period_done(self, sim: Simulation) -> None:
         """The ROS figures of the figures period that just ended (`ros_per_period`), logged. The
@@ -573,9 +727,11 @@ class SimNode(Node):
                     "decision_latency_p99_ms": float(np.percentile(lat, 99)) if lat.size else None})
         return out
 
-    def _write_report(self, per_seed: dict, wall_s: float, handshake_s: float) -> dict:
+    def _write_report(self, per_seed: dict, wall_s: float, handshake_s: float, field: dict | None = None) -> dict:
         spec = self.settings.spec
         report = summarize(spec.controller, spec.scenario, [per_seed])
+        if field is not None:      # bringup adds the bridges' figures (decisions, the SNMP link)
+            report["field"] = field
         if spec.actuation:         # as trainer.evaluate's JSON says it
             report["actuation"] = list(spec.actuation)
         latencies_ms = np.asarray(self._latencies_s) * 1e3

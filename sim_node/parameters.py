@@ -49,6 +49,17 @@ SIM_PARAMETERS = (
     Param("timing_log", "", "one line per decision answered: intersection, decision id, when its due frame "
                             "went out and when the plan was taken (tsc_ros.latency; '': none)"),
     Param("recorder", False, "wait in the handshake for a recorder (sim_node.recorder) on every topic too"),
+    Param("field", "", "'': the sim node runs the controllers' plans; ntcip: a virtual ASC per intersection times "
+          "its signal and serves NTCIP 1202 over SNMP on 127.0.0.1 (sim_node.field), the field bridges "
+          "(tsc_ros.field.bridge_node) command them and publish the frames", choices=("", "ntcip")),
+    Param("asc_file", "", "field: the field file (tsc_ros.field.targets): each ASC's port on 127.0.0.1 and the "
+                          "SNMP credentials its agent takes"),
+    Param("backup_time_s", 5, "field: the ASCs' unitBackupTime until a bridge sets it", lo=1, hi=65535),
+    Param("command_wait_s", 3.0, "field, lockstep: wall s to wait for every bridge's control SET of a second "
+          "before stepping without it (above the bridges' plan_timeout_s plus two SNMP timeouts)",
+          lo=0.0, lo_open=True, live=True),
+    Param("muted_ascs", [], "field: intersections whose ASC drops every SNMP request (a link fault, for tests "
+                            "and drills)", live=True),
     Param("move_dds_timer", False, "move the DDS middleware's timer thread off the CPUs the node is pinned to, "
           "onto the machine's others (sim_node.threads: there its wake-ups do not preempt the simulation); "
           "bringup sets it when it pins the node to a CPU of its own"),

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import os
 import signal
 import sys
@@ -76,6 +77,8 @@ class VirtualAsc:
         self.backup_entries = 0
         self.sets = 0
         self.stamp_s = 0
+        self.commanded_s: int | None = None    # the ASC second of the last control SET
+        self.configured = False                # unitBackupTime was set (a bridge took charge)
         self._log = log or (lambda line: print(line, file=sys.stderr, flush=True))
         n_in, n_out = len(layout.in_lanes), len(layout.out_lanes)
         self.counts, self.halting, self.speeds_cm_s = [0] * n_in, [0] * n_in, [0] * n_in
@@ -220,12 +223,14 @@ class VirtualAsc:
         for oid, value in pairs:
             if oid == ntcip.UNIT_BACKUP_TIME:
                 self.backup_time_s = value
+                self.configured = True
             else:
                 col, g = control_oids[oid]
                 self.control[col][g] = value
                 touched_control = True
         self.sets += 1
         if touched_control:
+            self.commanded_s = self.stamp_s
             self.since_set_s = 0
             if self.in_backup and self.backup_entries:
                 self._log(f"{self.id}: system control again at t = {self.stamp_s} s")
@@ -245,6 +250,10 @@ class AscAgent:
 
         self.asc, self.port = asc, int(port)
         self.mute = False
+        # held while the ASC's objects are read or written: a host that steps the ASC from another
+        # thread (sim_node.field.AscHost) passes its condition, notified after every SET
+        self.lock = contextlib.nullcontext()
+        self.notify = lambda: None
         self.engine = engine.SnmpEngine()
         config.add_transport(self.engine, udp.DOMAIN_NAME, udp.UdpTransport().open_server_mode((LOOPBACK, self.port)))
         tree = ntcip.ASC[:6]              # 1.3.6.1.4.1.1206: NTCIP
@@ -287,11 +296,12 @@ class _Instrumentation(_instrumentation_base()):
         if self.agent.mute:
             raise PySnmpError("muted")       # not an SMI error: the responder sends nothing
         out = []
-        for i, (name, value) in enumerate(var_binds):
-            # VACM: raises for a user without access; True when the object is outside its view
-            hidden = context["acFun"]("read", (name, value), **{**context, "idx": i})
-            got = None if hidden else self.agent.asc.read(tuple(name))
-            out.append((name, rfc1905.noSuchObject if got is None else rfc1902.Integer32(got)))
+        with self.agent.lock:
+            for i, (name, value) in enumerate(var_binds):
+                # VACM: raises for a user without access; True when the object is outside its view
+                hidden = context["acFun"]("read", (name, value), **{**context, "idx": i})
+                got = None if hidden else self.agent.asc.read(tuple(name))
+                out.append((name, rfc1905.noSuchObject if got is None else rfc1902.Integer32(got)))
         return out
 
     def read_next_variables(self, *var_binds, **context):
@@ -310,7 +320,9 @@ class _Instrumentation(_instrumentation_base()):
                 raise smi_error.NotWritableError(name=name, idx=i)
         pairs = [(tuple(name), int(value) if isinstance(value, univ.Integer) else value) for name, value in var_binds]
         try:
-            self.agent.asc.write(pairs)
+            with self.agent.lock:
+                self.agent.asc.write(pairs)
+                self.agent.notify()
         except WriteRefused as refused:
             errors = {"notWritable": smi_error.NotWritableError, "noCreation": smi_error.NoCreationError,
                       "wrongType": smi_error.WrongTypeError, "wrongValue": smi_error.WrongValueError}
