@@ -1,0 +1,204 @@
+"""The field path on ROS, through real processes: `python -m tsc_ros.bringup corridor.yaml --field
+ntcip` (sim node hosting the virtual ASCs, a field bridge and a controller per intersection).
+Lockstep equals the offline field loop (sim_node.field) exactly; a realtime run reports the
+SNMP link; an ASC that stops answering is an ERROR of its bridge on /diagnostics within 2 s, the
+ASC falls back to its own plan and traffic keeps moving; a killed bridge is restarted and the
+signals keep every safety interval; every UDP socket of the run is bound to 127.0.0.1."""
+import asyncio
+import json
+import signal
+import threading
+import time
+
+import pytest
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from rcl_interfaces.msg import Parameter as ParameterMsg
+from rcl_interfaces.msg import ParameterType, ParameterValue
+from rcl_interfaces.srv import SetParameters
+
+from bringup_helpers import command_line, descendants, finish, read_report, start_bringup
+from msgs_py.ros_codec import DIAGNOSTICS_QOS, DIAGNOSTICS_TOPIC
+from rosproc import loopback_violations, udp_binds
+from sim_node.config import load_config
+from sim_node.episode import EpisodeSpec
+from sim_node.field import run_field
+from sim_node.invariants import check_state_log
+from sim_node.network import load_network
+
+SEED = 3
+RUN_TIMEOUT_S = 900.0      # a bound for a loaded 2-core machine, not a measured duration
+EXACT_KEYS = ("att_s", "awt_s", "ad_s", "throughput_vph", "completed", "unfinished", "teleported", "backlog",
+              "att_completed_s", "awt_completed_s", "ad_completed_s", "duration_s", "decisions",
+              "missed_decisions", "clipped_plans", "asc_ended_greens", "backup_entries", "seed")
+IDS = tuple(f"int{k}" for k in range(1, 6))
+
+
+class SocketWatch:
+    """Samples the UDP sockets of bringup and everything below it while the run lasts."""
+
+    def __init__(self, root_pid: int):
+        self.root, self.seen, self.commands = root_pid, set(), set()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self):
+        while not self._stop.is_set():
+            for pid in [self.root, *descendants(self.root)]:
+                binds = udp_binds(pid)
+                if binds:
+                    self.seen |= binds
+                    self.commands.add(command_line(pid).split(" -m ")[-1].split()[0] if " -m " in command_line(pid) else "?")
+            time.sleep(0.2)
+
+    def stop(self):
+        self._stop.set()
+        self._thread.join()
+
+
+def layouts():
+    return load_network(load_config("corridor.yaml")).layouts
+
+
+@pytest.mark.parametrize("controller, duration_s", [("fixed", 120), ("maxpressure", 150)])
+def test_lockstep_field_bringup_equals_the_offline_field_loop(tmp_path, ros_domain_id, controller, duration_s):
+    offline_log, ros_log = tmp_path / "offline.log", tmp_path / "ros.log"
+    offline = asyncio.run(run_field(EpisodeSpec("corridor.yaml", controller, "offpeak", SEED, duration_s,
+                                                state_log=str(offline_log)), log=lambda _: None))
+    report_path = tmp_path / "report.json"
+    bringup = start_bringup(tmp_path, ros_domain_id, "--field", "ntcip", "--controller", controller,
+                            "--scenario", "offpeak", "--seed", str(SEED), "--duration", str(duration_s),
+                            "--mode", "lockstep", "--report", str(report_path), "--state-log", str(ros_log))
+    watch = SocketWatch(bringup.pid)
+    try:
+        assert finish(bringup, RUN_TIMEOUT_S) == 0, bringup.describe()
+    finally:
+        watch.stop()
+    report = read_report(report_path)
+    [ros] = report["per_seed"]
+    assert {k: ros[k] for k in EXACT_KEYS} == {k: offline[k] for k in EXACT_KEYS}
+    assert ros_log.read_text() == offline_log.read_text()       # the same signal states, second by second
+    assert offline["decisions"] > 20 and offline["completed"] > 0 and offline["missed_decisions"] == 0
+    assert report["field"]["uncommanded_seconds"] == 0
+    bridges = report["field"]["bridges"]
+    assert set(bridges) == set(IDS)
+    for ident, figures in bridges.items():
+        # a GET and a SET each second, t = 0 .. duration, plus the configuration's two
+        assert figures["requests"] >= 2 * (duration_s + 1) + 2, (ident, figures)
+        assert figures["skipped_ticks"] == 0 and figures["clock_mismatches"] == 0, (ident, figures)
+    out = bringup.stdout()
+    assert "SNMP link (SNMPv3 authPriv, ntcip), per intersection:" in out and "p99 ms" in out, out
+    assert "every controller reached finalized (5)" in out, out
+    assert loopback_violations(watch.seen) == [], watch.seen
+    # the sim node (its agents), the bridges, the controllers: all were seen holding sockets
+    assert {"sim_node", "tsc_ros.field.bridge_node", "tsc_ros.controller"} <= watch.commands, watch.commands
+
+
+def _set_parameter(node, executor, name: str, values: list[str]) -> None:
+    client = node.create_client(SetParameters, "/sim_node/set_parameters")
+    assert client.wait_for_service(timeout_sec=30.0)
+    request = SetParameters.Request(parameters=[ParameterMsg(name=name, value=ParameterValue(
+        type=ParameterType.PARAMETER_STRING_ARRAY, string_array_value=values))])
+    future = client.call_async(request)
+    executor.spin_until_future_complete(future, timeout_sec=30.0)
+    assert future.result() is not None and future.result().results[0].successful, future.result()
+
+
+def test_realtime_field_run_reports_and_an_asc_that_stops_answering_is_an_error_within_2_s(tmp_path, ros_domain_id):
+    report_path, log = tmp_path / "report.json", tmp_path / "states.log"
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    seen: list[tuple[float, DiagnosticStatus]] = []
+    node = rclpy.create_node("field_watch", context=context)
+    node.create_subscription(DiagnosticArray, DIAGNOSTICS_TOPIC,
+                             lambda msg: seen.extend((time.monotonic(), s) for s in msg.status), DIAGNOSTICS_QOS)
+    executor = rclpy.executors.SingleThreadedExecutor(context=context)
+    executor.add_node(node)
+    bringup = start_bringup(tmp_path, ros_domain_id, "--field", "ntcip", "--controller", "maxpressure",
+                            "--scenario", "offpeak", "--seed", str(SEED), "--duration", "150", "--mode", "realtime",
+                            "--report", str(report_path), "--state-log", str(log))
+    watch = SocketWatch(bringup.pid)
+    try:
+        def spin_until(condition, timeout_s=RUN_TIMEOUT_S) -> bool:
+            deadline = time.monotonic() + timeout_s
+            while time.monotonic() < deadline and bringup.running():
+                executor.spin_once(timeout_sec=0.05)
+                if condition():
+                    return True
+            return False
+
+        ok = lambda: any(s.name == "int3/field_bridge" and s.level == DiagnosticStatus.OK
+                         and dict((v.key, v.value) for v in s.values)["decisions"] not in ("0",) for _, s in seen)
+        assert spin_until(ok), bringup.describe()
+        _set_parameter(node, executor, "muted_ascs", ["int3"])
+        muted_at = time.monotonic()
+        error = lambda: any(t > muted_at and s.name == "int3/field_bridge" and s.level == DiagnosticStatus.ERROR
+                            for t, s in seen)
+        assert spin_until(error, 30.0), bringup.describe()
+        first = min(t for t, s in seen if t > muted_at and s.name == "int3/field_bridge"
+                    and s.level == DiagnosticStatus.ERROR)
+        print(f"int3/field_bridge ERROR on /diagnostics {first - muted_at:.2f} s after the mute")
+        # the issue's bound: the request timeout (0.5 s) plus at most a realtime second before the next GET
+        assert first - muted_at <= 2.0
+        others = [s for t, s in seen if t > first and s.name == "int2/field_bridge"]
+        assert others and others[-1].level != DiagnosticStatus.ERROR
+        assert finish(bringup, RUN_TIMEOUT_S) == 0, bringup.describe()
+    finally:
+        watch.stop()
+        bringup.stop()
+        node.destroy_node()
+        rclpy.try_shutdown(context=context)
+    report = read_report(report_path)
+    assert report["mode"] == "realtime"
+    field = report["field"]
+    assert field["ascs"]["int3"]["backup_entries"] == 1 and field["ascs"]["int3"]["in_backup"]
+    assert all(field["ascs"][i]["backup_entries"] == 0 for i in IDS if i != "int3")
+    bridges = field["bridges"]
+    assert bridges["int3"]["failures"] > 0 and "timeout" in bridges["int3"]["last_error"].lower(), bridges["int3"]
+    assert all(bridges[i]["requests"] > 100 for i in IDS)
+    out = bringup.stdout()
+    assert "SNMP link (SNMPv3 authPriv, ntcip), per intersection:" in out, out
+    assert "backup mode" in out, out       # the ASC's own log line, from the sim node
+    # traffic keeps moving and int3, on its own plan, keeps changing phases after the mute
+    assert report["per_seed"][0]["completed"] > 0
+    states = [line.split() for line in log.read_text().splitlines() if " int3 " in line and line[0].isdigit()]
+    assert len({s[2] for s in states[-6:] if s[3] == "green"}) >= 2, states[-6:]
+    assert check_state_log(log, layouts(), acyclic=IDS) == []
+    assert loopback_violations(watch.seen) == [], watch.seen
+
+
+def test_a_killed_bridge_is_restarted_and_the_signals_keep_every_safety_interval(tmp_path, ros_domain_id):
+    report_path, log = tmp_path / "report.json", tmp_path / "states.log"
+    bringup = start_bringup(tmp_path, ros_domain_id, "--field", "ntcip", "--controller", "fixed",
+                            "--scenario", "offpeak", "--seed", str(SEED), "--duration", "150", "--mode", "lockstep",
+                            "--report", str(report_path), "--state-log", str(log))
+    killed = None
+    deadline = time.monotonic() + RUN_TIMEOUT_S
+    try:
+        while time.monotonic() < deadline and bringup.running():
+            stamps = [int(line.split()[0]) for line in (log.read_text().splitlines() if log.exists() else [])
+                      if line[:1].isdigit()]
+            if stamps and max(stamps) >= 40:
+                break
+            time.sleep(0.5)
+        bridge = [pid for pid in descendants(bringup.pid)
+                  if "tsc_ros.field.bridge_node" in command_line(pid) and "__ns:=/int2" in command_line(pid)]
+        assert len(bridge) == 1, bringup.describe()
+        import os
+        os.kill(bridge[0], signal.SIGKILL)
+        killed = bridge[0]
+        code = finish(bringup, RUN_TIMEOUT_S)
+    finally:
+        bringup.stop()
+    out = bringup.stdout()
+    assert killed is not None
+    assert code == 1, out                   # a child failed (and was restarted): the run says so
+    assert "int2/field_bridge exited with status -9; restarting it (1 of 3)" in out, out
+    report = read_report(report_path)
+    bridges = report["field"]["bridges"]
+    # the restarted bridge took charge again: it read, decided and commanded after its restart
+    assert bridges["int2"]["requests"] > 20 and bridges["int2"]["decisions"] > 0, bridges["int2"]
+    assert report["field"]["uncommanded_seconds"] > 0      # int2's seconds while no bridge ran
+    assert check_state_log(log, layouts(), acyclic=IDS) == []
+    assert report["per_seed"][0]["completed"] > 0
