@@ -314,6 +314,10 @@ def node_parameters(plan: RunPlan, report: Path, bundle_dir: Path, pinned: bool 
     # a controller exits when its frames stop for this long (the sim node is gone): above the
     # longest gap between frames of a live sim node, a lockstep wait or a realtime second
     sim_timeout_s = max(10.0, 3.0 * float(args.plan_timeout), 5.0 / float(args.rate))
+    if args.field:
+        # the frames come from the bridge, which publishes none while its ASC does not answer:
+        # silence then means a link down, not the sim node gone (bringup stops the controllers)
+        sim_timeout_s = 0.0
     for ident in plan.ids:
         params[f"/{ros_name(ident)}/controller"] = {"ros__parameters": {
             "intersection": ident, "bundle": str(bundle_dir), "controller": plan.controller,

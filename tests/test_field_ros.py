@@ -141,6 +141,7 @@ def test_realtime_field_run_reports_and_an_asc_that_stops_answering_is_an_error_
         print(f"int3/field_bridge ERROR on /diagnostics {first - muted_at:.2f} s after the mute")
         # the bound: the request timeout (0.5 s) plus at most a realtime second before the next GET
         assert first - muted_at <= 2.0
+        assert spin_until(lambda: any(t > first and s.name == "int2/field_bridge" for t, s in seen), 30.0)
         others = [s for t, s in seen if t > first and s.name == "int2/field_bridge"]
         assert others and others[-1].level != DiagnosticStatus.ERROR
         assert finish(bringup, RUN_TIMEOUT_S) == 0, bringup.describe()
