@@ -1,28 +1,7 @@
 """A virtual actuated signal controller (ASC) per intersection, an NTCIP 1202 SNMP agent on
 127.0.0.1, for offline field runs and fault tests.
 
-`VirtualAsc` runs the signal as an actuated controller would, through the project's safety
-model: its `SignalExecutor` (acyclic: it chooses each next phase itself) times every green in
-[gmin, gmax] and every yellow and all-red at full length; the ASC only answers the executor's
-decisions, one second at a time once a green has run its minimum:
-
-- Force-Off on the green's phase ends it (a decision falls due only after gmin, so never
-  before it; the intergreen then runs whole);
-- else at gmax the green ends (max-out);
-- else Hold keeps it, and so does a vehicle on a lane it serves (its own detectors; no call:
-  gap-out), or no call anywhere else (rest in green);
-- the next phase is the first after it in cycle order that is not omitted and has demand (a
-  detector call, a VehCall, recall), else the first not omitted.
-
-A control SET resets the backup timer; after `unitBackupTime` seconds without one the ASC
-clears every control object, reports backupMode (unitControlStatus) and runs its own plan,
-free actuated, until commands resume. SUMO never advances a phase: the executor sets the states.
-
-    python -m sim_node.virtual_asc --bundle DIR --intersection ID --port P
-
-runs one ASC on the wall clock (1 s a tick; no simulator, no traffic: detectors read empty),
-credentials from TSC_SNMP_USER, TSC_SNMP_AUTH_KEY, TSC_SNMP_PRIV_KEY.
-"""
+Details: docs/internals.md, "Module notes", `sim_node/virtual_asc.py`."""
 from __future__ import annotations
 
 import argparse

@@ -1,51 +1,6 @@
 """The reference controllers: fixed time, MaxPressure and the reference Delta-t rules.
 
-Both answer decisions from `DetectorFrame`s alone, so the same objects run offline
-(`trainer.evaluate`) and inside the ROS controller node.
-
-Fixed time: the greens of the coordinated fixed-time plan (`sim_node.fixed_time.fixed_time_plan`:
-Webster's cycle and splits, a green wave), never adjusted. On a window of the profile it runs the
-time-of-day plans (`sim_node.fixed_time.time_of_day_plans`): each decision takes the greens of the
-period in force at its stamp, and after a switch the controller seeks the new plan's offset the
-short way: at each decision for phase 0 (the arterial) it lengthens or shortens that green by the
-offset error, at most MAX_OFFSET_STEP of the cycle per cycle and within [gmin, gmax], until phase
-0 starts on the new plan's offset again. The executor enforces the phase order, [gmin, gmax] and
-the intergreens whatever the plan asks, so the switch keeps every safety invariant.
-
-MaxPressure (Varaiya 2013), per movement: at each decision, the phase with the largest sum over
-the links it serves of w(l, m) = (queue on incoming lane l - vehicles on outgoing lane m) / n(l),
-n(l) being the number of links lane l feeds. A lane's queue is thus shared among its movements
-(detectors cannot tell which vehicle turns where): a phase that serves only some of a lane's links
-gets only their share, so vehicles that wait for another phase's link cannot hold a phase green
-(for a lane whose links one phase serves entirely this is the lane-level queue minus the mean of
-its outgoing lanes). A lane's queue is its vehicles within detector range (config
-`maxpressure.queue: vehicles`, the default) or only its halting ones (`halting`). Counting only
-halting vehicles makes the running phase's pressure collapse as soon as its queue starts to move,
-so MaxPressure flip-flops at minimum greens; counting every vehicle in range keeps a phase while
-its platoon arrives (docs/byo.md has the measurements on four networks).
-Keeping the phase extends its green by `extension_s`; changing it runs yellow and all-red and
-gives the new phase the green its longest queue needs, `discharge_headway_s` (2 s) a vehicle, at
-least its minimum green and at most its maximum, after which it decides again
-(acyclic mode). A change costs its yellow and all-red: with only the minimum green, a phase that
-loses the next decision as soon as its lanes refill (a left-turn phase of two lanes against
-through phases of four, every lane's count capped by its detector's reach) is served a minimum
-green's few vehicles per change, its queue grows past the detectors, and on the corridor the
-arterial left at int3 spilled back over the whole link, its vehicles waiting to change lanes
-blocked the through lanes, and the arterial gridlocked (day scenario, 09:30).
-
-Spillback: a link whose outgoing lane is full (`exit_full_share` of the vehicles the lane's
-detected stretch, its first `detectors.range_m` metres, stores at `jam_spacing_m`) gets no
-pressure: its vehicles cannot leave, and green on it would only fill the junction.
-
-No starvation: a phase with a halting vehicle on one of its lanes whose green ended `max_wait_s`
-(default 120 s) or longer ago is served next, whatever the pressures (the longest-waiting such
-phase first). Pressures alone can freeze: a queue that does not discharge keeps its pressure.
-
-Reference Delta-t rules (`DeltaRule`, `RULES`): fixed adjustments over an action set, run by
-`trainer.diagnose` (rule:<name>) and, as teachers, by `trainer.train --bc-episodes`; not
-controllers the project ships (no ROS controller node runs them). The rules are described in
-trainer.diagnose.
-"""
+Details: docs/internals.md, "Module notes", `tsc_ros/baselines.py`."""
 from __future__ import annotations
 
 from collections.abc import Sequence
