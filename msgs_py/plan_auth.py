@@ -1,35 +1,7 @@
 """Green plan authentication: per-intersection keys, the bytes a plan's HMAC covers, signing and
 verifying (docs/ros.md, "Plan authentication").
 
-Anyone on the DDS domain can publish on /<id>/green_plan, and SROS 2 is not available with the
-PyPI build of Fast DDS, so the sim node authenticates plans itself: each intersection has a
-secret shared by its controller (the signer) and the sim node (the verifier). A plan carries
-``auth`` = ``hmac-sha256:<key id>:<HMAC-SHA256 hex>`` as one more KeyValue (msgs_py.ros_codec);
-a plan without it (a stock ``ros2 topic pub``, an old controller) fails authentication.
-
-What the HMAC covers (`canonical_plan_bytes`, the one definition both sides use): a version tag,
-then intersection, decision id, phase index, green_s, delta_s, stamp_s and the controller label,
-each as its wire text (integers in decimal, floats by ``repr(float(x))``, as the codec writes
-them, so a decoded plan gives back the bytes its signer covered) prefixed by its byte length.
-
-A key file holds one line of 64 hex digits (32 random bytes; ``#`` comments and blank lines are
-ignored) and must be readable by its owner only: a file with any group or other permission is
-refused, naming the file and its mode. The key id is a hash of the secret (16 hex digits), so the
-verifier knows which key a plan claims without trying each.
-
-Replay: the HMAC covers the decision id, and the verifier authenticates a decision id of an
-intersection once: a correctly signed plan whose decision id is not above the last one
-authenticated there is ``replayed``. Across runs, fresh keys per run (bringup's default) make an
-old run's plans fail as ``unknown_key``.
-
-Rotation: both sides watch their key files (`KeyFile.reload`, which bringup's nodes call once a
-wall second). Replace a file atomically (`write_plan_key` does: write aside, then rename) and
-the signer signs with the new key from its next check; the verifier takes the new key as current
-and keeps accepting the previous one for `rotation_window_s`, so the order in which the two
-sides notice does not matter. A plan under a key id the verifier does not hold makes it look at
-its file at once, so a signer that noticed first costs nothing either. A replaced file that
-cannot be read (wrong mode, bad content) is refused with its error and the keys in use stay.
-"""
+Details: docs/internals.md, "Module notes", `msgs_py/plan_auth.py`."""
 from __future__ import annotations
 
 import hashlib

@@ -1,24 +1,6 @@
 """Demand: entry flows and turning ratios become SUMO routes, with Turning Ratio Randomization.
 
-Turning ratios are kept per movement `(intersection, approach, turn)`. A vehicle's route is a
-walk through the network: at a controlled approach it turns with that approach's ratios, at an
-uncontrolled node it takes any onward edge with equal probability, and it leaves where the
-network ends. Every route from an entry point and its exact probability (the product of the
-ratios along it) go into a `routeDistribution`; each entry point gets one Poisson flow.
-
-A scenario that fixes its hour (`peak`, `offpeak`) runs that hour's volume as a constant rate,
-however long the run. A window of the profile (`day`, or any `--begin HH:MM --duration S`)
-follows it hour by hour with no step at the hour boundaries: the total rate is piecewise linear
-(`profile_rate_vph`), each boundary at the mean of the two hours it separates and each hour's
-midpoint set so that the hour's mean is its profile volume exactly (so the day's vehicles due
-are the profile's sum, 65,100 for the corridor), midnight joining 23:00 to 00:00. SUMO gets it
-as one Poisson flow per entry point and `RATE_STEP_S` interval, each at the rate's mean over it.
-SUMO's clock then reads the time of day.
-
-Turning Ratio Randomization (the paper, Section 3.1): for each movement m,
-eps_m ~ U(-delta, delta), r_hat_m = r_m * (1 + eps_m), then r'_m = r_hat_m / sum of r_hat over the
-movements of the same approach.
-"""
+Details: docs/internals.md, "Module notes", `sim_node/demand.py`."""
 from __future__ import annotations
 
 from dataclasses import dataclass

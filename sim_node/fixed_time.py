@@ -1,24 +1,6 @@
 """The coordinated fixed-time signal plan every run starts from.
 
-`fixed_time_plan`: for a net whose traffic comes from route files, the net's own programs
-(`program_plan`: greens, intergreens and offsets as plain SUMO runs them); otherwise expected
-lane flows of the scenario's demand (entry flows times exact route probabilities), Webster's optimum cycle C = (1.5 L + 5) / (1 - Y) over the critical lane
-flow ratios, one common cycle (the longest) so that offsets hold, effective green split in
-proportion to each phase's critical ratio and clipped to [gmin, gmax] (lane flows in
-through-car equivalents: permissive left turns and right turns weigh more), and a one-way green
-wave: phase 0 of each intersection starts (x - x_west) / v_progression after the first.
-
-On a window of the profile (scenario `day`, `--begin`), `fixed` runs time-of-day plans
-(`time_of_day_plans`): the day is split into the periods of `fixed_time.periods` (night, AM peak,
-midday, PM peak, evening, late evening), and each period runs Webster's plan of its busiest
-profile hour. The fixed-time controller takes a new period's greens from the first decision at or
-after its begin and seeks the new offsets (tsc_ros.baselines); every green still goes through the
-executor, so the phase order, [gmin, gmax] and the intergreens hold across the switch.
-
-Every controller starts from this plan (`start_plan`), as a field controller takes over from the
-running plan; the fixed-time controller (tsc_ros.baselines) then keeps its greens. It lives here,
-below the controllers, because the simulation starts its signals from it too.
-"""
+Details: docs/internals.md, "Module notes", `sim_node/fixed_time.py`."""
 from __future__ import annotations
 
 from collections.abc import Mapping
