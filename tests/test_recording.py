@@ -23,6 +23,7 @@ from rosproc import start_ros_process
 from trainer.evaluate import main as evaluate_main
 
 DURATION = "240"
+INTERGREEN_S = 5       # the corridor's yellow and all-red: a plan is taken when its intergreen ends
 RUN = ("--controller", "fixed", "--scenario", "peak", "--duration", DURATION)
 SEPARATOR = "=" * 80 + "\n"
 
@@ -114,8 +115,11 @@ def test_a_ros_run_and_the_offline_run_hold_the_same_topics_schemas_and_messages
     ros_messages, off_messages = decoded(ros_bag), decoded(off_bag)
     for name in off.topics:
         assert unsigned(ros_messages[name]) == off_messages[name], name
-    for name in taken:      # lockstep, nothing else on the domain: every plan sent is one that ran
-        assert ros_messages[name] == ros_messages[name.replace("/plan_taken", "/green_plan")], name
+    for name in taken:      # lockstep, nothing else on the domain: every plan sent is one that ran,
+        # but for one answering a decision the run ended before needing (within the last intergreen)
+        ran, sent = ros_messages[name], ros_messages[name.replace("/plan_taken", "/green_plan")]
+        assert sent[:len(ran)] == ran and len(sent) - len(ran) <= 1, name
+        assert all(float(DURATION) - stamp_ns / 1e9 <= INTERGREEN_S for stamp_ns, _ in sent[len(ran):]), name
         assert all(value[2][0][1][-1][0] == "auth" for _, value in ros_messages[name]), name     # signed
     frame = off_messages["/int3/detectors"][5][1]
     assert frame[0] == "int3" and frame[2][0][0] == "detectors" and frame[2][0][1][0] == ("stamp_s", "5.0")

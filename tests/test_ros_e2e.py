@@ -71,7 +71,8 @@ def test_bringup_lockstep_run_publishes_plans_and_reports_every_key(tmp_path, ro
     [status] = plan["status"]
     assert status["name"] == "green_plan"
     values = {pair["key"]: pair["value"] for pair in status["values"]}
-    assert set(values) == {"stamp_s", "decision_id", "phase", "green_s", "delta_s", "controller"}
+    assert set(values) == {"stamp_s", "decision_id", "phase", "green_s", "delta_s", "controller", "auth"}
+    assert values["auth"].startswith("hmac-sha256:")          # signed with the run's key of int3
     assert values["controller"] == "fixed"
     assert int(values["decision_id"]) >= 1
 
