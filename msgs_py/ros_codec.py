@@ -56,6 +56,10 @@ PLAN_INBOX_QOS = QoSProfile(
     depth=100, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.RELIABLE,
     durability=DurabilityPolicy.VOLATILE, liveliness=LivelinessPolicy.AUTOMATIC,
     liveliness_lease_duration=Duration(seconds=PLAN_LIVELINESS_LEASE_S))
+# The sim node of a field run publishes /clock reliably: a lost tick would cost a lockstep
+# second its bridge's command. A best-effort reader (rclpy's time source) still matches it.
+FIELD_CLOCK_QOS = QoSProfile(depth=10, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.RELIABLE,
+                             durability=DurabilityPolicy.VOLATILE)
 # /diagnostics as ROS's diagnostic tools expect it: reliable, keep last, volatile.
 DIAGNOSTICS_TOPIC = "/diagnostics"
 DIAGNOSTICS_QOS = QoSProfile(

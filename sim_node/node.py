@@ -27,20 +27,17 @@ from rosgraph_msgs.msg import Clock as ClockMsg
 from msgs_py.messages import GreenPlan, MessageError
 from msgs_py.names import ros_name
 from msgs_py.plan_auth import PlanKeyError, PlanVerifier, key_file_name
-from msgs_py.ros_codec import (CLOCK_QOS, CLOCK_TOPIC, DETECTOR_QOS, DIAGNOSTICS_QOS, DIAGNOSTICS_TOPIC, METRICS_QOS, METRICS_TOPIC,
+from msgs_py.ros_codec import (CLOCK_QOS, CLOCK_TOPIC, DETECTOR_QOS, DIAGNOSTICS_QOS, DIAGNOSTICS_TOPIC, FIELD_CLOCK_QOS,
+                               METRICS_QOS, METRICS_TOPIC,
                                PLAN_INBOX_QOS, PLAN_TAKEN_QOS, deserialize_green_plan, encode_health,
                                detectors_topic, encode_network_metrics, serialize_detector_frame,
                                green_plan_topic, plan_taken_topic, seconds_to_stamp)
 from sim_node.config import ConfigError, clock_text, load_config
-from sim_node.field import AscHost, field_episode
-from sim_node.virtual_asc import LOOPBACK
 from sim_node.episode import Episode, EpisodeSpec, episode_metrics, prepare_episode, running_metrics
 from sim_node.metrics import summarize
 from sim_node.parameters import SIM_PARAMETERS, parse_reads, reads_by_intersection
 from sim_node.simulation import Frames, Simulation, SumoRefused
 from sim_node.threads import EVENT_THREAD_PREFIX, move_threads, other_cpus
-from tsc_ros.field.bridge_node import FIELD_CLOCK_QOS
-from tsc_ros.field.targets import load_targets
 from tsc_ros.latency import SIM_COLUMNS, log_line, open_timing_log
 from tsc_ros.plans import parse_actuation
 from tsc_ros.ros_params import add_live_callback, declare
@@ -216,6 +213,9 @@ class SimNode(Node):
     def _read_field(self):
         """The field file's ASC ports and credentials, checked: every intersection's ASC on
         127.0.0.1 (the virtual ASCs serve loopback only)."""
+        from tsc_ros.field.targets import load_targets    # the field extra (pysnmp): a field run only
+
+        from .virtual_asc import LOOPBACK
         if not self.params["asc_file"]:
             raise SimNodeError("parameter asc_file is empty: field ntcip needs the field file of the ASCs")
         targets = load_targets(self.params["asc_file"])
@@ -553,6 +553,9 @@ class SimNode(Node):
         frames, take the plans and SET; in lockstep the node steps once every ASC took its SET of
         t (at most command_wait_s), in realtime at the next tick. The loop of `run_field` offline,
         spread over processes: a lockstep run gives its metrics."""
+        from .field import AscHost, field_episode       # the field extra (pysnmp): a field run only
+        from .virtual_asc import LOOPBACK
+
         settings = self.settings
         log = self.get_logger()
         episode = field_episode(self.episode)

@@ -34,3 +34,14 @@ def test_controller_node_and_its_controllers_never_import_torch(tmp_path):
     result = subprocess.run([sys.executable, "-c", PROBE, str(bundle)], capture_output=True, text=True, timeout=60)
     assert result.returncode == 0, result.stderr
     assert result.stdout.strip() == "ok"
+
+
+def test_the_simulator_outside_a_field_run_needs_no_snmp():
+    """The field path's SNMP (the `field` extra) is imported by a field run only: the sim node,
+    bringup and the evaluator of a plain install (`[sim]`) start without pysnmp."""
+    probe = ("import sys\n"
+             "import sim_node.node, sim_node.bringup, trainer.evaluate\n"
+             "print(sorted(m for m in sys.modules if m.split('.')[0] in ('pysnmp', 'pyasn1')))\n")
+    result = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=60)
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.strip() == "[]"

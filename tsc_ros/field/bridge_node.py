@@ -31,12 +31,11 @@ import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
-from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock as ClockMsg
 
 from msgs_py.messages import GreenPlan, MessageError
 from msgs_py.plan_auth import PlanKeyError, PlanVerifier
-from msgs_py.ros_codec import (DETECTOR_QOS, DIAGNOSTICS_QOS, DIAGNOSTICS_TOPIC, PLAN_INBOX_QOS, deserialize_green_plan,
+from msgs_py.ros_codec import (DETECTOR_QOS, DIAGNOSTICS_QOS, DIAGNOSTICS_TOPIC, FIELD_CLOCK_QOS, PLAN_INBOX_QOS, deserialize_green_plan,
                                detectors_topic, encode_health, green_plan_topic, serialize_detector_frame,
                                stamp_to_seconds)
 from tsc_ros.bundle import BundleError, read_bundle
@@ -54,10 +53,6 @@ from .targets import FieldFileError, load_targets
 TICKS = ("clock", "wall")
 HEALTH_PERIOD_S = 1.0
 _HANDSHAKE_POLL_S = 0.02
-# The sim node of a field run publishes /clock reliably (sim_node.node): a lost tick would cost
-# a lockstep second its command. A best-effort reader (rclpy's time source) still matches it.
-FIELD_CLOCK_QOS = QoSProfile(depth=10, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.RELIABLE,
-                             durability=DurabilityPolicy.VOLATILE)
 
 PARAMETERS = (
     Param("intersection", "", "the intersection id ('': the namespace, its ROS name)"),
