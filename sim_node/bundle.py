@@ -18,7 +18,7 @@ import sys
 from pathlib import Path
 
 from tsc_ros.bundle import Bundle, write_bundle
-from tsc_ros.plans import run_actuation
+from tsc_ros.plans import PlanPeriod, run_actuation
 from tsc_ros.rl_decision import load_policy_for
 
 from .config import load_config
@@ -27,12 +27,16 @@ from .road_network import Network
 
 
 def network_bundle(network: Network, scenario: str, begin: str | None = None, duration_s: int | None = None,
-                   actuation: tuple[str, ...] = (), policy_dir: str | Path | None = None) -> Bundle:
+                   actuation: tuple[str, ...] = (), policy_dir: str | Path | None = None,
+                   periods: tuple[PlanPeriod, ...] | None = None) -> Bundle:
     """The bundle of `network` for a run of `scenario` (from `begin`, for `duration_s`; None:
-    to the day's end) whose signals run `actuation`, with the policy in `policy_dir` if any."""
+    to the day's end) whose signals run `actuation`, with the policy in `policy_dir` if any;
+    `periods`: the run's time-of-day plans when already computed (an episode's)."""
     cfg = network.config
+    if periods is None:
+        periods = time_of_day_plans(network, scenario, begin, duration_s)
     return Bundle(cfg.config_hash, dict(network.layouts), cfg.detectors.range_m, cfg.detectors.presence_m,
-                  time_of_day_plans(network, scenario, begin, duration_s), cfg.maxpressure, tuple(actuation),
+                  periods, cfg.maxpressure, tuple(actuation),
                   Path(policy_dir) if policy_dir else None,
                   {"config": str(cfg.path), "scenario": scenario, "begin": begin or ""})
 

@@ -18,6 +18,7 @@ from tsc_ros.decision import Controller
 from tsc_ros.executor import check_actuation
 from tsc_ros.plans import ACYCLIC_CONTROLLERS, CONTROLLERS, CYCLIC_CONTROLLERS, FixedTimePlan, PlanPeriod, check_controller
 
+from .bundle import network_bundle
 from .config import load_config, resolve_policy_dir
 from .demand import Demand, scenario_demand
 from .fixed_time import time_of_day_plans
@@ -86,10 +87,8 @@ def episode_bundle(episode: Episode) -> Bundle:
     same run reads (sim_node.bundle writes it)."""
     spec = episode.spec
     policy = resolve_policy_dir(spec.policy, episode.network.config) if spec.controller == "rl" else None
-    cfg = episode.network.config
-    return Bundle(cfg.config_hash, dict(episode.network.layouts), cfg.detectors.range_m, cfg.detectors.presence_m,
-                  episode.periods, cfg.maxpressure, tuple(spec.actuation), policy,
-                  {"config": str(cfg.path), "scenario": spec.scenario, "begin": spec.begin or ""})
+    return network_bundle(episode.network, spec.scenario, spec.begin, actuation=tuple(spec.actuation),
+                          policy_dir=policy, periods=episode.periods)
 
 
 def episode_controllers(episode: Episode) -> dict[str, Controller]:
