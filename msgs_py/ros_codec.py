@@ -62,6 +62,10 @@ FIELD_CLOCK_QOS = QoSProfile(depth=10, history=HistoryPolicy.KEEP_LAST, reliabil
                              durability=DurabilityPolicy.VOLATILE)
 # /diagnostics as ROS's diagnostic tools expect it: reliable, keep last, volatile.
 DIAGNOSTICS_TOPIC = "/diagnostics"
+# the recorder's status there, and its key listing the recorded topics it has no publisher
+# matched on yet (comma-separated; empty: it hears every one)
+RECORDER_HEALTH_NAME = "recorder"
+RECORDER_UNMATCHED_KEY = "unmatched_topics"
 DIAGNOSTICS_QOS = QoSProfile(
     depth=10, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.RELIABLE,
     durability=DurabilityPolicy.VOLATILE)
@@ -620,3 +624,14 @@ def encode_health(stamp: Time, statuses: Sequence[tuple[str, str, str, str, Sequ
                                    values=[KeyValue(key=k, value=text(v)) for k, v in values])
                   for level, name, hardware_id, message, values in statuses]
     return msg
+
+
+def recorder_unmatched(msg: DiagnosticArray) -> tuple[str, ...] | None:
+    """From a /diagnostics message: the topics the recorder says it has no publisher matched on
+    (empty: it hears every one), or None when the message holds no recorder status."""
+    for status in msg.status:
+        if status.name == RECORDER_HEALTH_NAME:
+            for kv in status.values:
+                if kv.key == RECORDER_UNMATCHED_KEY:
+                    return tuple(t for t in kv.value.split(",") if t)
+    return None

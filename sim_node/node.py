@@ -9,6 +9,7 @@ import json
 import sys
 import time
 from collections import Counter
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -31,7 +32,7 @@ from msgs_py.ros_codec import (CLOCK_QOS, CLOCK_TOPIC, DETECTOR_QOS, DIAGNOSTICS
                                METRICS_QOS, METRICS_TOPIC,
                                PLAN_INBOX_QOS, PLAN_TAKEN_QOS, deserialize_green_plan, encode_health,
                                detectors_topic, encode_network_metrics, serialize_detector_frame,
-                               green_plan_topic, plan_taken_topic, seconds_to_stamp)
+                               green_plan_topic, plan_taken_topic, recorder_unmatched, seconds_to_stamp)
 from sim_node.config import ConfigError, clock_text, load_config
 from sim_node.episode import Episode, EpisodeSpec, episode_metrics, prepare_episode, running_metrics
 from sim_node.metrics import summarize
@@ -120,6 +121,12 @@ class SimNode(Node):
         self._waiting_for: list[str] = []     # the handshake: what is not matched yet
         self._health_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, DIAGNOSTICS_QOS)
         self.create_timer(HEALTH_PERIOD_S, self._publish_health, clock=Clock(clock_type=ClockType.STEADY_TIME))
+        # a recorded run: what the recorder says it has not matched yet (None: not heard from).
+        # Its subscriptions seen from here are not enough: DDS matches each side on its own, and
+        # what this node sends before the recorder has matched it is lost to the bag.
+        self._recorder_unmatched: tuple[str, ...] | None = None
+        if self.params["recorder"]:
+            self.create_subscription(DiagnosticArray, DIAGNOSTICS_TOPIC, self._on_diagnostics, DIAGNOSTICS_QOS)
 
         self.sim: Simulation | None = None
         self._finished = False
@@ -439,6 +446,20 @@ class SimNode(Node):
                 self._due_sent[(ident, frame.decision_id)] = (time.monotonic(), frame.stamp_s)
             self._detector_pubs[ident].publish(data)
 
+    def _on_diagnostics(self, msg: DiagnosticArray) -> None:
+        unmatched = recorder_unmatched(msg)
+        if unmatched is not None:
+            self._recorder_unmatched = unmatched
+
+    def _recorder_gaps(self, topics: Sequence[str]) -> list[str]:
+        """Of this node's recorded `topics`, what the recorder does not hear yet."""
+        if not self.params["recorder"]:
+            return []
+        if self._recorder_unmatched is None:
+            return ["the recorder has not reported on /diagnostics"]
+        return [f"{topic}: the recorder has not matched this node's publisher" for topic in topics
+                if topic in self._recorder_unmatched]
+
     def _publish_metrics(self) -> None:
         self._metrics_pub.publish(encode_network_metrics(running_metrics(self.sim, self._arrived)))
 
@@ -464,6 +485,9 @@ class SimNode(Node):
                         if self._detector_pubs[i].get_subscription_count() < readers[i]]
             missing += [f"{topic} has no recorder subscription" for topic, pub in recorded
                         if recorder and pub.get_subscription_count() < 1]
+            if not missing:
+                missing = self._recorder_gaps([topic for topic, _ in recorded]
+                                              + [detectors_topic(i) for i in self.ids])
             self._waiting_for = missing
             if not missing or time.monotonic() >= deadline:
                 return missing
@@ -581,6 +605,7 @@ class SimNode(Node):
                     if recorder:
                         gaps += [f"{topic} has no recorder subscription" for topic in (CLOCK_TOPIC, DIAGNOSTICS_TOPIC)
                                  if self.count_subscribers(topic) < 2]
+                        gaps += self._recorder_gaps((CLOCK_TOPIC,)) if not gaps else []
                     self._waiting_for = gaps
                     return gaps
                 self._spin_while(executor, missing, settings.handshake_timeout_s)

@@ -21,7 +21,8 @@ from rosgraph_msgs.msg import Clock
 
 from msgs_py.bag import BagError, BagWriter
 from msgs_py.ros_cdr import CdrError, read_header
-from msgs_py.ros_codec import CLOCK_TOPIC, DIAGNOSTICS_TOPIC, run_topics
+from msgs_py.ros_codec import (CLOCK_TOPIC, DIAGNOSTICS_QOS, DIAGNOSTICS_TOPIC, RECORDER_HEALTH_NAME,
+                               RECORDER_UNMATCHED_KEY, encode_health, run_topics)
 from sim_node.config import ConfigError, load_config
 from tsc_ros.parameters import Param
 from tsc_ros.ros_params import declare
@@ -41,6 +42,7 @@ RECORDER_NICE = 10
 _STAMP = struct.Struct("<iI")
 _POLL_S = 0.01
 _SPIN_SLICE_S = 0.2
+_HEALTH_PERIOD_S = 1.0
 
 
 class RecorderError(RuntimeError):
@@ -70,6 +72,13 @@ class RecorderNode(Node):
         for topic in (*self._first_subs, DIAGNOSTICS_TOPIC):
             self._subscribe(topic)
         self._rest_timer = self.create_timer(_POLL_S, self._subscribe_rest)
+        # what this node has matched, on /diagnostics: a publisher that sees this subscription
+        # may not be seen by it yet (DDS matches each side on its own), and what it sends until
+        # then is lost here; the sim node starts stepping once the recorder says it sees it
+        self._health_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, DIAGNOSTICS_QOS)
+        self._reported: tuple[str, ...] | None = None
+        self._reported_at = 0.0
+        self._health_timer = self.create_timer(_POLL_S, self._publish_health)
 
     def _subscribe(self, topic: str) -> None:
         type_name, qos = self.topics[topic]
@@ -89,6 +98,24 @@ class RecorderNode(Node):
             if topic not in self._subs:
                 self._subscribe(topic)
         self.get_logger().info(f"recording {len(self.topics)} topics to {self.bag.path}")
+
+    def unmatched(self) -> tuple[str, ...]:
+        """The recorded topics this node has no matched publisher on yet."""
+        return tuple(t for t in self.topics if t not in self._subs or self._subs[t].get_publisher_count() < 1)
+
+    def _publish_health(self) -> None:
+        """At once when what is matched changes, else once per second."""
+        unmatched = self.unmatched()
+        now = time.monotonic()
+        if unmatched == self._reported and now - self._reported_at < _HEALTH_PERIOD_S:
+            return
+        self._reported, self._reported_at = unmatched, now
+        text = (f"recording {len(self.topics)} topics" if not unmatched
+                else f"no publisher matched on {len(unmatched)} of {len(self.topics)} topics")
+        self._health_pub.publish(encode_health(self.get_clock().now().to_msg(), [(
+            "OK", RECORDER_HEALTH_NAME, "", text, (
+                (RECORDER_UNMATCHED_KEY, ",".join(unmatched)), ("messages", self.count),
+                ("bag", str(self.bag.path))))]))
 
     def _register(self, topic: str) -> None:
         type_name, _ = self.topics[topic]

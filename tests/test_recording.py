@@ -121,6 +121,11 @@ def test_a_ros_run_and_the_offline_run_hold_the_same_topics_schemas_and_messages
         assert sent[:len(ran)] == ran and len(sent) - len(ran) <= 1, name
         assert all(float(DURATION) - stamp_ns / 1e9 <= INTERGREEN_S for stamp_ns, _ in sent[len(ran):]), name
         assert all(value[2][0][1][-1][0] == "auth" for _, value in ros_messages[name]), name     # signed
+    # the sim node stepped once the recorder said it had matched every publisher (the counts
+    # above hold because of it: a publisher can see the recorder before the recorder sees it)
+    recorder = [dict(kv) for _, (_, _, statuses) in ros_messages["/diagnostics"]
+                for name, kv in statuses if name == "recorder"]
+    assert any(r["unmatched_topics"] == "" for r in recorder), recorder
     frame = off_messages["/int3/detectors"][5][1]
     assert frame[0] == "int3" and frame[2][0][0] == "detectors" and frame[2][0][1][0] == ("stamp_s", "5.0")
 
