@@ -131,6 +131,12 @@ class AscHost:
                 self._loop.run_forever()
             for agent in self.agents.values():
                 agent.close()
+            # pysnmp's timer task, cancelled by the agents' close, ends here rather than as
+            # "Task was destroyed but it is pending!"
+            pending = asyncio.all_tasks(self._loop)
+            for task in pending:
+                task.cancel()
+            self._loop.run_until_complete(asyncio.gather(*pending, return_exceptions=True))
             self._loop.close()
 
         self._thread = threading.Thread(target=serve, name="asc-agents", daemon=True)

@@ -23,8 +23,8 @@ def bringup_argv(*options: str, config: str = "corridor.yaml") -> list[str]:
 
 
 def start_bringup(tmp_path: Path, domain_id: int, *options: str, name: str = "bringup",
-                  extra_env: dict[str, str] | None = None) -> RosProcess:
-    return start_ros_process(bringup_argv(*options), name=name, log_dir=tmp_path, domain_id=domain_id,
+                  extra_env: dict[str, str] | None = None, config: str = "corridor.yaml") -> RosProcess:
+    return start_ros_process(bringup_argv(*options, config=config), name=name, log_dir=tmp_path, domain_id=domain_id,
                              extra_env=extra_env)
 
 

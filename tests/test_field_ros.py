@@ -17,8 +17,12 @@ from rcl_interfaces.msg import Parameter as ParameterMsg
 from rcl_interfaces.msg import ParameterType, ParameterValue
 from rcl_interfaces.srv import SetParameters
 
+from pathlib import Path
+
 from bringup_helpers import command_line, descendants, finish, read_report, start_bringup
-from msgs_py.ros_codec import DIAGNOSTICS_QOS, DIAGNOSTICS_TOPIC
+from byo_nets import build_city, city_yaml
+from msgs_py.bag import Bag
+from msgs_py.ros_codec import DIAGNOSTICS_QOS, DIAGNOSTICS_TOPIC, detectors_topic, green_plan_topic
 from rosproc import loopback_violations, udp_binds
 from sim_node.config import load_config
 from sim_node.episode import EpisodeSpec
@@ -61,15 +65,34 @@ def layouts():
     return load_network(load_config("corridor.yaml")).layouts
 
 
-@pytest.mark.parametrize("controller, duration_s", [("fixed", 120), ("maxpressure", 150)])
-def test_lockstep_field_bringup_equals_the_offline_field_loop(tmp_path, ros_domain_id, controller, duration_s):
+NO_ACTUATION_POLICY = "params/policies/corridor_mappo_scratch_noactuation"   # the field ASC actuates itself
+
+
+@pytest.mark.parametrize("net, controller, duration_s, record", [
+    ("corridor", "fixed", 120, False), ("corridor", "maxpressure", 150, False), ("corridor", "rl", 150, True),
+    ("brought", "maxpressure", 150, False)])
+def test_lockstep_field_bringup_equals_the_offline_field_loop(tmp_path, ros_domain_id, net, controller, duration_s,
+                                                               record):
+    """The corridor with each controller kind (rl with a policy trained without local actuation,
+    recorded), and a brought net (tests/byo_nets.build_city: SUMO ids 101 and 202, ROS names
+    tl_101 and tl_202)."""
+    if net == "brought":
+        build_city(tmp_path / "city")
+        config = str(city_yaml(tmp_path / "city"))
+        scenario = "routes"
+    else:
+        config, scenario = "corridor.yaml", "offpeak"
+    ids = load_config(config).ids
+    policy = str(Path(__file__).resolve().parents[1] / NO_ACTUATION_POLICY) if controller == "rl" else None
     offline_log, ros_log = tmp_path / "offline.log", tmp_path / "ros.log"
-    offline = asyncio.run(run_field(EpisodeSpec("corridor.yaml", controller, "offpeak", SEED, duration_s,
+    offline = asyncio.run(run_field(EpisodeSpec(config, controller, scenario, SEED, duration_s, policy=policy,
                                                 state_log=str(offline_log)), log=lambda _: None))
-    report_path = tmp_path / "report.json"
+    report_path, bag_path = tmp_path / "report.json", tmp_path / "run.mcap"
+    extra = (("--policy", policy) if policy else ()) + (("--record", str(bag_path)) if record else ())
     bringup = start_bringup(tmp_path, ros_domain_id, "--field", "ntcip", "--controller", controller,
-                            "--scenario", "offpeak", "--seed", str(SEED), "--duration", str(duration_s),
-                            "--mode", "lockstep", "--report", str(report_path), "--state-log", str(ros_log))
+                            "--scenario", scenario, "--seed", str(SEED), "--duration", str(duration_s),
+                            "--mode", "lockstep", "--report", str(report_path), "--state-log", str(ros_log), *extra,
+                            config=config)
     watch = SocketWatch(bringup.pid)
     try:
         assert finish(bringup, RUN_TIMEOUT_S) == 0, bringup.describe()
@@ -79,20 +102,29 @@ def test_lockstep_field_bringup_equals_the_offline_field_loop(tmp_path, ros_doma
     [ros] = report["per_seed"]
     assert {k: ros[k] for k in EXACT_KEYS} == {k: offline[k] for k in EXACT_KEYS}
     assert ros_log.read_text() == offline_log.read_text()       # the same signal states, second by second
-    assert offline["decisions"] > 20 and offline["completed"] > 0 and offline["missed_decisions"] == 0
+    assert offline["decisions"] > 10 and offline["completed"] > 0 and offline["missed_decisions"] == 0
     assert report["field"]["uncommanded_seconds"] == 0
     bridges = report["field"]["bridges"]
-    assert set(bridges) == set(IDS)
+    assert set(bridges) == set(ids)
     for ident, figures in bridges.items():
         # a GET and a SET each second, t = 0 .. duration, plus the configuration's two
         assert figures["requests"] >= 2 * (duration_s + 1) + 2, (ident, figures)
         assert figures["skipped_ticks"] == 0 and figures["clock_mismatches"] == 0, (ident, figures)
     out = bringup.stdout()
     assert "SNMP link (SNMPv3 authPriv, ntcip), per intersection:" in out and "p99 ms" in out, out
-    assert "every controller reached finalized (5)" in out, out
+    assert f"every controller reached finalized ({len(ids)})" in out, out
+    assert "Task was destroyed but it is pending" not in bringup.stderr() + out
+    assert "SNMP link failed" not in bringup.stderr() + out        # every reading taken, every second commanded
     assert loopback_violations(watch.seen) == [], watch.seen
     # the sim node (its agents), the bridges, the controllers: all were seen holding sockets
     assert {"sim_node", "tsc_ros.field.bridge_node", "tsc_ros.controller"} <= watch.commands, watch.commands
+    if record:
+        # every second's clock and every intersection's frames, which the bridges publish
+        bag = Bag(bag_path)
+        assert bag.topics["/clock"].count == duration_s + 1
+        for ident in ids:
+            assert bag.topics[detectors_topic(ident)].count == duration_s + 1, ident
+            assert bag.topics[green_plan_topic(ident)].count >= 1, ident
 
 
 def _set_parameter(node, executor, name: str, values: list[str]) -> None:

@@ -157,8 +157,11 @@ class FieldBridge:
                 refuse(oid, v, f"zone vehicles is 0..{ntcip.COUNT_MAX}")
             counts.append(v)
             oid, v = next(it)
-            if not 0 <= v <= counts[-1]:
-                refuse(oid, v, f"zone halting is 0..the zone's vehicles ({counts[-1]})")
+            # not bounded by the zone's vehicles: detectors count the two their own ways (SUMO's
+            # lane-area detectors read halting 2 with vehicles 1 on tests/byo_nets' city), and
+            # the direct path takes such a frame as it is
+            if not 0 <= v <= ntcip.COUNT_MAX:
+                refuse(oid, v, f"zone halting is 0..{ntcip.COUNT_MAX}")
             halting.append(v)
             oid, v = next(it)
             if not 0 <= v <= ntcip.SPEED_MAX_CM_S:

@@ -362,6 +362,12 @@ def main(argv: list[str] | None = None) -> int:
             node.write_report()
             node.client.close()
         close_node(executor, node)
+        # what is still pending on the loop (the stop waiter, pysnmp's timer task that
+        # close_dispatcher cancelled) ends here, not as "Task was destroyed but it is pending!"
+        pending = asyncio.all_tasks(loop)
+        for pending_task in pending:
+            pending_task.cancel()
+        loop.run_until_complete(asyncio.gather(*pending, return_exceptions=True))
         loop.close()
     return code
 
