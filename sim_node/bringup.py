@@ -106,6 +106,9 @@ def _parser() -> argparse.ArgumentParser:
                          "when this process may use two or more CPUs)")
     ap.add_argument("--domain", type=int, default=None, metavar="N",
                     help="ROS domain id (default: TSC_ROS_DOMAIN_ID, else an exported ROS_DOMAIN_ID, else a free one derived from the pid)")
+    ap.add_argument("--nema", default=None, metavar="FILE.yaml",
+                    help="--field: per intersection the NEMA phases of its cabinet (docs/field.md, 'Phases -> "
+                         "NEMA'); default: derived from the layout")
     ap.add_argument("--field", choices=("ntcip",), default=None,
                     help="ntcip: virtual ASCs in the sim node, a field bridge per intersection over SNMP (docs/field.md)")
     ap.add_argument("--backup-time", type=int, default=5, metavar="S",
@@ -185,6 +188,9 @@ def validate(args: argparse.Namespace, say) -> RunPlan:
         from tsc_ros.rl_decision import load_policy_for
         trained = load_policy_for(network, resolve_policy_dir(policy, cfg)).actuation    # refuses a policy of another net
         policy = policy.resolve()
+    args.nema_mappings = None
+    if args.nema is not None and not args.field:
+        raise BringupError(f"--nema {args.nema}: only with --field ntcip (it numbers the cabinets' phases)")
     if args.field:
         # the ASC runs its own actuation; plans only say when and where to go
         if args.actuation:
@@ -194,6 +200,13 @@ def validate(args: argparse.Namespace, say) -> RunPlan:
                                f"({','.join(trained)}); the field path runs a policy trained without it")
         if args.frames != "every_second":
             raise BringupError(f"--frames {args.frames}: not with --field (the bridges read their ASC every second)")
+        if args.nema is not None:
+            from tsc_ros.field.ntcip import MappingError
+            from tsc_ros.field.targets import FieldFileError, load_nema_file
+            try:
+                args.nema_mappings = load_nema_file(args.nema, network.layouts)
+            except (FieldFileError, MappingError) as error:
+                raise BringupError(f"--nema: {error}") from None
         if not 1 <= args.backup_time <= 65535:
             raise BringupError(f"--backup-time {args.backup_time}: expected 1..65535 s")
         if not 0.01 <= args.snmp_timeout <= 10.0:
@@ -296,9 +309,9 @@ def bridge_report_path(run_dir: Path, ident: str) -> Path:
     return run_dir / f"field_bridge_{ros_name(ident)}.json"
 
 
-def write_field_file(run_dir: Path, ids: tuple[str, ...]) -> Path:
+def write_field_file(run_dir: Path, ids: tuple[str, ...], nema: dict[str, dict] | None = None) -> Path:
     """The run's field file: a free loopback port per virtual ASC and fresh SNMPv3 keys, which
-    live as long as the run directory (mode 600)."""
+    live as long as the run directory (mode 600), and the `--nema` mappings."""
     import secrets
 
     from tsc_ros.field.snmp import SnmpCredentials
@@ -308,7 +321,7 @@ def write_field_file(run_dir: Path, ids: tuple[str, ...]) -> Path:
     credentials = SnmpCredentials("tsc-field", secrets.token_hex(16), secrets.token_hex(16))
     ports = free_udp_ports(len(ids))
     return write_targets(run_dir / FIELD_FILE, credentials,
-                         {i: AscTarget("127.0.0.1", port) for i, port in zip(ids, ports)})
+                         {i: AscTarget("127.0.0.1", port, (nema or {}).get(i)) for i, port in zip(ids, ports)})
 
 
 def merge_bridge_reports(report: Path, run_dir: Path, ids: tuple[str, ...]) -> tuple[dict, list[str]]:
@@ -554,7 +567,7 @@ def main(argv: list[str] | None = None) -> int:
     keys_dir = plan_keys(plan, run_dir)
     params_file = run_dir / "params.yaml"
     if args.field:
-        write_field_file(run_dir, plan.ids)
+        write_field_file(run_dir, plan.ids, args.nema_mappings)
     cpus = sorted(os.sched_getaffinity(0))
     pinned = args.pin and len(cpus) >= 2
     params_file.write_text(yaml.safe_dump(node_parameters(plan, report, bundle_dir, pinned, keys_dir),

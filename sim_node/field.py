@@ -31,6 +31,8 @@ from tsc_ros.field.bridge import FieldBridge
 from tsc_ros.field.snmp import FieldError, LinkFigures, SnmpClient, SnmpCredentials
 from tsc_ros.plans import ACYCLIC_CONTROLLERS, NODE_CONTROLLERS
 
+from .config import ConfigError, load_config
+from .network import load_network
 from .episode import EpisodeSpec, episode_bundle, episode_metrics, prepare_episode
 from .simulation import Simulation
 from .virtual_asc import LOOPBACK, AscAgent, VirtualAsc, WriteRefused, asc_start
@@ -106,11 +108,12 @@ class AscHost:
     loop learns at once that a bridge has commanded its second."""
 
     def __init__(self, sim: Simulation, ports: dict[str, int], credentials: SnmpCredentials, *,
-                 backup_time_s: int, log):
+                 backup_time_s: int, log, mappings: dict[str, ntcip.NemaMapping] | None = None):
         ids = tuple(sim.executors)
         self.sim, self.log = sim, log
         self.condition = threading.Condition()
-        self.ascs = {i: VirtualAsc(sim.executors[i], ntcip.default_mapping(sim.executors[i].layout),
+        mappings = mappings or {}
+        self.ascs = {i: VirtualAsc(sim.executors[i], mappings.get(i) or ntcip.default_mapping(sim.executors[i].layout),
                                    backup_time_s=backup_time_s, log=log) for i in ids}
         self.agents: dict[str, AscAgent] = {}
         self._loop = asyncio.new_event_loop()
@@ -136,7 +139,8 @@ class AscHost:
             pending = asyncio.all_tasks(self._loop)
             for task in pending:
                 task.cancel()
-            self._loop.run_until_complete(asyncio.gather(*pending, return_exceptions=True))
+            if pending:     # bounded: a task that ignores its cancellation must not hold the exit
+                self._loop.run_until_complete(asyncio.wait(pending, timeout=2.0))
             self._loop.close()
 
         self._thread = threading.Thread(target=serve, name="asc-agents", daemon=True)
@@ -197,7 +201,7 @@ def sense(asc: VirtualAsc, sim: Simulation) -> None:
 
 async def run_field(spec: EpisodeSpec, *, transport: str = "snmp", backup_time_s: int = 5, timeout_s: float = 0.5,
                     ports: dict[str, int] | None = None, wrong_port: frozenset[str] = frozenset(),
-                    log=None) -> dict:
+                    log=None, nema: dict[str, dict] | None = None) -> dict:
     """One field episode; the metrics of `episode_metrics` with the bridges' decisions and
     misses, what the ASCs did (backup entries) and, per intersection, the link's figures.
     `wrong_port`: intersections whose bridge is pointed at a port where no ASC listens (the
@@ -211,7 +215,9 @@ async def run_field(spec: EpisodeSpec, *, transport: str = "snmp", backup_time_s
     ids = tuple(layouts)
     bundle = episode_bundle(episode)
     controllers = build_controllers(bundle, spec.controller)
-    mappings = {i: ntcip.default_mapping(layouts[i]) for i in ids}
+    nema = nema or {}
+    mappings = {i: ntcip.mapping_from_data(nema[i], layouts[i], f"nema.{i}") if i in nema
+                else ntcip.default_mapping(layouts[i]) for i in ids}
     acyclic = spec.controller in ACYCLIC_CONTROLLERS
     credentials = SnmpCredentials("tsc-field", secrets.token_hex(16), secrets.token_hex(16))
     agents: list[AscAgent] = []
@@ -321,13 +327,23 @@ def main(argv=None) -> int:
     ap.add_argument("--timeout-s", type=float, default=0.5, help="per SNMP request (default 0.5)")
     ap.add_argument("--state-log", default=None, metavar="PATH", help="executed signal states (one seed)")
     ap.add_argument("--json", default=None, metavar="PATH|-")
+    ap.add_argument("--nema", default=None, metavar="FILE.yaml",
+                    help="per intersection the NEMA phases of its cabinet (docs/field.md); default: derived")
     args = ap.parse_args(argv)
+    nema = None
+    if args.nema is not None:
+        from tsc_ros.field.targets import FieldFileError, load_nema_file
+        try:
+            nema = load_nema_file(args.nema, load_network(load_config(args.config)).layouts)
+        except (FieldFileError, ConfigError) as error:
+            print(f"error: --nema: {error}", file=sys.stderr)
+            return 2
     results = []
     for seed in range(args.seed_base, args.seed_base + args.seeds):
         spec = EpisodeSpec(args.config, args.controller, args.scenario or "", seed, args.duration,
                            policy=args.policy, state_log=args.state_log)
         metrics = asyncio.run(run_field(spec, transport=args.transport, backup_time_s=args.backup_time_s,
-                                        timeout_s=args.timeout_s))
+                                        timeout_s=args.timeout_s, nema=nema))
         results.append(metrics)
         print(f"seed {seed}: " + ", ".join(f"{k} {v}" for k, v in metrics.items()
                                            if isinstance(v, (int, float)) and not isinstance(v, bool)))

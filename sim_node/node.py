@@ -232,6 +232,8 @@ class SimNode(Node):
             if target.host != LOOPBACK:
                 raise SimNodeError(f"{where}: key ascs.{ident}.host: {target.host!r}: a virtual ASC serves "
                                    f"{LOOPBACK} only")
+        # the cabinets' phase numbering, as the bridges read it from the same file
+        self._field_mappings = {i: targets.mapping(i, self.layouts[i], where) for i in self.ids}
         unknown = sorted(set(self.params["muted_ascs"]) - set(self.ids))
         if unknown:
             raise SimNodeError(f"parameter muted_ascs: {', '.join(unknown)}: not intersections of the config")
@@ -590,7 +592,7 @@ class SimNode(Node):
             self.sim = sim
             self.host = host = AscHost(sim, {i: targets.ascs[i].port for i in self.ids}, targets.credentials,
                                        backup_time_s=self.params["backup_time_s"],
-                                       log=lambda line: log.warning(line))
+                                       log=lambda line: log.warning(line), mappings=self._field_mappings)
             try:
                 host.mute(set(self.params["muted_ascs"]))
                 log.info(f"field ntcip: {len(self.ids)} virtual ASCs on {LOOPBACK} "

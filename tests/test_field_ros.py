@@ -29,6 +29,7 @@ from sim_node.episode import EpisodeSpec
 from sim_node.field import run_field
 from sim_node.invariants import check_state_log
 from sim_node.network import load_network
+from tsc_ros.field.targets import load_nema_file
 
 SEED = 3
 RUN_TIMEOUT_S = 900.0      # a bound for a loaded 2-core machine, not a measured duration
@@ -75,20 +76,29 @@ def test_lockstep_field_bringup_equals_the_offline_field_loop(tmp_path, ros_doma
                                                                record):
     """The corridor with each controller kind (rl with a policy trained without local actuation,
     recorded), and a brought net (tests/byo_nets.build_city: SUMO ids 101 and 202, ROS names
-    tl_101 and tl_202)."""
+    tl_101 and tl_202) whose cabinet 101 numbers its phases its own way (--nema: the bridge and the
+    virtual ASC read it from the run's field file; a bridge reading another numbering than its
+    ASC's would refuse every reading, which the link-error check below catches)."""
+    nema = ()
     if net == "brought":
         build_city(tmp_path / "city")
         config = str(city_yaml(tmp_path / "city"))
         scenario = "routes"
+        # junction 101's cabinet numbers its phases its own way (a single ring, 3 then 1)
+        nema_file = tmp_path / "nema.yaml"
+        nema_file.write_text("'101': {structure: single_ring, nema_phases: [[3], [1]]}\n")
+        nema = ("--nema", str(nema_file))
     else:
         config, scenario = "corridor.yaml", "offpeak"
     ids = load_config(config).ids
     policy = str(Path(__file__).resolve().parents[1] / NO_ACTUATION_POLICY) if controller == "rl" else None
     offline_log, ros_log = tmp_path / "offline.log", tmp_path / "ros.log"
     offline = asyncio.run(run_field(EpisodeSpec(config, controller, scenario, SEED, duration_s, policy=policy,
-                                                state_log=str(offline_log)), log=lambda _: None))
+                                                state_log=str(offline_log)), log=lambda _: None,
+                                    nema=load_nema_file(nema[1], load_network(load_config(config)).layouts)
+                                    if nema else None))
     report_path, bag_path = tmp_path / "report.json", tmp_path / "run.mcap"
-    extra = (("--policy", policy) if policy else ()) + (("--record", str(bag_path)) if record else ())
+    extra = (("--policy", policy) if policy else ()) + (("--record", str(bag_path)) if record else ()) + nema
     bringup = start_bringup(tmp_path, ros_domain_id, "--field", "ntcip", "--controller", controller,
                             "--scenario", scenario, "--seed", str(SEED), "--duration", str(duration_s),
                             "--mode", "lockstep", "--report", str(report_path), "--state-log", str(ros_log), *extra,

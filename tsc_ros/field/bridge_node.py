@@ -99,7 +99,8 @@ class BridgeNode(Node):
         layout = bundle.layouts[self.ident]
         self.client = SnmpClient(target.host, target.port, targets.credentials, timeout_s=p["timeout_s"],
                                   retries=p["retries"])
-        self.bridge = FieldBridge(layout, ntcip.default_mapping(layout), self.client,
+        mapping = targets.mapping(self.ident, layout, f"field file {p['asc_file']}")
+        self.bridge = FieldBridge(layout, mapping, self.client,
                                   acyclic=p["controller"] in ACYCLIC_CONTROLLERS,
                                   greens_s=bundle.plan.starts[self.ident].greens_s)
         self.configured = False
@@ -367,7 +368,8 @@ def main(argv: list[str] | None = None) -> int:
         pending = asyncio.all_tasks(loop)
         for pending_task in pending:
             pending_task.cancel()
-        loop.run_until_complete(asyncio.gather(*pending, return_exceptions=True))
+        if pending:     # bounded: a task that ignores its cancellation must not hold the exit
+            loop.run_until_complete(asyncio.wait(pending, timeout=2.0))
         loop.close()
     return code
 
