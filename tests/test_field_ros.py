@@ -137,6 +137,38 @@ def test_lockstep_field_bringup_equals_the_offline_field_loop(tmp_path, ros_doma
             assert bag.topics[green_plan_topic(ident)].count >= 1, ident
 
 
+@pytest.mark.parametrize("net, controller", [("corridor", "rl"), ("brought", "maxpressure")])
+def test_a_realtime_field_run_of_rl_and_of_a_brought_net_misses_nothing(tmp_path, ros_domain_id, net, controller):
+    """Realtime at 1x over the field path: every decision answered, every SNMP request answered,
+    every second commanded, every socket on loopback."""
+    if net == "brought":
+        build_city(tmp_path / "city")
+        config, scenario = str(city_yaml(tmp_path / "city")), "routes"
+    else:
+        config, scenario = "corridor.yaml", "offpeak"
+    ids = load_config(config).ids
+    extra = ("--policy", str(Path(__file__).resolve().parents[1] / NO_ACTUATION_POLICY)) if controller == "rl" else ()
+    report_path, log = tmp_path / "report.json", tmp_path / "states.log"
+    bringup = start_bringup(tmp_path, ros_domain_id, "--field", "ntcip", "--controller", controller,
+                            "--scenario", scenario, "--seed", str(SEED), "--duration", "60", "--mode", "realtime",
+                            "--report", str(report_path), "--state-log", str(log), *extra, config=config)
+    watch = SocketWatch(bringup.pid)
+    try:
+        assert finish(bringup, RUN_TIMEOUT_S) == 0, bringup.describe()
+    finally:
+        watch.stop()
+    report = read_report(report_path)
+    [seed] = report["per_seed"]
+    assert report["mode"] == "realtime" and seed["decisions"] > 5 and seed["missed_decisions"] == 0, seed
+    for ident, figures in report["field"]["bridges"].items():
+        assert figures["failures"] == 0 and figures["requests"] >= 2 * 60, (ident, figures)
+    assert all(a["backup_entries"] == 0 for a in report["field"]["ascs"].values()), report["field"]["ascs"]
+    assert set(report["field"]["bridges"]) == set(ids)
+    acyclic = ids if controller == "maxpressure" else ()
+    assert check_state_log(log, load_network(load_config(config)).layouts, acyclic=acyclic) == []
+    assert loopback_violations(watch.seen) == [], watch.seen
+
+
 def _set_parameter(node, executor, name: str, values: list[str]) -> None:
     client = node.create_client(SetParameters, "/sim_node/set_parameters")
     assert client.wait_for_service(timeout_sec=30.0)
