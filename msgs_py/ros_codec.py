@@ -15,7 +15,7 @@ from rclpy.duration import Duration
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, LivelinessPolicy, QoSProfile, ReliabilityPolicy
 
 from msgs_py.messages import NetworkMetrics, DetectorFrame, GreenPlan, MessageError
-from msgs_py.names import detectors_topic, green_plan_topic, plan_taken_topic  # noqa: F401  (re-exported)
+from msgs_py.names import detectors_topic, green_plan_topic, metrics_topic, plan_taken_topic  # noqa: F401  (re-exported)
 from msgs_py.plan_auth import AUTH_KEY
 from msgs_py.ros_cdr import CdrError, cdr_key, read_diagnostic_array, read_single_status, write_diagnostic_array
 
@@ -76,6 +76,21 @@ METRICS_QOS = QoSProfile(
 CLOCK_TOPIC = "/clock"
 CLOCK_TYPE = "rosgraph_msgs/msg/Clock"
 CLOCK_QOS = QoSProfile(depth=1, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.BEST_EFFORT)
+# A recorded run: its publishers keep this many messages for a reader that has not acknowledged
+# them (a reliable publisher's history is what a slow reader can still get; at depth 10 a
+# recorder descheduled for a moment on a loaded machine lost a stretch of 60 seconds), and /clock
+# is reliable, which every /clock subscriber (best effort) still matches.
+RECORDED_HISTORY_DEPTH = 5000
+RECORDED_CLOCK_QOS = QoSProfile(depth=RECORDED_HISTORY_DEPTH, history=HistoryPolicy.KEEP_LAST,
+                                reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
+
+
+def recorded(qos: QoSProfile) -> QoSProfile:
+    """`qos` as a recorded run's publisher offers it: the same policies, a deep history."""
+    return QoSProfile(depth=max(qos.depth, RECORDED_HISTORY_DEPTH), history=qos.history,
+                      reliability=qos.reliability, durability=qos.durability, deadline=qos.deadline,
+                      lifespan=qos.lifespan, liveliness=qos.liveliness,
+                      liveliness_lease_duration=qos.liveliness_lease_duration)
 
 
 
@@ -87,19 +102,21 @@ PLAN_TAKEN_QOS = QoSProfile(
 
 
 def run_topics(intersections: Sequence[str], metrics: bool = True,
-               diagnostics: bool = False, taken: bool = False) -> list[tuple[str, str, QoSProfile]]:
+               diagnostics: bool = False, taken: bool = False, namespace: str = "/") -> list[tuple[str, str, QoSProfile]]:
     """Every topic of a run of `intersections`, as (topic, type name, the publisher's QoS), in
     the order a recorder registers them: /clock, then per intersection detectors, green_plan and
     (when `taken`: a ROS run's sim node publishes them) plan_taken, then /network/metrics (when
-    `metrics`) and /diagnostics (when `diagnostics`)."""
-    topics = [(CLOCK_TOPIC, CLOCK_TYPE, CLOCK_QOS)]
+    `metrics`) and /diagnostics (when `diagnostics`). The intersections' topics and the metrics
+    are in the run's `namespace`; /clock and /diagnostics as the code names them (a namespaced
+    run remaps them: msgs_py.names)."""
+    topics = [(CLOCK_TOPIC, CLOCK_TYPE, RECORDED_CLOCK_QOS)]     # a recording's: what its sim node offers
     for ident in intersections:
-        topics += [(detectors_topic(ident), MESSAGE_TYPE_NAME, DETECTOR_QOS),
-                   (green_plan_topic(ident), MESSAGE_TYPE_NAME, PLAN_QOS)]
+        topics += [(detectors_topic(ident, namespace), MESSAGE_TYPE_NAME, DETECTOR_QOS),
+                   (green_plan_topic(ident, namespace), MESSAGE_TYPE_NAME, PLAN_QOS)]
         if taken:
-            topics.append((plan_taken_topic(ident), MESSAGE_TYPE_NAME, PLAN_TAKEN_QOS))
+            topics.append((plan_taken_topic(ident, namespace), MESSAGE_TYPE_NAME, PLAN_TAKEN_QOS))
     if metrics:
-        topics.append((METRICS_TOPIC, MESSAGE_TYPE_NAME, METRICS_QOS))
+        topics.append((metrics_topic(namespace), MESSAGE_TYPE_NAME, METRICS_QOS))
     if diagnostics:
         topics.append((DIAGNOSTICS_TOPIC, MESSAGE_TYPE_NAME, DIAGNOSTICS_QOS))
     return topics

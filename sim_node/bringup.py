@@ -22,7 +22,7 @@ import yaml
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.signals import SignalHandlerOptions
 
-from msgs_py.names import green_plan_topic, ros_name
+from msgs_py.names import check_namespace, green_plan_topic, ros_name, under
 from msgs_py.plan_auth import PlanKeyError, key_file_name, read_plan_key, write_plan_key
 from sim_node.config import ConfigError, load_config, resolve_policy_dir, uncontrolled_note
 from sim_node.config import DEFAULT_POLICY_DIR as DEFAULT_POLICY
@@ -106,6 +106,9 @@ def _parser() -> argparse.ArgumentParser:
                          "when this process may use two or more CPUs)")
     ap.add_argument("--domain", type=int, default=None, metavar="N",
                     help="ROS domain id (default: TSC_ROS_DOMAIN_ID, else an exported ROS_DOMAIN_ID, else a free one derived from the pid)")
+    ap.add_argument("--namespace", default="/", metavar="NS",
+                    help="the run's ROS namespace (default /): its topics under it (/NS/int3/green_plan), /clock and "
+                         "/diagnostics remapped to /NS/clock and /NS/diagnostics, so runs share a domain side by side")
     ap.add_argument("--nema", default=None, metavar="FILE.yaml",
                     help="--field: per intersection the NEMA phases of its cabinet (docs/field.md, 'Phases -> "
                          "NEMA'); default: derived from the layout")
@@ -138,6 +141,7 @@ def validate(args: argparse.Namespace, say) -> RunPlan:
     if note := uncontrolled_note(cfg):
         say(note)
     args.scenario = cfg.scenario(args.scenario)
+    args.namespace = check_namespace(args.namespace, "--namespace")
     for ident in cfg.ids:      # every ROS name is valid before anything starts
         green_plan_topic(ident)
     for option, name in (("--duration", "duration"), ("--seed", "seed"), ("--rate", "rate"),
@@ -248,9 +252,10 @@ def node_parameters(plan: RunPlan, report: Path, bundle_dir: Path, pinned: bool 
            "fcd_output": str(Path(args.fcd).resolve()) if args.fcd else "", "recorder": bool(args.record),
            "timing_log": timing_log_path(args.timing_log, "sim_node"), "move_dds_timer": pinned,
            "plan_keys": str(keys_dir) if keys_dir is not None else ""}
-    params = {"/sim_node": {"ros__parameters": sim}}
+    ns = args.namespace
+    params = {under(ns, "sim_node"): {"ros__parameters": sim}}
     if args.record:
-        params["/recorder"] = {"ros__parameters": {
+        params[under(ns, "recorder")] = {"ros__parameters": {
             "config": str(plan.config), "output": str(Path(args.record).resolve()),
             "metrics": args.metrics_period > 0, "run_info": json.dumps(run_info(EpisodeSpec(
                 str(plan.config), plan.controller, args.scenario, args.seed, args.duration,
@@ -264,7 +269,7 @@ def node_parameters(plan: RunPlan, report: Path, bundle_dir: Path, pinned: bool 
         # silence then means a link down, not the sim node gone (bringup stops the controllers)
         sim_timeout_s = 0.0
     for ident in plan.ids:
-        params[f"/{ros_name(ident)}/controller"] = {"ros__parameters": {
+        params[under(ns, f"{ros_name(ident)}/controller")] = {"ros__parameters": {
             "intersection": ident, "bundle": str(bundle_dir), "controller": plan.controller,
             "use_sim_time": True, "timing_log": timing_log_path(args.timing_log, "controller_" + ros_name(ident)),
             "sim_timeout_s": sim_timeout_s, "autostart": False,
@@ -279,7 +284,7 @@ def node_parameters(plan: RunPlan, report: Path, bundle_dir: Path, pinned: bool 
         sim.update({"field": args.field, "asc_file": str(asc_file), "backup_time_s": args.backup_time,
                     "command_wait_s": plan_timeout_s + 2.0 * (retries + 1) * args.snmp_timeout + 1.0})
         for ident in plan.ids:
-            params[f"/{ros_name(ident)}/field_bridge"] = {"ros__parameters": {
+            params[under(ns, f"{ros_name(ident)}/field_bridge")] = {"ros__parameters": {
                 "intersection": ident, "bundle": str(bundle_dir), "controller": plan.controller,
                 "asc_file": str(asc_file), "backup_time_s": args.backup_time, "timeout_s": float(args.snmp_timeout),
                 "plan_timeout_s": plan_timeout_s, "retries": retries, "tick": "clock", "use_sim_time": True,
@@ -529,18 +534,28 @@ def batched(items: tuple[str, ...], n: int) -> list[tuple[str, ...]]:
     return [items[k:k + n] for k in range(0, len(items), n)]
 
 
+def run_remaps(namespace: str) -> list[str]:
+    """The ROS arguments that move a run's global topics into its namespace (none in /)."""
+    if namespace == "/":
+        return []
+    return ["-r", f"/clock:={under(namespace, 'clock')}", "-r", f"/diagnostics:={under(namespace, 'diagnostics')}"]
+
+
 def controller_children(ids: tuple[str, ...], per_process: int, python: str,
-                        params_file: Path) -> list[tuple[Child, tuple[str, ...]]]:
+                        params_file: Path, namespace: str = "/") -> list[tuple[Child, tuple[str, ...]]]:
     """The controller processes with the intersections each runs: one per intersection
     (namespaced by the ROS arguments), or one per `per_process` intersections in the config's
-    order (tsc_ros.controller --namespaces)."""
+    order (tsc_ros.controller --namespaces); each node at `<namespace>/<intersection>`."""
+    remaps = run_remaps(namespace)
     if per_process == 1:
         return [(Child(f"{ros_name(i)}/controller", [python, "-m", "tsc_ros.controller", "--ros-args",
-                                                     "-r", f"__ns:=/{ros_name(i)}", "--params-file", str(params_file)]),
+                                                     "-r", f"__ns:={under(namespace, ros_name(i))}", *remaps,
+                                                     "--params-file", str(params_file)]),
                  (i,)) for i in ids]
     return [(Child(f"controllers[{','.join(map(ros_name, group))}]",
-                   [python, "-m", "tsc_ros.controller", "--namespaces", ",".join(f"/{ros_name(i)}" for i in group),
-                    "--ros-args", "--params-file", str(params_file)]), group)
+                   [python, "-m", "tsc_ros.controller", "--namespaces",
+                    ",".join(under(namespace, ros_name(i)) for i in group),
+                    "--ros-args", *remaps, "--params-file", str(params_file)]), group)
             for group in batched(ids, per_process)]
 
 
@@ -583,19 +598,24 @@ def main(argv: list[str] | None = None) -> int:
         bringup.say(text)
     domain = env["ROS_DOMAIN_ID"]
     bringup.say(f"run directory {run_dir} (params.yaml); ROS domain {domain}, loopback only; "
-                f"watch with: TSC_ROS_DOMAIN_ID={domain} python -m tsc_ros.echo {green_plan_topic(plan.ids[0])}")
+                f"watch with: TSC_ROS_DOMAIN_ID={domain} python -m tsc_ros.echo "
+                f"{green_plan_topic(plan.ids[0], args.namespace)}")
     previous = {s: signal.signal(s, lambda signum, _: setattr(bringup, "stop_signal", signum))
                 for s in (signal.SIGINT, signal.SIGTERM)}
     python = sys.executable
-    groups = controller_children(plan.ids, args.controllers_per_process, python, params_file)
+    ns = args.namespace
+    groups = controller_children(plan.ids, args.controllers_per_process, python, params_file, ns)
     controllers = [child for child, _ in groups]
-    sim = Child("sim_node", [python, "-m", "sim_node", "--ros-args", "--params-file", str(params_file)])
-    recorder = (Child("recorder", [python, "-m", "sim_node.recorder", "--ros-args", "--params-file", str(params_file)])
+    # the run's own nodes in its namespace (nothing added in /), its global topics remapped there
+    in_ns = (["-r", f"__ns:={ns}"] if ns != "/" else []) + run_remaps(ns)
+    sim = Child("sim_node", [python, "-m", "sim_node", "--ros-args", *in_ns, "--params-file", str(params_file)])
+    recorder = (Child("recorder", [python, "-m", "sim_node.recorder", "--ros-args", *in_ns,
+                                   "--params-file", str(params_file)])
                 if args.record else None)
     helpers = [recorder] if recorder else []
     bridges = [Child(f"{ros_name(i)}/field_bridge",
-                     [python, "-m", "tsc_ros.field.bridge_node", "--ros-args", "-r", f"__ns:=/{ros_name(i)}",
-                      "--params-file", str(params_file)]) for i in plan.ids] if args.field else []
+                     [python, "-m", "tsc_ros.field.bridge_node", "--ros-args", "-r", f"__ns:={under(ns, ros_name(i))}",
+                      *run_remaps(ns), "--params-file", str(params_file)]) for i in plan.ids] if args.field else []
     if pinned:
         # Every frame the sim node publishes wakes the controllers that read it; sharing its CPU
         # with them, the sim node loses about as much time to their wake-ups as it spends
@@ -608,7 +628,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         for child, idents in groups:
             for ident in idents:
-                bringup.manage(child, f"/{ros_name(ident)}/controller")
+                bringup.manage(child, under(ns, f"{ros_name(ident)}/controller"))
         for child in (*helpers, *controllers, *bridges, sim):
             bringup.start(child)
         bringup.say(f"started sim_node and {len(plan.ids)} {plan.controller} controllers "

@@ -28,11 +28,11 @@ from rosgraph_msgs.msg import Clock as ClockMsg
 from msgs_py.messages import GreenPlan, MessageError
 from msgs_py.names import ros_name
 from msgs_py.plan_auth import PlanKeyError, PlanVerifier, key_file_name
-from msgs_py.ros_codec import (CLOCK_QOS, CLOCK_TOPIC, DETECTOR_QOS, DIAGNOSTICS_QOS, DIAGNOSTICS_TOPIC, FIELD_CLOCK_QOS,
-                               METRICS_QOS, METRICS_TOPIC,
+from msgs_py.ros_codec import (CLOCK_QOS, CLOCK_TOPIC, RECORDED_CLOCK_QOS, DETECTOR_QOS, DIAGNOSTICS_QOS, DIAGNOSTICS_TOPIC, FIELD_CLOCK_QOS,
+                               METRICS_QOS, metrics_topic,
                                PLAN_INBOX_QOS, PLAN_TAKEN_QOS, deserialize_green_plan, encode_health,
                                detectors_topic, encode_network_metrics, serialize_detector_frame,
-                               green_plan_topic, plan_taken_topic, recorder_unmatched, seconds_to_stamp)
+                               green_plan_topic, plan_taken_topic, recorded, recorder_unmatched, seconds_to_stamp)
 from sim_node.config import ConfigError, clock_text, load_config
 from sim_node.episode import Episode, EpisodeSpec, episode_metrics, prepare_episode, running_metrics
 from sim_node.metrics import summarize
@@ -96,30 +96,35 @@ class SimNode(Node):
         self.host = None                # field: the virtual ASCs (sim_node.field.AscHost)
         if self.field:
             self._field_targets = self._read_field()
+        # the run's namespace (bringup --namespace): its intersections' topics are under it
+        self.run_ns = ns = self.get_namespace()
+        # a recorded run: deep histories, so a recorder that falls behind for a moment misses nothing
+        kept = recorded if self.params["recorder"] else (lambda qos: qos)
         # field: the bridges act on each tick, so a lost one would cost a lockstep second its command
-        self._clock_pub = self.create_publisher(ClockMsg, CLOCK_TOPIC, FIELD_CLOCK_QOS if self.field else CLOCK_QOS)
-        self._metrics_pub = self.create_publisher(DiagnosticArray, METRICS_TOPIC, METRICS_QOS)
+        clock_qos = kept(FIELD_CLOCK_QOS) if self.field else RECORDED_CLOCK_QOS if self.params["recorder"] else CLOCK_QOS
+        self._clock_pub = self.create_publisher(ClockMsg, CLOCK_TOPIC, clock_qos)
+        self._metrics_pub = self.create_publisher(DiagnosticArray, metrics_topic(ns), kept(METRICS_QOS))
         # field: the bridges publish the frames and take the plans; the ASCs run the signals
         self._detector_pubs = {} if self.field else {
-            i: self.create_publisher(DiagnosticArray, detectors_topic(i), DETECTOR_QOS) for i in self.ids}
+            i: self.create_publisher(DiagnosticArray, detectors_topic(i, ns), kept(DETECTOR_QOS)) for i in self.ids}
         self._verifier = self._plan_verifier()
         # what the executors took, byte for byte: a recording then says what ran (docs/ros.md)
         self._taken_pubs = {} if self.field else {
-            i: self.create_publisher(DiagnosticArray, plan_taken_topic(i), PLAN_TAKEN_QOS) for i in self.ids}
+            i: self.create_publisher(DiagnosticArray, plan_taken_topic(i, ns), kept(PLAN_TAKEN_QOS)) for i in self.ids}
         # unauthenticated plans per intersection, per controller label they claim, per reason: rclpy
         # (Jazzy) gives a subscription callback no publisher GID, so the label is what there is
         self._unauthenticated: dict[str, dict[str, Counter[str]]] = {i: {} for i in self.ids}
         self._unauthenticated_new = Counter()          # since the last /diagnostics message
         self._plan_publishers: dict[str, set[str]] = {i: set() for i in self.ids}
         self._plan_subs = {} if self.field else {i: self.create_subscription(
-            DiagnosticArray, green_plan_topic(i), functools.partial(self._on_plan, i), PLAN_INBOX_QOS, raw=True,
+            DiagnosticArray, green_plan_topic(i, ns), functools.partial(self._on_plan, i), PLAN_INBOX_QOS, raw=True,
             event_callbacks=SubscriptionEventCallbacks(liveliness=functools.partial(self._on_liveliness, i)))
             for i in self.ids}
         # health: once per wall second, and at once when a controller's liveliness changes
         self._alive: dict[str, int | None] = {i: None for i in self.ids}   # None: never seen
         self._missed_reported = {i: 0 for i in self.ids}
         self._waiting_for: list[str] = []     # the handshake: what is not matched yet
-        self._health_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, DIAGNOSTICS_QOS)
+        self._health_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, kept(DIAGNOSTICS_QOS))
         self.create_timer(HEALTH_PERIOD_S, self._publish_health, clock=Clock(clock_type=ClockType.STEADY_TIME))
         # a recorded run: what the recorder says it has not matched yet (None: not heard from).
         # Its subscriptions seen from here are not enough: DDS matches each side on its own, and
@@ -277,7 +282,7 @@ class SimNode(Node):
                 self._unauthenticated_plan(ident, plan, reason)
                 return
         if plan.intersection != ident:
-            self._reject(ident, "wrong_topic", f"plan names {plan.intersection!r} on {green_plan_topic(ident)}")
+            self._reject(ident, "wrong_topic", f"plan names {plan.intersection!r} on {green_plan_topic(ident, self.run_ns)}")
             return
         sent = self._due_sent.pop((ident, plan.decision_id), None)
         if sent is not None:
@@ -329,7 +334,7 @@ class SimNode(Node):
         first = label not in by_label
         counts = by_label.setdefault(label, Counter())
         counts[reason] += 1
-        topic = green_plan_topic(ident)
+        topic = green_plan_topic(ident, self.run_ns)
         # who could have sent it: the graph's publishers on the topic (no GID per message)
         publishers = sorted(f"{info.node_namespace.rstrip('/')}/{info.node_name}"
                             for info in self.get_publishers_info_by_topic(topic)) if counts[reason] == 1 else []
@@ -346,10 +351,10 @@ class SimNode(Node):
         was, self._alive[ident] = self._alive[ident], event.alive_count
         if event.alive_count == 0 and was:
             self.get_logger().error(f"{ident}: the controller's plan publisher lost its liveliness "
-                                    f"({green_plan_topic(ident)}): no plans come from it")
+                                    f"({green_plan_topic(ident, self.run_ns)}): no plans come from it")
             self._publish_health()
         elif event.alive_count > 0 and was == 0:
-            self.get_logger().info(f"{ident}: a plan publisher is alive again on {green_plan_topic(ident)}")
+            self.get_logger().info(f"{ident}: a plan publisher is alive again on {green_plan_topic(ident, self.run_ns)}")
             self._publish_health()
 
     def _publish_health(self) -> None:
@@ -475,21 +480,21 @@ class SimNode(Node):
         # the recorder subscribes to the sim node's topics once it hears every controller's plans
         # (sim_node.recorder), so its subscriptions here mean it misses nothing
         recorded = [(CLOCK_TOPIC, self._clock_pub), (DIAGNOSTICS_TOPIC, self._health_pub),
-                    *((plan_taken_topic(i), self._taken_pubs[i]) for i in self.ids)]
+                    *((plan_taken_topic(i, self.run_ns), self._taken_pubs[i]) for i in self.ids)]
         if self.settings.metrics_period_s:
-            recorded.append((METRICS_TOPIC, self._metrics_pub))
+            recorded.append((metrics_topic(self.run_ns), self._metrics_pub))
         deadline = time.monotonic() + self.settings.handshake_timeout_s
         while True:
-            missing = [f"{green_plan_topic(i)} has no publisher" for i in self.ids
+            missing = [f"{green_plan_topic(i, self.run_ns)} has no publisher" for i in self.ids
                        if self._plan_subs[i].get_publisher_count() < 1]
-            missing += [f"{detectors_topic(i)} has {self._detector_pubs[i].get_subscription_count()} of "
+            missing += [f"{detectors_topic(i, self.run_ns)} has {self._detector_pubs[i].get_subscription_count()} of "
                         f"{readers[i]} subscriptions" for i in self.ids
                         if self._detector_pubs[i].get_subscription_count() < readers[i]]
             missing += [f"{topic} has no recorder subscription" for topic, pub in recorded
                         if recorder and pub.get_subscription_count() < 1]
             if not missing:
                 missing = self._recorder_gaps([topic for topic, _ in recorded]
-                                              + [detectors_topic(i) for i in self.ids])
+                                              + [detectors_topic(i, self.run_ns) for i in self.ids])
             self._waiting_for = missing
             if not missing or time.monotonic() >= deadline:
                 return missing
@@ -606,7 +611,7 @@ class SimNode(Node):
                     gaps = [f"{i}: no bridge has configured its ASC" for i in self.ids if i not in configured]
                     if recorder:
                         gaps += [f"{topic} has no recorder subscription" for topic in (CLOCK_TOPIC, DIAGNOSTICS_TOPIC)
-                                 if self.count_subscribers(topic) < 2]
+                                 if self.count_subscribers(self.resolve_topic_name(topic)) < 2]
                         gaps += self._recorder_gaps((CLOCK_TOPIC,)) if not gaps else []
                     self._waiting_for = gaps
                     return gaps

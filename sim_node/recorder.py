@@ -62,7 +62,10 @@ class RecorderNode(Node):
             raise RecorderError("parameter output is empty: name the bag to write")
         ids = load_config(self.params["config"]).ids
         self.topics = {topic: (type_name, qos) for topic, type_name, qos in
-                       run_topics(ids, metrics=self.params["metrics"], diagnostics=True, taken=True)}
+                       run_topics(ids, metrics=self.params["metrics"], diagnostics=True, taken=True,
+                                  namespace=self.get_namespace())}
+        # the names on the wire (a namespaced run remaps /clock and /diagnostics): the bag's
+        self._wire = {topic: self.resolve_topic_name(topic) for topic in self.topics}
         self.bag = BagWriter(self.params["output"])
         self.count = 0
         self.last_message_at = time.monotonic()
@@ -119,8 +122,8 @@ class RecorderNode(Node):
 
     def _register(self, topic: str) -> None:
         type_name, _ = self.topics[topic]
-        offered = [info.qos_profile for info in self.get_publishers_info_by_topic(topic)]
-        self.bag.add_topic(topic, type_name, offered)
+        offered = [info.qos_profile for info in self.get_publishers_info_by_topic(self._wire[topic])]
+        self.bag.add_topic(self._wire[topic], type_name, offered)
 
     def _on_message(self, topic: str, data: bytes) -> None:
         self.last_message_at = time.monotonic()
@@ -134,14 +137,14 @@ class RecorderNode(Node):
                 log_ns = stamp.sec * 1_000_000_000 + stamp.nanosec
         except (CdrError, struct.error):
             log_ns = self._clock_ns      # recorded as it came: a bag keeps what was on the wire
-        if topic not in self.bag.topics:
+        if self._wire[topic] not in self.bag.topics:
             self._register(topic)
-        self.bag.write(topic, data, log_ns)
+        self.bag.write(self._wire[topic], data, log_ns)
         self.count += 1
 
     def close(self) -> None:
         for topic in self.topics:
-            if topic not in self.bag.topics:
+            if self._wire[topic] not in self.bag.topics:
                 self._register(topic)
         self.bag.close(json.loads(self.params["run_info"]) if self.params["run_info"] else None)
         self.get_logger().info(f"recorded {self.count} messages on {len(self.topics)} topics: {self.bag.path}")

@@ -144,7 +144,8 @@ def play(bag: Bag, topics: list[str], rate: float, wait_s: float, compare: bool,
     executor.add_node(node)
     never = Future()
     try:
-        pubs = {t: node.create_publisher(Clock if t == CLOCK_TOPIC else DiagnosticArray, t,
+        # a namespaced run's bag holds /<namespace>/clock (bringup --namespace): the same message
+        pubs = {t: node.create_publisher(Clock if t == CLOCK_TOPIC or t.endswith("/clock") else DiagnosticArray, t,
                                          replay_qos(bag.topics[t].offered_qos_profiles)) for t in topics}
         produced: dict[tuple[str, int], GreenPlan] = {}
         awaited: dict[tuple[str, int], bool] = {}
@@ -158,7 +159,7 @@ def play(bag: Bag, topics: list[str], rate: float, wait_s: float, compare: bool,
                 produced.setdefault((plan.intersection, plan.decision_id), plan)
             for t in bag.topics:
                 if t.endswith("/green_plan"):
-                    plan_subs[t.split("/")[1]] = node.create_subscription(
+                    plan_subs[t.rsplit("/", 2)[-2]] = node.create_subscription(
                         DiagnosticArray, t, on_plan, PLAN_INBOX_QOS, raw=True)
         detector_pubs = {t: p for t, p in pubs.items() if t.endswith("/detectors")}
         deadline = time.monotonic() + wait_s

@@ -78,7 +78,9 @@ def test_a_bag_is_laid_out_as_rosbag2_writes_mcap(bags):
         plan = yaml.safe_load(bag.topics["/int3/green_plan"].offered_qos_profiles)[0]
         assert plan["reliability"] == "reliable" and plan["liveliness"] == "automatic"
         assert plan["liveliness_lease_duration"] == {"sec": 1, "nsec": 0}      # PLAN_QOS's lease
-        assert yaml.safe_load(bag.topics["/clock"].offered_qos_profiles)[0]["reliability"] == "best_effort"
+        # a recorded run's /clock is reliable (msgs_py.ros_codec.RECORDED_CLOCK_QOS): a recorder
+        # that falls behind gets it later rather than never
+        assert yaml.safe_load(bag.topics["/clock"].offered_qos_profiles)[0]["reliability"] == "reliable"
         assert bag.start_ns == 0 and bag.end_ns == int(DURATION) * 10**9
     # the schema carries every dependency after a separator line, each once
     schema = Bag(off_bag).topics["/int1/detectors"].schema

@@ -24,7 +24,7 @@ from rclpy.time_source import CLOCK_TOPIC, TimeSource
 from rosgraph_msgs.msg import Clock as ClockMsg
 
 from msgs_py.messages import DetectorFrame, GreenPlan, MessageError
-from msgs_py.names import ros_name
+from msgs_py.names import parent_namespace, ros_name
 from msgs_py.plan_auth import KeyFile, PlanKeyError, sign_plan
 from msgs_py.ros_cdr import CdrError, read_header
 from msgs_py.ros_codec import (CLOCK_QOS, DETECTOR_QOS, DIAGNOSTICS_QOS, DIAGNOSTICS_TOPIC, PLAN_QOS, encode_health,
@@ -141,7 +141,10 @@ class ControllerNode(LifecycleNode):
     def __init__(self, **node_options):
         super().__init__("controller", **node_options)
         self.params = declare(self, PARAMETERS)
-        self.ident = self.params["intersection"] or self.get_namespace().strip("/")
+        # the node lives at <run namespace>/<intersection>/controller: the run's topics are under
+        # the namespace above its own (msgs_py.names), its intersection the last part of its own
+        self.run_ns = parent_namespace(self.get_namespace())
+        self.ident = self.params["intersection"] or self.get_namespace().rstrip("/").rpartition("/")[2]
         self.stale_after_s = self.params["stale_after_s"]
         self.neighbour_wait_s = self.params["neighbour_wait_s"]
         self.plan_match_wait_s = self.params["plan_match_wait_s"]
@@ -212,7 +215,7 @@ class ControllerNode(LifecycleNode):
     @_transition
     def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
         # the sim node's handshake takes a plan publisher as "controller ready"
-        self._plan_pub = self.create_publisher(DiagnosticArray, green_plan_topic(self.ident), PLAN_QOS)
+        self._plan_pub = self.create_publisher(DiagnosticArray, green_plan_topic(self.ident, self.run_ns), PLAN_QOS)
         self.get_logger().info(f"active: answering the decisions of {self.ident} ({self._label()})")
         frame = self.frame(self.ident)      # a decision due right now is answered, not missed
         if frame is not None and frame.decision_due and frame.decision_id != self._answered_id:
@@ -298,11 +301,11 @@ class ControllerNode(LifecycleNode):
                         for i in (self.ident, *self.watched)}
         if self.ident not in self._frame_subs:
             self._frame_subs[self.ident] = self.create_subscription(
-                DiagnosticArray, detectors_topic(self.ident), self._on_own_frame, DETECTOR_QOS, raw=True)
+                DiagnosticArray, detectors_topic(self.ident, self.run_ns), self._on_own_frame, DETECTOR_QOS, raw=True)
         for n in self.watched:
             if n not in self._frame_subs:
                 self._frame_subs[n] = self.create_subscription(
-                    DiagnosticArray, detectors_topic(n), lambda raw, n=n: self._on_neighbour_frame(n, raw),
+                    DiagnosticArray, detectors_topic(n, self.run_ns), lambda raw, n=n: self._on_neighbour_frame(n, raw),
                     DETECTOR_QOS, raw=True)
         self.get_logger().info(f"{kind} controller for {self.ident}; listens to "
                                f"{', '.join(self.watched) or 'no other intersection'}")
@@ -378,15 +381,15 @@ class ControllerNode(LifecycleNode):
         try:
             frame = deserialize_detector_frame(raw)
             if frame.intersection != ident:
-                raise MessageError(f"frame of {frame.intersection!r} on {detectors_topic(ident)}")
+                raise MessageError(f"frame of {frame.intersection!r} on {detectors_topic(ident, self.run_ns)}")
         except (MessageError, ValueError) as error:
             frame = None
-            self._warn_once(ident, f"ignoring a malformed frame on {detectors_topic(ident)}: {error}")
+            self._warn_once(ident, f"ignoring a malformed frame on {detectors_topic(ident, self.run_ns)}: {error}")
         else:
             lanes, out_lanes, n_phases = self._shapes[ident]
             if frame.lane_ids != lanes or frame.out_lane_ids != out_lanes or len(frame.green_s) != n_phases:
                 self._warn_once(f"{ident}:shape", (
-                    f"ignoring a malformed frame on {detectors_topic(ident)}: {len(frame.lane_ids)} lanes, "
+                    f"ignoring a malformed frame on {detectors_topic(ident, self.run_ns)}: {len(frame.lane_ids)} lanes, "
                     f"{len(frame.out_lane_ids)} outgoing lanes, {len(frame.green_s)} phases; the layout of "
                     f"{ident} has {len(lanes)}, {len(out_lanes)}, {n_phases} (or other lane ids)"))
                 frame = None
@@ -433,7 +436,7 @@ class ControllerNode(LifecycleNode):
         silent_s = time.monotonic() - self._last_own_at
         if silent_s > self.sim_timeout_s:
             self.get_logger().warning(
-                f"no message on {detectors_topic(self.ident)} for {silent_s:.1f} s (sim_timeout_s "
+                f"no message on {detectors_topic(self.ident, self.run_ns)} for {silent_s:.1f} s (sim_timeout_s "
                 f"{self.sim_timeout_s:g}): the sim node is gone; shutting down")
             self.sim_gone = True
             self.finished.set_result(True)
@@ -456,7 +459,7 @@ class ControllerNode(LifecycleNode):
             if stamp_s is not None and abs(stamp_s - frame.stamp_s) <= self.stale_after_s:
                 fresh.append(n)       # the stale rule: older or newer by more is absent
         if behind and not force and time.monotonic() < self._pending_deadline:
-            if any(self.count_publishers(detectors_topic(n)) > 0 for n in behind):
+            if any(self.count_publishers(detectors_topic(n, self.run_ns)) > 0 for n in behind):
                 if self._wait_timer.is_canceled():
                     self._wait_timer.reset()     # fires neighbour_wait_s from now: the bound
                 return

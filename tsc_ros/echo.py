@@ -67,10 +67,11 @@ def import_message_type(type_name: str) -> type:
 
 def known_message_type(topic: str) -> type | None:
     """The type of a topic this project names, or None."""
-    if topic == CLOCK_TOPIC:
+    # a namespaced run's (bringup --namespace): /<namespace>/clock, /<namespace>/network/metrics
+    if topic == CLOCK_TOPIC or topic.endswith("/clock"):
         from rosgraph_msgs.msg import Clock
         return Clock
-    if topic == METRICS_TOPIC or topic.endswith("/detectors") or topic.endswith("/green_plan"):
+    if topic.endswith((METRICS_TOPIC, "/detectors", "/green_plan", "/plan_taken")):
         from diagnostic_msgs.msg import DiagnosticArray
         return DiagnosticArray
     return None

@@ -35,6 +35,7 @@ from rosgraph_msgs.msg import Clock as ClockMsg
 
 from msgs_py.messages import GreenPlan, MessageError
 from msgs_py.plan_auth import PlanKeyError, PlanVerifier
+from msgs_py.names import parent_namespace
 from msgs_py.ros_codec import (DETECTOR_QOS, DIAGNOSTICS_QOS, DIAGNOSTICS_TOPIC, FIELD_CLOCK_QOS, PLAN_INBOX_QOS, deserialize_green_plan,
                                detectors_topic, encode_health, green_plan_topic, serialize_detector_frame,
                                stamp_to_seconds)
@@ -87,7 +88,8 @@ class BridgeNode(Node):
         super().__init__("field_bridge", **node_options)
         self.loop = loop
         p = self.params = declare(self, PARAMETERS)
-        self.ident = p["intersection"] or self.get_namespace().strip("/")
+        self.run_ns = parent_namespace(self.get_namespace())      # as the controller's (tsc_ros.controller)
+        self.ident = p["intersection"] or self.get_namespace().rstrip("/").rpartition("/")[2]
         if not p["bundle"]:
             raise BridgeNodeError("parameter bundle is empty: the bridge needs the controller bundle's folder")
         if not p["asc_file"]:
@@ -119,8 +121,8 @@ class BridgeNode(Node):
                 raise BridgeNodeError(f"parameter plan_key={p['plan_key']!r}: {error}") from None
         self.unauthenticated: Counter[str] = Counter()       # by reason
         self._unauthenticated_reported = 0
-        self._frames_pub = self.create_publisher(DiagnosticArray, detectors_topic(self.ident), DETECTOR_QOS)
-        self._plan_sub = self.create_subscription(DiagnosticArray, green_plan_topic(self.ident), self._on_plan,
+        self._frames_pub = self.create_publisher(DiagnosticArray, detectors_topic(self.ident, self.run_ns), DETECTOR_QOS)
+        self._plan_sub = self.create_subscription(DiagnosticArray, green_plan_topic(self.ident, self.run_ns), self._on_plan,
                                                   PLAN_INBOX_QOS, raw=True)
         if p["tick"] == "clock":
             self.create_subscription(ClockMsg, "/clock", self._on_clock, FIELD_CLOCK_QOS)
@@ -139,13 +141,13 @@ class BridgeNode(Node):
         try:
             plan = deserialize_green_plan(data)
         except MessageError as error:
-            self.get_logger().warning(f"ignoring a malformed plan on {green_plan_topic(self.ident)}: {error}")
+            self.get_logger().warning(f"ignoring a malformed plan on {green_plan_topic(self.ident, self.run_ns)}: {error}")
             return
         if self.verifier is not None:
             reason, _ = self.verifier.verify(self.ident, plan)
             if reason is not None:
                 if not self.unauthenticated[reason]:
-                    self.get_logger().warning(f"refusing a plan on {green_plan_topic(self.ident)} claimed by "
+                    self.get_logger().warning(f"refusing a plan on {green_plan_topic(self.ident, self.run_ns)} claimed by "
                                               f"{plan.controller!r}: {reason} (further ones are counted)")
                 self.unauthenticated[reason] += 1
                 return
@@ -184,10 +186,10 @@ class BridgeNode(Node):
         def missing() -> list[str]:
             out = []
             if self._frames_pub.get_subscription_count() < 1:
-                out.append(f"{detectors_topic(self.ident)} has no subscription")
+                out.append(f"{detectors_topic(self.ident, self.run_ns)} has no subscription")
             if self._plan_sub.get_publisher_count() < 1:
-                out.append(f"{green_plan_topic(self.ident)} has no publisher")
-            if self.params["tick"] == "clock" and self.count_publishers("/clock") < 1:
+                out.append(f"{green_plan_topic(self.ident, self.run_ns)} has no publisher")
+            if self.params["tick"] == "clock" and self.count_publishers(self.resolve_topic_name("/clock")) < 1:
                 out.append("/clock has no publisher")
             return out
 
