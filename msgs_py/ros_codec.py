@@ -85,6 +85,17 @@ RECORDED_CLOCK_QOS = QoSProfile(depth=RECORDED_HISTORY_DEPTH, history=HistoryPol
                                 reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
 
 
+def with_deadline(qos: QoSProfile, deadline_s: float) -> QoSProfile:
+    """`qos` with a deadline of `deadline_s` wall seconds between messages (0: `qos` as it is).
+    A subscription requesting a deadline matches only a publisher offering one at most as long
+    (ROS QoS); DDS then reports each missed period on both sides."""
+    if deadline_s <= 0:
+        return qos
+    return QoSProfile(depth=qos.depth, history=qos.history, reliability=qos.reliability, durability=qos.durability,
+                      deadline=Duration(nanoseconds=int(round(deadline_s * 1e9))), lifespan=qos.lifespan,
+                      liveliness=qos.liveliness, liveliness_lease_duration=qos.liveliness_lease_duration)
+
+
 def recorded(qos: QoSProfile) -> QoSProfile:
     """`qos` as a recorded run's publisher offers it: the same policies, a deep history."""
     return QoSProfile(depth=max(qos.depth, RECORDED_HISTORY_DEPTH), history=qos.history,

@@ -251,7 +251,8 @@ def node_parameters(plan: RunPlan, report: Path, bundle_dir: Path, pinned: bool 
            "state_log": str(Path(args.state_log).resolve()) if args.state_log else "",
            "fcd_output": str(Path(args.fcd).resolve()) if args.fcd else "", "recorder": bool(args.record),
            "timing_log": timing_log_path(args.timing_log, "sim_node"), "move_dds_timer": pinned,
-           "plan_keys": str(keys_dir) if keys_dir is not None else ""}
+           "plan_keys": str(keys_dir) if keys_dir is not None else "",
+           "frame_deadline_s": frame_deadline_s(args)}
     ns = args.namespace
     params = {under(ns, "sim_node"): {"ros__parameters": sim}}
     if args.record:
@@ -272,7 +273,7 @@ def node_parameters(plan: RunPlan, report: Path, bundle_dir: Path, pinned: bool 
         params[under(ns, f"{ros_name(ident)}/controller")] = {"ros__parameters": {
             "intersection": ident, "bundle": str(bundle_dir), "controller": plan.controller,
             "use_sim_time": True, "timing_log": timing_log_path(args.timing_log, "controller_" + ros_name(ident)),
-            "sim_timeout_s": sim_timeout_s, "autostart": False,
+            "sim_timeout_s": sim_timeout_s, "autostart": False, "frame_deadline_s": frame_deadline_s(args),
             "plan_key": str(keys_dir / key_file_name(ros_name(ident))) if keys_dir is not None else ""}}
     if args.field:
         asc_file = bundle_dir.parent / FIELD_FILE
@@ -292,6 +293,16 @@ def node_parameters(plan: RunPlan, report: Path, bundle_dir: Path, pinned: bool 
                 "report": str(bridge_report_path(bundle_dir.parent, ident)),
                 "plan_key": str(keys_dir / key_file_name(ros_name(ident))) if keys_dir is not None else ""}}
     return params
+
+
+def frame_deadline_s(args) -> float:
+    """The frames' deadline (DDS deadline QoS, offered by the sim node and requested by the
+    controllers): two frame periods in realtime, so a stalled detector feed is a WARN of every
+    controller reading it within about two seconds at 1x; none in lockstep (the sim node waits
+    for plans, as long as they take) nor on the field path (the bridges publish the frames)."""
+    if args.mode != "realtime" or args.field:
+        return 0.0
+    return 2.0 / float(args.rate)
 
 
 def plan_keys(plan: RunPlan, run_dir: Path) -> Path:

@@ -19,7 +19,7 @@ import rclpy
 from rcl_interfaces.msg import SetParametersResult
 from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.clock import Clock, ClockType
-from rclpy.event_handler import SubscriptionEventCallbacks
+from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.task import Future
@@ -32,7 +32,8 @@ from msgs_py.ros_codec import (CLOCK_QOS, CLOCK_TOPIC, RECORDED_CLOCK_QOS, DETEC
                                METRICS_QOS, metrics_topic,
                                PLAN_INBOX_QOS, PLAN_TAKEN_QOS, deserialize_green_plan, encode_health,
                                detectors_topic, encode_network_metrics, serialize_detector_frame,
-                               green_plan_topic, plan_taken_topic, recorded, recorder_unmatched, seconds_to_stamp)
+                               green_plan_topic, plan_taken_topic, recorded, recorder_unmatched, seconds_to_stamp,
+                               with_deadline)
 from sim_node.config import ConfigError, clock_text, load_config
 from sim_node.episode import Episode, EpisodeSpec, episode_metrics, prepare_episode, running_metrics
 from sim_node.metrics import summarize
@@ -105,8 +106,13 @@ class SimNode(Node):
         self._clock_pub = self.create_publisher(ClockMsg, CLOCK_TOPIC, clock_qos)
         self._metrics_pub = self.create_publisher(DiagnosticArray, metrics_topic(ns), kept(METRICS_QOS))
         # field: the bridges publish the frames and take the plans; the ASCs run the signals
+        frame_qos = with_deadline(kept(DETECTOR_QOS), self.params["frame_deadline_s"])
+        self.frame_deadline_misses: Counter[str] = Counter()    # periods this node sent no frame in
         self._detector_pubs = {} if self.field else {
-            i: self.create_publisher(DiagnosticArray, detectors_topic(i, ns), kept(DETECTOR_QOS)) for i in self.ids}
+            i: self.create_publisher(DiagnosticArray, detectors_topic(i, ns), frame_qos,
+                                     event_callbacks=PublisherEventCallbacks(
+                                         deadline=functools.partial(self._on_frame_deadline, i)))
+            for i in self.ids}
         self._verifier = self._plan_verifier()
         # what the executors took, byte for byte: a recording then says what ran (docs/ros.md)
         self._taken_pubs = {} if self.field else {
@@ -453,6 +459,9 @@ class SimNode(Node):
                 self._due_sent[(ident, frame.decision_id)] = (time.monotonic(), frame.stamp_s)
             self._detector_pubs[ident].publish(data)
 
+    def _on_frame_deadline(self, ident: str, info) -> None:
+        self.frame_deadline_misses[ident] += info.total_count_change
+
     def _on_diagnostics(self, msg: DiagnosticArray) -> None:
         unmatched = recorder_unmatched(msg)
         if unmatched is not None:
@@ -777,6 +786,10 @@ class SimNode(Node):
             "missed_decisions": per_seed["missed_decisions"],
             "plan_timeouts": self.plan_timeouts,
             "realtime_lag_s": self.realtime_lag_s,
+            # frame_deadline_s > 0: per intersection, the deadline periods in which no frame went out
+            "frame_deadline_s": self.params["frame_deadline_s"],
+            "frame_deadline_misses": {i: self.frame_deadline_misses[i] for i in self.ids
+                                      if self.frame_deadline_misses[i]},
             "rejected_plans": dict(sorted((k, v) for k, v in self.rejections.items() if v)),
             "plan_authentication": self._verifier is not None,
             # per intersection: per claimed controller label, per reason; and the nodes that

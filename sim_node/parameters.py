@@ -26,6 +26,9 @@ SIM_PARAMETERS = (
     Param("turning_noise", 0.0, "turning-ratio randomization delta", lo=0.0, hi=1.0),
     Param("mode", "lockstep", "lockstep: wait for every due plan; realtime: keep the rate", choices=MODES),
     Param("rate", 1.0, "realtime: simulated s per wall s", lo=0.0, lo_open=True, live=True),
+    Param("frame_deadline_s", 0.0, "wall s: the detector frames offered with this deadline (DDS deadline QoS; "
+          "each missed period counted in the report); controllers may request it or longer (0: none; bringup "
+          "sets 2 frame periods in realtime)", lo=0.0, hi=3600.0),
     Param("frames", "every_second", "which seconds' detector frames go out: every_second, or decisions "
           "(lockstep only: just the seconds at which a decision is due, with /clock and the frames the due "
           "intersections' controllers read)",

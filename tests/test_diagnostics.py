@@ -1,6 +1,7 @@
 """Health on /diagnostics: every controller and the sim node report their status once per wall
 second, and a SIGKILLed controller turns into an ERROR of its intersection from the sim node
 (the plan topic's liveliness lease)."""
+import os
 import signal
 import sys
 import time
@@ -98,3 +99,60 @@ def test_the_sim_node_reports_health_while_it_waits_for_its_controllers(ros_doma
         sim.destroy_node()
         probe.destroy_node()
         rclpy.try_shutdown(context=context)
+
+
+def test_a_stalled_detector_feed_is_a_warn_of_its_controllers_within_the_frame_deadline(tmp_path, ros_domain_id):
+    """Realtime at 1x: bringup offers the frames with a 2-s deadline (DDS deadline QoS) and the
+    controllers request it. The sim node stopped (SIGSTOP) for 4 s: the controllers reading int3
+    say so on /diagnostics (WARN, the missed periods counted) before the feed comes back, not
+    after sim_timeout_s; a run without a stall counts no miss."""
+    from bringup_helpers import command_line, descendants, finish, read_report, start_bringup
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    seen: list[tuple[float, DiagnosticStatus]] = []
+    node = rclpy.create_node("deadline_watch", context=context)
+    node.create_subscription(DiagnosticArray, DIAGNOSTICS_TOPIC,
+                             lambda msg: seen.extend((time.monotonic(), s) for s in msg.status), DIAGNOSTICS_QOS)
+    executor = rclpy.executors.SingleThreadedExecutor(context=context)
+    executor.add_node(node)
+    report_path = tmp_path / "report.json"
+    bringup = start_bringup(tmp_path, ros_domain_id, "--controller", "fixed", "--mode", "realtime", "--rate", "1",
+                            "--duration", "40", "--report", str(report_path))
+
+    def spin_until(condition, timeout_s=WAIT_S) -> bool:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline and bringup.running():
+            executor.spin_once(timeout_sec=0.05)
+            if condition():
+                return True
+        return False
+
+    def values(status):
+        return dict((v.key, v.value) for v in status.values)
+    try:
+        answering = lambda: any(s.name == "int3/controller" and s.level == DiagnosticStatus.OK
+                                and values(s)["answered_decisions"] != "0" for _, s in seen)
+        assert spin_until(answering), bringup.describe()
+        assert all(values(s)["frame_deadline_misses"] == "0" for _, s in seen if s.name.endswith("/controller"))
+        [sim_pid] = [p for p in descendants(bringup.pid) if " -m sim_node " in command_line(p) + " "]
+        os.kill(sim_pid, signal.SIGSTOP)
+        stopped_at = time.monotonic()
+        try:
+            warned = lambda: any(t > stopped_at and s.name == "int3/controller" and s.level == DiagnosticStatus.WARN
+                                 and "deadline" in s.message for t, s in seen)
+            assert spin_until(warned, 4.0), [(round(t - stopped_at, 2), s.name, s.message) for t, s in seen[-12:]]
+            first = min(t for t, s in seen if t > stopped_at and s.name == "int3/controller"
+                        and "deadline" in s.message)
+            print(f"int3/controller WARN {first - stopped_at:.2f} s after the sim node stopped")
+            # the 2-s deadline plus up to a health period (1 s); the margin is for a loaded machine
+            assert first - stopped_at <= 3.5
+        finally:
+            os.kill(sim_pid, signal.SIGCONT)
+        assert finish(bringup) == 0, bringup.describe()
+    finally:
+        bringup.stop()
+        node.destroy_node()
+        rclpy.try_shutdown(context=context)
+    report = read_report(report_path)
+    assert report["frame_deadline_s"] == 2.0
+    assert sum(report["frame_deadline_misses"].values()) >= 1, report["frame_deadline_misses"]

@@ -11,12 +11,13 @@ import signal
 import sys
 import threading
 import time
-from collections import deque
+from collections import Counter, deque
 from collections.abc import Mapping
 
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.clock import Clock, ClockType
+from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.executors import ExternalShutdownException
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from rclpy.task import Future
@@ -28,6 +29,7 @@ from msgs_py.names import parent_namespace, ros_name
 from msgs_py.plan_auth import KeyFile, PlanKeyError, sign_plan
 from msgs_py.ros_cdr import CdrError, read_header
 from msgs_py.ros_codec import (CLOCK_QOS, DETECTOR_QOS, DIAGNOSTICS_QOS, DIAGNOSTICS_TOPIC, PLAN_QOS, encode_health,
+                               with_deadline,
                                deserialize_detector_frame, detectors_topic,
                                green_plan_topic, serialize_green_plan, stamp_to_seconds)
 from tsc_ros.bundle import Bundle, BundleError, build_controller, read_bundle
@@ -110,6 +112,9 @@ PARAMETERS = (
           lo=0.0, live=True),
     Param("sim_timeout_s", 10.0, "wall s without own frames after which the sim node counts as gone and "
                                  "the node exits 0 (0: never)", lo=0.0),
+    Param("frame_deadline_s", 0.0, "wall s: a watched intersection's frames requested with this deadline (DDS "
+          "deadline QoS), each missed period counted and a WARN on /diagnostics (0: none; the sim node must offer "
+          "one at most as long, its frame_deadline_s; bringup sets both in realtime)", lo=0.0, hi=3600.0),
     Param("plan_key", "", "the intersection's plan key file (msgs_py.plan_auth: 64 hex digits, mode 0600): "
                           "every plan is signed with it, and the file is reread when it changes (rotation); "
                           "'': plans go out unsigned, which a sim node that authenticates refuses"),
@@ -180,6 +185,8 @@ class ControllerNode(LifecycleNode):
         self.failed = 0                   # due decisions the controller failed to answer
         self._last_failed = False
         self._stale: tuple[str, ...] = ()     # watched intersections absent at the last decision
+        self.deadline_misses: Counter[str] = Counter()    # per watched intersection: missed frame periods
+        self._deadline_reported: Counter[str] = Counter()
         self._last_latency_ms = float("nan")  # own due frame in -> plan out, wall ms
         self._pending_since = 0.0
         self._health_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, DIAGNOSTICS_QOS)
@@ -299,14 +306,19 @@ class ControllerNode(LifecycleNode):
         # what a frame of each intersection read here must look like
         self._shapes = {i: (bundle.layouts[i].in_lanes, bundle.layouts[i].out_lanes, len(bundle.layouts[i].phases))
                         for i in (self.ident, *self.watched)}
+        qos = with_deadline(DETECTOR_QOS, self.params["frame_deadline_s"])
+
+        def events(ident: str) -> SubscriptionEventCallbacks:
+            return SubscriptionEventCallbacks(deadline=lambda info, ident=ident: self._on_deadline(ident, info))
         if self.ident not in self._frame_subs:
             self._frame_subs[self.ident] = self.create_subscription(
-                DiagnosticArray, detectors_topic(self.ident, self.run_ns), self._on_own_frame, DETECTOR_QOS, raw=True)
+                DiagnosticArray, detectors_topic(self.ident, self.run_ns), self._on_own_frame, qos, raw=True,
+                event_callbacks=events(self.ident))
         for n in self.watched:
             if n not in self._frame_subs:
                 self._frame_subs[n] = self.create_subscription(
                     DiagnosticArray, detectors_topic(n, self.run_ns), lambda raw, n=n: self._on_neighbour_frame(n, raw),
-                    DETECTOR_QOS, raw=True)
+                    qos, raw=True, event_callbacks=events(n))
         self.get_logger().info(f"{kind} controller for {self.ident}; listens to "
                                f"{', '.join(self.watched) or 'no other intersection'}")
 
@@ -498,6 +510,10 @@ class ControllerNode(LifecycleNode):
         if key is not None:
             self.get_logger().info(f"plan key {key.key_id} from {self._key.path}: signing with it from now on")
 
+    def _on_deadline(self, ident: str, info) -> None:
+        """DDS: `ident`'s frames missed their deadline (frame_deadline_s) `total_count_change` times."""
+        self.deadline_misses[ident] += info.total_count_change
+
     def _publish_health(self) -> None:
         """One status: ERROR when the last decision failed or the sim node is gone, WARN when the
         node is not active (it answers nothing), a watched intersection was absent (stale or
@@ -508,6 +524,9 @@ class ControllerNode(LifecycleNode):
             text = "the sim node is gone" if self.sim_gone else "the controller failed on the last decision"
         elif not self.active:
             level, text = "WARN", f"{self.state}: not answering decisions"
+        elif fresh := [i for i in self.deadline_misses if self.deadline_misses[i] > self._deadline_reported[i]]:
+            level, text = "WARN", (f"frames missed their {self.params['frame_deadline_s']:g}-s deadline since the last "
+                                   f"report: {', '.join(f'{i} ({self.deadline_misses[i] - self._deadline_reported[i]})' for i in fresh)}")
         elif self._stale:
             level, text = "WARN", f"absent at the last decision: {', '.join(self._stale)}"
         elif self._key_error:
@@ -520,9 +539,11 @@ class ControllerNode(LifecycleNode):
             level, f"{self.ident}/controller", self.ident, text, (
                 ("state", self.state), ("controller", self._label()), ("policy", policy),
                 ("answered_decisions", self.answered), ("missed_decisions", self.failed),
+                ("frame_deadline_misses", sum(self.deadline_misses.values())),
                 ("stale_neighbours", ",".join(self._stale)),
                 ("plan_key", self._key.key.key_id if self._key is not None else "none (unsigned)"),
                 ("last_decision_latency_ms", self._last_latency_ms), ("last_frame_age_s", age_s)))]))
+        self._deadline_reported = Counter(self.deadline_misses)
 
     def _publish(self, plan: GreenPlan) -> float:
         """Send `plan`; returns time.monotonic just before it went out (the sim node may take it
