@@ -205,3 +205,42 @@ def write_bundle(folder: Path, config: str = "corridor.yaml", scenario: str | No
     from sim_node.bundle import export_bundle
     out, _ = export_bundle(config, Path(folder) / "bundle", scenario, begin, policy, actuation)
     return out
+
+
+# ---------------------------------------------------------------------------------------------
+# /diagnostics, watched from the test process
+# ---------------------------------------------------------------------------------------------
+
+class DiagnosticsWatch:
+    """Every /diagnostics status, with the monotonic time it came, from a node of its own
+    context in the test process; `spin_until` spins it while a condition is false."""
+
+    def __init__(self, name: str):
+        import rclpy
+        from diagnostic_msgs.msg import DiagnosticArray
+
+        from msgs_py.ros_codec import DIAGNOSTICS_QOS, DIAGNOSTICS_TOPIC
+        self.context = rclpy.Context()
+        rclpy.init(context=self.context)
+        self.seen: list = []          # (time.monotonic(), DiagnosticStatus)
+        self.node = rclpy.create_node(name, context=self.context)
+        self.node.create_subscription(DiagnosticArray, DIAGNOSTICS_TOPIC,
+                                      lambda msg: self.seen.extend((time.monotonic(), s) for s in msg.status),
+                                      DIAGNOSTICS_QOS)
+        self.executor = rclpy.executors.SingleThreadedExecutor(context=self.context)
+        self.executor.add_node(self.node)
+
+    def spin_until(self, condition: Callable[[], bool], timeout_s: float,
+                   while_running: RosProcess | None = None) -> bool:
+        """True once `condition()` holds; False after `timeout_s` or when `while_running` ended."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline and (while_running is None or while_running.running()):
+            self.executor.spin_once(timeout_sec=0.05)
+            if condition():
+                return True
+        return False
+
+    def close(self) -> None:
+        import rclpy
+        self.node.destroy_node()
+        rclpy.try_shutdown(context=self.context)

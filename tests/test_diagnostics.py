@@ -10,7 +10,7 @@ import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 
 from msgs_py.ros_codec import DIAGNOSTICS_QOS, DIAGNOSTICS_TOPIC
-from rosproc import start_ros_process
+from rosproc import DiagnosticsWatch, start_ros_process
 from sim_node.config import load_config
 
 WAIT_S = 120.0     # a bound for a loaded machine, not a measured duration
@@ -107,41 +107,27 @@ def test_a_stalled_detector_feed_is_a_warn_of_its_controllers_within_the_frame_d
     say so on /diagnostics (WARN, the missed periods counted) before the feed comes back, not
     after sim_timeout_s; a run without a stall counts no miss."""
     from bringup_helpers import command_line, descendants, finish, read_report, start_bringup
-    context = rclpy.Context()
-    rclpy.init(context=context)
-    seen: list[tuple[float, DiagnosticStatus]] = []
-    node = rclpy.create_node("deadline_watch", context=context)
-    node.create_subscription(DiagnosticArray, DIAGNOSTICS_TOPIC,
-                             lambda msg: seen.extend((time.monotonic(), s) for s in msg.status), DIAGNOSTICS_QOS)
-    executor = rclpy.executors.SingleThreadedExecutor(context=context)
-    executor.add_node(node)
+    watch = DiagnosticsWatch("deadline_watch")
     report_path = tmp_path / "report.json"
     bringup = start_bringup(tmp_path, ros_domain_id, "--controller", "fixed", "--mode", "realtime", "--rate", "1",
                             "--duration", "40", "--report", str(report_path))
-
-    def spin_until(condition, timeout_s=WAIT_S) -> bool:
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline and bringup.running():
-            executor.spin_once(timeout_sec=0.05)
-            if condition():
-                return True
-        return False
 
     def values(status):
         return dict((v.key, v.value) for v in status.values)
     try:
         answering = lambda: any(s.name == "int3/controller" and s.level == DiagnosticStatus.OK
-                                and values(s)["answered_decisions"] != "0" for _, s in seen)
-        assert spin_until(answering), bringup.describe()
-        assert all(values(s)["frame_deadline_misses"] == "0" for _, s in seen if s.name.endswith("/controller"))
+                                and values(s)["answered_decisions"] != "0" for _, s in watch.seen)
+        assert watch.spin_until(answering, WAIT_S, bringup), bringup.describe()
+        assert all(values(s)["frame_deadline_misses"] == "0" for _, s in watch.seen if s.name.endswith("/controller"))
         [sim_pid] = [p for p in descendants(bringup.pid) if " -m sim_node " in command_line(p) + " "]
         os.kill(sim_pid, signal.SIGSTOP)
         stopped_at = time.monotonic()
         try:
             warned = lambda: any(t > stopped_at and s.name == "int3/controller" and s.level == DiagnosticStatus.WARN
-                                 and "deadline" in s.message for t, s in seen)
-            assert spin_until(warned, 4.0), [(round(t - stopped_at, 2), s.name, s.message) for t, s in seen[-12:]]
-            first = min(t for t, s in seen if t > stopped_at and s.name == "int3/controller"
+                                 and "deadline" in s.message for t, s in watch.seen)
+            assert watch.spin_until(warned, 4.0, bringup), [(round(t - stopped_at, 2), s.name, s.message)
+                                                           for t, s in watch.seen[-12:]]
+            first = min(t for t, s in watch.seen if t > stopped_at and s.name == "int3/controller"
                         and "deadline" in s.message)
             print(f"int3/controller WARN {first - stopped_at:.2f} s after the sim node stopped")
             # the 2-s deadline plus up to a health period (1 s); the margin is for a loaded machine
@@ -151,8 +137,7 @@ def test_a_stalled_detector_feed_is_a_warn_of_its_controllers_within_the_frame_d
         assert finish(bringup) == 0, bringup.describe()
     finally:
         bringup.stop()
-        node.destroy_node()
-        rclpy.try_shutdown(context=context)
+        watch.close()
     report = read_report(report_path)
     assert report["frame_deadline_s"] == 2.0
     assert sum(report["frame_deadline_misses"].values()) >= 1, report["frame_deadline_misses"]

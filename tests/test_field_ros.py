@@ -5,14 +5,12 @@ SNMP link; an ASC that stops answering is an ERROR of its bridge on /diagnostics
 ASC falls back to its own plan and traffic keeps moving; a killed bridge is restarted and the
 signals keep every safety interval; every UDP socket of the run is bound to 127.0.0.1."""
 import asyncio
-import json
 import signal
 import threading
 import time
 
 import pytest
-import rclpy
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from diagnostic_msgs.msg import DiagnosticStatus
 from rcl_interfaces.msg import Parameter as ParameterMsg
 from rcl_interfaces.msg import ParameterType, ParameterValue
 from rcl_interfaces.srv import SetParameters
@@ -22,8 +20,8 @@ from pathlib import Path
 from bringup_helpers import command_line, descendants, finish, read_report, start_bringup
 from byo_nets import build_city, city_yaml
 from msgs_py.bag import Bag
-from msgs_py.ros_codec import DIAGNOSTICS_QOS, DIAGNOSTICS_TOPIC, detectors_topic, green_plan_topic
-from rosproc import loopback_violations, udp_binds
+from msgs_py.ros_codec import detectors_topic, green_plan_topic
+from rosproc import DiagnosticsWatch, loopback_violations, udp_binds
 from sim_node.config import load_config
 from sim_node.episode import EpisodeSpec
 from sim_node.field import run_field
@@ -181,26 +179,15 @@ def _set_parameter(node, executor, name: str, values: list[str]) -> None:
 
 def test_realtime_field_run_reports_and_an_asc_that_stops_answering_is_an_error_within_2_s(tmp_path, ros_domain_id):
     report_path, log = tmp_path / "report.json", tmp_path / "states.log"
-    context = rclpy.Context()
-    rclpy.init(context=context)
-    seen: list[tuple[float, DiagnosticStatus]] = []
-    node = rclpy.create_node("field_watch", context=context)
-    node.create_subscription(DiagnosticArray, DIAGNOSTICS_TOPIC,
-                             lambda msg: seen.extend((time.monotonic(), s) for s in msg.status), DIAGNOSTICS_QOS)
-    executor = rclpy.executors.SingleThreadedExecutor(context=context)
-    executor.add_node(node)
+    diagnostics = DiagnosticsWatch("field_watch")
+    seen, node, executor = diagnostics.seen, diagnostics.node, diagnostics.executor
     bringup = start_bringup(tmp_path, ros_domain_id, "--field", "ntcip", "--controller", "maxpressure",
                             "--scenario", "offpeak", "--seed", str(SEED), "--duration", "150", "--mode", "realtime",
                             "--report", str(report_path), "--state-log", str(log))
     watch = SocketWatch(bringup.pid)
     try:
         def spin_until(condition, timeout_s=RUN_TIMEOUT_S) -> bool:
-            deadline = time.monotonic() + timeout_s
-            while time.monotonic() < deadline and bringup.running():
-                executor.spin_once(timeout_sec=0.05)
-                if condition():
-                    return True
-            return False
+            return diagnostics.spin_until(condition, timeout_s, bringup)
 
         ok = lambda: any(s.name == "int3/field_bridge" and s.level == DiagnosticStatus.OK
                          and dict((v.key, v.value) for v in s.values)["decisions"] not in ("0",) for _, s in seen)
@@ -222,8 +209,7 @@ def test_realtime_field_run_reports_and_an_asc_that_stops_answering_is_an_error_
     finally:
         watch.stop()
         bringup.stop()
-        node.destroy_node()
-        rclpy.try_shutdown(context=context)
+        diagnostics.close()
     report = read_report(report_path)
     assert report["mode"] == "realtime"
     field = report["field"]
