@@ -529,7 +529,26 @@ def selection_check(args, actor: Actor, env: NetworkEnv, command: str, out: Path
     row = {f"{scenario}_att_s": float(np.mean([r["att_s"] for r in records])) for scenario, records in runs.items()}
     return {**row, "score_att_s": float(np.mean(list(row.values()))),
             **{f"{scenario}_gridlocked_seeds": sum(bool(r["gridlock"]) for r in records)
-               for scenario, records in runs.items()}}
+               for scenario, records in runs.items()},
+            # per (scenario, seed), for the paired comparison with the untrained start
+            "per_seed_att_s": [float(r["att_s"]) for records in runs.values() for r in records]}
+
+
+def paired_against(check: dict, start: dict) -> tuple[float, float]:
+    """(mean, standard error) of `check`'s per-seed ATT minus `start`'s, seed by seed."""
+    d = np.asarray(check["per_seed_att_s"]) - np.asarray(start["per_seed_att_s"])
+    se = float(d.std(ddof=1) / np.sqrt(d.size)) if d.size > 1 else 0.0
+    return float(d.mean()), se
+
+
+def beats_start(check: dict, start: dict | None, margin: float) -> bool:
+    """Whether `check` may replace the untrained start: it is the start, there is none to
+    compare with, or its paired gain on the selection seeds exceeds `margin` standard errors
+    (margin 0: any gain)."""
+    if start is None or check is start or "per_seed_att_s" not in start:
+        return True
+    mean, se = paired_against(check, start)
+    return mean < 0 and mean < -margin * se
 
 
 class TrainingError(Exception):
@@ -667,13 +686,18 @@ def select(args: TrainConfig, actor: Actor, env: NetworkEnv, progress: Progress,
     episode = len(progress.rows)
     check = {"episode": episode, **selection_check(args, actor, env, progress.command, out)}
     progress.checks.append(check)
-    if progress.best is None or check["score_att_s"] < progress.best["score_att_s"]:
+    first = progress.checks[0]
+    start = first if first["episode"] == 0 and "per_seed_att_s" in first else None
+    check["vs_start_att_s"], check["vs_start_se_s"] = paired_against(check, start) if start else (0.0, 0.0)
+    check["beats_start"] = beats_start(check, start, args.select_margin)
+    if check["beats_start"] and (progress.best is None or check["score_att_s"] < progress.best["score_att_s"]):
         progress.best = {"episode": episode, "score_att_s": check["score_att_s"],
                          "actor": {k: v.clone() for k, v in actor.state_dict().items()}}
-    write_csv(out / SELECTION_FILE, progress.checks, tuple(progress.checks[0]))
+    columns = tuple(k for k in check if k != "per_seed_att_s")
+    write_csv(out / SELECTION_FILE, progress.checks, columns)
     for key, value in check.items():
-        if key != "episode":
-            writer.add_scalar(f"selection/{key}", value, episode)
+        if key not in ("episode", "per_seed_att_s"):
+            writer.add_scalar(f"selection/{key}", float(value), episode)
 
 
 def finish(args: TrainConfig, actor: Actor, env: NetworkEnv, progress: Progress, stop: str,
@@ -695,9 +719,15 @@ def finish(args: TrainConfig, actor: Actor, env: NetworkEnv, progress: Progress,
         evaluation["selection"] = {
             "seeds": args.selection_seeds(), "scenarios": list(args.select_scenario_names),
             "every_episodes": args.select_every, "checks": len(progress.checks), "episode": best["episode"],
-            "score_att_s": round(best["score_att_s"], 3), "file": SELECTION_FILE}
+            "score_att_s": round(best["score_att_s"], 3), "file": SELECTION_FILE, "margin_se": args.select_margin,
+            "checks_beating_start": sum(bool(c.get("beats_start", True)) for c in progress.checks[1:])}
+        kept = next(c for c in progress.checks if c["episode"] == best["episode"])
         print(f"selection: the actor of episode {best['episode']} (mean ATT {best['score_att_s']:.1f} s on the "
-              f"selection seeds, best of {len(progress.checks)} checks)")
+              f"selection seeds, best of {len(progress.checks)} checks"
+              + (", none beating the untrained start by more than its noise: the start is exported"
+                 if best["episode"] == 0 and len(progress.checks) > 1 else
+                 f", {kept.get('vs_start_att_s', 0.0):+.1f} ± {kept.get('vs_start_se_s', 0.0):.1f} s against the "
+                 "untrained start" if best["episode"] else "") + ")")
     export_actor(actor, out, manifest_for(args, env, progress.command, stopped))
     why = (f"the time budget of {args.time_budget:g} min was spent" if stop == "time_budget"
            else f"{args.episodes} episodes")

@@ -153,6 +153,11 @@ class TrainConfig:
                                             "scenario of the config, and export the best (lowest mean ATT over the "
                                             "scenarios) instead of the last (default: off)", type=int, metavar="K",
                                       valid=lambda v: v is None or v >= 1)
+    select_margin: float = option(2.0, "a selection check is kept over the untrained start (the check before the "
+                                       "first update) only when it beats it on the selection seeds by more than K "
+                                       "standard errors of the paired per-seed ATT differences, so a policy no "
+                                       "better than its start beyond the noise of 5 seeds is not exported (0: the "
+                                       "lowest mean wins)", type=float, metavar="K", valid=lambda v: 0 <= v <= 10)
     select_scenarios: str | None = option(None, "with --select-every: the scenarios the checks run (default: every "
                                                 "scenario of the config, as the final evaluation)", metavar="A,B")
     select_seeds: int | None = option(None, f"with --select-every: selection seeds {SELECT_SEED_BASE}.."
