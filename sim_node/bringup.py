@@ -33,7 +33,7 @@ from tsc_ros.bundle import Bundle, build_controllers, write_bundle
 from tsc_ros.lifecycle import ManagedNode
 from tsc_ros.parameters import param
 from tsc_ros.plans import NODE_CONTROLLERS, run_actuation
-from tsc_ros.ros_environment import RosEnvironmentError, apply_ros_environment, ros_environment
+from tsc_ros.ros_environment import FASTDDS_PROFILE, RosEnvironmentError, apply_ros_environment, ros_environment
 from tsc_ros.ros_teardown import close_node
 
 from .bundle import network_bundle
@@ -608,7 +608,9 @@ def main(argv: list[str] | None = None) -> int:
     for text in messages:
         bringup.say(text)
     domain = env["ROS_DOMAIN_ID"]
-    bringup.say(f"run directory {run_dir} (params.yaml); ROS domain {domain}, loopback only; "
+    transport = ("loopback only" if env["FASTRTPS_DEFAULT_PROFILES_FILE"] == str(FASTDDS_PROFILE)
+                 else f"DDS profile {env['FASTRTPS_DEFAULT_PROFILES_FILE']}")
+    bringup.say(f"run directory {run_dir} (params.yaml); ROS domain {domain}, {transport}; "
                 f"watch with: TSC_ROS_DOMAIN_ID={domain} python -m tsc_ros.echo "
                 f"{green_plan_topic(plan.ids[0], args.namespace)}")
     previous = {s: signal.signal(s, lambda signum, _: setattr(bringup, "stop_signal", signum))

@@ -167,7 +167,7 @@ def start_ros_process(argv: Sequence[str], *, name: str, log_dir: Path, domain_i
 
     Use ``[sys.executable, "-m", "tsc_ros.echo", ...]`` style argv so the venv's Python runs it.
     """
-    environment = ros_environment(domain_id, base=os.environ)
+    environment = ros_environment(domain_id, base={**os.environ, **(extra_env or {})})    # TSC_ROS_DDS_PROFILE
     environment["PYTHONUNBUFFERED"] = "1"
     if extra_env:
         environment.update(extra_env)

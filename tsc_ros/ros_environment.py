@@ -53,12 +53,25 @@ class RosEnvironmentError(RuntimeError):
     """The loopback ROS environment cannot be built (missing profile, bad domain id, too late)."""
 
 
-def fastdds_profile_path() -> Path:
-    """The loopback Fast DDS profile; raises if this tree does not ship it.
+PROFILE_VARIABLE = "TSC_ROS_DDS_PROFILE"
+"""A Fast DDS profile of the user's own (a run across hosts: tsc_ros.dds_profile) instead of the
+loopback one."""
 
-    Without the profile Fast DDS falls back to multicast discovery on every interface, so a
+
+def fastdds_profile_path(base: Mapping[str, str] | None = None) -> Path:
+    """The Fast DDS profile: the file `TSC_ROS_DDS_PROFILE` names in `base` (default
+    ``os.environ``), else the loopback one; raises if the file is not there.
+
+    Without a profile Fast DDS falls back to multicast discovery on every interface, so a
     missing file is an error, never a silent fallback.
     """
+    chosen = (os.environ if base is None else base).get(PROFILE_VARIABLE)
+    if chosen:
+        path = Path(chosen)
+        if not path.is_file():
+            raise RosEnvironmentError(f"{PROFILE_VARIABLE}={chosen}: no such file (python -m tsc_ros.dds_profile "
+                                      "writes one for a run across hosts)")
+        return path.resolve()
     if not FASTDDS_PROFILE.is_file():
         raise RosEnvironmentError(
             f"Fast DDS loopback profile {FASTDDS_PROFILE} not found: the source tree's params/ or an "
@@ -159,7 +172,7 @@ def ros_environment(domain_id: int | None = None,
     to a subprocess.
     """
     base = os.environ if base is None else base
-    profile = fastdds_profile_path()
+    profile = fastdds_profile_path(base)
     if domain_id is None:
         domain_id = pick_domain_id(base, isolated=isolated)
     else:
