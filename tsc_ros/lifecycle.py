@@ -9,8 +9,8 @@ node, so bringup can watch its processes while the transitions run.
 Bringing up is a reconciliation, not a fixed sequence: the node's state is asked for, then the
 one transition that leads from it towards active is requested (configure from unconfigured,
 activate from inactive), and the state is asked again. A request that gets no answer within
-REQUEST_TIMEOUT_S (a node restarted under the same name, whose predecessor's service is still
-in the graph) is dropped and the state asked again. A configure or activate the node refuses
+REQUEST_TIMEOUT_S, a get_state within GET_STATE_TIMEOUT_S (a node restarted under the same
+name, whose predecessor's service is still in the graph), is dropped and the state asked again. A configure or activate the node refuses
 is final: the node logged why, and asking again would only repeat it.
 """
 from __future__ import annotations
@@ -21,6 +21,10 @@ from lifecycle_msgs.msg import Transition
 from lifecycle_msgs.srv import ChangeState, GetState
 
 REQUEST_TIMEOUT_S = 10.0     # wall s without an answer before a request is dropped and the state asked again
+# get_state is answered in milliseconds by a live node and asking again is harmless; a node
+# restarted under the same name waited the whole REQUEST_TIMEOUT_S on a question sent to its dead
+# predecessor (10.2 s from a SIGKILL to active again at 1x), so get_state is asked again sooner
+GET_STATE_TIMEOUT_S = 0.5
 
 TOWARDS_ACTIVE = {"unconfigured": "configure", "inactive": "activate"}
 
@@ -61,7 +65,7 @@ class ManagedNode:
         if self._pending is not None:
             what, future, sent_at = self._pending
             if not future.done():
-                if time.monotonic() - sent_at > REQUEST_TIMEOUT_S:
+                if time.monotonic() - sent_at > (GET_STATE_TIMEOUT_S if what == "get_state" else REQUEST_TIMEOUT_S):
                     self._pending = None          # unanswered: ask the state again
                 return
             self._pending = None
