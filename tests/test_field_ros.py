@@ -155,8 +155,8 @@ def test_lockstep_field_bringup_equals_the_offline_field_loop(tmp_path, ros_doma
             assert bag.topics[green_plan_topic(ident)].count >= 1, ident
 
 
-@pytest.mark.parametrize("net, controller", [("corridor", "fixed"), ("corridor", "rl"), ("brought", "maxpressure"),
-                                             ("brought", "rl")])
+@pytest.mark.parametrize("net, controller", [("corridor", "fixed"), ("corridor", "rl"), ("brought", "fixed"),
+                                             ("brought", "maxpressure"), ("brought", "rl")])
 def test_a_realtime_field_run_misses_nothing(tmp_path, ros_domain_id, brought, net, controller):
     """Realtime at 2x (120 simulated s) over the field path (MaxPressure on the corridor: the link-fault test
     below): every decision answered, every SNMP request answered, every second commanded, every
