@@ -183,10 +183,11 @@ def test_a_realtime_field_run_misses_nothing(tmp_path, ros_domain_id, brought, n
     # the ASC serves a cyclic plan's next phase only with demand, as its own actuation (skip)
     acyclic = ids if controller == "maxpressure" else ()
     violations = check_state_log(log, load_network(load_config(config)).layouts, acyclic=acyclic, skipping=ids)
-    if net == "brought" and controller == "rl":
-        # known (docs/field.md, "What remains"): the virtual ASC has no overlaps, so a movement
-        # green in two consecutive phases of the city's 202 gets a yellow between them, where the
-        # net's program keeps it green; the checker names each such intergreen, nothing else
+    if net == "brought" and controller != "maxpressure":
+        # known (docs/field.md, "What remains"): the virtual ASC has no overlaps, so under a cyclic
+        # plan a movement green in two consecutive phases of the city's 202 gets a yellow between
+        # them, where the net's program keeps it green; the checker names each such intergreen,
+        # nothing else
         assert all("yellow: state" in v and "is not the configured" in v for v in violations), violations
     else:
         assert violations == []
