@@ -230,14 +230,26 @@ def _program_phases(net, tls_id: str, spec: IntersectionSpec, cfg: NetworkConfig
             if not transition or any(s.duration_s < 1 for s in transition):
                 raise ConfigError(f"{cfg.path}: intersection {tls_id}: green phase {j} of its program is "
                                   f"followed by {'no intergreen' if not transition else 'a step shorter than 1 s'}; "
-                                  "tsc-ros needs at least one whole-second intergreen step between green phases "
-                                  "(or set signal: {yellow_s: ..., all_red_s: ...} to use configured intergreens)")
+                                  "tsc-ros needs at least one whole-second intergreen step between green phases; "
+                                  + _left_out_hint(cfg, tls_id))
         out.append((state, given, transition))
     # the program's step 0 starts at SUMO time `offset` (mod the cycle); the first green k later
     cycle = sum(p.duration for _, p in steps)
     first_green_s = int(round(float(program.getOffset())
                               + sum(p.duration for _, p in steps[:green_at[0]]))) % max(1, int(round(cycle)))
     return out, first_green_s
+
+
+def _left_out_hint(cfg: NetworkConfig, tls_id: str) -> str:
+    """How to run a net without one of its signals and every other one unchanged."""
+    others = [ident for ident in cfg.ids if ident != tls_id]
+    if not others:
+        return "it is the config's only intersection"
+    listed = ("[" + ", ".join(f"{{id: '{ident}'}}" for ident in others) + "]" if len(others) <= 20
+              else f"(the {len(others)} others, each as {{id: ...}})")
+    return (f"to control the others as they are, list them under intersections: {listed}, and {tls_id} "
+            f"runs its own program (signal: {{yellow_s, all_red_s}} would replace every "
+            "signal's intergreens instead)")
 
 
 def _merge(steps: tuple[Step, ...]) -> tuple[Step, ...]:

@@ -167,10 +167,9 @@ class VirtualAsc:
             return self.control[col][index]
         if entry == ntcip.PHASE_ENTRY and index in self._nema_of:
             phase = self.layout.phases[self._nema_of[index]]
-            steps = phase.transition
+            yellow_s, all_red_s = phase.clearance_s
             return {ntcip.PHASE_MIN_GREEN: phase.min_green_s, ntcip.PHASE_MAXIMUM1: phase.max_green_s,
-                    ntcip.PHASE_YELLOW_CHANGE: 10 * sum(s.duration_s for s in steps if s.interval == "yellow"),
-                    ntcip.PHASE_RED_CLEAR: 10 * sum(s.duration_s for s in steps if s.interval == "all_red"),
+                    ntcip.PHASE_YELLOW_CHANGE: 10 * yellow_s, ntcip.PHASE_RED_CLEAR: 10 * all_red_s,
                     ntcip.PHASE_RING: self.mapping.ring(index)}.get(col)
         detectors = len(self.counts)
         if entry == ntcip.VOLUME_OCCUPANCY_ENTRY and 1 <= index <= detectors:

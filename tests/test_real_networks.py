@@ -208,8 +208,8 @@ def test_a_leading_green_runs_whole_at_the_end_of_the_intergreen(city, tmp_path)
     """Real programs start some movements of a phase early (a leading green, as in SUMO's own
     Ingolstadt net): a green step that only adds movements to the next one, and lasts no longer,
     is no phase of its own but the end of the intergreen before it, run whole; `fixed` runs the
-    program as plain SUMO does. The other way round (a long green, then a short one adding
-    movements) stays two phases without an intergreen between them: refused."""
+    program as plain SUMO does. An acyclic change from the phase before it has its yellow and
+    all-red alone: the leading green is green time, no clearance."""
     lead, main, other = "rrrGGGrrrrrrrr", "rrrGGGgrrrGGGg", "GGgrrrrGGgrrrr"
     config = _with_program_101(city, tmp_path, [(3, lead), (30, main), (3, "rrryyyyrrryyyy"), (2, "r" * 14),
                                                 (35, other), (3, "yyyrrrryyyrrrr"), (2, "r" * 14)])
@@ -222,12 +222,61 @@ def test_a_leading_green_runs_whole_at_the_end_of_the_intergreen(city, tmp_path)
     log = tmp_path / "fixed.log"
     run_episode(EpisodeSpec(str(config), "fixed", "", 1, 300, state_log=str(log)))
     assert check_state_log(log, network.layouts) == []
-    lagging = tmp_path / "lagging"
-    lagging.mkdir()
-    config = _with_program_101(city, lagging, [(30, lead), (5, main), (3, "rrryyyyrrryyyy"), (2, "r" * 14),
-                                               (35, other), (3, "yyyrrrryyyrrrr"), (2, "r" * 14)])
-    with pytest.raises(ConfigError, match=r"intersection 101: green phase 0 of its program is followed by no intergreen"):
+    assert layout.phases[1].clearance_s == (3, 2)
+    assert [(st.state, st.duration_s) for st in layout.transition_between(1, 0)] == [
+        ("yyyrrrryyyrrrr", 3), ("r" * 14, 2)]
+
+
+def test_an_overlap_step_after_a_green_runs_whole_at_the_start_of_the_intergreen(city, tmp_path):
+    """A long green, then a short one that only adds movements before the yellow (a lagging
+    green, an overlap in German and US timing plans): the short step is no phase of its own but
+    the start of the intergreen after the long one, run whole; `fixed` runs the program as plain
+    SUMO does, and the controllers that change greens (local actuation, MaxPressure's acyclic
+    changes) keep every safety interval, the overlap green time and no clearance."""
+    lead, main, other = "rrrGGGrrrrrrrr", "rrrGGGgrrrGGGg", "GGgrrrrGGgrrrr"
+    config = _with_program_101(city, tmp_path, [(30, lead), (5, main), (3, "rrryyyyrrryyyy"), (2, "r" * 14),
+                                                (35, other), (3, "yyyrrrryyyrrrr"), (2, "r" * 14)])
+    network = load_network(load_config(config))
+    layout = network.layouts["101"]
+    assert [(p.green_state, p.initial_green_s) for p in layout.phases] == [(lead, 30), (other, 35)]
+    assert [(st.state, st.duration_s) for st in layout.phases[0].transition] == [
+        (main, 5), ("rrryyyyrrryyyy", 3), ("r" * 14, 2)]
+    assert layout.phases[0].clearance_s == (3, 2)
+    # an acyclic change ends what the phase's main green serves, with its own yellow and all-red
+    assert [(st.state, st.duration_s) for st in layout.transition_between(0, 1)] == [
+        ("rrryyyrrrrrrrr", 3), ("r" * 14, 2)]
+    _plain_sumo_equals_fixed(config, "lead.net.xml", str(city.parent / "city.rou.xml"), tmp_path, BEGIN_S)
+    ids = tuple(network.layouts)
+    logs = {}
+    for controller, actuation, acyclic in (("fixed", (), ()), ("fixed", ("gap_out", "skip", "presence"), ()),
+                                           ("maxpressure", (), ids)):
+        log = logs[controller, actuation] = tmp_path / f"{controller}-{len(actuation)}.log"
+        m = run_episode(EpisodeSpec(str(config), controller, "", 1, 400, state_log=str(log), actuation=actuation))
+        assert m["completed"] > 0
+        assert check_state_log(log, network.layouts, acyclic=acyclic, skipping=ids if actuation else ()) == [], \
+            (controller, actuation)
+    # under local actuation the overlap still runs whole, after a main green cut short or not
+    actuated = logs["fixed", ("gap_out", "skip", "presence")].read_text()
+    assert " 101 " in actuated and main in actuated
+
+
+def test_a_program_still_refused_names_the_workaround_that_keeps_the_other_signals(city, tmp_path):
+    """A green followed by a green that ends movements without any intergreen is no program
+    tsc-ros can run: the error says to list the other intersections, which leaves that signal on
+    its own program (a one-line note says so) and every other signal's intergreens as they are."""
+    main, other = "rrrGGGgrrrGGGg", "GGgrrrrGGgrrrr"
+    config = _with_program_101(city, tmp_path, [(30, main), (35, other), (3, "yyyrrrryyyrrrr"), (2, "r" * 14)])
+    with pytest.raises(ConfigError, match=r"intersection 101: green phase 0 of its program is followed by no "
+                                          r"intergreen; .*list them under intersections: \[\{id: '202'\}\], and 101 runs "
+                                          r"its own program"):
         load_network(load_config(config))
+    listed = tmp_path / "listed.yaml"
+    listed.write_text(config.read_text() + "intersections: [{id: '202'}]\n")
+    cfg = load_config(listed)
+    assert cfg.ids == ("202",) and cfg.unlisted == ("101",)
+    assert uncontrolled_note(cfg) == ("listed.yaml: 1 of the net's traffic lights are not listed under intersections "
+                                      "and run their own programs, uncontrolled: 101")
+    assert list(load_network(cfg).layouts) == ["202"]
 
 
 def test_signal_indices_the_net_leaves_unused_are_no_movement(city, tmp_path):

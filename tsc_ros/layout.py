@@ -65,6 +65,29 @@ class PhaseLayout:
     def transition_s(self) -> int:
         return sum(step.duration_s for step in self.transition)
 
+    @property
+    def clearance_s(self) -> tuple[int, int]:
+        """(yellow, all-red) seconds of the intergreen: its change interval (the steps that end
+        a movement: a yellow, a short clearance, a red while a continuing movement keeps its
+        green) and its red clearance, without the steps that only start movements (an overlap
+        step after the phase's main green, a leading green of the next phase), which are green
+        time, not clearance."""
+        yellow = all_red = 0
+        before = self.green_state
+        for step in self.transition:
+            if step.interval == "all_red":
+                all_red += step.duration_s
+            elif "y" in step.state.lower() or not _starts_only(before, step.state):
+                yellow += step.duration_s
+            before = step.state
+        return yellow, all_red
+
+
+def _starts_only(before: str, state: str) -> bool:
+    """Whether `state`, after `before`, gives some head green and takes none's green away."""
+    kept = all(b in "Gg" for a, b in zip(before, state) if a in "Gg")
+    return kept and any(b in "Gg" and a not in "Gg" for a, b in zip(before, state))
+
 
 @dataclass(frozen=True)
 class IntersectionLayout:
@@ -120,15 +143,14 @@ class IntersectionLayout:
         """The intergreen from `phase_index`'s green to `next_phase_index`'s when the program has
         none of its own for that change (acyclic control, a skip): the movements that end show
         yellow for as long as the phase's own change interval, then red for as long as its
-        all-red; a movement green in both phases keeps its green throughout, as SUMO's programs
+        all-red (`PhaseLayout.clearance_s`: an overlap or leading green of the program's own
+        intergreen is no clearance and not run here); a movement green in both phases keeps its green throughout, as SUMO's programs
         and NEMA controllers keep a through or a left that runs on. It keeps the letter of the
         phase it leaves (netconvert: GGgg -> yygg -> rrGG): a permissive g becomes protected only
         once the movements it yields to have cleared, and a protected G runs on while nothing
         that conflicts with it has started (those start with the next green, where it turns g).
         Signal heads that are no vehicle link follow the same rule by their letters."""
-        steps = self.phases[phase_index].transition
-        yellow_s = sum(s.duration_s for s in steps if s.interval == "yellow")
-        all_red_s = sum(s.duration_s for s in steps if s.interval == "all_red")
+        yellow_s, all_red_s = self.phases[phase_index].clearance_s
         leaving = self.phases[phase_index].green_state
         entering = self.phases[next_phase_index].green_state
         kept = [a if a in "Gg" and b in "Gg" else None for a, b in zip(leaving, entering)]
