@@ -8,6 +8,7 @@ import json
 import os
 import re
 import sys
+import time
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -191,8 +192,11 @@ class BagWriter:
             topic, MESSAGE_ENCODING, schema,
             {"offered_qos_profiles": qos_yaml(offered), "topic_type_hash": type_hash(type_name)})
 
-    def write(self, topic: str, data: bytes, log_time_ns: int) -> None:
-        self._writer.add_message(self._channels[topic], log_time_ns, bytes(data), log_time_ns, 0)
+    def write(self, topic: str, data: bytes, publish_time_ns: int, log_time_ns: int | None = None) -> None:
+        """One message: `publish_time_ns` the simulated time it is about (its header stamp),
+        `log_time_ns` the wall time it was received (None: now), as rosbag2 logs receive time."""
+        self._writer.add_message(self._channels[topic], time.time_ns() if log_time_ns is None else log_time_ns,
+                                 bytes(data), publish_time_ns, 0)
 
     @property
     def topics(self) -> tuple[str, ...]:
@@ -219,7 +223,8 @@ class BagWriter:
 class RunWriter:
     """A bag of a run written from the simulation core itself (the offline evaluator): the
     topics, types and QoS metadata of the ROS run (msgs_py.ros_codec.run_topics, as a recorder
-    discovers them) and the bytes the ROS nodes would publish, logged at their simulated time."""
+    discovers them) and the bytes the ROS nodes would publish, each with its simulated time as
+    publish time and the wall time it was written as log time (a recorder's receive time)."""
 
     def __init__(self, path: str | Path, intersections: Sequence[str], metrics: bool = True,
                  run_info: dict[str, str] | None = None):
@@ -315,12 +320,13 @@ class Bag:
         return topics
 
     def messages(self, topics: Iterable[str] | None = None) -> Iterator[tuple[str, int, bytes]]:
-        """(topic, log_time_ns, serialized data) in log-time order."""
+        """(topic, publish_time_ns: the simulated time the message is about, serialized data), in
+        the order they were logged (received)."""
         wanted = self.check_topics(topics) if topics is not None else None
         with open(self.path, "rb") as stream:
             reader = make_reader(stream)
             for _, channel, message in reader.iter_messages(topics=wanted, log_time_order=True):
-                yield channel.topic, message.log_time, message.data
+                yield channel.topic, message.publish_time, message.data
 
     def info(self) -> str:
         """What ``ros2 bag info`` prints of this bag."""

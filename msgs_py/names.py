@@ -75,6 +75,13 @@ def plan_taken_topic(intersection: str, namespace: str = "/") -> str:
     return f"{_namespace(intersection, namespace)}/plan_taken"
 
 
+def plan_rejected_topic(intersection: str, namespace: str = "/") -> str:
+    """``<namespace>/<intersection>/plan_rejected``: each plan the executor of that intersection
+    (the sim node, or its field bridge) refused, with the kind and the reason, so a recording
+    says what was refused and why."""
+    return f"{_namespace(intersection, namespace)}/plan_rejected"
+
+
 def metrics_topic(namespace: str = "/") -> str:
     """``<namespace>/network/metrics``: the sim node's running network metrics."""
     return under(namespace, "network/metrics")

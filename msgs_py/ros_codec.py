@@ -3,6 +3,7 @@
 Details: docs/internals.md, "Module notes", `msgs_py/ros_codec.py`."""
 from __future__ import annotations
 
+import copy
 import functools
 import itertools
 import math
@@ -15,7 +16,8 @@ from rclpy.duration import Duration
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, LivelinessPolicy, QoSProfile, ReliabilityPolicy
 
 from msgs_py.messages import NetworkMetrics, DetectorFrame, GreenPlan, MessageError
-from msgs_py.names import detectors_topic, green_plan_topic, metrics_topic, plan_taken_topic  # noqa: F401  (re-exported)
+from msgs_py.names import (detectors_topic, green_plan_topic, metrics_topic, plan_rejected_topic,  # noqa: F401
+                           plan_taken_topic)  # (re-exported)
 from msgs_py.plan_auth import AUTH_KEY
 from msgs_py.ros_cdr import CdrError, cdr_key, read_diagnostic_array, read_single_status, write_diagnostic_array
 
@@ -91,18 +93,20 @@ def with_deadline(qos: QoSProfile, deadline_s: float) -> QoSProfile:
     (ROS QoS); DDS then reports each missed period on both sides."""
     if deadline_s <= 0:
         return qos
-    return QoSProfile(depth=qos.depth, history=qos.history, reliability=qos.reliability, durability=qos.durability,
-                      deadline=Duration(nanoseconds=int(round(deadline_s * 1e9))), lifespan=qos.lifespan,
-                      liveliness=qos.liveliness, liveliness_lease_duration=qos.liveliness_lease_duration)
+    return _changed(qos, deadline=Duration(nanoseconds=int(round(deadline_s * 1e9))))
 
 
 def recorded(qos: QoSProfile) -> QoSProfile:
     """`qos` as a recorded run's publisher offers it: the same policies, a deep history."""
-    return QoSProfile(depth=max(qos.depth, RECORDED_HISTORY_DEPTH), history=qos.history,
-                      reliability=qos.reliability, durability=qos.durability, deadline=qos.deadline,
-                      lifespan=qos.lifespan, liveliness=qos.liveliness,
-                      liveliness_lease_duration=qos.liveliness_lease_duration)
+    return _changed(qos, depth=max(qos.depth, RECORDED_HISTORY_DEPTH))
 
+
+def _changed(qos: QoSProfile, **policies) -> QoSProfile:
+    """A copy of `qos` with `policies` (QoSProfile's keyword names) set, every other one kept."""
+    out = copy.copy(qos)
+    for name, value in policies.items():
+        setattr(out, name, value)
+    return out
 
 
 # The plans the sim node took, republished: reliable like the plans, no liveliness lease (the
@@ -125,7 +129,8 @@ def run_topics(intersections: Sequence[str], metrics: bool = True,
         topics += [(detectors_topic(ident, namespace), MESSAGE_TYPE_NAME, DETECTOR_QOS),
                    (green_plan_topic(ident, namespace), MESSAGE_TYPE_NAME, PLAN_QOS)]
         if taken:
-            topics.append((plan_taken_topic(ident, namespace), MESSAGE_TYPE_NAME, PLAN_TAKEN_QOS))
+            topics += [(plan_taken_topic(ident, namespace), MESSAGE_TYPE_NAME, PLAN_TAKEN_QOS),
+                       (plan_rejected_topic(ident, namespace), MESSAGE_TYPE_NAME, PLAN_TAKEN_QOS)]
     if metrics:
         topics.append((metrics_topic(namespace), MESSAGE_TYPE_NAME, METRICS_QOS))
     if diagnostics:
@@ -652,6 +657,20 @@ def encode_health(stamp: Time, statuses: Sequence[tuple[str, str, str, str, Sequ
                                    values=[KeyValue(key=k, value=text(v)) for k, v in values])
                   for level, name, hardware_id, message, values in statuses]
     return msg
+
+
+def encode_plan_rejection(stamp: Time, intersection: str, kind: str, detail: str,
+                          plan: GreenPlan | None = None) -> DiagnosticArray:
+    """A ``/<id>/plan_rejected`` message: the executor of `intersection` refused a plan, of
+    `kind` (malformed, unauthenticated, wrong_topic, duplicate, late, out_of_order, ...) for
+    `detail` (words), with what the plan claimed (decision, phase, green, label, stamp) when it
+    could be read: one WARN status named after the intersection."""
+    values: list[tuple[str, object]] = [("kind", kind)]
+    if plan is not None:
+        values += [("decision_id", plan.decision_id), ("phase_index", plan.phase_index),
+                   ("green_s", float(plan.green_s)), ("controller", plan.controller),
+                   ("plan_stamp_s", float(plan.stamp_s))]
+    return encode_health(stamp, [("WARN", intersection, "", detail, values)])
 
 
 def recorder_unmatched(msg: DiagnosticArray) -> tuple[str, ...] | None:

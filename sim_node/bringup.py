@@ -290,7 +290,7 @@ def node_parameters(plan: RunPlan, report: Path, bundle_dir: Path, pinned: bool 
                 "asc_file": str(asc_file), "backup_time_s": args.backup_time, "timeout_s": float(args.snmp_timeout),
                 "plan_timeout_s": plan_timeout_s, "retries": retries, "tick": "clock", "use_sim_time": True,
                 "handshake_timeout_s": float(args.handshake_timeout),
-                "report": str(bridge_report_path(bundle_dir.parent, ident)),
+                "report": str(bridge_report_path(bundle_dir.parent, ident)), "recorder": bool(args.record),
                 "plan_key": str(keys_dir / key_file_name(ros_name(ident))) if keys_dir is not None else ""}}
     return params
 
@@ -515,7 +515,14 @@ class Bringup:
                 else:
                     child.failures.append("killed at shutdown")
             elif child.managed and not child.reached():
-                child.failures.append("did not reach finalized")
+                if child.popen.returncode == 0 and all(m.goal == "finalized" for m in child.managed):
+                    # a controller process ends with 0 only once every node of it is finalized
+                    # (tsc_ros.controller.main); the last answers went with it (a process of
+                    # several, whose last nodes finalized as it closed)
+                    for managed in child.managed:
+                        managed.state = "finalized"
+                else:
+                    child.failures.append("did not reach finalized")
         for child in self.children:
             if child.reader is not None:
                 child.reader.join(timeout=STOP_TIMEOUT_S)

@@ -136,8 +136,11 @@ class ScenarioSpec:
         return self.begin_s is not None
 
 
-def clock_text(seconds: float) -> str:
-    """Seconds after 00:00 as HH:MM (24:00 for the end of the day)."""
+def clock_text(seconds: float, with_seconds: bool = False) -> str:
+    """Seconds after 00:00 as HH:MM (24:00 for the end of the day), or HH:MM:SS."""
+    if with_seconds:
+        whole = int(round(seconds))
+        return f"{whole // 3600:02d}:{whole % 3600 // 60:02d}:{whole % 60:02d}"
     minutes = int(round(seconds / 60.0))
     return f"{minutes // 60:02d}:{minutes % 60:02d}"
 
@@ -243,6 +246,9 @@ class NetworkConfig:
     # a user's net without an `intersections` list: its traffic lights that are not intersections
     # (programs with fewer than 2 green phases), in file order; SUMO runs their own programs
     uncontrolled: tuple[str, ...] = ()
+    # a user's net with an `intersections` list: its traffic lights left out of it, in file order;
+    # SUMO runs their own programs
+    unlisted: tuple[str, ...] = ()
 
     @property
     def ids(self) -> tuple[str, ...]:
@@ -414,7 +420,7 @@ def load_config(path: str | Path) -> NetworkConfig:
     name = top.get("name", top.text, default=path.stem)
     signal = _read_signal(top.sub("signal"))
     network, window = _read_network(top.sub("network", required=True), path)
-    intersections, uncontrolled = _read_intersections(top, network)
+    intersections, uncontrolled, unlisted = _read_intersections(top, network)
     names: dict[str, str] = {}
     for spec in intersections:
         other = names.setdefault(ros_name(spec.id), spec.id)
@@ -445,7 +451,7 @@ def load_config(path: str | Path) -> NetworkConfig:
         structure.update(b"signal: configured intergreens")
     return NetworkConfig(path, name, network, intersections, signal, detectors, demand, fixed, sim,
                           reward, maxpressure, structure.hexdigest()[:16], hashlib.sha256(text.encode()).hexdigest()[:16],
-                          signal_given, uncontrolled)
+                          signal_given, uncontrolled, unlisted)
 
 
 def _read_reward(s: _Section) -> RewardSpec:
@@ -604,10 +610,15 @@ def program_green_steps(steps: list[tuple[str, float]], vehicle_links: set[int] 
       run whole, as part of the intergreen);
     - is a short clearance (no yellow, at most CLEARANCE_MAX_S, its greens a strict subset of the
       step before: it only ends movements);
-    - or is a leading green (its greens a strict subset of the next step's, which is green and
+    - is a leading green (its greens a strict subset of the next step's, which is green and
       lasts at least as long: it starts some of the next phase's movements early, as real
       programs do before a main green or a protected turn), run whole at the end of the
       intergreen before that phase;
+    - or is a lagging green (an overlap step: its greens a strict superset of the step before,
+      a green phase or a lagging green itself, which lasts longer: it starts movements while
+      the phase's own run on, as a lagging left or an overlap in German and US timing plans
+      does before the phase's yellow), run whole at the start of the intergreen after that
+      phase; a phase's adjustable green is its main step, the overlap runs as programmed;
     every other step is a green phase."""
     n = len(steps)
     greens = [green_links(state) for state, _ in steps]
@@ -619,6 +630,7 @@ def program_green_steps(steps: list[tuple[str, float]], vehicle_links: set[int] 
         return not (duration <= CLEARANCE_MAX_S and greens[k] < greens[(k - 1) % n])
 
     green = [is_green(k) for k in range(n)]
+    lagging = [False] * n
     changed = True
     while changed:          # a leading green before a leading green before a phase: each in turn
         changed = False
@@ -626,6 +638,14 @@ def program_green_steps(steps: list[tuple[str, float]], vehicle_links: set[int] 
             after = (k + 1) % n
             if green[k] and green[after] and greens[k] < greens[after] and steps[k][1] <= steps[after][1]:
                 green[k], changed = False, True
+    changed = True
+    while changed:          # an overlap after an overlap after a phase: each in turn
+        changed = False
+        for k in range(n):
+            before = (k - 1) % n
+            if (green[k] and (green[before] or lagging[before]) and greens[before] < greens[k]
+                    and steps[k][1] < steps[before][1]):
+                green[k], lagging[k], changed = False, True, True
     return [k for k in range(n) if green[k]]
 
 
@@ -685,12 +705,16 @@ def net_signals(network: SumoNetwork) -> tuple[dict[str, list[tuple[str, float]]
 def uncontrolled_note(cfg: "NetworkConfig") -> str | None:
     """The line the command-line tools print when the net has traffic lights that are not
     intersections (`NetworkConfig.uncontrolled`), else None."""
-    if not cfg.uncontrolled:
-        return None
-    shown = ", ".join(cfg.uncontrolled[:12]) + (f", ... ({len(cfg.uncontrolled)} in all)"
-                                                if len(cfg.uncontrolled) > 12 else "")
-    return (f"{cfg.path.name}: {len(cfg.uncontrolled)} of the net's traffic lights run their own programs, "
-            f"uncontrolled (fewer than 2 green phases: no green to choose): {shown}")
+    def shown(ids: tuple[str, ...]) -> str:
+        return ", ".join(ids[:12]) + (f", ... ({len(ids)} in all)" if len(ids) > 12 else "")
+
+    if cfg.uncontrolled:
+        return (f"{cfg.path.name}: {len(cfg.uncontrolled)} of the net's traffic lights run their own programs, "
+                f"uncontrolled (fewer than 2 green phases: no green to choose): {shown(cfg.uncontrolled)}")
+    if cfg.unlisted:
+        return (f"{cfg.path.name}: {len(cfg.unlisted)} of the net's traffic lights are not listed under "
+                f"intersections and run their own programs, uncontrolled: {shown(cfg.unlisted)}")
+    return None
 
 
 def _read_phase(s: _Section, default_gmin: int, default_gmax: int) -> PhaseSpec:
@@ -717,9 +741,10 @@ def _read_phase(s: _Section, default_gmin: int, default_gmax: int) -> PhaseSpec:
     return out
 
 
-def _read_intersections(top: _Section, network) -> tuple[tuple[IntersectionSpec, ...], tuple[str, ...]]:
-    """The intersections, and the traffic lights of a user's net that are not among them when
-    the config lists none (`NetworkConfig.uncontrolled`)."""
+def _read_intersections(top: _Section, network) -> tuple[tuple[IntersectionSpec, ...], tuple[str, ...], tuple[str, ...]]:
+    """The intersections, the traffic lights of a user's net that are not among them when the
+    config lists none (`NetworkConfig.uncontrolled`), and those it leaves out of its list
+    (`NetworkConfig.unlisted`)."""
     plans_section = top.sub("phase_plans")
     plans_raw = plans_section.raw
     plans_section.used.update(plans_raw)
@@ -732,6 +757,7 @@ def _read_intersections(top: _Section, network) -> tuple[tuple[IntersectionSpec,
     if raw is None and isinstance(network, GridNetwork):     # every junction of the grid
         raw = [{"id": f"{chr(ord('A') + c)}{r}"} for c in range(network.cols) for r in range(network.rows)]
     uncontrolled: list[str] = []
+    listed = raw is not None
     if raw is None and isinstance(network, SumoNetwork):
         # every traffic light of the net whose program has a green to choose: one with a single
         # green phase (a signal at a crossing of one road, a guessed one at a bend) runs its own
@@ -794,7 +820,10 @@ def _read_intersections(top: _Section, network) -> tuple[tuple[IntersectionSpec,
         xs = [i.x_m for i in out]
         if any(b - a < 50 for a, b in zip(xs, xs[1:])):
             top.fail("intersections[*].x_m", xs, "must increase from west to east, at least 50 m apart")
-    return tuple(out), tuple(uncontrolled)
+    unlisted: tuple[str, ...] = ()
+    if listed and isinstance(network, SumoNetwork):
+        unlisted = tuple(ident for ident in net_signals(network)[0] if ident not in seen)
+    return tuple(out), tuple(uncontrolled), unlisted
 
 
 def _read_detectors(s: _Section) -> DetectorSpec:

@@ -34,6 +34,12 @@ class Demand:
     rate_factors: tuple[float, ...] = ()
     clock_s: int | None = None        # time of day at the window's begin (None: not on the profile)
 
+    @property
+    def clock_start_s(self) -> int:
+        """The time of day at the run's stamp 0 (`clock_start_s(cfg, ...)` from the config alone):
+        the window's on the profile, else SUMO's begin time (a route-file net's own clock)."""
+        return self.clock_s if self.clock_s is not None else self.begin_s
+
     def entry_steps(self) -> list[tuple[int, int, float]]:
         """(begin, end, factor on entry_vph) in SUMO time, one per constant-rate interval."""
         end = self.begin_s + self.duration_s
@@ -111,6 +117,20 @@ def randomize_turning_ratios(ratios: TurningRatios, delta: float, rng: np.random
     for (ident, approach, _), value in scaled.items():
         totals[(ident, approach)] = totals.get((ident, approach), 0.0) + value
     return {m: (v / totals[m[:2]] if totals[m[:2]] > 0 else ratios[m]) for m, v in scaled.items()}
+
+
+def clock_start_s(cfg: NetworkConfig, scenario: str, begin: str | int | None = None,
+                  duration_s: int | None = None) -> int:
+    """The time of day (s after 00:00) at a run's stamp 0, which every stamp of the run counts
+    from: a profile window's begin, the hour a scenario fixes, or a route-file net's begin time
+    (SUMO's clock, in which its routes depart)."""
+    name = cfg.scenario(scenario)
+    window_begin, _ = cfg.window(name, begin, duration_s)
+    if cfg.route_demand:
+        return cfg.simulation.begin_s
+    if window_begin is not None:
+        return window_begin
+    return cfg.demand.scenarios[name].hour * 3600
 
 
 def scenario_demand(cfg: NetworkConfig, network: Network, scenario: str, *, duration_s: int | None = 3600,

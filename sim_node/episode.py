@@ -19,8 +19,8 @@ from tsc_ros.executor import check_actuation
 from tsc_ros.plans import ACYCLIC_CONTROLLERS, CONTROLLERS, CYCLIC_CONTROLLERS, FixedTimePlan, PlanPeriod, check_controller
 
 from .bundle import network_bundle
-from .config import load_config, resolve_policy_dir
-from .demand import Demand, scenario_demand
+from .config import clock_text, load_config, resolve_policy_dir
+from .demand import Demand, clock_start_s, scenario_demand
 from .fixed_time import time_of_day_plans
 from .network import load_network
 from .road_network import Network
@@ -129,7 +129,12 @@ def running_metrics(sim: Simulation, arrived: int) -> NetworkMetrics:
 
 def run_info(spec: EpisodeSpec, mode: str) -> dict[str, str]:
     """What a bag records of the run it holds (its metadata record ``tsc_ros``, which replay and
-    plot read): config, controller, policy, scenario, seed, duration_s, actuation and mode."""
+    plot read): config, controller, policy, scenario, seed, duration_s, actuation, mode, and the
+    scenario's clock at stamp 0 (`clock_start_s`, seconds after 00:00, and `clock_start`,
+    HH:MM:SS): a header stamp of t s is the scenario's time of day clock_start_s + t."""
+    start = clock_start_s(load_config(spec.config), spec.scenario or None, spec.begin, spec.duration_s or None)
     return {"config": str(spec.config), "controller": spec.controller, "policy": spec.policy or "",
             "scenario": spec.scenario, "seed": str(spec.seed), "duration_s": str(spec.duration_s),
-            "actuation": ",".join(spec.actuation), "mode": mode, "begin": spec.begin or ""}
+            "actuation": ",".join(spec.actuation), "mode": mode, "begin": spec.begin or "",
+            "clock_start_s": str(start),
+            "clock_start": clock_text(start, with_seconds=True)}

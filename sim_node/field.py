@@ -28,7 +28,7 @@ from tsc_ros.bundle import build_controllers
 from tsc_ros.decision import answer_due
 from tsc_ros.field import ntcip
 from tsc_ros.field.bridge import FieldBridge
-from tsc_ros.field.snmp import FieldError, LinkFigures, SnmpClient, SnmpCredentials
+from tsc_ros.field.snmp import FieldError, LinkFigures, SnmpClient, SnmpCredentials, close_loop
 from tsc_ros.plans import ACYCLIC_CONTROLLERS, NODE_CONTROLLERS
 
 from .config import ConfigError, load_config
@@ -134,14 +134,7 @@ class AscHost:
                 self._loop.run_forever()
             for agent in self.agents.values():
                 agent.close()
-            # pysnmp's timer task, cancelled by the agents' close, ends here rather than as
-            # "Task was destroyed but it is pending!"
-            pending = asyncio.all_tasks(self._loop)
-            for task in pending:
-                task.cancel()
-            if pending:     # bounded: a task that ignores its cancellation must not hold the exit
-                self._loop.run_until_complete(asyncio.wait(pending, timeout=2.0))
-            self._loop.close()
+            close_loop(self._loop)      # pysnmp's timer task, cancelled by the agents' close
 
         self._thread = threading.Thread(target=serve, name="asc-agents", daemon=True)
         self._thread.start()

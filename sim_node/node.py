@@ -19,6 +19,7 @@ import rclpy
 from rcl_interfaces.msg import SetParametersResult
 from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.clock import Clock, ClockType
+from rclpy.duration import Duration
 from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
@@ -30,9 +31,9 @@ from msgs_py.names import ros_name
 from msgs_py.plan_auth import PlanKeyError, PlanVerifier, key_file_name
 from msgs_py.ros_codec import (CLOCK_QOS, CLOCK_TOPIC, RECORDED_CLOCK_QOS, DETECTOR_QOS, DIAGNOSTICS_QOS, DIAGNOSTICS_TOPIC, FIELD_CLOCK_QOS,
                                METRICS_QOS, metrics_topic,
-                               PLAN_INBOX_QOS, PLAN_TAKEN_QOS, deserialize_green_plan, encode_health,
+                               PLAN_INBOX_QOS, PLAN_TAKEN_QOS, deserialize_green_plan, encode_health, encode_plan_rejection,
                                detectors_topic, encode_network_metrics, serialize_detector_frame,
-                               green_plan_topic, plan_taken_topic, recorded, recorder_unmatched, seconds_to_stamp,
+                               green_plan_topic, plan_rejected_topic, plan_taken_topic, recorded, recorder_unmatched, seconds_to_stamp,
                                with_deadline)
 from sim_node.config import ConfigError, clock_text, load_config
 from sim_node.episode import Episode, EpisodeSpec, episode_metrics, prepare_episode, running_metrics
@@ -47,6 +48,7 @@ from tsc_ros.ros_teardown import close_node
 
 _HANDSHAKE_POLL_S = 0.02
 HEALTH_PERIOD_S = 1.0      # wall s between /diagnostics messages
+RECORDER_ACK_TIMEOUT_S = 20.0   # a recorded run's end: wall s for every reader to acknowledge what it got
 
 
 class SimNodeError(RuntimeError):
@@ -117,6 +119,10 @@ class SimNode(Node):
         # what the executors took, byte for byte: a recording then says what ran (docs/ros.md)
         self._taken_pubs = {} if self.field else {
             i: self.create_publisher(DiagnosticArray, plan_taken_topic(i, ns), kept(PLAN_TAKEN_QOS)) for i in self.ids}
+        # and what they refused, with the reason
+        self._rejected_pubs = {} if self.field else {
+            i: self.create_publisher(DiagnosticArray, plan_rejected_topic(i, ns), kept(PLAN_TAKEN_QOS))
+            for i in self.ids}
         # unauthenticated plans per intersection, per controller label they claim, per reason: rclpy
         # (Jazzy) gives a subscription callback no publisher GID, so the label is what there is
         self._unauthenticated: dict[str, dict[str, Counter[str]]] = {i: {} for i in self.ids}
@@ -278,6 +284,7 @@ class SimNode(Node):
         except MessageError as error:
             self._reject(ident, "malformed", str(error))
             return
+        rejected = functools.partial(self._reject, ident, plan=plan)
         if self._verifier is not None:
             # before anything else reads the plan: an unauthenticated one must not end a wait,
             # count as an answer's latency or reach the executor
@@ -288,7 +295,7 @@ class SimNode(Node):
                 self._unauthenticated_plan(ident, plan, reason)
                 return
         if plan.intersection != ident:
-            self._reject(ident, "wrong_topic", f"plan names {plan.intersection!r} on {green_plan_topic(ident, self.run_ns)}")
+            rejected("wrong_topic", f"plan names {plan.intersection!r} on {green_plan_topic(ident, self.run_ns)}")
             return
         sent = self._due_sent.pop((ident, plan.decision_id), None)
         if sent is not None:
@@ -306,14 +313,14 @@ class SimNode(Node):
             if not awaited:
                 closed_id, answered = self._closed.get(ident, (-1, False))
                 if plan.decision_id == closed_id and answered:
-                    self._reject(ident, "duplicate", f"decision {plan.decision_id} was answered already")
+                    rejected("duplicate", f"decision {plan.decision_id} was answered already")
                     return
                 if plan.decision_id <= closed_id:
-                    self._reject(ident, "late", f"decision {plan.decision_id} is no longer awaited")
+                    rejected("late", f"decision {plan.decision_id} is no longer awaited")
                     return
         kind = self.sim.submit(plan)
         if kind is not None:
-            self._reject(ident, kind, f"decision {plan.decision_id}, phase {plan.phase_index}, green {plan.green_s!r} s")
+            rejected(kind, f"decision {plan.decision_id}, phase {plan.phase_index}, green {plan.green_s!r} s")
             return
         self._taken_pubs[ident].publish(data)
         if awaited:
@@ -335,6 +342,7 @@ class SimNode(Node):
         of a label goes to /diagnostics at once (WARN), not at the next periodic message."""
         self.rejections["unauthenticated"] += 1
         self._unauthenticated_new[ident] += 1
+        self._publish_rejection(ident, "unauthenticated", reason, plan)
         label = plan.controller or "(no label)"
         by_label = self._unauthenticated[ident]
         first = label not in by_label
@@ -429,8 +437,15 @@ class SimNode(Node):
             self.get_logger().warning(f"{ident}: plan {kind}: {detail} (further ones here are counted in "
                                       "the report's clipped_plans, not logged)")
 
-    def _reject(self, ident: str, kind: str, detail: str) -> None:
+    def _publish_rejection(self, ident: str, kind: str, detail: str, plan: GreenPlan | None) -> None:
+        if ident in self._rejected_pubs:
+            self._rejected_pubs[ident].publish(encode_plan_rejection(
+                seconds_to_stamp(self.sim.now_s if self.sim is not None else 0.0), ident, kind, detail, plan))
+
+    def _reject(self, ident: str, kind: str, detail: str, plan: GreenPlan | None = None) -> None:
+        """Refused: counted by kind, logged once per kind and intersection, and on plan_rejected."""
         self.rejections[kind] += 1
+        self._publish_rejection(ident, kind, detail, plan)
         if (ident, kind) not in self._logged_rejections:
             self._logged_rejections.add((ident, kind))
             self.get_logger().warning(f"{ident}: plan rejected ({kind}): {detail} "
@@ -489,7 +504,8 @@ class SimNode(Node):
         # the recorder subscribes to the sim node's topics once it hears every controller's plans
         # (sim_node.recorder), so its subscriptions here mean it misses nothing
         recorded = [(CLOCK_TOPIC, self._clock_pub), (DIAGNOSTICS_TOPIC, self._health_pub),
-                    *((plan_taken_topic(i, self.run_ns), self._taken_pubs[i]) for i in self.ids)]
+                    *((plan_taken_topic(i, self.run_ns), self._taken_pubs[i]) for i in self.ids),
+                    *((plan_rejected_topic(i, self.run_ns), self._rejected_pubs[i]) for i in self.ids)]
         if self.settings.metrics_period_s:
             recorded.append((metrics_topic(self.run_ns), self._metrics_pub))
         deadline = time.monotonic() + self.settings.handshake_timeout_s
@@ -821,6 +837,27 @@ class SimNode(Node):
         return report
 
 
+    def wait_for_recorder(self) -> bool:
+        """A recorded run's end: wait, at most RECORDER_ACK_TIMEOUT_S, until every reader of this
+        node's publishers (the recorder's among them) has acknowledged every message. A sample
+        lost on the way is repaired only on the writer's next heartbeat, and what is still
+        unacknowledged when this node exits is lost to the bag: a lockstep run of 150 s lasts
+        about a second, and a test's bag lost /clock from second 70 on and three plan_taken
+        streams that way. Returns whether everything was acknowledged (a WARN names the topic
+        otherwise)."""
+        if not self.params["recorder"]:
+            return True
+        deadline = time.monotonic() + RECORDER_ACK_TIMEOUT_S
+        publishers = [self._clock_pub, self._health_pub, self._metrics_pub, *self._detector_pubs.values(),
+                      *self._taken_pubs.values(), *self._rejected_pubs.values()]
+        for publisher in publishers:
+            left = deadline - time.monotonic()
+            if left <= 0 or not publisher.wait_for_all_acked(Duration(nanoseconds=int(left * 1e9))):
+                self.get_logger().warning(f"{publisher.topic_name}: not every message acknowledged within "
+                                          f"{RECORDER_ACK_TIMEOUT_S:g} s of the run's end; the bag may miss some")
+                return False
+        return True
+
     def destroy_node(self) -> None:
         if self._timing is not None:
             self._timing.close()
@@ -854,6 +891,7 @@ def main(argv: list[str] | None = None) -> int:
         executor.add_node(node)
         try:
             node.run(executor)
+            node.wait_for_recorder()
         except SimNodeError as error:
             node.get_logger().error(str(error))
             code = 1

@@ -107,7 +107,12 @@ class RecorderNode(Node):
         return tuple(t for t in self.topics if t not in self._subs or self._subs[t].get_publisher_count() < 1)
 
     def _publish_health(self) -> None:
-        """At once when what is matched changes, else once per second."""
+        """At once when what is matched changes, else once per second. A topic is registered in
+        the bag once a publisher has matched it, so its QoS metadata is the publishers' even when
+        nothing comes on it (a run that refuses no plan)."""
+        for topic, sub in self._subs.items():
+            if self._wire[topic] not in self.bag.topics and sub.get_publisher_count() > 0:
+                self._register(topic)
         unmatched = self.unmatched()
         now = time.monotonic()
         if unmatched == self._reported and now - self._reported_at < _HEALTH_PERIOD_S:
@@ -126,20 +131,24 @@ class RecorderNode(Node):
         self.bag.add_topic(self._wire[topic], type_name, offered)
 
     def _on_message(self, topic: str, data: bytes) -> None:
+        """Logged at the wall time it arrived, published at the simulated time it is about (its
+        header stamp; /diagnostics, whose stamps are the publishers' own clocks, at the latest
+        /clock)."""
+        received_ns = time.time_ns()
         self.last_message_at = time.monotonic()
         try:
             if topic == CLOCK_TOPIC:
-                log_ns = self._clock_ns = max(self._clock_ns, _stamp_ns(data, 4))
+                sim_ns = self._clock_ns = max(self._clock_ns, _stamp_ns(data, 4))
             elif topic == DIAGNOSTICS_TOPIC:
-                log_ns = self._clock_ns
+                sim_ns = self._clock_ns
             else:
                 stamp = read_header(data).stamp
-                log_ns = stamp.sec * 1_000_000_000 + stamp.nanosec
+                sim_ns = stamp.sec * 1_000_000_000 + stamp.nanosec
         except (CdrError, struct.error):
-            log_ns = self._clock_ns      # recorded as it came: a bag keeps what was on the wire
+            sim_ns = self._clock_ns      # recorded as it came: a bag keeps what was on the wire
         if self._wire[topic] not in self.bag.topics:
             self._register(topic)
-        self.bag.write(self._wire[topic], data, log_ns)
+        self.bag.write(self._wire[topic], data, sim_ns, received_ns)
         self.count += 1
 
     def close(self) -> None:

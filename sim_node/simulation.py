@@ -178,14 +178,17 @@ class SimulationOptions:
     fcd_output: Path | None = None            # SUMO's floating car data (every vehicle every second)
 
 
-def state_log_header(cfg: NetworkConfig, executors: dict[str, SignalExecutor], actuated: bool) -> str:
+def state_log_header(cfg: NetworkConfig, executors: dict[str, SignalExecutor], actuated: bool,
+                     clock_start_s: int | None = None) -> str:
     """The state log's comment lines: what `python -m sim_node.invariants` needs to check it
-    without options (the config, and which signals ran acyclic or skipped), then the columns."""
+    without options (the config, and which signals ran acyclic or skipped), the scenario's time
+    of day at t = 0 (for the pictures' axes), then the columns."""
     acyclic = [i for i, e in executors.items() if e.acyclic]
     skipping = [i for i, e in executors.items() if e.skipping]
     rows = [("config", str(cfg.path)), ("config_hash", cfg.config_hash),
             ("signals", "sumo_actuated" if actuated else "executor"),
-            ("acyclic", ",".join(acyclic)), ("skipping", ",".join(skipping))]
+            ("acyclic", ",".join(acyclic)), ("skipping", ",".join(skipping)),
+            ("clock_start_s", "" if clock_start_s is None else str(clock_start_s))]
     return "".join(f"# {key}: {value}".rstrip() + "\n" for key, value in rows) + STATE_LOG_COLUMNS + "\n"
 
 
@@ -346,7 +349,8 @@ class Simulation:
                     libsumo.edge.subscribe(edge, _EDGE_VARS)
         self._state_log = open(self.options.state_log, "w") if self.options.state_log else None
         if self._state_log:
-            self._state_log.write(state_log_header(self.cfg, self.executors, self.options.actuated))
+            self._state_log.write(state_log_header(self.cfg, self.executors, self.options.actuated,
+                                                   self.demand.clock_start_s))
         self._last_state: dict[str, str] = {}
         self._last_logged: dict[str, tuple[int, str, str]] = {}
         self._decisions: dict[str, Decision] = {}

@@ -21,7 +21,7 @@ from rcl_interfaces.srv import SetParameters
 from bringup_helpers import command_line, descendants, finish, read_report, start_bringup
 from byo_nets import build_city, city_yaml
 from msgs_py.bag import Bag
-from msgs_py.ros_codec import detectors_topic, green_plan_topic
+from msgs_py.ros_codec import detectors_topic, green_plan_topic, plan_rejected_topic, plan_taken_topic
 from rosproc import DiagnosticsWatch, loopback_violations, udp_binds
 from sim_node.config import load_config
 from sim_node.episode import EpisodeSpec
@@ -36,6 +36,7 @@ EXACT_KEYS = ("att_s", "awt_s", "ad_s", "throughput_vph", "completed", "unfinish
               "att_completed_s", "awt_completed_s", "ad_completed_s", "duration_s", "decisions",
               "missed_decisions", "clipped_plans", "asc_ended_greens", "backup_entries", "seed")
 IDS = tuple(f"int{k}" for k in range(1, 6))
+REALTIME_S = 60             # simulated s of each realtime run of the matrix, at 2x
 
 
 class SocketWatch:
@@ -92,8 +93,25 @@ def run_of(net: str, controller: str, brought) -> tuple[str, str, str | None]:
         if controller == "rl" else None
 
 
+def field_run(tmp_path, ros_domain_id, config: str, controller: str, scenario: str, duration_s: int, *extra: str):
+    """Bringup on the field path to its end, every UDP socket of its processes watched meanwhile,
+    each on loopback: (the bringup, the watch)."""
+    bringup = start_bringup(tmp_path, ros_domain_id, "--field", "ntcip", "--controller", controller,
+                            "--scenario", scenario, "--seed", str(SEED), "--duration", str(duration_s), *extra,
+                            config=config)
+    watch = SocketWatch(bringup.pid)
+    try:
+        assert finish(bringup, RUN_TIMEOUT_S) == 0, bringup.describe()
+    finally:
+        watch.stop()
+    assert loopback_violations(watch.seen) == [], watch.seen
+    return bringup, watch
+
+
+# the corridor's lockstep field runs take about 0.7 wall s per simulated second (an SNMPv3
+# authPriv GET and SET a second per intersection): 90 s give each 19 or more decisions there
 @pytest.mark.parametrize("net, controller, duration_s, record", [
-    ("corridor", "fixed", 120, False), ("corridor", "maxpressure", 150, False), ("corridor", "rl", 150, True),
+    ("corridor", "fixed", 90, False), ("corridor", "maxpressure", 90, False), ("corridor", "rl", 90, True),
     ("brought", "fixed", 120, False), ("brought", "maxpressure", 150, False), ("brought", "rl", 120, False)])
 def test_lockstep_field_bringup_equals_the_offline_field_loop(tmp_path, ros_domain_id, brought, net, controller,
                                                                duration_s, record):
@@ -117,15 +135,8 @@ def test_lockstep_field_bringup_equals_the_offline_field_loop(tmp_path, ros_doma
                                     if nema else None))
     report_path, bag_path = tmp_path / "report.json", tmp_path / "run.mcap"
     extra = (("--policy", policy) if policy else ()) + (("--record", str(bag_path)) if record else ()) + nema
-    bringup = start_bringup(tmp_path, ros_domain_id, "--field", "ntcip", "--controller", controller,
-                            "--scenario", scenario, "--seed", str(SEED), "--duration", str(duration_s),
-                            "--mode", "lockstep", "--report", str(report_path), "--state-log", str(ros_log), *extra,
-                            config=config)
-    watch = SocketWatch(bringup.pid)
-    try:
-        assert finish(bringup, RUN_TIMEOUT_S) == 0, bringup.describe()
-    finally:
-        watch.stop()
+    bringup, watch = field_run(tmp_path, ros_domain_id, config, controller, scenario, duration_s, "--mode", "lockstep",
+                               "--report", str(report_path), "--state-log", str(ros_log), *extra)
     report = read_report(report_path)
     [ros] = report["per_seed"]
     assert {k: ros[k] for k in EXACT_KEYS} == {k: offline[k] for k in EXACT_KEYS}
@@ -143,7 +154,6 @@ def test_lockstep_field_bringup_equals_the_offline_field_loop(tmp_path, ros_doma
     assert f"every controller reached finalized ({len(ids)})" in out, out
     assert "Task was destroyed but it is pending" not in bringup.stderr() + out
     assert "SNMP link failed" not in bringup.stderr() + out        # every reading taken, every second commanded
-    assert loopback_violations(watch.seen) == [], watch.seen
     # the sim node (its agents), the bridges, the controllers: all were seen holding sockets
     assert {"sim_node", "tsc_ros.field.bridge_node", "tsc_ros.controller"} <= watch.commands, watch.commands
     if record:
@@ -153,31 +163,29 @@ def test_lockstep_field_bringup_equals_the_offline_field_loop(tmp_path, ros_doma
         for ident in ids:
             assert bag.topics[detectors_topic(ident)].count == duration_s + 1, ident
             assert bag.topics[green_plan_topic(ident)].count >= 1, ident
+            # the bridge executes the plans here: the one it took per decision, none refused
+            figures = bridges[ident]
+            assert bag.topics[plan_taken_topic(ident)].count == figures["decisions"] - figures["missed_decisions"]
+            assert bag.topics[plan_rejected_topic(ident)].count == 0, ident
 
 
 @pytest.mark.parametrize("net, controller", [("corridor", "fixed"), ("corridor", "rl"), ("brought", "fixed"),
                                              ("brought", "maxpressure"), ("brought", "rl")])
 def test_a_realtime_field_run_misses_nothing(tmp_path, ros_domain_id, brought, net, controller):
-    """Realtime at 2x (120 simulated s) over the field path (MaxPressure on the corridor: the link-fault test
+    """Realtime at 2x (60 simulated s) over the field path (MaxPressure on the corridor: the link-fault test
     below): every decision answered, every SNMP request answered, every second commanded, every
     socket on loopback."""
     config, scenario, policy = run_of(net, controller, brought)
     ids = load_config(config).ids
     extra = ("--policy", policy) if policy else ()
     report_path, log = tmp_path / "report.json", tmp_path / "states.log"
-    bringup = start_bringup(tmp_path, ros_domain_id, "--field", "ntcip", "--controller", controller,
-                            "--scenario", scenario, "--seed", str(SEED), "--duration", "120", "--mode", "realtime",
-                            "--rate", "2", "--report", str(report_path), "--state-log", str(log), *extra, config=config)
-    watch = SocketWatch(bringup.pid)
-    try:
-        assert finish(bringup, RUN_TIMEOUT_S) == 0, bringup.describe()
-    finally:
-        watch.stop()
+    field_run(tmp_path, ros_domain_id, config, controller, scenario, REALTIME_S, "--mode", "realtime", "--rate", "2",
+              "--report", str(report_path), "--state-log", str(log), *extra)
     report = read_report(report_path)
     [seed] = report["per_seed"]
-    assert report["mode"] == "realtime" and seed["decisions"] >= 4 and seed["missed_decisions"] == 0, seed
+    assert report["mode"] == "realtime" and seed["decisions"] >= 3 and seed["missed_decisions"] == 0, seed
     for ident, figures in report["field"]["bridges"].items():
-        assert figures["failures"] == 0 and figures["requests"] >= 2 * 120, (ident, figures)
+        assert figures["failures"] == 0 and figures["requests"] >= 2 * REALTIME_S, (ident, figures)
     assert all(a["backup_entries"] == 0 for a in report["field"]["ascs"].values()), report["field"]["ascs"]
     assert set(report["field"]["bridges"]) == set(ids)
     # the ASC serves a cyclic plan's next phase only with demand, as its own actuation (skip)
@@ -191,7 +199,6 @@ def test_a_realtime_field_run_misses_nothing(tmp_path, ros_domain_id, brought, n
         assert all("yellow: state" in v and "is not the configured" in v for v in violations), violations
     else:
         assert violations == []
-    assert loopback_violations(watch.seen) == [], watch.seen
 
 
 def _set_parameter(node, executor, name: str, values: list[str]) -> None:

@@ -9,6 +9,7 @@ that made the recording; the plots must come out of a bag, a state log and a rep
 """
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -30,18 +31,21 @@ SEPARATOR = "=" * 80 + "\n"
 
 @pytest.fixture(scope="module")
 def bags(tmp_path_factory, ros_domain_id):
-    """(ROS bag, offline bag, fcd of the offline run, state log of the ROS run) of one spec."""
+    """(ROS bag, offline bag, fcd of the offline run, state log of the ROS run, report, the wall
+    time span of both runs in ns) of one spec."""
     tmp = tmp_path_factory.mktemp("recording")
+    began_ns = time.time_ns()
     ros_bag, off_bag, fcd, state_log = tmp / "ros.mcap", tmp / "offline.mcap", tmp / "fcd.xml", tmp / "states.log"
     bringup = start_bringup(tmp, ros_domain_id, *RUN, "--record", str(ros_bag), "--report",
                             str(tmp / "report.json"), "--state-log", str(state_log))
     assert finish(bringup) == 0, bringup.describe()
     assert evaluate_main(["corridor.yaml", *RUN, "--seeds", "1", "--record", str(off_bag), "--fcd", str(fcd)]) == 0
-    return ros_bag, off_bag, fcd, state_log, tmp / "report.json"
+    return ros_bag, off_bag, fcd, state_log, tmp / "report.json", (began_ns, time.time_ns())
 
 
 def decoded(path: Path) -> dict[str, list]:
-    """Per topic, (log time, message as plain data) decoded by mcap-ros2-support from the schemas."""
+    """Per topic, (publish time: the simulated time, message as plain data) in log-time order,
+    decoded by mcap-ros2-support from the schemas."""
     out: dict[str, list] = {}
     with open(path, "rb") as stream:
         reader = make_reader(stream, decoder_factories=[DecoderFactory()])
@@ -51,12 +55,12 @@ def decoded(path: Path) -> dict[str, list]:
             else:
                 value = (msg.header.frame_id, msg.header.stamp.sec,
                          [(s.name, [(kv.key, kv.value) for kv in s.values]) for s in msg.status])
-            out.setdefault(channel.topic, []).append((message.log_time, value))
+            out.setdefault(channel.topic, []).append((message.publish_time, value))
     return out
 
 
 def test_a_bag_is_laid_out_as_rosbag2_writes_mcap(bags):
-    ros_bag, off_bag, *_ = bags
+    ros_bag, off_bag, *_, (began_ns, ended_ns) = bags
     for path in (ros_bag, off_bag):
         bag = Bag(path)
         assert bag.profile == "ros2"
@@ -81,7 +85,14 @@ def test_a_bag_is_laid_out_as_rosbag2_writes_mcap(bags):
         # a recorded run's /clock is reliable (msgs_py.ros_codec.RECORDED_CLOCK_QOS): a recorder
         # that falls behind gets it later rather than never
         assert yaml.safe_load(bag.topics["/clock"].offered_qos_profiles)[0]["reliability"] == "reliable"
-        assert bag.start_ns == 0 and bag.end_ns == int(DURATION) * 10**9
+        # log time is the wall time a message was received (written, offline), as rosbag2 logs
+        # it; publish time the simulated second it is about, its header stamp
+        assert began_ns < bag.start_ns <= bag.end_ns < ended_ns
+        with open(path, "rb") as stream:
+            published = [message.publish_time for _, _, message in make_reader(stream).iter_messages()]
+        assert min(published) == 0 and max(published) == int(DURATION) * 10**9
+        # the scenario's clock at stamp 0: the corridor's peak is its profile's 09:00-10:00
+        assert (bag.run_info["clock_start_s"], bag.run_info["clock_start"]) == (str(9 * 3600), "09:00:00")
     # the schema carries every dependency after a separator line, each once
     schema = Bag(off_bag).topics["/int1/detectors"].schema
     assert schema.startswith((Path(sys.prefix) / "share/diagnostic_msgs/msg/DiagnosticArray.msg").read_text())
@@ -105,10 +116,12 @@ def unsigned(messages: list) -> list:
 def test_a_ros_run_and_the_offline_run_hold_the_same_topics_schemas_and_messages(bags):
     ros_bag, off_bag, *_ = bags
     ros, off = Bag(ros_bag), Bag(off_bag)
-    # the ROS run has the nodes' health and the plans the executors took on top; everything else
+    # the ROS run has the nodes' health and the plans the executors took and refused on top; everything else
     # is the same, QoS included
     taken = {name.replace("/green_plan", "/plan_taken") for name in off.topics if name.endswith("/green_plan")}
-    assert set(ros.topics) == set(off.topics) | {"/diagnostics"} | taken
+    refused = {name.replace("/plan_taken", "/plan_rejected") for name in taken}
+    assert set(ros.topics) == set(off.topics) | {"/diagnostics"} | taken | refused
+    assert all(ros.topics[name].count == 0 for name in refused)      # lockstep, nobody else: none refused
     assert ros.topics["/diagnostics"].count > 0
     for name, topic in off.topics.items():
         other = ros.topics[name]
@@ -167,7 +180,7 @@ def test_replay_drives_a_controller_node_without_sumo(bags, tmp_path, ros_domain
 
 
 def test_plots_from_a_bag_a_state_log_and_a_report(bags, tmp_path):
-    ros_bag, off_bag, fcd, state_log, report = bags
+    ros_bag, off_bag, fcd, state_log, report, _ = bags
     out = tmp_path / "plots"
     result = subprocess.run([sys.executable, "-m", "sim_node.plot", str(off_bag), "--out", str(out),
                              "--fcd", str(fcd), "--window", "0:240"], capture_output=True, text=True, timeout=300)

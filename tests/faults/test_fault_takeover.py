@@ -7,7 +7,8 @@ variant signed with a key of its own. Without authentication such a plan is take
 arrives first. Proved here: the rogue wins no decision (no plan of it among what int3's
 executor took, /int3/plan_taken in the bag, while the bag's /int3/green_plan holds its plans);
 every one of its plans is counted as ``unauthenticated`` under its label with the reason
-(``unsigned``, ``unknown_key``) and the rogue among the topic's publishers in the report; the
+(``unsigned``, ``unknown_key``) and the rogue among the topic's publishers in the report, and
+recorded as refused with that kind and reason (/int3/plan_rejected); the
 sim node said WARN on /diagnostics within 1 s of the rogue's first plan (the rogue measures it:
 it sees both its plan and the WARN); and ``sim_node.replay --check rl`` on that bag, comparing
 the executed plans, finds no difference.
@@ -19,6 +20,8 @@ import subprocess
 import sys
 
 import pytest
+from diagnostic_msgs.msg import DiagnosticArray
+from rclpy.serialization import deserialize_message
 
 from bringup_helpers import finish, read_report, start_bringup
 from fault_helpers import make_policy, start_rogue, wait_for_output
@@ -75,6 +78,13 @@ def test_a_rogue_answering_every_decision_wins_none_and_is_reported(tmp_path, ro
     assert taken and all(p.controller != "rogue" and p.auth for p in taken), taken
     assert len({p.decision_id for p in taken}) == len(taken)               # one plan ran per decision
     assert len(taken) >= sent - 2, (len(taken), sent)                      # the real one answered them
+    # and what was refused, each with its kind and reason: every rogue plan the run saw
+    rejected = [dict((kv.key, kv.value) for kv in status.values) | {"reason": status.message}
+                for _, _, data in bag.messages(["/int3/plan_rejected"])
+                for status in deserialize_message(data, DiagnosticArray).status]
+    rogue_refusals = [r for r in rejected if r.get("controller") == "rogue"]
+    assert len(rogue_refusals) == refused["by_label"]["rogue"][reason], (len(rogue_refusals), refused)
+    assert all(r["kind"] == "unauthenticated" and r["reason"] == reason for r in rogue_refusals), rogue_refusals[:3]
 
     warn_after_s = result["warn_after_s"]
     print(f"{variant}: WARN on /diagnostics {warn_after_s * 1e3:.1f} ms after the rogue's first plan")

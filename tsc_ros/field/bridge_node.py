@@ -36,7 +36,9 @@ from rosgraph_msgs.msg import Clock as ClockMsg
 from msgs_py.messages import GreenPlan, MessageError
 from msgs_py.plan_auth import PlanKeyError, PlanVerifier
 from msgs_py.names import parent_namespace
-from msgs_py.ros_codec import (DETECTOR_QOS, DIAGNOSTICS_QOS, DIAGNOSTICS_TOPIC, FIELD_CLOCK_QOS, PLAN_INBOX_QOS, deserialize_green_plan,
+from msgs_py.ros_codec import (DETECTOR_QOS, DIAGNOSTICS_QOS, DIAGNOSTICS_TOPIC, FIELD_CLOCK_QOS, PLAN_INBOX_QOS,
+                               PLAN_TAKEN_QOS, deserialize_green_plan, encode_plan_rejection, plan_rejected_topic,
+                               plan_taken_topic, recorded, seconds_to_stamp,
                                detectors_topic, encode_health, green_plan_topic, serialize_detector_frame,
                                stamp_to_seconds)
 from tsc_ros.bundle import BundleError, read_bundle
@@ -48,7 +50,7 @@ from tsc_ros.ros_teardown import close_node
 
 from . import ntcip
 from .bridge import FieldBridge
-from .snmp import FieldError, SnmpClient
+from .snmp import FieldError, SnmpClient, close_loop
 from .targets import FieldFileError, load_targets
 
 TICKS = ("clock", "wall")
@@ -76,6 +78,8 @@ PARAMETERS = (
     Param("report", "", "JSON file of the bridge's figures, written at exit ('': none)"),
     Param("plan_key", "", "the intersection's plan key file (msgs_py.plan_auth): a plan that fails its check is "
                           "refused, counted and reported ('': plans are not authenticated)"),
+    Param("recorder", False, "a recorded run: the frames offered with a deep history (msgs_py.ros_codec.recorded), "
+                             "so a recorder that falls behind for a moment misses none"),
 )
 
 
@@ -121,9 +125,18 @@ class BridgeNode(Node):
                 raise BridgeNodeError(f"parameter plan_key={p['plan_key']!r}: {error}") from None
         self.unauthenticated: Counter[str] = Counter()       # by reason
         self._unauthenticated_reported = 0
-        self._frames_pub = self.create_publisher(DiagnosticArray, detectors_topic(self.ident, self.run_ns), DETECTOR_QOS)
+        self._frames_pub = self.create_publisher(DiagnosticArray, detectors_topic(self.ident, self.run_ns),
+                                                 recorded(DETECTOR_QOS) if p["recorder"] else DETECTOR_QOS)
         self._plan_sub = self.create_subscription(DiagnosticArray, green_plan_topic(self.ident, self.run_ns), self._on_plan,
                                                   PLAN_INBOX_QOS, raw=True)
+        # the bridge executes plans on the field path: what it took, byte for byte, and what it
+        # refused and why, as the sim node says them in simulation (a recording says what ran)
+        kept = recorded if p["recorder"] else (lambda qos: qos)
+        self._taken_pub = self.create_publisher(DiagnosticArray, plan_taken_topic(self.ident, self.run_ns),
+                                                kept(PLAN_TAKEN_QOS))
+        self._rejected_pub = self.create_publisher(DiagnosticArray, plan_rejected_topic(self.ident, self.run_ns),
+                                                   kept(PLAN_TAKEN_QOS))
+        self._sim_s = 0.0      # the latest reading's stamp: the rejections' stamp
         if p["tick"] == "clock":
             self.create_subscription(ClockMsg, "/clock", self._on_clock, FIELD_CLOCK_QOS)
         self._health_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, DIAGNOSTICS_QOS)
@@ -142,6 +155,7 @@ class BridgeNode(Node):
             plan = deserialize_green_plan(data)
         except MessageError as error:
             self.get_logger().warning(f"ignoring a malformed plan on {green_plan_topic(self.ident, self.run_ns)}: {error}")
+            self._rejected("malformed", str(error), None)
             return
         if self.verifier is not None:
             reason, _ = self.verifier.verify(self.ident, plan)
@@ -150,8 +164,12 @@ class BridgeNode(Node):
                     self.get_logger().warning(f"refusing a plan on {green_plan_topic(self.ident, self.run_ns)} claimed by "
                                               f"{plan.controller!r}: {reason} (further ones are counted)")
                 self.unauthenticated[reason] += 1
+                self._rejected("unauthenticated", reason, plan)
                 return
-        self.loop.call_soon_threadsafe(self._take_plan, plan)
+        self.loop.call_soon_threadsafe(self._take_plan, plan, data)
+
+    def _rejected(self, kind: str, detail: str, plan: GreenPlan | None) -> None:
+        self._rejected_pub.publish(encode_plan_rejection(seconds_to_stamp(self._sim_s), self.ident, kind, detail, plan))
 
     # -- on the asyncio loop ---------------------------------------------------------------
     def _note_tick(self, t: int) -> None:
@@ -162,10 +180,13 @@ class BridgeNode(Node):
         self._last_tick = t
         self._tick_event.set()
 
-    def _take_plan(self, plan: GreenPlan) -> None:
+    def _take_plan(self, plan: GreenPlan, data: bytes) -> None:
         # the first plan naming the awaited decision is the answer; any other is not this cycle's
         if self._waiting is not None and plan.decision_id == self._waiting[0] and not self._waiting[1].done():
-            self._waiting[1].set_result(plan)
+            self._waiting[1].set_result((plan, data))
+        else:
+            awaited = "none" if self._waiting is None or self._waiting[1].done() else str(self._waiting[0])
+            self._rejected("not_awaited", f"decision {plan.decision_id} is not awaited (awaiting: {awaited})", plan)
 
     def _link(self, error: Exception | None) -> None:
         text = None if error is None else str(error)
@@ -225,18 +246,24 @@ class BridgeNode(Node):
             return
         self._link(None)
         frame = bridge.observe(reading)
+        self._sim_s = frame.stamp_s
         if bridge.decision_due:
             self._waiting = (frame.decision_id, self.loop.create_future())
         self._frames_pub.publish(serialize_detector_frame(frame))
         if bridge.decision_due:
             try:
-                plan = await asyncio.wait_for(self._waiting[1], self.params["plan_timeout_s"])
+                plan, data = await asyncio.wait_for(self._waiting[1], self.params["plan_timeout_s"])
             except asyncio.TimeoutError:
-                plan = None
+                plan = data = None
                 self.get_logger().warning(f"{self.ident}: no plan for decision {frame.decision_id} within "
                                           f"{self.params['plan_timeout_s']:g} s: a missed decision")
             self._waiting = None
-            bridge.answer(plan)
+            kind = bridge.answer(plan)
+            if plan is not None and kind is None:
+                self._taken_pub.publish(data)
+            elif plan is not None:
+                self._rejected(kind, f"decision {plan.decision_id}, phase {plan.phase_index}, green {plan.green_s!r} s",
+                               plan)
         try:
             await bridge.command()
         except FieldError as error:
@@ -365,14 +392,7 @@ def main(argv: list[str] | None = None) -> int:
             node.write_report()
             node.client.close()
         close_node(executor, node)
-        # what is still pending on the loop (the stop waiter, pysnmp's timer task that
-        # close_dispatcher cancelled) ends here, not as "Task was destroyed but it is pending!"
-        pending = asyncio.all_tasks(loop)
-        for pending_task in pending:
-            pending_task.cancel()
-        if pending:     # bounded: a task that ignores its cancellation must not hold the exit
-            loop.run_until_complete(asyncio.wait(pending, timeout=2.0))
-        loop.close()
+        close_loop(loop)
     return code
 
 

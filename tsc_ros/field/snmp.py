@@ -3,6 +3,7 @@ AES-128) unless a community string is configured explicitly; GET and SET of inte
 each answered fully or refused with one line (`FieldError`), and the link's figures."""
 from __future__ import annotations
 
+import asyncio
 import math
 import time
 from dataclasses import dataclass, field
@@ -175,3 +176,16 @@ class SnmpClient:
 
     def close(self) -> None:
         self._engine.close_dispatcher()
+
+
+def close_loop(loop: asyncio.AbstractEventLoop, timeout_s: float = 2.0) -> None:
+    """Close an SNMP side's event loop: what is still pending on it (a stop waiter, pysnmp's
+    timer task that closing its dispatcher cancelled) is cancelled and ends here rather than as
+    "Task was destroyed but it is pending!"; bounded by `timeout_s`, since a task that ignores
+    its cancellation must not hold the exit."""
+    pending = asyncio.all_tasks(loop)
+    for task in pending:
+        task.cancel()
+    if pending:
+        loop.run_until_complete(asyncio.wait(pending, timeout=timeout_s))
+    loop.close()
