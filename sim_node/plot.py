@@ -4,6 +4,7 @@ Details: docs/internals.md, "Module notes", `sim_node/plot.py`."""
 from __future__ import annotations
 
 import argparse
+import bisect
 import json
 import math
 import sys
@@ -15,14 +16,20 @@ import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
-from matplotlib.patches import Patch  # noqa: E402
+from matplotlib.lines import Line2D  # noqa: E402
+from matplotlib.patches import Patch, Polygon  # noqa: E402
+from matplotlib.ticker import FixedLocator, FuncFormatter  # noqa: E402
 
-from sim_node.config import OPPOSITE  # noqa: E402
+from sim_node.config import OPPOSITE, clock_text  # noqa: E402
 from sim_node.invariants import STATE_LOG_COLUMNS  # noqa: E402
 
-COLORS = {"green": "#2ca02c", "yellow": "#f2c200", "all_red": "#d62728", "red": "#d62728"}
-LABELS = {"green": "green", "yellow": "yellow", "all_red": "all-red", "red": "red"}
-WINDOW_S = 600
+COLORS = {"green": "#2ca02c", "yellow": "#f2c200", "all_red": "#d62728", "red": "#d62728", "waiting": "#f0a8a8"}
+LABELS = {"green": "green", "yellow": "yellow", "all_red": "all-red", "red": "red", "waiting": "red (not served)"}
+WINDOW_S = 600          # the timing and queue figures' default window; the time-space diagram's is the run
+BAND_COLOR = "#7fc97f"
+DECIDED_COLOR = "#145a14"
+JAM_SPACING_M = 7.5     # a stopped passenger car and its gap (SUMO's defaults: 5 m + 2.5 m)
+_TURN_WORDS = {"L": "left", "T": "through", "R": "right"}
 
 
 class PlotError(ValueError):
@@ -46,6 +53,23 @@ class RunTimeline:
     decided: dict[str, list[tuple[float, int, float, float]]]    # (stamp, phase, green_s, delta_s)
     queues: dict[str, dict[str, list[tuple[float, int]]]]        # id -> lane -> (t, halting)
     run_info: dict[str, str]
+    # the scenario's time of day (s after 00:00) at stamp 0, when the source says (a bag's run
+    # info, a state log's header); None: the axes count simulated seconds
+    clock_start_s: float | None = None
+    acyclic: frozenset[str] = frozenset()       # intersections run acyclic (their order is free)
+
+
+def _time_axis(ax, clock_start_s: float | None, window: tuple[float, float]) -> None:
+    """The x axis in the scenario's time of day where the run says when it starts."""
+    if clock_start_s is None:
+        ax.set_xlabel("simulated time (s)")
+        return
+    span = window[1] - window[0]
+    step = next((s for s in (30, 60, 120, 300, 600, 900, 1800, 3600, 7200) if span / s <= 10), 14400)
+    first = math.ceil((clock_start_s + window[0]) / step) * step - clock_start_s
+    ax.xaxis.set_major_locator(FixedLocator([first + k * step for k in range(int((window[1] - first) // step) + 1)]))
+    ax.xaxis.set_major_formatter(FuncFormatter(lambda x, _: clock_text(clock_start_s + x, step < 60)))
+    ax.set_xlabel("time of day (the scenario's clock)")
 
 
 def _intervals(seconds: list[tuple[float, int, str]]) -> list[Interval]:
@@ -78,14 +102,18 @@ def timeline_from_bag(path: Path) -> RunTimeline:
         decided[ident].append((plan.stamp_s, plan.phase_index, plan.green_s, plan.delta_s))
     if not per:
         raise PlotError(f"{path}: no detector frames in this bag")
+    info = bag.run_info
+    clock = float(info["clock_start_s"]) if info.get("clock_start_s") else None
+    acyclic = frozenset(per) if info.get("controller") == "maxpressure" else frozenset()
     return RunTimeline(max(seconds) + 1.0, {i: _intervals(s) for i, s in per.items()}, dict(decided),
-                       {i: dict(q) for i, q in queues.items()}, bag.run_info)
+                       {i: dict(q) for i, q in queues.items()}, info, clock, acyclic)
 
 
 def timeline_from_state_log(path: Path) -> RunTimeline:
-    from sim_node.invariants import read_state_log
+    from sim_node.invariants import read_state_log, read_state_log_header
     try:
         per, end_s = read_state_log(path)
+        header = read_state_log_header(path)
     except (ValueError, IndexError) as error:
         raise PlotError(f"{path}: not a state log ({error})") from None
     intervals = {i: [Interval(s.phase_index, s.interval, float(s.start_s), float(s.end_s)) for s in segs]
@@ -95,7 +123,10 @@ def timeline_from_state_log(path: Path) -> RunTimeline:
         parts = line.split()
         if len(parts) == 6 and parts[3] == "green" and not line.startswith("#"):
             decided[parts[1]].append((float(parts[0]), int(parts[2]), float(parts[4]), math.nan))
-    return RunTimeline(float(end_s), intervals, dict(decided), {}, {})
+    clock = float(header["clock_start_s"]) if header.get("clock_start_s") else None
+    acyclic = frozenset(i for i in header.get("acyclic", "").split(",") if i)
+    return RunTimeline(float(end_s), intervals, dict(decided), {}, {"config": header.get("config", "")}, clock,
+                       acyclic)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -106,61 +137,212 @@ def _legend_handles(kinds=("green", "yellow", "all_red")):
     return [Patch(color=COLORS[k], label=LABELS[k]) for k in kinds]
 
 
+@dataclass(frozen=True)
+class GreenRun:
+    """One green as it ran, with the plan that decided it (None: no plan, as at the start)."""
+    phase: int
+    start_s: float
+    end_s: float
+    decided_s: float | None
+    delta_s: float
+
+    @property
+    def ran_s(self) -> float:
+        return self.end_s - self.start_s
+
+    @property
+    def cut(self) -> bool:
+        """Ended before its decided green (local actuation's gap-out; greens are whole seconds)."""
+        return self.decided_s is not None and self.ran_s < self.decided_s - 0.5
+
+
+def green_runs(intervals: list[Interval], decided: list) -> list[GreenRun]:
+    """The greens of `intervals` in time order, each with the latest plan for its phase made
+    at most 10 s before it began (a plan answers the decision at the end of the green before)."""
+    out = []
+    for iv in intervals:
+        if iv.kind != "green":
+            continue
+        plans = [d for d in decided if d[1] == iv.phase and iv.start_s - 10 <= d[0] <= iv.start_s]
+        _, _, green_s, delta_s = plans[-1] if plans else (None, None, None, math.nan)
+        out.append(GreenRun(iv.phase, iv.start_s, iv.end_s, green_s, delta_s))
+    return out
+
+
+def skipped_phases(runs: list[GreenRun], n_phases: int) -> list[tuple[float, int]]:
+    """(time, phase) of every phase a cyclic signal passed over: between two greens in a row
+    the phases of the cycle between them (local actuation's skip: no call), at the start of the
+    second green."""
+    out = []
+    for a, b in zip(runs, runs[1:]):
+        k = (a.phase + 1) % n_phases
+        while k != b.phase and k != a.phase:
+            out.append((b.start_s, k))
+            k = (k + 1) % n_phases
+    return out
+
+
+def _fits(ax, text: str, width_s: float, fontsize: float) -> bool:
+    """Whether `text` (its longest line) fits in `width_s` of the axes' x range."""
+    fig = ax.figure
+    axes_px = ax.get_window_extent().width or fig.get_figwidth() * fig.dpi * 0.8
+    lo, hi = ax.get_xlim()
+    text_px = max(len(line) for line in text.split("\n")) * fontsize * 0.72 * fig.dpi / 72     # bold
+    return width_s * axes_px / (hi - lo) >= text_px + 4
+
+
 def timing_figure(ident: str, intervals: list[Interval], decided: list, window: tuple[float, float],
-                  phase_names: list[str] | None, out: Path) -> Path:
+                  phase_names: list[str] | None, out: Path, clock_start_s: float | None = None,
+                  cyclic: bool = True) -> Path:
+    """One row per phase: its greens as they ran (labelled with their length, and with the
+    decided green where local actuation ended one before it: a bracket over the bar), its yellow and
+    all-red, red while another phase is served, and the phases a cyclic signal skipped."""
+    runs = green_runs(intervals, decided)
     n_phases = max([iv.phase for iv in intervals] + [len(phase_names or []) - 1]) + 1
-    fig, ax = plt.subplots(figsize=(12, 1.2 + 0.8 * n_phases))
+    fig, ax = plt.subplots(figsize=(12, 1.6 + 0.8 * n_phases))
     lo, hi = window
+    for k in range(n_phases):      # red unless served: the row's background
+        ax.barh(k, hi - lo, left=lo, height=0.6, color=COLORS["waiting"], linewidth=0)
     for iv in intervals:
         if iv.end_s <= lo or iv.start_s >= hi:
             continue
         ax.barh(iv.phase, iv.end_s - iv.start_s, left=iv.start_s, height=0.6, color=COLORS[iv.kind],
                 edgecolor="black", linewidth=0.3)
-        if iv.kind == "green" and iv.end_s - iv.start_s >= 6:
-            # the decision for this green: the latest plan for its phase made before it began
-            plans = [d for d in decided if d[1] == iv.phase and d[0] <= iv.start_s]
-            if plans and (plans[-1][0] >= iv.start_s - 10):
-                _, _, green_s, delta_s = plans[-1]
-                wide = iv.end_s - iv.start_s >= 0.02 * (hi - lo)
-                text = f"{green_s:g} s" + ("" if math.isnan(delta_s) or not wide else f"\nΔt {delta_s:+g}")
-            else:
-                text = f"{iv.end_s - iv.start_s:g} s"
-            ax.text((max(iv.start_s, lo) + min(iv.end_s, hi)) / 2, iv.phase, text, ha="center",
-                    va="center", fontsize=7, color="white", fontweight="bold")
+    visible = [run for run in runs if run.end_s > lo and run.start_s < hi]
+    for run in visible:
+        if run.cut:     # the decided green, as a bracket over the bar: where the gap-out cut it
+            y = run.phase - 0.38
+            ax.plot([run.start_s, run.start_s + run.decided_s], [y, y], color=DECIDED_COLOR, linewidth=1.2,
+                    solid_capstyle="butt")
+            ax.plot([run.start_s + run.decided_s] * 2, [y - 0.06, y + 0.06], color=DECIDED_COLOR, linewidth=1.2)
+    skips = [(t, k) for t, k in skipped_phases(runs, n_phases) if lo <= t <= hi] if cyclic else []
+    for t, k in skips:
+        ax.plot([t], [k], marker="X", color="black", markersize=6, linestyle="none")
     names = phase_names or [f"phase {k}" for k in range(n_phases)]
     ax.set_yticks(range(n_phases), [f"{k}: {names[k]}" if k < len(names) else f"phase {k}" for k in range(n_phases)])
     ax.set_ylim(n_phases - 0.5, -0.5)
     ax.set_xlim(lo, hi)
-    ax.set_xlabel("simulated time (s)")
-    ax.set_title(f"{ident}: signal timing (labels: the decided green, s, and its Δt, s)")
-    ax.legend(handles=_legend_handles(), loc="upper left", fontsize=8, bbox_to_anchor=(1.0, 1.0))
+    _time_axis(ax, clock_start_s, window)
+    ax.set_title(f"{ident}: signal timing as it ran (labels: the green's length, s; its Δt)")
+    handles = _legend_handles(("green", "yellow", "all_red", "waiting"))
+    if any(run.cut for run in visible):
+        handles.append(Line2D([], [], color=DECIDED_COLOR, linewidth=1.2,
+                              label="decided green, where a gap-out ended it early"))
+    if skips:
+        handles.append(Line2D([], [], marker="X", color="black", linestyle="none", label="skipped (no call)"))
+    ax.legend(handles=handles, loc="upper left", fontsize=8, bbox_to_anchor=(1.0, 1.0))
     ax.grid(axis="x", alpha=0.3)
     fig.tight_layout()
+    for run in visible:     # labels last, measured against the axes as laid out
+        shown_lo, shown_hi = max(run.start_s, lo), min(run.end_s, hi)
+        label = f"{run.ran_s:g} s" + (f" of {run.decided_s:g}" if run.cut else "")
+        delta = "" if math.isnan(run.delta_s) else f"\nΔt {run.delta_s:+g}"
+        for text in (label + delta, label, f"{run.ran_s:g} s", f"{run.ran_s:g}"):
+            if _fits(ax, text, shown_hi - shown_lo, 7):
+                ax.text((shown_lo + shown_hi) / 2, run.phase, text, ha="center", va="center", fontsize=7,
+                        color="white", fontweight="bold", clip_on=True)
+                break
     path = out / f"timing_{ident}.png"
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
 
 
-def queue_figure(ident: str, lanes: dict[str, list[tuple[float, int]]], approach_of: dict[str, str],
-                 window: tuple[float, float], out: Path) -> Path:
-    by_approach: dict[str, dict[float, int]] = defaultdict(lambda: defaultdict(int))
-    for lane, series in lanes.items():
-        name = approach_of.get(lane, lane.rsplit("_", 1)[0])
-        for t, halting in series:
-            by_approach[name][t] += halting
-    fig, ax = plt.subplots(figsize=(12, 4))
+@dataclass(frozen=True)
+class LaneGroup:
+    """Incoming lanes of one approach with the same movements (a left-turn pocket, the through
+    lanes), the signal index whose colour they follow, and how many stopped vehicles their
+    detectors can hold."""
+    name: str
+    lanes: tuple[str, ...]
+    signal_index: int
+    capacity_veh: int
+
+
+def lane_groups(layout, range_m: float) -> list[LaneGroup]:
+    """`layout`'s incoming lanes grouped per approach into its left-turn lanes (pockets: lanes
+    whose links all turn left), its right-turn lanes, and its through lanes (every lane with a
+    through movement, shared ones too), in approach order; each group follows its through
+    link's signal (else its left's, else its right's) and holds what its detectors cover (the
+    lanes' detector stretches, else `range_m` of each lane) at JAM_SPACING_M per stopped vehicle."""
+    groups: dict[tuple[str, str], list[str]] = defaultdict(list)
+    links_of: dict[str, list] = defaultdict(list)
+    for link in layout.links:
+        links_of[link.in_lane].append(link)
+    for lane in layout.in_lanes:
+        links = links_of.get(lane)
+        if not links:
+            continue
+        turns = {l.turn for l in links}
+        kind = "L" if turns == {"L"} else "R" if turns == {"R"} else "T"
+        groups[(links[0].approach, kind)].append(lane)
+    out = []
+    for (approach, kind), lanes in sorted(groups.items(), key=lambda kv: ("NESW".index(kv[0][0]), "LTR".index(kv[0][1]))):
+        links = [l for lane in lanes for l in links_of[lane]]
+        lead = next(l for t in "TLR" for l in links if l.turn == t)
+        covered = 0.0
+        for lane in lanes:
+            pieces = layout.detector_stretch.get(lane)
+            covered += (sum(b - a for _, a, b in pieces) if pieces
+                        else min(range_m, layout.lane_lengths_m.get(lane, range_m)))
+        shared = sorted({l.turn for l in links} - {kind}, key="LTR".index)
+        extra = f", shared {'/'.join(_TURN_WORDS[t] for t in shared)}" if shared else ""
+        out.append(LaneGroup(f"{approach} {_TURN_WORDS[kind]} ({len(lanes)} lane{'s' if len(lanes) > 1 else ''}{extra})",
+                             tuple(lanes), lead.index, int(covered // JAM_SPACING_M)))
+    return out
+
+
+def _signal_spans(layout, intervals: list[Interval], index: int, window: tuple[float, float]
+                  ) -> dict[str, list[tuple[float, float]]]:
+    """Per colour (green, yellow, red), the (start, length) spans signal `index` shows."""
+    spans: dict[str, list[tuple[float, float]]] = defaultdict(list)
     lo, hi = window
-    for name in sorted(by_approach):
-        points = sorted((t, q) for t, q in by_approach[name].items() if lo <= t <= hi)
-        ax.step([t for t, _ in points], [q for _, q in points], where="post", label=name, linewidth=1.2)
-    ax.set_xlim(lo, hi)
-    ax.set_ylim(bottom=0)
-    ax.set_xlabel("simulated time (s)")
-    ax.set_ylabel("halting vehicles (veh)")
-    ax.set_title(f"{ident}: queue per approach (vehicles stopped within detector range)")
-    ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.0, 1.0))
-    ax.grid(alpha=0.3)
+    for iv in intervals:
+        if iv.end_s <= lo or iv.start_s >= hi:
+            continue
+        char = _signal_state(layout, iv)[index]
+        kind = "green" if char in "Gg" else "yellow" if char in "yYuU" else "red"
+        spans[kind].append((iv.start_s, iv.end_s - iv.start_s))
+    return spans
+
+
+def queue_figure(ident: str, lanes: dict[str, list[tuple[float, int]]], layout, intervals: list[Interval],
+                 range_m: float, window: tuple[float, float], out: Path, clock_start_s: float | None = None) -> Path:
+    """Per approach, the stopped vehicles of each lane group within its detectors, the most
+    its detectors can hold (dashed: a queue beyond them is not seen), and the group's signal
+    under it."""
+    groups = [g for g in lane_groups(layout, range_m) if any(lane in lanes for lane in g.lanes)]
+    approaches = list(dict.fromkeys(g.name.split()[0] for g in groups))
+    fig, axes = plt.subplots(len(approaches), 1, figsize=(12, 1.0 + 2.1 * len(approaches)), sharex=True,
+                             squeeze=False)
+    lo, hi = window
+    for ax, approach in zip(axes[:, 0], approaches):
+        mine = [g for g in groups if g.name.split()[0] == approach]
+        top = max([g.capacity_veh for g in mine] + [1]) * 1.15
+        strip = top * 0.07
+        for j, group in enumerate(mine):
+            total: dict[float, int] = defaultdict(int)
+            for lane in group.lanes:
+                for t, halting in lanes.get(lane, ()):
+                    if lo <= t <= hi:
+                        total[t] += halting
+            points = sorted(total.items())
+            line, = ax.step([t for t, _ in points], [q for _, q in points], where="post", linewidth=1.2,
+                            label=group.name)
+            ax.axhline(group.capacity_veh, color=line.get_color(), linestyle="--", linewidth=0.8)
+            for kind, spans in _signal_spans(layout, intervals, group.signal_index, window).items():
+                ax.broken_barh(spans, (-(j + 1) * strip * 1.25, strip), color=COLORS[kind], linewidth=0)
+            ax.text(lo, -(j + 0.5) * strip * 1.25, f"{group.name.split(' (')[0]} ", fontsize=6, va="center",
+                    ha="right", clip_on=False)
+        ax.set_ylim(-(len(mine)) * strip * 1.25 - strip * 0.3, top)
+        ax.set_yticks([t for t in ax.get_yticks() if 0 <= t <= top])
+        ax.set_ylabel(f"{approach}: stopped (veh)", fontsize=8)
+        ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.0, 1.0))
+        ax.grid(alpha=0.3)
+    axes[-1, 0].set_xlim(lo, hi)
+    _time_axis(axes[-1, 0], clock_start_s, window)
+    fig.suptitle(f"{ident}: stopped vehicles per lane group within its detectors ({range_m:g} m from the stop line),\n"
+                 "dashed: the most they hold (a longer queue is not seen); below each: the group's signal", fontsize=11)
     fig.tight_layout()
     path = out / f"queues_{ident}.png"
     fig.savefig(path, dpi=110)
@@ -199,10 +381,48 @@ def arterial_of(network, text: str | None) -> tuple[str, ...]:
     return ids
 
 
+def _green_spans(layout, intervals: list[Interval], index: int) -> tuple[list[float], list[float]]:
+    """The (starts, ends) of the greens signal `index` shows, in time order."""
+    starts, ends = [], []
+    for iv in intervals:
+        if _signal_state(layout, iv)[index] in "Gg":
+            if ends and ends[-1] == iv.start_s:
+                ends[-1] = iv.end_s
+            else:
+                starts.append(iv.start_s)
+                ends.append(iv.end_s)
+    return starts, ends
+
+
+def through_bands(stops: list[tuple[float, tuple[list[float], list[float]]]], speed_mps: float,
+                  window: tuple[float, float], step_s: float = 1.0) -> list[tuple[float, float]]:
+    """The progression bands of one direction: the (first, last) times at its first stop line
+    from which a vehicle at `speed_mps`, without stopping, meets green at every stop line after;
+    `stops` are (distance from the first stop line, that signal's green spans) in the order of
+    travel, the first at distance 0."""
+    def green(spans, t: float) -> bool:
+        starts, ends = spans
+        k = bisect.bisect_right(starts, t) - 1
+        return k >= 0 and t < ends[k]
+
+    lo, hi = window
+    bands: list[tuple[float, float]] = []
+    t = lo
+    while t < hi:
+        if all(green(spans, t + d / speed_mps) for d, spans in stops):
+            if bands and abs(bands[-1][1] - t) < 1e-9:
+                bands[-1] = (bands[-1][0], t + step_s)
+            else:
+                bands.append((t, t + step_s))
+        t += step_s
+    return bands
+
+
 def time_space_figure(network, timeline: RunTimeline, fcd: Path, window: tuple[float, float], out: Path,
                       arterial: tuple[str, ...] | None = None) -> Path:
-    """Trajectories along the arterial (`arterial_of`'s intersections) and the through signal at
-    each stop line, per direction of travel."""
+    """Trajectories along the arterial (`arterial_of`'s intersections), the through signal at
+    each stop line, and the progression bands at the design speed (the arterial's speed limit),
+    per direction of travel, on one distance axis from the first intersection."""
     import sumolib
 
     net = sumolib.net.readNet(str(network.net_file))
@@ -219,7 +439,7 @@ def time_space_figure(network, timeline: RunTimeline, fcd: Path, window: tuple[f
     # travel direction -> the approach it comes from
     directions = {_BOUND[ahead]: OPPOSITE[ahead], _BOUND[OPPOSITE[ahead]]: ahead}
     back = _BOUND[OPPOSITE[ahead]]
-    edges, stops = {}, {}
+    edges, stops, speeds = {}, {}, {}
     for name, approach in directions.items():
         through = [l for lay in layouts for l in lay.links if l.approach == approach and l.turn == "T"]
         edges[name] = {l.in_edge for l in through} | {l.out_edge for l in through}
@@ -229,6 +449,8 @@ def time_space_figure(network, timeline: RunTimeline, fcd: Path, window: tuple[f
             if link is not None:
                 x, y = net.getLane(link.in_lane).getShape()[-1]
                 stops[name].append((lay, link.index, along(x, y)))
+        limits = sorted(net.getLane(l.in_lane).getSpeed() for l in through)
+        speeds[name] = limits[len(limits) // 2] if limits else 13.89
     lo, hi = window
     tracks: dict[str, dict[str, list[tuple[float, float]]]] = {name: defaultdict(list) for name in directions}
     try:
@@ -243,8 +465,20 @@ def time_space_figure(network, timeline: RunTimeline, fcd: Path, window: tuple[f
                     tracks[name][vehicle.id].append((t, along(float(vehicle.x), float(vehicle.y))))
     except Exception as error:    # sumolib raises whatever the XML parser does
         raise PlotError(f"{fcd}: not SUMO floating car data ({type(error).__name__}: {error})") from None
-    fig, axes = plt.subplots(2, 1, figsize=(12, 9), sharex=True)
+    width = min(48.0, max(12.0, 12.0 * (hi - lo) / 900.0))     # about 75 s per inch, at most 48 in
+    fig, axes = plt.subplots(2, 1, figsize=(width, 9), sharex=True)
     for ax, name in zip(axes, directions):
+        # the progression bands: from the first stop line in the direction of travel
+        travel = sorted(stops[name], key=lambda s: s[2], reverse=(name == back))
+        if len(travel) >= 2:
+            first, v = travel[0][2], speeds[name]
+            spans = [(abs(pos - first), _green_spans(lay, timeline.intervals.get(lay.id, []), index))
+                     for lay, index, pos in travel]
+            last = travel[-1][2]
+            reach = abs(last - first) / v
+            for a, b in through_bands(spans, v, (lo - reach, hi)):
+                ax.add_patch(Polygon([(a, first), (b, first), (b + reach, last), (a + reach, last)],
+                                     closed=True, facecolor=BAND_COLOR, alpha=0.35, edgecolor="none", zorder=0))
         for points in tracks[name].values():
             # a vehicle that leaves the arterial and comes back is drawn as separate pieces
             piece: list[tuple[float, float]] = []
@@ -265,15 +499,17 @@ def time_space_figure(network, timeline: RunTimeline, fcd: Path, window: tuple[f
                         linewidth=4, solid_capstyle="butt")
             ax.text(lo, pos, f" {lay.id}", va="bottom", fontsize=8)
         ax.set_ylabel("distance along the arterial (m)")
-        ax.set_title(f"{name}: vehicle trajectories and the through signal at each stop line")
+        ax.set_title(f"{name}: vehicle trajectories, the through signal at each stop line, and the "
+                     f"progression band at the design speed ({speeds[name] * 3.6:.0f} km/h)")
         ax.grid(alpha=0.3)
         if name == back:
             ax.invert_yaxis()     # travel goes up the page in both panels
-    axes[-1].set_xlabel("simulated time (s)")
     axes[-1].set_xlim(lo, hi)
+    _time_axis(axes[-1], timeline.clock_start_s, window)
     axes[0].legend(handles=[*_legend_handles(("green", "yellow", "red")),
-                            plt.Line2D([], [], color="#1f4e9c", label="vehicle")],
-                   loc="upper right", fontsize=8, ncol=4)
+                            Line2D([], [], color="#1f4e9c", label="vehicle"),
+                            Patch(color=BAND_COLOR, alpha=0.35, label="progression band")],
+                   loc="upper right", fontsize=8, ncol=5)
     fig.tight_layout()
     path = out / "time_space.png"
     fig.savefig(path, dpi=110)
@@ -348,10 +584,11 @@ def _read_report(source: Path) -> dict:
 # Command line
 # ---------------------------------------------------------------------------------------------
 
-def _window(text: str | None, end_s: float) -> tuple[float, float]:
+def _window(text: str | None, end_s: float, default_s: float = WINDOW_S) -> tuple[float, float]:
+    """`--window START:END`, else `default_s` in the middle of the run."""
     if text is None:
-        start = max(0.0, (end_s - WINDOW_S) / 2)
-        return start, min(end_s, start + WINDOW_S)
+        start = max(0.0, (end_s - default_s) / 2)
+        return start, min(end_s, start + default_s)
     try:
         lo, hi = (float(v) for v in text.split(":"))
     except ValueError:
@@ -389,6 +626,7 @@ def plot(source: Path, out: Path, fcd: Path | None = None, window: str | None = 
         return paths
     timeline = timeline_from_bag(source) if kind == "bag" else timeline_from_state_log(source)
     lo, hi = _window(window, timeline.end_s)
+    whole = _window(window, timeline.end_s, default_s=timeline.end_s)     # the time-space diagram's
     network = None
     config = config or timeline.run_info.get("config")
     if config:
@@ -408,13 +646,12 @@ def plot(source: Path, out: Path, fcd: Path | None = None, window: str | None = 
         layout = network.layouts.get(ident) if network else None
         names = [p.name for p in layout.phases] if layout else None
         paths.append(timing_figure(ident, timeline.intervals[ident], timeline.decided.get(ident, []), (lo, hi),
-                                   names, out))
-        if ident in timeline.queues:
-            approach_of = ({l.in_lane: f"{l.approach} approach ({l.in_edge})" for l in layout.links}
-                           if layout else {})
-            paths.append(queue_figure(ident, timeline.queues[ident], approach_of, (lo, hi), out))
+                                   names, out, timeline.clock_start_s, cyclic=ident not in timeline.acyclic))
+        if ident in timeline.queues and layout is not None:
+            paths.append(queue_figure(ident, timeline.queues[ident], layout, timeline.intervals[ident],
+                                      network.config.detectors.range_m, (lo, hi), out, timeline.clock_start_s))
     if fcd is not None:
-        paths.append(time_space_figure(network, timeline, fcd, (lo, hi), out, road))
+        paths.append(time_space_figure(network, timeline, fcd, whole, out, road))
     return paths
 
 
@@ -424,7 +661,9 @@ def main(argv: list[str] | None = None) -> int:
                                               "reports: their ATT per hour in one figure)")
     ap.add_argument("--out", required=True, metavar="DIR", help="directory for the PNG files")
     ap.add_argument("--fcd", default=None, metavar="FCD.xml", help="SUMO floating car data: the time-space diagram")
-    ap.add_argument("--window", default=None, metavar="START:END", help="simulated seconds to show")
+    ap.add_argument("--window", default=None, metavar="START:END",
+                    help=f"simulated seconds to show (default: {WINDOW_S} s in the middle of the run for the timing "
+                         "and queue figures, the whole run for the time-space diagram)")
     ap.add_argument("--config", default=None, help="corridor YAML (default: the bag's)")
     ap.add_argument("--arterial", default=None, metavar="ID,ID,...",
                     help="the time-space diagram's road: its intersections in order, each next to the one "
