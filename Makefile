@@ -25,9 +25,11 @@ demo: $(STAMP)
 		--record $(DEMO)/run.mcap --fcd $(DEMO)/fcd.xml --report $(DEMO)/report.json
 	$(PY) -m sim_node.plot $(DEMO)/run.mcap --out $(DEMO)/plots --fcd $(DEMO)/fcd.xml
 
-# The whole suite (CI runs this).
+# The whole suite (CI runs this): the unit and simulation tiers on both cores, then the ROS tier
+# (real processes, realtime runs) alone, one test at a time, as its timing needs.
 test: $(STAMP)
-	$(PY) -m pytest -q tests
+	$(PY) -m pytest -q -n 2 -m "not ros" tests
+	$(PY) -m pytest -q -m ros tests
 
 # The unit and simulation tiers: no ROS process, nothing marked slow (tests/conftest.py: markers),
 # on both cores.

@@ -34,9 +34,14 @@ TURNING_NOISES = (0.1, 0.3, 0.5)
 # trainer.train's defaults before they became the scratch recipe (docs/training.md, "Defaults")
 OLD_DEFAULTS = ("--gamma", "0.99", "--lr", "5e-4", "--critic-lr", "5e-4", "--update-epochs", "5",
                 "--action-mask", "none", "--actuation", "none")
+SCRATCH = ("--gamma", "0.995", "--lr", "3e-4", "--critic-lr", "1e-3", "--update-epochs", "15",
+           "--init-keep-prob", "0.5", "--action-mask", "aliases")
 RECIPES = {
-    "scratch": ("--gamma", "0.995", "--lr", "3e-4", "--critic-lr", "1e-3", "--update-epochs", "15",
-                "--init-keep-prob", "0.5", "--action-mask", "aliases", "--actuation", "gap_out,skip,presence"),
+    # the paper's setting: its plain cyclic signal, greens as decided (no local actuation), with
+    # the shipped recipe's learning settings
+    "paper": (*SCRATCH, "--actuation", "none"),
+    # the shipped policy's recipe (run ZP): the same with local actuation (gap-out, skip, presence)
+    "scratch": (*SCRATCH, "--actuation", "gap_out,skip,presence"),
     "bc": ("--gamma", "0.995", "--gae-lambda", "0.95", "--ent-coef", "0.001", "--lr", "2e-4",
            "--episodes-per-update", "2", "--obs-norm", "warmup", "--init-keep-prob", "0",
            "--bc-episodes", "8", "--critic-warmup-updates", "5",
@@ -44,6 +49,10 @@ RECIPES = {
     "plain": OLD_DEFAULTS,
 }
 METRICS = (("att_s", "ATT s"), ("awt_s", "AWT s"), ("ad_s", "AD s"), ("throughput_vph", "VC veh/h"))
+RECIPE_WORDS = {"paper": "the paper's plain cyclic signal: no local actuation",
+                "scratch": "the shipped policy's: with local actuation gap-out, skip, presence",
+                "bc": "a behaviour-cloning warm start", "plain": "trainer.train's former defaults"}
+TRAINING_SEED_STEP = 1000      # training seed k of a cell: the cell's seed + k * this
 
 
 def training_cells() -> list[dict]:
@@ -69,6 +78,31 @@ def recipe_args(recipe: str, algo: str) -> list[str]:
 
 def cell(cells: list[dict], **match) -> dict:
     return next(c for c in cells if all(c[k] == v for k, v in match.items()))
+
+
+def replicas(c: dict, training_seeds: int) -> list[dict]:
+    """A training cell trained `training_seeds` times: the first is the cell itself (its name,
+    run directory and seed), training seed k > 0 is `<name>__t<k>` with seed + k * 1000."""
+    return [c] + [{**c, "name": f"{c['name']}__t{k}", "seed": c["seed"] + k * TRAINING_SEED_STEP, "base": c["name"]}
+                  for k in range(1, training_seeds)]
+
+
+def merged(results: list[dict]) -> dict:
+    """One evaluation cell's results over its training seeds: per evaluation seed the mean of
+    the training seeds' values, and mean ± std of those over the evaluation seeds; the training
+    seeds' own results under `replicas` (the claims pair them)."""
+    if len(results) == 1:
+        return results[0]
+    seeds = sorted(set.intersection(*({r["seed"] for r in res["per_seed"]} for res in results)))
+    by = [{r["seed"]: r for r in res["per_seed"]} for res in results]
+    out = {k: v for k, v in results[0].items() if k not in ("per_seed", "seeds")}
+    out["per_seed"] = [{"seed": s, **{key: float(np.mean([b[s][key] for b in by])) for key, _ in METRICS}}
+                       for s in seeds]
+    for key, _ in METRICS:
+        values = np.array([r[key] for r in out["per_seed"]])
+        out[key], out[f"{key}_std"] = float(values.mean()), float(values.std())
+    out["training_seeds"], out["replicas"] = len(results), results
+    return out
 
 
 # the generalisation table's columns: (volume scale, turning noise)
@@ -169,9 +203,21 @@ class Runner:
         run = self.run_dir(c)
         argv = self.train_argv(c)
         self.commands.append("python -m trainer.train " + " ".join(shlex.quote(a) for a in argv))
-        if not (run / "manifest.json").exists():
+        if (run / "manifest.json").exists():
+            check_trained_with(run, argv)
+        else:
             train_cell(argv)
         return run
+
+    def replicas(self, c: dict) -> list[dict]:
+        return replicas(c, self.args.train_seeds)
+
+    def evaluated_rl(self, c: dict, scenario: str, volume_scale: float = 1.0, turning_noise: float = 0.0) -> dict:
+        """A training cell's evaluation over every one of its training seeds (`merged`)."""
+        out = merged([self.evaluated(k["name"], "rl", scenario, self.policy(k), volume_scale, turning_noise)
+                      for k in self.replicas(c)])
+        self.results[(c["name"], scenario, volume_scale, turning_noise)] = out
+        return out
 
     # -- evaluation ----------------------------------------------------------------------
     def eval_path(self, label: str, scenario: str, volume_scale: float, turning_noise: float) -> Path:
@@ -215,18 +261,23 @@ class Runner:
         cells = training_cells()
         wanted = [p for p in PARTS if p in parts or (p == "baselines" and needs_baselines(parts))]
         calls, training_index, evaluations = [], {}, {}
-        for c in (c for p in wanted for c in part_policies(p, cells)):
-            if c["name"] not in training_index and not (self.run_dir(c) / "manifest.json").exists():
+        for c in (k for p in wanted for c in part_policies(p, cells) for k in self.replicas(c)):
+            if c["name"] in training_index:
+                continue
+            if (self.run_dir(c) / "manifest.json").exists():
+                check_trained_with(self.run_dir(c), self.train_argv(c))
+            else:
                 training_index[c["name"]] = len(calls)
                 calls.append((train_cell, (self.train_argv(c),), []))
         for label, controller, scenario, c, v, n in (e for p in wanted for e in part_evaluations(p, cells)):
-            path = self.eval_path(label, scenario, v, n)
-            if path in evaluations or path.exists():
-                continue
-            evaluations[path] = len(calls)
-            specs = self.eval_specs(controller, scenario, None if c is None else self.run_dir(c), v, n)
-            after = [training_index[c["name"]]] if c is not None and c["name"] in training_index else []
-            calls.append((evaluate_cell, (label, controller, scenario, specs, self.args.workers), after))
+            for label, c in ([(label, None)] if c is None else [(k["name"], k) for k in self.replicas(c)]):
+                path = self.eval_path(label, scenario, v, n)
+                if path in evaluations or path.exists():
+                    continue
+                evaluations[path] = len(calls)
+                specs = self.eval_specs(controller, scenario, None if c is None else self.run_dir(c), v, n)
+                after = [training_index[c["name"]]] if c is not None and c["name"] in training_index else []
+                calls.append((evaluate_cell, (label, controller, scenario, specs, self.args.workers), after))
         if not calls:
             return
         paths = {k: path for path, k in evaluations.items()}
@@ -237,6 +288,35 @@ class Runner:
 
         with ray_session(self.args.ray_address):
             run_tasks(calls, self.args.workers, finished)
+
+
+_RUN_ONLY = ("--out", "--workers")       # where and on how many processes: not what is trained
+
+
+def _what_is_trained(argv: list[str]) -> list[str]:
+    out, skip = [], False
+    for a in argv:
+        if skip:
+            skip = False
+        elif a in _RUN_ONLY:
+            skip = True
+        elif a != "--resume":
+            out.append(a)
+    return out
+
+
+def check_trained_with(run: Path, argv: list[str]) -> None:
+    """A run directory holding a trained policy is reused only for the training it holds: its
+    manifest's training command (its last part, the resumed one) must have `argv`'s options but
+    for --out, --workers and --resume; a ValueError naming both otherwise (another recipe or
+    setting in the same --out would silently reuse the wrong policies)."""
+    manifest = json.loads((run / "manifest.json").read_text())
+    command = manifest.get("training_command", "").split("&&")[-1]
+    held = shlex.split(command)[3:] if command.strip() else []      # after "python -m trainer.train"
+    if _what_is_trained(held) != _what_is_trained(argv):
+        raise ValueError(f"{run}: holds a policy trained with `{' '.join(_what_is_trained(held))}`, not this "
+                         f"cell's `{' '.join(_what_is_trained(argv))}`; give another --out (each recipe and "
+                         "setting in its own)")
 
 
 def table(rows: list[tuple[str, dict, dict]]) -> list[str]:
@@ -293,6 +373,25 @@ CLAIMS = (
 )
 
 
+def paired_over_training(a: dict, b: dict, metric: str) -> tuple[float, float, int, int]:
+    """Mean and standard error of a - b over evaluation and training seeds: per training seed
+    k the paired mean over the evaluation seeds (a baseline, trained never, pairs with each),
+    then their mean; its standard error is the larger of the training seeds' spread
+    (std / sqrt(n)) and the evaluation seeds' (pooled), so two training seeds that happen to
+    agree do not make a difference look certain. Returns (mean, se, evaluation seeds, training
+    seeds)."""
+    reps_a, reps_b = a.get("replicas", [a]), b.get("replicas", [b])
+    n = max(len(reps_a), len(reps_b))
+    pairs = list(zip(reps_a * (n if len(reps_a) == 1 else 1), reps_b * (n if len(reps_b) == 1 else 1)))
+    parts = [paired(x, y, metric) for x, y in pairs]
+    d = np.array([m for m, _, _ in parts])
+    if len(d) == 1:
+        return parts[0][0], parts[0][1], parts[0][2], 1
+    se_eval = float(np.sqrt(np.mean([se ** 2 for _, se, _ in parts]) / len(d)))
+    se_train = float(d.std(ddof=1) / np.sqrt(len(d)))
+    return float(d.mean()), max(se_eval, se_train), min(k for _, _, k in parts), len(d)
+
+
 def paired(a: dict, b: dict, metric: str) -> tuple[float, float, int]:
     """Mean and standard error of a - b over the seeds both were evaluated on."""
     by_seed = {r["seed"]: float(r[metric]) for r in b["per_seed"]}
@@ -311,7 +410,7 @@ def claims_table(results: dict) -> list[str]:
         ra, rb = results.get((a, scen, v, n)), results.get((b, scen, v, n))
         if ra is None or rb is None:
             continue
-        d, se, k = paired(ra, rb, metric)
+        d, se, k, trained = paired_over_training(ra, rb, metric)
         if d < 0:
             verdict = "holds" if -d > 2 * se else "holds, within noise"
         else:
@@ -319,7 +418,7 @@ def claims_table(results: dict) -> list[str]:
         paper = f"{pa:.1f} vs {pb:.1f}" if pa is not None else "–"
         name = metric.split("_")[0].upper()
         lines.append(f"| {text} (A = {a}, B = {b}; {name}) | {paper} | {ra[metric]:.1f} vs {rb[metric]:.1f} | "
-                     f"{d:+.1f} ± {se:.1f} ({k} seeds) | {verdict} |")
+                     f"{d:+.1f} ± {se:.1f} ({k} seeds{f' x {trained} training seeds' if trained > 1 else ''}) | {verdict} |")
     return lines
 
 
@@ -405,7 +504,7 @@ def plot_learning_curves(runs: dict[str, Path], path: Path) -> None:
         smooth = np.convolve(att, np.ones(k) / k, mode="valid")
         ax.plot(np.arange(len(smooth)) + k, smooth, label=name, lw=1)
     ax.set_xlabel("training episode")
-    ax.set_ylabel(f"peak ATT of the training episode (s), moving mean")
+    ax.set_ylabel("peak ATT of the training episode (s), moving mean")
     ax.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
@@ -425,9 +524,12 @@ def run(args) -> int:
     doc = ["# Experiments on the corridor", "",
            f"Produced by `python -m trainer.experiments {' '.join(shlex.quote(a) for a in args.argv)}`. "
            f"Evaluation seeds 0..{args.seeds - 1}, {args.duration} simulated s per episode, mean ± std over "
-           f"seeds; every training run has its own seed (listed with its command below) and trains on the "
-           f"peak scenario only, for {args.episodes} episodes, with the `{args.recipe}` recipe "
-           f"(trainer.experiments' docstring; the commands below are complete).", ""]
+           + (f"seeds; every training cell is trained {args.train_seeds} times (training seeds: the cell's seed, "
+              "listed with its command below, then + 1000 each; a policy's row is the mean over them) on the "
+              if args.train_seeds > 1 else
+              "seeds; every training cell is trained once, with its own seed (listed with its command below), on the ")
+           + f"peak scenario only, for {args.episodes} episodes, with the `{args.recipe}` recipe "
+           f"({RECIPE_WORDS.get(args.recipe, 'trainer.experiments')}; the commands below are complete).", ""]
     if args.backend == "ray":
         r.compute_on_ray(parts)
     base = {}
@@ -438,8 +540,8 @@ def run(args) -> int:
     policies: dict[str, Path] = {}
 
     def rl_row(c: dict) -> tuple[str, dict, dict]:
-        policies[c["name"]] = p = r.policy(c)
-        return (c["name"], *[r.evaluated(c["name"], "rl", s, p) for s in SCENARIOS])
+        policies[c["name"]] = r.policy(c)
+        return (c["name"], *[r.evaluated_rl(c, s) for s in SCENARIOS])
 
     if "table2" in parts:
         rows = [rl_row(c) for c in part_policies("table2", cells)]
@@ -456,13 +558,14 @@ def run(args) -> int:
         for label, controller, c in generalisation_methods(cells):
             if c is not None:
                 policies[c["name"]] = r.policy(c)
-            methods.append((label, controller, None if c is None else policies[c["name"]]))
+            methods.append((label, controller, c))
         doc += ["## Generalisation: peak ATT s under unseen volume and turning noise", "",
                 "| method | " + " | ".join(f"volume ×{v:g}" for v in VOLUME_SCALES) + " | " +
                 " | ".join(f"noise δ={n:g}" for n in TURNING_NOISES) + " |",
                 "|" + " --- |" * (1 + len(VOLUME_SCALES) + len(TURNING_NOISES))]
-        for label, controller, p in methods:
-            vals = [r.evaluated(label, controller, "peak", p, volume_scale=v, turning_noise=n) for v, n in GENERALISATION]
+        for label, controller, c in methods:
+            vals = [r.evaluated(label, controller, "peak", volume_scale=v, turning_noise=n) if c is None
+                    else r.evaluated_rl(c, "peak", v, n) for v, n in GENERALISATION]
             doc.append(f"| {label} | " + " | ".join(f"{x['att_s']:.1f} ± {x['att_s_std']:.1f}" for x in vals) + " |")
         doc.append("")
     if "figures" in parts:
@@ -483,9 +586,14 @@ def run(args) -> int:
                 "Each row compares method A with method B on the same evaluation seeds (the paper: its "
                 "Tables 2–4, Vissim, its own corridor, a single run each). The verdict is computed from "
                 "the per-seed results above: a claim holds when A's mean is lower, clearly so when the "
-                "paired difference is more than two standard errors from zero. Read it with two caveats: "
-                "each policy is one training run (one training seed), so the spread is over evaluation "
-                "seeds only and a difference between two policies also contains training-seed luck"
+                "paired difference is more than two standard errors from zero"
+                + (f"; with {args.train_seeds} training seeds per cell the differences are paired per training "
+                   "seed and the standard error is the larger of the training seeds' spread and the "
+                   "evaluation seeds'." if args.train_seeds > 1 else "") + " Read it with care: "
+                + ("each policy is one training run (one training seed), so the spread is over evaluation "
+                   "seeds only and a difference between two policies also contains training-seed luck"
+                   if args.train_seeds == 1 else f"{args.train_seeds} training seeds measure training-seed luck "
+                   "only roughly")
                 + ("; and every cell starts from the same behaviour-cloning warm start (the recipe above), "
                    "which on this corridor accounts for most of a policy's performance (docs/training.md, "
                    "runs I and J), so the cells differ less than policies trained from scratch would."
@@ -501,7 +609,9 @@ def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     ap = argparse.ArgumentParser(prog="python -m trainer.experiments", description=__doc__.split("\n\n")[0])
     ap.add_argument("config")
-    ap.add_argument("--out", default="docs/results")
+    ap.add_argument("--out", default="docs/results/paper",
+                    help="where the cells, tables and figures go (default docs/results/paper; one per recipe and "
+                         "setting: a run directory is reused only for the training it holds)")
     ap.add_argument("--seeds", type=int, default=5, help="evaluation seeds per cell (default 5)")
     ap.add_argument("--episodes", type=int, default=650,
                     help="training episodes per policy (default 650, as the shipped policy)")
@@ -511,15 +621,19 @@ def main(argv: list[str] | None = None) -> int:
     add_backend_options(ap, "every cell still to do is a Ray task of --workers CPUs, as many at once as the "
                             "cluster holds (local: one cell after another)")
     ap.add_argument("--only", default="", help=f"comma-separated parts: {','.join(PARTS)}")
-    ap.add_argument("--recipe", choices=sorted(RECIPES), default="scratch",
-                    help="training recipe of every cell (default scratch: the shipped policy's, run ZP's, "
-                         "peak volume only)")
+    ap.add_argument("--recipe", choices=sorted(RECIPES), default="paper",
+                    help="training recipe of every cell (default paper: the paper's plain cyclic signal, no local "
+                         "actuation, with the shipped policy's learning settings; scratch: the shipped policy's "
+                         "own, run ZP's, with local actuation; peak volume only)")
+    ap.add_argument("--train-seeds", type=int, default=2,
+                    help="training runs per cell, each with its own seed (default 2); the tables give their mean, "
+                         "the claims pair them")
     ap.add_argument("--train-arg", action="append", default=[], dest="train_args", metavar="ARG",
                     help="extra argument passed to every trainer.train run (repeatable)")
     args = ap.parse_args(argv)
     args.argv = argv
-    if args.seeds < 1 or args.episodes < 1 or args.duration < 1:
-        print("error: --seeds, --episodes and --duration must be >= 1", file=sys.stderr)
+    if args.seeds < 1 or args.episodes < 1 or args.duration < 1 or args.train_seeds < 1:
+        print("error: --seeds, --episodes, --duration and --train-seeds must be >= 1", file=sys.stderr)
         return 2
     if not 1 <= args.workers <= 4096:
         print(f"error: --workers = {args.workers}: out of range", file=sys.stderr)
@@ -536,7 +650,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     try:
         return run(args)
-    except ClusterError as exc:
+    except (ClusterError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
 
