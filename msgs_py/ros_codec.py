@@ -101,6 +101,16 @@ def recorded(qos: QoSProfile) -> QoSProfile:
     return _changed(qos, depth=max(qos.depth, RECORDED_HISTORY_DEPTH))
 
 
+def recorded_if(recording: bool):
+    """`recorded` when the run is recorded, else the QoS unchanged: what a node offering its
+    topics to a possible recorder wraps every publisher's profile in."""
+    return recorded if recording else _unchanged
+
+
+def _unchanged(qos: QoSProfile) -> QoSProfile:
+    return qos
+
+
 def _changed(qos: QoSProfile, **policies) -> QoSProfile:
     """A copy of `qos` with `policies` (QoSProfile's keyword names) set, every other one kept."""
     out = copy.copy(qos)

@@ -36,8 +36,9 @@ class Demand:
 
     @property
     def clock_start_s(self) -> int:
-        """The time of day at the run's stamp 0 (`clock_start_s(cfg, ...)` from the config alone):
-        the window's on the profile, else SUMO's begin time (a route-file net's own clock)."""
+        """The time of day at the run's stamp 0, as `clock_start_s(cfg, ...)` gives it from the
+        config alone: the profile's clock, else SUMO's begin time (a route-file net's own clock,
+        `begin_s` of a route-file demand)."""
         return self.clock_s if self.clock_s is not None else self.begin_s
 
     def entry_steps(self) -> list[tuple[int, int, float]]:
@@ -119,18 +120,24 @@ def randomize_turning_ratios(ratios: TurningRatios, delta: float, rng: np.random
     return {m: (v / totals[m[:2]] if totals[m[:2]] > 0 else ratios[m]) for m, v in scaled.items()}
 
 
+def profile_clock_s(cfg: NetworkConfig, scenario: str, window_begin: int | None) -> int | None:
+    """The time of day (s after 00:00) at which a run of the demand profile begins: a profile
+    window's begin, else the hour the scenario fixes; None for a route-file net (not on the profile)."""
+    if cfg.route_demand:
+        return None
+    return window_begin if window_begin is not None else cfg.demand.scenarios[scenario].hour * 3600
+
+
 def clock_start_s(cfg: NetworkConfig, scenario: str, begin: str | int | None = None,
                   duration_s: int | None = None) -> int:
     """The time of day (s after 00:00) at a run's stamp 0, which every stamp of the run counts
-    from: a profile window's begin, the hour a scenario fixes, or a route-file net's begin time
-    (SUMO's clock, in which its routes depart)."""
+    from, from the config alone (what `scenario_demand(...).clock_start_s` gives): the profile's
+    clock (`profile_clock_s`), or a route-file net's begin time (SUMO's clock, in which its
+    routes depart)."""
     name = cfg.scenario(scenario)
     window_begin, _ = cfg.window(name, begin, duration_s)
-    if cfg.route_demand:
-        return cfg.simulation.begin_s
-    if window_begin is not None:
-        return window_begin
-    return cfg.demand.scenarios[name].hour * 3600
+    clock = profile_clock_s(cfg, name, window_begin)
+    return cfg.simulation.begin_s if clock is None else clock
 
 
 def scenario_demand(cfg: NetworkConfig, network: Network, scenario: str, *, duration_s: int | None = 3600,
@@ -162,14 +169,15 @@ def scenario_demand(cfg: NetworkConfig, network: Network, scenario: str, *, dura
     if window_begin is None:
         total = cfg.demand.profile_vph[spec.hour] * volume_scale
         entry = {name: share * total for name, share in network.source_shares().items()}
-        return Demand(scenario, entry, turning, int(duration_s), begin, clock_s=spec.hour * 3600)
+        return Demand(scenario, entry, turning, int(duration_s), begin, clock_s=profile_clock_s(cfg, scenario, None))
     rates = window_rates(cfg.demand.profile_vph, window_begin, duration_s)
     steps = np.minimum(RATE_STEP_S, window_begin + duration_s - (window_begin + RATE_STEP_S * np.arange(len(rates))))
     mean = float(np.sum(rates * steps) / duration_s)
     total = mean * volume_scale
     entry = {name: share * total for name, share in network.source_shares().items()}
     factors = tuple(float(r / mean) if mean > 0 else 0.0 for r in rates)
-    return Demand(scenario, entry, turning, int(duration_s), window_begin, rate_factors=factors, clock_s=window_begin)
+    return Demand(scenario, entry, turning, int(duration_s), window_begin, rate_factors=factors,
+                  clock_s=profile_clock_s(cfg, scenario, window_begin))
 
 
 def enumerate_routes(network: Network, turning: TurningRatios, start_edge: str) -> list[tuple[tuple[str, ...], float]]:

@@ -33,7 +33,7 @@ from msgs_py.ros_codec import (CLOCK_QOS, CLOCK_TOPIC, RECORDED_CLOCK_QOS, DETEC
                                METRICS_QOS, metrics_topic,
                                PLAN_INBOX_QOS, PLAN_TAKEN_QOS, deserialize_green_plan, encode_health, encode_plan_rejection,
                                detectors_topic, encode_network_metrics, serialize_detector_frame,
-                               green_plan_topic, plan_rejected_topic, plan_taken_topic, recorded, recorder_unmatched, seconds_to_stamp,
+                               green_plan_topic, plan_rejected_topic, plan_taken_topic, recorded_if, recorder_unmatched, seconds_to_stamp,
                                with_deadline)
 from sim_node.config import ConfigError, clock_text, load_config
 from sim_node.episode import Episode, EpisodeSpec, episode_metrics, prepare_episode, running_metrics
@@ -102,7 +102,7 @@ class SimNode(Node):
         # the run's namespace (bringup --namespace): its intersections' topics are under it
         self.run_ns = ns = self.get_namespace()
         # a recorded run: deep histories, so a recorder that falls behind for a moment misses nothing
-        kept = recorded if self.params["recorder"] else (lambda qos: qos)
+        kept = recorded_if(self.params["recorder"])
         # field: the bridges act on each tick, so a lost one would cost a lockstep second its command
         clock_qos = kept(FIELD_CLOCK_QOS) if self.field else RECORDED_CLOCK_QOS if self.params["recorder"] else CLOCK_QOS
         self._clock_pub = self.create_publisher(ClockMsg, CLOCK_TOPIC, clock_qos)

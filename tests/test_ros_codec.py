@@ -12,8 +12,8 @@ from msgs_py.messages import NetworkMetrics, DetectorFrame, GreenPlan, MessageEr
 from msgs_py.ros_codec import (DETECTOR_QOS, METRICS_QOS, METRICS_TOPIC, PLAN_QOS,
                                decode_network_metrics, decode_detector_frame, decode_green_plan,
                                detectors_topic, encode_network_metrics, encode_detector_frame,
-                               encode_green_plan, green_plan_topic, seconds_to_stamp,
-                               stamp_to_seconds)
+                               encode_green_plan, green_plan_topic, recorded_if, seconds_to_stamp,
+                               stamp_to_seconds, with_deadline, RECORDED_HISTORY_DEPTH)
 
 
 def detector_frame(**changes) -> DetectorFrame:
@@ -182,6 +182,16 @@ def test_qos_is_reliable_keep_last_10_volatile(qos):
     assert qos.history == HistoryPolicy.KEEP_LAST
     assert qos.depth == 10
     assert qos.durability == DurabilityPolicy.VOLATILE
+
+
+def test_a_recorded_run_deepens_the_history_and_keeps_every_other_policy():
+    offered = with_deadline(DETECTOR_QOS, 2.0)
+    deep = recorded_if(True)(offered)
+    assert deep.depth == RECORDED_HISTORY_DEPTH > DETECTOR_QOS.depth
+    assert (deep.reliability, deep.durability, deep.deadline) == (offered.reliability, offered.durability,
+                                                                  offered.deadline)
+    assert recorded_if(False)(offered) is offered
+    assert offered.depth == DETECTOR_QOS.depth          # the shared profile is never changed in place
 
 
 # ---------------------------------------------------------------------------------------------

@@ -244,6 +244,20 @@ def test_the_defaults_are_the_shipped_policys_recipe():
     assert (plain["gamma"], plain["lr"], plain["critic_lr"], plain["update_epochs"]) == (0.99, 5e-4, 5e-4, 5)
 
 
+def test_the_recipes_batch_of_two_episodes_per_update_holds_on_one_core():
+    """ZP trained 2 episodes per update on 2 workers; one worker (the benchmark's) must not halve
+    the batch, which doubles the gradient's noise; more workers give one episode each."""
+    from trainer.train_config import parse
+
+    per_update = {w: parse(["corridor.yaml", "--workers", str(w)]).episodes_per_update for w in (1, 2)}
+    assert per_update == {1: 2, 2: 2}
+    ray = parse(["corridor.yaml", "--backend", "ray", "--workers", "4"])
+    assert ray.episodes_per_update == 4
+    assert parse(["corridor.yaml", "--workers", "1", "--episodes-per-update", "1"]).episodes_per_update == 1
+    budget = parse(["corridor.yaml", "--workers", "1", "--episodes-per-update", "4", "--time-budget", "5"])
+    assert budget.select_every == 52                    # the checks fall between updates
+
+
 def test_a_time_budget_stops_training_and_exports_the_best_selection_check(tmp_path):
     """--time-budget without --episodes: episodes until the budget is spent, the stop checked
     between updates; the artifact is the best selection check's (one is made at the stop), and the

@@ -20,6 +20,7 @@ from tsc_ros.observation import SCOPES
 from tsc_ros.plans import parse_actuation
 
 DEFAULT_EPISODES = 650       # the shipped policy's (run ZP)
+DEFAULT_EPISODES_PER_UPDATE = 2
 DEFAULT_SELECT_EVERY = 50    # with --time-budget (run ZS2's checks)
 SELECT_SEED_BASE = 100       # selection seeds: above the report seeds 0..99 (--eval-seeds <= 100)
 OBS_NORMS = ("none", "warmup")
@@ -104,7 +105,8 @@ class TrainConfig:
                                            "HOST:PORT); default: start a local Ray with this machine's cores for "
                                            "the run", metavar="ADDR")
     # -- PPO ----------------------------------------------------------------------------------
-    episodes_per_update: int | None = option(None, "episodes per PPO update (default: --workers)", type=int,
+    episodes_per_update: int | None = option(None, "episodes per PPO update (default: 2, or --workers when "
+                                                   "more: the recipe's batch whatever the cores)", type=int,
                                              metavar="K", valid=lambda v: v is None or v >= 1)
     lr: float = option(3e-4, "Adam learning rate of the actor (default 3e-4)", valid=lambda v: v > 0)
     critic_lr: float = option(1e-3, "Adam learning rate of the critic (default 1e-3)", valid=lambda v: v > 0)
@@ -239,7 +241,8 @@ def parse(argv: list[str] | None) -> TrainConfig:
         ap.error("--critic-time needs --algo mappo (the IPPO critic sees the actor's observation)")
     if args.critic_state != "frames" and args.algo != "mappo":
         ap.error(f"--critic-state {args.critic_state} needs --algo mappo (the IPPO critic sees the actor's observation)")
-    per_update = args.episodes_per_update or args.workers
+    # the recipe's batch (ZP: 2 workers, 2 episodes) on one core too; more workers, one episode each
+    per_update = args.episodes_per_update or max(DEFAULT_EPISODES_PER_UPDATE, args.workers)
     episodes = DEFAULT_EPISODES if args.episodes is None and args.time_budget is None else args.episodes
     select_every = args.select_every
     if args.time_budget is not None and select_every is None:

@@ -38,7 +38,7 @@ from msgs_py.plan_auth import PlanKeyError, PlanVerifier
 from msgs_py.names import parent_namespace
 from msgs_py.ros_codec import (DETECTOR_QOS, DIAGNOSTICS_QOS, DIAGNOSTICS_TOPIC, FIELD_CLOCK_QOS, PLAN_INBOX_QOS,
                                PLAN_TAKEN_QOS, deserialize_green_plan, encode_plan_rejection, plan_rejected_topic,
-                               plan_taken_topic, recorded, seconds_to_stamp,
+                               plan_taken_topic, recorded_if, seconds_to_stamp,
                                detectors_topic, encode_health, green_plan_topic, serialize_detector_frame,
                                stamp_to_seconds)
 from tsc_ros.bundle import BundleError, read_bundle
@@ -125,13 +125,13 @@ class BridgeNode(Node):
                 raise BridgeNodeError(f"parameter plan_key={p['plan_key']!r}: {error}") from None
         self.unauthenticated: Counter[str] = Counter()       # by reason
         self._unauthenticated_reported = 0
+        kept = recorded_if(p["recorder"])          # a recorded run: deep histories
         self._frames_pub = self.create_publisher(DiagnosticArray, detectors_topic(self.ident, self.run_ns),
-                                                 recorded(DETECTOR_QOS) if p["recorder"] else DETECTOR_QOS)
+                                                 kept(DETECTOR_QOS))
         self._plan_sub = self.create_subscription(DiagnosticArray, green_plan_topic(self.ident, self.run_ns), self._on_plan,
                                                   PLAN_INBOX_QOS, raw=True)
         # the bridge executes plans on the field path: what it took, byte for byte, and what it
         # refused and why, as the sim node says them in simulation (a recording says what ran)
-        kept = recorded if p["recorder"] else (lambda qos: qos)
         self._taken_pub = self.create_publisher(DiagnosticArray, plan_taken_topic(self.ident, self.run_ns),
                                                 kept(PLAN_TAKEN_QOS))
         self._rejected_pub = self.create_publisher(DiagnosticArray, plan_rejected_topic(self.ident, self.run_ns),
