@@ -7,7 +7,7 @@ from its bundle (`episode_bundle`), the one the controller nodes of such a run r
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import libsumo
@@ -41,6 +41,9 @@ class EpisodeSpec:
     fcd_output: str | None = None      # SUMO's floating car data (vehicle positions every second)
     actuation: tuple[str, ...] = ()    # local actuation of cyclic signals (tsc_ros.executor.ACTUATIONS)
     begin: str | None = None           # a profile window's begin HH:MM (None: the scenario's)
+    # the start plan's greens of some signals, replacing every period's (s per phase, each within
+    # the phase's [gmin, gmax]): a searched fixed plan (trainer.green_search); () the plan as built
+    greens: tuple[tuple[str, tuple[int, ...]], ...] = ()
 
 
 @dataclass
@@ -68,7 +71,7 @@ def prepare_episode(spec: EpisodeSpec) -> Episode:
     scenario = cfg.scenario(spec.scenario or None, "scenario")
     demand = scenario_demand(cfg, network, scenario, duration_s=spec.duration_s or None, begin=spec.begin,
                              volume_scale=spec.volume_scale, turning_noise=spec.turning_noise, seed=spec.seed)
-    periods = time_of_day_plans(network, scenario, spec.begin, demand.duration_s)
+    periods = with_greens(time_of_day_plans(network, scenario, spec.begin, demand.duration_s), network, spec.greens)
     plan = periods[0].plan      # start_plan: every controller starts from it
     acyclic = frozenset(network.layouts) if spec.controller in ACYCLIC_CONTROLLERS else frozenset()
     actuation = check_actuation(spec.actuation)
@@ -80,6 +83,35 @@ def prepare_episode(spec: EpisodeSpec) -> Episode:
                                 state_log=Path(spec.state_log) if spec.state_log else None,
                                 fcd_output=Path(spec.fcd_output) if spec.fcd_output else None)
     return Episode(spec, network, demand, plan, options, periods)
+
+
+def with_greens(periods: tuple[PlanPeriod, ...], network: Network,
+                greens: tuple[tuple[str, tuple[int, ...]], ...]) -> tuple[PlanPeriod, ...]:
+    """`periods` with the greens of the signals `greens` names in every period's plan (offsets
+    kept); ValueError naming the signal for an unknown one, a count that is not its phases' or a
+    green outside a phase's [gmin, gmax]."""
+    if not greens:
+        return periods
+    for ident, values in greens:
+        layout = network.layouts.get(ident)
+        if layout is None:
+            raise ValueError(f"greens: signal {ident!r} is not controlled here (have {', '.join(network.layouts)})")
+        if len(values) != len(layout.phases):
+            raise ValueError(f"greens of {ident}: {len(values)} values for {len(layout.phases)} phases")
+        for phase, value in zip(layout.phases, values):
+            if not phase.min_green_s <= value <= phase.max_green_s:
+                raise ValueError(f"greens of {ident}: {phase.name} = {value} s outside "
+                                 f"[{phase.min_green_s}, {phase.max_green_s}]")
+    table = dict(greens)
+
+    def changed(plan: FixedTimePlan) -> FixedTimePlan:
+        starts = {i: (replace(start, greens_s=tuple(table[i])) if i in table else start)
+                  for i, start in plan.starts.items()}
+        cycles = [sum(start.greens_s) + sum(p.transition_s for p in network.layouts[i].phases)
+                  for i, start in starts.items()]
+        return replace(plan, starts=starts, cycle_s=max(cycles))
+
+    return tuple(replace(period, plan=changed(period.plan)) for period in periods)
 
 
 def episode_bundle(episode: Episode) -> Bundle:
