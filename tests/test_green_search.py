@@ -49,13 +49,16 @@ def test_the_search_keeps_only_what_lowers_the_metric_and_reports_on_other_seeds
     result = json.loads(out.read_text())
     assert result["selection_seeds"] == [100] and result["report"]["seeds"] == [0]
     assert result["start_greens"] == {"A0": [31, 6, 31, 6], "B0": [31, 6, 31, 6]}
-    best = result["start_score"]
+    best, current = result["start_score"], result["start_greens"]
+    assert result["trials"][1]["variable"] == "every green"        # the cycle as a whole first
     for trial in result["trials"][1:]:
+        assert trial["greens"] != current                           # a candidate the clip leaves as it is is not run
         assert trial["kept"] == (trial["score"] < best and not trial["gridlocked"])
-        best = min(best, trial["score"]) if trial["kept"] else best
-    assert result["best_score"] == best <= result["start_score"]
-    # phase 1's lefts: 0.5 x 6 s clips to its gmin, 6 s, the start's green, so it is not tried again
-    assert [t["candidate"] for t in result["trials"] if t["variable"] == "phase 1"] == ["max"]
+        if trial["kept"]:
+            best, current = trial["score"], trial["greens"]
+    assert result["best_score"] == best <= result["start_score"] and result["best_greens"] == current
+    for ident, greens in current.items():
+        assert all(low <= g <= 60 for g, low in zip(greens, (10, 6, 10, 6)))   # each phase's [gmin, gmax]
     # the best greens, run alone on the report seed, give the reported figure
     again = run_episode(EpisodeSpec(str(left_turns), "fixed", "", 0, 0, actuation=("gap_out", "skip", "presence"),
                                     greens=tuple(sorted((i, tuple(g)) for i, g in result["best_greens"].items()))))

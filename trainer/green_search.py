@@ -36,12 +36,16 @@ METRICS = ("ad_s", "att_s", "awt_s")
 
 @dataclass(frozen=True)
 class Variable:
-    """One green the search sets: phase `phase` at the signals `signals`."""
-    phase: int
+    """One green the search sets: phase `phase` at the signals `signals` (None: every phase of
+    every signal at once, which moves the cycle as a whole: greens interact, and one phase at a
+    time misses a cycle that is better only when every green is longer)."""
+    phase: int | None
     signals: tuple[str, ...]
 
     @property
     def name(self) -> str:
+        if self.phase is None:
+            return "every green"
         return f"phase {self.phase}" + ("" if len(self.signals) > 1 else f" of {self.signals[0]}")
 
 
@@ -63,10 +67,13 @@ def parse_factors(text: str) -> tuple[str, ...]:
 
 
 def variables(layouts, group: str) -> list[Variable]:
+    """Every green at once first, then one variable per phase (`phase`) or per signal's phase."""
+    every = Variable(None, tuple(layouts))
     if group == "signal":
-        return [Variable(k, (ident,)) for ident, layout in layouts.items() for k in range(len(layout.phases))]
+        return [every, *(Variable(k, (ident,)) for ident, layout in layouts.items() for k in range(len(layout.phases)))]
     most = max(len(layout.phases) for layout in layouts.values())
-    return [Variable(k, tuple(i for i, layout in layouts.items() if len(layout.phases) > k)) for k in range(most)]
+    return [every, *(Variable(k, tuple(i for i, layout in layouts.items() if len(layout.phases) > k))
+                     for k in range(most))]
 
 
 def green_of(phase, start_s: int, token: str) -> int:
@@ -79,11 +86,27 @@ def green_of(phase, start_s: int, token: str) -> int:
 
 
 def greens_of(layouts, start: dict[str, tuple[int, ...]], chosen: dict[Variable, str]) -> dict[str, tuple[int, ...]]:
+    """The greens of `chosen` tokens: every green's first, then each phase's on top of it."""
     out = {i: list(g) for i, g in start.items()}
-    for var, token in chosen.items():
+    for var, token in sorted(chosen.items(), key=lambda vt: vt[0].phase is not None):
         for ident in var.signals:
-            out[ident][var.phase] = green_of(layouts[ident].phases[var.phase], start[ident][var.phase], token)
+            phases = range(len(out[ident])) if var.phase is None else (var.phase,)
+            for k in phases:
+                out[ident][k] = green_of(layouts[ident].phases[k], out[ident][k], token)
     return {i: tuple(g) for i, g in out.items()}
+
+
+def _values(greens: dict[str, tuple[int, ...]], var: Variable) -> tuple:
+    """What `var` sets in `greens`: its phase's green at each of its signals (every green: all)."""
+    if var.phase is None:
+        return tuple(sorted(greens.items()))
+    return tuple(greens[i][var.phase] for i in var.signals)
+
+
+def _shown(value: tuple) -> str:
+    if value and isinstance(value[0], int):
+        return ", ".join(f"{v} s" for v in dict.fromkeys(value))
+    return "; ".join(f"{i}: {', '.join(map(str, g))}" for i, g in value)
 
 
 def paired(a: list[float], b: list[float]) -> tuple[float, float | None]:
@@ -166,19 +189,19 @@ def main(argv: list[str] | None = None) -> int:
     for n in range(1, args.passes + 1):
         changed = False
         for var in chosen:
-            tried = {greens_of(layouts, start, chosen)[var.signals[0]][var.phase]}
+            tried = {_values(greens_of(layouts, start, chosen), var)}
             for token in args.factor_tokens:
                 candidate = {**chosen, var: token}
                 greens = greens_of(layouts, start, candidate)
-                value = greens[var.signals[0]][var.phase]
+                value = _values(greens, var)
                 if value in tried:
                     continue
                 tried.add(value)
                 score, locked = search.score(greens, selection)
                 kept = score < best and not locked
-                trials.append({"pass": n, "variable": var.name, "candidate": token, "green_s": value,
+                trials.append({"pass": n, "variable": var.name, "candidate": token, "greens": greens,
                                "score": score, "gridlocked": locked, "kept": kept})
-                print(f"pass {n} {var.name}: {token} ({value} s) {args.metric} {score:.2f} s"
+                print(f"pass {n} {var.name}: {token} ({_shown(value)}) {args.metric} {score:.2f} s"
                       f"{f', {locked} gridlocked' if locked else ''}{'  kept' if kept else ''}", flush=True)
                 if kept:
                     best, chosen, changed = score, candidate, True
