@@ -20,6 +20,7 @@ from __future__ import annotations
 import gzip
 import hashlib
 import math
+import re
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -407,6 +408,17 @@ def resolve_config_path(path: str | Path) -> Path:
     raise ConfigError(f"{path}: no such file (nor in {PARAMS_DIR})")
 
 
+def net_content(path: Path) -> bytes:
+    """What a SUMO XML file holds, for hashing: its bytes (decompressed when gzipped) without XML
+    comments. netconvert, netgenerate and randomTrips open their files with a comment naming when
+    they ran, so the same net rebuilt on another day hashes the same (a policy trained for it
+    still loads; the benchmark keeps its cells)."""
+    data = Path(path).read_bytes()
+    if data[:2] == b"\x1f\x8b":
+        data = gzip.decompress(data)
+    return re.sub(rb"<!--.*?-->", b"", data, flags=re.S)
+
+
 def load_config(path: str | Path) -> NetworkConfig:
     path = resolve_config_path(path)
     text = path.read_text()
@@ -444,7 +456,7 @@ def load_config(path: str | Path) -> NetworkConfig:
                                      intersections, signal, detectors)).encode())
     signal_given = bool(top.raw.get("signal"))
     if isinstance(network, SumoNetwork):
-        structure.update(network.net_file.read_bytes())
+        structure.update(net_content(network.net_file))
         if network.additional_programs:       # their programs are the net's
             structure.update(repr([program for _, program in network.additional_programs]).encode())
     if not isinstance(network, GeneratedNetwork) and signal_given:

@@ -48,6 +48,17 @@ def test_a_net_is_built_the_same_from_its_seeds_and_its_folder_is_reused(tmp_pat
         assert _without_headers(first.parent / name) == _without_headers(second.parent / name)
     stamp = (first.parent / "net.net.xml").stat().st_mtime_ns
     assert build(net, tmp_path / "a") == first and (first.parent / "net.net.xml").stat().st_mtime_ns == stamp
+    # the cells' key reads the files' content, not the date SUMO's tools stamp them with: a net
+    # rebuilt on another day keeps its results
+    assert (first.parent / "net.net.xml").read_bytes() != (second.parent / "net.net.xml").read_bytes()  # the stamps
+    assert benchmark.net_key(first) == benchmark.net_key(second)
+    stamped = tmp_path / "c.xml"
+    stamped.write_text("<!-- generated on 2031-01-01 -->\n<net/>\n")
+    other_day = tmp_path / "d.xml"
+    other_day.write_text("<!-- generated on 2032-02-02 -->\n<net/>\n")
+    assert benchmark.content_digest(stamped) == benchmark.content_digest(other_day)
+    other_day.write_text("<!-- generated on 2032-02-02 -->\n<net x='1'/>\n")
+    assert benchmark.content_digest(stamped) != benchmark.content_digest(other_day)
 
 
 @pytest.fixture(scope="module")
@@ -76,9 +87,17 @@ def test_the_benchmark_runs_end_to_end_into_the_table(small_run):
     assert d["se"] == pytest.approx(abs(per_seed[0] - per_seed[1]) / 2)
     assert "--time-budget 0.05" in row["training"]["command"] and row["training"]["stop"]["reason"]
     line = next(l for l in table.splitlines() if l.startswith("| fkk_in"))
-    assert line.count("|") == len(benchmark.CELLS) + 7
+    assert line.count("|") == len(benchmark.CELLS) + 8
+    repeat = row["repeatability"]
+    assert [r["seed"] for r in repeat["seeds"]] == [0, 1] and all(len(r["runs"]) == 3 for r in repeat["seeds"])
+    assert repeat["repeated_seeds"] == sum(r["repeated"] for r in repeat["seeds"])
+    shown = f"{repeat['repeated_seeds']}/2"
+    assert (f"| {shown} |" if repeat["repeated_seeds"] == 2 else f"| **{shown}** |") in line
     assert line.count("(gl 0/2)") + line.count("GRIDLOCK") == len(benchmark.CELLS)
     assert row["training"]["command"] in table
+    # every cell's command reruns it: the learned one names its policy, none names the cell's file
+    assert row["cells"]["learned"]["command"].endswith(f"--policy {row['training']['policy']}")
+    assert not any("--json" in c["command"] for c in (*row["cells"].values(), repeat))
 
 
 def test_a_gridlocked_seed_is_marked_in_its_cell_not_averaged_away(small_run):
@@ -89,9 +108,9 @@ def test_a_gridlocked_seed_is_marked_in_its_cell_not_averaged_away(small_run):
     record.update(gridlock=True, gridlock_s=120.0, gridlock_lane="some_lane_0", stuck_at_end=3)
     line = next(l for l in benchmark.markdown(marked).splitlines() if l.startswith("| fkk_in"))
     cells = [c.strip() for c in line.strip("|").split("|")]
-    assert cells[5].startswith("**") and "GRIDLOCK 1/2 (seed 1)" in cells[5]      # MaxPressure's column
+    assert cells[6].startswith("**") and "GRIDLOCK 1/2 (seed 1)" in cells[6]      # MaxPressure's column
     # a 180-s window holds no 300-s standstill: the other cells are as run
-    assert all(cell.endswith("(gl 0/2)") for k, cell in enumerate(cells[3:8]) if k != 2)
+    assert all(cell.endswith("(gl 0/2)") for k, cell in enumerate(cells[4:9]) if k != 2)
     assert "maxpressure routes seed 1: a vehicle stood still from t = 120 s on lane some_lane_0" \
         in benchmark.markdown(marked)
 

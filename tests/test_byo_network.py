@@ -67,3 +67,27 @@ def test_the_reward_reference_speed_comes_from_the_network(grid_config):
     assert load_network(load_config("corridor.yaml")).speed_limit_mps == pytest.approx(50 / 3.6)
     assert load_network(load_config("grid5x5.yaml")).speed_limit_mps == pytest.approx(50 / 3.6, abs=0.01)   # the net stores 13.89
     assert load_network(load_config(grid_config)).speed_limit_mps == pytest.approx(13.89)   # netgenerate's default
+
+
+def test_a_net_rebuilt_on_another_day_keeps_its_config_hash(grid_config, tmp_path):
+    """netgenerate stamps its output with the time it ran: the same net regenerated must keep the
+    hash its policies were trained for; a net that differs must not."""
+    import gzip
+    import shutil
+
+    original = load_config(grid_config)
+    text = (grid_config.parent / "grid.net.xml").read_text()
+    assert "<!-- generated on" in text
+    for name, content in (("same", text.replace("<!-- generated on", "<!-- generated on another day,")),
+                          ("other", text.replace('speed="13.89"', 'speed="13.90"', 1))):
+        folder = tmp_path / name
+        folder.mkdir()
+        (folder / "grid.net.xml").write_text(content)
+        shutil.copy(grid_config, folder / "grid.yaml")
+        hashed = load_config(folder / "grid.yaml").config_hash
+        assert (hashed == original.config_hash) == (name == "same"), name
+    zipped = tmp_path / "zipped"
+    zipped.mkdir()
+    (zipped / "grid.net.xml.gz").write_bytes(gzip.compress(text.encode()))
+    (zipped / "grid.yaml").write_text(grid_config.read_text().replace("grid.net.xml", "grid.net.xml.gz"))
+    assert load_config(zipped / "grid.yaml").config_hash == original.config_hash

@@ -30,9 +30,10 @@ import sys
 import time
 from pathlib import Path
 
-from sim_node.config import ConfigError, load_config
+from sim_node.config import ConfigError, load_config, net_content
 from sim_node.metrics import gridlock_lines
 from trainer.benchmark_nets import SUITE, BenchNet, build, describe, suite_nets
+from sim_node.repeatability import main as repeatability_main
 from trainer.evaluate import main as evaluate_main
 
 ACTUATION = "gap_out,skip,presence"       # trainer.train's default, what the learned policy runs with
@@ -54,11 +55,19 @@ def _digest(*parts) -> str:
     return hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()[:12]
 
 
+def content_digest(path: Path) -> str:
+    """The sha256 of what a net's file holds (sim_node.config.net_content: without the XML
+    comments SUMO's tools stamp with the time they ran), so a net rebuilt from the same recipe
+    on another day keeps its cells."""
+    return hashlib.sha256(net_content(Path(path))).hexdigest()
+
+
 def net_key(yaml_path: Path) -> str:
-    """Of what a run on the net depends on: the config's hash and every file the run loads."""
+    """Of what a run on the net depends on: the config's hash and the content of every file the
+    run loads."""
     cfg = load_config(yaml_path)
     files = [cfg.network.net_file, *cfg.network.route_files, *getattr(cfg.network, "additional_files", ())]
-    return _digest(cfg.config_hash, cfg.text_hash, [hashlib.sha256(Path(f).read_bytes()).hexdigest() for f in files])
+    return _digest(cfg.config_hash, cfg.text_hash, [content_digest(Path(f)) for f in files])
 
 
 def _train(net: BenchNet, yaml_path: Path, key: str, budget_min: float, workers: int, out: Path) -> dict:
@@ -85,30 +94,53 @@ def _train(net: BenchNet, yaml_path: Path, key: str, budget_min: float, workers:
     return record | {"cached": False}
 
 
-def _evaluate(net: BenchNet, yaml_path: Path, key: str, cell: str, options: tuple[str, ...], seeds: int,
-              workers: int, out: Path, budget_min: float | None = None, policy: str | None = None) -> dict:
-    path = out / "cells" / net.name / f"{cell}-{_digest(key, cell, options, seeds, budget_min, policy)}.json"
+def _run_cached(path: Path, program: str, program_main, argv: list[str], what: str) -> dict:
+    """The JSON result of `python -m program ARGV --json PATH`, kept at `path` and read back when
+    it is there (`cached`); with its command (without --json) and wall time."""
     if path.is_file():
         return json.loads(path.read_text()) | {"cached": True}
-    argv = [str(yaml_path), *options, "--seeds", str(seeds), "--workers", str(workers), "--json", str(path) + ".part"]
-    if policy:
-        argv += ["--policy", policy]
     path.parent.mkdir(parents=True, exist_ok=True)
+    part = Path(str(path) + ".part")
     started = time.perf_counter()
     errors = io.StringIO()
     with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(errors):
-        code = evaluate_main(argv)
+        code = program_main([*argv, "--json", str(part)])
     if code:
-        raise BenchmarkError(f"{net.name}: {cell}: trainer.evaluate {shlex.join(argv[1:])} exited {code}: "
-                             f"{errors.getvalue().strip()}")
-    result = json.loads(Path(str(path) + ".part").read_text())
-    result["command"] = "python -m trainer.evaluate " + shlex.join(argv[:-2])
+        raise BenchmarkError(f"{what}: {program} {shlex.join(argv[1:])} exited {code}: {errors.getvalue().strip()}")
+    result = json.loads(part.read_text())
+    result["command"] = f"python -m {program} " + shlex.join(argv)
     result["wall_s"] = round(time.perf_counter() - started, 1)
     path.write_text(json.dumps(result, indent=2) + "\n")
-    Path(str(path) + ".part").unlink()
-    print(f"[{net.name}] {cell}: AD {result['ad_s']:.1f} s, ATT {result['att_s']:.1f} s, "
-          f"gridlock {result['gridlocked_seeds']}/{seeds}", flush=True)
+    part.unlink()
     return result | {"cached": False}
+
+
+def _evaluate(net: BenchNet, yaml_path: Path, key: str, cell: str, options: tuple[str, ...], seeds: int,
+              workers: int, out: Path, budget_min: float | None = None, policy: str | None = None) -> dict:
+    path = out / "cells" / net.name / f"{cell}-{_digest(key, cell, options, seeds, budget_min, policy)}.json"
+    argv = [str(yaml_path), *options, "--seeds", str(seeds), "--workers", str(workers),
+            *(["--policy", policy] if policy else [])]
+    result = _run_cached(path, "trainer.evaluate", evaluate_main, argv, f"{net.name}: {cell}")
+    if not result["cached"]:
+        print(f"[{net.name}] {cell}: AD {result['ad_s']:.1f} s, ATT {result['att_s']:.1f} s, "
+              f"gridlock {result['gridlocked_seeds']}/{seeds}", flush=True)
+    return result
+
+
+REPEAT_RUNS = 3
+
+
+def _repeatability(net: BenchNet, yaml_path: Path, key: str, seeds: int, out: Path) -> dict:
+    """Whether SUMO repeats the untrained start's runs on the net (sim_node.repeatability: the
+    evaluation seeds, three runs each, the memory laid out otherwise before each): where it does
+    not, a paired difference carries SUMO's own variation besides the controllers'. A check, not
+    a proof: on fkk_in one seed in three to ten failed to repeat, depending on the process."""
+    path = out / "cells" / net.name / f"repeat-{_digest(key, seeds, REPEAT_RUNS, ACTUATION)}.json"
+    argv = [str(yaml_path), "--actuation", ACTUATION, "--seeds", str(seeds), "--runs", str(REPEAT_RUNS)]
+    result = _run_cached(path, "sim_node.repeatability", repeatability_main, argv, net.name)
+    if not result["cached"]:
+        print(f"[{net.name}] SUMO repeats {result['repeated_seeds']} of {len(result['seeds'])} seeds", flush=True)
+    return result
 
 
 def paired(learned: dict, start: dict, metric: str) -> dict:
@@ -126,6 +158,7 @@ def run_net(net: BenchNet, seeds: int, budget_min: float, workers: int, out: Pat
     key = net_key(yaml_path)
     row = {"net": net.name, "about": net.about, "load": net.load, "config": str(yaml_path), "key": key,
            **describe(yaml_path), "cells": {}}
+    row["repeatability"] = _repeatability(net, yaml_path, key, seeds, out)
     for cell, _, options in CELLS:
         if cell == "learned":
             row["training"] = _train(net, yaml_path, key, budget_min, workers, out)
@@ -151,6 +184,11 @@ def _diff_text(d: dict) -> str:
     return f"{d['mean']:+.1f} ± {d['se']:.1f}" if d["se"] is not None else f"{d['mean']:+.1f} (1 seed, no SE)"
 
 
+def _repeat_text(result: dict) -> str:
+    text = f"{result['repeated_seeds']}/{len(result['seeds'])}"
+    return text if result["repeated_seeds"] == len(result["seeds"]) else f"**{text}**"
+
+
 def markdown(report: dict) -> str:
     """The table: per net, AD / ATT (s) of every cell with its gridlocked seeds, the policy's
     paired difference against its untrained start, then the training commands and gridlocks."""
@@ -159,15 +197,19 @@ def markdown(report: dict) -> str:
              f"{TRAIN_SEED}), workers {o['workers']}: `{report['command']}`", "",
              "Each cell: mean AD / mean ATT in s over the seeds; `gl k/N`: k of N seeds gridlocked (a vehicle stood "
              "still for `simulation.gridlock_s`, 300 s); a gridlocked cell is bold and names its seeds. "
-             "Δ: learned policy − untrained start, mean of the per-seed differences ± its standard error.", "",
-             "| net | load | signals | " + " | ".join(label for _, label, _ in CELLS)
+             "Δ: learned policy − untrained start, mean of the per-seed differences ± its standard error. "
+             "SUMO repeats: of the untrained start's seeds, those whose three runs in one process, the memory "
+             "laid out otherwise before each, gave the same trips (`python -m sim_node.repeatability`); where "
+             "SUMO does not repeat a net, Δ carries SUMO's own variation too.", "",
+             "| net | load | signals | SUMO repeats | " + " | ".join(label for _, label, _ in CELLS)
              + " | Δ AD s | Δ ATT s | training |",
-             "|" + " --- |" * (len(CELLS) + 6)]
+             "|" + " --- |" * (len(CELLS) + 7)]
     for row in report["nets"]:
         stop = row["training"].get("stop") or {}
         training = f"{stop.get('episodes', '?')} episodes, {row['training']['wall_s']:.0f} s wall"
         lines.append(f"| {row['net']} | {row['load']} | {row['controlled']}"
                      + (f" (+{row['uncontrolled']} one-green)" if row["uncontrolled"] else "") + " | "
+                     + _repeat_text(row["repeatability"]) + " | "
                      + " | ".join(_cell_text(row["cells"][c]) for c, _, _ in CELLS) + " | "
                      + f"{_diff_text(row['learned_minus_start']['ad_s'])} | "
                      + f"{_diff_text(row['learned_minus_start']['att_s'])} | {training} |")

@@ -1,0 +1,115 @@
+"""Does SUMO repeat a run of this net? The same episode several times in one process, the
+process's memory laid out differently before each, compared trip for trip.
+
+    python -m sim_node.repeatability CONFIG [--controller fixed|maxpressure|actuated]
+        [--actuation gap_out,skip,presence] [--scenario S] [--seeds N] [--seed-base K]
+        [--runs R] [--duration S] [--json PATH|-]
+
+SUMO is meant to repeat a run exactly for the same inputs and seed. On some nets it does not:
+the same inputs give other trips once the process's memory is laid out otherwise (another run
+before it, other allocations). Paired comparisons on such a net (a policy against its start,
+one plan against another) then carry SUMO's own variation. Per seed, every run after the
+first is preceded by allocations of pseudo-random sizes, kept alive, and the trip metrics and
+the signal states of each run are compared with the first run's. Prints per seed the runs' AD
+and whether they agree, then how many seeds repeated; exits 0 either way (2 on bad input).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import random
+import sys
+import tempfile
+from pathlib import Path
+
+from sim_node.closed_loop import run_closed_loop
+from sim_node.config import ConfigError, load_config
+from sim_node.episode import EpisodeSpec, episode_controllers, episode_metrics, prepare_episode
+from sim_node.simulation import Simulation
+from tsc_ros.plans import CONTROLLERS, run_actuation
+
+COMPARED = ("completed", "unfinished", "att_s", "awt_s", "ad_s")
+
+
+def run_once(spec: EpisodeSpec) -> tuple[dict, str]:
+    """One episode of `spec`: its metrics and its state log's text (the signal states as run)."""
+    episode = prepare_episode(spec)
+    controllers = episode_controllers(episode)
+    with Simulation(episode.network, episode.demand, episode.options) as sim:
+        run_closed_loop(sim, controllers, episode.network.layouts)
+        metrics = episode_metrics(sim, episode)
+    return metrics, Path(spec.state_log).read_text()
+
+
+def check_seed(spec: EpisodeSpec, runs: int, ballast: list) -> dict:
+    """`runs` runs of `spec`, the heap disturbed before each after the first (`ballast` keeps the
+    allocations alive); their figures and whether each equals the first trip for trip."""
+    rows = []
+    first = None
+    for k in range(runs):
+        if k:
+            rng = random.Random(1000 * spec.seed + k)
+            ballast.extend(bytearray(rng.randint(16, 256 * 1024)) for _ in range(rng.randint(50, 400)))
+        metrics, states = run_once(spec)
+        figures = {key: metrics[key] for key in COMPARED}
+        same = first is None or (figures == first[0] and states == first[1])
+        if first is None:
+            first = (figures, states)
+        rows.append({"run": k, **figures, "same_as_first": same})
+    return {"seed": spec.seed, "runs": rows, "repeated": all(r["same_as_first"] for r in rows)}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m sim_node.repeatability", description=__doc__.split("\n\n")[0])
+    ap.add_argument("config")
+    ap.add_argument("--controller", choices=[c for c in CONTROLLERS if c != "rl"], default="fixed")
+    ap.add_argument("--actuation", default=None, help="local actuation of fixed (default none)")
+    ap.add_argument("--scenario", default=None, help="a scenario of the config (default: its first)")
+    ap.add_argument("--seeds", type=int, default=3, help="seeds K..K+N-1 (default 3)")
+    ap.add_argument("--seed-base", type=int, default=0, metavar="K")
+    ap.add_argument("--runs", type=int, default=3, help="runs per seed (default 3, at least 2)")
+    ap.add_argument("--duration", type=int, default=0, metavar="S", help="simulated s (default: the config's window)")
+    ap.add_argument("--json", default=None, metavar="PATH|-")
+    args = ap.parse_args(argv)
+    try:
+        if args.seeds < 1:
+            raise ConfigError(f"--seeds = {args.seeds}: out of range (at least 1)")
+        if args.runs < 2:
+            raise ConfigError(f"--runs = {args.runs}: out of range (at least 2: a run is compared with another)")
+        if args.duration < 0:
+            raise ConfigError(f"--duration = {args.duration}: out of range")
+        cfg = load_config(args.config)
+        scenario = cfg.scenario(args.scenario)
+        actuation = run_actuation(args.controller, args.actuation)
+    except (ConfigError, ValueError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    ballast: list = []
+    seeds = []
+    with tempfile.TemporaryDirectory(prefix="tsc-repeat-") as work:
+        for seed in range(args.seed_base, args.seed_base + args.seeds):
+            spec = EpisodeSpec(str(cfg.path), args.controller, scenario, seed, args.duration, actuation=actuation,
+                               state_log=str(Path(work) / f"states_{seed}.log"))
+            try:
+                result = check_seed(spec, args.runs, ballast)
+            except (ConfigError, ValueError) as exc:
+                print(f"error: {exc}", file=sys.stderr)
+                return 2
+            seeds.append(result)
+            ads = ", ".join(f"{r['ad_s']:.2f}" for r in result["runs"])
+            print(f"seed {seed}: AD {ads} s: {'repeated' if result['repeated'] else 'NOT repeated'}", flush=True)
+    repeated = sum(r["repeated"] for r in seeds)
+    what = f"{args.controller}" + (f" --actuation {','.join(actuation)}" if actuation else "")
+    print(f"{cfg.path}: {what}: {repeated} of {len(seeds)} seeds repeated over {args.runs} runs each")
+    if args.json:
+        text = json.dumps({"config": str(cfg.path), "controller": args.controller, "actuation": list(actuation),
+                           "scenario": scenario, "seeds": seeds, "repeated_seeds": repeated}, indent=2)
+        if args.json == "-":
+            print(text)
+        else:
+            Path(args.json).write_text(text + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
