@@ -3,15 +3,18 @@ process's memory laid out differently before each, compared trip for trip.
 
     python -m sim_node.repeatability CONFIG [--controller fixed|maxpressure|actuated]
         [--actuation gap_out,skip,presence] [--scenario S] [--seeds N] [--seed-base K]
-        [--runs R] [--duration S] [--json PATH|-]
+        [--runs R] [--duration S] [--forced] [--json PATH|-]
 
 SUMO is meant to repeat a run exactly for the same inputs and seed. On some nets it does not:
 the same inputs give other trips once the process's memory is laid out otherwise (another run
 before it, other allocations). Paired comparisons on such a net (a policy against its start,
 one plan against another) then carry SUMO's own variation. Per seed, every run after the
 first is preceded by allocations of pseudo-random sizes, kept alive, and the trip metrics and
-the signal states of each run are compared with the first run's. Prints per seed the runs' AD
-and whether they agree, then how many seeds repeated; exits 0 either way (2 on bad input).
+the signal states of each run are compared with the first run's. With `--forced` the repeats
+run no controller: each second they show the signal states the first run showed (its state
+log), so a repeat that differs differs inside SUMO, whatever the controllers and detectors do.
+Prints per seed the runs' AD and whether they agree, then how many seeds repeated; exits 0
+either way (2 on bad input).
 """
 from __future__ import annotations
 
@@ -20,6 +23,7 @@ import json
 import random
 import sys
 import tempfile
+from dataclasses import replace
 from pathlib import Path
 
 from sim_node.closed_loop import run_closed_loop
@@ -41,16 +45,42 @@ def run_once(spec: EpisodeSpec) -> tuple[dict, str]:
     return metrics, Path(spec.state_log).read_text()
 
 
-def check_seed(spec: EpisodeSpec, runs: int, ballast: list) -> dict:
+def state_schedule(state_log: str) -> dict[int, dict[str, str]]:
+    """A state log's signal states by the second they were set, by signal."""
+    schedule: dict[int, dict[str, str]] = {}
+    for line in state_log.splitlines():
+        fields = line.split()
+        if line.startswith("#") or len(fields) != 6:       # comments, the closing END line
+            continue
+        schedule.setdefault(int(fields[0]), {})[fields[1]] = fields[5]
+    return schedule
+
+
+def replay_once(spec: EpisodeSpec, state_log: str) -> tuple[dict, str]:
+    """`spec` run with no controller, each second the signal states `state_log` shows then."""
+    episode = prepare_episode(spec)
+    schedule = state_schedule(state_log)
+    with Simulation(episode.network, episode.demand, episode.options) as sim:
+        while not sim.done:
+            sim.advance(states=schedule.get(int(sim.now_s), {}))
+        metrics = episode_metrics(sim, episode)
+    return metrics, state_log
+
+
+def check_seed(spec: EpisodeSpec, runs: int, ballast: list, forced: bool = False) -> dict:
     """`runs` runs of `spec`, the heap disturbed before each after the first (`ballast` keeps the
-    allocations alive); their figures and whether each equals the first trip for trip."""
+    allocations alive); their figures and whether each equals the first trip for trip. `forced`:
+    the repeats replay the first run's signal states instead of running its controllers."""
     rows = []
     first = None
     for k in range(runs):
         if k:
             rng = random.Random(1000 * spec.seed + k)
             ballast.extend(bytearray(rng.randint(16, 256 * 1024)) for _ in range(rng.randint(50, 400)))
-        metrics, states = run_once(spec)
+        if k and forced:
+            metrics, states = replay_once(replace(spec, state_log=None), first[1])
+        else:
+            metrics, states = run_once(spec)
         figures = {key: metrics[key] for key in COMPARED}
         same = first is None or (figures == first[0] and states == first[1])
         if first is None:
@@ -69,6 +99,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed-base", type=int, default=0, metavar="K")
     ap.add_argument("--runs", type=int, default=3, help="runs per seed (default 3, at least 2)")
     ap.add_argument("--duration", type=int, default=0, metavar="S", help="simulated s (default: the config's window)")
+    ap.add_argument("--forced", action="store_true",
+                    help="the repeats replay the first run's signal states (no controller): SUMO alone")
     ap.add_argument("--json", default=None, metavar="PATH|-")
     args = ap.parse_args(argv)
     try:
@@ -91,7 +123,7 @@ def main(argv: list[str] | None = None) -> int:
             spec = EpisodeSpec(str(cfg.path), args.controller, scenario, seed, args.duration, actuation=actuation,
                                state_log=str(Path(work) / f"states_{seed}.log"))
             try:
-                result = check_seed(spec, args.runs, ballast)
+                result = check_seed(spec, args.runs, ballast, args.forced)
             except (ConfigError, ValueError) as exc:
                 print(f"error: {exc}", file=sys.stderr)
                 return 2
@@ -99,11 +131,13 @@ def main(argv: list[str] | None = None) -> int:
             ads = ", ".join(f"{r['ad_s']:.2f}" for r in result["runs"])
             print(f"seed {seed}: AD {ads} s: {'repeated' if result['repeated'] else 'NOT repeated'}", flush=True)
     repeated = sum(r["repeated"] for r in seeds)
-    what = f"{args.controller}" + (f" --actuation {','.join(actuation)}" if actuation else "")
+    what = f"{args.controller}" + (f" --actuation {','.join(actuation)}" if actuation else "") \
+        + (", the repeats replaying its signal states" if args.forced else "")
     print(f"{cfg.path}: {what}: {repeated} of {len(seeds)} seeds repeated over {args.runs} runs each")
     if args.json:
         text = json.dumps({"config": str(cfg.path), "controller": args.controller, "actuation": list(actuation),
-                           "scenario": scenario, "seeds": seeds, "repeated_seeds": repeated}, indent=2)
+                           "scenario": scenario, "forced": args.forced, "seeds": seeds,
+                           "repeated_seeds": repeated}, indent=2)
         if args.json == "-":
             print(text)
         else:

@@ -441,12 +441,21 @@ class Simulation:
             return "wrong_intersection"
         return executor.submit(plan)
 
-    def advance(self) -> dict[str, DetectorFrame]:
+    def advance(self, states: Mapping[str, str] | None = None) -> dict[str, DetectorFrame]:
+        """One simulated second on. `states`: the signal state of each named signal for this
+        second instead of what its executor shows (a replay of a state log, as
+        `python -m sim_node.repeatability --forced` runs one); the executors then stand still,
+        no decision falls due, and a signal not named keeps the state it showed last."""
         if self._closed:
             raise RuntimeError("the simulation is closed")
         if self.done:
             raise RuntimeError(f"the simulation reached its end ({self.duration_s} s)")
-        if self.options.actuated:
+        if states is not None:
+            for ident, state in states.items():
+                if state != self._last_state.get(ident):
+                    libsumo.trafficlight.setRedYellowGreenState(ident, state)
+                    self._last_state[ident] = state
+        elif self.options.actuated:
             self._read_actuated()
         else:
             self._apply_states()
@@ -465,7 +474,7 @@ class Simulation:
         self._counts_now, self._readings_now = {}, {}
         self._teleported += libsumo.simulation.getStartingTeleportNumber()
         self.gridlock.check(self.now_s)
-        if not self.options.actuated:
+        if not self.options.actuated and states is None:
             self._poll()
         return Frames(self)
 

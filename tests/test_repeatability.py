@@ -27,6 +27,23 @@ def test_a_net_sumo_repeats_is_reported_repeated_with_every_runs_figures(left_tu
     assert "2 of 2 seeds repeated over 2 runs each" in capsys.readouterr().out
 
 
+def test_a_replay_of_a_runs_signal_states_gives_its_trips(left_turns, tmp_path, capsys):
+    """--forced: the repeats run no controller, only the first run's states, and on a net SUMO
+    repeats they give its trips exactly (the executors' states are what SUMO ran)."""
+    out = tmp_path / "forced.json"
+    assert repeatability.main([str(left_turns), "--actuation", "gap_out,skip,presence", "--seeds", "1", "--runs", "2",
+                               "--duration", "300", "--forced", "--json", str(out)]) == 0
+    (seed,) = json.loads(out.read_text())["seeds"]
+    assert seed["repeated"] and seed["runs"][1]["same_as_first"]
+    assert "the repeats replaying its signal states: 1 of 1 seeds repeated" in capsys.readouterr().out
+
+
+def test_a_state_log_becomes_the_states_of_each_second():
+    log = "# config: x\n# t_s intersection phase_index interval green_s state\n0 A 0 green 31 GGrr\n" \
+          "0 B 1 green 20 rrGG\n31 A 0 yellow 31 yyrr\nEND 300\n"
+    assert repeatability.state_schedule(log) == {0: {"A": "GGrr", "B": "rrGG"}, 31: {"A": "yyrr"}}
+
+
 def test_a_repeat_with_other_trips_or_other_signal_states_is_not_repeated(monkeypatch):
     figures = {k: 1.0 for k in repeatability.COMPARED}
     answers = iter([(figures, "0 A green\n"), (figures, "0 A green\n"), (figures | {"ad_s": 2.0}, "0 A green\n"),
