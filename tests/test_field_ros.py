@@ -172,14 +172,17 @@ def test_lockstep_field_bringup_equals_the_offline_field_loop(tmp_path, ros_doma
 @pytest.mark.parametrize("net, controller", [("corridor", "fixed"), ("corridor", "rl"), ("brought", "fixed"),
                                              ("brought", "maxpressure"), ("brought", "rl")])
 def test_a_realtime_field_run_misses_nothing(tmp_path, ros_domain_id, brought, net, controller):
-    """Realtime at 2x (60 simulated s) over the field path (MaxPressure on the corridor: the link-fault test
-    below): every decision answered, every SNMP request answered, every second commanded, every
-    socket on loopback."""
+    """Realtime at 2x (60 simulated s; rl at 1x) over the field path (MaxPressure on the corridor: the
+    link-fault test below): every decision answered, every SNMP request answered, every second
+    commanded, every socket on loopback. rl answers only once its neighbours' frames are in, each
+    behind its own bridge's SNMP round trip (p99 0.31-0.47 s in a CI run), and a bridge waits for
+    the plan half a simulated second (0.25 s at 2x): at 2x one decision in 13 was missed there."""
     config, scenario, policy = run_of(net, controller, brought)
     ids = load_config(config).ids
     extra = ("--policy", policy) if policy else ()
+    rate = "1" if controller == "rl" else "2"
     report_path, log = tmp_path / "report.json", tmp_path / "states.log"
-    field_run(tmp_path, ros_domain_id, config, controller, scenario, REALTIME_S, "--mode", "realtime", "--rate", "2",
+    field_run(tmp_path, ros_domain_id, config, controller, scenario, REALTIME_S, "--mode", "realtime", "--rate", rate,
               "--report", str(report_path), "--state-log", str(log), *extra)
     report = read_report(report_path)
     [seed] = report["per_seed"]
