@@ -25,11 +25,12 @@ demo: $(STAMP)
 		--record $(DEMO)/run.mcap --fcd $(DEMO)/fcd.xml --report $(DEMO)/report.json
 	$(PY) -m sim_node.plot $(DEMO)/run.mcap --out $(DEMO)/plots --fcd $(DEMO)/fcd.xml
 
-# The whole suite (CI runs this): the unit and simulation tiers on both cores, then the ROS tier
-# (real processes, realtime runs) alone, one test at a time, as its timing needs.
+# The whole suite (CI runs this): everything on both cores, lockstep ROS runs included (their
+# results do not depend on wall time; each pytest worker has a ROS domain of its own), then the
+# tests with wall-clock deadlines (realtime runs; marker realtime) alone, one at a time.
 test: $(STAMP)
-	$(PY) -m pytest -q -n 2 -m "not ros" tests
-	$(PY) -m pytest -q -m ros tests
+	$(PY) -m pytest -q -n 2 --dist worksteal -m "not realtime" tests
+	$(PY) -m pytest -q -m realtime tests
 
 # The unit and simulation tiers: no ROS process, nothing marked slow (tests/conftest.py: markers),
 # on both cores.

@@ -2,6 +2,8 @@
 
 Each section owns one concern; add new fixtures in their own section.
 """
+import os
+
 import pytest
 
 from tsc_ros.ros_environment import apply_ros_environment
@@ -17,8 +19,14 @@ def ros_domain_id() -> int:
 
     In-process rclpy use then runs on the loopback Fast DDS profile, and subprocesses started
     with tsc_ros.ros_environment.ros_environment() inherit the same domain (via TSC_ROS_DOMAIN_ID).
-    Isolated: a ROS_DOMAIN_ID exported in the shell (other ROS work) is not joined.
+    Isolated: a ROS_DOMAIN_ID exported in the shell (other ROS work) is not joined. The workers of
+    a parallel session (pytest -n) derive theirs from their common parent, each in a lane of its
+    own, so two workers never share a domain.
     """
+    worker = os.environ.get("PYTEST_XDIST_WORKER", "")
+    if worker.startswith("gw"):
+        lane = (int(worker[2:]), int(os.environ["PYTEST_XDIST_WORKER_COUNT"]))
+        return apply_ros_environment(isolated=True, lane=lane, pid=os.getppid())
     return apply_ros_environment(isolated=True)
 
 

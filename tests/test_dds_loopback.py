@@ -111,6 +111,28 @@ def test_derived_domain_id_moves_past_a_domain_in_use_on_this_host():
     assert 1 <= second_choice <= 101
 
 
+def test_sibling_lanes_of_one_parent_never_share_a_domain_even_past_one_in_use():
+    for pid in (0, 57, 100, 4_194_303):
+        picks = [pick_domain_id({}, pid=pid, lane=(i, 3)) for i in range(3)]
+        assert len(set(picks)) == 3 and all(1 <= d <= 101 for d in picks), picks
+        assert [(d - 1) % 3 for d in picks] == [0, 1, 2]
+    # lane 0's choice taken by another run: lane 0 moves on within its own lane, past lane 1's
+    first = pick_domain_id({}, pid=57, lane=(0, 2))
+    occupant = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        occupant.bind(("127.0.0.1", 7400 + 250 * first + 10))
+        moved = pick_domain_id({}, pid=57, lane=(0, 2))
+    finally:
+        occupant.close()
+    assert moved != first and (moved - 1) % 2 == 0
+    assert moved != pick_domain_id({}, pid=57, lane=(1, 2))
+    # one lane is the plain derivation
+    assert pick_domain_id({}, pid=4242, lane=(0, 1)) == pick_domain_id({}, pid=4242)
+    for lane in ((2, 2), (-1, 2), (0, 0), (0, 102)):
+        with pytest.raises(RosEnvironmentError, match="lane"):
+            pick_domain_id({}, pid=1, lane=lane)
+
+
 @pytest.mark.parametrize("text", ["seven", "102", "-1", "3.0"])
 def test_bad_tsc_ros_domain_id_is_refused(text):
     with pytest.raises(RosEnvironmentError, match=DOMAIN_ID_VARIABLE):

@@ -6,12 +6,17 @@ import signal
 import sys
 import time
 
+import pytest
+
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 
 from msgs_py.ros_codec import DIAGNOSTICS_QOS, DIAGNOSTICS_TOPIC
 from rosproc import DiagnosticsWatch, start_ros_process
 from sim_node.config import load_config
+
+# wall-clock deadlines: the ROS tier runs these alone, after the rest (Makefile, test)
+pytestmark = pytest.mark.realtime
 
 WAIT_S = 120.0     # a bound for a loaded machine, not a measured duration
 

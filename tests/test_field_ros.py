@@ -169,6 +169,7 @@ def test_lockstep_field_bringup_equals_the_offline_field_loop(tmp_path, ros_doma
             assert bag.topics[plan_rejected_topic(ident)].count == 0, ident
 
 
+@pytest.mark.realtime
 @pytest.mark.parametrize("net, controller", [("corridor", "fixed"), ("corridor", "rl"), ("brought", "fixed"),
                                              ("brought", "maxpressure"), ("brought", "rl")])
 def test_a_realtime_field_run_misses_nothing(tmp_path, ros_domain_id, brought, net, controller):
@@ -214,6 +215,7 @@ def _set_parameter(node, executor, name: str, values: list[str]) -> None:
     assert future.result() is not None and future.result().results[0].successful, future.result()
 
 
+@pytest.mark.realtime
 def test_realtime_field_run_reports_and_an_asc_that_stops_answering_is_an_error_within_2_s(tmp_path, ros_domain_id):
     report_path, log = tmp_path / "report.json", tmp_path / "states.log"
     diagnostics = DiagnosticsWatch("field_watch")

@@ -7,6 +7,7 @@ import subprocess
 import sys
 
 import numpy as np
+import pytest
 import yaml
 
 from bringup_helpers import finish, read_report, start_bringup
@@ -111,6 +112,7 @@ def test_bringup_lockstep_run_publishes_plans_and_reports_every_key(tmp_path, ro
     assert "ATT s" in out and "fixed" in out          # the metrics table
 
 
+@pytest.mark.realtime
 def test_bringup_realtime_run_answers_decisions_in_time(tmp_path, ros_domain_id):
     report_path = tmp_path / "report.json"
     # 10x: yellow + all-red (5 s) leave a controller 500 ms of wall time per decision

@@ -4,8 +4,13 @@ controllers' lifecycle manager), the sim node and every controller process is bo
 """
 import os
 
+import pytest
+
 from bringup_helpers import command_line, descendants, finish, read_report, start_bringup
 from rosproc import loopback_violations, udp_binds, watch_udp_binds
+
+# wall-clock deadlines: the ROS tier runs these alone, after the rest (Makefile, test)
+pytestmark = pytest.mark.realtime
 
 N_INTERSECTIONS = 5
 

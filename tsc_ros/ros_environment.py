@@ -118,7 +118,7 @@ def _domain_in_use(domain_id: int, bound_ports: set[int]) -> bool:
 
 
 def pick_domain_id(environ: Mapping[str, str] | None = None, pid: int | None = None, *,
-                   isolated: bool = False) -> int:
+                   isolated: bool = False, lane: tuple[int, int] = (0, 1)) -> int:
     """The domain id a new tsc-ros run should use.
 
     An explicit ``TSC_ROS_DOMAIN_ID`` in `environ` (default ``os.environ``) wins, then the
@@ -129,25 +129,32 @@ def pick_domain_id(environ: Mapping[str, str] | None = None, pid: int | None = N
     (cyclically within 1..101) past domains that already have RTPS ports bound on this host, so
     concurrent runs (other test sessions, a running bringup) do not hear each other.
 
-    Two runs that pick at the same instant, before either has created a participant, can still
-    pick the same domain; export TSC_ROS_DOMAIN_ID when that matters.
+    `lane` (index, count) splits the derived ids among `count` sibling processes that derive from
+    one `pid` at the same instant (the workers of one parallel test session, given their parent's
+    pid): lane i takes only ids ``1 + i + k * count``, so siblings never share a domain.
+
+    Two unrelated runs that pick at the same instant, before either has created a participant,
+    can still pick the same domain; export TSC_ROS_DOMAIN_ID when that matters.
     """
     environ = os.environ if environ is None else environ
     for variable in (DOMAIN_ID_VARIABLE,) if isolated else (DOMAIN_ID_VARIABLE, "ROS_DOMAIN_ID"):
         explicit = environ.get(variable, "")
         if explicit != "":
             return parse_domain_id(explicit, variable)
+    index, count = lane
+    if not (isinstance(index, int) and isinstance(count, int) and 0 <= index < count <= PID_DOMAIN_MAX):
+        raise RosEnvironmentError(f"lane={lane!r}: needs 0 <= index < count <= {PID_DOMAIN_MAX}")
     pid = os.getpid() if pid is None else pid
-    span = PID_DOMAIN_MAX - PID_DOMAIN_MIN + 1
-    start = pid % span
+    candidates = list(range(PID_DOMAIN_MIN + index, PID_DOMAIN_MAX + 1, count))
+    start = pid % len(candidates)
     bound_ports = _bound_udp_ports()
-    for offset in range(span):
-        domain_id = PID_DOMAIN_MIN + (start + offset) % span
+    for offset in range(len(candidates)):
+        domain_id = candidates[(start + offset) % len(candidates)]
         if not _domain_in_use(domain_id, bound_ports):
             return domain_id
     raise RosEnvironmentError(
-        f"every domain {PID_DOMAIN_MIN}..{PID_DOMAIN_MAX} has RTPS ports bound on this host; "
-        f"set {DOMAIN_ID_VARIABLE}")
+        f"every domain {PID_DOMAIN_MIN}..{PID_DOMAIN_MAX} of lane {index} of {count} has RTPS ports "
+        f"bound on this host; set {DOMAIN_ID_VARIABLE}")
 
 
 def caller_domain_id(environ: Mapping[str, str] | None = None) -> int | None:
@@ -165,16 +172,17 @@ def caller_domain_id(environ: Mapping[str, str] | None = None) -> int | None:
 
 
 def ros_environment(domain_id: int | None = None,
-                    base: Mapping[str, str] | None = None, *, isolated: bool = False) -> dict[str, str]:
+                    base: Mapping[str, str] | None = None, *, isolated: bool = False,
+                    lane: tuple[int, int] = (0, 1), pid: int | None = None) -> dict[str, str]:
     """A copy of `base` (default ``os.environ``) set up for loopback-only ROS on `domain_id`.
 
-    `domain_id` None means `pick_domain_id(base, isolated=isolated)`. Pass the result as ``env=``
+    `domain_id` None means `pick_domain_id(base, pid, isolated=isolated, lane=lane)`. Pass the result as ``env=``
     to a subprocess.
     """
     base = os.environ if base is None else base
     profile = fastdds_profile_path(base)
     if domain_id is None:
-        domain_id = pick_domain_id(base, isolated=isolated)
+        domain_id = pick_domain_id(base, pid, isolated=isolated, lane=lane)
     else:
         domain_id = _checked_domain_id(domain_id, "domain_id")
     environment = {key: value for key, value in base.items() if key not in _REMOVED_VARIABLES}
@@ -186,7 +194,8 @@ def ros_environment(domain_id: int | None = None,
     return environment
 
 
-def apply_ros_environment(domain_id: int | None = None, *, isolated: bool = False) -> int:
+def apply_ros_environment(domain_id: int | None = None, *, isolated: bool = False,
+                          lane: tuple[int, int] = (0, 1), pid: int | None = None) -> int:
     """Set up ``os.environ`` of this process for loopback-only ROS; returns the domain id.
 
     Must run before ``rclpy.init()``: rcl reads the domain and discovery range at init and Fast DDS
@@ -197,7 +206,7 @@ def apply_ros_environment(domain_id: int | None = None, *, isolated: bool = Fals
         raise RosEnvironmentError(
             "apply_ros_environment() called after rclpy.init(): the running context keeps the "
             "environment it was initialised with")
-    environment = ros_environment(domain_id, isolated=isolated)
+    environment = ros_environment(domain_id, isolated=isolated, lane=lane, pid=pid)
     for variable in _REMOVED_VARIABLES:
         os.environ.pop(variable, None)
     for variable in _SET_VARIABLES:

@@ -192,6 +192,15 @@ if "tsc_ros.controller" in sys.orig_argv and "__ns:=/int3" in sys.orig_argv:
 '''
 
 
+def on_domain(pid: int, domain_id: int) -> bool:
+    """Whether process `pid` runs on ROS domain `domain_id` (its environment; False once gone)."""
+    try:
+        with open(f"/proc/{pid}/environ", "rb") as environ:
+            return f"ROS_DOMAIN_ID={domain_id}".encode() in environ.read().split(b"\0")
+    except OSError:
+        return False
+
+
 def test_a_controller_stuck_in_its_teardown_after_finalized_fails_nothing(tmp_path, ros_domain_id):
     """A controller whose nodes reached finalized but whose process then hangs tearing its DDS
     entities down (seen with 25 processes stopping at once on 2 CPUs) has done its work: bringup
@@ -207,6 +216,7 @@ def test_a_controller_stuck_in_its_teardown_after_finalized_fails_nothing(tmp_pa
     assert code == 0, bringup.describe()
     assert "[bringup] int3/controller reached finalized but its process did not end within 20 s" in out, out[-3000:]
     assert "error:" not in out and read_report(report)["missed_decisions"] == 0
-    left = subprocess.run(["pgrep", "-f", "tsc_ros.controller .*__ns:=/int3"], capture_output=True,
-                          text=True).stdout.split()       # the stuck process is gone
+    # the stuck process is gone (this run's: another test's run beside it has its own domain)
+    left = [pid for pid in subprocess.run(["pgrep", "-f", "tsc_ros.controller .*__ns:=/int3"], capture_output=True,
+                                          text=True).stdout.split() if on_domain(int(pid), ros_domain_id)]
     assert left == [], left

@@ -29,6 +29,9 @@ from msgs_py.bag import Bag
 from msgs_py.plan_auth import write_plan_key
 from msgs_py.ros_codec import deserialize_green_plan
 
+# wall-clock deadlines: the ROS tier runs these alone, after the rest (Makefile, test)
+pytestmark = pytest.mark.realtime
+
 REPORT_BOUND_S = 1.0        # what issue 35 asks; measured figures are printed (docs/ros.md)
 
 
