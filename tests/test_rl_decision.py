@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import shutil
+from dataclasses import replace
 import subprocess
 import sys
 from pathlib import Path
@@ -149,3 +150,61 @@ def test_rl_decision_module_runs_an_episode_without_importing_torch(artifact):
     done = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stdout + done.stderr
     assert "torch modules: []" in done.stdout
+
+
+def test_a_program_based_policy_adjusts_the_running_plans_green_in_the_env_and_the_controller_alike(tmp_path):
+    """--action-base program: Delta-t adjusts the next phase's green of the fixed-time plan in
+    force, not the previous green. The env submits exactly the plan the deployed controller
+    answers (what was trained is what runs), and every green is the plan's + Delta-t, whatever
+    the greens before it were."""
+    env = NetworkEnv(EnvConfig(duration_s=400, scenario="offpeak", scope="neighbor", action_base="program"))
+    actor = untrained_but_opinionated_actor(env, seed=5)
+    manifest = manifest_for(env, "neighbor")
+    manifest["action_set"]["base"] = "program"
+    directory = export_actor(actor, tmp_path / "policy", manifest)
+    policy = load_policy_for(env.network, directory)
+    assert policy.base == "program"
+    plan = start_plan(env.network, "offpeak")
+    controllers = {i: make_controller("rl", env.layouts[i], plan, policy) for i in env.layouts}
+    submitted = []
+    obs, infos = env.reset(seed=1001)
+    submit = env.sim.submit
+    env.sim.submit = lambda p: (submitted.append(p), submit(p))[1]
+    compared, drifted = 0, 0
+    try:
+        while env.agents:
+            actions = greedy_actions(env, actor, obs, infos)
+            answers = {}
+            for agent, action in actions.items():
+                frame = env.frames[agent]
+                q = frame.next_phase_index
+                answer = controllers[agent].plan(frame, given_frames(env.layouts[agent], controllers[agent], env.frames))
+                assert answer.green_s == plan.starts[agent].greens_s[q] + env.deltas_s[action]
+                drifted += frame.green_s[q] != plan.starts[agent].greens_s[q]
+                answers[agent] = answer
+            submitted.clear()
+            obs, _, _, _, infos = env.step(actions)
+            assert {p.intersection: replace(p, controller="") for p in submitted} == \
+                {a: replace(p, controller="") for a, p in answers.items()}
+            compared += len(answers)
+    finally:
+        env.close()
+    assert compared >= 30
+    assert drifted > 0, "no previous green ever differed from the plan's: the check proves little"
+
+
+def test_the_program_base_follows_the_time_of_day_plan_in_force():
+    from msgs_py.messages import DetectorFrame
+    from tsc_ros.actions import GreenBase, plan_from_action
+    from tsc_ros.executor import SignalStart
+
+    base = GreenBase("program", ((0.0, SignalStart((30, 20), 0)), (3600.0, SignalStart((40, 25), 5))))
+    frame = lambda stamp: DetectorFrame("int1", stamp, 0, "yellow", 3.0, True, 7, 1, (33.0, 18.0), ("l0",), (0,), (0,),
+                                        (0.0,), (0,))
+    assert plan_from_action(frame(100.0), -2.0, "rl", base).green_s == 18.0      # the first plan's 20 - 2
+    assert plan_from_action(frame(3600.0), 4.0, "rl", base).green_s == 29.0     # the second's 25 + 4
+    assert plan_from_action(frame(100.0), 1.0, "rl").green_s == 19.0            # the paper's: previous 18 + 1
+    with pytest.raises(ValueError, match="action base 'program' needs"):
+        GreenBase("program")
+    with pytest.raises(ValueError, match="action base 'later'"):
+        GreenBase("later")

@@ -150,6 +150,34 @@ def test_dagger_rounds_without_a_clone_to_refine_exit_2(tmp_path):
     assert not (tmp_path / "run").exists()
 
 
+def test_a_teacher_clone_with_the_program_base_exits_2(tmp_path):
+    done = subprocess.run([sys.executable, "-m", "trainer.train", "corridor.yaml", "--episodes", "1",
+                           "--out", str(tmp_path / "run"), "--bc-episodes", "2", "--action-base", "program"],
+                          capture_output=True, text=True, timeout=60)
+    assert done.returncode == 2 and "--bc-episodes 2 needs --action-base previous" in done.stderr
+    assert not (tmp_path / "run").exists()
+
+
+def test_a_program_based_policy_trains_exports_its_base_and_evaluates_as_trained(tmp_path):
+    """--action-base program end to end: the manifest says so, the trainer's own evaluation (the
+    deployed controller's path) loads it, and trainer.evaluate gives the same trips."""
+    out = tmp_path / "run"
+    done = subprocess.run([sys.executable, "-m", "trainer.train", "corridor.yaml", "--episodes", "2", "--duration", "120",
+                           "--eval-seeds", "1", "--eval-duration", "120", "--workers", "1", "--hidden", "16", "16",
+                           "--action-base", "program", "--out", str(out)], capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-2000:]
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["action_set"]["base"] == "program"
+    assert manifest["training"]["options"]["action_base"] == "program"
+    evaluated = subprocess.run([sys.executable, "-m", "trainer.evaluate", "corridor.yaml", "--controller", "rl",
+                                "--policy", str(out), "--seeds", "1", "--duration", "120", "--json", "-"],
+                               capture_output=True, text=True, timeout=600)
+    assert evaluated.returncode == 0, evaluated.stderr[-2000:]
+    again = json.loads(evaluated.stdout[evaluated.stdout.index("{"):])
+    trained = manifest["evaluation"]["peak"]
+    assert {k: again[k] for k in ("att_s", "ad_s", "completed")} == {k: trained[k] for k in ("att_s", "ad_s", "completed")}
+
+
 def test_one_worker_and_two_workers_train_the_same_policy(tmp_path):
     """Rollouts depend only on the episode seed and the weights, so `--workers 1` with two episodes
     per update gives the same transitions, updates and actor as `--workers 2` (the from-scratch

@@ -12,12 +12,13 @@ from pettingzoo import ParallelEnv
 
 from sim_node.config import NetworkConfig, load_config
 from sim_node.demand import scenario_demand
-from sim_node.fixed_time import start_plan
+from sim_node.fixed_time import start_plan, time_of_day_plans
 from sim_node.network import load_network
 from sim_node.road_network import Network
 from sim_node.simulation import Simulation, SimulationOptions
-from tsc_ros.actions import (DEFAULT_ACTION_SET, action_values, frame_action_aliases, frame_action_mask,
-                             plan_from_action)
+from tsc_ros.actions import (DEFAULT_ACTION_BASE, DEFAULT_ACTION_SET, GreenBase, action_values,
+                             frame_action_aliases, frame_action_mask, plan_from_action)
+from tsc_ros.decision import plan_periods
 from tsc_ros.observation import JAM_SPACING_M, build_observation, global_state, observation_spec, reward
 
 TURNING_STRATEGIES = ("static", "randomized")
@@ -52,6 +53,7 @@ class EnvConfig:
     scenario: str = "peak"
     scope: str = "neighbor"
     action_set: str = DEFAULT_ACTION_SET
+    action_base: str = DEFAULT_ACTION_BASE   # tsc_ros.actions.ACTION_BASES: what Delta-t adjusts
     turning: str = "static"
     turning_noise: float | None = None
     volume_scale: float = 1.0
@@ -94,6 +96,11 @@ class NetworkEnv(ParallelEnv):
             raise ValueError(f"scenario mix {ec.scenario_mix}: expected shares > 0 summing to less than 1")
         # every scenario an episode may run, with the plan its signals start from
         self.plans = {name: start_plan(self.network, name) for name in (ec.scenario, *dict(ec.scenario_mix))}
+        # what each agent's Delta-t adjusts, per scenario: the previous green, or the green of the
+        # scenario's fixed-time plan in force (the plans its fixed-time controller runs)
+        self.bases = {name: {a: GreenBase(ec.action_base, plan_periods(
+            lay, self.plans[name], time_of_day_plans(self.network, name, None, ec.duration_s))
+            if ec.action_base == "program" else ()) for a, lay in self.layouts.items()} for name in self.plans}
         self.speed_limit_mps = self.network.speed_limit_mps
         self.sim: Simulation | None = None
         self.frames = {}
@@ -154,6 +161,7 @@ class NetworkEnv(ParallelEnv):
             seed=self.episode_seed, start=self.plans[self.episode_scenario].starts, approach_truth=self._truth,
             actuation=frozenset(ec.actuation)))
         self.agents = list(self.possible_agents)
+        self.base = self.bases[self.episode_scenario]
         self.frames, self._features = self.sim.observe(), {}
         self._last_decision_s = {a: 0.0 for a in self.agents}
         rewards = self._run_until_decision()
@@ -169,7 +177,7 @@ class NetworkEnv(ParallelEnv):
                 if agent not in actions:
                     raise KeyError(f"agent {agent} has a decision due and no action")
                 delta = self.deltas_s[int(actions[agent])]
-                self.sim.submit(plan_from_action(frame, delta, "rl"))
+                self.sim.submit(plan_from_action(frame, delta, "rl", self.base[agent]))
                 self._last_decision_s[agent] = frame.stamp_s
         rewards = self._run_until_decision(advance_first=True)
         done = self.sim.done
@@ -213,14 +221,15 @@ class NetworkEnv(ParallelEnv):
         action the executor runs identically), or None when the env config masks nothing."""
         if self.env_config.action_mask == "none":
             return None
-        return frame_action_aliases(self.frames[agent], self.layouts[agent].phases, self.deltas_s)
+        return frame_action_aliases(self.frames[agent], self.layouts[agent].phases, self.deltas_s, self.base[agent])
 
     def action_mask(self, agent: str) -> np.ndarray | None:
         """The actions `agent` may choose at its due decision (those that are their own alias),
         or None when the env config masks nothing."""
         if self.env_config.action_mask == "none":
             return None
-        return np.array(frame_action_mask(self.frames[agent], self.layouts[agent].phases, self.deltas_s))
+        return np.array(frame_action_mask(self.frames[agent], self.layouts[agent].phases, self.deltas_s,
+                                          self.base[agent]))
 
     @property
     def state_dim(self) -> int:

@@ -360,7 +360,7 @@ def git_revision() -> str:
 
 def configs_of(args) -> tuple[EnvConfig, PPOConfig]:
     env_config = EnvConfig(config=str(args.config_path), scenario=args.train_scenario, scope=args.scope,
-                           action_set=args.action_set, turning=args.turning,
+                           action_set=args.action_set, action_base=args.action_base, turning=args.turning,
                            volume_range=tuple(args.volume_range) if args.volume_range else None,
                            duration_s=args.duration, gamma=args.gamma, reward_scale=args.reward_scale,
                            reward=args.reward, critic_state=args.critic_state, action_mask=args.action_mask,
@@ -483,7 +483,7 @@ def manifest_for(args, env: NetworkEnv, command: str, stopped: dict | None = Non
         "intersections": expect["intersections"], "neighbours": expect["neighbours"],
         "scope": args.scope, "observation_layout": expect["observation_layout"],
         "action_set": {"name": args.action_set, "values_s": [float(v) for v in env.deltas_s],
-                       "masking": args.action_mask,
+                       "masking": args.action_mask, "base": args.action_base,
                        **({"actuation": list(env.env_config.actuation)} if env.env_config.actuation else {}),
                        **({"presence_m": float(env.cfg.detectors.presence_m)}
                           if "presence" in env.env_config.actuation else {})},

@@ -15,7 +15,7 @@ from trainer.cluster import BACKENDS, backend_options_error
 from trainer.env import (ACTION_MASKS, CRITIC_STATES, REWARDS, TURNING_STRATEGIES, valid_scenario_mix,
                          valid_volume_range)
 from trainer.mappo import ALGOS
-from tsc_ros.actions import ACTION_SETS
+from tsc_ros.actions import ACTION_BASES, ACTION_SETS
 from tsc_ros.observation import SCOPES
 from tsc_ros.plans import parse_actuation
 
@@ -55,6 +55,10 @@ class TrainConfig:
                                        "Turning Ratio Randomization), static on a route-file net (its routes fix every "
                                        "vehicle's turns)", choices=TURNING_STRATEGIES)
     action_set: str = option("exp2", "the Delta-t values of the next green", choices=sorted(ACTION_SETS))
+    action_base: str = option("previous", "what Delta-t adjusts: previous, the next phase's previous green (the "
+                                          "paper's: adjustments carry over to every later green); program, that "
+                                          "phase's green in the fixed-time plan in force (each adjustment holds for "
+                                          "one green; keep runs the plan)", choices=ACTION_BASES)
     actuation: str = option("gap_out,skip,presence",
                             "the signal's local actuation during training and in deployment (recorded in the "
                             "manifest): gap_out ends a green past gmin when its lanes are empty and another phase has "
@@ -237,6 +241,9 @@ def parse(argv: list[str] | None) -> TrainConfig:
         ap.error(error)
     if args.bc_dagger and not args.bc_episodes:
         ap.error(f"--bc-dagger {args.bc_dagger} needs --bc-episodes (the clone the DAgger rounds refine)")
+    if args.bc_episodes and args.action_base != "previous":
+        ap.error(f"--bc-episodes {args.bc_episodes} needs --action-base previous (the teacher rules adjust the "
+                 "previous green)")
     if args.critic_time and args.algo != "mappo":
         ap.error("--critic-time needs --algo mappo (the IPPO critic sees the actor's observation)")
     if args.critic_state != "frames" and args.algo != "mappo":

@@ -14,6 +14,7 @@ from msgs_py.messages import DetectorFrame, GreenPlan
 
 from .baselines import FixedTimeController, MaxPressureController
 from .baselines import MaxPressureSpec
+from .executor import SignalStart
 from .layout import IntersectionLayout
 from .plans import NODE_CONTROLLERS, FixedTimePlan, PlanPeriod, check_controller
 
@@ -40,12 +41,18 @@ def make_controller(kind: str, layout: IntersectionLayout, plan: FixedTimePlan, 
     `detector_range_m` the detectors' range (MaxPressure: when an outgoing lane is full)."""
     check_controller(kind, "controller", NODE_CONTROLLERS)
     if kind == "fixed":
-        return FixedTimeController(layout, plan.starts[layout.id],
-                                   [(p.begin_s, p.plan.starts[layout.id]) for p in periods])
+        return FixedTimeController(layout, plan.starts[layout.id], plan_periods(layout, plan, periods))
     if kind == "maxpressure":
         return MaxPressureController(layout, maxpressure or MaxPressureSpec(), detector_range_m)
     from .rl_decision import RLController   # numpy only; no torch
-    return RLController(layout, policy)
+    return RLController(layout, policy, plan_periods(layout, plan, periods))
+
+
+def plan_periods(layout: IntersectionLayout, plan: FixedTimePlan,
+                 periods: Sequence[PlanPeriod] = ()) -> tuple[tuple[float, SignalStart], ...]:
+    """(begin stamp, SignalStart) of `layout`'s intersection in each time-of-day plan (`periods`;
+    empty: `plan` throughout): what fixed time runs, and what a `program` policy adjusts."""
+    return tuple((p.begin_s, p.plan.starts[layout.id]) for p in periods) or ((0.0, plan.starts[layout.id]),)
 
 
 def watched(layout: IntersectionLayout, controller: Controller) -> tuple[str, ...]:

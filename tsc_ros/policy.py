@@ -14,6 +14,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
+from .actions import ACTION_BASES
 from .executor import ACTUATIONS
 
 FORMAT_VERSION = 1
@@ -294,10 +295,12 @@ def validate_manifest(manifest: Any, source: Path | str) -> None:
 
     action_set = manifest["action_set"]
     if (not isinstance(action_set, dict)
-            or set(action_set) - {"masking", "actuation", "presence_m"} != {"name", "values_s"}
+            or set(action_set) - {"masking", "actuation", "presence_m", "base"} != {"name", "values_s"}
             or not isinstance(action_set["name"], str) or not action_set["name"]):
         raise bad("action_set", "must be an object {'name': str, 'values_s': [seconds][, 'masking': str]"
-                                "[, 'actuation': [names]][, 'presence_m': metres]}")
+                                "[, 'actuation': [names]][, 'presence_m': metres][, 'base': str]}")
+    if action_set.get("base", "previous") not in ACTION_BASES:
+        raise bad("action_set", f"'base' must be one of {ACTION_BASES}, found {action_set['base']!r}")
     if action_set.get("masking", "none") not in MASKINGS:
         raise bad("action_set", f"'masking' must be one of {MASKINGS}, found {action_set['masking']!r}")
     actuation = action_set.get("actuation", [])

@@ -19,7 +19,8 @@ from typing import Mapping
 
 from msgs_py.messages import DetectorFrame, GreenPlan
 
-from .actions import ACTION_SETS, frame_action_mask, plan_from_action
+from .actions import ACTION_SETS, GreenBase, frame_action_mask, plan_from_action
+from .executor import SignalStart
 from .executor import ACTUATIONS
 from .layout import IntersectionLayout, SignalNetwork
 from .observation import ObservationSpec, build_observation, observation_spec
@@ -70,6 +71,7 @@ class LoadedPolicy:
     masking: str = "none"       # the manifest's action_set.masking
     actuation: tuple[str, ...] = ()   # the manifest's action_set.actuation: the signal's local
                                       # actuation the policy was trained with (it must run with it)
+    base: str = "previous"      # the manifest's action_set.base: what Delta-t adjusts (tsc_ros.actions)
 
     def agent_index(self, ident: str) -> int:
         return self.manifest["intersections"].index(ident)
@@ -99,7 +101,8 @@ def load_policy_for(network: SignalNetwork, policy_dir: str | Path) -> LoadedPol
             raise PolicyMismatchError(directory, "action_set.presence_m", here, zone)
     return LoadedPolicy(directory, actor, manifest, spec, tuple(float(v) for v in values),
                         manifest["action_set"].get("masking", "none"),
-                        tuple(a for a in ACTUATIONS if a in trained))
+                        tuple(a for a in ACTUATIONS if a in trained),
+                        manifest["action_set"].get("base", "previous"))
 
 
 def require_actuation(policy: LoadedPolicy, signals: tuple[str, ...], where: str = "") -> None:
@@ -126,13 +129,15 @@ class RLController:
     acyclic = name in ACYCLIC_CONTROLLERS
     reads_neighbours = name in NEIGHBOUR_READERS
 
-    def __init__(self, layout: IntersectionLayout, policy: LoadedPolicy):
+    def __init__(self, layout: IntersectionLayout, policy: LoadedPolicy,
+                 periods: tuple[tuple[float, SignalStart], ...] = ()):
         if not isinstance(policy, LoadedPolicy):
             raise TypeError("RLController needs the policy from tsc_ros.rl_decision.load_policy_for")
         if layout.id not in policy.spec.intersections:
             raise PolicyMismatchError(policy.directory, "intersections", layout.id,
                                       policy.manifest["intersections"])
         self.layout, self.policy = layout, policy
+        self.base = GreenBase(policy.base, periods if policy.base == "program" else ())
         self.label = f"{self.name}:{policy.directory.name}"
         self.agent_index = policy.agent_index(layout.id)
         # the other intersections the observation has slots for: the neighbours (`neighbor`
@@ -147,9 +152,9 @@ class RLController:
     def action(self, frame: DetectorFrame, neighbours: Mapping[str, DetectorFrame]) -> int:
         mask = None
         if self.policy.masking == "aliases":
-            mask = frame_action_mask(frame, self.layout.phases, self.policy.deltas_s)
+            mask = frame_action_mask(frame, self.layout.phases, self.policy.deltas_s, self.base)
         return self.policy.actor.greedy_action(self.observation(frame, neighbours), self.agent_index, mask)
 
     def plan(self, frame: DetectorFrame, neighbours: Mapping[str, DetectorFrame] | None = None) -> GreenPlan:
         delta_s = self.policy.deltas_s[self.action(frame, neighbours or {})]
-        return plan_from_action(frame, delta_s, self.label)
+        return plan_from_action(frame, delta_s, self.label, self.base)
