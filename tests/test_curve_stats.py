@@ -47,3 +47,17 @@ def test_a_file_that_is_no_training_log_is_one_error(tmp_path, capsys):
     write_log(tmp_path / "short.csv", [1, 2, 3], [1, 2, 3], [1, 1, 1])
     with pytest.raises(CurveError, match="3 episodes"):
         curve_stats(tmp_path / "short.csv")
+
+
+def test_the_paired_difference_is_the_mean_and_standard_error_of_the_per_seed_differences():
+    from trainer.stats import paired_by_seed, paired_difference
+
+    mean, se = paired_difference([10.0, 12.0, 11.0], [9.0, 9.0, 11.0])     # differences 1, 3, 0
+    assert mean == pytest.approx(4 / 3)
+    assert se == pytest.approx(((1 - 4 / 3) ** 2 + (3 - 4 / 3) ** 2 + (4 / 3) ** 2) ** 0.5 / 2 ** 0.5 / 3 ** 0.5)
+    assert paired_difference([5.0], [2.0]) == (3.0, None)
+    with pytest.raises(ValueError, match="2 values against 1"):
+        paired_difference([1.0, 2.0], [1.0])
+    a = [{"seed": 0, "ad_s": 5.0}, {"seed": 1, "ad_s": 7.0}, {"seed": 2, "ad_s": 1.0}]
+    b = [{"seed": 1, "ad_s": 6.0}, {"seed": 0, "ad_s": 2.0}]                 # by seed, not by position
+    assert paired_by_seed(a, b, "ad_s") == (2.0, 1.0, 2)

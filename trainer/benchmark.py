@@ -32,6 +32,7 @@ from pathlib import Path
 
 from sim_node.config import ConfigError, load_config, net_content
 from sim_node.metrics import gridlock_lines
+from trainer.stats import paired_by_seed
 from trainer.benchmark_nets import SUITE, BenchNet, build, describe, suite_nets
 from sim_node.repeatability import main as repeatability_main
 from trainer.evaluate import main as evaluate_main
@@ -145,12 +146,8 @@ def _repeatability(net: BenchNet, yaml_path: Path, key: str, seeds: int, out: Pa
 
 def paired(learned: dict, start: dict, metric: str) -> dict:
     """Mean of the per-seed differences learned - start and its standard error (None on one seed)."""
-    before = {r["seed"]: float(r[metric]) for r in start["per_seed"]}
-    diffs = [float(r[metric]) - before[r["seed"]] for r in learned["per_seed"] if r["seed"] in before]
-    mean = sum(diffs) / len(diffs)
-    se = (math.sqrt(sum((d - mean) ** 2 for d in diffs) / (len(diffs) - 1) / len(diffs))
-          if len(diffs) > 1 else None)
-    return {"mean": mean, "se": se, "n": len(diffs)}
+    mean, se, n = paired_by_seed(learned["per_seed"], start["per_seed"], metric)
+    return {"mean": mean, "se": se, "n": n}
 
 
 def run_net(net: BenchNet, seeds: int, budget_min: float, workers: int, out: Path) -> dict:

@@ -24,6 +24,7 @@ from sim_node.simulation import Simulation
 from trainer.cluster import (ClusterError, add_backend_options, backend_options_error, check_address, ray_session,
                              require_path, run_tasks)
 from trainer.evaluate import evaluate
+from trainer.stats import paired_by_seed
 from tsc_ros.plans import CONTROLLERS
 
 PARTS = ("baselines", "table2", "table3", "table4", "generalisation", "figures")
@@ -394,10 +395,8 @@ def paired_over_training(a: dict, b: dict, metric: str) -> tuple[float, float, i
 
 def paired(a: dict, b: dict, metric: str) -> tuple[float, float, int]:
     """Mean and standard error of a - b over the seeds both were evaluated on."""
-    by_seed = {r["seed"]: float(r[metric]) for r in b["per_seed"]}
-    d = np.array([float(r[metric]) - by_seed[r["seed"]] for r in a["per_seed"] if r["seed"] in by_seed])
-    se = float(d.std(ddof=1) / np.sqrt(len(d))) if len(d) > 1 else float("inf")
-    return float(d.mean()), se, len(d)
+    mean, se, n = paired_by_seed(a["per_seed"], b["per_seed"], metric)
+    return mean, float("inf") if se is None else se, n
 
 
 def claims_table(results: dict) -> list[str]:

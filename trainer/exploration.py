@@ -22,6 +22,7 @@ from sim_node.config import load_config
 from tsc_ros.actions import ACTION_BASES
 from tsc_ros.plans import parse_actuation
 from trainer.env import EnvConfig, NetworkEnv
+from trainer.stats import paired_difference
 from trainer.train_config import SELECT_SEED_BASE
 
 KEEP = "keep"
@@ -45,12 +46,6 @@ def explore(config: str, scenario: str, base: str, keep_prob: float, seed: int,
                 actions[agent] = int(rng.integers(1, n)) if explore_here else 0
         obs, _, _, _, infos = env.step(actions)
     return env.metrics()
-
-
-def paired(values: list[float], reference: list[float]) -> tuple[float, float]:
-    """Mean and standard error of the per-seed differences."""
-    d = np.asarray(values, dtype=float) - np.asarray(reference, dtype=float)
-    return float(d.mean()), float(d.std(ddof=1) / np.sqrt(len(d))) if len(d) > 1 else float("nan")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -87,8 +82,8 @@ def main(argv: list[str] | None = None) -> int:
         line = f"{base if base == KEEP else 'random, ' + base:<18}{np.mean(ad):9.2f}" \
                f"{np.mean([m['att_s'] for m in metrics]):9.2f}{np.mean([m['throughput_vph'] for m in metrics]):8.0f}"
         if base != KEEP:
-            mean, se = paired(ad, [m["ad_s"] for m in runs[KEEP]])
-            line += f"   {mean:+.2f} ± {se:.2f} s"
+            mean, se = paired_difference(ad, [m["ad_s"] for m in runs[KEEP]])
+            line += f"   {mean:+.2f} ± {se:.2f} s" if se is not None else f"   {mean:+.2f} s (one seed)"
         print(line)
     if args.json:
         Path(args.json).write_text(json.dumps({"config": config, "keep_prob": args.keep_prob, "seeds": seeds,

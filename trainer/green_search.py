@@ -27,6 +27,7 @@ from sim_node.config import ConfigError, load_config
 from sim_node.episode import EpisodeSpec
 from sim_node.network import load_network
 from trainer.evaluate import evaluate, write_json
+from trainer.stats import paired_difference
 from tsc_ros.plans import parse_actuation
 
 SELECT_SEED_BASE = 100        # trainer.train's selection seeds: never a report seed
@@ -111,10 +112,7 @@ def _shown(value: tuple) -> str:
 
 def paired(a: list[float], b: list[float]) -> tuple[float, float | None]:
     """Mean of b - a per seed and its standard error (None on one seed)."""
-    d = [y - x for x, y in zip(a, b)]
-    mean = sum(d) / len(d)
-    se = math.sqrt(sum((v - mean) ** 2 for v in d) / (len(d) - 1) / len(d)) if len(d) > 1 else None
-    return mean, se
+    return paired_difference(b, a)
 
 
 class Search:

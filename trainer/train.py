@@ -26,6 +26,7 @@ from sim_node.network import load_network
 from sim_node.simulation import SumoRefused
 from trainer.cluster import ClusterError, ray_session
 from trainer.env import EnvConfig, NetworkEnv
+from trainer.stats import paired_difference
 from trainer.train_config import TrainConfig, fixed_options, parse, parse_scenario_mix, resolve, resolved_options
 from trainer.mappo import (Actor, AgentTransitions, PPOConfig, act, build_models,
                            critic_input, evaluate_values, export_actor, merge_trajectories,
@@ -536,9 +537,8 @@ def selection_check(args, actor: Actor, env: NetworkEnv, command: str, out: Path
 
 def paired_against(check: dict, start: dict) -> tuple[float, float]:
     """(mean, standard error) of `check`'s per-seed ATT minus `start`'s, seed by seed."""
-    d = np.asarray(check["per_seed_att_s"]) - np.asarray(start["per_seed_att_s"])
-    se = float(d.std(ddof=1) / np.sqrt(d.size)) if d.size > 1 else 0.0
-    return float(d.mean()), se
+    mean, se = paired_difference(check["per_seed_att_s"], start["per_seed_att_s"])
+    return mean, 0.0 if se is None else se
 
 
 def beats_start(check: dict, start: dict | None, margin: float) -> bool:
