@@ -221,7 +221,7 @@ def test_realtime_field_run_reports_and_an_asc_that_stops_answering_is_an_error_
     diagnostics = DiagnosticsWatch("field_watch")
     seen, node, executor = diagnostics.seen, diagnostics.node, diagnostics.executor
     bringup = start_bringup(tmp_path, ros_domain_id, "--field", "ntcip", "--controller", "maxpressure",
-                            "--scenario", "offpeak", "--seed", str(SEED), "--duration", "150", "--mode", "realtime",
+                            "--scenario", "offpeak", "--seed", str(SEED), "--duration", "100", "--mode", "realtime",
                             "--report", str(report_path), "--state-log", str(log))
     watch = SocketWatch(bringup.pid)
     try:
