@@ -192,6 +192,14 @@ def state_log_header(cfg: NetworkConfig, executors: dict[str, SignalExecutor], a
     return "".join(f"# {key}: {value}".rstrip() + "\n" for key, value in rows) + STATE_LOG_COLUMNS + "\n"
 
 
+DETECTOR_INTERVAL_S = 3600
+"""The lane-area detectors' aggregation interval (their output goes to NUL: the core reads only
+each second's values). SUMO keeps a record per vehicle that passed a lane-area detector until
+its interval ends: with an interval as long as the run (it was 86400 s) those records grow with
+the traffic for the whole run (about 2 MB a day on the corridor's 92 detectors, bench/core_memory.py);
+an hour bounds them."""
+
+
 def write_detectors(network: Network, range_m: float, path: Path, presence_m: float | None = None) -> Path:
     """The detectors of every intersection as a SUMO additional file: lane-area detectors over
     each incoming lane's stretch (`_stretch`) and the first `range_m` metres of each outgoing
@@ -207,13 +215,14 @@ def write_detectors(network: Network, range_m: float, path: Path, presence_m: fl
                 areas += _zone_detectors(layout, lane, range_m, presence_m)
             for det, (piece, start, end) in areas:
                 rows.append(f'  <laneAreaDetector id={quoteattr(det)} lane={quoteattr(piece)} pos="{start:.2f}" '
-                            f'endPos="{end:.2f}" period="86400" file="NUL" speedThreshold="0.1"/>')
+                            f'endPos="{end:.2f}" period="{DETECTOR_INTERVAL_S}" file="NUL" speedThreshold="0.1"/>')
             rows.append(f'  <inductionLoop id={quoteattr("stop:" + lane)} lane={quoteattr(lane)} '
                         f'pos="{max(0.0, length - 0.5):.2f}" period="1" file="NUL"/>')
         for lane in layout.out_lanes:
             length = layout.lane_lengths_m[lane]
             rows.append(f'  <laneAreaDetector id={quoteattr("out:" + lane)} lane={quoteattr(lane)} pos="0" '
-                        f'endPos="{min(range_m, length):.2f}" period="86400" file="NUL" speedThreshold="0.1"/>')
+                        f'endPos="{min(range_m, length):.2f}" period="{DETECTOR_INTERVAL_S}" file="NUL" '
+                        'speedThreshold="0.1"/>')
     rows.append("</additional>")
     path.write_text("\n".join(rows) + "\n")
     return path

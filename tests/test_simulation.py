@@ -165,3 +165,20 @@ def test_every_frame_the_core_builds_passes_the_frame_checks(corridor, options):
     assert built == 5 * 400
     with pytest.raises(TypeError, match="exactly the fields"):
         DetectorFrame.unchecked(intersection="int1")
+
+
+def test_no_detector_aggregates_longer_than_an_hour_on_a_day_long_run():
+    """SUMO keeps a record per vehicle that passed a lane-area detector until the detector's
+    interval ends; the core reads only each second's values, so the interval is kept short (an
+    hour) whatever the run's length: the records stay bounded (bench/core_memory.py)."""
+    import xml.etree.ElementTree as ET
+
+    from sim_node.episode import prepare_episode
+    from sim_node.simulation import Simulation
+
+    episode = prepare_episode(EpisodeSpec("corridor.yaml", "fixed", "day", 0, 0, actuation=("gap_out", "presence")))
+    assert episode.demand.duration_s == 86400
+    with Simulation(episode.network, episode.demand, episode.options) as sim:
+        detectors = list(ET.parse(sim._workdir / "detectors.add.xml").getroot())
+    assert {d.tag for d in detectors} == {"laneAreaDetector", "inductionLoop"}
+    assert all(d.get("file") == "NUL" and 1 <= int(d.get("period")) <= 3600 for d in detectors)

@@ -1,0 +1,104 @@
+"""Where the sim node's memory goes over a long run: the offline core alone (no ROS), a window
+of the profile under one controller, the process's resident memory and Python's own heap
+sampled every period, side by side in one run.
+
+    python bench/core_memory.py [--config corridor.yaml] [--controller fixed] [--scenario day]
+        [--begin HH:MM] [--duration S] [--period S] [--seed S] [--top N]
+
+Prints per period: simulated time, vehicles in the network and finished so far, RSS (VmRSS,
+/proc) and the Python heap traced by tracemalloc (allocated by Python code, numpy included;
+SUMO's C++ heap is the rest of RSS); then the growth per simulated hour after the first period
+of each, and the `--top` source lines whose traced allocations grew most between the end of
+the first period and the end of the run. RSS that grows while the traced heap stays flat is
+native (libsumo, allocator fragmentation), not the project's Python objects.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+import tracemalloc
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+import libsumo  # noqa: E402
+
+from sim_node.closed_loop import run_closed_loop  # noqa: E402
+from sim_node.episode import EpisodeSpec, episode_controllers, prepare_episode  # noqa: E402
+from sim_node.simulation import Simulation  # noqa: E402
+
+
+def rss_mb() -> float:
+    with open("/proc/self/status") as status:
+        for line in status:
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024.0
+    raise RuntimeError("no VmRSS in /proc/self/status")
+
+
+def growth_per_hour(samples: list[tuple[float, float]]) -> float:
+    """Least-squares slope (per simulated hour) of (simulated s, MB) after the first sample."""
+    points = samples[1:] if len(samples) > 2 else samples
+    if len(points) < 2:
+        return float("nan")
+    n = len(points)
+    mx = sum(t for t, _ in points) / n
+    my = sum(v for _, v in points) / n
+    sxx = sum((t - mx) ** 2 for t, _ in points)
+    return 3600.0 * sum((t - mx) * (v - my) for t, v in points) / sxx
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--config", default="corridor.yaml")
+    ap.add_argument("--controller", default="fixed")
+    ap.add_argument("--scenario", default="day")
+    ap.add_argument("--begin", default=None)
+    ap.add_argument("--duration", type=int, default=0, help="simulated s (0: the window's)")
+    ap.add_argument("--period", type=int, default=3600)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--top", type=int, default=8)
+    args = ap.parse_args(argv)
+    if args.period <= 0:
+        ap.error(f"--period = {args.period}: out of range")
+
+    tracemalloc.start(1)
+    episode = prepare_episode(EpisodeSpec(args.config, args.controller, args.scenario, args.seed, args.duration,
+                                          begin=args.begin))
+    controllers = episode_controllers(episode)
+    rows, first_snapshot, started = [], None, time.monotonic()
+    with Simulation(episode.network, episode.demand, episode.options) as sim:
+        start_s, arrived = sim.now_s, 0
+
+        def sample(frames) -> None:
+            nonlocal arrived, first_snapshot
+            if sim.now_s > start_s:
+                arrived += libsumo.simulation.getArrivedNumber()
+            elapsed = sim.now_s - start_s
+            if elapsed <= 0 or elapsed % args.period:
+                return
+            traced, _ = tracemalloc.get_traced_memory()
+            rows.append((elapsed, libsumo.vehicle.getIDCount(), arrived, rss_mb(), traced / 2 ** 20))
+            if first_snapshot is None:
+                first_snapshot = tracemalloc.take_snapshot()
+            print(f"  {elapsed / 3600:6.2f} h  vehicles {rows[-1][1]:5d}  finished {arrived:7d}  "
+                  f"RSS {rows[-1][3]:8.1f} MB  traced {rows[-1][4]:7.2f} MB  ({time.monotonic() - started:.0f} wall s)",
+                  flush=True)
+
+        run_closed_loop(sim, controllers, episode.network.layouts, observe=sample)
+        last_snapshot = tracemalloc.take_snapshot()
+    rss = [(t, r) for t, _, _, r, _ in rows]
+    traced = [(t, h) for t, _, _, _, h in rows]
+    print(f"growth after the first period: RSS {growth_per_hour(rss):+.3f} MB per simulated hour, "
+          f"traced Python heap {growth_per_hour(traced):+.3f} MB per simulated hour")
+    if first_snapshot is not None:
+        print(f"largest traced growth from the end of the first period to the end (top {args.top}):")
+        for stat in last_snapshot.compare_to(first_snapshot, "lineno")[:args.top]:
+            frame = stat.traceback[0]
+            print(f"  {stat.size_diff / 1024:+9.1f} KiB  {stat.count_diff:+7d} blocks  {frame.filename}:{frame.lineno}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
