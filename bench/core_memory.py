@@ -3,7 +3,7 @@ of the profile under one controller, the process's resident memory and Python's 
 sampled every period, side by side in one run.
 
     python bench/core_memory.py [--config corridor.yaml] [--controller fixed] [--scenario day]
-        [--begin HH:MM] [--duration S] [--period S] [--seed S] [--top N]
+        [--begin HH:MM] [--duration S] [--period S] [--seed S] [--top N] [--bare]
 
 Prints per period: simulated time, vehicles in the network and finished so far, RSS (VmRSS,
 /proc) and the Python heap traced by tracemalloc (allocated by Python code, numpy included;
@@ -11,11 +11,19 @@ SUMO's C++ heap is the rest of RSS); then the growth per simulated hour after th
 of each, and the `--top` source lines whose traced allocations grew most between the end of
 the first period and the end of the run. RSS that grows while the traced heap stays flat is
 native (libsumo, allocator fragmentation), not the project's Python objects.
+
+`--bare` then runs libsumo alone, in a fresh process each, on the same files the core wrote
+(net, routes, detectors), stepping with nothing read and the net's own programs: as written, and
+without the detectors file. What grows there is SUMO's own.
 """
 from __future__ import annotations
 
 import argparse
+import json
+import shutil
+import subprocess
 import sys
+import tempfile
 import time
 import tracemalloc
 from pathlib import Path
@@ -49,6 +57,40 @@ def growth_per_hour(samples: list[tuple[float, float]]) -> float:
     return 3600.0 * sum((t - mx) * (v - my) for t, v in points) / sxx
 
 
+def bare_run(command: list[str], period_s: int) -> list[tuple[float, float]]:
+    """(simulated s, RSS MB) every `period_s` of libsumo stepping `command` to its end, alone."""
+    libsumo.start(command)
+    samples, t = [], 0
+    end = float(command[command.index("--end") + 1]) - float(command[command.index("--begin") + 1])
+    while t < end and libsumo.simulation.getMinExpectedNumber() > 0:
+        libsumo.simulationStep()
+        t += 1
+        if t % period_s == 0:
+            samples.append((float(t), rss_mb()))
+    libsumo.close()
+    return samples
+
+
+def bare(episode, period_s: int) -> None:
+    """`bare_run` of the core's own SUMO command, each variant in a process of its own."""
+    keep = Path(tempfile.mkdtemp(prefix="core-memory-"))
+    try:
+        with Simulation(episode.network, episode.demand, episode.options) as sim:
+            command = [c.replace(str(sim._workdir), str(keep)) for c in sim._sumo_command()]
+            for f in sim._workdir.iterdir():
+                shutil.copy(f, keep)
+        at = command.index("--additional-files")
+        variants = {"as the core writes it": command, "without the detectors": command[:at] + command[at + 2:]}
+        for name, variant in variants.items():
+            done = subprocess.run([sys.executable, __file__, "--bare-command", json.dumps(variant),
+                                   "--period", str(period_s)], capture_output=True, text=True, check=True)
+            samples = json.loads(done.stdout)
+            print(f"bare libsumo, {name}: RSS {samples[0][1]:.1f} MB after the first period, {samples[-1][1]:.1f} at the "
+                  f"end, {growth_per_hour(samples):+.3f} MB per simulated hour after the first")
+    finally:
+        shutil.rmtree(keep, ignore_errors=True)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--config", default="corridor.yaml")
@@ -59,7 +101,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--period", type=int, default=3600)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--top", type=int, default=8)
+    ap.add_argument("--bare", action="store_true", help="then libsumo alone on the same files (see above)")
+    ap.add_argument("--bare-command", default=None, help=argparse.SUPPRESS)    # one bare run (a child)
     args = ap.parse_args(argv)
+    if args.bare_command:
+        print(json.dumps(bare_run(json.loads(args.bare_command), args.period)))
+        return 0
     if args.period <= 0:
         ap.error(f"--period = {args.period}: out of range")
 
@@ -97,6 +144,9 @@ def main(argv: list[str] | None = None) -> int:
         for stat in last_snapshot.compare_to(first_snapshot, "lineno")[:args.top]:
             frame = stat.traceback[0]
             print(f"  {stat.size_diff / 1024:+9.1f} KiB  {stat.count_diff:+7d} blocks  {frame.filename}:{frame.lineno}")
+    if args.bare:
+        tracemalloc.stop()
+        bare(episode, args.period)
     return 0
 
 
