@@ -41,7 +41,8 @@ sys.path.insert(0, str(REPOSITORY))
 from sim_node.config import load_config            # noqa: E402
 from sim_node.invariants import check_state_log    # noqa: E402
 from sim_node.network import load_network          # noqa: E402
-from trainer.evaluate import EpisodeSpec, run_episode, write_json   # noqa: E402
+from sim_node.metrics import write_json  # noqa: E402
+from trainer.evaluate import EpisodeSpec, run_episode   # noqa: E402
 from tsc_ros.latency import decision_stages, slowest_decision, stage_summary# noqa: E402
 from tsc_ros.plans import NODE_CONTROLLERS# noqa: E402
 from tsc_ros.ros_environment import FASTDDS_PROFILE# noqa: E402

@@ -3,6 +3,7 @@
 Details: docs/internals.md, "Module notes", `sim_node/metrics.py`."""
 from __future__ import annotations
 
+import json
 import math
 import xml.etree.ElementTree as ET
 from dataclasses import asdict, dataclass, field
@@ -192,3 +193,12 @@ def format_hours(report: dict, ros: list[dict] | None = None) -> str:
                      f"{'n/a' if p99 is None else f'{p99:.2f}':>7}")
         lines.append(line)
     return "\n".join(lines)
+
+
+def write_json(target: str, data) -> None:
+    """`--json PATH|-` of the CLIs that report runs: the data, indented, to a file or to stdout."""
+    text = json.dumps(data, indent=2)
+    if target == "-":
+        print(text)
+    else:
+        Path(target).write_text(text + "\n")

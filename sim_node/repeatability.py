@@ -19,7 +19,6 @@ either way (2 on bad input).
 from __future__ import annotations
 
 import argparse
-import json
 import random
 import sys
 import tempfile
@@ -29,6 +28,7 @@ from pathlib import Path
 from sim_node.closed_loop import run_closed_loop
 from sim_node.config import ConfigError, load_config
 from sim_node.episode import EpisodeSpec, episode_controllers, episode_metrics, prepare_episode
+from sim_node.metrics import write_json
 from sim_node.simulation import Simulation
 from tsc_ros.plans import CONTROLLERS, run_actuation
 
@@ -135,13 +135,9 @@ def main(argv: list[str] | None = None) -> int:
         + (", the repeats replaying its signal states" if args.forced else "")
     print(f"{cfg.path}: {what}: {repeated} of {len(seeds)} seeds repeated over {args.runs} runs each")
     if args.json:
-        text = json.dumps({"config": str(cfg.path), "controller": args.controller, "actuation": list(actuation),
-                           "scenario": scenario, "forced": args.forced, "seeds": seeds,
-                           "repeated_seeds": repeated}, indent=2)
-        if args.json == "-":
-            print(text)
-        else:
-            Path(args.json).write_text(text + "\n")
+        write_json(args.json, {"config": str(cfg.path), "controller": args.controller, "actuation": list(actuation),
+                               "scenario": scenario, "forced": args.forced, "seeds": seeds,
+                               "repeated_seeds": repeated})
     return 0
 
 

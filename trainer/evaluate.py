@@ -19,7 +19,6 @@ time-space diagram of `python -m sim_node.plot`.
 from __future__ import annotations
 
 import argparse
-import json
 import multiprocessing
 import sys
 from concurrent.futures import ProcessPoolExecutor
@@ -30,7 +29,7 @@ import libsumo
 
 from sim_node.demand import scenario_demand
 from sim_node.episode import EpisodeSpec, episode_metrics, prepare_episode, run_info, running_metrics
-from sim_node.metrics import format_hours, format_table, summarize
+from sim_node.metrics import format_hours, format_table, summarize, write_json
 from sim_node.network import load_network
 from sim_node.parameters import SIM_PARAMETERS
 from tsc_ros.parameters import param
@@ -87,15 +86,6 @@ def evaluate(specs: list[EpisodeSpec], workers: int = 2) -> list[dict]:
     ctx = multiprocessing.get_context("spawn")
     with ProcessPoolExecutor(max_workers=min(workers, len(specs)), mp_context=ctx) as pool:
         return list(pool.map(run_episode, specs))
-
-
-def write_json(target: str, data) -> None:
-    """`--json PATH|-` of the evaluation CLIs: the data, indented, to a file or to stdout."""
-    text = json.dumps(data, indent=2)
-    if target == "-":
-        print(text)
-    else:
-        Path(target).write_text(text + "\n")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -26,7 +26,8 @@ from dataclasses import dataclass
 from sim_node.config import ConfigError, load_config
 from sim_node.episode import EpisodeSpec
 from sim_node.network import load_network
-from trainer.evaluate import evaluate, write_json
+from sim_node.metrics import write_json
+from trainer.evaluate import evaluate
 from trainer.stats import paired_difference
 from tsc_ros.plans import parse_actuation
 
