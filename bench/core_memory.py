@@ -86,9 +86,19 @@ def bare(episode, period_s: int) -> None:
                                    "--period", str(period_s)], capture_output=True, text=True, check=True)
             samples = json.loads(done.stdout)
             print(f"bare libsumo, {name}: RSS {samples[0][1]:.1f} MB after the first period, {samples[-1][1]:.1f} at the "
-                  f"end, {growth_per_hour(samples):+.3f} MB per simulated hour after the first")
+                  f"end; {growth_per_hour(samples):+.3f} MB per simulated hour after the first, "
+                  f"{second_half_growth(samples):+.3f} over the second half")
     finally:
         shutil.rmtree(keep, ignore_errors=True)
+
+
+def second_half_growth(samples: list[tuple[float, float]]) -> float:
+    """MB per simulated hour from the middle sample to the last: what still grows once the run's
+    first half (a day's morning peak and its high-water mark) is behind it."""
+    if len(samples) < 3:
+        return float("nan")
+    (t0, v0), (t1, v1) = samples[len(samples) // 2], samples[-1]
+    return 3600.0 * (v1 - v0) / (t1 - t0)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -137,8 +147,9 @@ def main(argv: list[str] | None = None) -> int:
         last_snapshot = tracemalloc.take_snapshot()
     rss = [(t, r) for t, _, _, r, _ in rows]
     traced = [(t, h) for t, _, _, _, h in rows]
-    print(f"growth after the first period: RSS {growth_per_hour(rss):+.3f} MB per simulated hour, "
-          f"traced Python heap {growth_per_hour(traced):+.3f} MB per simulated hour")
+    print(f"growth after the first period: RSS {growth_per_hour(rss):+.3f} MB per simulated hour "
+          f"({second_half_growth(rss):+.3f} over the second half), traced Python heap "
+          f"{growth_per_hour(traced):+.3f} ({second_half_growth(traced):+.3f})")
     if first_snapshot is not None:
         print(f"largest traced growth from the end of the first period to the end (top {args.top}):")
         for stat in last_snapshot.compare_to(first_snapshot, "lineno")[:args.top]:
