@@ -109,7 +109,11 @@ def field_run(tmp_path, ros_domain_id, config: str, controller: str, scenario: s
 
 
 # the corridor's lockstep field runs take about 0.7 wall s per simulated second (an SNMPv3
-# authPriv GET and SET a second per intersection): 90 s give each 19 or more decisions there
+# authPriv GET and SET a second per intersection): 90 s give each 19 or more decisions there.
+# Lockstep, yet with a wall-clock deadline: each SNMP request times out after 0.5 s (resent, and
+# the run stays exact, but the link error is reported and fails the test); beside other tests on
+# a loaded machine a request did time out, so these run alone with the realtime ones
+@pytest.mark.realtime
 @pytest.mark.parametrize("net, controller, duration_s, record", [
     ("corridor", "fixed", 90, False), ("corridor", "maxpressure", 90, False), ("corridor", "rl", 90, True),
     ("brought", "fixed", 120, False), ("brought", "maxpressure", 150, False), ("brought", "rl", 120, False)])
