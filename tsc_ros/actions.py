@@ -16,6 +16,7 @@ from collections.abc import Sequence
 from msgs_py.messages import DetectorFrame, GreenPlan
 
 from .executor import SignalStart, round_green
+from .plans import in_force
 
 ACTION_SETS: dict[str, tuple[int, ...]] = {
     "exp2": (0, 1, -1, 2, -2, 4, -4, 8, -8),            # {0, ±λ^0..±λ^3}, λ = 2 (default)
@@ -54,7 +55,7 @@ class GreenBase:
         q = frame.next_phase_index
         if self.base == "previous":
             return float(frame.green_s[q])
-        start = [st for k, (b, st) in enumerate(self.periods) if b <= frame.stamp_s or k == 0][-1]
+        _, start = self.periods[in_force([b for b, _ in self.periods], frame.stamp_s)]
         return float(start.greens_s[q])
 
 

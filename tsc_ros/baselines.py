@@ -14,7 +14,7 @@ from msgs_py.messages import DetectorFrame, GreenPlan
 from .actions import ACTION_SETS, plan_from_action
 from .executor import SignalStart
 from .layout import IntersectionLayout
-from .plans import ACYCLIC_CONTROLLERS, NEIGHBOUR_READERS
+from .plans import ACYCLIC_CONTROLLERS, NEIGHBOUR_READERS, in_force
 
 MAXPRESSURE_QUEUES = ("vehicles", "halting")
 
@@ -80,7 +80,7 @@ class FixedTimeController:
 
     def period_at(self, stamp_s: float) -> _TimedPlan:
         """The plan in force at `stamp_s`."""
-        return [p for k, p in enumerate(self.periods) if p.begin_s <= stamp_s or k == 0][-1]
+        return self.periods[in_force([p.begin_s for p in self.periods], stamp_s)]
 
     def plan(self, frame: DetectorFrame, neighbours: dict[str, DetectorFrame] | None = None) -> GreenPlan:
         q = frame.next_phase_index

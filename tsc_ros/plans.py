@@ -7,6 +7,7 @@ controller node answers, which the executor runs acyclic and which read their ne
 """
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 from .errors import ConfigError
@@ -76,3 +77,9 @@ class PlanPeriod:
     clock_s: int | None          # its begin as a time of day (None: a scenario that fixes its hour)
     design_vph: float            # the entering volume its plan is designed for
     plan: FixedTimePlan
+
+
+def in_force(begins_s: Sequence[float], stamp_s: float) -> int:
+    """The index of the time-of-day plan in force at `stamp_s`, of plans beginning at `begins_s`
+    (in order; the first is in force from the start, whatever its begin)."""
+    return max([0] + [k for k, b in enumerate(begins_s) if b <= stamp_s])
